@@ -1,0 +1,31 @@
+# Everything a fresh machine needs: the Debian package open3d's wheel links against, a virtual
+# environment, the project and its test tools. `make run` / `make test` call this first.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+
+.PHONY: setup run test bench clean
+
+$(BIN)/.installed: pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
+	  (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) >/dev/null \
+	  || { echo "could not install libusb-1.0-0 (open3d needs it): run as root or install it"; exit 1; }; \
+	fi
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test]'
+	touch $@
+
+setup: $(BIN)/.installed
+
+run: setup
+	$(BIN)/tofeval demo --out results
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+bench: setup
+	$(BIN)/python -m benchmarks
+
+clean:
+	rm -rf $(VENV) results

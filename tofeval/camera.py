@@ -1,0 +1,144 @@
+"""Pinhole camera with OpenCV distortion: pixel rays, projection, radial distance versus z.
+
+Pixel convention: ``u`` is the column and ``v`` the row, integer values at pixel centres (OpenCV).
+Arrays over the sensor are indexed ``[row, col]``. A *radial* distance runs along the pixel's unit
+ray from the camera centre; ``z`` is the coordinate along the optical axis. ``z = radial * ray_z``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-14)
+
+
+@dataclass(frozen=True, eq=False)
+class Intrinsics:
+    """Pinhole intrinsics in pixels; ``distortion`` in OpenCV order ``[k1, k2, p1, p2, k3]``."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: tuple[float, ...] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0))
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            msg = f"{self.width=} and {self.height=} must be positive"
+            raise ValueError(msg)
+        if not (self.fx > 0 and self.fy > 0):
+            msg = f"{self.fx=} and {self.fy=} must be positive"
+            raise ValueError(msg)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(height, width)``, the shape of an image over the sensor."""
+        return (self.height, self.width)
+
+    @property
+    def matrix(self) -> NDArray[np.float64]:
+        """The 3 x 3 camera matrix K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def dist_coeffs(self) -> NDArray[np.float64]:
+        return np.asarray(self.distortion, dtype=np.float64)
+
+    @property
+    def has_distortion(self) -> bool:
+        return bool(np.any(self.dist_coeffs != 0.0))
+
+    @cached_property
+    def pixel_rays(self) -> NDArray[np.float64]:
+        """Unit ray through every pixel centre, ``ndarray of shape (H, W, 3)`` (cached)."""
+        v, u = np.mgrid[0 : self.height, 0 : self.width].astype(np.float64)
+        rays = self.rays_at(u.ravel(), v.ravel()).reshape(self.height, self.width, 3)
+        rays.setflags(write=False)
+        return rays
+
+    def rays_at(self, u: ArrayLike, v: ArrayLike) -> NDArray[np.float64]:
+        """Unit rays through sub-pixel positions ``(u, v)`` (column, row); shape ``(..., 3)``."""
+        u = np.asarray(u, dtype=np.float64)
+        v = np.asarray(v, dtype=np.float64)
+        shape = np.broadcast_shapes(u.shape, v.shape)
+        uv = np.stack(np.broadcast_arrays(u, v), axis=-1).reshape(-1, 1, 2)
+        if self.has_distortion and uv.size:
+            xy = cv2.undistortPoints(
+                uv, self.matrix, self.dist_coeffs, None, None, None, _UNDISTORT_CRITERIA
+            ).reshape(-1, 2)
+        else:
+            xy = np.column_stack(
+                [(uv[:, 0, 0] - self.cx) / self.fx, (uv[:, 0, 1] - self.cy) / self.fy]
+            )
+        rays = np.column_stack([xy, np.ones(len(xy))])
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        return rays.reshape(*shape, 3)
+
+    def project(self, points: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Project camera-frame points ``(..., 3)`` to ``(u, v)``; points with z <= 0 give NaN."""
+        p = np.asarray(points, dtype=np.float64)
+        shape = p.shape[:-1]
+        flat = p.reshape(-1, 3)
+        u = np.full(len(flat), np.nan)
+        v = np.full(len(flat), np.nan)
+        ok = np.isfinite(flat).all(axis=1) & (flat[:, 2] > 0)
+        if ok.any():
+            if self.has_distortion:
+                uv, _ = cv2.projectPoints(
+                    flat[ok].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.matrix,
+                    self.dist_coeffs,
+                )
+                uv = uv.reshape(-1, 2)
+            else:
+                q = flat[ok]
+                uv = np.column_stack(
+                    [self.fx * q[:, 0] / q[:, 2] + self.cx, self.fy * q[:, 1] / q[:, 2] + self.cy]
+                )
+            u[ok], v[ok] = uv[:, 0], uv[:, 1]
+        return u.reshape(shape), v.reshape(shape)
+
+    def to_open3d(self):  # -> open3d.camera.PinholeCameraIntrinsic (lazy import keeps core light)
+        import open3d as o3d
+
+        return o3d.camera.PinholeCameraIntrinsic(
+            self.width, self.height, self.fx, self.fy, self.cx, self.cy
+        )
+
+
+def radial_to_points(radial_m: ArrayLike, rays: ArrayLike) -> NDArray[np.float64]:
+    """3D points ``radial * ray`` from radial distances ``(...)`` and unit rays ``(..., 3)``."""
+    return np.asarray(radial_m, dtype=np.float64)[..., None] * np.asarray(rays, dtype=np.float64)
+
+
+def radial_to_z(radial_m: ArrayLike, rays: ArrayLike) -> NDArray[np.float64]:
+    """z coordinate of points at radial distance along unit rays: ``radial * ray_z``."""
+    return np.asarray(radial_m, dtype=np.float64) * np.asarray(rays, dtype=np.float64)[..., 2]
+
+
+def z_to_radial(z_m: ArrayLike, rays: ArrayLike) -> NDArray[np.float64]:
+    """Radial distance of points with optical-axis coordinate ``z`` on unit rays."""
+    return np.asarray(z_m, dtype=np.float64) / np.asarray(rays, dtype=np.float64)[..., 2]
+
+
+def bistatic_range(
+    path_m: ArrayLike, rays: ArrayLike, emitter_m: ArrayLike
+) -> NDArray[np.float64]:
+    """Radial distance t of the point ``x = t * ray`` whose light path ``|x - e| + |x|`` is ``path``.
+
+    Exact inverse of the bistatic geometry: ``t = (L^2 - |e|^2) / (2 (L - ray . e))``. With
+    ``e = 0`` it reduces to ``t = L / 2``. NaN path gives NaN.
+    """
+    L = np.asarray(path_m, dtype=np.float64)
+    r = np.asarray(rays, dtype=np.float64)
+    e = np.asarray(emitter_m, dtype=np.float64)
+    ee = float(e @ e)
+    if ee == 0.0:
+        return L / 2.0
+    return (L * L - ee) / (2.0 * (L - r @ e))

@@ -1,0 +1,18 @@
+"""The one error type that the command line turns into a one-line message and exit code 2."""
+
+from __future__ import annotations
+
+
+class InputError(ValueError):
+    """Bad user input: a malformed config or file, a wrong shape, NaN, a missing or unknown field.
+
+    ``source`` names the file (or the argument) and ``field`` the key, column or array at fault, so
+    that the message alone tells the user what to fix.
+    """
+
+    def __init__(self, source: object, field: str | None, message: str) -> None:
+        self.source = str(source)
+        self.field = field
+        self.message = message
+        where = self.source if field is None else f"{self.source}: {field}"
+        super().__init__(f"{where}: {message}")
