@@ -1,0 +1,76 @@
+"""Physical effects: the catalog of physics.md section 9, each one switchable object.
+
+``build_effects(config.effects)`` turns names (built-in, or ``package.module:Class`` for a
+user's own) into effect objects with their parameters.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Iterable
+from typing import Any
+
+from pydantic import ValidationError
+
+from tofeval.effects.ambient import AmbientLight
+from tofeval.effects.base import Effect
+from tofeval.effects.noise import Noise
+from tofeval.effects.parallax import Parallax
+from tofeval.effects.saturation import Saturation
+from tofeval.effects.temperature import TemperatureDrift
+from tofeval.effects.wobble import Wobble
+from tofeval.errors import InputError
+
+REGISTRY: dict[str, type[Effect]] = {
+    cls.name: cls for cls in (Noise, AmbientLight, Saturation, Wobble, TemperatureDrift, Parallax)
+}
+
+
+def register(cls: type[Effect]) -> type[Effect]:
+    """Add a built-in effect class to the catalog (used by tofeval's own later effect modules)."""
+    REGISTRY[cls.name] = cls
+    return cls
+
+
+def effect_class(name: str, *, source: object = "effects.enabled") -> type[Effect]:
+    """The class for a catalog name or a ``package.module:Class`` reference."""
+    if name in REGISTRY:
+        return REGISTRY[name]
+    if ":" not in name:
+        known = ", ".join(sorted(REGISTRY))
+        raise InputError(source, name, f"unknown effect (built-in: {known}; or package.module:Class)")
+    mod_name, _, cls_name = name.partition(":")
+    try:
+        mod = importlib.import_module(mod_name)
+    except ImportError as e:
+        raise InputError(source, name, f"cannot import module {mod_name!r}: {e}") from None
+    cls = getattr(mod, cls_name, None)
+    if not (isinstance(cls, type) and issubclass(cls, Effect)):
+        raise InputError(source, name, f"{cls_name!r} is not a tofeval.effects.Effect subclass")
+    return cls
+
+
+def build_effects(
+    names: Iterable[str], params: dict[str, dict[str, Any]] | None = None,
+    *, source: object = "effects",
+) -> list[Effect]:
+    """Instantiate effects in the given order; ``params[name]`` holds each one's parameters."""
+    params = dict(params or {})
+    names = list(names)
+    unused = sorted(set(params) - set(names))
+    if unused:
+        raise InputError(source, f"params.{unused[0]}", "parameters given for an effect not enabled")
+    out = []
+    for name in names:
+        cls = effect_class(name, source=f"{source}.enabled")
+        try:
+            out.append(cls(params.get(name)))
+        except ValidationError as e:
+            first = e.errors()[0]
+            loc = ".".join(str(p) for p in first["loc"])
+            msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+            raise InputError(source, f"params.{name}.{loc}", msg) from None
+    return out
+
+
+__all__ = ["REGISTRY", "Effect", "build_effects", "effect_class", "register"]

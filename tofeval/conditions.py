@@ -1,0 +1,76 @@
+"""Capture conditions: what the bench sets for one frame (the columns of captures.csv, in SI)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Conditions:
+    """One capture's conditions.
+
+    ``scene`` is ``"plane"`` (then ``distance_m`` is the perpendicular distance and the tilts
+    apply) or a mesh path. Units: m, degrees, degC, s, W/m^2.
+    """
+
+    distance_m: float = 1.0
+    tilt_x_deg: float = 0.0
+    tilt_y_deg: float = 0.0
+    temperature_c: float = 25.0
+    integration_time_s: float = 1e-3
+    reflectivity: float = 0.8
+    ambient_w_m2: float = 0.0
+    delay_s: float = 0.0
+    scene: str = "plane"
+    material: str = ""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "integration_time_s": self.integration_time_s > 0,
+            "reflectivity": 0 <= self.reflectivity <= 1,
+            "ambient_w_m2": self.ambient_w_m2 >= 0,
+        }
+        for name, ok in checks.items():
+            value = getattr(self, name)
+            if not (math.isfinite(value) and ok):
+                msg = f"{name}={value!r} is out of range"
+                raise ValueError(msg)
+
+    def replace(self, **changes: Any) -> Conditions:
+        return replace(self, **changes)
+
+    def to_row(self) -> dict[str, Any]:
+        """The measurement-format columns (integration time in us, delay in ns)."""
+        d = asdict(self)
+        row = {
+            "scene": d["scene"],
+            "distance_m": d["distance_m"],
+            "tilt_x_deg": d["tilt_x_deg"],
+            "tilt_y_deg": d["tilt_y_deg"],
+            "temperature_c": d["temperature_c"],
+            "integration_time_us": d["integration_time_s"] * 1e6,
+            "reflectivity": d["reflectivity"],
+            "ambient_w_m2": d["ambient_w_m2"],
+            "delay_ns": d["delay_s"] * 1e9,
+            "material": d["material"],
+        }
+        return row
+
+    @classmethod
+    def from_row(cls, row: Any) -> Conditions:
+        """From a captures.csv row (mapping with the documented columns, defaults filled)."""
+        dist = row.get("distance_m", float("nan"))
+        return cls(
+            distance_m=float(dist) if dist is not None else float("nan"),
+            tilt_x_deg=float(row.get("tilt_x_deg", 0.0)),
+            tilt_y_deg=float(row.get("tilt_y_deg", 0.0)),
+            temperature_c=float(row.get("temperature_c", 25.0)),
+            integration_time_s=float(row.get("integration_time_us", 1000.0)) * 1e-6,
+            reflectivity=float(row.get("reflectivity", 0.8)),
+            ambient_w_m2=float(row.get("ambient_w_m2", 0.0)),
+            delay_s=float(row.get("delay_ns", 0.0)) * 1e-9,
+            scene=str(row.get("scene", "plane")),
+            material=str(row.get("material", "") or ""),
+        )

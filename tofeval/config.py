@@ -1,0 +1,246 @@
+"""Configuration: pydantic models loaded from TOML; the only place where defaults live.
+
+Every section is frozen and forbids unknown keys (``extra="forbid"``), so a typo anywhere - also
+inside a nested table - is an error that names the key. Every field carries its unit in its name.
+The defaults describe a plausible 320 x 240 indirect-ToF module of the paper's class (NV08-like:
+940 nm VCSEL, 100/80 MHz); each default is commented with where its value comes from.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from tofeval.camera import Intrinsics
+from tofeval.errors import InputError
+from tofeval.pipeline.options import PipelineConfig
+
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
+Fraction = Annotated[float, Field(ge=0, le=1)]
+
+
+class Section(BaseModel):
+    """Base of every config section: frozen, unknown keys refused, values validated on assignment."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+
+
+class CameraConfig(Section):
+    """Receiver: sensor geometry, intrinsics and lens."""
+
+    width_px: int = Field(320, gt=0, description="sensor columns")
+    height_px: int = Field(240, gt=0, description="sensor rows")
+    fx_px: Positive = Field(228.7, description="focal length in pixels (measurement-format example)")
+    fy_px: Positive = 228.8
+    cx_px: float = 159.5
+    cy_px: float = 119.5
+    distortion: tuple[float, float, float, float, float] = Field(
+        (0.0, 0.0, 0.0, 0.0, 0.0), description="OpenCV [k1, k2, p1, p2, k3]"
+    )
+    pixel_pitch_m: Positive = Field(10e-6, description="pixel pitch (10 um: EPC660/IRS class)")
+    f_number: Positive = Field(1.2, description="receiver lens f-number (fast ToF lenses 1.0-1.4)")
+    lens_transmission: Fraction = Field(0.9, description="lens + band-pass filter transmission")
+    fill_factor: Fraction = Field(1.0, description="fraction of pixel area that collects (microlenses)")
+    psf_sigma_px: NonNegative = Field(0.5, description="Gaussian lens blur sigma in pixels")
+
+    @property
+    def focal_length_m(self) -> float:
+        return self.fx_px * self.pixel_pitch_m
+
+    @property
+    def aperture_area_m2(self) -> float:
+        """Entrance-pupil area pi (f / 2F#)^2."""
+        return math.pi * (self.focal_length_m / (2.0 * self.f_number)) ** 2
+
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics(
+            self.width_px, self.height_px, self.fx_px, self.fy_px, self.cx_px, self.cy_px,
+            tuple(self.distortion),
+        )
+
+
+class FloodConfig(Section):
+    """Flood illuminator: uniform radiant intensity over a rectangular field of illumination."""
+
+    fov_h_deg: Positive = Field(70.0, lt=180, description="full horizontal field of illumination")
+    fov_v_deg: Positive = Field(55.0, lt=180, description="full vertical field of illumination")
+    efficiency: Fraction = Field(0.9, description="diffuser transmission into the FoI")
+
+    @property
+    def solid_angle_sr(self) -> float:
+        """Solid angle of the rectangular pyramid: 4 asin(sin(a/2) sin(b/2))."""
+        a, b = math.radians(self.fov_h_deg), math.radians(self.fov_v_deg)
+        return 4.0 * math.asin(math.sin(a / 2) * math.sin(b / 2))
+
+
+class SpotsConfig(Section):
+    """DOE spot projector: a rows x cols lattice of Gaussian beams (grating orders)."""
+
+    rows: int = Field(45, gt=0)
+    cols: int = Field(60, gt=0)
+    pitch_x_deg: Positive = Field(1.15, description="angular pitch between columns (sine spacing)")
+    pitch_y_deg: Positive = Field(1.15, description="angular pitch between rows (sine spacing)")
+    divergence_deg: Positive = Field(
+        0.25, description="Gaussian sigma of each beam's angular profile (full 1/e^2 ~ 4 sigma)"
+    )
+    doe_efficiency: Fraction = Field(0.8, description="fraction of power in the useful orders")
+
+
+class LightConfig(Section):
+    """The light source. Both kinds share the optical power so that they compare fairly."""
+
+    kind: Literal["flood", "spots"] = "spots"
+    optical_power_w: Positive = Field(1.0, description="VCSEL optical power while modulating")
+    wavelength_m: Positive = Field(940e-9, description="VCSEL wavelength (940 nm water band)")
+    emitter_offset_m: tuple[float, float, float] = Field(
+        (0.02, 0.0, 0.0), description="emitter position in the camera frame (baseline)"
+    )
+    flood: FloodConfig = FloodConfig()
+    spots: SpotsConfig = SpotsConfig()
+
+
+class SensorConfig(Section):
+    """Two-tap demodulation pixel, readout and ADC."""
+
+    frequencies_hz: tuple[Positive, ...] = Field(
+        (100e6, 80e6), min_length=1, max_length=2, description="modulation frequencies, high first"
+    )
+    quantum_efficiency: Fraction = Field(0.3, description="QE at the wavelength (940 nm, BSI ~0.3)")
+    demodulation_contrast: Fraction = Field(0.8, description="modulated / total signal per tap")
+    full_well_e: Positive = Field(100e3, description="tap capacity in electrons")
+    read_noise_e: NonNegative = Field(20.0, description="read noise sigma per sample")
+    adc_gain_e_per_dn: Positive = Field(25.0, description="conversion gain")
+    adc_bits: int = Field(12, ge=1, le=24)
+    dark_current_e_per_s: NonNegative = Field(1000.0, description="per tap")
+    output: Literal["single_tap", "differential"] = Field(
+        "single_tap", description="raw = tap A (offset B kept), or tap A - tap B (B cancels)"
+    )
+
+    @property
+    def full_scale_dn(self) -> float:
+        return float(2**self.adc_bits - 1)
+
+
+class ExposureConfig(Section):
+    """Automatic integration time: scale t_int so a signal statistic hits a target, then clamp."""
+
+    auto: bool = True
+    target_amplitude_dn: Positive = Field(400.0, description="amplitude the AE aims for")
+    percentile: Annotated[float, Field(gt=0, le=100)] = Field(
+        90.0, description="statistic: this percentile of spot peaks (spots) / pixel amplitudes (flood)"
+    )
+    integration_time_min_s: Positive = 20e-6
+    integration_time_max_s: Positive = Field(1e-3, description="per raw sample (eye-safety/frame rate)")
+    frame_rate_hz: Positive = Field(30.0, description="depth frames per second, for average power")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ExposureConfig:
+        if self.integration_time_min_s > self.integration_time_max_s:
+            msg = "integration_time_min_s must not exceed integration_time_max_s"
+            raise ValueError(msg)
+        return self
+
+
+# Parameters of the built-in effects. Each effect module defines its own parameter model; the
+# effects section only lists which are on and holds their parameter tables by name. Plugins
+# (``package.module:Class``) take their parameters from ``effects.custom``.
+
+
+class EffectsConfig(Section):
+    """Which physical effects the forward model contains, and their parameters."""
+
+    enabled: tuple[str, ...] = Field(
+        ("noise", "ambient_light", "saturation", "wobble", "temperature_drift", "parallax"),
+        description="effect names (physics.md section 9) or 'package.module:Class'",
+    )
+    params: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="per-effect parameter tables, by effect name"
+    )
+
+    @field_validator("enabled")
+    @classmethod
+    def _unique(cls, v: tuple[str, ...]) -> tuple[str, ...]:
+        dup = sorted({x for x in v if v.count(x) > 1})
+        if dup:
+            msg = f"effects listed twice: {dup}"
+            raise ValueError(msg)
+        return v
+
+
+class TofConfig(Section):
+    """A complete camera model: receiver, light source, sensor, effects, exposure and pipeline."""
+
+    camera: CameraConfig = CameraConfig()
+    light: LightConfig = LightConfig()
+    sensor: SensorConfig = SensorConfig()
+    exposure: ExposureConfig = ExposureConfig()
+    effects: EffectsConfig = EffectsConfig()
+    pipeline: PipelineConfig = PipelineConfig()
+    seed: int = Field(0, ge=0, description="seed of the noise draws")
+
+    def with_light(self, kind: str) -> TofConfig:
+        return self.model_copy(update={"light": self.light.model_copy(update={"kind": kind})})
+
+
+def _format_loc(loc: tuple[Any, ...]) -> str:
+    return ".".join(str(p) for p in loc) or "(top level)"
+
+
+def validation_to_input_error(source: object, err: ValidationError) -> InputError:
+    """The first pydantic error as a one-line InputError naming the dotted key."""
+    first = err.errors()[0]
+    msg = first["msg"]
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    inp = first.get("input")
+    if first["type"] != "extra_forbidden" and not isinstance(inp, dict):
+        msg = f"{msg} (got {inp!r})"
+    return InputError(source, _format_loc(first["loc"]), msg)
+
+
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file; a syntax error or a missing file becomes an InputError."""
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise InputError(p, None, "file not found") from None
+    except IsADirectoryError:
+        raise InputError(p, None, "is a directory, expected a TOML file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(p, "syntax", str(e)) from None
+    except UnicodeDecodeError as e:
+        raise InputError(p, "encoding", f"not UTF-8 text ({e.reason})") from None
+
+
+def parse_config(model: type[BaseModel], data: dict[str, Any], source: object) -> Any:
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        raise validation_to_input_error(source, e) from None
+
+
+def load_config(path: str | Path) -> TofConfig:
+    """Load a camera-model TOML file (any missing key takes its default)."""
+    return parse_config(TofConfig, read_toml(path), path)
+
+
+def dump_config(config: BaseModel) -> str:
+    """TOML text of a config, every default spelled out."""
+    import tomli_w
+
+    return tomli_w.dumps(_drop_none(config.model_dump(mode="json")))
+
+
+def _drop_none(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _drop_none(v) for k, v in d.items() if v is not None}
+    if isinstance(d, list):
+        return [_drop_none(v) for v in d]
+    return d

@@ -1,0 +1,145 @@
+"""Files at the edge: raw frames (.npz), point clouds (PLY, PCD), 16-bit depth PNG + intrinsics JSON.
+
+Every writer is atomic (a temporary file in the same folder, then ``os.replace``) and refuses to
+replace an existing file unless ``overwrite=True``. Readers turn every parsing failure into an
+``InputError`` naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tofeval.errors import InputError
+
+RAW_FORMAT = "tofeval.raw/1"
+
+
+def atomic_write(path: str | Path, write: Callable[[Path], None], *, overwrite: bool = False) -> Path:
+    """Call ``write(tmp_path)`` then move the result onto ``path`` in one step."""
+    p = Path(path)
+    if p.exists() and not overwrite:
+        raise InputError(p, None, "exists already (pass --overwrite to replace it)")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=p.suffix or ".tmp", dir=p.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        write(tmp_path)
+        os.replace(tmp_path, p)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+    return p
+
+
+def write_text(path: str | Path, text: str, *, overwrite: bool = False) -> Path:
+    return atomic_write(path, lambda t: t.write_text(text, encoding="utf-8"), overwrite=overwrite)
+
+
+def write_json(path: str | Path, data: Any, *, overwrite: bool = False) -> Path:
+    return write_text(path, json.dumps(data, indent=2, sort_keys=True, allow_nan=True) + "\n",
+                      overwrite=overwrite)
+
+
+def save_raw(path: str | Path, raw: np.ndarray, *, frequencies_hz, meta: dict | None = None,
+             overwrite: bool = False) -> Path:
+    """Raw frame ``(n_freq, 4, H, W)`` in DN with its frequencies and free metadata (JSON)."""
+    raw = np.asarray(raw)
+    if raw.ndim != 4 or raw.shape[1] != 4 or raw.shape[0] != len(frequencies_hz):
+        msg = f"{raw.shape=} is not (len(frequencies_hz)={len(frequencies_hz)}, 4, H, W)"
+        raise ValueError(msg)
+    header = {"format": RAW_FORMAT, "frequencies_hz": [float(f) for f in frequencies_hz],
+              **(meta or {})}
+
+    def write(tmp: Path) -> None:
+        with tmp.open("wb") as fh:
+            np.savez_compressed(fh, raw=raw, meta=np.array(json.dumps(header)))
+
+    return atomic_write(path, write, overwrite=overwrite)
+
+
+def load_raw(path: str | Path) -> tuple[np.ndarray, dict]:
+    """Read a raw frame written by ``save_raw`` (or any .npz with ``raw`` and ``frequencies_hz``
+    in its meta); returns ``(raw float64, meta)``."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(p, None, "file not found")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            if "raw" not in z.files:
+                raise InputError(p, "raw", "missing array")
+            raw = z["raw"]
+            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+    except InputError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, json.JSONDecodeError) as e:
+        raise InputError(p, None, f"not a readable .npz frame ({type(e).__name__}: {e})") from None
+    if not isinstance(meta, dict):
+        raise InputError(p, "meta", "must be a JSON object")
+    if raw.dtype.kind not in "iuf":
+        raise InputError(p, "raw", f"dtype {raw.dtype} is not numeric")
+    freqs = meta.get("frequencies_hz")
+    if freqs is not None and (raw.ndim != 4 or raw.shape[:2] != (len(freqs), 4)):
+        raise InputError(p, "raw", f"shape {raw.shape} is not (len(frequencies_hz)={len(freqs)}, 4, H, W)")
+    if raw.ndim != 4 or raw.shape[1] != 4:
+        raise InputError(p, "raw", f"shape {raw.shape} is not (n_freq, 4, H, W)")
+    raw = raw.astype(np.float64)
+    if not np.isfinite(raw).all():
+        raise InputError(p, "raw", f"{int((~np.isfinite(raw)).sum())} non-finite values")
+    return raw, meta
+
+
+def write_point_cloud(path: str | Path, xyz: np.ndarray, *, colors: np.ndarray | None = None,
+                      overwrite: bool = False) -> Path:
+    """Valid (finite) points as PLY or PCD (by the file's suffix), binary, via Open3D."""
+    import open3d as o3d
+
+    p = Path(path)
+    if p.suffix.lower() not in (".ply", ".pcd"):
+        raise InputError(p, None, "point clouds are written as .ply or .pcd")
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    ok = np.isfinite(xyz).all(axis=1)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[ok]))
+    if colors is not None:
+        pcd.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64).reshape(-1, 3)[ok])
+
+    def write(tmp: Path) -> None:
+        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+            msg = f"Open3D could not write {tmp}"
+            raise OSError(msg)
+
+    return atomic_write(p, write, overwrite=overwrite)
+
+
+def write_depth_png(path: str | Path, z_m: np.ndarray, *, depth_scale: float = 1000.0,
+                    overwrite: bool = False) -> Path:
+    """16-bit PNG of z (optical-axis depth, not radial) times ``depth_scale`` (Open3D: 1000 = mm);
+    0 marks invalid pixels, values beyond 65535 / depth_scale are set invalid."""
+    import cv2
+
+    z = np.asarray(z_m, dtype=np.float64) * depth_scale
+    bad = ~np.isfinite(z) | (z <= 0) | (z > 65535)
+    img = np.where(bad, 0, np.rint(z)).astype(np.uint16)
+
+    def write(tmp: Path) -> None:
+        if not cv2.imwrite(str(tmp.with_suffix(".png")) if tmp.suffix != ".png" else str(tmp), img):
+            msg = f"OpenCV could not write {tmp}"
+            raise OSError(msg)
+
+    return atomic_write(path, write, overwrite=overwrite)
+
+
+def intrinsics_json(intrinsics) -> dict:
+    """Open3D's PinholeCameraIntrinsic JSON (column-major intrinsic matrix)."""
+    k = intrinsics.matrix
+    return {"width": intrinsics.width, "height": intrinsics.height,
+            "intrinsic_matrix": [float(x) for x in k.T.ravel()],
+            "distortion_opencv": [float(x) for x in intrinsics.distortion]}
