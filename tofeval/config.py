@@ -125,6 +125,14 @@ class SensorConfig(Section):
     def full_scale_dn(self) -> float:
         return float(2**self.adc_bits - 1)
 
+    @property
+    def saturation_dn(self) -> float:
+        """The raw value at which a sample is saturated: full well or ADC full scale, first."""
+        well = self.full_well_e / self.adc_gain_e_per_dn
+        if self.output == "differential":
+            return min(well, (self.full_scale_dn + 1) / 2 - 1)
+        return min(well, self.full_scale_dn)
+
 
 class ExposureConfig(Section):
     """Automatic integration time: scale t_int so a signal statistic hits a target, then clamp."""

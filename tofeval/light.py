@@ -35,11 +35,21 @@ def electrons_per_watt(integration_time_s: float, quantum_efficiency: float, wav
 
 
 def pixel_solid_angle_sr(intrinsics: Intrinsics) -> NDArray[np.float64]:
-    """Solid angle of each pixel, ``|d ray/du x d ray/dv|`` on the unit sphere, ``(H, W)``."""
-    r = intrinsics.pixel_rays
-    du = np.gradient(r, axis=1)
-    dv = np.gradient(r, axis=0)
-    return np.linalg.norm(np.cross(du, dv), axis=-1)
+    """Exact solid angle of each pixel's square, ``(H, W)``: the rays through its four corners
+    span two spherical triangles (Van Oosterom and Strackee). Right with distortion too."""
+    h, w = intrinsics.height, intrinsics.width
+    v, u = np.mgrid[0 : h + 1, 0 : w + 1].astype(np.float64) - 0.5
+    corners = intrinsics.rays_at(u.ravel(), v.ravel()).reshape(h + 1, w + 1, 3)
+    a, b = corners[:-1, :-1], corners[:-1, 1:]
+    c_, d = corners[1:, 1:], corners[1:, :-1]
+    return _triangle_solid_angle(a, b, c_) + _triangle_solid_angle(a, c_, d)
+
+
+def _triangle_solid_angle(a, b, c):
+    num = np.abs(np.einsum("...i,...i->...", a, np.cross(b, c)))
+    den = 1.0 + np.einsum("...i,...i->...", a, b) + np.einsum("...i,...i->...", b, c) \
+        + np.einsum("...i,...i->...", c, a)
+    return 2.0 * np.arctan2(num, den)
 
 
 def pixel_etendue_m2sr(camera_cfg, intrinsics: Intrinsics) -> NDArray[np.float64]:
