@@ -1,0 +1,44 @@
+"""What the pipeline must know about a camera: the content of a measurement set's camera.json.
+
+The same ``Device`` comes from a model config (simulated data) or from a measurement set (real
+data), so both are processed by exactly the same code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tofeval.camera import Intrinsics
+
+
+@dataclass(frozen=True)
+class Device:
+    intrinsics: Intrinsics
+    frequencies_hz: tuple[float, ...]
+    illumination: str  # "spots" | "flood"
+    emitter_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    saturation_dn: float | None = None  # raw samples at or above it are saturated
+
+    @property
+    def emitter(self) -> np.ndarray:
+        return np.asarray(self.emitter_offset_m, dtype=np.float64)
+
+    @classmethod
+    def from_config(cls, config, *, illumination: str | None = None) -> Device:
+        """The device a model config describes (``illumination`` overrides the light kind)."""
+        parallax_on = "parallax" in config.effects.enabled
+        e = tuple(config.light.emitter_offset_m) if parallax_on else (0.0, 0.0, 0.0)
+        if parallax_on:
+            own = config.effects.params.get("parallax", {}).get("offset_m")
+            e = tuple(own) if own is not None else e
+        sat = config.sensor.saturation_dn if "saturation" in config.effects.enabled else None
+        return cls(config.camera.intrinsics(), tuple(config.sensor.frequencies_hz),
+                   illumination or config.light.kind, e, sat)
+
+    @classmethod
+    def from_camera_info(cls, info) -> Device:
+        """From ``tofeval.measurements.CameraInfo`` (a set's camera.json)."""
+        return cls(info.intrinsics(), tuple(info.frequencies_hz), info.illumination,
+                   tuple(info.emitter_offset_m), info.full_scale_dn)
