@@ -9,7 +9,10 @@ selection returns NaN silently.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
+import pandas as pd
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
@@ -42,6 +45,29 @@ def as_points(value: ArrayLike, name: str, *, dim: int | None = 3) -> FloatArray
         msg = f"{name} has shape {points.shape}, expected {want}"
         raise ValueError(msg)
     return points
+
+
+def broadcast_pair(
+    a: FloatArray, b: FloatArray, name_a: str, name_b: str
+) -> tuple[FloatArray, FloatArray]:
+    """``a`` and ``b`` broadcast against each other (read-only views)."""
+    try:
+        return tuple(np.broadcast_arrays(a, b))  # type: ignore[return-value]
+    except ValueError:
+        msg = f"{name_a} of shape {a.shape} and {name_b} of shape {b.shape} do not broadcast"
+        raise ValueError(msg) from None
+
+
+def require_frame(df: object, name: str, columns: Sequence[str]) -> pd.DataFrame:
+    """``df`` if it is a DataFrame holding ``columns``; ``ValueError`` naming what is missing."""
+    if not isinstance(df, pd.DataFrame):
+        msg = f"{name} must be a pandas DataFrame; got {type(df).__name__}"
+        raise ValueError(msg)
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        msg = f"{name} lacks column(s) {missing}; it has {list(df.columns)}"
+        raise ValueError(msg)
+    return df
 
 
 def valid_rows(points: FloatArray) -> NDArray[np.bool_]:

@@ -21,6 +21,7 @@ from metrics._checks import (
     FloatArray,
     as_float_array,
     as_points,
+    broadcast_pair,
     positive_scalar,
     rms_or_nan,
     scalar_or_array,
@@ -336,13 +337,9 @@ def axis_angle_error_deg(axis_est: ArrayLike, axis_true: ArrayLike, /) -> float 
     >>> round(axis_angle_error_deg([0, 0, -1], [0, 1, 1]), 9)
     45.0
     """
-    a = _vectors(axis_est, "axis_est")
-    b = _vectors(axis_true, "axis_true")
-    try:
-        a, b = np.broadcast_arrays(a, b)
-    except ValueError:
-        msg = f"axis_est of shape {a.shape} and axis_true of shape {b.shape} do not broadcast"
-        raise ValueError(msg) from None
+    a, b = broadcast_pair(
+        _vectors(axis_est, "axis_est"), _vectors(axis_true, "axis_true"), "axis_est", "axis_true"
+    )
     with np.errstate(invalid="ignore"):
         cross = np.linalg.norm(np.cross(a, b), axis=-1)
         dot = np.abs(np.sum(a * b, axis=-1))
@@ -369,12 +366,7 @@ def translation_error_mm(t_est_m: ArrayLike, t_true_m: ArrayLike, /) -> float | 
     >>> round(translation_error_mm([0.003, 0.004, 0.0], [0, 0, 0]), 9)
     5.0
     """
-    a = _vectors(t_est_m, "t_est_m")
-    b = _vectors(t_true_m, "t_true_m")
-    try:
-        difference = a - b
-    except ValueError:
-        msg = f"t_est_m of shape {a.shape} and t_true_m of shape {b.shape} do not broadcast"
-        raise ValueError(msg) from None
-    with np.errstate(invalid="ignore"):
-        return scalar_or_array(1000.0 * np.linalg.norm(difference, axis=-1))
+    a, b = broadcast_pair(
+        _vectors(t_est_m, "t_est_m"), _vectors(t_true_m, "t_true_m"), "t_est_m", "t_true_m"
+    )
+    return scalar_or_array(1000.0 * np.linalg.norm(a - b, axis=-1))

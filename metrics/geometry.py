@@ -17,7 +17,7 @@ undefined (too few valid points, collinear or coplanar points) returns NaN, not 
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 from metrics._checks import FloatArray, as_float_array, as_points, finite_scalar, valid_rows
@@ -35,6 +35,14 @@ _EPS = np.finfo(np.float64).eps
 
 def _rank_tolerance(singular_values: FloatArray, n_rows: int) -> float:
     return float(max(n_rows, 3) * _EPS * singular_values[0])
+
+
+def _fit_input(
+    points: ArrayLike,
+) -> tuple[FloatArray, NDArray[np.bool_], tuple[FloatArray, float, FloatArray]]:
+    """Checked points, their valid rows, and the all-NaN ``(vector, scalar, residuals)`` result."""
+    xyz = as_points(points, "points")
+    return xyz, valid_rows(xyz), (np.full(3, np.nan), float("nan"), np.full(len(xyz), np.nan))
 
 
 def fit_plane(points: ArrayLike, /) -> tuple[FloatArray, float, FloatArray]:
@@ -71,9 +79,7 @@ def fit_plane(points: ArrayLike, /) -> tuple[FloatArray, float, FloatArray]:
     >>> normal, d
     (array([ 0.,  0., -1.]), 2.0)
     """
-    xyz = as_points(points, "points")
-    good = valid_rows(xyz)
-    nan_out = (np.full(3, np.nan), float("nan"), np.full(len(xyz), np.nan))
+    xyz, good, nan_out = _fit_input(points)
     if np.count_nonzero(good) < 3:
         return nan_out
     used = xyz[good]
@@ -227,9 +233,7 @@ def fit_sphere(points: ArrayLike, /) -> tuple[FloatArray, float, FloatArray]:
     >>> np.allclose(centre, [1, 2, 3]), round(radius, 12)
     (True, 0.5)
     """
-    xyz = as_points(points, "points")
-    good = valid_rows(xyz)
-    nan_out = (np.full(3, np.nan), float("nan"), np.full(len(xyz), np.nan))
+    xyz, good, nan_out = _fit_input(points)
     if np.count_nonzero(good) < 4:
         return nan_out
     used = xyz[good]

@@ -18,7 +18,7 @@ from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from numpy.typing import ArrayLike
 
-from metrics._checks import as_float_array, positive_scalar
+from metrics._checks import as_float_array, positive_scalar, require_frame
 
 __all__ = ["error_map_figure", "fig11_figure", "figure_to_png_bytes", "xy_figure"]
 
@@ -74,13 +74,7 @@ def fig11_figure(systems: Mapping[str, pd.DataFrame], /, *, title: str | None = 
     """
     _check_mapping(systems, "systems")
     for name, df in systems.items():
-        if not isinstance(df, pd.DataFrame):
-            msg = f"systems[{name!r}] must be a DataFrame; got {type(df).__name__}"
-            raise ValueError(msg)
-        missing = [c for c in FIG11_COLUMNS if c not in df.columns]
-        if missing:
-            msg = f"systems[{name!r}] lacks column(s) {missing}; it has {list(df.columns)}"
-            raise ValueError(msg)
+        require_frame(df, f"systems[{name!r}]", FIG11_COLUMNS)
 
     curves = {
         name: {
@@ -109,9 +103,7 @@ def fig11_figure(systems: Mapping[str, pd.DataFrame], /, *, title: str | None = 
         )
         ax_amp.plot(d, c["amplitude_dn"], marker="o", markersize=3, label=name)
         ax_t.plot(d, c["integration_time_us"], marker="o", markersize=3, label=name)
-        ax_e.plot(
-            d, energy_factor * c["energy_per_frame_j"], marker="o", markersize=3, label=name
-        )
+        ax_e.plot(d, energy_factor * c["energy_per_frame_j"], marker="o", markersize=3, label=name)
     labels = (
         (ax_err, "(a) depth error", "|mean error| (mm), band: +- std"),
         (ax_amp, "(b) amplitude", "amplitude (DN)"),
@@ -198,9 +190,7 @@ def error_map_figure(
         if vmax <= vmin:
             vmin, vmax = vmin - 0.5, vmax + 0.5
         norm = Normalize(vmin=float(vmin), vmax=float(vmax))
-    colour_map = colormaps[cmap or ("RdBu_r" if symmetric else "viridis")].with_extremes(
-        bad="0.6"
-    )
+    colour_map = colormaps[cmap or ("RdBu_r" if symmetric else "viridis")].with_extremes(bad="0.6")
 
     n = len(images)
     fig = Figure(figsize=(3.6 * n + 1.2, 3.8), layout="constrained")

@@ -14,6 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 from metrics._checks import (
     FloatArray,
     as_float_array,
+    broadcast_pair,
     finite_scalar,
     median_or_nan,
     positive_scalar,
@@ -165,13 +166,7 @@ def ratio(a: ArrayLike, b: ArrayLike, /) -> float | FloatArray:
     >>> ratio([1.0, 1.0, 0.0, float("nan")], [2.0, 0.0, 0.0, 1.0])
     array([0.5, nan, nan, nan])
     """
-    num = as_float_array(a, "a")
-    den = as_float_array(b, "b")
-    try:
-        num, den = np.broadcast_arrays(num, den)
-    except ValueError:
-        msg = f"a of shape {num.shape} and b of shape {den.shape} do not broadcast"
-        raise ValueError(msg) from None
+    num, den = broadcast_pair(as_float_array(a, "a"), as_float_array(b, "b"), "a", "b")
     defined = np.isfinite(num) & np.isfinite(den) & (den != 0)
     out = np.divide(num, den, out=np.full(num.shape, np.nan), where=defined)
     return scalar_or_array(out)

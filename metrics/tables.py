@@ -8,29 +8,16 @@ bin to go to and is bad input (``ValueError``).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
 import pandas as pd
 from numpy.typing import ArrayLike
 
-from metrics._checks import as_float_array
+from metrics._checks import as_float_array, require_frame
 from metrics.range import ratio
 
 __all__ = ["compare_systems", "per_distance_table"]
 
 STATISTICS = ("count", "n_total", "valid_fraction", "mean", "std", "sem", "rmse")
-
-
-def _require_frame(df: object, name: str, columns: Sequence[str]) -> pd.DataFrame:
-    if not isinstance(df, pd.DataFrame):
-        msg = f"{name} must be a pandas DataFrame; got {type(df).__name__}"
-        raise ValueError(msg)
-    missing = [c for c in columns if c not in df.columns]
-    if missing:
-        msg = f"{name} lacks column(s) {missing}; it has {list(df.columns)}"
-        raise ValueError(msg)
-    return df
 
 
 def _numeric_column(df: pd.DataFrame, column: str, name: str) -> np.ndarray:
@@ -80,7 +67,7 @@ def per_distance_table(
     >>> t[["distance_m", "count", "n_total", "mean", "rmse"]].to_numpy().tolist()
     [[1.0, 2.0, 3.0, 2.0, 2.23606797749979], [2.0, 2.0, 2.0, 2.0, 2.0]]
     """
-    frame = _require_frame(df, "df", [by, value])
+    frame = require_frame(df, "df", [by, value])
     keys = _numeric_column(frame, by, "df")
     values = _numeric_column(frame, value, "df")
     if np.any(np.isnan(keys)):
@@ -173,16 +160,12 @@ def compare_systems(
     if how not in ("inner", "outer", "left", "right"):
         msg = f"how={how!r} must be one of 'inner', 'outer', 'left', 'right'"
         raise ValueError(msg)
-    if (
-        len(names) != 2
-        or not all(isinstance(n, str) and n for n in names)
-        or names[0] == names[1]
-    ):
+    if len(names) != 2 or not all(isinstance(n, str) and n for n in names) or names[0] == names[1]:
         msg = f"names={names!r} must be two distinct non-empty strings"
         raise ValueError(msg)
     tables = []
     for label, frame in (("df_a", df_a), ("df_b", df_b)):
-        frame = _require_frame(frame, label, [on])
+        frame = require_frame(frame, label, [on])
         key = frame[on]
         if key.isna().any():
             msg = f"{label}[{on!r}] has NaN key(s)"

@@ -70,7 +70,7 @@ def test_coverage_of_a_unit_square_by_a_grid_on_its_left_half():
     # the covered area with binomial error sqrt(p (1 - p) / M).
     rng = np.random.default_rng(32)
     h = 0.005
-    points = grid(int(round(0.5 / h)) + 1, int(round(1.0 / h)) + 1, h=h)
+    points = grid(round(0.5 / h) + 1, round(1.0 / h) + 1, h=h)
     radius = 1.01 * h / np.sqrt(2)
     m = 40000
     samples = rng.uniform(size=(m, 2))

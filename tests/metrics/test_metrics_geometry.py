@@ -159,7 +159,7 @@ def test_fit_sphere_keeps_residuals_aligned_with_invalid_rows():
     rng = np.random.default_rng(14)
     points, _ = cap_points(rng, 100, radius_m=0.1, centre_m=[0, 0, 1], half_angle_deg=80)
     points[[3, 50], 1] = np.nan
-    c, r, residuals = fit_sphere(points)
+    _c, r, residuals = fit_sphere(points)
     assert np.isnan(residuals[[3, 50]]).all() and np.isfinite(np.delete(residuals, [3, 50])).all()
     assert r == pytest.approx(0.1, abs=1e-10)
     assert sphere_probing_errors(points)["n_points"] == 98

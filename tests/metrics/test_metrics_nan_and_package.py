@@ -108,7 +108,11 @@ CASES = {
         lambda: metrics.first_reaching(DIST, [NAN] * 3, 1.0),
         _is_nan,
     ),
-    "ratio": (lambda: metrics.ratio([1.0, NAN], [NAN, 1.0]), lambda: metrics.ratio(NAN, 0.0), _is_nan),
+    "ratio": (
+        lambda: metrics.ratio([1.0, NAN], [NAN, 1.0]),
+        lambda: metrics.ratio(NAN, 0.0),
+        _is_nan,
+    ),
     "power_ratio_at_equal_distance": (
         lambda: metrics.power_ratio_at_equal_distance(DIST, [1.0, NAN, 3.0], [1.0, 1.0, NAN]),
         lambda: metrics.power_ratio_at_equal_distance(DIST, [NAN] * 3, [1.0] * 3),

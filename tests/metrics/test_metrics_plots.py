@@ -49,7 +49,10 @@ def test_fig11_has_four_panels_one_curve_per_system_and_renders():
     assert len(fig.axes) == 4
     titles = [ax.get_title() for ax in fig.axes]
     assert titles == [
-        "(a) depth error", "(b) amplitude", "(c) integration time", "(d) energy per frame"
+        "(a) depth error",
+        "(b) amplitude",
+        "(c) integration time",
+        "(d) energy per frame",
     ]
     for ax in fig.axes:
         assert len(ax.get_lines()) == 3
@@ -75,7 +78,7 @@ def test_fig11_tolerates_nan_and_rejects_missing_columns():
         fig11_figure({"flood": df.drop(columns="std_m")})
     with pytest.raises(ValueError, match="non-empty dict"):
         fig11_figure({})
-    with pytest.raises(ValueError, match="must be a DataFrame"):
+    with pytest.raises(ValueError, match="must be a pandas DataFrame"):
         fig11_figure({"flood": df.to_numpy()})
 
 

@@ -21,9 +21,9 @@ def test_linear_error_crosses_where_the_line_meets_the_threshold():
         crossing, abs=1e-12
     )
     # a negative bias leaves through -threshold
-    assert range_at_accuracy(
-        DISTANCE_M, -error, THRESHOLD_M, interpolate=True
-    ) == pytest.approx(crossing, abs=1e-12)
+    assert range_at_accuracy(DISTANCE_M, -error, THRESHOLD_M, interpolate=True) == pytest.approx(
+        crossing, abs=1e-12
+    )
 
 
 def test_quadratic_error_interpolation_error_is_bounded_by_curvature():
@@ -45,17 +45,13 @@ def test_first_contiguous_run_only_and_nan_fails():
     error[5] = np.nan  # no measurement at 1.2 m: fails too
     assert range_at_accuracy(DISTANCE_M, error, THRESHOLD_M) == pytest.approx(1.0)
     # nothing to interpolate towards a NaN: the last pass
-    assert range_at_accuracy(DISTANCE_M, error, THRESHOLD_M, interpolate=True) == pytest.approx(
-        1.0
-    )
+    assert range_at_accuracy(DISTANCE_M, error, THRESHOLD_M, interpolate=True) == pytest.approx(1.0)
 
 
 def test_first_fail_gives_nan_and_all_pass_gives_the_farthest_distance():
     error = np.full(DISTANCE_M.shape, 0.001)
     assert range_at_accuracy(DISTANCE_M, error, THRESHOLD_M) == pytest.approx(4.0)
-    assert range_at_accuracy(DISTANCE_M, error, THRESHOLD_M, interpolate=True) == pytest.approx(
-        4.0
-    )
+    assert range_at_accuracy(DISTANCE_M, error, THRESHOLD_M, interpolate=True) == pytest.approx(4.0)
     error[0] = 0.02
     assert np.isnan(range_at_accuracy(DISTANCE_M, error, THRESHOLD_M))
     error[0] = np.nan
@@ -77,7 +73,7 @@ def test_first_reaching_finds_where_integration_time_clamps():
     t = np.minimum(t_max_s, k * DISTANCE_M**2)
     d_star = np.sqrt(t_max_s / k)
     got = first_reaching(DISTANCE_M, t, t_max_s)
-    assert got == pytest.approx(DISTANCE_M[DISTANCE_M >= d_star - 1e-9][0])
+    assert got == pytest.approx(DISTANCE_M[d_star - 1e-9 <= DISTANCE_M][0])
     assert got == pytest.approx(1.8)
     # a value a hair below the level counts, within rtol
     t[8] = t_max_s * (1 - 1e-7)  # 1.8 m

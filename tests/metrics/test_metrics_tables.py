@@ -26,7 +26,14 @@ def test_per_distance_table_statistics():
     df = sweep(rng)
     t = per_distance_table(df)
     assert list(t.columns) == [
-        "distance_m", "count", "n_total", "valid_fraction", "mean", "std", "sem", "rmse"
+        "distance_m",
+        "count",
+        "n_total",
+        "valid_fraction",
+        "mean",
+        "std",
+        "sem",
+        "rmse",
     ]
     np.testing.assert_array_equal(t["distance_m"], DISTANCES_M)
     np.testing.assert_array_equal(t["count"], 360)
@@ -95,7 +102,9 @@ def test_compare_systems_joins_on_common_distances_with_ratios():
     t = compare_systems(flood, spots, names=("flood", "spots"))
     assert t["distance_m"].tolist() == [2.0, 3.0]
     assert list(t.columns[:4]) == [
-        "distance_m", "energy_per_frame_j_flood", "energy_per_frame_j_spots",
+        "distance_m",
+        "energy_per_frame_j_flood",
+        "energy_per_frame_j_spots",
         "energy_per_frame_j_ratio",
     ]
     np.testing.assert_allclose(t["energy_per_frame_j_ratio"], [3.0, 3.0])
