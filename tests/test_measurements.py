@@ -119,7 +119,7 @@ def test_round_trip_frames_captures_camera_and_extras(tmp_path, dtype):
         "temperature_c": [25.5, 25.5, 40.0, -10.0],
         "frame": [0, 1, 0, 0],
         "material": ["white paper", "white paper", "", "black, felt \"matte\""],
-        "operator": ["ann", "bob", "", "çà"],  # an unknown column
+        "operator": ["ann", "", "cr\ronly\nlf", "çà"],  # an unknown column
     })
     ms = write_set(tmp_path / "s", camera, captures, iter(frames))
 
@@ -306,7 +306,7 @@ def test_iter_frames_reads_one_frame_at_a_time(tmp_path):
     try:
         tracemalloc.reset_peak()
         total = 0.0
-        for k in range(4):
+        for _ in range(4):
             row, raw = next(frames)
             total += float(raw[0, 0, 0, 0])
             del raw
@@ -698,7 +698,8 @@ def test_write_refuses_existing_path_without_overwrite(tmp_path):
     (tmp_path / "docs").mkdir()
     (tmp_path / "docs" / "thesis.tex").write_text("precious")
     refusal(lambda: write_set(tmp_path / "docs", _camera(), CAPS3, [_raw(1)] * 3,
-                              overwrite=True), str(tmp_path / "docs"), None, "not a measurement set")
+                              overwrite=True),
+            str(tmp_path / "docs"), None, "not a measurement set")
     (tmp_path / "file.txt").write_text("x")
     refusal(lambda: write_set(tmp_path / "file.txt", _camera(), CAPS3, [_raw(1)] * 3,
                               overwrite=True), str(tmp_path / "file.txt"), None, "not a folder")

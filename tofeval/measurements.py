@@ -10,7 +10,8 @@ string columns) and written back unchanged; they are never an error.
 This is an edge module: it is the one place in tofeval that reads and writes measurement sets.
 Every refusal raises :class:`tofeval.errors.InputError` whose one-line message names the file
 (``<set>/captures.csv``, ``<set>/frames/f0003.npz``) and the field (key, column or ``raw``). No
-other exception comes out of reading a set, whatever the bytes on disk.
+other exception comes out of reading a set, whatever the bytes on disk. ``row N`` in a message
+counts the data rows of ``captures.csv`` from 1 (the header is not counted, blank lines skipped).
 
 Raw frames have shape ``(n_freq, 4, height, width)`` in DN; axis 0 follows
 ``CameraInfo.frequencies_hz``, axis 1 holds ``S_k = B + A cos(phi - theta_k)`` at
@@ -104,6 +105,7 @@ _PLANE = "plane"
 _RAW = "raw"
 _RAW_SHAPE_DOC = "(n_freq, 4, height, width)"
 _EXTRAS = ("depth_m", "amplitude")
+_NEEDS_QUOTES = re.compile(r'[,"\r\n]')
 _RESERVED_NAMES = ("camera.json", "captures.csv")
 _WINDOWS_DEVICES = frozenset(
     ["CON", "PRN", "AUX", "NUL"] + [f"COM{i}" for i in range(1, 10)]
@@ -174,14 +176,13 @@ def _check_relative(rel: str, source: str, field_name: str, where: str) -> PureP
 # --------------------------------------------------------------------------------------------
 
 def _as_int(value: object, source: str, key: str, *, positive: bool) -> int:
-    if isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_):
-        out = int(value)
-    elif isinstance(value, float | np.floating) and math.isfinite(value) and float(
-        value
-    ).is_integer():
-        out = int(value)
-    else:
+    integral = (
+        isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+    ) or (isinstance(value, float | np.floating) and math.isfinite(value)
+          and float(value).is_integer())
+    if not integral:
         raise InputError(source, key, f"is {_show(value)}; must be an integer")
+    out = int(value)
     if positive and out <= 0:
         raise InputError(source, key, f"is {out}; must be positive")
     return out
@@ -643,8 +644,9 @@ def _read_npz_member(file: Path, key: str, source: str, *,
 class MeasurementSet:
     """A measurement set on disk: the camera, the captures table, and frames read on demand.
 
-    Obtain one with :func:`read_set` (or :func:`check_set`, :func:`write_set`). Frames are read
-    one at a time when asked for, so memory does not grow with the number of captures.
+    Obtain one with :func:`read_set` (or :func:`check_set`, :func:`write_set`); the constructor
+    itself checks nothing. Frames are read one at a time when asked for, so memory does not grow
+    with the number of captures.
 
     Attributes
     ----------
@@ -683,7 +685,8 @@ class MeasurementSet:
     def _position(self, key: int | str) -> int:
         if isinstance(key, str):
             if key not in self._positions:
-                raise InputError(str(self.path), "capture_id", f"no capture {_show(key)} in the set")
+                raise InputError(str(self.path), "capture_id",
+                                 f"no capture {_show(key)} in the set")
             return self._positions[key]
         if isinstance(key, bool | np.bool_):
             raise InputError(str(self.path), "index", f"is {key!r}; must be an int or a capture_id")
@@ -793,7 +796,7 @@ def _os_rel(rel: str) -> Path:
     return Path(*[p for p in re.split(r"[\\/]", rel) if p not in ("", ".")])
 
 
-def read_set(path: str | os.PathLike[str], /) -> MeasurementSet:
+def read_set(path: str | os.PathLike[str]) -> MeasurementSet:
     """Open a measurement set, checking eagerly everything that is cheap.
 
     Checks ``camera.json`` and ``captures.csv`` completely (keys, columns, types, duplicate ids,
@@ -838,7 +841,7 @@ def _check_files_exist(set_path: Path, captures: pd.DataFrame, source: str) -> N
                              f"{where} names {_show(scene)}, a scene file that does not exist")
 
 
-def check_set(path: str | os.PathLike[str], /, *, validate_frames: bool = True) -> MeasurementSet:
+def check_set(path: str | os.PathLike[str], *, validate_frames: bool = True) -> MeasurementSet:
     """:func:`read_set`, then (``validate_frames``) read every frame once, lazily.
 
     Raises
@@ -936,12 +939,22 @@ def _camera_text(camera: CameraInfo) -> str:
     return "{\n" + ",\n".join(items) + "\n}\n"
 
 
+def _csv_field(text: str) -> str:
+    """RFC 4180 quoting: a field holding a comma, quote, CR or LF is quoted, quotes doubled.
+
+    (``csv.writer`` with a ``"\\n"`` line terminator leaves a lone CR unquoted, which its own
+    reader then splits on; hence this small writer.)
+    """
+    if _NEEDS_QUOTES.search(text):
+        return '"' + text.replace('"', '""') + '"'
+    return text
+
+
 def _write_csv(file: Path, captures: pd.DataFrame) -> None:
     with open(file, "w", encoding="utf-8", newline="") as stream:
-        writer = csv.writer(stream, lineterminator="\n")
-        writer.writerow(captures.columns)
+        stream.write(",".join(_csv_field(str(c)) for c in captures.columns) + "\n")
         for record in captures.itertuples(index=False):
-            writer.writerow([_cell(v) for v in record])
+            stream.write(",".join(_csv_field(_cell(v)) for v in record) + "\n")
 
 
 def _frames_source(frames: Iterable[Any] | Callable[[int], Any], n: int) -> Iterator[Any]:
@@ -979,7 +992,6 @@ def _write_frames(root: Path, set_path: Path, camera: CameraInfo, captures: pd.D
 
 def write_set(
     path: str | os.PathLike[str],
-    /,
     camera: CameraInfo,
     captures: pd.DataFrame | Iterable[Mapping[str, Any]],
     frames: Iterable[Any] | Callable[[int], Any],
