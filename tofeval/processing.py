@@ -1,0 +1,44 @@
+"""One entry point for turning a raw frame into points, for simulated and measured data alike."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tofeval.device import Device
+
+
+def process_frame(raw: np.ndarray, device: Device, /, *, calibration=None,
+                  temperature_c: float | None = None, config=None):
+    """Spot mode (one point per spot) or flood mode (full-frame depth), by ``device.illumination``.
+
+    Returns ``SpotCloud`` or ``FloodDepth`` (``tofeval.pipeline.process``).
+    """
+    from tofeval.pipeline.options import PipelineConfig
+    from tofeval.pipeline.process import process_flood, process_spots
+
+    fn = process_spots if device.illumination == "spots" else process_flood
+    return fn(raw, intrinsics=device.intrinsics, frequencies_hz=device.frequencies_hz,
+              emitter_offset_m=device.emitter_offset_m, calibration=calibration,
+              temperature_c=temperature_c, config=config or PipelineConfig(),
+              full_scale_dn=device.saturation_dn)
+
+
+def point_rays(result, device: Device) -> np.ndarray:
+    """Unit ray of each output point: ``(N, 3)`` for spots, ``(H, W, 3)`` for flood."""
+    if hasattr(result, "u"):
+        return device.intrinsics.rays_at(result.u, result.v)
+    return device.intrinsics.pixel_rays
+
+
+def radial_errors(result, device: Device, scene) -> np.ndarray:
+    """Measured minus true radial distance of each point along its own ray (NaN where invalid).
+
+    The truth is the scene's first hit along the point's ray from the camera centre, so the
+    error measures depth only, not the lateral precision of the spot position.
+    """
+    rays = point_rays(result, device)
+    flat = rays.reshape(-1, 3)
+    hits = scene.cast(np.zeros(3), flat)
+    truth = np.where(hits.hit, hits.t, np.nan).reshape(rays.shape[:-1])
+    err = result.radial_m - truth
+    return np.where(result.valid, err, np.nan)
