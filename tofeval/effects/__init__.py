@@ -14,6 +14,9 @@ from pydantic import ValidationError
 
 from tofeval.effects.ambient import AmbientLight
 from tofeval.effects.base import Effect
+from tofeval.effects.fppn import Fppn
+from tofeval.effects.integration_time_offset import IntegrationTimeOffset
+from tofeval.effects.intensity_bias import IntensityBias
 from tofeval.effects.noise import Noise
 from tofeval.effects.parallax import Parallax
 from tofeval.effects.saturation import Saturation
@@ -22,7 +25,8 @@ from tofeval.effects.wobble import Wobble
 from tofeval.errors import InputError
 
 REGISTRY: dict[str, type[Effect]] = {
-    cls.name: cls for cls in (Noise, AmbientLight, Saturation, Wobble, TemperatureDrift, Parallax)
+    cls.name: cls for cls in (Noise, AmbientLight, Saturation, Wobble, TemperatureDrift, Parallax,
+                              IntensityBias, IntegrationTimeOffset, Fppn)
 }
 
 

@@ -25,6 +25,26 @@ in metres of each point (row of ``points``, a pandas DataFrame with at least the
 ``ray_x``, ``ray_y``, ``ray_z``), or None when the effect adds no bias (it shows in variance or
 masks). ``covariates`` names the columns that must vary for the effect to be identifiable.
 ``parameters_from_fit(coef)`` turns fitted coefficients back into named parameters.
+
+Extensions used by ``tofeval.compare`` / ``tofeval.diagnose`` (all optional, backward compatible:
+an effect that defines only ``basis`` keeps working):
+
+- the point table also holds (``tofeval.compare.points_table`` documents every column):
+  ``model_distance_m`` (ideal radial distance of the point, from the capture's scene),
+  ``model_phase_rad`` (the ideal wrapped phase of this frequency), ``model_path_m`` (ideal light
+  path emitter -> scene -> camera, including ``delay_ns``), ``emitter_x_m``, ``emitter_y_m``,
+  ``emitter_z_m`` (the emitter position the set declares), ``frequency_index``, ``frame``,
+  ``capture_index``, ``capture_distance_m`` (captures.csv ``distance_m``), ``delay_ns``,
+  ``tilt_x_deg``, ``tilt_y_deg``, ``scene``, ``material``, ``neighbour_delta_m`` (mean ideal radial
+  distance of the 8 neighbouring pixels minus the point's own: depth edges);
+- ``groups(points)`` returns integer labels ``(n,)``: one free distance offset per distinct label
+  (fixed effects, e.g. one per pixel), or None. Labels < 0 mean "no offset for this point". This
+  is how an effect with thousands of free offsets (a per-pixel pattern) is fitted without a
+  dense column per offset. ``group_parameters(offsets_m)`` summarises the fitted offsets;
+- ``identifiable(points)`` says whether the set can identify the effect at all (default: every
+  column in ``covariates`` takes more than one value); effects override it where "varies" needs
+  a condition held fixed (``intensity_bias``: amplitude at a fixed distance);
+- ``separating_hint``: one line telling which capture separates this effect from look-alikes.
 """
 
 from __future__ import annotations
@@ -91,3 +111,87 @@ class Effect:
 
     def parameters_from_fit(self, coef: NDArray[np.float64]) -> dict[str, float]:
         return {f"c{i}": float(v) for i, v in enumerate(np.atleast_1d(coef))}
+
+    #: one line: the capture that separates this effect from look-alikes (reports)
+    separating_hint: ClassVar[str] = ""
+
+    def groups(self, points: Any) -> NDArray[np.int64] | None:
+        """Fixed-effect labels ``(n,)`` (one free offset per label, < 0: none), or None."""
+        return None
+
+    def group_parameters(self, offsets_m: NDArray[np.float64]) -> dict[str, float]:
+        """Named summary of the fitted per-label offsets (m) of ``groups``."""
+        off = np.asarray(offsets_m, dtype=np.float64)
+        off = off[np.isfinite(off)]
+        if off.size == 0:
+            return {"n_groups": 0.0}
+        return {"n_groups": float(off.size), "rms_m": float(np.sqrt(np.mean((off - off.mean()) ** 2)))}
+
+    def identifiable(self, points: Any) -> bool:
+        """Can this set identify the effect? Default: every covariate takes more than one value."""
+        return all(_varies(points, name) for name in self.covariates)
+
+
+def _varies(points: Any, name: str) -> bool:
+    """True when column ``name`` of the point table exists and takes more than one value."""
+    if name not in points:
+        return False
+    col = points[name]
+    values = np.asarray(col)
+    if values.dtype.kind in "fc":
+        finite = values[np.isfinite(values)]
+        if finite.size < 2:
+            return False
+        spread = float(finite.max() - finite.min())
+        return spread > 1e-9 * max(1.0, float(np.abs(finite).max()))
+    return int(col.nunique()) > 1
+
+
+# ---- helpers for flexible signatures (used by the built-in effects' ``basis``) ------------------
+
+def frequency_index(points: Any) -> NDArray[np.int64]:
+    """Index of each point's modulation frequency among the table's sorted-descending ones."""
+    if "frequency_index" in points:
+        return np.asarray(points["frequency_index"], dtype=np.int64)
+    f = np.asarray(points["frequency_hz"], dtype=np.float64)
+    uniq = np.unique(f)[::-1]
+    return np.searchsorted(-uniq, -f).astype(np.int64)
+
+
+def per_frequency(points: Any, columns: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Give every frequency its own copy of ``columns`` ``(n, k)``: ``(n, k * n_freq)``.
+
+    Column ``j * k + i`` is column ``i`` on the points of frequency ``j`` and 0 elsewhere, so the
+    fitted coefficients may differ between frequencies (effects that are delays in some cameras
+    and phase offsets in others).
+    """
+    cols = np.asarray(columns, dtype=np.float64)
+    if cols.ndim == 1:
+        cols = cols[:, None]
+    idx = frequency_index(points)
+    n_f = int(idx.max()) + 1 if idx.size else 1
+    out = np.zeros((cols.shape[0], cols.shape[1] * n_f))
+    for j in range(n_f):
+        sel = idx == j
+        out[sel, j * cols.shape[1]:(j + 1) * cols.shape[1]] = cols[sel]
+    return out
+
+
+def polynomial_columns(x: NDArray[np.float64], degree: int) -> tuple[NDArray[np.float64], float, float]:
+    """Columns ``t, t^2, ..., t^degree`` of ``t = (x - centre) / half_range`` (no constant).
+
+    The degree is capped at (number of distinct finite values - 1). Returns the columns and the
+    ``(centre, half_range)`` used, so that coefficients can be turned back into slopes.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    finite = x[np.isfinite(x)]
+    if finite.size == 0:
+        return np.zeros((x.size, 0)), 0.0, 1.0
+    lo, hi = float(finite.min()), float(finite.max())
+    centre = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo) if hi > lo else 1.0
+    n_unique = np.unique(np.round(finite, 12)).size
+    degree = max(0, min(int(degree), n_unique - 1))
+    t = np.where(np.isfinite(x), (x - centre) / half, 0.0)
+    cols = np.column_stack([t ** k for k in range(1, degree + 1)]) if degree else np.zeros((x.size, 0))
+    return cols, centre, half

@@ -30,9 +30,34 @@ class Parallax(Effect):
         off = self.params.offset_m
         return np.asarray(ctx.config.light.emitter_offset_m if off is None else off, np.float64)
 
+    separating_hint = ("captures at several distances: the emitter offset's path term changes "
+                       "as 1/d and moves spots as f b / z, a fixed pixel pattern does not")
+
     def basis(self, points):
+        """Path change of a wrong emitter position, to second order in the error delta.
+
+        With ``u`` the unit vector from the declared emitter ``e0`` (``emitter_*_m`` columns, 0
+        when absent) to the ideal point ``x = model_distance_m * ray`` and ``rho = |x - e0|``,
+        half the path changes by ``-u . delta / 2 + (|delta|^2 - (u . delta)^2) / (4 rho)``:
+        columns ``-u / 2`` (coefficients delta_x, delta_y, delta_z) and the three second-order
+        terms in delta_x^2, delta_y^2, delta_x delta_y.
+        """
         rays = np.column_stack([np.asarray(points[k], np.float64) for k in ("ray_x", "ray_y", "ray_z")])
-        return -0.5 * rays
+        if "model_distance_m" not in points:
+            return -0.5 * rays
+        t = np.asarray(points["model_distance_m"], dtype=np.float64)
+        e0 = np.column_stack([np.asarray(points[k], np.float64) if k in points else np.zeros(len(t))
+                              for k in ("emitter_x_m", "emitter_y_m", "emitter_z_m")])
+        v = t[:, None] * rays - e0
+        rho = np.linalg.norm(v, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = v / rho[:, None]
+            inv = 1.0 / (4.0 * rho)
+        cols = np.column_stack([-0.5 * u, (1 - u[:, 0] ** 2) * inv, (1 - u[:, 1] ** 2) * inv,
+                                -2.0 * u[:, 0] * u[:, 1] * inv])
+        return np.where(np.isfinite(cols), cols, 0.0)
 
     def parameters_from_fit(self, coef):
-        return dict(zip(("e_x_m", "e_y_m", "e_z_m"), map(float, coef), strict=True))
+        coef = np.atleast_1d(np.asarray(coef, dtype=np.float64))
+        return dict(zip(("delta_e_x_m", "delta_e_y_m", "delta_e_z_m"), map(float, coef[:3]),
+                        strict=True))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from tofeval.effects.base import Effect
+from tofeval.effects.base import Effect, per_frequency
 
 
 class TemperatureParams(BaseModel):
@@ -30,9 +30,30 @@ class TemperatureDrift(Effect):
         dt = ctx.conditions.temperature_c - self.params.t_ref_c
         return returns.with_delay(2.0 * self.params.k_t_m_per_c * dt)
 
+    separating_hint = ("captures at several module temperatures with everything else fixed "
+                       "(an incubator sweep)")
+    #: degree of the polynomial in temperature (per frequency)
+    degree = 2
+
     def basis(self, points):
+        """A quadratic in (T - t_ref) per frequency (a smooth drift, not only a linear one)."""
         t = np.asarray(points["temperature_c"], dtype=np.float64) - self.params.t_ref_c
-        return t[:, None]
+        n_unique = np.unique(np.round(t[np.isfinite(t)], 9)).size
+        degree = max(0, min(self.degree, n_unique - 1))
+        t = np.where(np.isfinite(t), t, 0.0)
+        self.n_cols_ = degree
+        cols = np.column_stack([t ** k for k in range(1, degree + 1)]) if degree else np.zeros((len(t), 0))
+        return per_frequency(points, cols)
 
     def parameters_from_fit(self, coef):
-        return {"k_t_m_per_c": float(np.atleast_1d(coef)[0])}
+        coef = np.atleast_1d(np.asarray(coef, dtype=np.float64))
+        k = max(getattr(self, "n_cols_", self.degree), 1)
+        out = {}
+        for j in range(len(coef) // k):
+            out[f"k_t_m_per_c_f{j}"] = float(coef[j * k])
+            if k > 1:
+                out[f"k2_t_m_per_c2_f{j}"] = float(coef[j * k + 1])
+        slopes = [v for n, v in out.items() if n.startswith("k_t_m_per_c_f")]
+        if slopes:
+            out["k_t_m_per_c"] = float(np.mean(slopes))
+        return out

@@ -14,7 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.effects.base import Effect
+from tofeval.effects.base import Effect, frequency_index, per_frequency
 from tofeval.forward import Harmonic
 
 
@@ -35,7 +35,9 @@ class Wobble(Effect):
     Params = WobbleParams
     covariates = ("distance_m",)
     signature = "periodic in distance with period d_amb/4, the same at every pixel"
-    orders = (4, 8)
+    orders = (4, 8, 12, 16, 20, 24)
+    separating_hint = ("a distance sweep over at least a quarter of the unambiguous range "
+                       "(or a delay sweep): wobble is periodic in distance, nothing else is")
 
     def correlation(self, harmonics, ctx):
         p = self.params
@@ -46,13 +48,50 @@ class Wobble(Effect):
         return [*harmonics, *extra]
 
     def basis(self, points):
-        phase = np.asarray(points["phase_rad"], dtype=np.float64)
+        """A Fourier series of the IDEAL phase, orders 4, 8, ..., 24, per frequency.
+
+        Coefficients are phase errors in rad (columns are scaled by c / (4 pi f) to metres). The
+        four-sample aliasing puts every odd harmonic of any waveform on multiples of 4 phi; 24
+        keeps the square-wave series to < 0.5 % of its peak-to-peak.
+        """
+        key = "model_phase_rad" if "model_phase_rad" in points else "phase_rad"
+        phase = np.asarray(points[key], dtype=np.float64)
         scale = SPEED_OF_LIGHT / (4 * np.pi * np.asarray(points["frequency_hz"], dtype=np.float64))
         cols = []
         for k in self.orders:
             cols += [scale * np.sin(k * phase), scale * np.cos(k * phase)]
-        return np.column_stack(cols)
+        return per_frequency(points, np.column_stack(cols))
 
     def parameters_from_fit(self, coef):
-        names = [f"{t}{k}_rad" for k in self.orders for t in ("sin", "cos")]
-        return dict(zip(names, map(float, coef), strict=True))
+        coef = np.atleast_1d(np.asarray(coef, dtype=np.float64))
+        per = [f"{t}{k}_rad" for k in self.orders for t in ("sin", "cos")]
+        out = {}
+        for j in range(len(coef) // len(per)):
+            block = coef[j * len(per):(j + 1) * len(per)]
+            out.update({f"f{j}_{n}": float(v) for n, v in zip(per, block, strict=True)})
+            amp = np.hypot(block[0::2], block[1::2])
+            out[f"f{j}_amplitude4_rad"] = float(amp[0])
+        return out
+
+    def identifiable(self, points) -> bool:
+        """The ideal phases of each frequency must cover at least 3 of 8 eighths of the wobble
+        period (2 pi / 4), from at least 3 different distances or internal delays."""
+        key = "model_phase_rad" if "model_phase_rad" in points else "phase_rad"
+        if key not in points:
+            return False
+        phase = np.asarray(points[key], dtype=np.float64)
+        fi = frequency_index(points)
+        ok = np.isfinite(phase)
+        for j in np.unique(fi):
+            sel = ok & (fi == j)
+            bins = np.unique(np.floor(np.mod(4 * phase[sel], 2 * np.pi) / (np.pi / 4)))
+            if bins.size < 3:
+                return False
+        # several ranges, by distance or by internal delay (a single plane's radial distance
+        # spread over the image alone is confounded with a fixed pixel pattern)
+        for name in ("capture_distance_m", "delay_ns"):
+            if name in points:
+                d = np.asarray(points[name], dtype=np.float64)
+                if np.unique(np.round(d[np.isfinite(d)], 6)).size >= 3:
+                    return True
+        return False

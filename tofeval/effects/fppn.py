@@ -1,0 +1,84 @@
+"""``fppn``: fixed-pattern phase noise, a per-pixel delay (row and column drivers, pixel DRNU).
+
+Each pixel's demodulation signal arrives through its own row and column drivers, so every pixel
+has its own small fixed delay: a spatial pattern that is the same in every frame, at every
+distance and temperature (physics.md section 9; ESPROS quote +-30 cm before calibration).
+Forward model: a delay map, fixed by ``pattern_seed`` (the same camera every run),
+
+    offset_m[row, col] = sigma_m * n[row, col] + row_sigma_m * r[row] + col_sigma_m * k[col]
+
+with ``n``, ``r``, ``k`` independent standard normal draws.
+
+Signature: one free offset per (pixel, frequency) (``groups``: fixed effects), so any fixed
+pattern - random, striped, smooth, a per-pixel phase offset that differs between frequencies - is
+fitted, and it only needs the same pixel to be seen under more than one condition.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from tofeval.effects.base import Effect, frequency_index
+
+
+class FppnParams(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    sigma_m: float = Field(0.003, ge=0, description="per-pixel random offset sigma (m)")
+    row_sigma_m: float = Field(0.0, ge=0, description="per-row offset sigma (m): row drivers")
+    col_sigma_m: float = Field(0.002, ge=0, description="per-column offset sigma (m): column drivers")
+    pattern_seed: int = Field(20240, ge=0, description="seed of the camera's fixed pattern")
+
+
+class Fppn(Effect):
+    """Fixed per-pixel distance offset (same in every frame)."""
+
+    name = "fppn"
+    Params = FppnParams
+    covariates = ("row", "col")
+    signature = "fixed spatial pattern, stable over distance and time"
+    separating_hint = ("the same pixels seen at several distances or temperatures (a per-pixel "
+                       "pattern stays, scene- or condition-dependent errors move)")
+
+    def pattern_m(self, shape: tuple[int, int]) -> np.ndarray:
+        """The offset map ``(H, W)`` in m (deterministic for a given shape and seed)."""
+        p = self.params
+        h, w = shape
+        rng = np.random.default_rng([p.pattern_seed, h, w])
+        pix = rng.standard_normal((h, w))
+        rows = rng.standard_normal(h)
+        cols = rng.standard_normal(w)
+        return p.sigma_m * pix + p.row_sigma_m * rows[:, None] + p.col_sigma_m * cols[None, :]
+
+    def returns(self, returns, ctx):
+        offset = self.pattern_m(ctx.shape).ravel()
+        return returns.with_delay(2.0 * offset[returns.pixel])
+
+    def groups(self, points):
+        if "row" not in points or "col" not in points:
+            return None
+        row = np.asarray(points["row"], dtype=np.int64)
+        col = np.asarray(points["col"], dtype=np.int64)
+        f = frequency_index(points)
+        n_f = int(f.max()) + 1 if f.size else 1
+        width = int(col.max()) + 1 if col.size else 1
+        return (row * width + col) * n_f + f
+
+    def group_parameters(self, offsets_m):
+        off = np.asarray(offsets_m, dtype=np.float64)
+        off = off[np.isfinite(off)]
+        if off.size == 0:
+            return {"n_pixels": 0.0, "pattern_rms_m": float("nan")}
+        return {"n_pixels": float(off.size),
+                "pattern_rms_m": float(np.sqrt(np.mean((off - off.mean()) ** 2)))}
+
+    def identifiable(self, points) -> bool:
+        """Some pixel is seen in captures of at least two different conditions."""
+        labels = self.groups(points)
+        if labels is None or "capture_index" not in points:
+            return False
+        cond = (np.asarray(points["repeat_group"], dtype=np.int64) if "repeat_group" in points
+                else np.asarray(points["capture_index"], dtype=np.int64))
+        pairs = np.unique(np.column_stack([labels, cond]), axis=0)
+        _, counts = np.unique(pairs[:, 0], return_counts=True)
+        return bool(np.any(counts >= 2))
