@@ -1,0 +1,531 @@
+"""Depth corrections and their pure calibration fits: temperature drift and wobble (cyclic error).
+
+Sign conventions (the same in the calibration file):
+
+- Temperature (physics.md section 6): ``d_meas = d_true + k_T (T - T_ref)``, corrected by
+  ``d_cor = d_meas - k_T (T - T_ref)``; in a frequency's phase the drift is
+  ``4 pi f k_T (T - T_ref) / c`` and is subtracted.
+- Wobble (section 7): ``phi_meas = phi_true + e(phi_meas)`` with the error ``e`` tabulated per
+  pixel as a function of the MEASURED phase; corrected by ``phi_cor = phi_meas - e(phi_meas)``.
+  ``d`` is always half the light path (radial distance for a co-located emitter).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from tofeval.errors import InputError
+from tofeval.pipeline.phasor import SPEED_OF_LIGHT_M_PER_S, TWO_PI, wrap_phase
+
+_CHUNK_PX = 4096  # pixels per batch of the per-pixel wobble fit (bounds memory)
+
+
+def wrap_signed(phase_rad: ArrayLike, /) -> NDArray[np.float64]:
+    """Wrap phase differences to ``(-pi, pi]``."""
+    x = np.asarray(phase_rad, dtype=np.float64)
+    return x - TWO_PI * np.ceil((x - np.pi) / TWO_PI)
+
+
+def _at_pixels(value: float | NDArray, rows: ArrayLike | None, cols: ArrayLike | None):
+    """A scalar, a full (H, W) map, or the map read at sparse pixels."""
+    if np.ndim(value) == 0 or rows is None:
+        return value
+    return np.asarray(value)[np.asarray(rows, dtype=np.intp), np.asarray(cols, dtype=np.intp)]
+
+
+# --------------------------------------------------------------------------------------------
+# Temperature
+
+
+@dataclass(frozen=True, eq=False)
+class TemperatureModel:
+    """Linear temperature drift of the measured distance.
+
+    Parameters
+    ----------
+    k_t_m_per_c : float or ndarray of shape (H, W)
+        Drift coefficient ``k_T`` (m per degC), global or per pixel.
+    t_ref_c : float
+        Module temperature (degC) at which the drift is zero.
+    """
+
+    k_t_m_per_c: float | NDArray[np.float64]
+    t_ref_c: float
+
+    def __post_init__(self) -> None:
+        k = self.k_t_m_per_c
+        k = float(k) if np.ndim(k) == 0 else np.asarray(k, dtype=np.float64)
+        if np.ndim(k) not in (0, 2):
+            raise InputError("temperature", "k_t_m_per_c", f"shape {np.shape(k)} is not () or (H, W)")
+        object.__setattr__(self, "k_t_m_per_c", k)
+        object.__setattr__(self, "t_ref_c", float(self.t_ref_c))
+
+    def drift_m(self, temperature_c: float, rows=None, cols=None):
+        """Distance drift ``k_T (T - T_ref)`` (m); per-pixel ``k`` read at ``rows, cols`` if given."""
+        return _at_pixels(self.k_t_m_per_c, rows, cols) * (float(temperature_c) - self.t_ref_c)
+
+    def correct_distance(
+        self, distance_m: ArrayLike, temperature_c: float, rows=None, cols=None
+    ) -> NDArray[np.float64]:
+        """``d - k_T (T - T_ref)``.
+
+        Examples
+        --------
+        >>> float(TemperatureModel(0.014, 25.0).correct_distance(1.0, 35.0))
+        0.86
+        """
+        return np.asarray(distance_m, dtype=np.float64) - self.drift_m(temperature_c, rows, cols)
+
+    def phase_offset_rad(
+        self, frequency_hz: float, temperature_c: float, rows=None, cols=None
+    ) -> NDArray[np.float64]:
+        """The drift as a phase at one frequency: ``4 pi f k_T (T - T_ref) / c`` (rad)."""
+        drift = self.drift_m(temperature_c, rows, cols)
+        return np.asarray(4.0 * np.pi * frequency_hz * drift / SPEED_OF_LIGHT_M_PER_S)
+
+
+@dataclass(frozen=True, eq=False)
+class TemperatureFit:
+    """Least-squares line ``d = intercept + k_T (T - t_ref)``; arrays are per pixel if fitted so.
+
+    Attributes
+    ----------
+    k_t_m_per_c : float or ndarray
+        Slope (m/degC).
+    intercept_m : float or ndarray
+        Fitted distance at ``t_ref_c`` (m).
+    k_stderr : float or ndarray
+        Standard error of the slope, ``sqrt(RSS / (n - 2) / sum((T - mean T)^2))``; NaN if n < 3.
+    residual_rms_m : float or ndarray
+        ``sqrt(RSS / n)`` (m).
+    n_points : int or ndarray
+        Temperatures used (finite distances).
+    t_ref_c : float
+    """
+
+    k_t_m_per_c: float | NDArray[np.float64]
+    intercept_m: float | NDArray[np.float64]
+    k_stderr: float | NDArray[np.float64]
+    residual_rms_m: float | NDArray[np.float64]
+    n_points: int | NDArray[np.int64]
+    t_ref_c: float
+
+    def model(self) -> TemperatureModel:
+        """The correction model with this slope and reference temperature."""
+        return TemperatureModel(self.k_t_m_per_c, self.t_ref_c)
+
+
+def _masked_line_fit(t: NDArray, y: NDArray):
+    """OLS of ``y (n, P)`` on ``t (n,)`` per column, ignoring non-finite ``y``."""
+    w = np.isfinite(y)
+    yw = np.where(w, y, 0.0)
+    tw = np.where(w, t[:, None], 0.0)
+    n = w.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_mean = tw.sum(axis=0) / n
+        y_mean = yw.sum(axis=0) / n
+        dt = np.where(w, t[:, None] - t_mean, 0.0)
+        dy = np.where(w, y - y_mean, 0.0)
+        sxx = (dt * dt).sum(axis=0)
+        slope = (dt * dy).sum(axis=0) / sxx
+        resid = np.where(w, dy - slope * dt, 0.0)
+        rss = (resid * resid).sum(axis=0)
+        slope = np.where(n >= 2, slope, np.nan)
+        stderr = np.where(n >= 3, np.sqrt(rss / (n - 2) / sxx), np.nan)
+        rms = np.sqrt(rss / n)
+    return slope, t_mean, y_mean, stderr, rms, n
+
+
+def fit_temperature(
+    temperature_c: ArrayLike,
+    distance_m: ArrayLike,
+    /,
+    *,
+    t_ref_c: float = 0.0,
+    per_pixel: bool = False,
+) -> TemperatureFit:
+    """Fit the temperature coefficient ``k_T`` by least squares (paper Section 3.2, step 1).
+
+    Parameters
+    ----------
+    temperature_c : array_like of shape (n,)
+        Module temperatures (degC), e.g. 10 to 70 in 5 degC steps.
+    distance_m : array_like of shape (n,) or (n, ...)
+        Measured distance of a fixed target at each temperature; with pixel axes, the global fit
+        uses the mean over the finite pixels at each temperature, ``per_pixel=True`` one line per
+        pixel. NaN entries are left out.
+    t_ref_c : float, optional
+        Temperature at which ``intercept_m`` is reported and the model's drift is zero.
+    per_pixel : bool, optional
+
+    Returns
+    -------
+    TemperatureFit
+        Scalars, or arrays of the pixel shape for ``per_pixel=True``.
+
+    Examples
+    --------
+    >>> t = np.arange(10.0, 71.0, 5.0)
+    >>> fit = fit_temperature(t, 1.0 + 0.014 * (t - 25.0), t_ref_c=25.0)
+    >>> round(float(fit.k_t_m_per_c), 12), round(float(fit.intercept_m), 12)
+    (0.014, 1.0)
+    """
+    t = np.asarray(temperature_c, dtype=np.float64)
+    d = np.asarray(distance_m, dtype=np.float64)
+    if t.ndim != 1 or d.ndim < 1 or d.shape[0] != t.shape[0]:
+        msg = f"temperature shape {t.shape} and distance shape {d.shape} do not match as (n,), (n, ...)"
+        raise InputError("distance_m", "shape", msg)
+    if not np.all(np.isfinite(t)):
+        raise InputError("temperature_c", None, "temperatures must be finite")
+    pixel_shape = d.shape[1:]
+    if per_pixel:
+        y = d.reshape(len(t), -1)
+    else:
+        flat = d.reshape(len(t), -1)
+        count = np.isfinite(flat).sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            y = (np.where(np.isfinite(flat), flat, 0.0).sum(axis=1) / count)[:, None]
+    slope, t_mean, y_mean, stderr, rms, n = _masked_line_fit(t, y)
+    intercept = y_mean + slope * (t_ref_c - t_mean)
+
+    def shaped(a):
+        return a.reshape(pixel_shape) if per_pixel else a.reshape(())[()]
+
+    return TemperatureFit(
+        k_t_m_per_c=shaped(slope), intercept_m=shaped(intercept), k_stderr=shaped(stderr),
+        residual_rms_m=shaped(rms), n_points=shaped(n), t_ref_c=float(t_ref_c),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Wobble
+
+
+@dataclass(frozen=True, eq=False)
+class WobbleTable:
+    """Per-pixel wobble error on a uniform grid of measured phase, one table per frequency.
+
+    Parameters
+    ----------
+    frequencies_hz : sequence of float
+        The frequency of each table, in the raw frame's frequency order.
+    error_rad : ndarray of shape (n_freq, n_nodes, H, W)
+        Error ``e = phi_meas - phi_true`` (rad) at measured phase ``2 pi k / n_nodes``; stored as
+        float32. NaN where a pixel has no table.
+    coverage : ndarray of int of shape (H, W), optional
+        Finite calibration nodes per pixel (the least over frequencies).
+    n_steps : int, optional
+        Nodes per pixel of the calibration sweep (24 in the paper); ``coverage < n_steps`` is thin.
+    interpolation : {'cubic', 'linear'}, optional
+        How :meth:`error_at` reads the grid between nodes: periodic Catmull-Rom cubic (default;
+        exact for quadratics, 4 nodes) or periodic piecewise-linear. For a ``sin 4 phi`` wobble
+        on 96 nodes, linear leaves 0.9 % of the peak-to-peak and cubic < 0.1 %.
+    """
+
+    frequencies_hz: tuple[float, ...]
+    error_rad: NDArray[np.float32]
+    coverage: NDArray[np.int32] | None = None
+    n_steps: int | None = None
+    interpolation: Literal["cubic", "linear"] = "cubic"
+
+    def __post_init__(self) -> None:
+        freqs = tuple(float(f) for f in np.atleast_1d(self.frequencies_hz))
+        err = np.asarray(self.error_rad, dtype=np.float32)
+        if err.ndim != 4 or err.shape[0] != len(freqs) or err.shape[1] < 4:
+            msg = f"shape {err.shape} is not (n_freq={len(freqs)}, n_nodes >= 4, H, W)"
+            raise InputError("wobble", "error_rad", msg)
+        if self.interpolation not in ("cubic", "linear"):
+            raise InputError("wobble", "interpolation", f"{self.interpolation!r} is not cubic|linear")
+        object.__setattr__(self, "frequencies_hz", freqs)
+        object.__setattr__(self, "error_rad", err)
+        if self.coverage is not None:
+            cov = np.asarray(self.coverage, dtype=np.int32)
+            if cov.shape != err.shape[2:]:
+                msg = f"shape {cov.shape} is not the table's pixel shape {err.shape[2:]}"
+                raise InputError("wobble", "coverage", msg)
+            object.__setattr__(self, "coverage", cov)
+
+    @property
+    def n_nodes(self) -> int:
+        return self.error_rad.shape[1]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(H, W)`` of the tables."""
+        return self.error_rad.shape[2], self.error_rad.shape[3]
+
+    @property
+    def thin(self) -> NDArray[np.bool_] | None:
+        """Pixels with fewer finite calibration nodes than the sweep had (None if unknown)."""
+        if self.coverage is None or self.n_steps is None:
+            return None
+        return self.coverage < self.n_steps
+
+    def error_at(
+        self, phase_rad: ArrayLike, freq_index: int, rows: ArrayLike | None = None,
+        cols: ArrayLike | None = None,
+    ) -> NDArray[np.float64]:
+        """Periodic interpolation (see ``interpolation``) of the error at the measured phase.
+
+        ``phase_rad`` is ``(H, W)`` (full frame) or, with ``rows`` and ``cols``, ``(N,)`` at those
+        pixels. NaN phase or a pixel without a table gives NaN.
+        """
+        phase = np.asarray(phase_rad, dtype=np.float64)
+        table = self.error_rad[freq_index]
+        n = self.n_nodes
+        pos = np.where(np.isfinite(phase), wrap_phase(phase), 0.0) * (n / TWO_PI)
+        k = np.minimum(np.floor(pos).astype(np.intp), n - 1)
+        f = pos - k
+        if rows is None:
+            if phase.shape != self.shape:
+                msg = f"full-frame phase shape {phase.shape} is not the table's {self.shape}"
+                raise InputError("phase_rad", "shape", msg)
+
+            def node(j: int) -> NDArray[np.float64]:
+                return np.take_along_axis(table, ((k + j) % n)[None], axis=0)[0].astype(np.float64)
+        else:
+            r = np.asarray(rows, dtype=np.intp)
+            c = np.asarray(cols, dtype=np.intp)
+
+            def node(j: int) -> NDArray[np.float64]:
+                return table[(k + j) % n, r, c].astype(np.float64)
+
+        p1, p2 = node(0), node(1)
+        if self.interpolation == "linear":
+            err = p1 + f * (p2 - p1)
+        else:
+            p0, p3 = node(-1), node(2)
+            err = p1 + 0.5 * f * (
+                p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * (3.0 * (p1 - p2) + p3 - p0))
+            )
+        return np.where(np.isfinite(phase), err, np.nan)
+
+    def correct(
+        self, phase_rad: ArrayLike, freq_index: int, rows: ArrayLike | None = None,
+        cols: ArrayLike | None = None,
+    ) -> NDArray[np.float64]:
+        """Corrected phase ``wrap(phi - e(phi))`` in ``[0, 2 pi)``; see :meth:`error_at`."""
+        phase = np.asarray(phase_rad, dtype=np.float64)
+        return wrap_phase(phase - self.error_at(phase, freq_index, rows, cols))
+
+
+def _fourier_design(phase: NDArray, harmonics: int) -> NDArray[np.float64]:
+    """Basis ``[1, cos(h p), sin(h p)]_{h=1..harmonics}`` along a new last axis."""
+    h = np.arange(1, harmonics + 1)
+    hp = phase[..., None] * h
+    return np.concatenate([np.ones((*phase.shape, 1)), np.cos(hp), np.sin(hp)], axis=-1)
+
+
+def _fourier_coefficients(x: NDArray, err: NDArray, harmonics: int) -> NDArray[np.float64]:
+    """Least-squares series ``err(x)`` per pixel: ``x, err (P, S)`` -> ``(P, 2h + 1)``.
+
+    Batched normal equations; NaN rows where a pixel has fewer finite nodes than unknowns.
+    """
+    ok = np.isfinite(x) & np.isfinite(err)
+    a = _fourier_design(np.where(ok, x, 0.0), harmonics) * ok[..., None]  # (P, S, K)
+    y = np.where(ok, err, 0.0)
+    ata = np.matmul(a.transpose(0, 2, 1), a)
+    aty = np.matmul(a.transpose(0, 2, 1), y[..., None])[..., 0]
+    k = ata.shape[-1]
+    # Pixels with too few nodes get an identity system (then NaN); a ridge of 1e-12 of the
+    # trace keeps nearly degenerate node sets solvable.
+    bad = ok.sum(axis=1) < k
+    ata[bad] = np.eye(k)
+    aty[bad] = 0.0
+    ata += (1e-12 * np.trace(ata, axis1=1, axis2=2))[:, None, None] * np.eye(k)
+    coef = np.linalg.solve(ata, aty[..., None])[..., 0]
+    coef[bad] = np.nan
+    return coef
+
+
+def _series(coef: NDArray, x: NDArray) -> tuple[NDArray, NDArray]:
+    """Value and derivative of the series ``coef (P, K)`` at ``x (P, G)``.
+
+    ``a_k cos kx + b_k sin kx = Re(c_k z^k)``, ``c_k = a_k - i b_k``, ``z = e^{ix}``: Horner in z.
+    """
+    h = (coef.shape[-1] - 1) // 2
+    if h == 0:
+        return np.broadcast_to(coef[:, :1], x.shape).copy(), np.zeros(x.shape)
+    c = coef[:, 1 : h + 1] - 1j * coef[:, h + 1 :]
+    kc = c * np.arange(1, h + 1)
+    z = np.exp(1j * x)
+    acc = np.broadcast_to(c[:, h - 1, None], x.shape).copy()
+    dacc = np.broadcast_to(kc[:, h - 1, None], x.shape).copy()
+    for k in range(h - 2, -1, -1):
+        acc *= z
+        acc += c[:, k, None]
+        dacc *= z
+        dacc += kc[:, k, None]
+    acc *= z
+    dacc *= z
+    return coef[:, :1] + acc.real, -dacc.imag
+
+
+def _invert_to_measured(coef: NDArray, grid: NDArray) -> NDArray[np.float64]:
+    """Error at measured phases ``grid`` from a series in TRUE phase: solve ``x + e(x) = g``.
+
+    Newton from ``x = g - e(g)`` (quadratic convergence: 3 steps reach 1e-12 rad for realistic
+    wobble); needs ``|de/dphi| < 1`` (measured phase monotonic in the true one). Nodes that do
+    not converge to 1e-9 rad in 8 steps are NaN.
+    """
+    g = np.broadcast_to(grid, (coef.shape[0], grid.size))
+    x = g - _series(coef, g)[0]
+    for _ in range(8):
+        value, deriv = _series(coef, x)
+        resid = x + value - g
+        if not np.nanmax(np.abs(resid), initial=0.0) > 1e-12:
+            break
+        with np.errstate(invalid="ignore", divide="ignore"):
+            x = x - resid / (1.0 + deriv)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.abs(resid) < 1e-9, value, np.nan)
+
+
+def _fit_linear_chunk(phase: NDArray, err: NDArray, grid: NDArray) -> NDArray[np.float64]:
+    """Periodic piecewise-linear interpolation of the raw nodes per pixel at the grid phases."""
+    ok = np.isfinite(phase) & np.isfinite(err)
+    key = np.where(ok, phase, np.inf)
+    order = np.argsort(key, axis=1)
+    ps = np.take_along_axis(key, order, axis=1)
+    es = np.take_along_axis(np.where(ok, err, 0.0), order, axis=1)
+    count = ok.sum(axis=1)
+    j = (ps[:, None, :] <= grid[None, :, None]).sum(axis=2)  # finite nodes at or below the grid
+    cnt = count[:, None]
+    last = np.maximum(cnt - 1, 0)
+    lo_i = np.where(j == 0, last, j - 1)
+    hi_i = np.where(j >= cnt, 0, j)
+    p_lo = np.take_along_axis(ps, lo_i, axis=1) - np.where(j == 0, TWO_PI, 0.0)
+    p_hi = np.take_along_axis(ps, hi_i, axis=1) + np.where(j >= cnt, TWO_PI, 0.0)
+    e_lo = np.take_along_axis(es, lo_i, axis=1)
+    e_hi = np.take_along_axis(es, hi_i, axis=1)
+    span = p_hi - p_lo
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(span > 0, (grid[None, :] - p_lo) / span, 0.0)
+    table = e_lo + frac * (e_hi - e_lo)
+    table[count < 2] = np.nan
+    return table
+
+
+def fit_wobble_table(
+    phase_meas_rad: ArrayLike,
+    phase_true_rad: ArrayLike,
+    /,
+    *,
+    frequencies_hz: ArrayLike,
+    harmonics: int = 8,
+    n_nodes: int = 96,
+    method: Literal["fourier", "fourier_measured", "linear"] = "fourier",
+    interpolation: Literal["cubic", "linear"] = "cubic",
+) -> WobbleTable:
+    """Per-pixel wobble tables from a delay sweep (paper Section 3.2, step 2).
+
+    Parameters
+    ----------
+    phase_meas_rad, phase_true_rad : array_like of shape (n_freq, n_steps, H, W)
+        Measured and true phase at each internal-delay step (n_steps = 24 steps of one period
+        in the paper). NaN nodes (no signal) are left out of the pixel's fit.
+    frequencies_hz : array_like of shape (n_freq,)
+    harmonics : int, optional
+        Highest Fourier order of the series fits; needs ``2 harmonics + 1 <= n_steps``.
+    n_nodes : int, optional
+        Nodes of the uniform output grid ``2 pi k / n_nodes`` of measured phase.
+    method : {'fourier', 'fourier_measured', 'linear'}, optional
+        With ``e = wrap(meas - true)`` (to ``(-pi, pi]``) at each node:
+
+        - 'fourier': ``e`` as a Fourier series (orders 0..harmonics) of the TRUE phase, fitted
+          per pixel by least squares (batched normal equations), then tabulated at measured
+          phase ``g`` by solving ``x + e(x) = g`` (Newton; needs ``|de/dphi| < 1``).
+        - 'fourier_measured': ``e`` as a series of the measured phase directly.
+        - 'linear': the paper's eq 10 literally, periodic piecewise-linear interpolation between
+          the raw nodes in measured phase.
+    interpolation : {'cubic', 'linear'}, optional
+        Stored in the table: how corrections read the grid (:class:`WobbleTable`).
+
+    Returns
+    -------
+    WobbleTable
+        NaN tables where a pixel has fewer finite nodes than unknowns (series: ``2h + 1``,
+        linear: 2); ``coverage`` counts finite nodes (least over frequencies).
+
+    Notes
+    -----
+    Why a series: with four samples the wobble has period ``2 pi / 4``, so 24 nodes per period
+    are only 6 per wobble period, and linear interpolation between them leaves about 13 % of the
+    wobble's peak-to-peak (for a pure ``sin 4 phi``: ``2 (1 - cos(pi/6)) / 2``). The error is
+    smooth and periodic, so a least-squares series through the same 24 nodes does far better.
+
+    Why in the TRUE phase: the correlation harmonics make the error a short series of the true
+    phase; as a function of the measured phase ``phi + e(phi)`` it gains harmonics 12, 16, ...
+    (relative size ``~ (4 a_4)^2``) that 24 nodes alias onto the fitted orders. For
+    ``e = 0.05 sin(4 phi + p) + 0.01 sin(8 phi)`` the residual peak-to-peak, as a fraction of the
+    wobble's, is about 7 % fitting in measured phase whatever the grid, 0.2 % fitting in true
+    phase on 96 nodes read cubically (1.6 % on 48 nodes; 1.6 % on 96 read linearly). Regressing
+    on the exactly known phase also avoids the errors-in-variables bias of the noisy one.
+    tests/pipeline/test_corrections.py measures the methods.
+    """
+    meas = np.asarray(phase_meas_rad, dtype=np.float64)
+    true = np.asarray(phase_true_rad, dtype=np.float64)
+    freqs = tuple(float(f) for f in np.atleast_1d(frequencies_hz))
+    if meas.ndim != 4 or meas.shape != true.shape or meas.shape[0] != len(freqs):
+        msg = (f"measured {meas.shape} and true {true.shape} phases must both be "
+               f"(n_freq={len(freqs)}, n_steps, H, W)")
+        raise InputError("phase_meas_rad", "shape", msg)
+    if method not in ("fourier", "fourier_measured", "linear"):
+        msg = f"{method!r} is not fourier|fourier_measured|linear"
+        raise InputError("fit_wobble_table", "method", msg)
+    n_freq, n_steps, h, w = meas.shape
+    if method != "linear" and (harmonics < 0 or 2 * harmonics + 1 > n_steps):
+        msg = f"{harmonics=} needs 2 h + 1 = {2 * harmonics + 1} <= n_steps = {n_steps} nodes"
+        raise InputError("fit_wobble_table", "harmonics", msg)
+    if n_nodes < 4:
+        raise InputError("fit_wobble_table", "n_nodes", f"{n_nodes=} must be >= 4")
+    grid = TWO_PI * np.arange(n_nodes) / n_nodes
+    table = np.empty((n_freq, n_nodes, h * w), dtype=np.float32)
+    finite = np.isfinite(meas) & np.isfinite(true)
+    coverage = finite.sum(axis=1).min(axis=0).astype(np.int32)
+    chunk = max(64, _CHUNK_PX * 24 // max(n_nodes, n_steps))
+    for f in range(n_freq):
+        pm = wrap_phase(meas[f].reshape(n_steps, -1)).T  # (P, S)
+        pt = wrap_phase(true[f].reshape(n_steps, -1)).T
+        er = wrap_signed(meas[f] - true[f]).reshape(n_steps, -1).T
+        for start in range(0, h * w, chunk):
+            sl = slice(start, start + chunk)
+            if method == "fourier":
+                part = _invert_to_measured(_fourier_coefficients(pt[sl], er[sl], harmonics), grid)
+            elif method == "fourier_measured":
+                coef = _fourier_coefficients(pm[sl], er[sl], harmonics)
+                part = coef @ _fourier_design(grid, harmonics).T
+            else:
+                part = _fit_linear_chunk(pm[sl], er[sl], grid)
+            table[f, :, sl] = part.T
+    return WobbleTable(
+        frequencies_hz=freqs, error_rad=table.reshape(n_freq, n_nodes, h, w),
+        coverage=coverage, n_steps=n_steps, interpolation=interpolation,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    """What the pipeline corrects with; ``meta`` holds provenance (saved in the calibration file)."""
+
+    temperature: TemperatureModel | None = None
+    wobble: WobbleTable | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+__all__ = [
+    "Calibration",
+    "TemperatureFit",
+    "TemperatureModel",
+    "WobbleTable",
+    "fit_temperature",
+    "fit_wobble_table",
+    "wrap_signed",
+]

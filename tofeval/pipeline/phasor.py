@@ -1,0 +1,207 @@
+"""Four-phase demodulation: raw samples to I/Q, phase, amplitude, offset and radial distance.
+
+Conventions (physics.md section 2): the four samples of one frequency are
+``S_k = B + A cos(phi - theta_k)`` with ``theta_k = 0, pi/2, pi, 3pi/2`` in this order along the
+sample axis; ``I = S1 - S3 = 2A cos(phi)``, ``Q = S2 - S4 = 2A sin(phi)``,
+``phi = atan2(Q, I) mod 2pi`` in ``[0, 2pi)``, ``A = sqrt(I^2 + Q^2) / 2``,
+``B = (S1 + S2 + S3 + S4) / 4``. The distance ``d = c phi / (4 pi f)`` is half the light path
+(the radial distance for a co-located emitter).
+
+Dtype policy: :func:`demodulate` and :func:`demodulate_at` compute in float64 (phase to 1e-6 m needs
+it for float64 input); :func:`amplitude_image` computes in float32 (spot finding only). Inputs are
+never modified. NaN samples give NaN results.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.constants import c as SPEED_OF_LIGHT_M_PER_S
+
+from tofeval.errors import InputError
+
+TWO_PI = 2.0 * np.pi
+
+
+@dataclass(frozen=True)
+class Demodulated:
+    """Demodulated phasor of each pixel; every array has the input's shape without the sample axis.
+
+    Attributes
+    ----------
+    i, q : ndarray
+        ``I = S1 - S3`` and ``Q = S2 - S4`` (DN).
+    phase_rad : ndarray
+        ``atan2(Q, I)`` wrapped to ``[0, 2 pi)``.
+    amplitude : ndarray
+        ``A = sqrt(I^2 + Q^2) / 2`` (DN).
+    offset : ndarray
+        ``B``, the mean of the four samples (DN).
+    """
+
+    i: NDArray[np.float64]
+    q: NDArray[np.float64]
+    phase_rad: NDArray[np.float64]
+    amplitude: NDArray[np.float64]
+    offset: NDArray[np.float64]
+
+
+def wrap_phase(phase_rad: ArrayLike, /) -> NDArray[np.float64]:
+    """Wrap phases to ``[0, 2 pi)``, guarding the float rounding of ``np.mod`` to exactly 2 pi.
+
+    Examples
+    --------
+    >>> float(wrap_phase(-1e-20)), float(wrap_phase(7.0) - (7.0 - 2 * np.pi)) == 0.0
+    (0.0, True)
+    """
+    p = np.mod(np.asarray(phase_rad, dtype=np.float64), TWO_PI)
+    return np.where(p >= TWO_PI, 0.0, p)
+
+
+def phase_from_iq(i: ArrayLike, q: ArrayLike, /) -> NDArray[np.float64]:
+    """``atan2(q, i)`` wrapped to ``[0, 2 pi)`` (float64); NaN in, NaN out."""
+    return wrap_phase(np.arctan2(np.asarray(q, dtype=np.float64), np.asarray(i, dtype=np.float64)))
+
+
+def _check_samples(raw: NDArray, axis: int, name: str) -> None:
+    if raw.ndim < -axis or raw.shape[axis] != 4:
+        msg = f"shape {raw.shape} has no axis of 4 phase samples at position {axis}"
+        raise InputError(name, "shape", msg)
+
+
+def _demodulate_axis(raw: NDArray, axis: int) -> Demodulated:
+    s = [np.take(raw, k, axis=axis).astype(np.float64, copy=False) for k in range(4)]
+    i = s[0] - s[2]
+    q = s[1] - s[3]
+    return Demodulated(
+        i=i, q=q, phase_rad=phase_from_iq(i, q), amplitude=0.5 * np.hypot(i, q),
+        offset=0.25 * (s[0] + s[1] + s[2] + s[3]),
+    )
+
+
+def demodulate(raw: ArrayLike, /) -> Demodulated:
+    """Demodulate four-phase raw samples of shape ``(..., 4, H, W)``.
+
+    Parameters
+    ----------
+    raw : array_like of shape (..., 4, H, W)
+        Samples ``S_1..S_4`` at ``theta = 0, 90, 180, 270`` degrees (DN), any real dtype.
+
+    Returns
+    -------
+    Demodulated
+        float64 arrays of shape ``(..., H, W)``.
+
+    Examples
+    --------
+    >>> phi = np.array([[0.5]]); s = [10 + 3 * np.cos(phi - t) for t in np.arange(4) * np.pi / 2]
+    >>> dm = demodulate(np.stack(s))
+    >>> [round(float(x[0, 0]), 12) for x in (dm.phase_rad, dm.amplitude, dm.offset)]
+    [0.5, 3.0, 10.0]
+    """
+    raw = np.asarray(raw)
+    _check_samples(raw, -3, "raw")
+    return _demodulate_axis(raw, -3)
+
+
+def demodulate_at(raw: ArrayLike, rows: ArrayLike, cols: ArrayLike, /) -> Demodulated:
+    """Demodulate only the pixels ``(rows[j], cols[j])`` of a frame ``(n_freq, 4, H, W)``.
+
+    Parameters
+    ----------
+    raw : array_like of shape (n_freq, 4, H, W)
+    rows, cols : array_like of int, shape (N,)
+        Pixel indices ``[row, col]``.
+
+    Returns
+    -------
+    Demodulated
+        float64 arrays of shape ``(n_freq, N)``.
+    """
+    raw = np.asarray(raw)
+    if raw.ndim != 4 or raw.shape[1] != 4:
+        raise InputError("raw", "shape", f"{raw.shape} is not (n_freq, 4, H, W)")
+    rows = np.asarray(rows, dtype=np.intp)
+    cols = np.asarray(cols, dtype=np.intp)
+    return _demodulate_axis(raw[:, :, rows, cols], 1)
+
+
+def amplitude_image(raw_f: ArrayLike, /) -> NDArray[np.float32]:
+    """Fast float32 amplitude ``sqrt(I^2 + Q^2) / 2`` of raw samples ``(..., 4, H, W)``.
+
+    Meant for spot finding; for one frequency ``(4, H, W)`` it runs on OpenCV.
+
+    Returns
+    -------
+    ndarray of shape (..., H, W), float32
+    """
+    raw_f = np.asarray(raw_f)
+    _check_samples(raw_f, -3, "raw_f")
+    if raw_f.ndim == 3 and raw_f.shape[-1] > 0 and raw_f.shape[-2] > 0:
+        s = [np.ascontiguousarray(raw_f[k]) for k in range(4)]
+        i = cv2.subtract(s[0], s[2], dtype=cv2.CV_32F)
+        q = cv2.subtract(s[1], s[3], dtype=cv2.CV_32F)
+        amp = cv2.magnitude(i, q)
+        amp *= np.float32(0.5)
+        return amp
+    i = np.subtract(raw_f[..., 0, :, :], raw_f[..., 2, :, :], dtype=np.float32)
+    q = np.subtract(raw_f[..., 1, :, :], raw_f[..., 3, :, :], dtype=np.float32)
+    return (np.float32(0.5) * np.hypot(i, q)).astype(np.float32, copy=False)
+
+
+def phase_to_distance_m(phase_rad: ArrayLike, frequency_hz: ArrayLike) -> NDArray[np.float64]:
+    """Distance ``d = c phi / (4 pi f)`` (m): half the light path; broadcasts its arguments.
+
+    Examples
+    --------
+    >>> round(float(phase_to_distance_m(np.pi, 100e6)), 9)  # half the 1.499 m ambiguity
+    0.749481145
+    """
+    f = np.asarray(frequency_hz, dtype=np.float64)
+    return np.asarray(phase_rad, dtype=np.float64) * (SPEED_OF_LIGHT_M_PER_S / (4.0 * np.pi * f))
+
+
+def distance_to_phase_rad(
+    distance_m: ArrayLike, frequency_hz: ArrayLike, *, wrap: bool = False
+) -> NDArray[np.float64]:
+    """Phase ``4 pi f d / c`` of a distance (half path); ``wrap=True`` wraps it to ``[0, 2 pi)``."""
+    f = np.asarray(frequency_hz, dtype=np.float64)
+    phase = np.asarray(distance_m, dtype=np.float64) * (4.0 * np.pi * f / SPEED_OF_LIGHT_M_PER_S)
+    return wrap_phase(phase) if wrap else phase
+
+
+def saturated_mask(raw: ArrayLike, full_scale_dn: float) -> NDArray[np.bool_]:
+    """Pixels where any sample of any frequency is at or above ``full_scale_dn``.
+
+    Parameters
+    ----------
+    raw : array_like of shape (..., 4, H, W)
+    full_scale_dn : float
+        ADC full scale (DN); a sample equal to it counts as clipped.
+
+    Returns
+    -------
+    ndarray of bool, shape (H, W)
+        NaN samples do not count as saturated.
+    """
+    raw = np.asarray(raw)
+    _check_samples(raw, -3, "raw")
+    flat = raw.reshape(-1, *raw.shape[-2:])
+    return np.any(flat >= full_scale_dn, axis=0)
+
+
+__all__ = [
+    "SPEED_OF_LIGHT_M_PER_S",
+    "Demodulated",
+    "amplitude_image",
+    "demodulate",
+    "demodulate_at",
+    "distance_to_phase_rad",
+    "phase_from_iq",
+    "phase_to_distance_m",
+    "saturated_mask",
+    "wrap_phase",
+]
