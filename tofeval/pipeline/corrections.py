@@ -156,8 +156,9 @@ def fit_temperature(
         Module temperatures (degC), e.g. 10 to 70 in 5 degC steps.
     distance_m : array_like of shape (n,) or (n, ...)
         Measured distance of a fixed target at each temperature; with pixel axes, the global fit
-        uses the mean over the finite pixels at each temperature, ``per_pixel=True`` one line per
-        pixel. NaN entries are left out.
+        is the line through the mean over pixels at each temperature (computed as a pooled
+        within-pixel fit, so that missing entries do not bias the slope), ``per_pixel=True`` one
+        line per pixel. NaN entries are left out.
     t_ref_c : float, optional
         Temperature at which ``intercept_m`` is reported and the model's drift is zero.
     per_pixel : bool, optional
@@ -182,22 +183,43 @@ def fit_temperature(
     if not np.all(np.isfinite(t)):
         raise InputError("temperature_c", None, "temperatures must be finite")
     pixel_shape = d.shape[1:]
+    flat = d.reshape(len(t), -1)
     if per_pixel:
-        y = d.reshape(len(t), -1)
-    else:
-        flat = d.reshape(len(t), -1)
-        count = np.isfinite(flat).sum(axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            y = (np.where(np.isfinite(flat), flat, 0.0).sum(axis=1) / count)[:, None]
-    slope, t_mean, y_mean, stderr, rms, n = _masked_line_fit(t, y)
-    intercept = y_mean + slope * (t_ref_c - t_mean)
-
-    def shaped(a):
-        return a.reshape(pixel_shape) if per_pixel else a.reshape(())[()]
-
+        slope, t_mean, y_mean, stderr, rms, n = _masked_line_fit(t, flat)
+        intercept = y_mean + slope * (t_ref_c - t_mean)
+        return TemperatureFit(
+            k_t_m_per_c=slope.reshape(pixel_shape), intercept_m=intercept.reshape(pixel_shape),
+            k_stderr=stderr.reshape(pixel_shape), residual_rms_m=rms.reshape(pixel_shape),
+            n_points=n.reshape(pixel_shape), t_ref_c=float(t_ref_c),
+        )
+    # Global: pooled within-pixel least squares (one slope, one offset per pixel). With every
+    # pixel at every temperature this is exactly the line through the mean over pixels; with
+    # missing entries a change of the pixel mix between temperatures does not bias it. The
+    # standard error and residual come from the per-temperature mean residual, so noise common
+    # to all pixels of a capture (the temperature reading) counts in full.
+    ok = np.isfinite(flat)
+    count_px = ok.sum(axis=0)
+    has = count_px > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_px = np.where(ok, t[:, None], 0.0).sum(axis=0) / count_px
+        d_px = np.where(ok, flat, 0.0).sum(axis=0) / count_px
+        dt = np.where(ok, t[:, None] - t_px, 0.0)
+        dd = np.where(ok, flat - d_px, 0.0)
+        sxx = float((dt * dt).sum())
+        k = float((dt * dd).sum()) / sxx if sxx > 0 else np.nan
+        count_t = ok.sum(axis=1)
+        resid_t = np.where(ok, dd - k * dt, 0.0).sum(axis=1) / count_t  # (n,), NaN if empty
+        used = np.isfinite(resid_t)
+        n_used = int(used.sum())
+        t_used = t[used]
+        sxx_t = float(np.sum((t_used - t_used.mean()) ** 2)) if n_used else np.nan
+        rss = float(np.sum(resid_t[used] ** 2))
+        stderr = np.sqrt(rss / (n_used - 2) / sxx_t) if n_used >= 3 else np.nan
+        rms = np.sqrt(rss / n_used) if n_used else np.nan
+        intercept = float(np.mean(d_px[has] + k * (t_ref_c - t_px[has]))) if has.any() else np.nan
     return TemperatureFit(
-        k_t_m_per_c=shaped(slope), intercept_m=shaped(intercept), k_stderr=shaped(stderr),
-        residual_rms_m=shaped(rms), n_points=shaped(n), t_ref_c=float(t_ref_c),
+        k_t_m_per_c=k, intercept_m=intercept, k_stderr=float(stderr), residual_rms_m=float(rms),
+        n_points=n_used, t_ref_c=float(t_ref_c),
     )
 
 
@@ -402,10 +424,10 @@ def _fit_linear_chunk(phase: NDArray, err: NDArray, grid: NDArray) -> NDArray[np
     p_hi = np.take_along_axis(ps, hi_i, axis=1) + np.where(j >= cnt, TWO_PI, 0.0)
     e_lo = np.take_along_axis(es, lo_i, axis=1)
     e_hi = np.take_along_axis(es, hi_i, axis=1)
-    span = p_hi - p_lo
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):  # inf - inf where a pixel has no node
+        span = p_hi - p_lo
         frac = np.where(span > 0, (grid[None, :] - p_lo) / span, 0.0)
-    table = e_lo + frac * (e_hi - e_lo)
+        table = e_lo + frac * (e_hi - e_lo)
     table[count < 2] = np.nan
     return table
 
@@ -461,11 +483,12 @@ def fit_wobble_table(
     Why in the TRUE phase: the correlation harmonics make the error a short series of the true
     phase; as a function of the measured phase ``phi + e(phi)`` it gains harmonics 12, 16, ...
     (relative size ``~ (4 a_4)^2``) that 24 nodes alias onto the fitted orders. For
-    ``e = 0.05 sin(4 phi + p) + 0.01 sin(8 phi)`` the residual peak-to-peak, as a fraction of the
-    wobble's, is about 7 % fitting in measured phase whatever the grid, 0.2 % fitting in true
-    phase on 96 nodes read cubically (1.6 % on 48 nodes; 1.6 % on 96 read linearly). Regressing
+    ``e = 0.05 sin(4 phi + p) + 0.01 sin(8 phi)`` (worst of 12 pixels with random ``p``), the
+    residual peak-to-peak as a fraction of the wobble's is: fitting in true phase 0.3 % on 96
+    nodes read cubically (2.9 % on 48; 1.9 % / 7 % on 96 / 48 nodes read linearly); fitting in
+    measured phase ~10 % whatever the grid; the paper's linear interpolation 20 %. Regressing
     on the exactly known phase also avoids the errors-in-variables bias of the noisy one.
-    tests/pipeline/test_corrections.py measures the methods.
+    tests/pipeline/test_pipeline_corrections.py measures the methods.
     """
     meas = np.asarray(phase_meas_rad, dtype=np.float64)
     true = np.asarray(phase_true_rad, dtype=np.float64)
