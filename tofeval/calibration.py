@@ -18,6 +18,7 @@ The fits are pure; the benches (simulated or read from a set) feed them ``(Condi
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
@@ -156,6 +157,13 @@ def fit_wobble(frames: Frames, device: Device, *, scene_for: Callable[[Condition
 
 
 def _wobble_report(table, pm, pt, freqs, n_steps) -> WobbleReport:
+    # pixels without signal are all-NaN: they are counted (empty_pixels), not warned about
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _wobble_report_body(table, pm, pt, freqs, n_steps)
+
+
+def _wobble_report_body(table, pm, pt, freqs, n_steps) -> WobbleReport:
     scale = SPEED_OF_LIGHT / (4 * np.pi * freqs)
     pp_b, pp_a, rms_b, rms_a, per_pix = [], [], [], [], []
     for i in range(len(freqs)):
@@ -165,30 +173,15 @@ def _wobble_report(table, pm, pt, freqs, n_steps) -> WobbleReport:
         # the constant part of the error is an offset, not wobble: remove it per pixel
         eb = err_b - np.nanmean(err_b, axis=0)
         ea = err_a - np.nanmean(err_a, axis=0)
-        with np.errstate(invalid="ignore"), _quiet():
-            pp_b.append(float(np.nanmedian(np.nanmax(eb, 0) - np.nanmin(eb, 0)) * scale[i]))
-            pp_a.append(float(np.nanmedian(np.nanmax(ea, 0) - np.nanmin(ea, 0)) * scale[i]))
-            rms_b.append(float(np.sqrt(np.nanmean(eb**2)) * scale[i]))
-            rms_a.append(float(np.sqrt(np.nanmean(err_a**2)) * scale[i]))
-            per_pix.append(np.sqrt(np.nanmean(err_a**2, axis=0)) * scale[i])
+        pp_b.append(float(np.nanmedian(np.nanmax(eb, 0) - np.nanmin(eb, 0)) * scale[i]))
+        pp_a.append(float(np.nanmedian(np.nanmax(ea, 0) - np.nanmin(ea, 0)) * scale[i]))
+        rms_b.append(float(np.sqrt(np.nanmean(eb**2)) * scale[i]))
+        rms_a.append(float(np.sqrt(np.nanmean(err_a**2)) * scale[i]))
+        per_pix.append(np.sqrt(np.nanmean(err_a**2, axis=0)) * scale[i])
     finite = np.isfinite(pm).sum(axis=1).min(axis=0)
     return WobbleReport(pm.shape[1], tuple(map(float, freqs)), tuple(pp_b), tuple(pp_a),
                         tuple(rms_b), tuple(rms_a), int(((finite > 0) & (finite < n_steps)).sum()),
                         int((finite == 0).sum()), np.stack(per_pix))
-
-
-class _quiet:
-    """Silence numpy's all-NaN-slice RuntimeWarnings (empty pixels are reported, not warned)."""
-
-    def __enter__(self):
-        import warnings
-
-        self._w = warnings.catch_warnings()
-        self._w.__enter__()
-        warnings.simplefilter("ignore", RuntimeWarning)
-
-    def __exit__(self, *exc):
-        self._w.__exit__(*exc)
 
 
 # ---- temperature -----------------------------------------------------------------------------

@@ -116,6 +116,221 @@ def simulate(
          f"t_int {cond.integration_time_s * 1e6:.1f} us")
 
 
+def _load_frame(path: Path, cfg):
+    """A raw .npz and the Device that processes it (the frame's own meta overrides the config)."""
+    from tofeval.device import Device
+    from tofeval.io import load_raw
+
+    raw, meta = load_raw(path)
+    dev = Device.from_config(cfg)
+    freqs = meta.get("frequencies_hz", list(dev.frequencies_hz))
+    if len(freqs) != raw.shape[0]:
+        raise InputError(path, "raw", f"shape {raw.shape} does not match {len(freqs)} frequencies")
+    if raw.shape[2:] != dev.intrinsics.shape:
+        raise InputError(path, "raw", f"shape {raw.shape}: image {raw.shape[2:]} is not the "
+                         f"camera's {dev.intrinsics.shape} (height, width)")
+    import dataclasses
+
+    dev = dataclasses.replace(
+        dev, frequencies_hz=tuple(map(float, freqs)),
+        illumination=meta.get("illumination", dev.illumination),
+        emitter_offset_m=tuple(meta.get("emitter_offset_m", dev.emitter_offset_m)))
+    return raw, meta, dev
+
+
+@app.command()
+def process(
+    frame: Annotated[Path, typer.Argument(help="raw frame .npz (n_freq, 4, H, W) in DN")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="point cloud to write (.ply or .pcd)")],
+    config: ConfigOpt = None,
+    calibration: Annotated[Optional[Path], typer.Option(help="calibration file (.npz)")] = None,  # noqa: UP007
+    temperature_c: Annotated[Optional[float], typer.Option(  # noqa: UP007
+        "--temperature", help="module temperature, degC (default: the frame's, else none)")] = None,
+    depth_png: Annotated[Optional[Path], typer.Option(  # noqa: UP007
+        help="flood mode: 16-bit z PNG (mm) + Open3D intrinsics JSON beside it")] = None,
+    summary: Annotated[Optional[Path], typer.Option(help="JSON summary to write")] = None,  # noqa: UP007
+    overwrite: OverwriteOpt = False,
+) -> None:
+    """Raw frame -> phase, amplitude, spot selection, corrections, unwrapping -> 3D points."""
+    import numpy as np
+
+    from tofeval.calibration_file import load_calibration
+    from tofeval.io import intrinsics_json, write_depth_png, write_json, write_point_cloud
+    from tofeval.processing import process_frame
+
+    cfg = _load(config)
+    raw, meta, dev = _load_frame(frame, cfg)
+    for p in (out, depth_png, summary):
+        if p is not None and p.exists() and not overwrite:
+            raise InputError(p, None, "exists already (pass --overwrite to replace it)")
+    cal = None if calibration is None else load_calibration(calibration)
+    if temperature_c is None:
+        temperature_c = meta.get("conditions", {}).get("temperature_c")
+    res = process_frame(raw, dev, calibration=cal, temperature_c=temperature_c,
+                        config=cfg.pipeline)
+    xyz = res.xyz[res.valid]
+    write_point_cloud(out, xyz, overwrite=overwrite)
+    if depth_png is not None:
+        if dev.illumination != "flood":
+            raise InputError("--depth-png", None, "a depth image needs flood mode")
+        write_depth_png(depth_png, res.z_m, overwrite=overwrite)
+        write_json(depth_png.with_suffix(".json"), intrinsics_json(dev.intrinsics),
+                   overwrite=overwrite)
+    info = {"frame": str(frame), "illumination": dev.illumination,
+            "n_points": int(np.size(res.valid)), "n_valid": int(np.count_nonzero(res.valid)),
+            "median_radial_m": float(np.nanmedian(np.where(res.valid, res.radial_m, np.nan)))
+            if np.any(res.valid) else None,
+            "calibration": None if calibration is None else str(calibration),
+            "temperature_c": temperature_c}
+    if summary is not None:
+        write_json(summary, info, overwrite=overwrite)
+    _err(f"wrote {out}: {info['n_valid']} valid points ({dev.illumination})")
+
+
+def _set_frames(ms):
+    from tofeval.conditions import Conditions
+
+    for row, raw in ms.iter_frames():
+        yield Conditions.from_row(row), raw
+
+
+def _set_scene_for(ms):
+    from tofeval.scene import Mesh, Plane
+
+    cache = {}
+
+    def scene_for(cond):
+        if cond.scene == "plane":
+            return Plane(cond.distance_m, cond.tilt_x_deg, cond.tilt_y_deg)
+        if cond.scene not in cache:
+            cache[cond.scene] = Mesh.from_file(ms.path / cond.scene)
+        return cache[cond.scene]
+
+    return scene_for
+
+
+@calibrate_app.command("wobble")
+def calibrate_wobble(
+    set_path: Annotated[Optional[Path], typer.Argument(  # noqa: UP007
+        metavar="[SET]", help="measurement set of a delay sweep; none: the simulated bench")] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="calibration file to write (.npz)")] = Path("calibration.npz"),
+    config: ConfigOpt = None,
+    harmonics: Annotated[int, typer.Option(help="Fourier order of the per-pixel fit")] = 8,
+    method: Annotated[str, typer.Option(help="fourier | linear (the paper's eq. 10)")] = "fourier",
+    overwrite: OverwriteOpt = False,
+) -> None:
+    """Per-pixel wobble tables from a 24-step internal-delay sweep at 100 cm (paper 3.2)."""
+    from tofeval.calibration import calibrate_wobble_simulated, fit_wobble
+    from tofeval.calibration_file import save_calibration
+    from tofeval.device import Device
+    from tofeval.pipeline.corrections import Calibration
+
+    if method not in ("fourier", "linear"):
+        raise InputError("--method", None, f"{method!r} is not 'fourier' or 'linear'")
+    if out.exists() and not overwrite:
+        raise InputError(out, None, "exists already (pass --overwrite to replace it)")
+    cfg = _load(config)
+    if set_path is None:
+        cal, rep = calibrate_wobble_simulated(cfg, harmonics=harmonics, method=method)
+    else:
+        from tofeval.measurements import read_set
+
+        ms = read_set(set_path)
+        dev = Device.from_camera_info(ms.camera)
+        temps = sorted(set(ms.captures["temperature_c"]))
+        table, rep = fit_wobble(_set_frames(ms), dev, scene_for=_set_scene_for(ms),
+                                amplitude_threshold_dn=cfg.pipeline.amplitude_threshold_dn,
+                                harmonics=harmonics, method=method)
+        cal = Calibration(wobble=table, meta={"source": str(set_path), "wobble_method": method,
+                                              "wobble_temperature_c": float(temps[0])})
+    save_calibration(out, cal, overwrite=overwrite)
+    for f, b, a in zip(rep.frequencies_hz, rep.peak_to_peak_before_m, rep.peak_to_peak_after_m,
+                       strict=True):
+        _err(f"{f / 1e6:.1f} MHz: wobble peak-to-peak {b * 1e3:.2f} mm -> {a * 1e3:.2f} mm")
+    _err(f"thin tables: {rep.thin_pixels} pixels, empty: {rep.empty_pixels}; wrote {out}")
+
+
+@calibrate_app.command("temperature")
+def calibrate_temperature(
+    set_path: Annotated[Optional[Path], typer.Argument(  # noqa: UP007
+        metavar="[SET]", help="measurement set of an incubator sweep; none: the simulated bench")] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="calibration file to write (.npz)")] = Path("calibration.npz"),
+    config: ConfigOpt = None,
+    calibration: Annotated[Optional[Path], typer.Option(  # noqa: UP007
+        help="existing calibration (its wobble tables correct the sweep; kept in the output)")] = None,
+    overwrite: OverwriteOpt = False,
+) -> None:
+    """Temperature coefficient k_T from an incubator sweep 10..70 degC (paper 3.2)."""
+    from tofeval.calibration import calibrate_temperature_simulated, fit_temperature_from_frames
+    from tofeval.calibration_file import load_calibration, save_calibration
+    from tofeval.device import Device
+    from tofeval.pipeline.corrections import Calibration
+
+    if out.exists() and not overwrite:
+        raise InputError(out, None, "exists already (pass --overwrite to replace it)")
+    cfg = _load(config)
+    base = None if calibration is None else load_calibration(calibration)
+    if set_path is None:
+        cal, rep = calibrate_temperature_simulated(cfg, calibration=base)
+    else:
+        from tofeval.measurements import read_set
+
+        ms = read_set(set_path)
+        dev = Device.from_camera_info(ms.camera)
+        model, rep = fit_temperature_from_frames(_set_frames(ms), dev,
+                                                 scene_for=_set_scene_for(ms), calibration=base,
+                                                 pipeline_config=cfg.pipeline)
+        b = base or Calibration()
+        cal = Calibration(temperature=model, wobble=b.wobble,
+                          meta={**b.meta, "temperature_source": str(set_path)})
+    save_calibration(out, cal, overwrite=overwrite)
+    _err(f"k_T = {rep.k_t_m_per_c * 1e3:.4f} +- {rep.k_stderr_m_per_c * 1e3:.4f} mm/degC "
+         f"(T_ref {rep.t_ref_c:.1f} degC), residual {rep.residual_rms_m * 1e3:.3f} mm; wrote {out}")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="results root folder")] = Path("results"),
+    config: ConfigOpt = None,
+    distance_m: Annotated[float, typer.Option("--distance", help="wall distance, m")] = 1.0,
+    frames: Annotated[int, typer.Option(help="frames per module")] = 5,
+) -> None:
+    """Main job on built-in defaults: a wall with flood and with spots, point clouds + summary."""
+    import datetime as dt
+    import os
+    import shutil
+    import tempfile
+
+    from tofeval.demo import run_demo, summary_text
+    from tofeval.io import write_json, write_point_cloud, write_text
+
+    cfg = _load(config)
+    if not (distance_m > 0) or frames < 1:
+        raise InputError("command line", "--distance/--frames", "must be positive")
+    summary, clouds = run_demo(cfg, distance_m=distance_m, frames=frames, seed=cfg.seed)
+    root = out / "demo"
+    root.mkdir(parents=True, exist_ok=True)
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    final = root / stamp
+    k = 1
+    while final.exists():
+        final = root / f"{stamp}-{k}"
+        k += 1
+    tmp = Path(tempfile.mkdtemp(prefix=".partial-", dir=root))
+    try:
+        for kind, xyz in clouds.items():
+            write_point_cloud(tmp / f"{kind}.ply", xyz)
+        write_json(tmp / "summary.json", summary)
+        text = summary_text(summary)
+        write_text(tmp / "summary.txt", text)
+        os.replace(tmp, final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    typer.echo(text, nl=False)
+    _err(f"wrote {final}")
+
+
 # Command groups that live in their own modules; each defines ``register(app)`` and keeps its
 # heavy imports inside the commands.
 _COMMAND_MODULES: tuple[str, ...] = ()
