@@ -1,4 +1,4 @@
-"""The tofeval calibration file: one ``.npz`` archive (NumPy, no pickles), format ``tofeval.calibration/1``.
+"""The calibration file: one ``.npz`` archive (NumPy, no pickles), format ``tofeval.calibration/1``.
 
 Keys
 ----
@@ -59,10 +59,11 @@ FORMAT = "tofeval.calibration/1"
 CONVENTIONS = {
     "distance": "half the light path in m (radial distance for a co-located emitter)",
     "phase": "atan2(S2 - S4, S1 - S3) in [0, 2 pi), S_k = B + A cos(phi - theta_k), "
-             "theta = 0, 90, 180, 270 deg",
-    "temperature": "d_meas = d_true + k_t_m_per_c (T - t_ref_c); corrected d = d_meas - k (T - t_ref)",
+    "theta = 0, 90, 180, 270 deg",
+    "temperature": "d_meas = d_true + k_t_m_per_c (T - t_ref_c); "
+    "corrected d = d_meas - k (T - t_ref)",
     "wobble": "phi_meas = phi_true + e(phi_meas); corrected phi = phi_meas - e(phi_meas); "
-              "wobble_error_rad[f, k] at measured phase 2 pi k / n_nodes",
+    "wobble_error_rad[f, k] at measured phase 2 pi k / n_nodes",
 }
 
 
@@ -85,7 +86,8 @@ def _meta_and_arrays(cal: Calibration, path: Path) -> tuple[dict[str, Any], dict
     if cal.wobble is not None:
         w = cal.wobble
         wob = {
-            "frequencies_hz": [float(f) for f in w.frequencies_hz], "n_nodes": int(w.n_nodes),
+            "frequencies_hz": [float(f) for f in w.frequencies_hz],
+            "n_nodes": int(w.n_nodes),
             "n_steps": None if w.n_steps is None else int(w.n_steps),
             "interpolation": w.interpolation,
         }
@@ -94,16 +96,23 @@ def _meta_and_arrays(cal: Calibration, path: Path) -> tuple[dict[str, Any], dict
             arrays["wobble_coverage"] = np.asarray(w.coverage, dtype=np.int32)
         shapes.append(w.shape)
     if len(set(shapes)) > 1:
-        raise InputError(path, "camera", f"calibration parts disagree on the sensor shape: {shapes}")
+        raise InputError(
+            path, "camera", f"calibration parts disagree on the sensor shape: {shapes}"
+        )
     camera = {"height_px": int(shapes[0][0]), "width_px": int(shapes[0][1])} if shapes else None
     meta = {
-        "conventions": CONVENTIONS, "temperature": temp, "wobble": wob, "camera": camera,
+        "conventions": CONVENTIONS,
+        "temperature": temp,
+        "wobble": wob,
+        "camera": camera,
         "provenance": cal.meta,
     }
     return meta, arrays
 
 
-def save_calibration(path: str | os.PathLike, cal: Calibration, /, *, overwrite: bool = False) -> Path:
+def save_calibration(
+    path: str | os.PathLike, cal: Calibration, /, *, overwrite: bool = False
+) -> Path:
     """Write a calibration file (format documented in this module).
 
     Parameters
@@ -150,7 +159,9 @@ def save_calibration(path: str | os.PathLike, cal: Calibration, /, *, overwrite:
                 raise InputError(path, None, "exists; pass overwrite=True to replace it") from None
             except OSError:  # file system without hard links
                 if path.exists():
-                    raise InputError(path, None, "exists; pass overwrite=True to replace it") from None
+                    raise InputError(
+                        path, None, "exists; pass overwrite=True to replace it"
+                    ) from None
                 os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
@@ -188,8 +199,12 @@ def _number(d: dict, key: str, path: Path, field: str, *, optional: bool = False
     v = d.get(key) if isinstance(d, dict) else None
     if v is None and optional:
         return None
-    _require(isinstance(v, int | float) and not isinstance(v, bool), path, field,
-             f"{key!r} must be a number, not {v!r}")
+    _require(
+        isinstance(v, int | float) and not isinstance(v, bool),
+        path,
+        field,
+        f"{key!r} must be a number, not {v!r}",
+    )
     return v
 
 
@@ -234,8 +249,12 @@ def load_calibration(path: str | os.PathLike, /) -> Calibration:
             key = "temperature_k_t_m_per_c"
             _require(key in arrays, path, key, "missing (meta says per_pixel)")
             k = arrays[key]
-            _require(k.dtype.kind == "f" and k.shape == shape, path, key,
-                     f"shape {k.shape} dtype {k.dtype} is not float {shape}")
+            _require(
+                k.dtype.kind == "f" and k.shape == shape,
+                path,
+                key,
+                f"shape {k.shape} dtype {k.dtype} is not float {shape}",
+            )
         else:
             k = _number(tm, "k_t_m_per_c", path, "meta.temperature")
         temperature = TemperatureModel(k, t_ref)
@@ -245,9 +264,14 @@ def load_calibration(path: str | os.PathLike, /) -> Calibration:
     if wm is not None:
         _require(isinstance(wm, dict), path, "meta.wobble", "is not an object")
         freqs = wm.get("frequencies_hz")
-        _require(isinstance(freqs, list) and len(freqs) > 0
-                 and all(isinstance(f, int | float) and f > 0 for f in freqs),
-                 path, "meta.wobble", f"frequencies_hz {freqs!r} is not a list of positive numbers")
+        _require(
+            isinstance(freqs, list)
+            and len(freqs) > 0
+            and all(isinstance(f, int | float) and f > 0 for f in freqs),
+            path,
+            "meta.wobble",
+            f"frequencies_hz {freqs!r} is not a list of positive numbers",
+        )
         n_nodes = _number(wm, "n_nodes", path, "meta.wobble")
         n_steps = _number(wm, "n_steps", path, "meta.wobble", optional=True)
         interp = wm.get("interpolation", "cubic")
@@ -256,16 +280,27 @@ def load_calibration(path: str | os.PathLike, /) -> Calibration:
         _require(key in arrays, path, key, "missing (meta has a wobble entry)")
         err = arrays[key]
         expected = (len(freqs), int(n_nodes), *(shape or ()))
-        _require(err.dtype.kind == "f" and err.shape == expected, path, key,
-                 f"shape {err.shape} dtype {err.dtype} is not float {expected} "
-                 "(n_freq, n_nodes, H, W) from the meta")
+        _require(
+            err.dtype.kind == "f" and err.shape == expected,
+            path,
+            key,
+            f"shape {err.shape} dtype {err.dtype} is not float {expected} "
+            "(n_freq, n_nodes, H, W) from the meta",
+        )
         cov = arrays.get("wobble_coverage")
         if cov is not None:
-            _require(cov.dtype.kind in "iu" and cov.shape == shape, path, "wobble_coverage",
-                     f"shape {cov.shape} dtype {cov.dtype} is not integer {shape}")
+            _require(
+                cov.dtype.kind in "iu" and cov.shape == shape,
+                path,
+                "wobble_coverage",
+                f"shape {cov.shape} dtype {cov.dtype} is not integer {shape}",
+            )
         wobble = WobbleTable(
-            frequencies_hz=tuple(float(f) for f in freqs), error_rad=err, coverage=cov,
-            n_steps=None if n_steps is None else int(n_steps), interpolation=interp,
+            frequencies_hz=tuple(float(f) for f in freqs),
+            error_rad=err,
+            coverage=cov,
+            n_steps=None if n_steps is None else int(n_steps),
+            interpolation=interp,
         )
     provenance = meta["provenance"]
     _require(isinstance(provenance, dict), path, "meta.provenance", "is not an object")

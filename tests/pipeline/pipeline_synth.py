@@ -51,7 +51,7 @@ def gaussian_blobs(shape, centres_uv, sigma_px, peak, *, radius_px=6):
     sig = np.broadcast_to(np.asarray(sigma_px, dtype=np.float64), (len(centres_uv),))
     pk = np.broadcast_to(np.asarray(peak, dtype=np.float64), (len(centres_uv),))
     for j, (u0, v0) in enumerate(centres_uv):
-        r0, c0 = int(round(v0)), int(round(u0))
+        r0, c0 = round(v0), round(u0)
         rs = slice(max(r0 - radius_px, 0), min(r0 + radius_px + 1, h))
         cs = slice(max(c0 - radius_px, 0), min(c0 + radius_px + 1, w))
         yy, xx = np.mgrid[rs, cs]

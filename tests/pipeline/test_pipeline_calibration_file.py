@@ -142,5 +142,5 @@ def test_single_npy_is_refused(tmp_path):
     p = tmp_path / "array.npz"
     with open(p, "wb") as fh:
         np.save(fh, np.zeros(3))
-    with pytest.raises(InputError, match="not an .npz"):
+    with pytest.raises(InputError, match=r"not an \.npz"):
         load_calibration(p)

@@ -81,7 +81,9 @@ def test_fit_temperature_over_pixels_mean_and_per_pixel():
     good = np.isfinite(per.k_t_m_per_c)
     assert not good[1, 1] and good.sum() == 19
     # 5 sigma; the gappy pixel's Sxx is smaller (10 temperatures)
-    assert np.max(np.abs(per.k_t_m_per_c[good] - k_map[good])) < 5 * sigma_k * np.sqrt(4550 / 2062.5)
+    assert np.max(np.abs(per.k_t_m_per_c[good] - k_map[good])) < 5 * sigma_k * np.sqrt(
+        4550 / 2062.5
+    )
     assert per.n_points[0, 0] == 10 and per.n_points[1, 1] == 0
     np.testing.assert_allclose(per.intercept_m[good], 2.0 + offset[good], atol=5e-4)
     with pytest.raises(InputError):
@@ -89,7 +91,7 @@ def test_fit_temperature_over_pixels_mean_and_per_pixel():
 
 
 def _wobble_sweep(shape, rng, a4=0.05, a8=0.01, n_steps=24):
-    """Measured and true phase of a 24-step delay sweep: e(phi_true) with per-pixel start and phase."""
+    """Measured and true phase of a 24-step delay sweep; e(phi_true), per-pixel start and phase."""
     phi0 = rng.uniform(0, TWO_PI, shape)
     p4 = rng.uniform(0, TWO_PI, shape)  # per-pixel wobble phase offset
 
@@ -120,11 +122,15 @@ def test_wobble_fit_methods_residual_peak_to_peak():
     meas, true, err = _wobble_sweep(shape, np.random.default_rng(32))
     res = {}
     for method, n_nodes, interp in (
-        ("fourier", 96, "cubic"), ("fourier", 48, "cubic"), ("fourier", 96, "linear"),
-        ("fourier_measured", 96, "cubic"), ("linear", 96, "linear"),
+        ("fourier", 96, "cubic"),
+        ("fourier", 48, "cubic"),
+        ("fourier", 96, "linear"),
+        ("fourier_measured", 96, "cubic"),
+        ("linear", 96, "linear"),
     ):
-        tab = fit_wobble_table(meas, true, frequencies_hz=[100e6], method=method,
-                               n_nodes=n_nodes, interpolation=interp)
+        tab = fit_wobble_table(
+            meas, true, frequencies_hz=[100e6], method=method, n_nodes=n_nodes, interpolation=interp
+        )
         assert tab.error_rad.shape == (1, n_nodes, 3, 4) and tab.error_rad.dtype == np.float32
         res[(method, n_nodes, interp)] = _residual_pp(tab, err, shape)
     # measured (worst of 12 pixels with random wobble phase): 0.3 %, 2.9 %, 1.9 %, 9.6 %, 20 %
@@ -140,8 +146,9 @@ def test_pure_fourth_harmonic_linear_interpolation_leaves_13_percent():
     """The analytic figure in the docstring: 2 (1 - cos(pi / 6)) / 2 = 13.4 % of the p-p."""
     shape = (1, 2)
     meas, true, err = _wobble_sweep(shape, np.random.default_rng(33), a4=0.005, a8=0.0)
-    tab = fit_wobble_table(meas, true, frequencies_hz=[100e6], method="linear", n_nodes=960,
-                           interpolation="linear")
+    tab = fit_wobble_table(
+        meas, true, frequencies_hz=[100e6], method="linear", n_nodes=960, interpolation="linear"
+    )
     # small amplitude: nodes nearly uniform in measured phase; fine grid: no resampling loss
     assert _residual_pp(tab, err, shape, n=2880) == pytest.approx(1 - np.cos(np.pi / 6), rel=0.05)
     tab = fit_wobble_table(meas, true, frequencies_hz=[100e6])
@@ -157,12 +164,16 @@ def test_wobble_nan_nodes_coverage_and_empty_pixels():
     tab = fit_wobble_table(meas, true, frequencies_hz=[100e6])
     np.testing.assert_array_equal(tab.coverage, [[24, 19, 24], [14, 24, 0]])
     np.testing.assert_array_equal(tab.thin, [[False, True, False], [True, False, True]])
-    assert np.all(np.isnan(tab.error_rad[0, :, 1, 2])) and np.all(np.isnan(tab.error_rad[0, :, 1, 0]))
+    assert np.all(np.isnan(tab.error_rad[0, :, 1, 2])) and np.all(
+        np.isnan(tab.error_rad[0, :, 1, 0])
+    )
     assert np.isnan(tab.correct(np.array([1.0]), 0, [1], [2])[0])  # no table: NaN, not a guess
     # the pixel with 19 of 24 nodes (a gap of 5 steps) is still corrected to < 5 % of the p-p
     t = np.linspace(0, TWO_PI, 360, endpoint=False)
     e = err(t[:, None, None])[:, 0, 1]
-    resid = wrap_signed(tab.correct(wrap_phase(t + e), 0, np.zeros(360, int), np.ones(360, int)) - t)
+    resid = wrap_signed(
+        tab.correct(wrap_phase(t + e), 0, np.zeros(360, int), np.ones(360, int)) - t
+    )
     assert np.ptp(resid) < 0.05 * np.ptp(e)
     # the linear method needs only 2 nodes
     lin = fit_wobble_table(meas, true, frequencies_hz=[100e6], method="linear")
@@ -186,5 +197,6 @@ def test_wobble_full_frame_equals_sparse_and_interpolation_is_exact_at_nodes():
     with pytest.raises(InputError):
         tab.correct(np.zeros((2, 2)), 0)
     with pytest.raises(InputError):
-        fit_wobble_table(np.zeros((1, 24, 2, 2)), np.zeros((1, 24, 2, 2)), frequencies_hz=[1e8],
-                         harmonics=12)
+        fit_wobble_table(
+            np.zeros((1, 24, 2, 2)), np.zeros((1, 24, 2, 2)), frequencies_hz=[1e8], harmonics=12
+        )

@@ -1,4 +1,4 @@
-"""Demodulation, distance conversion, saturation: exact round trips against the sampling equations."""
+"""Demodulation, distance conversion, saturation: exact round trips against the equations."""
 
 from __future__ import annotations
 
@@ -23,7 +23,9 @@ TWO_PI = 2 * np.pi
 
 def _phases_with_edges(rng, shape):
     phase = rng.uniform(0, TWO_PI, shape)
-    edges = np.array([0.0, 1e-12, 1e-9, np.pi, TWO_PI - 1e-9, TWO_PI - 1e-12, np.nextafter(TWO_PI, 0)])
+    edges = np.array(
+        [0.0, 1e-12, 1e-9, np.pi, TWO_PI - 1e-9, TWO_PI - 1e-12, np.nextafter(TWO_PI, 0)]
+    )
     phase.ravel()[: edges.size] = edges
     return phase
 

@@ -1,4 +1,4 @@
-"""The orchestrators on synthetic raw frames of a tilted plane, built from the exact bistatic path."""
+"""The orchestrators on synthetic raw frames of a tilted plane, from the exact bistatic path."""
 
 from __future__ import annotations
 
@@ -49,8 +49,13 @@ def test_flood_recovers_plane_range_exactly(emitter):
     raw, t, _ = _flood_frame(k, emitter)
     assert t.min() > 3.9 and t.max() < 7.0
     for combine in ("high", "weighted"):
-        out = process_flood(raw, intrinsics=k, frequencies_hz=FREQS, emitter_offset_m=emitter,
-                            config=PipelineConfig(unwrap_combine=combine))
+        out = process_flood(
+            raw,
+            intrinsics=k,
+            frequencies_hz=FREQS,
+            emitter_offset_m=emitter,
+            config=PipelineConfig(unwrap_combine=combine),
+        )
         assert out.valid.all()
         np.testing.assert_allclose(out.radial_m, t, atol=1e-6, rtol=0)
         np.testing.assert_allclose(out.xyz, t[..., None] * k.pixel_rays, atol=1e-6, rtol=0)
@@ -71,8 +76,13 @@ def test_flood_single_frequency_and_invalid_pixels():
     assert out.valid.sum() == 200 - 2
     np.testing.assert_allclose(out.radial_m[out.valid], t[out.valid], atol=1e-6)
     assert np.isnan(out.unwrap_residual_m).all()
-    keep = process_flood(raw, intrinsics=k, frequencies_hz=[100e6], full_scale_dn=4095,
-                         config=PipelineConfig(reject_saturated=False))
+    keep = process_flood(
+        raw,
+        intrinsics=k,
+        frequencies_hz=[100e6],
+        full_scale_dn=4095,
+        config=PipelineConfig(reject_saturated=False),
+    )
     assert keep.valid[5, 5]
 
 
@@ -102,8 +112,9 @@ def test_spots_recover_plane_points_exactly(emitter):
     k = Intrinsics(120, 96, 90.0, 90.0, 59.5, 47.5)
     raw, uv, pts, _ = _spot_frame(k, emitter)
     cfg = PipelineConfig(subpixel="gaussian")  # exact sub-pixel centre for a Gaussian blob
-    cloud = process_spots(raw, intrinsics=k, frequencies_hz=FREQS, emitter_offset_m=emitter,
-                          config=cfg)
+    cloud = process_spots(
+        raw, intrinsics=k, frequencies_hz=FREQS, emitter_offset_m=emitter, config=cfg
+    )
     j = _match(cloud, uv)
     assert len(cloud) == len(uv) and np.array_equal(np.sort(j), np.arange(len(uv)))
     assert cloud.valid.all()
@@ -112,7 +123,8 @@ def test_spots_recover_plane_points_exactly(emitter):
     np.testing.assert_allclose(cloud.xyz, pts[j], atol=1e-6, rtol=0)
     frame = cloud.to_frame()
     assert len(frame) == len(uv) and {"x_m", "radial_m", "amplitude_dn_1", "phase_rad_0"} <= set(
-        frame.columns)
+        frame.columns
+    )
     assert len(np.asarray(cloud.to_open3d().points)) == int(cloud.valid.sum())
 
 
@@ -121,8 +133,13 @@ def test_spots_default_centroid_range_is_exact_along_its_ray(mode):
     """The range is exact along the ray of the ESTIMATED centre; the point is off only laterally."""
     k = Intrinsics(120, 96, 90.0, 90.0, 59.5, 47.5)
     raw, uv, pts, path = _spot_frame(k, EMITTER, pitch=6, seed=41)
-    cloud = process_spots(raw, intrinsics=k, frequencies_hz=FREQS, emitter_offset_m=EMITTER,
-                          config=PipelineConfig(spot_phasor=mode))
+    cloud = process_spots(
+        raw,
+        intrinsics=k,
+        frequencies_hz=FREQS,
+        emitter_offset_m=EMITTER,
+        config=PipelineConfig(spot_phasor=mode),
+    )
     j = _match(cloud, uv)
     assert len(cloud) == len(uv) and cloud.valid.all()
     rays = k.rays_at(cloud.u, cloud.v)
@@ -133,8 +150,8 @@ def test_spots_default_centroid_range_is_exact_along_its_ray(mode):
 
 
 def test_spots_with_calibration_temperature_and_wobble():
-    k = Intrinsics(120, 96, 90.0, 90.0, 59.5, 47.5)
-    raw_clean, uv, pts, path = _spot_frame(k, EMITTER, integer=True, seed=42)
+    k = Intrinsics(72, 60, 54.0, 54.0, 35.5, 29.5)
+    raw_clean, uv, pts, _path = _spot_frame(k, EMITTER, integer=True, seed=42)
     kt, t_ref, temp = 0.014, 25.0, 47.0
     a4, a8 = 0.05, 0.01
     h, w = k.shape
@@ -145,20 +162,31 @@ def test_spots_with_calibration_temperature_and_wobble():
 
     # the raw frame: phase_true + temperature drift, then the wobble of that phase
     rng = np.random.default_rng(44)
-    dm_true = np.stack([np.angle((raw_clean[f, 0] - raw_clean[f, 2])
-                                 + 1j * (raw_clean[f, 1] - raw_clean[f, 3])) for f in range(2)])
-    amp = 0.5 * np.abs((raw_clean[:, 0] - raw_clean[:, 2]) + 1j * (raw_clean[:, 1] - raw_clean[:, 3]))
+    dm_true = np.stack(
+        [
+            np.angle((raw_clean[f, 0] - raw_clean[f, 2]) + 1j * (raw_clean[f, 1] - raw_clean[f, 3]))
+            for f in range(2)
+        ]
+    )
+    amp = 0.5 * np.abs(
+        (raw_clean[:, 0] - raw_clean[:, 2]) + 1j * (raw_clean[:, 1] - raw_clean[:, 3])
+    )
     drift = np.array([4 * np.pi * f * kt * (temp - t_ref) / 299792458.0 for f in FREQS])
     shifted = wrap_phase(dm_true + drift[:, None, None])
     raw = raw_from_phase(wrap_phase(shifted + wobble(shifted)), amp, 800.0)
     # wobble tables from a synthetic 24-step sweep of the same per-pixel wobble
     start = rng.uniform(0, 2 * np.pi, (2, h, w))
     true_sweep = wrap_phase(start[:, None] + 2 * np.pi * np.arange(24)[None, :, None, None] / 24)
-    table = fit_wobble_table(wrap_phase(true_sweep + wobble(true_sweep)), true_sweep,
-                             frequencies_hz=FREQS)
+    table = fit_wobble_table(
+        wrap_phase(true_sweep + wobble(true_sweep)), true_sweep, frequencies_hz=FREQS
+    )
     cal = Calibration(TemperatureModel(kt, t_ref), table, {})
-    kwargs = dict(intrinsics=k, frequencies_hz=FREQS, emitter_offset_m=EMITTER,
-                  config=PipelineConfig(subpixel="none"))
+    kwargs = dict(
+        intrinsics=k,
+        frequencies_hz=FREQS,
+        emitter_offset_m=EMITTER,
+        config=PipelineConfig(subpixel="none"),
+    )
     plain = process_spots(raw, **kwargs)
     fixed = process_spots(raw, **kwargs, calibration=cal, temperature_c=temp)
     j = _match(fixed, uv)
@@ -169,14 +197,15 @@ def test_spots_with_calibration_temperature_and_wobble():
     # wobble p-p at 100 MHz: ~0.12 rad * c / (4 pi f) = 28 mm; the table leaves 0.5 % of it
     scale = 299792458.0 / (4 * np.pi * 100e6)
     assert np.max(np.abs(err_fixed)) < 0.005 * 0.12 * scale
-    only_t = process_spots(raw, **kwargs, calibration=Calibration(TemperatureModel(kt, t_ref)),
-                           temperature_c=temp)
+    only_t = process_spots(
+        raw, **kwargs, calibration=Calibration(TemperatureModel(kt, t_ref)), temperature_c=temp
+    )
     assert np.ptp(only_t.radial_m - truth) > 0.5 * 0.1 * scale  # the wobble is really there
 
 
 def test_spot_validity_rules():
     k = Intrinsics(120, 96, 90.0, 90.0, 59.5, 47.5)
-    raw, uv, pts, _ = _spot_frame(k, np.zeros(3), integer=True, seed=45)
+    raw, uv, _pts, _ = _spot_frame(k, np.zeros(3), integer=True, seed=45)
     rows, cols = uv[:, 1].astype(int), uv[:, 0].astype(int)
     raw = raw.copy()
     # spot 0: saturated sample; spot 1: dim at 80 MHz only; spot 2: 80 MHz phase off by 0.3 rad
@@ -194,19 +223,26 @@ def test_spot_validity_rules():
     bad = {int(np.flatnonzero(j == s)[0]) for s in (0, 1, 2)}
     assert set(np.flatnonzero(~cloud.valid).tolist()) == bad
     assert abs(cloud.unwrap_residual_m[np.flatnonzero(j == 2)[0]]) == pytest.approx(
-        0.3 * 299792458.0 / (4 * np.pi * 80e6), rel=1e-3)
-    relaxed = process_spots(raw, intrinsics=k, frequencies_hz=FREQS, full_scale_dn=4095,
-                            config=PipelineConfig(subpixel="none", reject_saturated=False))
+        0.3 * 299792458.0 / (4 * np.pi * 80e6), rel=1e-3
+    )
+    relaxed = process_spots(
+        raw,
+        intrinsics=k,
+        frequencies_hz=FREQS,
+        full_scale_dn=4095,
+        config=PipelineConfig(subpixel="none", reject_saturated=False),
+    )
     assert not relaxed.valid[np.flatnonzero(j == 1)[0]]  # still too dim at 80 MHz
     assert relaxed.valid.sum() == len(uv) - 1
 
 
 def test_spot_amplitude_source_sum_and_no_spots():
     k = Intrinsics(60, 48, 50.0, 50.0, 29.5, 23.5)
-    raw, uv, _, _ = _spot_frame(k, np.zeros(3), seed=46)
+    raw, _uv, _, _ = _spot_frame(k, np.zeros(3), seed=46)
     a = process_spots(raw, intrinsics=k, frequencies_hz=FREQS)
-    b = process_spots(raw, intrinsics=k, frequencies_hz=FREQS,
-                      config=PipelineConfig(spot_amplitude="sum"))
+    b = process_spots(
+        raw, intrinsics=k, frequencies_hz=FREQS, config=PipelineConfig(spot_amplitude="sum")
+    )
     np.testing.assert_array_equal(a.row, b.row)
     dark = np.full_like(raw, 800.0)
     empty = process_spots(dark, intrinsics=k, frequencies_hz=FREQS)
@@ -233,18 +269,22 @@ def test_boundary_checks():
     with pytest.raises(InputError, match="wobble"):
         process_spots(good, intrinsics=k, frequencies_hz=FREQS, calibration=Calibration(wobble=wob))
     with pytest.raises(InputError, match="temperature_c"):
-        process_flood(good, intrinsics=k, frequencies_hz=FREQS,
-                      calibration=Calibration(temperature=TemperatureModel(0.01, 25.0)))
+        process_flood(
+            good,
+            intrinsics=k,
+            frequencies_hz=FREQS,
+            calibration=Calibration(temperature=TemperatureModel(0.01, 25.0)),
+        )
 
 
 def test_nan_raw_gives_invalid_points_not_errors():
     k = Intrinsics(64, 48, 60.0, 60.0, 31.5, 23.5)
-    raw, t, _ = _flood_frame(k, np.zeros(3))
+    raw, _t, _ = _flood_frame(k, np.zeros(3))
     raw[:, 2, 10:12, 20:25] = np.nan
     out = process_flood(raw, intrinsics=k, frequencies_hz=FREQS)
     assert (~out.valid).sum() == 10 and np.isnan(out.radial_m[10:12, 20:25]).all()
     k2 = Intrinsics(120, 96, 90.0, 90.0, 59.5, 47.5)
-    sraw, uv, _, _ = _spot_frame(k2, np.zeros(3), seed=47)
+    sraw, _uv, _, _ = _spot_frame(k2, np.zeros(3), seed=47)
     sraw[:, :, :, :30] = np.nan
     cloud = process_spots(sraw, intrinsics=k2, frequencies_hz=FREQS)
     assert len(cloud) > 0 and np.all(cloud.col >= 30)

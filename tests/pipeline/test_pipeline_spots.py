@@ -1,4 +1,4 @@
-"""Spot selection on synthetic Gaussian-blob lattices: completeness, plateaus, borders, sub-pixel bias."""
+"""Spot selection on Gaussian-blob lattices: completeness, plateaus, borders, sub-pixel bias."""
 
 from __future__ import annotations
 
@@ -61,7 +61,7 @@ def test_symmetric_blob_on_pixel_centre_is_exact(radius):
 
 
 def test_isolated_blob_centroid_bias_against_offset():
-    """Isolated point-sampled blob, sigma 1 px, offsets over the whole pixel (the documented bias)."""
+    """Isolated point-sampled blob, sigma 1 px, offsets over the whole pixel: documented bias."""
     worst = {1: 0.0, 2: 0.0}
     yy, xx = np.mgrid[0:15, 0:15]
     for du in np.linspace(-0.5, 0.5, 11):
@@ -148,7 +148,13 @@ def test_spot_phasor_peak_and_sum3x3():
     assert np.angle(zz[0, 0]) == pytest.approx(1.2)
     sat = raw.copy()
     sat[1, 3, 3, 5] = 4095
-    assert spot_saturated(sat, rows, cols, full_scale_dn=4095, mode="peak").tolist() == [False, False]
-    assert spot_saturated(sat, rows, cols, full_scale_dn=4095, mode="sum3x3").tolist() == [True, False]
+    assert spot_saturated(sat, rows, cols, full_scale_dn=4095, mode="peak").tolist() == [
+        False,
+        False,
+    ]
+    assert spot_saturated(sat, rows, cols, full_scale_dn=4095, mode="sum3x3").tolist() == [
+        True,
+        False,
+    ]
     with pytest.raises(InputError):
         spot_phasor(raw, [9], [0])

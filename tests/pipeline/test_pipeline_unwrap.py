@@ -1,4 +1,4 @@
-"""Dual-frequency unwrapping: exactness noise-free, an oracle search, gross-error rates by Monte Carlo."""
+"""Dual-frequency unwrapping: exact noise-free, an oracle search, Monte Carlo gross-error rates."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ D = c / (2 * 20e6)  # 7.49 m
 def test_unambiguous_range_and_ratio():
     assert unambiguous_range_m(100e6) == pytest.approx(c / 2e8, rel=1e-15)
     assert unambiguous_range_m([F1, F2]) == pytest.approx(D, rel=1e-15)
-    assert D == pytest.approx(7.4948, abs=1e-4)
+    assert pytest.approx(7.4948, abs=1e-4) == D
     assert unambiguous_range_m([80e6, 16e6, 120e6]) == pytest.approx(18.737, abs=1e-3)  # Kinect v2
     assert coprime_ratio(F1, F2) == (5, 4)
     assert coprime_ratio(F2, F1) == (4, 5)
@@ -78,7 +78,7 @@ def test_nan_phase_gives_nan():
 
 
 def test_weighted_combination_variance():
-    # Equal phase noise: default weights f^2 give var = 1 / sum(1 / var_i), var_i = (c s / 4 pi f)^2.
+    # Equal phase noise: weights f^2 give var = 1 / sum(1 / var_i), var_i = (c s / 4 pi f)^2.
     rng = np.random.default_rng(5)
     n, s = 200_000, 0.02
     d = rng.uniform(1.0, 6.0, n)
@@ -106,7 +106,7 @@ LEVELS = [0.15, 0.2, 0.3, 0.45]
 
 
 def test_gross_error_rate_matches_refined_estimate_interior():
-    """Interior distances (5 %..95 % of D): MC = refined within 3 binomial sigma, below the bound."""
+    """Interior (5 %..95 % of D): MC = refined within 3 binomial sigma, and below the bound."""
     rng = np.random.default_rng(6)
     n = 400_000
     for s in LEVELS:
@@ -122,7 +122,7 @@ def test_gross_error_rate_matches_refined_estimate_interior():
 
 
 def test_gross_error_rate_whole_range_includes_range_ends():
-    """Uniform over [0, D): near 0 and D a phase wraps out of the search set (rate ~ linear in s)."""
+    """Uniform over [0, D): near 0 and D a phase wraps out of the search set (rate ~ s)."""
     rng = np.random.default_rng(7)
     n = 400_000
     for s in (0.05, 0.15, 0.3):
@@ -131,13 +131,13 @@ def test_gross_error_rate_whole_range_includes_range_ends():
         assert abs(k - n * p) < 3 * np.sqrt(n * p * (1 - p)), (s, k / n, p)
 
 
-
 @pytest.mark.parametrize("s", [0.02, 0.05])
 def test_refined_estimate_small_noise_limit_is_the_range_ends(s):
     """At small noise only the range ends fail: an analytic integral, independent of the code.
 
     Near d = 0 the pair is out of the search set iff e1 < -Phi1 or e2 < -Phi2 (Phi_i = 2 pi N_i u),
-    near d = D symmetrically, so P = 2 s / 2pi [(1/N1 + 1/N2) / sqrt(2 pi) - int Q(N1 t) Q(N2 t) dt].
+    near d = D symmetrically, so
+    P = 2 s / 2pi [(1/N1 + 1/N2) / sqrt(2 pi) - int_0^inf Q(N1 t) Q(N2 t) dt].
     The classic figure is ~1e-22 (s = 0.05) to 1e-133 (s = 0.02).
     """
     from scipy.integrate import quad

@@ -60,12 +60,14 @@ class TemperatureModel:
         k = self.k_t_m_per_c
         k = float(k) if np.ndim(k) == 0 else np.asarray(k, dtype=np.float64)
         if np.ndim(k) not in (0, 2):
-            raise InputError("temperature", "k_t_m_per_c", f"shape {np.shape(k)} is not () or (H, W)")
+            raise InputError(
+                "temperature", "k_t_m_per_c", f"shape {np.shape(k)} is not () or (H, W)"
+            )
         object.__setattr__(self, "k_t_m_per_c", k)
         object.__setattr__(self, "t_ref_c", float(self.t_ref_c))
 
     def drift_m(self, temperature_c: float, rows=None, cols=None):
-        """Distance drift ``k_T (T - T_ref)`` (m); per-pixel ``k`` read at ``rows, cols`` if given."""
+        """Distance drift ``k_T (T - T_ref)`` (m); a per-pixel ``k`` is read at ``rows, cols``."""
         return _at_pixels(self.k_t_m_per_c, rows, cols) * (float(temperature_c) - self.t_ref_c)
 
     def correct_distance(
@@ -178,7 +180,7 @@ def fit_temperature(
     t = np.asarray(temperature_c, dtype=np.float64)
     d = np.asarray(distance_m, dtype=np.float64)
     if t.ndim != 1 or d.ndim < 1 or d.shape[0] != t.shape[0]:
-        msg = f"temperature shape {t.shape} and distance shape {d.shape} do not match as (n,), (n, ...)"
+        msg = f"temperature {t.shape} and distance {d.shape} shapes are not (n,) and (n, ...)"
         raise InputError("distance_m", "shape", msg)
     if not np.all(np.isfinite(t)):
         raise InputError("temperature_c", None, "temperatures must be finite")
@@ -188,9 +190,12 @@ def fit_temperature(
         slope, t_mean, y_mean, stderr, rms, n = _masked_line_fit(t, flat)
         intercept = y_mean + slope * (t_ref_c - t_mean)
         return TemperatureFit(
-            k_t_m_per_c=slope.reshape(pixel_shape), intercept_m=intercept.reshape(pixel_shape),
-            k_stderr=stderr.reshape(pixel_shape), residual_rms_m=rms.reshape(pixel_shape),
-            n_points=n.reshape(pixel_shape), t_ref_c=float(t_ref_c),
+            k_t_m_per_c=slope.reshape(pixel_shape),
+            intercept_m=intercept.reshape(pixel_shape),
+            k_stderr=stderr.reshape(pixel_shape),
+            residual_rms_m=rms.reshape(pixel_shape),
+            n_points=n.reshape(pixel_shape),
+            t_ref_c=float(t_ref_c),
         )
     # Global: pooled within-pixel least squares (one slope, one offset per pixel). With every
     # pixel at every temperature this is exactly the line through the mean over pixels; with
@@ -218,8 +223,12 @@ def fit_temperature(
         rms = np.sqrt(rss / n_used) if n_used else np.nan
         intercept = float(np.mean(d_px[has] + k * (t_ref_c - t_px[has]))) if has.any() else np.nan
     return TemperatureFit(
-        k_t_m_per_c=k, intercept_m=intercept, k_stderr=float(stderr), residual_rms_m=float(rms),
-        n_points=n_used, t_ref_c=float(t_ref_c),
+        k_t_m_per_c=k,
+        intercept_m=intercept,
+        k_stderr=float(stderr),
+        residual_rms_m=float(rms),
+        n_points=n_used,
+        t_ref_c=float(t_ref_c),
     )
 
 
@@ -261,7 +270,9 @@ class WobbleTable:
             msg = f"shape {err.shape} is not (n_freq={len(freqs)}, n_nodes >= 4, H, W)"
             raise InputError("wobble", "error_rad", msg)
         if self.interpolation not in ("cubic", "linear"):
-            raise InputError("wobble", "interpolation", f"{self.interpolation!r} is not cubic|linear")
+            raise InputError(
+                "wobble", "interpolation", f"{self.interpolation!r} is not cubic|linear"
+            )
         object.__setattr__(self, "frequencies_hz", freqs)
         object.__setattr__(self, "error_rad", err)
         if self.coverage is not None:
@@ -288,7 +299,10 @@ class WobbleTable:
         return self.coverage < self.n_steps
 
     def error_at(
-        self, phase_rad: ArrayLike, freq_index: int, rows: ArrayLike | None = None,
+        self,
+        phase_rad: ArrayLike,
+        freq_index: int,
+        rows: ArrayLike | None = None,
         cols: ArrayLike | None = None,
     ) -> NDArray[np.float64]:
         """Periodic interpolation (see ``interpolation``) of the error at the measured phase.
@@ -322,12 +336,17 @@ class WobbleTable:
         else:
             p0, p3 = node(-1), node(2)
             err = p1 + 0.5 * f * (
-                p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * (3.0 * (p1 - p2) + p3 - p0))
+                p2
+                - p0
+                + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * (3.0 * (p1 - p2) + p3 - p0))
             )
         return np.where(np.isfinite(phase), err, np.nan)
 
     def correct(
-        self, phase_rad: ArrayLike, freq_index: int, rows: ArrayLike | None = None,
+        self,
+        phase_rad: ArrayLike,
+        freq_index: int,
+        rows: ArrayLike | None = None,
         cols: ArrayLike | None = None,
     ) -> NDArray[np.float64]:
         """Corrected phase ``wrap(phi - e(phi))`` in ``[0, 2 pi)``; see :meth:`error_at`."""
@@ -494,8 +513,10 @@ def fit_wobble_table(
     true = np.asarray(phase_true_rad, dtype=np.float64)
     freqs = tuple(float(f) for f in np.atleast_1d(frequencies_hz))
     if meas.ndim != 4 or meas.shape != true.shape or meas.shape[0] != len(freqs):
-        msg = (f"measured {meas.shape} and true {true.shape} phases must both be "
-               f"(n_freq={len(freqs)}, n_steps, H, W)")
+        msg = (
+            f"measured {meas.shape} and true {true.shape} phases must both be "
+            f"(n_freq={len(freqs)}, n_steps, H, W)"
+        )
         raise InputError("phase_meas_rad", "shape", msg)
     if method not in ("fourier", "fourier_measured", "linear"):
         msg = f"{method!r} is not fourier|fourier_measured|linear"
@@ -526,8 +547,11 @@ def fit_wobble_table(
                 part = _fit_linear_chunk(pm[sl], er[sl], grid)
             table[f, :, sl] = part.T
     return WobbleTable(
-        frequencies_hz=freqs, error_rad=table.reshape(n_freq, n_nodes, h, w),
-        coverage=coverage, n_steps=n_steps, interpolation=interpolation,
+        frequencies_hz=freqs,
+        error_rad=table.reshape(n_freq, n_nodes, h, w),
+        coverage=coverage,
+        n_steps=n_steps,
+        interpolation=interpolation,
     )
 
 
@@ -536,7 +560,7 @@ def fit_wobble_table(
 
 @dataclass(frozen=True, eq=False)
 class Calibration:
-    """What the pipeline corrects with; ``meta`` holds provenance (saved in the calibration file)."""
+    """What the pipeline corrects with; ``meta`` is provenance (saved in the calibration file)."""
 
     temperature: TemperatureModel | None = None
     wobble: WobbleTable | None = None

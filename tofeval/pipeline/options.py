@@ -24,18 +24,21 @@ class PipelineConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
 
     amplitude_threshold_dn: float = Field(
-        20.0, ge=0.0,
+        20.0,
+        ge=0.0,
         description=(
             "minimum amplitude A (DN, A = sqrt(I^2+Q^2)/2) of a valid point; in spot mode also the "
             "threshold on the Gaussian-filtered amplitude image that selects spot candidates"
         ),
     )
     gaussian_sigma_px: float = Field(
-        1.0, ge=0.0,
+        1.0,
+        ge=0.0,
         description="sigma (px) of the Gaussian filter before spot selection; 0 switches it off",
     )
     max_filter_window_px: int = Field(
-        3, ge=1,
+        3,
+        ge=1,
         description=(
             "side (px) of the square maximum filter that keeps one pixel per spot: about half the "
             "spot pitch; an even value is widened by one to stay centred"
@@ -50,7 +53,8 @@ class PipelineConfig(BaseModel):
         ),
     )
     centroid_radius_px: int = Field(
-        2, ge=1,
+        2,
+        ge=1,
         description=(
             "half-width r (px) of the centroid window; r = 1 is biased up to 0.16 px for a spot "
             "of sigma 1 px, r = 2 up to 0.05 px (see spots.select_spots)"
@@ -71,7 +75,8 @@ class PipelineConfig(BaseModel):
         ),
     )
     border_px: int = Field(
-        1, ge=0,
+        1,
+        ge=0,
         description=(
             "spot maxima closer than this (px) to the image edge are rejected: their peak is "
             "unverifiable"
@@ -85,7 +90,8 @@ class PipelineConfig(BaseModel):
         ),
     )
     max_unwrap_residual_m: float | None = Field(
-        None, gt=0.0,
+        None,
+        gt=0.0,
         description=(
             "points whose two unwrapped frequency distances differ by more (m) are invalid; "
             "None: no limit"

@@ -77,7 +77,10 @@ def _demodulate_axis(raw: NDArray, axis: int) -> Demodulated:
     i = s[0] - s[2]
     q = s[1] - s[3]
     return Demodulated(
-        i=i, q=q, phase_rad=phase_from_iq(i, q), amplitude=0.5 * np.hypot(i, q),
+        i=i,
+        q=q,
+        phase_rad=phase_from_iq(i, q),
+        amplitude=0.5 * np.hypot(i, q),
         offset=0.25 * (s[0] + s[1] + s[2] + s[3]),
     )
 

@@ -92,9 +92,15 @@ class SpotCloud:
         import pandas as pd
 
         cols = {
-            "u": self.u, "v": self.v, "row": self.row, "col": self.col,
-            "x_m": self.xyz[:, 0], "y_m": self.xyz[:, 1], "z_m": self.xyz[:, 2],
-            "radial_m": self.radial_m, "valid": self.valid,
+            "u": self.u,
+            "v": self.v,
+            "row": self.row,
+            "col": self.col,
+            "x_m": self.xyz[:, 0],
+            "y_m": self.xyz[:, 1],
+            "z_m": self.xyz[:, 2],
+            "radial_m": self.radial_m,
+            "valid": self.valid,
             "unwrap_residual_m": self.unwrap_residual_m,
         }
         for k in range(self.amplitude_dn.shape[0]):
@@ -139,12 +145,18 @@ class FloodDepth:
 
 
 def _check(
-    raw: ArrayLike, intrinsics: Intrinsics, frequencies_hz: Sequence[float] | ArrayLike,
-    emitter_offset_m: ArrayLike, calibration: Calibration | None, temperature_c: float | None,
+    raw: ArrayLike,
+    intrinsics: Intrinsics,
+    frequencies_hz: Sequence[float] | ArrayLike,
+    emitter_offset_m: ArrayLike,
+    calibration: Calibration | None,
+    temperature_c: float | None,
 ) -> tuple[np.ndarray, tuple[float, ...], NDArray[np.float64]]:
     freqs = tuple(float(f) for f in np.atleast_1d(np.asarray(frequencies_hz, dtype=np.float64)))
     if len(freqs) not in (1, 2) or not all(np.isfinite(f) and f > 0 for f in freqs):
-        raise InputError("frequencies_hz", None, f"{list(freqs)} is not 1 or 2 positive frequencies")
+        raise InputError(
+            "frequencies_hz", None, f"{list(freqs)} is not 1 or 2 positive frequencies"
+        )
     raw = np.asarray(raw)
     h, w = intrinsics.shape
     if raw.ndim != 4 or raw.shape != (len(freqs), 4, h, w):
@@ -161,7 +173,9 @@ def _check(
             msg = f"wobble tables for {list(wob.frequencies_hz)} Hz, frame at {list(freqs)} Hz"
             raise InputError("calibration", "wobble.frequencies_hz", msg)
         if wob.shape != (h, w):
-            raise InputError("calibration", "wobble.shape", f"{wob.shape} is not the sensor's {(h, w)}")
+            raise InputError(
+                "calibration", "wobble.shape", f"{wob.shape} is not the sensor's {(h, w)}"
+            )
     if calibration is not None and calibration.temperature is not None:
         if temperature_c is None or not np.isfinite(temperature_c):
             msg = "the calibration has a temperature model: give the module temperature_c"
@@ -174,8 +188,12 @@ def _check(
 
 
 def _correct_phases(
-    phase: NDArray[np.float64], freqs: tuple[float, ...], calibration: Calibration | None,
-    temperature_c: float | None, rows=None, cols=None,
+    phase: NDArray[np.float64],
+    freqs: tuple[float, ...],
+    calibration: Calibration | None,
+    temperature_c: float | None,
+    rows=None,
+    cols=None,
 ) -> NDArray[np.float64]:
     """Wobble (at the measured phase, the pixel's own table), then temperature, per frequency."""
     if calibration is None:
@@ -186,13 +204,17 @@ def _correct_phases(
         if calibration.wobble is not None:
             p = calibration.wobble.correct(p, k, rows, cols)
         if calibration.temperature is not None:
-            p = wrap_phase(p - calibration.temperature.phase_offset_rad(f, temperature_c, rows, cols))
+            p = wrap_phase(
+                p - calibration.temperature.phase_offset_rad(f, temperature_c, rows, cols)
+            )
         out[k] = p
     return out
 
 
 def _distances(
-    phase: NDArray[np.float64], amplitude: NDArray[np.float64], freqs: tuple[float, ...],
+    phase: NDArray[np.float64],
+    amplitude: NDArray[np.float64],
+    freqs: tuple[float, ...],
     config: PipelineConfig,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Distance (half path) and unwrap residual; NaN residual with one frequency."""
@@ -200,14 +222,22 @@ def _distances(
         d = phase_to_distance_m(phase[0], freqs[0])
         return d, np.full(d.shape, np.nan)
     u = unwrap_two_frequency(
-        phase[0], phase[1], freqs[0], freqs[1], combine=config.unwrap_combine,
-        weight1=amplitude[0] ** 2 * freqs[0] ** 2, weight2=amplitude[1] ** 2 * freqs[1] ** 2,
+        phase[0],
+        phase[1],
+        freqs[0],
+        freqs[1],
+        combine=config.unwrap_combine,
+        weight1=amplitude[0] ** 2 * freqs[0] ** 2,
+        weight2=amplitude[1] ** 2 * freqs[1] ** 2,
     )
     return u.distance_m, u.residual_m
 
 
 def _validity(
-    amplitude: NDArray, residual: NDArray, radial: NDArray, saturated: NDArray | None,
+    amplitude: NDArray,
+    residual: NDArray,
+    radial: NDArray,
+    saturated: NDArray | None,
     config: PipelineConfig,
 ) -> NDArray[np.bool_]:
     with np.errstate(invalid="ignore"):
@@ -261,8 +291,9 @@ def process_spots(
     frequencies, per ``config.spot_amplitude``); phases are computed in float64 at the spot
     pixels only. Validity uses the peak pixel's amplitude at each frequency.
     """
-    raw, freqs, e = _check(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration,
-                           temperature_c)
+    raw, freqs, e = _check(
+        raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c
+    )
     if config.spot_amplitude == "highest_frequency":
         amp_img = amplitude_image(raw[int(np.argmax(freqs))])
     else:
@@ -270,9 +301,13 @@ def process_spots(
         for k in range(1, len(freqs)):
             amp_img += amplitude_image(raw[k])
     spots = select_spots(
-        amp_img, sigma_px=config.gaussian_sigma_px, threshold_dn=config.amplitude_threshold_dn,
-        window_px=config.max_filter_window_px, border_px=config.border_px,
-        subpixel=config.subpixel, centroid_radius_px=config.centroid_radius_px,
+        amp_img,
+        sigma_px=config.gaussian_sigma_px,
+        threshold_dn=config.amplitude_threshold_dn,
+        window_px=config.max_filter_window_px,
+        border_px=config.border_px,
+        subpixel=config.subpixel,
+        centroid_radius_px=config.centroid_radius_px,
     )
     rows, cols = spots.rows, spots.cols
     check_saturation = config.reject_saturated and full_scale_dn is not None
@@ -289,17 +324,27 @@ def process_spots(
         z = spot_phasor(raw, rows, cols, mode=config.spot_phasor)
         amplitude = 0.5 * np.abs(z)
         if check_saturation:
-            saturated = spot_saturated(raw, rows, cols, full_scale_dn=full_scale_dn,
-                                       mode=config.spot_phasor)
-    phase = _correct_phases(phase_from_iq(z.real, z.imag), freqs, calibration, temperature_c,
-                            rows, cols)
+            saturated = spot_saturated(
+                raw, rows, cols, full_scale_dn=full_scale_dn, mode=config.spot_phasor
+            )
+    phase = _correct_phases(
+        phase_from_iq(z.real, z.imag), freqs, calibration, temperature_c, rows, cols
+    )
     d, residual = _distances(phase, amplitude, freqs, config)
     rays = intrinsics.rays_at(spots.u, spots.v).reshape(-1, 3)
     radial = bistatic_range(2.0 * d, rays, e)
     valid = _validity(peak_amplitude, residual, radial, saturated, config)
     return SpotCloud(
-        xyz=radial[:, None] * rays, radial_m=radial, u=spots.u, v=spots.v, row=rows, col=cols,
-        amplitude_dn=amplitude, phase_rad=phase, valid=valid, unwrap_residual_m=residual,
+        xyz=radial[:, None] * rays,
+        radial_m=radial,
+        u=spots.u,
+        v=spots.v,
+        row=rows,
+        col=cols,
+        amplitude_dn=amplitude,
+        phase_rad=phase,
+        valid=valid,
+        unwrap_residual_m=residual,
     )
 
 
@@ -323,8 +368,9 @@ def process_flood(
     -------
     FloodDepth
     """
-    raw, freqs, e = _check(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration,
-                           temperature_c)
+    raw, freqs, e = _check(
+        raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c
+    )
     dm = demodulate(raw)
     phase = _correct_phases(dm.phase_rad, freqs, calibration, temperature_c)
     d, residual = _distances(phase, dm.amplitude, freqs, config)
@@ -337,8 +383,13 @@ def process_flood(
     radial = np.where(valid, radial, np.nan)
     xyz = radial[..., None] * rays
     return FloodDepth(
-        radial_m=radial, z_m=xyz[..., 2], xyz=xyz, amplitude_dn=dm.amplitude, phase_rad=phase,
-        unwrap_residual_m=residual, valid=valid,
+        radial_m=radial,
+        z_m=xyz[..., 2],
+        xyz=xyz,
+        amplitude_dn=dm.amplitude,
+        phase_rad=phase,
+        unwrap_residual_m=residual,
+        valid=valid,
     )
 
 

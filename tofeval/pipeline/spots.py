@@ -1,4 +1,4 @@
-"""Spot selection for a multi-point (DOE) projector: one representative pixel per spot (paper Fig. 5).
+"""Spot selection for a multi-point (DOE) projector: one pixel per spot (paper Fig. 5).
 
 The paper's recipe: Gaussian filter of the amplitude image, amplitude threshold, maximum filter.
 Here a pixel is a spot candidate when its filtered amplitude is at least the threshold and equal to
@@ -54,8 +54,10 @@ def _one_per_plateau(
     # Fast exit when no candidate touches another (the usual case with noise).
     c = cand
     touching = (
-        (c[:, 1:] & c[:, :-1]).any() or (c[1:] & c[:-1]).any()
-        or (c[1:, 1:] & c[:-1, :-1]).any() or (c[1:, :-1] & c[:-1, 1:]).any()
+        (c[:, 1:] & c[:, :-1]).any()
+        or (c[1:] & c[:-1]).any()
+        or (c[1:, 1:] & c[:-1, :-1]).any()
+        or (c[1:, :-1] & c[:-1, 1:]).any()
     )
     if not touching:
         return rows.astype(np.intp), cols.astype(np.intp)
@@ -205,7 +207,7 @@ def select_spots(
     if a.ndim != 2:
         raise InputError("amplitude", "shape", f"{a.shape} is not (H, W)")
     if window_px < 1 or centroid_radius_px < 1 or border_px < 0 or sigma_px < 0:
-        msg = f"{window_px=} and {centroid_radius_px=} must be >= 1, {border_px=} and {sigma_px=} >= 0"
+        msg = f"{window_px=}, {centroid_radius_px=} must be >= 1; {border_px=}, {sigma_px=} >= 0"
         raise InputError("select_spots", "options", msg)
     if subpixel not in ("none", "centroid", "gaussian"):
         raise InputError("select_spots", "subpixel", f"{subpixel!r} is not none|centroid|gaussian")
@@ -214,14 +216,18 @@ def select_spots(
     # replicated edges: a reflected border would mirror a spot near the edge onto itself and move
     # its filtered maximum onto the edge row
     filt = (
-        cv2.GaussianBlur(a, (0, 0), sigma_px, borderType=cv2.BORDER_REPLICATE) if sigma_px > 0 else a
+        cv2.GaussianBlur(a, (0, 0), sigma_px, borderType=cv2.BORDER_REPLICATE)
+        if sigma_px > 0
+        else a
     )
     win = window_px | 1
     local_max = cv2.dilate(filt, np.ones((win, win), np.uint8))
     cand = (filt >= local_max) & (filt >= np.float32(threshold_dn))
     rows, cols = _one_per_plateau(cand, a)
     h, w = a.shape
-    keep = (rows >= border_px) & (rows < h - border_px) & (cols >= border_px) & (cols < w - border_px)
+    keep = (
+        (rows >= border_px) & (rows < h - border_px) & (cols >= border_px) & (cols < w - border_px)
+    )
     rows, cols = rows[keep], cols[keep]
     if subpixel == "centroid":
         du, dv = _centroid(a, rows, cols, centroid_radius_px)

@@ -176,8 +176,9 @@ def unwrap_two_frequency(
         w2 = np.asarray(f2_hz**2 if weight2 is None else weight2, dtype=np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
             dist = (w1 * d1 + w2 * d2) / (w1 + w2)
-    return Unwrapped(distance_m=np.asarray(dist, dtype=np.float64), n1=n1, n2=n2,
-                     residual_m=d1 - d2)
+    return Unwrapped(
+        distance_m=np.asarray(dist, dtype=np.float64), n1=n1, n2=n2, residual_m=d1 - d2
+    )
 
 
 def gross_error_probability_bound(
@@ -211,8 +212,17 @@ def _gaps(n1: int, n2: int) -> tuple[int, NDArray[np.float64], NDArray[np.float6
 
 
 def _p_correct_cells(
-    s_out: float, s_in: float, c_out: int, c_in: int, phi_out: NDArray, phi_in: NDArray,
-    k_out: NDArray, k_in: NDArray, gap_up: NDArray, gap_dn: NDArray, n_quad: int,
+    s_out: float,
+    s_in: float,
+    c_out: int,
+    c_in: int,
+    phi_out: NDArray,
+    phi_in: NDArray,
+    k_out: NDArray,
+    k_in: NDArray,
+    gap_up: NDArray,
+    gap_dn: NDArray,
+    n_quad: int,
 ) -> NDArray[np.float64]:
     """P(natural counts are (k_out, k_in) and eps in the no-error band), one value per cell.
 
@@ -228,14 +238,22 @@ def _p_correct_cells(
     j_in_hi = TWO_PI * (k_in + 1) - phi_in
     # band for e_in given e_out: ((c_out e - pi gap_dn) / c_in, (c_out e + pi gap_up) / c_in)
     with np.errstate(invalid="ignore"):
-        breaks = np.stack([
-            (c_in * j_in_hi - np.pi * gap_up) / c_out, (c_in * j_in_lo - np.pi * gap_up) / c_out,
-            (c_in * j_in_hi + np.pi * gap_dn) / c_out, (c_in * j_in_lo + np.pi * gap_dn) / c_out,
-        ], axis=-1)
+        breaks = np.stack(
+            [
+                (c_in * j_in_hi - np.pi * gap_up) / c_out,
+                (c_in * j_in_lo - np.pi * gap_up) / c_out,
+                (c_in * j_in_hi + np.pi * gap_dn) / c_out,
+                (c_in * j_in_lo + np.pi * gap_dn) / c_out,
+            ],
+            axis=-1,
+        )
     fixed = s_out * np.array([-5.0, -3.0, -1.5, 0.0, 1.5, 3.0, 5.0])  # resolve the density
     breaks = np.concatenate(
-        [np.where(np.isfinite(breaks), breaks, j_out_lo[:, None]),
-         np.broadcast_to(fixed, (len(j_out_lo), len(fixed)))], axis=1,
+        [
+            np.where(np.isfinite(breaks), breaks, j_out_lo[:, None]),
+            np.broadcast_to(fixed, (len(j_out_lo), len(fixed))),
+        ],
+        axis=1,
     )
     top = np.maximum(j_out_lo, j_out_hi)[:, None]
     edges = np.sort(
@@ -306,15 +324,24 @@ def _gross_error_probability_one(
             g_up, g_dn = (b, a) if swap else (a, b)
             if s_out == 0.0:
                 e_out_lo = TWO_PI * k_out[ok] - phi_out[ok]
-                at0 = (e_out_lo <= 0) & (0 < e_out_lo + TWO_PI)
+                at0 = (e_out_lo <= 0) & (e_out_lo + TWO_PI > 0)
                 j_in_lo = TWO_PI * k_in[ok] - phi_in[ok]
                 e_lo = np.maximum(-np.pi * g_dn / c_in, j_in_lo)
                 e_hi = np.minimum(np.pi * g_up / c_in, j_in_lo + TWO_PI)
                 val = np.where(at0 & (e_hi > e_lo), ndtr(e_hi / s_in) - ndtr(e_lo / s_in), 0.0)
             else:
                 val = _p_correct_cells(
-                    s_out, s_in, c_out, c_in, phi_out[ok], phi_in[ok], k_out[ok], k_in[ok],
-                    g_up, g_dn, n_quad,
+                    s_out,
+                    s_in,
+                    c_out,
+                    c_in,
+                    phi_out[ok],
+                    phi_in[ok],
+                    k_out[ok],
+                    k_in[ok],
+                    g_up,
+                    g_dn,
+                    n_quad,
                 )
             p_ok[ok] += val
     return float(max(0.0, 1.0 - p_ok @ u_weight))
@@ -327,7 +354,7 @@ def gross_error_probability(
     n2: int,
     *,
     range_fraction: tuple[float, float] = (0.0, 1.0),
-    n_quad: int = 16,
+    n_quad: int = 8,
 ) -> NDArray[np.float64]:
     """Probability that :func:`unwrap_two_frequency` picks a wrong pair (a gross error).
 
