@@ -58,7 +58,7 @@ def test_tilted_plane_stays_flat_and_radial_is_not_z():
 
 
 # The default lattice (pitch 4.6 px, spot sigma ~1.1 px) puts 1e-4 of each neighbour's light on a
-# spot's peak pixel: a real crosstalk of up to a few um (neighbours differ in path). The exactness check uses a lattice whose
+# spot's peak pixel: a real crosstalk of up to ~20 um at 4 m (neighbours differ in path). The exactness check uses a lattice whose
 # neighbours are 9 px apart (crosstalk below 1e-12); spot finding is checked on both.
 SPARSE = {"rows": 24, "cols": 32, "pitch_x_deg": 2.2, "pitch_y_deg": 2.2}
 
@@ -98,7 +98,7 @@ def test_every_spot_found_exactly_once_and_ranged_exactly(distance_m, lattice):
     half_path = truth.path_m[inside][nearest[matched]] / 2
     from_phase = c * res.phase_rad[0][matched] / (4 * np.pi * f0)
     wrapped = (from_phase - half_path + d_amb / 2) % d_amb - d_amb / 2
-    np.testing.assert_allclose(wrapped, 0.0, atol=1e-6 if lattice == "sparse" else 1e-5)
+    np.testing.assert_allclose(wrapped, 0.0, atol=1e-6 if lattice == "sparse" else 5e-5)
     # ... the two frequencies unwrap it without a gross error, and the 3D point lies where the
     # spot is, up to the sub-pixel position's error (0.05 px here) times range / focal length
     x_true = truth.points[inside][nearest[matched]]
