@@ -1,6 +1,7 @@
 """Issue 2: the 24-step wobble calibration and the incubator temperature calibration."""
 
 import numpy as np
+import pytest
 
 from tofeval.calibration import calibrate_temperature_simulated, calibrate_wobble_simulated
 from tofeval.conditions import Conditions
@@ -14,9 +15,15 @@ def _cfg(enabled, params=None, kind="flood"):
     return TofConfig(effects=EffectsConfig(enabled=enabled, params=params or {})).with_light(kind)
 
 
-def test_wobble_calibration_removes_90_percent_of_peak_to_peak():
+@pytest.fixture(scope="module")
+def wobble_calibration():
+    """The 24-step sweep of the noise-free module (noise does not change the wobble tables)."""
     cfg = _cfg(("wobble", "parallax"))
-    cal, report = calibrate_wobble_simulated(cfg)
+    return cfg, *calibrate_wobble_simulated(cfg)
+
+
+def test_wobble_calibration_removes_90_percent_of_peak_to_peak(wobble_calibration):
+    cfg, cal, report = wobble_calibration
     for before, after in zip(report.peak_to_peak_before_m, report.peak_to_peak_after_m, strict=True):
         assert before > 0.02  # square-wave wobble: several centimetres at 80-100 MHz
         assert after < 0.1 * before
@@ -37,11 +44,11 @@ def test_wobble_calibration_removes_90_percent_of_peak_to_peak():
     assert pp_after < 0.1 * pp_before
 
 
-def test_temperature_coefficient_within_two_percent_and_corrected_depth_flat():
+def test_temperature_coefficient_within_two_percent_and_corrected_depth_flat(wobble_calibration):
     k_true = 0.005
     params = {"temperature_drift": {"k_t_m_per_c": k_true, "t_ref_c": 25.0}}
     cfg = _cfg(("noise", "wobble", "temperature_drift", "parallax"), params, kind="spots")
-    wob, _ = calibrate_wobble_simulated(cfg)
+    _, wob, _ = wobble_calibration  # same camera, sensor and waveform; swept at T_ref
     cal, report = calibrate_temperature_simulated(cfg, calibration=wob)
     assert abs(report.k_t_m_per_c / k_true - 1) < 0.02
     # corrected depth is flat in temperature within the noise of a frame's mean
