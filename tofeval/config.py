@@ -239,11 +239,51 @@ def load_config(path: str | Path) -> TofConfig:
     return parse_config(TofConfig, read_toml(path), path)
 
 
-def dump_config(config: BaseModel) -> str:
-    """TOML text of a config, every default spelled out."""
+def dump_config(config: BaseModel, *, comments: bool = True) -> str:
+    """TOML text of a config, every default spelled out, each key with its description."""
     import tomli_w
 
-    return tomli_w.dumps(_drop_none(config.model_dump(mode="json")))
+    if not comments:
+        return tomli_w.dumps(_drop_none(config.model_dump(mode="json")))
+    lines: list[str] = []
+    _emit(config, [], lines)
+    return "\n".join(lines).strip() + "\n"
+
+
+def _emit(model: BaseModel, path: list[str], lines: list[str]) -> None:
+    """One TOML table per section; scalars first (each under its description), then sub-tables."""
+    import tomli_w
+
+    data = model.model_dump(mode="json")
+    scalars, sections, dict_tables = [], [], []
+    for name, info in type(model).model_fields.items():
+        value = getattr(model, name)
+        if isinstance(value, BaseModel):
+            sections.append((name, value))
+        elif isinstance(value, dict) and all(isinstance(v, dict) for v in value.values()):
+            dict_tables.append((name, data[name], info.description))
+        else:
+            scalars.append((name, data[name], info.description))
+    if path:
+        doc = (type(model).__doc__ or "").strip().splitlines()
+        lines += ["", *([f"# {doc[0]}"] if doc else []), f"[{'.'.join(path)}]"]
+    for name, value, description in scalars:
+        if description:
+            lines.append(f"# {description}")
+        if value is None:
+            lines.append(f"# {name} = (unset)")
+            continue
+        text = tomli_w.dumps({name: _drop_none(value)}).strip()
+        lines.append(" ".join(text.split()))  # arrays on one line
+    for name, value, description in dict_tables:
+        lines += ["", f"# {description}" if description else f"# {name}"]
+        lines.append(f"# [{'.'.join([*path, name, '<effect name>'])}] tables, e.g. "
+                     "[effects.params.temperature_drift] k_t_m_per_c = 0.004")
+        for key, table in value.items():
+            lines += [f"[{'.'.join([*path, name, key])}]",
+                      tomli_w.dumps(_drop_none(table)).strip()]
+    for name, value in sections:
+        _emit(value, [*path, name], lines)
 
 
 def _drop_none(d: Any) -> Any:
