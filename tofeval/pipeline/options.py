@@ -56,8 +56,9 @@ class PipelineConfig(BaseModel):
         2,
         ge=1,
         description=(
-            "half-width r (px) of the centroid window; r = 1 is biased up to 0.16 px for a spot "
-            "of sigma 1 px, r = 2 up to 0.05 px (see spots.select_spots)"
+            "half-width r (px) of the centroid window; for a spot of sigma 1 px the bias reaches "
+            "0.16 px with r = 1 and 0.04 px with r = 2 (0.07 px at a 6 px pitch); at low SNR "
+            "r = 1 is less noisy (see spots.select_spots)"
         ),
     )
     spot_phasor: Literal["peak", "sum3x3"] = Field(

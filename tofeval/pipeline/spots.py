@@ -152,7 +152,7 @@ def select_spots(
     window_px: int,
     border_px: int = 1,
     subpixel: Literal["none", "centroid", "gaussian"] = "centroid",
-    centroid_radius_px: int = 1,
+    centroid_radius_px: int = 2,
 ) -> Spots:
     """Find one representative pixel per projected spot, with an optional sub-pixel position.
 
