@@ -188,12 +188,15 @@ def select_spots(
     symmetrically (never truncated on one side only). It is exact for any blob symmetric about a
     pixel centre. For a Gaussian blob the truncated window pulls the estimate towards the pixel
     centre: measured (point-sampled blob, offsets over the whole pixel) maximum bias for
-    r = 1: 0.11 / 0.16 / 0.21 px at sigma 0.8 / 1.0 / 1.5 px; for r = 2: 0.01 / 0.04 / 0.14 px.
+    r = 1: 0.11 / 0.16 / 0.21 px at sigma 0.8 / 1.0 / 1.5 px; for r = 2: 0.01 / 0.04 / 0.14 px
+    (0.02 / 0.07 / 0.31 px on a 6 px lattice, whose neighbour tails reach the 5 x 5 window).
 
     ``'gaussian'``: per axis ``du = (ln a[-1] - ln a[+1]) / (2 (ln a[-1] - 2 ln a[0] + ln a[+1]))``,
     exact for a point-sampled Gaussian of any sigma (< 1e-3 px for pixel-integrated Gaussians of
     sigma >= 0.8 px); falls back to 0 where a neighbour is not positive or not a peak, clipped to
-    +-1 px.
+    +-1 px. It is the best choice at high SNR (peak 500, noise 3 DN: 0.008 px rms at sigma 1,
+    against 0.022 for r = 2 and 0.054 for r = 1) but the noisiest for wide, dim spots (peak 40:
+    0.23 px rms at sigma 1.5, against 0.13 for either centroid).
 
     Examples
     --------
