@@ -17,6 +17,8 @@ from tofeval.effects.base import Effect
 from tofeval.effects.fppn import Fppn
 from tofeval.effects.integration_time_offset import IntegrationTimeOffset
 from tofeval.effects.intensity_bias import IntensityBias
+from tofeval.effects.lens_scatter import LensScatter
+from tofeval.effects.multipath import Multipath
 from tofeval.effects.noise import Noise
 from tofeval.effects.parallax import Parallax
 from tofeval.effects.saturation import Saturation
@@ -26,7 +28,7 @@ from tofeval.errors import InputError
 
 REGISTRY: dict[str, type[Effect]] = {
     cls.name: cls for cls in (Noise, AmbientLight, Saturation, Wobble, TemperatureDrift, Parallax,
-                              IntensityBias, IntegrationTimeOffset, Fppn)
+                              IntensityBias, IntegrationTimeOffset, Fppn, Multipath, LensScatter)
 }
 
 
