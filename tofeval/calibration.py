@@ -247,7 +247,7 @@ def _diffused(config):
 
 def calibrate_wobble_simulated(config, *, steps: int = 24, distance_m: float = 1.0,
                                temperature_c: float | None = None, seed: int = 0,
-                               harmonics: int = 8, n_nodes: int = 48, method: str = "fourier"):
+                               harmonics: int = 8, n_nodes: int = 96, method: str = "fourier"):
     """Paper 3.2 step 2 on the simulated bench: returns ``(Calibration, WobbleReport)``."""
     t_ref = _reference_temperature(config) if temperature_c is None else temperature_c
     cfg = _diffused(config)
