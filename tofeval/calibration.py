@@ -122,7 +122,7 @@ def _true_path_m(scene: Scene, device: Device) -> NDArray[np.float64]:
 
 
 def fit_wobble(frames: Frames, device: Device, *, scene_for: Callable[[Conditions], Scene],
-               amplitude_threshold_dn: float, harmonics: int = 8, n_nodes: int = 48,
+               amplitude_threshold_dn: float, harmonics: int = 8, n_nodes: int = 96,
                method: str = "fourier", steps: int | None = None):
     """Per-pixel wobble tables from delay-sweep frames of a known plane (any order, any delays).
 
