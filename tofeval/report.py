@@ -1,0 +1,246 @@
+"""Reports: one description of a study's findings, rendered as Markdown and as self-contained HTML.
+
+A :class:`Report` is text (a small Markdown subset: paragraphs, ``- `` bullet lists, ``**bold**``,
+``*italic*``, ``` `code` ```), references to tables (by name, with the columns to show and their
+formats) and references to figures (by name). ``render_markdown`` links the figures as the PNG
+files next to it; ``render_html`` inlines them (base64 ``data:`` URIs) with inline CSS, so the
+HTML makes no external request and can be mailed as one file. Pure string building: no files.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Column:
+    """A column of a report table: source column, header, format (``{:.2f}``), scale factor."""
+
+    name: str
+    label: str | None = None
+    fmt: str = "{:.4g}"
+    scale: float = 1.0
+
+    def header(self) -> str:
+        return self.label or self.name
+
+    def cell(self, value: Any) -> str:
+        if value is None:
+            return "-"
+        if isinstance(value, bool):
+            return "yes" if value else "no"
+        if isinstance(value, int | float):
+            v = float(value) * self.scale
+            if not math.isfinite(v):
+                return "-"
+            return self.fmt.format(v)
+        return str(value)
+
+
+@dataclass(frozen=True)
+class Text:
+    markdown: str
+
+
+@dataclass(frozen=True)
+class TableRef:
+    name: str
+    columns: Sequence[Column] | None = None
+    caption: str = ""
+
+
+@dataclass(frozen=True)
+class FigureRef:
+    name: str
+    caption: str = ""
+
+
+Block = Text | TableRef | FigureRef
+
+
+@dataclass
+class ReportSection:
+    heading: str
+    blocks: list[Block] = field(default_factory=list)
+
+
+@dataclass
+class Report:
+    """A study's report; ``run_seconds`` and ``workers`` are filled in by the runner."""
+
+    title: str
+    intro: str = ""
+    sections: list[ReportSection] = field(default_factory=list)
+    run_seconds: float | None = None
+    workers: int | None = None
+
+    def footer(self) -> str:
+        parts = []
+        if self.run_seconds is not None:
+            parts.append(f"run time {self.run_seconds:.1f} s")
+        if self.workers is not None:
+            parts.append(f"{self.workers} worker{'s' if self.workers != 1 else ''}")
+        return ", ".join(parts)
+
+
+# ---- tables ----------------------------------------------------------------------------------
+
+
+def _rows(df, columns: Sequence[Column] | None) -> tuple[list[str], list[list[str]]]:
+    cols = list(columns) if columns is not None else [Column(c) for c in df.columns]
+    missing = [c.name for c in cols if c.name not in df.columns]
+    if missing:
+        msg = f"report table has no column(s) {missing}; it has {list(df.columns)}"
+        raise ValueError(msg)
+    header = [c.header() for c in cols]
+    body = []
+    for rec in df[[c.name for c in cols]].itertuples(index=False):
+        body.append([c.cell(_py(v)) for c, v in zip(cols, rec, strict=True)])
+    return header, body
+
+
+def _py(v: Any) -> Any:
+    if hasattr(v, "item"):
+        try:
+            return v.item()
+        except (ValueError, AttributeError):
+            return v
+    return v
+
+
+def markdown_table(df, columns: Sequence[Column] | None = None) -> str:
+    header, body = _rows(df, columns)
+    esc = [h.replace("|", "\\|") for h in header]
+    lines = ["| " + " | ".join(esc) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in row) + " |" for row in body]
+    return "\n".join(lines)
+
+
+def html_table(df, columns: Sequence[Column] | None = None) -> str:
+    header, body = _rows(df, columns)
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    rows = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>"
+                   for row in body)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>"
+
+
+# ---- markdown subset -> HTML -----------------------------------------------------------------
+
+_INLINE = [
+    (re.compile(r"`([^`]+)`"), r"<code>\1</code>"),
+    (re.compile(r"\*\*([^*]+)\*\*"), r"<strong>\1</strong>"),
+    (re.compile(r"(?<![*\w])\*([^*\s][^*]*)\*(?!\*)"), r"<em>\1</em>"),
+]
+
+
+def _inline(text: str) -> str:
+    out = html.escape(text, quote=False)
+    for pat, rep in _INLINE:
+        out = pat.sub(rep, out)
+    return out
+
+
+def markdown_to_html(text: str) -> str:
+    """Paragraphs (blank-line separated) and ``- `` bullet lists; inline code/bold/italic."""
+    out = []
+    for block in re.split(r"\n\s*\n", text.strip()):
+        lines = [ln.rstrip() for ln in block.splitlines() if ln.strip()]
+        if not lines:
+            continue
+        if all(ln.lstrip().startswith("- ") or not ln.startswith("- ") and ln.startswith("  ")
+               for ln in lines) and lines[0].lstrip().startswith("- "):
+            items: list[str] = []
+            for ln in lines:
+                if ln.lstrip().startswith("- "):
+                    items.append(ln.lstrip()[2:])
+                else:
+                    items[-1] += " " + ln.strip()
+            out.append("<ul>" + "".join(f"<li>{_inline(i)}</li>" for i in items) + "</ul>")
+        else:
+            out.append(f"<p>{_inline(' '.join(ln.strip() for ln in lines))}</p>")
+    return "\n".join(out)
+
+
+# ---- renderers -------------------------------------------------------------------------------
+
+_CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;max-width:62rem;
+margin:2rem auto;padding:0 1rem;color:#1b1b1b;line-height:1.45}
+h1{font-size:1.6rem}h2{font-size:1.25rem;margin-top:2rem;border-bottom:1px solid #ddd}
+table{border-collapse:collapse;margin:.6rem 0;font-size:.86rem}
+th,td{border:1px solid #ccc;padding:.2rem .5rem;text-align:right}
+th{background:#f3f3f3}td:first-child,th:first-child{text-align:left}
+figure{margin:1rem 0}figure img{max-width:100%}figcaption,.caption{font-size:.85rem;color:#555}
+code{background:#f4f4f4;padding:0 .2rem}footer{margin-top:2rem;font-size:.8rem;color:#777}
+"""
+
+
+def render_markdown(report: Report, tables: Mapping[str, Any]) -> str:
+    """Markdown; figures link to ``<name>.png`` beside the report."""
+    parts = [f"# {report.title}", ""]
+    if report.intro:
+        parts += [report.intro.strip(), ""]
+    for sec in report.sections:
+        parts += [f"## {sec.heading}", ""]
+        for b in sec.blocks:
+            if isinstance(b, Text):
+                parts += [b.markdown.strip(), ""]
+            elif isinstance(b, TableRef):
+                if b.caption:
+                    parts += [f"*{b.caption}* (`{b.name}.csv`, `{b.name}.parquet`)", ""]
+                parts += [markdown_table(tables[b.name], b.columns), ""]
+            else:
+                parts += [f"![{b.caption or b.name}]({b.name}.png)", ""]
+                if b.caption:
+                    parts += [f"*{b.caption}*", ""]
+    if report.footer():
+        parts += ["---", "", report.footer(), ""]
+    return "\n".join(parts)
+
+
+def render_html(report: Report, tables: Mapping[str, Any], pngs: Mapping[str, bytes]) -> str:
+    """One self-contained HTML page: inline CSS, figures as base64 PNG, no external request."""
+    body = [f"<h1>{html.escape(report.title)}</h1>"]
+    if report.intro:
+        body.append(markdown_to_html(report.intro))
+    for sec in report.sections:
+        body.append(f"<h2>{html.escape(sec.heading)}</h2>")
+        for b in sec.blocks:
+            if isinstance(b, Text):
+                body.append(markdown_to_html(b.markdown))
+            elif isinstance(b, TableRef):
+                if b.caption:
+                    body.append(f'<p class="caption">{_inline(b.caption)}</p>')
+                body.append(html_table(tables[b.name], b.columns))
+            else:
+                data = base64.b64encode(pngs[b.name]).decode("ascii")
+                cap = f"<figcaption>{_inline(b.caption)}</figcaption>" if b.caption else ""
+                alt = html.escape(b.caption or b.name)
+                body.append(f'<figure><img alt="{alt}" src="data:image/png;base64,{data}">'
+                            f"{cap}</figure>")
+    if report.footer():
+        body.append(f"<footer>{html.escape(report.footer())}</footer>")
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>{html.escape(report.title)}</title><style>{_CSS}</style></head>"
+            "<body>\n" + "\n".join(body) + "\n</body></html>\n")
+
+
+__all__ = [
+    "Column",
+    "FigureRef",
+    "Report",
+    "ReportSection",
+    "TableRef",
+    "Text",
+    "html_table",
+    "markdown_table",
+    "markdown_to_html",
+    "render_html",
+    "render_markdown",
+]

@@ -1,0 +1,510 @@
+"""Experiment runner: experiment config -> sweeps of small tasks -> a results folder.
+
+A study (``tofeval.studies.<kind>``) describes its work as *stages*: lists of small, picklable
+tasks, each a pure function ``fn(shared, params, seed) -> result`` of
+
+- ``shared``: what every task of the stage reads (resolved camera models, the calibration);
+  shipped once per worker, not once per task;
+- ``params``: a small JSON-able dict (system, distance, ...);
+- ``seed``: a ``numpy.random.SeedSequence`` keyed by (stage, task index), never by worker:
+  ``SeedSequence(root_seed, spawn_key=(crc32(stage), index))``, which is
+  ``SeedSequence(root_seed).spawn(...)[crc32(stage)].spawn(...)[index]``.
+
+An :class:`Executor` maps a stage over its tasks and returns the results in task order, so the
+same config and seed give byte-identical ``results.json`` and tables with the serial executor
+or a process pool of any size. Every result passes through a JSON round trip (or, for array
+results, stays in memory unchanged), so a result read back from its task file is exactly the
+result computed; each finished JSON task is written atomically to ``tasks/<stage>/<index>.json``
+(design for ``--resume``: :class:`TaskStore` answers "is it done, what was it").
+
+Results folder (written to a hidden temporary sibling and renamed into place at the end, so a
+crash never leaves a half-written folder)::
+
+    OUT/<experiment>/<YYYYmmdd-HHMMSS>[-k]/
+        config.resolved.toml  versions.json  results.json  report.md  report.html
+        <table>.parquet  <table>.csv  <figure>.png  tasks/
+    OUT/<experiment>/latest -> <YYYYmmdd-HHMMSS>[-k]     (a text file if symlinks fail)
+
+An existing results folder is never overwritten: the timestamp is to the second and a suffix
+``-1``, ``-2``, ... is added when the name is taken.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import pickle
+import platform
+import shutil
+import zlib
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from tofeval.errors import InputError
+
+TaskFn = Callable[[Any, dict[str, Any], np.random.SeedSequence], Any]
+
+
+# ---- seeds -----------------------------------------------------------------------------------
+
+
+def stage_key(stage: str) -> int:
+    """A stable integer for a stage name (CRC-32 of its UTF-8 bytes)."""
+    return zlib.crc32(stage.encode("utf-8"))
+
+
+def task_seed(root_seed: int, stage: str, index: int) -> np.random.SeedSequence:
+    """The noise stream of task ``index`` of ``stage``: independent of worker and task count."""
+    return np.random.SeedSequence(int(root_seed), spawn_key=(stage_key(stage), int(index)))
+
+
+# ---- executors -------------------------------------------------------------------------------
+
+_WORKER_SHARED: dict[str, Any] = {}
+
+
+def _worker_init(token: str, payload: bytes) -> None:
+    _WORKER_SHARED.clear()
+    _WORKER_SHARED[token] = pickle.loads(payload)
+
+
+def _worker_call(fn: TaskFn, token: str, params: dict[str, Any],
+                 seed: np.random.SeedSequence) -> Any:
+    return fn(_WORKER_SHARED[token], params, seed)
+
+
+class Executor(ABC):
+    """Maps a task function over a stage's tasks; results come back in task order.
+
+    ``on_result(index, result)`` is called in the calling process as each task finishes (in
+    completion order): progress bars and task files hang there.
+    """
+
+    workers: int = 1
+
+    @abstractmethod
+    def map(self, fn: TaskFn, shared: Any, params: Sequence[dict[str, Any]],
+            seeds: Sequence[np.random.SeedSequence], *,
+            on_result: Callable[[int, Any], None] | None = None) -> list[Any]:
+        """``[fn(shared, params[i], seeds[i]) for i in range(len(params))]``."""
+
+    def close(self) -> None:  # noqa: B027 (optional hook: most executors hold nothing)
+        """Release workers."""
+
+    def __enter__(self) -> Executor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class SerialExecutor(Executor):
+    """Every task in the calling process, in order."""
+
+    workers = 1
+
+    def map(self, fn, shared, params, seeds, *, on_result=None):
+        out = []
+        for i, (p, s) in enumerate(zip(params, seeds, strict=True)):
+            r = fn(shared, p, s)
+            if on_result is not None:
+                on_result(i, r)
+            out.append(r)
+        return out
+
+
+class ProcessExecutor(Executor):
+    """A local process pool (``concurrent.futures.ProcessPoolExecutor``, spawn start method).
+
+    ``shared`` is pickled once and handed to each worker by the pool's initializer; a new pool is
+    started for each stage whose ``shared`` differs, so tasks carry only their small params.
+    """
+
+    def __init__(self, workers: int) -> None:
+        if workers < 1:
+            raise InputError("--workers", None, f"must be at least 1 (got {workers})")
+        self.workers = int(workers)
+        self._pool: ProcessPoolExecutor | None = None
+        self._token: str | None = None
+
+    def _pool_for(self, shared: Any) -> tuple[ProcessPoolExecutor, str]:
+        import multiprocessing as mp
+
+        payload = pickle.dumps(shared, protocol=pickle.HIGHEST_PROTOCOL)
+        token = f"{zlib.crc32(payload):08x}-{len(payload)}"
+        if self._pool is None or token != self._token:
+            self.close()
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.workers, mp_context=mp.get_context("spawn"),
+                initializer=_worker_init, initargs=(token, payload))
+            self._token = token
+        return self._pool, token
+
+    def map(self, fn, shared, params, seeds, *, on_result=None):
+        if len(params) != len(seeds):
+            msg = f"{len(params)} params but {len(seeds)} seeds"
+            raise ValueError(msg)
+        if not params:
+            return []
+        pool, token = self._pool_for(shared)
+        futures = {pool.submit(_worker_call, fn, token, p, s): i
+                   for i, (p, s) in enumerate(zip(params, seeds, strict=True))}
+        out: list[Any] = [None] * len(params)
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in sorted(done, key=futures.__getitem__):
+                    i = futures[fut]
+                    out[i] = fut.result()
+                    if on_result is not None:
+                        on_result(i, out[i])
+        except BaseException:
+            for fut in pending:
+                fut.cancel()
+            self.close()
+            raise
+        return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+            self._token = None
+
+
+def make_executor(workers: int) -> Executor:
+    """Serial for one worker, else a process pool of ``workers``."""
+    return SerialExecutor() if workers == 1 else ProcessExecutor(workers)
+
+
+# ---- JSON ------------------------------------------------------------------------------------
+
+
+def _jsonable(x: Any) -> Any:
+    """Plain JSON types: numpy scalars and arrays to Python numbers and lists."""
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return [_jsonable(v) for v in x.tolist()]
+    if isinstance(x, np.bool_ | bool):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.floating | float):
+        return float(x)
+    return x
+
+
+def canonical_json(x: Any) -> str:
+    """JSON text of a task result (NaN kept as ``NaN``: task files are ours)."""
+    return json.dumps(_jsonable(x), sort_keys=True, allow_nan=True, separators=(",", ":"))
+
+
+def strict_json(x: Any) -> str:
+    """JSON text for other tools: NaN and infinities become ``null``; sorted keys, indented."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: clean(w) for k, w in v.items()}
+        if isinstance(v, list):
+            return [clean(w) for w in v]
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    return json.dumps(clean(_jsonable(x)), sort_keys=True, indent=2, allow_nan=False) + "\n"
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+# ---- task store ------------------------------------------------------------------------------
+
+
+class TaskStore:
+    """Finished task results as one small JSON file each: ``<root>/<stage>/<index:05d>.json``."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    def path(self, stage: str, index: int) -> Path:
+        return self.root / stage / f"{index:05d}.json"
+
+    def save(self, stage: str, index: int, result: Any) -> None:
+        p = self.path(stage, index)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_bytes(p, (canonical_json(result) + "\n").encode("utf-8"))
+
+    def load(self, stage: str, index: int) -> Any | None:
+        p = self.path(stage, index)
+        if not p.is_file():
+            return None
+        return json.loads(p.read_text(encoding="utf-8"))
+
+
+# ---- progress --------------------------------------------------------------------------------
+
+
+class Progress(Protocol):
+    """What the runner tells a progress display (the CLI's rich bar)."""
+
+    def stage(self, name: str, total: int) -> None: ...
+
+    def advance(self, name: str, n: int = 1) -> None: ...
+
+
+class NoProgress:
+    def stage(self, name: str, total: int) -> None:
+        pass
+
+    def advance(self, name: str, n: int = 1) -> None:
+        pass
+
+
+# ---- running stages --------------------------------------------------------------------------
+
+
+@dataclass
+class RunContext:
+    """What a study uses to run its stages: seeds, executor, task files, progress."""
+
+    seed: int
+    executor: Executor = field(default_factory=SerialExecutor)
+    store: TaskStore | None = None
+    progress: Progress = field(default_factory=NoProgress)
+    reuse_finished: bool = False  # --resume: take a stage's finished tasks from the store
+    stages_run: list[str] = field(default_factory=list)
+
+    def map(self, stage: str, fn: TaskFn, params: Sequence[dict[str, Any]], *,
+            shared: Any = None, json_results: bool = True) -> list[Any]:
+        """Run ``fn`` over ``params`` as stage ``stage``; results in order.
+
+        ``json_results``: the results are JSON-able dicts, normalised by a JSON round trip and
+        written to the task store; ``False`` for array results (kept in memory only).
+        """
+        if stage in self.stages_run:
+            msg = f"stage {stage!r} run twice (its seeds would repeat)"
+            raise ValueError(msg)
+        self.stages_run.append(stage)
+        params = [dict(p) for p in params]
+        seeds = [task_seed(self.seed, stage, i) for i in range(len(params))]
+        self.progress.stage(stage, len(params))
+        out: list[Any] = [None] * len(params)
+        todo = list(range(len(params)))
+        if json_results and self.reuse_finished and self.store is not None:
+            todo = []
+            for i in range(len(params)):
+                got = self.store.load(stage, i)
+                if got is None:
+                    todo.append(i)
+                else:
+                    out[i] = got
+                    self.progress.advance(stage)
+
+        def finished(j: int, result: Any) -> None:
+            if json_results and self.store is not None:
+                self.store.save(stage, todo[j], result)
+            self.progress.advance(stage)
+
+        results = self.executor.map(fn, shared, [params[i] for i in todo],
+                                    [seeds[i] for i in todo], on_result=finished)
+        for i, r in zip(todo, results, strict=True):
+            out[i] = json.loads(canonical_json(r)) if json_results else r
+        return out
+
+
+# ---- study output ----------------------------------------------------------------------------
+
+
+@dataclass
+class StudyOutput:
+    """What a study hands back: results.json content, tables, figures, the report's text."""
+
+    results: dict[str, Any]
+    tables: dict[str, Any]  # name -> pandas.DataFrame
+    figures: dict[str, Any]  # name -> matplotlib Figure
+    report: Any  # tofeval.report.Report
+
+
+def study_module(kind: str):
+    import importlib
+
+    return importlib.import_module(f"tofeval.studies.{kind}")
+
+
+# ---- results folder --------------------------------------------------------------------------
+
+
+def versions(seed: int) -> dict[str, Any]:
+    """Versions of the interpreter and the libraries that shape the numbers, and the seed."""
+    import numpy
+    import pandas
+    import scipy
+
+    import tofeval
+
+    out: dict[str, Any] = {
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "scipy": scipy.__version__,
+        "pandas": pandas.__version__,
+        "tofeval": tofeval.__version__,
+        "platform": platform.platform(),
+        "seed": int(seed),
+    }
+    for name in ("open3d", "cv2", "matplotlib", "pyarrow", "pydantic"):
+        try:
+            mod = __import__(name)
+            out["opencv" if name == "cv2" else name] = str(getattr(mod, "__version__", "?"))
+        except ImportError:
+            out[name] = None
+    return out
+
+
+def timestamp(now: _dt.datetime | None = None) -> str:
+    now = now or _dt.datetime.now()
+    return now.strftime("%Y%m%d-%H%M%S")
+
+
+def _rename_into_place(partial: Path, parent: Path, stamp: str) -> Path:
+    """Rename ``partial`` to ``parent/stamp`` or, when taken, ``stamp-1``, ``stamp-2``, ..."""
+    k = 0
+    while True:
+        cand = parent / (stamp if k == 0 else f"{stamp}-{k}")
+        k += 1
+        if cand.exists() or cand.is_symlink():
+            continue
+        try:
+            os.rename(partial, cand)
+        except OSError:
+            if cand.exists():  # taken between the check and the rename: next suffix
+                continue
+            raise
+        return cand
+
+
+def _point_latest(parent: Path, target: Path) -> None:
+    """``parent/latest`` -> ``target`` (relative symlink, replaced atomically), else a text file."""
+    latest = parent / "latest"
+    if latest.exists() and latest.is_dir() and not latest.is_symlink():
+        raise InputError(latest, None, "is a directory; expected the 'latest' link")
+    tmp = parent / f".latest.{os.getpid()}.tmp"
+    try:
+        if tmp.is_symlink() or tmp.exists():
+            tmp.unlink()
+        os.symlink(target.name, tmp, target_is_directory=True)
+        os.replace(tmp, latest)
+    except OSError:
+        if tmp.is_symlink() or tmp.exists():
+            tmp.unlink()
+        _atomic_bytes(latest, (target.name + "\n").encode("utf-8"))
+
+
+def resolve_latest(parent: str | Path) -> Path | None:
+    """The folder ``parent/latest`` names (symlink or text file), or None."""
+    latest = Path(parent) / "latest"
+    if latest.is_symlink():
+        return (latest.parent / os.readlink(latest)).resolve()
+    if latest.is_file():
+        return latest.parent / latest.read_text(encoding="utf-8").strip()
+    return None
+
+
+def write_outputs(folder: Path, out: StudyOutput, *, dpi: int) -> None:
+    """Tables (.parquet, .csv), figures (.png), results.json, report.md, report.html."""
+    from metrics.plots import figure_to_png_bytes
+
+    from tofeval.report import render_html, render_markdown
+
+    for name, df in out.tables.items():
+        df.to_parquet(folder / f"{name}.parquet", index=False)
+        df.to_csv(folder / f"{name}.csv", index=False, lineterminator="\n")
+    pngs = {}
+    for name, fig in out.figures.items():
+        pngs[name] = figure_to_png_bytes(fig, dpi=dpi)
+        (folder / f"{name}.png").write_bytes(pngs[name])
+    (folder / "results.json").write_text(strict_json(out.results), encoding="utf-8")
+    (folder / "report.md").write_text(render_markdown(out.report, out.tables), encoding="utf-8")
+    (folder / "report.html").write_text(render_html(out.report, out.tables, pngs),
+                                        encoding="utf-8")
+
+
+def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = None,
+                   progress: Progress | None = None, now: _dt.datetime | None = None,
+                   keep_partial: bool = False) -> Path:
+    """Run an experiment and write its results folder; returns the folder's path.
+
+    ``config`` is an :class:`tofeval.experiment.ExperimentConfig`. Everything is written into a
+    hidden sibling ``.<timestamp>.<pid>.partial`` that is renamed to its final name at the end
+    (``keep_partial``: leave it in place after a failure, for inspection or a later resume).
+    """
+    import time
+
+    from tofeval.experiment import dump_experiment
+
+    executor = executor or SerialExecutor()
+    progress = progress or NoProgress()
+    parent = Path(out_dir) / config.experiment.name
+    if parent.exists() and not parent.is_dir():
+        raise InputError(parent, None, "exists and is not a folder")
+    parent.mkdir(parents=True, exist_ok=True)
+    stamp = timestamp(now)
+    partial = parent / f".{stamp}.{os.getpid()}.partial"
+    if partial.exists():
+        shutil.rmtree(partial)
+    partial.mkdir()
+    try:
+        (partial / "config.resolved.toml").write_text(dump_experiment(config), encoding="utf-8")
+        (partial / "versions.json").write_text(
+            json.dumps(versions(config.experiment.seed), indent=2, sort_keys=True) + "\n",
+            encoding="utf-8")
+        store = TaskStore(partial / "tasks") if config.outputs.task_files else None
+        ctx = RunContext(seed=config.experiment.seed, executor=executor, store=store,
+                         progress=progress)
+        t0 = time.perf_counter()
+        out = study_module(config.experiment.kind).run(config, ctx)
+        out.report.run_seconds = time.perf_counter() - t0
+        out.report.workers = executor.workers
+        write_outputs(partial, out, dpi=config.outputs.figure_dpi)
+        final = _rename_into_place(partial, parent, stamp)
+    except BaseException:
+        if not keep_partial:
+            shutil.rmtree(partial, ignore_errors=True)
+        raise
+    _point_latest(parent, final)
+    return final
+
+
+__all__ = [
+    "Executor",
+    "NoProgress",
+    "ProcessExecutor",
+    "Progress",
+    "RunContext",
+    "SerialExecutor",
+    "StudyOutput",
+    "TaskStore",
+    "canonical_json",
+    "make_executor",
+    "resolve_latest",
+    "run_experiment",
+    "stage_key",
+    "strict_json",
+    "task_seed",
+    "timestamp",
+    "versions",
+]

@@ -1,0 +1,401 @@
+"""The paper's flood-versus-spots comparison (Section 4, Fig. 11), reproduced from physics.
+
+Both modules share the optical power, the sensor and everything else in ``[model]``; only the
+light source differs. Order (paper 3.2, 3.3):
+
+1. calibration: wobble tables with the diffuser, then the temperature coefficient;
+2. the wall from ``distance_start_m`` to ``distance_stop_m`` in steps, automatic integration time,
+   ``frames_per_distance`` frames collected and averaged per distance, at the sweep's module
+   temperature (corrected with the fitted coefficient);
+3. optionally the wall further out (``extend_to_m``) for a system still within accuracy at the
+   sweep's end, so that its range is measured rather than bounded;
+4. figures, tables and the summary: range at accuracy per system, range ratio, power ratio at
+   equal distance, the distance where each system's integration time reaches its maximum.
+
+Nothing here holds a number of the paper: the physics is the config's, the paper's statements
+sit in the config's ``[reference]`` table and are only compared against in the report.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from tofeval.experiment import METRIC_COLUMNS, ExperimentConfig
+from tofeval.report import Column, FigureRef, Report, ReportSection, TableRef, Text
+from tofeval.runner import RunContext, StudyOutput
+from tofeval.studies.bench import WallShared, calibrate, measure_wall
+
+#: the results.json per-system keys (the contract other tools read), then extra columns
+CONTRACT_KEYS = ("distance_m", "mean_error_m", "std_m", "amplitude_dn", "integration_time_us",
+                 "energy_per_frame_j", "valid_fraction")
+EXTRA_KEYS = ("mean_abs_error_m", "rmse_m", "rmse_single_frame_m", "gross_error_fraction",
+              "points_per_frame", "t_int_clamped", "integration_time_max_us")
+
+
+def wall_params(config: ExperimentConfig, system: str, distance_m: float) -> dict[str, Any]:
+    sw = config.sweep
+    return {"system": system, "distance_m": distance_m, "frames": sw.frames_per_distance,
+            "temperature_c": sw.temperature_c, "reflectivity": sw.reflectivity,
+            "ambient_w_m2": sw.ambient_w_m2}
+
+
+def sweep_frame(rows: list[dict[str, Any]]) -> pd.DataFrame:
+    """Rows of ``measure_wall`` as a table sorted by system then distance."""
+    df = pd.DataFrame(rows)
+    return df.sort_values(["system", "distance_m"], kind="stable").reset_index(drop=True)
+
+
+def _metric_column(config: ExperimentConfig) -> str:
+    return METRIC_COLUMNS[config.analysis.accuracy_metric]
+
+
+def system_summary(df: pd.DataFrame, *, threshold_m: float, column: str) -> dict[str, Any]:
+    """Range at accuracy (and whether it is censored by the sweep's end), t_int-max distance."""
+    from metrics.range import first_reaching, range_at_accuracy
+
+    d = df["distance_m"].to_numpy(dtype=float)
+    rng = range_at_accuracy(d, df[column].to_numpy(dtype=float), threshold_m)
+    t_max = float(df["integration_time_max_us"].iloc[0])
+    return {
+        "range_at_accuracy_m": rng,
+        "range_censored": bool(np.isfinite(rng) and rng >= d.max() - 1e-9),
+        "t_int_max_distance_m": first_reaching(d, df["integration_time_us"].to_numpy(float),
+                                               t_max),
+    }
+
+
+def summarize(df: pd.DataFrame, config: ExperimentConfig) -> dict[str, Any]:
+    """The results.json ``summary``: per-system figures, ratios, measured concentration gain."""
+    from metrics.range import power_ratio_at_equal_distance, range_at_accuracy, ratio
+
+    a = config.analysis
+    column = _metric_column(config)
+    per = {s: system_summary(g, threshold_m=a.accuracy_threshold_m, column=column)
+           for s, g in df.groupby("system", sort=True)}
+    out: dict[str, Any] = {
+        "accuracy_threshold_m": a.accuracy_threshold_m,
+        "accuracy_metric": column,
+        "range_at_accuracy_m": {s: v["range_at_accuracy_m"] for s, v in per.items()},
+        "range_censored": {s: v["range_censored"] for s, v in per.items()},
+        "t_int_max_distance_m": {s: v["t_int_max_distance_m"] for s, v in per.items()},
+        "range_at_accuracy_by_metric": {
+            col: {s: range_at_accuracy(g["distance_m"].to_numpy(float), g[col].to_numpy(float),
+                                       a.accuracy_threshold_m)
+                  for s, g in df.groupby("system", sort=True)}
+            for col in METRIC_COLUMNS.values()},
+        "range_ratio": float("nan"),
+        "power_ratio": float("nan"),
+    }
+    if {"flood", "spots"} <= set(per):
+        rf, rs = per["flood"]["range_at_accuracy_m"], per["spots"]["range_at_accuracy_m"]
+        out["range_ratio"] = float(ratio(rs, rf))
+        out["range_ratio_is_lower_bound"] = bool(per["spots"]["range_censored"]
+                                                 and not per["flood"]["range_censored"])
+        f = df[df.system == "flood"].set_index("distance_m")
+        s = df[df.system == "spots"].set_index("distance_m")
+        common = np.array(sorted(set(f.index) & set(s.index)))
+        if common.size:
+            fc, sc = f.loc[common], s.loc[common]
+            free = (~fc["t_int_clamped"].to_numpy(bool)) & (~sc["t_int_clamped"].to_numpy(bool))
+            out["power_ratio"] = power_ratio_at_equal_distance(
+                common, fc["energy_per_frame_j"].to_numpy(float),
+                sc["energy_per_frame_j"].to_numpy(float), where=free)
+            out["power_ratio_distances"] = int(free.sum())
+            # concentration gain: AE statistic per unit integration time, spots over flood
+            gain = (sc["ae_statistic_dn"].to_numpy(float) / sc["integration_time_us"].to_numpy(float)) \
+                / (fc["ae_statistic_dn"].to_numpy(float) / fc["integration_time_us"].to_numpy(float))
+            g = float(np.median(gain[np.isfinite(gain)])) if np.isfinite(gain).any() else math.nan
+            out["concentration_gain"] = g
+            out["predicted"] = {"power_ratio": g, "range_ratio": math.sqrt(g)
+                                if math.isfinite(g) else math.nan,
+                                "spots_t_int_max_distance_m":
+                                    per["flood"]["t_int_max_distance_m"] * math.sqrt(g)
+                                    if math.isfinite(g) else math.nan}
+    return out
+
+
+def systems_block(df: pd.DataFrame) -> dict[str, Any]:
+    """results.json ``systems``: per system, one list per key, ordered by distance."""
+    out = {}
+    for s, g in df.groupby("system", sort=True):
+        g = g.sort_values("distance_m", kind="stable")
+        out[s] = {k: g[k].tolist() for k in (*CONTRACT_KEYS, *EXTRA_KEYS)}
+    return out
+
+
+def run(config: ExperimentConfig, ctx: RunContext) -> StudyOutput:
+    """Calibrate, sweep the wall, summarise, build the report."""
+    cal, cal_info = calibrate(config, ctx)
+    models = {s: config.system_model(s) for s in config.sweep.systems}
+    shared = WallShared(models, cal, config.analysis)
+    distances = config.sweep.distances_m()
+    params = [wall_params(config, s, d) for s in config.sweep.systems for d in distances]
+    rows = ctx.map("sweep", measure_wall, params, shared=shared)
+    df = sweep_frame(rows)
+    extension = config.sweep.extension_m()
+    extended: list[str] = []
+    if extension:
+        per = summarize(df, config)
+        extended = [s for s in config.sweep.systems if per["range_censored"].get(s)]
+        more = [wall_params(config, s, d) for s in extended for d in extension]
+        if more:
+            df = sweep_frame(rows + ctx.map("sweep.extension", measure_wall, more, shared=shared))
+    summary = summarize(df, config)
+    summary["extended_systems"] = extended
+    results = {
+        "experiment": config.experiment.name,
+        "kind": config.experiment.kind,
+        "seed": config.experiment.seed,
+        "systems": systems_block(df),
+        "summary": summary,
+        "calibration": cal_info,
+    }
+    tables = {"sweep": df, "summary": summary_table(summary, df),
+              "comparison": comparison_table(summary, df, config)}
+    figures = make_figures(df, config)
+    report = build_report(config, summary, cal_info, tables)
+    return StudyOutput(results, tables, figures, report)
+
+
+# ---- tables ----------------------------------------------------------------------------------
+
+
+def summary_table(summary: dict[str, Any], df: pd.DataFrame) -> pd.DataFrame:
+    rows = []
+    for s in sorted(summary["range_at_accuracy_m"]):
+        g = df[df.system == s]
+        rows.append({
+            "system": s,
+            "range_at_accuracy_m": summary["range_at_accuracy_m"][s],
+            "range_censored": summary["range_censored"][s],
+            "t_int_max_distance_m": summary["t_int_max_distance_m"][s],
+            "max_distance_measured_m": float(g["distance_m"].max()),
+            "min_amplitude_dn": float(g["amplitude_dn"].min()),
+            "points_per_frame_median": float(g["points_per_frame"].median()),
+        })
+    return pd.DataFrame(rows)
+
+
+_DRIVERS = {
+    "t_int_max_distance_m.flood": "t_int grows as d^2 x target / (P QE etendue) until t_max: "
+    "light.optical_power_w, sensor.quantum_efficiency, exposure.integration_time_max_s, "
+    "exposure.target_amplitude_dn, exposure.percentile",
+    "t_int_max_distance_m.spots": "the flood's distance x sqrt(G); G from light.spots (rows x "
+    "cols, doe_efficiency, divergence_deg) and camera.psf_sigma_px; on a 0.2 m grid",
+    "range_at_accuracy_m.flood": "noise per DN at low amplitude: sensor.adc_gain_e_per_dn, "
+    "read_noise_e, demodulation_contrast; sweep.frames_per_distance (noise / sqrt(N)); "
+    "gross unwrapping errors beyond ~3 m",
+    "range_at_accuracy_m.spots": "sqrt(G) x the flood's range; bounded by the sweep's end "
+    "unless sweep.extend_to_m",
+    "range_ratio": "~ sqrt(G) in the shot-noise regime (G: light.spots)",
+    "power_ratio": "= G while neither exposure is clamped (light.spots)",
+    "amplitude_dn.flood": "exposure.target_amplitude_dn x (d_tmax / d)^2 beyond t_max",
+    "amplitude_dn.spots": "exposure.target_amplitude_dn x (d_tmax / d)^2 beyond t_max",
+}
+
+
+def _value_at(df: pd.DataFrame, system: str, distance_m: float, column: str) -> float:
+    g = df[(df.system == system) & (np.abs(df.distance_m - distance_m) < 1e-6)]
+    return float(g[column].iloc[0]) if len(g) else float("nan")
+
+
+def comparison_table(summary: dict[str, Any], df: pd.DataFrame,
+                     config: ExperimentConfig) -> pd.DataFrame:
+    """The paper's statements ([reference]) beside the reproduction, with what drives each."""
+    ref = config.reference
+    rows = []
+
+    def add(quantity: str, paper: float, got: float, driver_key: str, note: str = "") -> None:
+        diff = got - paper if math.isfinite(got) and math.isfinite(paper) else math.nan
+        rel = diff / paper if math.isfinite(diff) and paper else math.nan
+        rows.append({"quantity": quantity, "paper": paper, "reproduction": got,
+                     "difference": diff, "relative_difference": rel, "note": note,
+                     "driven_by": _DRIVERS.get(driver_key, "")})
+
+    for s, v in sorted(ref.t_int_max_distance_m.items()):
+        add(f"t_int reaches max, {s} (m)", v, summary["t_int_max_distance_m"].get(s, math.nan),
+            f"t_int_max_distance_m.{s}")
+    for s, v in sorted(ref.range_at_accuracy_m.items()):
+        got = summary["range_at_accuracy_m"].get(s, math.nan)
+        notes = []
+        if ref.range_is_lower_bound.get(s):
+            notes.append("paper: at least (sweep ended)")
+        if summary["range_censored"].get(s):
+            notes.append("reproduction: at least (sweep ended)")
+        add(f"range at {config.analysis.accuracy_threshold_m * 100:g} cm, {s} (m)", v, got,
+            f"range_at_accuracy_m.{s}", "; ".join(notes))
+    if ref.range_ratio is not None:
+        add("range ratio spots / flood", ref.range_ratio, summary["range_ratio"], "range_ratio",
+            "lower bound" if summary.get("range_ratio_is_lower_bound") else "")
+    if ref.power_ratio is not None:
+        add("power ratio flood / spots at equal distance", ref.power_ratio,
+            summary["power_ratio"], "power_ratio")
+    for s, (d, a) in sorted(ref.amplitude_dn.items()):
+        add(f"amplitude at {d:g} m, {s} (DN)", a, _value_at(df, s, d, "amplitude_dn"),
+            f"amplitude_dn.{s}")
+    col = _metric_column(config)
+    for s, (d, e) in sorted(ref.error_within_m.items()):
+        g = df[(df.system == s) & (df.distance_m <= d + 1e-9)]
+        worst = float(np.nanmax(np.abs(g[col]))) if len(g) else math.nan
+        add(f"worst {col} up to {d:g} m, {s} (m)", e, worst, f"range_at_accuracy_m.{s}",
+            "paper: within")
+    return pd.DataFrame(rows, columns=["quantity", "paper", "reproduction", "difference",
+                                       "relative_difference", "note", "driven_by"])
+
+
+# ---- figures ---------------------------------------------------------------------------------
+
+
+def make_figures(df: pd.DataFrame, config: ExperimentConfig) -> dict[str, Any]:
+    from metrics.plots import fig11_figure, xy_figure
+
+    systems = {s: g.reset_index(drop=True) for s, g in df.groupby("system", sort=True)}
+    figs = {"fig11": fig11_figure(systems, title=f"{config.experiment.name}: flood vs spots "
+                                  f"({config.sweep.frames_per_distance} frames per distance)")}
+    grid = np.array(sorted(set(df["distance_m"])))
+
+    def on_grid(g: pd.DataFrame, col: str) -> np.ndarray:
+        s = g.set_index("distance_m")[col]
+        return np.array([float(s.get(d, np.nan)) for d in grid])
+
+    curves = {}
+    for s, g in systems.items():
+        curves[f"{s} |mean error|"] = 1e3 * np.abs(on_grid(g, "mean_error_m"))
+        curves[f"{s} mean |error|"] = 1e3 * on_grid(g, "mean_abs_error_m")
+        curves[f"{s} RMS error"] = 1e3 * on_grid(g, "rmse_m")
+    curves["threshold"] = np.full(grid.shape, 1e3 * config.analysis.accuracy_threshold_m)
+    figs["accuracy"] = xy_figure(
+        grid, curves, xlabel="distance (m)", logy=True,
+        ylabel="error of the frame-averaged points (mm)",
+        title="accuracy figures over the points' frame-averaged errors")
+    gross = {f"{s} gross-error fraction": on_grid(g, "gross_error_fraction")
+             for s, g in systems.items()}
+    gross.update({f"{s} valid fraction": on_grid(g, "valid_fraction")
+                  for s, g in systems.items()})
+    figs["validity"] = xy_figure(grid, gross, xlabel="distance (m)", ylabel="fraction",
+                                 logy=True, title="unwrapping errors and validity per observation")
+    return figs
+
+
+# ---- report ----------------------------------------------------------------------------------
+
+
+def _fmt(x: Any, unit: str = "", digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    return f"{x:.{digits}g}{unit}"
+
+
+def build_report(config: ExperimentConfig, summary: dict[str, Any], cal: dict[str, Any],
+                 tables: dict[str, pd.DataFrame]) -> Report:
+    sw, a = config.sweep, config.analysis
+    col = _metric_column(config)
+    ra, tm = summary["range_at_accuracy_m"], summary["t_int_max_distance_m"]
+    lines = [f"- range at {a.accuracy_threshold_m * 100:g} cm ({col}): "
+             + ", ".join(f"{s} {_fmt(ra[s], ' m')}"
+                         + (" (at least: still within accuracy at the last distance)"
+                            if summary["range_censored"][s] else "") for s in sorted(ra)),
+             f"- range ratio spots / flood: {_fmt(summary['range_ratio'])}"
+             + (" (lower bound)" if summary.get("range_ratio_is_lower_bound") else ""),
+             f"- power ratio flood / spots at equal distance (both exposures free): "
+             f"{_fmt(summary['power_ratio'])}",
+             "- integration time reaches its maximum at: "
+             + ", ".join(f"{s} {_fmt(tm[s], ' m')}" for s in sorted(tm))]
+    if "concentration_gain" in summary:
+        g = summary["concentration_gain"]
+        lines.append(f"- measured concentration gain G (AE statistic per unit t_int, spots / "
+                     f"flood): {_fmt(g)}; physics.md section 4 predicts power ratio = G = "
+                     f"{_fmt(g)} and range ratio ~ sqrt(G) = {_fmt(math.sqrt(g))}")
+    intro = (f"{config.experiment.description.strip()}\n\n" if config.experiment.description
+             else "") + (
+        f"The wall from {sw.distance_start_m:g} m to {sw.distance_stop_m:g} m in "
+        f"{sw.distance_step_m:g} m steps, automatic integration time, "
+        f"{sw.frames_per_distance} frames collected and averaged per distance, module at "
+        f"{sw.temperature_c:g} degC; seed {config.experiment.seed}. Both modules share optical "
+        f"power ({config.model.light.optical_power_w:g} W) and sensor.")
+    sections = [ReportSection("Summary", [Text("\n".join(lines)), TableRef(
+        "summary", [Column("system"), Column("range_at_accuracy_m", "range (m)", "{:.2f}"),
+                    Column("range_censored", "at least"),
+                    Column("t_int_max_distance_m", "t_int max at (m)", "{:.2f}"),
+                    Column("max_distance_measured_m", "last distance (m)", "{:.2f}"),
+                    Column("min_amplitude_dn", "min amplitude (DN)", "{:.0f}"),
+                    Column("points_per_frame_median", "points per frame", "{:.0f}")])])]
+    sections.append(ReportSection("Fig. 11", [FigureRef(
+        "fig11", "(a) |mean error| (trueness) of the frame-averaged points with a +-1 std "
+        "(single frame) band, (b) median amplitude of the valid points, (c) integration time "
+        "per raw sample, (d) optical energy per depth frame"), FigureRef(
+        "accuracy", "three accuracy figures over the points' frame-averaged errors; the "
+        f"range is read from {col}"), FigureRef(
+        "validity", "per observation (point x frame): fraction with |error| > "
+        f"{a.gross_error_m:g} m (wrong unwrapping pair) and fraction valid")]))
+    sections.append(ReportSection("Against the paper", [
+        Text(difference_text(summary, tables["comparison"], config)),
+        TableRef("comparison", [Column("quantity"), Column("paper", fmt="{:.3g}"),
+                                Column("reproduction", fmt="{:.3g}"),
+                                Column("difference", fmt="{:+.3g}"),
+                                Column("note"), Column("driven_by", "driven by")])]))
+    sections.append(ReportSection("Calibration", [Text(calibration_text(cal))]))
+    sections.append(ReportSection("Per distance", [TableRef("sweep", [
+        Column("system"), Column("distance_m", "d (m)", "{:.2f}"),
+        Column("mean_error_m", "mean err (mm)", "{:+.2f}", 1e3),
+        Column("mean_abs_error_m", "mean |err| (mm)", "{:.2f}", 1e3),
+        Column("rmse_m", "RMS err (mm)", "{:.2f}", 1e3),
+        Column("std_m", "std 1 frame (mm)", "{:.1f}", 1e3),
+        Column("amplitude_dn", "amplitude (DN)", "{:.0f}"),
+        Column("integration_time_us", "t_int (us)", "{:.0f}"),
+        Column("energy_per_frame_j", "energy (mJ)", "{:.3f}", 1e3),
+        Column("valid_fraction", "valid", "{:.3f}"),
+        Column("gross_error_fraction", "gross", "{:.1e}"),
+        Column("points_per_frame", "points/frame", "{:.0f}")],
+        caption="every distance of every system")])) 
+    return Report(title=f"{config.experiment.name}: flood versus multi-point projection",
+                  intro=intro, sections=sections)
+
+
+def difference_text(summary: dict[str, Any], comparison: pd.DataFrame,
+                    config: ExperimentConfig) -> str:
+    """Where the reproduction differs from the paper, by how much, and what drives it."""
+    out = []
+    for rec in comparison.itertuples(index=False):
+        if not math.isfinite(rec.difference):
+            continue
+        out.append(f"- {rec.quantity}: paper {rec.paper:.3g}, here {rec.reproduction:.3g} "
+                   f"({rec.difference:+.3g}, {100 * rec.relative_difference:+.0f} %)"
+                   + (f" [{rec.note}]" if rec.note else "") + f"; driven by {rec.driven_by}.")
+    col = _metric_column(config)
+    sm = summary["range_at_accuracy_by_metric"]
+    out.append(
+        f"- the range is read from `{col}`. By the points' signed mean error (trueness, "
+        "`mean_error_m`) the ranges would be "
+        + ", ".join(f"{s} {_fmt(v, ' m')}" for s, v in sorted(sm["mean_error_m"].items()))
+        + ": wrong unwrapping pairs with 100/80 MHz (5:4) jump by one wrap up or down with "
+        "equal probability between 1.9 m and 4.5 m, so they cancel in a signed mean; they show "
+        "in the RMS, the single-frame std, the gross-error fraction and the mean |error|.")
+    return "\n".join(out)
+
+
+def calibration_text(cal: dict[str, Any]) -> str:
+    parts = []
+    w = cal.get("wobble")
+    if w:
+        parts.append(
+            f"- wobble (diffuser, {w['n_frames']} delay frames): peak-to-peak error "
+            + ", ".join(f"{f / 1e6:g} MHz {1e3 * b:.1f} -> {1e3 * a:.2f} mm" for f, b, a in
+                        zip(w["frequencies_hz"], w["peak_to_peak_before_m"],
+                            w["peak_to_peak_after_m"], strict=True))
+            + f" (median over pixels, on the calibration frames); {w['empty_pixels']} pixels "
+            f"without a table, {w['thin_pixels']} thin")
+    t = cal.get("temperature")
+    if t:
+        truth = t.get("model_k_t_m_per_c")
+        parts.append(
+            f"- temperature: k_T = {1e3 * t['k_t_m_per_c']:.3f} +- "
+            f"{1e3 * t['k_stderr_m_per_c']:.3f} mm/degC (t_ref {t['t_ref_c']:g} degC, "
+            f"{len(t['temperatures_c'])} captures, residual RMS "
+            f"{1e3 * t['residual_rms_m']:.2f} mm)"
+            + (f"; the model's drift is {1e3 * truth:.3f} mm/degC" if truth is not None else ""))
+    return "\n".join(parts) or "No calibration (both steps disabled)."
