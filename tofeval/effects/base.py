@@ -44,7 +44,11 @@ an effect that defines only ``basis`` keeps working):
 - ``identifiable(points)`` says whether the set can identify the effect at all (default: every
   column in ``covariates`` takes more than one value); effects override it where "varies" needs
   a condition held fixed (``intensity_bias``: amplitude at a fixed distance);
-- ``separating_hint``: one line telling which capture separates this effect from look-alikes.
+- ``separating_hint``: one line telling which capture separates this effect from look-alikes;
+- ``nonlinear`` with ``basis_at(points, coef)`` and ``predict(points, coef)``: an effect whose
+  bias is not linear in its parameters (``parallax``: the emitter position) is refined by
+  Gauss-Newton: ``basis`` gives the starting linearisation, then the bias is re-linearised at
+  the current parameters ``coef[:k']`` (``k'`` the number of columns ``basis_at`` returns).
 """
 
 from __future__ import annotations
@@ -114,6 +118,18 @@ class Effect:
 
     #: one line: the capture that separates this effect from look-alikes (reports)
     separating_hint: ClassVar[str] = ""
+    #: True when ``basis`` is only a linearisation about zero: the fit then refines the
+    #: parameters by Gauss-Newton with ``basis_at`` and ``predict``
+    nonlinear: ClassVar[bool] = False
+
+    def basis_at(self, points: Any, coef: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Jacobian ``(n, k')`` of the bias at the parameters ``coef[:k']`` (nonlinear effects)."""
+        return self.basis(points)
+
+    def predict(self, points: Any, coef: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The exact bias (m) for parameters ``coef`` (nonlinear effects; default: linear)."""
+        b = self.basis(points)
+        return np.zeros(len(points)) if b is None else b @ np.asarray(coef, dtype=np.float64)
 
     def groups(self, points: Any) -> NDArray[np.int64] | None:
         """Fixed-effect labels ``(n,)`` (one free offset per label, < 0: none), or None."""

@@ -17,6 +17,7 @@ fitted, and it only needs the same pixel to be seen under more than one conditio
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 
 from tofeval.effects.base import Effect, frequency_index
@@ -79,6 +80,7 @@ class Fppn(Effect):
             return False
         cond = (np.asarray(points["repeat_group"], dtype=np.int64) if "repeat_group" in points
                 else np.asarray(points["capture_index"], dtype=np.int64))
-        pairs = np.unique(np.column_stack([labels, cond]), axis=0)
-        _, counts = np.unique(pairs[:, 0], return_counts=True)
+        n_cond = int(cond.max()) + 1
+        pairs = pd.unique(labels * n_cond + cond)  # distinct (pixel, condition) pairs
+        counts = np.bincount(pd.factorize(pairs // n_cond)[0])
         return bool(np.any(counts >= 2))

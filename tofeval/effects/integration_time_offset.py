@@ -57,12 +57,15 @@ class IntegrationTimeOffset(Effect):
         coef = np.atleast_1d(np.asarray(coef, dtype=np.float64))
         k = max(getattr(self, "n_cols_", self.degree), 1)
         half = getattr(self, "log_half_range_", 1.0)
-        t0_ms = float(np.exp(getattr(self, "log_centre_", 0.0))) * 1e-3
+        centre = getattr(self, "log_centre_", 0.0)
+        span_ms = (np.exp(centre + half) - np.exp(centre - half)) * 1e-3
         out = {}
         for j in range(len(coef) // k):
-            # d offset / d t_int (m per ms) at the centre of the set's span: (dy/dlog t) / t
-            out[f"k_m_per_ms_f{j}"] = float(coef[j * k] / half / t0_ms)
+            # mean slope over the set's span: (offset(t_max) - offset(t_min)) / (t_max - t_min),
+            # the odd terms of the polynomial in t = (log t_int - centre) / half at t = +-1
+            odd = float(np.sum(coef[j * k:(j + 1) * k][0::2]))
+            out[f"k_m_per_ms_f{j}"] = float(2.0 * odd / span_ms) if span_ms > 0 else float("nan")
         if out:
             out["k_m_per_ms"] = float(np.mean(list(out.values())))
-        out["t_centre_us"] = t0_ms * 1e3
+        out["t_centre_us"] = float(np.exp(centre))
         return out

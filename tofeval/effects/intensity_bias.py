@@ -67,7 +67,11 @@ class IntensityBias(Effect):
         return phasors
 
     def basis(self, points):
-        a = np.asarray(points["amplitude_dn"], dtype=np.float64)
+        """Cubic in log10 amplitude per frequency. The amplitude is ``amplitude_smooth_dn`` when
+        the table has it (noise averaged down: a noisy covariate would bias the fit and leave
+        residual), else ``amplitude_dn``."""
+        key = "amplitude_smooth_dn" if "amplitude_smooth_dn" in points else "amplitude_dn"
+        a = np.asarray(points[key], dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore"):
             log_a = np.log10(np.where(a > 0, a, np.nan))
         cols, centre, half = polynomial_columns(log_a, self.degree)

@@ -134,9 +134,14 @@ class LensScatter(Effect):
         return Phasors(harmonic, electrons)
 
     def basis(self, points):
+        # The ideal phase and the noise-averaged amplitude when the point table has them
+        # (tofeval.compare): columns built from the MEASURED phase correlate with its noise,
+        # which biases the fit and makes the diagnosis' F tests reject a correct model.
         f = np.asarray(points["frequency_hz"], dtype=np.float64)
-        phase = np.asarray(points["phase_rad"], dtype=np.float64)
-        amp = np.asarray(points["amplitude_dn"], dtype=np.float64)
+        key_p = "model_phase_rad" if "model_phase_rad" in points else "phase_rad"
+        key_a = "amplitude_smooth_dn" if "amplitude_smooth_dn" in points else "amplitude_dn"
+        phase = np.asarray(points[key_p], dtype=np.float64)
+        amp = np.asarray(points[key_a], dtype=np.float64)
         scale = SPEED_OF_LIGHT / (4.0 * np.pi * f)
         with np.errstate(divide="ignore", invalid="ignore"):
             inv = np.where(amp > 0, 1.0 / (2.0 * amp), 0.0)

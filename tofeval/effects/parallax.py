@@ -57,6 +57,34 @@ class Parallax(Effect):
                                 -2.0 * u[:, 0] * u[:, 1] * inv])
         return np.where(np.isfinite(cols), cols, 0.0)
 
+    nonlinear = True
+
+    def _geometry(self, points):
+        rays = np.column_stack([np.asarray(points[k], np.float64) for k in ("ray_x", "ray_y", "ray_z")])
+        t = np.asarray(points["model_distance_m"], dtype=np.float64)
+        e0 = np.column_stack([np.asarray(points[k], np.float64) if k in points else np.zeros(len(t))
+                              for k in ("emitter_x_m", "emitter_y_m", "emitter_z_m")])
+        return t[:, None] * rays, e0
+
+    def basis_at(self, points, coef):
+        """``-u / 2`` with u the unit vector from the emitter ``e0 + delta`` to the point."""
+        if "model_distance_m" not in points:
+            return self.basis(points)[:, :3]
+        x, e0 = self._geometry(points)
+        v = x - e0 - np.asarray(coef, dtype=np.float64)[:3]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = v / np.linalg.norm(v, axis=1)[:, None]
+        return np.where(np.isfinite(u), -0.5 * u, 0.0)
+
+    def predict(self, points, coef):
+        """Exact change of half the path when the emitter moves from ``e0`` by ``coef[:3]``."""
+        if "model_distance_m" not in points:
+            return super().predict(points, coef)
+        x, e0 = self._geometry(points)
+        delta = np.asarray(coef, dtype=np.float64)[:3]
+        out = 0.5 * (np.linalg.norm(x - e0 - delta, axis=1) - np.linalg.norm(x - e0, axis=1))
+        return np.where(np.isfinite(out), out, 0.0)
+
     def parameters_from_fit(self, coef):
         coef = np.atleast_1d(np.asarray(coef, dtype=np.float64))
         return dict(zip(("delta_e_x_m", "delta_e_y_m", "delta_e_z_m"), map(float, coef[:3]),

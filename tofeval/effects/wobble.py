@@ -35,7 +35,7 @@ class Wobble(Effect):
     Params = WobbleParams
     covariates = ("distance_m",)
     signature = "periodic in distance with period d_amb/4, the same at every pixel"
-    orders = (4, 8, 12, 16, 20, 24)
+    orders = tuple(range(4, 44, 4))
     separating_hint = ("a distance sweep over at least a quarter of the unambiguous range "
                        "(or a delay sweep): wobble is periodic in distance, nothing else is")
 
@@ -48,11 +48,12 @@ class Wobble(Effect):
         return [*harmonics, *extra]
 
     def basis(self, points):
-        """A Fourier series of the IDEAL phase, orders 4, 8, ..., 24, per frequency.
+        """A Fourier series of the IDEAL phase, orders 4, 8, ..., 40, per frequency.
 
         Coefficients are phase errors in rad (columns are scaled by c / (4 pi f) to metres). The
-        four-sample aliasing puts every odd harmonic of any waveform on multiples of 4 phi; 24
-        keeps the square-wave series to < 0.5 % of its peak-to-peak.
+        four-sample aliasing puts every odd harmonic of any waveform on multiples of 4 phi; the
+        phase error arg(1 + sum a_h e^(i (h -/+ 1) phi)) of strong harmonics (sum a_h ~ 0.7)
+        still converges to < 1 % by order 40.
         """
         key = "model_phase_rad" if "model_phase_rad" in points else "phase_rad"
         phase = np.asarray(points[key], dtype=np.float64)

@@ -1,0 +1,110 @@
+"""The hidden-effect battery: small simulated sets with one catalog effect hidden at a known size.
+
+Effect size: the RMS over the set's points of the distance bias the effect adds, after removing
+what the nuisance terms (offset and scale per frequency) absorb, in units of the set's noise
+floor (the RMS single-frame noise sigma of the same design without the effect). Each effect's
+bias is linear in its amplitude parameter (wobble to first order), so one noise-free set per
+effect at unit amplitude gives the scale.
+"""
+
+from __future__ import annotations
+
+import functools
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from tofeval.compare import noise_floor, nuisance_term, points_table
+from tofeval.config import CameraConfig, EffectsConfig, LightConfig, SpotsConfig, TofConfig
+from tofeval.simulate_set import DesignConfig, SetConfig, simulate_set
+
+WIDTH, HEIGHT = 40, 30
+#: a bright module (4 W): phase noise ~0.01-0.03 rad, so that even a 30-sigma wobble is a
+#: physically possible correlation waveform (harmonics well below the fundamental)
+OPTICAL_POWER_W = 4.0
+
+#: effect -> (parameter table at unit amplitude, set-level options)
+UNIT = {
+    "wobble": {"waveform": "custom", "harmonics": ((3, 1.0, 0.3), (5, 0.4, -0.2))},
+    "temperature_drift": {"k_t_m_per_c": 1.0, "t_ref_c": 25.0},
+    "intensity_bias": {"bias_m_per_decade": 1.0, "reference_dn": 100.0},
+    "integration_time_offset": {"k_m_per_ms": 1.0, "t_ref_us": 400.0},
+    "fppn": {"sigma_m": 1.0, "row_sigma_m": 0.0, "col_sigma_m": 0.6},
+    "parallax": {"offset_m": (1.0, 0.0, 0.0)},
+}
+BATTERY = tuple(UNIT)
+
+
+def model(kind: str = "flood", effects=("noise",), params=None, *, width=WIDTH, height=HEIGHT):
+    """A small camera (the default optics scaled to ``width`` px) with the given effects."""
+    cam = CameraConfig(width_px=width, height_px=height, fx_px=228.7 * width / 320,
+                       fy_px=228.8 * width / 320, cx_px=(width - 1) / 2, cy_px=(height - 1) / 2)
+    spots = SpotsConfig(rows=9, cols=12, pitch_x_deg=5.5, pitch_y_deg=5.5, divergence_deg=0.8)
+    light = LightConfig(kind=kind, spots=spots, optical_power_w=OPTICAL_POWER_W)
+    return TofConfig(camera=cam, light=light,
+                     effects=EffectsConfig(enabled=tuple(effects), params=params or {}))
+
+
+def design(seed: int = 0, *, n_conditions: int = 12, repeats: int = 2, **levels) -> DesignConfig:
+    """A random balanced design that varies every condition independently."""
+    base = dict(kind="random", n_conditions=n_conditions, repeats=repeats, seed=seed,
+                distance_m=(0.45, 0.6, 0.75, 0.9, 1.05, 1.2),
+                temperature_c=(10.0, 25.0, 40.0, 55.0), integration_time_us=(500.0, 1000.0, 2000.0),
+                reflectivity=(0.5, 0.7, 0.9), ambient_w_m2=(0.0, 3.0))
+    base.update(levels)
+    return DesignConfig(**base)
+
+
+def _scaled(name: str, amplitude: float) -> dict:
+    unit = UNIT[name]
+    if name == "wobble":
+        return {"waveform": "custom",
+                "harmonics": tuple((h, a * amplitude, p) for h, a, p in unit["harmonics"])}
+    if name == "parallax":
+        return {"offset_m": tuple(amplitude * x for x in unit["offset_m"])}
+    out = dict(unit)
+    for k in out:
+        if k.endswith("_m") or k in ("k_t_m_per_c", "bias_m_per_decade", "k_m_per_ms"):
+            out[k] = unit[k] * amplitude
+    return out
+
+
+def make_set(out, hidden: dict[str, float] | None = None, *, kind: str = "flood", seed: int = 0,
+             design_seed: int = 0, extra_effects=(), extra_params=None, **design_kw):
+    """Write a set with ``hidden`` effects (name -> amplitude parameter) to ``out``."""
+    hidden = dict(hidden or {})
+    effects = ["noise", *hidden, *extra_effects]
+    params = {n: _scaled(n, a) for n, a in hidden.items()}
+    params.update(extra_params or {})
+    cfg = SetConfig(model=model(kind, effects, params), design=design(design_seed, **design_kw),
+                    seed=seed, declared_emitter_offset_m=(0.0, 0.0, 0.0))
+    return simulate_set(cfg, out, overwrite=True)
+
+
+@functools.lru_cache(maxsize=None)
+def noise_sigma_m(kind: str = "flood", design_seed: int = 0) -> float:
+    """The noise floor of the design without any hidden effect."""
+    with tempfile.TemporaryDirectory() as tmp:
+        pts = points_table(make_set(Path(tmp) / "s", kind=kind, design_seed=design_seed))
+        return noise_floor(pts).rms_m
+
+
+@functools.lru_cache(maxsize=None)
+def unit_rms_m(name: str, kind: str = "flood", design_seed: int = 0) -> float:
+    """RMS bias (m) of an effect at unit amplitude, beyond what the nuisance terms absorb."""
+    amp = 1e-3  # small: first-order regime for wobble; linear for the others
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = SetConfig(model=model(kind, [name], {name: _scaled(name, amp)}),
+                        design=design(design_seed, repeats=1),
+                        declared_emitter_offset_m=(0.0, 0.0, 0.0))
+        pts = points_table(simulate_set(cfg, Path(tmp) / "u"))
+    r = pts["residual_m"].to_numpy()
+    x = nuisance_term(pts).columns
+    beta, *_ = np.linalg.lstsq(x, r, rcond=None)
+    return float(np.sqrt(np.mean((r - x @ beta) ** 2))) / amp
+
+
+def amplitude_for(name: str, n_sigma: float, kind: str = "flood", design_seed: int = 0) -> float:
+    """Amplitude parameter that hides ``name`` at ``n_sigma`` noise sigmas."""
+    return n_sigma * noise_sigma_m(kind, design_seed) / unit_rms_m(name, kind, design_seed)

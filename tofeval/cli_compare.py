@@ -1,0 +1,187 @@
+"""Commands ``compare``, ``diagnose`` and ``simulate-set`` (issue 5): the model against measurements.
+
+``tofeval compare SET --effects a,b [--before a] [--json OUT] [--report OUT.html]``
+``tofeval diagnose SET --effects a,b [--candidates pkg.mod:Class] [--json OUT] [--report OUT.html]``
+``tofeval simulate-set CONFIG --out DIR``
+
+Effects are catalog names (physics.md section 9) or a user's own class as
+``package.module:Class``; the current folder is importable, so a package beside the set works
+without installing it. A model config (``--model MODEL.toml``) may list effects and their
+parameters in ``[effects]`` (``enabled``, ``params``) and pipeline options in ``[pipeline]``.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from tofeval.errors import InputError
+
+SetArg = Annotated[Path, typer.Argument(help="measurement set folder (camera.json, captures.csv, "
+                                        "frames/)")]
+EffectsOpt = Annotated[str, typer.Option(
+    "--effects", "-e", help="the model's effects, comma separated: catalog names or "
+    "package.module:Class")]
+ModelOpt = Annotated[Optional[Path], typer.Option(  # noqa: UP007 (typer needs Optional)
+    "--model", "-m", help="model TOML: [effects] enabled/params, [pipeline] options")]
+JsonOpt = Annotated[Optional[Path], typer.Option("--json", help="write the results as JSON")]  # noqa: UP007
+ReportOpt = Annotated[Optional[Path], typer.Option(  # noqa: UP007
+    "--report", help="write a report (.html self-contained, or .md with PNGs beside it)")]
+MaxPointsOpt = Annotated[int, typer.Option(
+    "--max-points", help="flood sets: at most this many pixels per frame (a fixed grid); 0: all")]
+OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="replace existing output files")]
+
+
+def _importable_cwd() -> None:
+    cwd = str(Path.cwd())
+    if cwd not in sys.path:
+        sys.path.insert(0, cwd)
+
+
+def _split(text: str | None) -> list[str]:
+    return [t.strip() for t in (text or "").split(",") if t.strip()]
+
+
+def _model(effects: str, model: Path | None):
+    """(effect names, their params, pipeline config) from --effects and --model."""
+    from tofeval.config import EffectsConfig, parse_config, read_toml
+    from tofeval.pipeline.options import PipelineConfig
+
+    names, params, pipeline = [], {}, None
+    if model is not None:
+        data = read_toml(model)
+        unknown = sorted(set(data) - {"effects", "pipeline"} - {"camera", "light", "sensor",
+                                                                 "exposure", "seed"})
+        if unknown:
+            raise InputError(model, unknown[0], "unknown table (expected [effects], [pipeline])")
+        if "effects" in data:
+            eff = parse_config(EffectsConfig, data["effects"], f"{model}: effects")
+            names, params = list(eff.enabled), dict(eff.params)
+        if "pipeline" in data:
+            pipeline = parse_config(PipelineConfig, data["pipeline"], f"{model}: pipeline")
+    for n in _split(effects):
+        if n not in names:
+            names.append(n)
+    return names, params, pipeline
+
+
+def _write_json(path: Path | None, data, overwrite: bool) -> None:
+    if path is None:
+        return
+    from tofeval.io import write_json
+
+    write_json(path, data, overwrite=overwrite)
+    typer.echo(f"wrote {path}", err=True)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``compare``, ``diagnose`` and ``simulate-set`` to the tofeval command line."""
+
+    @app.command("compare")
+    def compare_cmd(
+        set_path: SetArg,
+        effects: EffectsOpt = "",
+        model: ModelOpt = None,
+        before: Annotated[Optional[str], typer.Option(  # noqa: UP007
+            "--before", help="a previous model to show side by side: effects (comma separated) "
+            "or a compare --json file")] = None,
+        json_out: JsonOpt = None,
+        report: ReportOpt = None,
+        max_points: MaxPointsOpt = 4096,
+        overwrite: OverwriteOpt = False,
+    ) -> None:
+        """Fit the model (ideal geometry + effects + offset/scale per frequency) to a set and show
+        where it fails: residual RMS against the noise floor, chi2/dof, failing bins."""
+        import json
+
+        from tofeval.compare import compare, noise_floor, points_table, resolve_effects
+
+        _importable_cwd()
+        names, params, pipeline = _model(effects, model)
+        eff = resolve_effects(names, params)  # refuse unknown effects before reading frames
+        points = points_table(set_path, pipeline=pipeline,
+                              max_points_per_frame=max_points or None)
+        noise = noise_floor(points)
+        after = compare(set_path, effects=eff, points=points, noise=noise)
+        prev = None
+        if before is not None:
+            bpath = Path(before)
+            if bpath.suffix.lower() == ".json" or bpath.is_file():
+                try:
+                    prev_names = json.loads(bpath.read_text(encoding="utf-8"))["model_effects"]
+                except (OSError, ValueError, KeyError, TypeError) as e:
+                    raise InputError(bpath, "model_effects", f"not a compare --json file ({e})") \
+                        from None
+            else:
+                prev_names = _split(before)
+            prev = compare(set_path, effects=resolve_effects(prev_names, params, source="--before"),
+                           points=points, noise=noise)
+        for label, c in ([("before", prev)] if prev is not None else []) + [("model", after)]:
+            typer.echo(f"{label}: {', '.join(c.model_effects) or 'geometry only'}: residual RMS "
+                       f"{c.residual_rms_m * 1e3:.3f} mm, noise floor {c.noise_floor_m * 1e3:.3f} "
+                       f"mm, chi2/dof {c.chi2_per_dof:.4f}, failing bins "
+                       f"{int(c.bins['failing'].sum())}")
+        _write_json(json_out, after.to_json(), overwrite)
+        if report is not None:
+            from tofeval.compare_report import compare_report, write_report
+
+            write_report(report, *compare_report(after, before=prev), overwrite=overwrite)
+            typer.echo(f"wrote {report}", err=True)
+
+    @app.command("diagnose")
+    def diagnose_cmd(
+        set_path: SetArg,
+        effects: EffectsOpt = "",
+        candidates: Annotated[str, typer.Option(
+            "--candidates", "-c", help="extra candidate effects besides the catalog "
+            "(package.module:Class, comma separated)")] = "",
+        model: ModelOpt = None,
+        json_out: JsonOpt = None,
+        report: ReportOpt = None,
+        max_points: MaxPointsOpt = 4096,
+        seed: Annotated[int, typer.Option(help="seed of the condition folds and bootstrap")] = 0,
+        overwrite: OverwriteOpt = False,
+    ) -> None:
+        """Rank the catalog's effects that the model lacks (held-out explained fraction, delta BIC,
+        p-value, identifiability) and give a verdict: consistent, missing_effect, ambiguous or
+        unexplained."""
+        from tofeval.diagnose import diagnose
+
+        _importable_cwd()
+        names, params, pipeline = _model(effects, model)
+        d = diagnose(set_path, effects=names, candidates=_split(candidates), params=params,
+                     pipeline=pipeline, max_points_per_frame=max_points or None, seed=seed)
+        typer.echo(f"verdict: {d.verdict}: {d.message}")
+        for c in d.ranking[:5]:
+            typer.echo(f"  {c.effect:24s} explained {c.explained_fraction:7.3f}  delta BIC "
+                       f"{c.delta_bic:12.1f}  p {c.p_value:.3g}"
+                       f"{'' if c.identifiable else '  (not identifiable in this set)'}")
+        _write_json(json_out, d.to_json(), overwrite)
+        if report is not None:
+            from tofeval.compare_report import diagnosis_report, write_report
+
+            write_report(report, *diagnosis_report(d), overwrite=overwrite)
+            typer.echo(f"wrote {report}", err=True)
+
+    @app.command("simulate-set")
+    def simulate_set_cmd(
+        config: Annotated[Path, typer.Argument(help="simulate-set TOML: [model] (a camera "
+                                               "model) and [design] (the captures)")],
+        out: Annotated[Path, typer.Option("--out", "-o", help="the set folder to write")],
+        overwrite: OverwriteOpt = False,
+    ) -> None:
+        """Write a measurement set from a camera model and a capture plan, with any effects on."""
+        from tofeval.simulate_set import load_set_config, simulate_set
+
+        _importable_cwd()
+        here = str(config.resolve().parent)  # a user's effect package beside the config
+        if here not in sys.path:
+            sys.path.insert(0, here)
+        cfg = load_set_config(config)
+        mset = simulate_set(cfg, out, base=config.parent, overwrite=overwrite)
+        typer.echo(f"wrote {out}: {len(mset)} frames, {mset.camera.illumination}, "
+                   f"{mset.camera.width}x{mset.camera.height}, effects "
+                   f"{', '.join(cfg.model.effects.enabled) or 'none'}", err=True)
