@@ -101,24 +101,75 @@ class SpotTruth:
 
 def flood_returns(*, light_cfg, intrinsics: Intrinsics, truth, emitter_m, reflectivity: float,
                   etendue_m2sr, electrons_per_w: float) -> Returns:
-    """Direct returns of the flood illuminator: one path per pixel that sees the scene."""
+    """Direct returns of the flood illuminator: one path per pixel that sees the scene.
+
+    The geometry (irradiance per unit albedo times etendue, path lengths) depends only on the
+    ground truth, the emitter and the flood's optics; it is kept for the last few geometries, so
+    a frame of a known geometry only scales it by albedo and integration time. ``pixel`` and
+    ``path_m`` of the returns are that kept geometry, read-only (effects make new arrays).
+    """
+    pixel, q, path = _flood_geometry(light_cfg, truth, emitter_m, etendue_m2sr)
+    return Returns.direct(pixel, q * (reflectivity * electrons_per_w), path)
+
+
+_FLOOD_CACHE: dict[tuple, tuple] = {}
+
+
+def _flood_geometry(light_cfg, truth, emitter_m, etendue_m2sr):
+    """``(pixel, irradiance / pi * etendue per unit power scale, path)`` of the lit pixels (cached)."""
+    e = np.asarray(emitter_m, dtype=np.float64)
     fc = light_cfg.flood
-    valid = truth.valid
-    x = truth.points[valid]
-    n = truth.normals[valid]
-    v = x - emitter_m
-    r_e = np.linalg.norm(v, axis=1)
-    u_e = v / r_e[:, None]
-    half_h, half_v = np.radians(fc.fov_h_deg) / 2, np.radians(fc.fov_v_deg) / 2
-    inside = (np.abs(np.arctan2(u_e[:, 0], u_e[:, 2])) <= half_h) & (
-        np.abs(np.arctan2(u_e[:, 1], u_e[:, 2])) <= half_v) & (u_e[:, 2] > 0)
+    key = (id(truth), id(etendue_m2sr), e.tobytes(), fc, float(light_cfg.optical_power_w))
+    hit = _FLOOD_CACHE.get(key)
+    if hit is not None and hit[0] is truth and hit[1] is etendue_m2sr:
+        return hit[2]
+    valid = truth.valid.ravel()
+    points = truth.points.reshape(-1, 3)
+    normals = truth.normals.reshape(-1, 3)
+    etendue = np.asarray(etendue_m2sr).reshape(-1)
+    radial = truth.radial_m.reshape(-1)
+    if valid.all():
+        pixel = np.arange(len(valid))
+    else:
+        pixel = np.flatnonzero(valid)
+        points, normals, etendue, radial = points[pixel], normals[pixel], etendue[pixel], radial[pixel]
+    vx, vy, vz = (points[:, i] - e[i] for i in range(3))
+    r_e = np.sqrt(vx * vx + vy * vy + vz * vz)
+    ux, uy, uz = vx / r_e, vy / r_e, vz / r_e
+    inside = _within_angle(ux, uz, np.radians(fc.fov_h_deg) / 2)
+    inside &= _within_angle(uy, uz, np.radians(fc.fov_v_deg) / 2)
+    inside &= uz > 0
     intensity = fc.efficiency * light_cfg.optical_power_w / fc.solid_angle_sr
-    cos_inc = np.clip(-np.einsum("ij,ij->i", n, u_e), 0.0, None)
+    cos_inc = normals[:, 0] * ux
+    cos_inc += normals[:, 1] * uy
+    cos_inc += normals[:, 2] * uz
+    np.negative(cos_inc, out=cos_inc)
+    np.clip(cos_inc, 0.0, None, out=cos_inc)
     irradiance = np.where(inside, intensity * cos_inc / r_e**2, 0.0)
-    power = reflectivity * irradiance / np.pi * etendue_m2sr[valid]
-    pixel = np.flatnonzero(valid.ravel())
-    path = r_e + truth.radial_m[valid]
-    return Returns.direct(pixel, power * electrons_per_w, path)
+    q = irradiance / np.pi * etendue
+    path = r_e + radial
+    for a in (pixel, q, path):
+        a.setflags(write=False)
+    if len(_FLOOD_CACHE) >= 4:
+        _FLOOD_CACHE.clear()
+    _FLOOD_CACHE[key] = (truth, etendue_m2sr, (pixel, q, path))
+    return pixel, q, path
+
+
+def _within_angle(across, along, half_rad: float):
+    """``|atan2(across, along)| <= half_rad``, by a tangent comparison (atan2 only within 1e-12 of
+    the edge, so the decisions are atan2's)."""
+    if half_rad >= np.pi / 2:
+        return np.abs(np.arctan2(across, along)) <= half_rad
+    tan_h = np.tan(half_rad)
+    a = np.abs(across)
+    lim = tan_h * along  # along > 0 for every pixel that can be inside
+    sure_in = (along > 0) & (a < lim * (1.0 - 1e-12))
+    unsure = (along > 0) & ~sure_in & (a <= lim * (1.0 + 1e-12))
+    if unsure.any():
+        idx = np.flatnonzero(unsure)
+        sure_in[idx] = np.abs(np.arctan2(across[idx], along[idx])) <= half_rad
+    return sure_in
 
 
 def spot_truth(*, light_cfg, camera_cfg, intrinsics: Intrinsics, scene, emitter_m,
@@ -156,16 +207,39 @@ def spot_truth(*, light_cfg, camera_cfg, intrinsics: Intrinsics, scene, emitter_
 
 def spot_returns(spots: SpotTruth, *, intrinsics: Intrinsics, electrons_per_w: float,
                  max_radius_px: int = 12) -> Returns:
-    """Render every visible spot's returned power over the pixels of its image (exact erf)."""
-    w, h = intrinsics.width, intrinsics.height
+    """Render every visible spot's returned power over the pixels of its image (exact erf).
+
+    Paths come spot by spot (each spot's paths share its path length). The pixel weights depend
+    only on where the spots land and how large they are; they are kept for the last geometries
+    (``pixel`` of the returns is that kept array, read-only).
+    """
     sel = np.flatnonzero(spots.visible & np.isfinite(spots.u) & (spots.power_w > 0))
-    u0, v0, s, p = spots.u[sel], spots.v[sel], spots.sigma_px[sel], spots.power_w[sel]
-    near = (u0 > -4 * s - 1) & (u0 < w + 4 * s) & (v0 > -4 * s - 1) & (v0 < h + 4 * s)
-    sel, u0, v0, s, p = sel[near], u0[near], v0[near], s[near], p[near]
+    sel, counts, pixel, weight = _spot_render(spots.u[sel], spots.v[sel], spots.sigma_px[sel], sel,
+                                              intrinsics.width, intrinsics.height, max_radius_px)
     if len(sel) == 0:
         return Returns.direct(np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+    electrons = np.repeat(spots.power_w[sel], counts) * weight
+    electrons *= electrons_per_w
+    return Returns.direct(pixel, electrons, np.repeat(spots.path_m[sel], counts))
+
+
+_SPOT_CACHE: dict[tuple, tuple] = {}
+
+
+def _spot_render(u0, v0, s, sel, w: int, h: int, max_radius_px: int):
+    """``(sel, paths per spot, pixel, weight)`` of the spots in ``sel`` near the image (cached)."""
+    key = (u0.tobytes(), v0.tobytes(), s.tobytes(), sel.tobytes(), w, h, int(max_radius_px))
+    hit = _SPOT_CACHE.get(key)
+    if hit is not None:
+        return hit
+    near = (u0 > -4 * s - 1) & (u0 < w + 4 * s) & (v0 > -4 * s - 1) & (v0 < h + 4 * s)
+    sel, u0, v0, s = sel[near], u0[near], v0[near], s[near]
+    if len(sel) == 0:
+        empty = (sel, np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0))
+        return empty
     radius = int(min(max_radius_px, np.ceil(4.0 * s.max()) + 1))
     off = np.arange(-radius, radius + 1)
+    k = len(off)
     cu = np.rint(u0).astype(np.int64)
     cv = np.rint(v0).astype(np.int64)
     cols = cu[:, None] + off[None, :]  # (n, k)
@@ -173,10 +247,21 @@ def spot_returns(spots: SpotTruth, *, intrinsics: Intrinsics, electrons_per_w: f
     sq2 = np.sqrt(2.0) * s[:, None]
     wu = 0.5 * (erf((cols + 0.5 - u0[:, None]) / sq2) - erf((cols - 0.5 - u0[:, None]) / sq2))
     wv = 0.5 * (erf((rows + 0.5 - v0[:, None]) / sq2) - erf((rows - 0.5 - v0[:, None]) / sq2))
-    weight = wv[:, :, None] * wu[:, None, :]  # (n, k, k)
-    inside = ((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :]
-    pix = rows[:, :, None] * w + cols[:, None, :]
-    keep = inside & (weight > 0)
-    n_idx = np.broadcast_to(np.arange(len(sel))[:, None, None], keep.shape)[keep]
-    electrons = (p[:, None, None] * weight)[keep] * electrons_per_w
-    return Returns.direct(pix[keep], electrons, spots.path_m[sel][n_idx])
+    # a weight wv * wu is > 0 exactly when both are (nonzero erf differences are >= 1e-17)
+    keep_r = (rows >= 0) & (rows < h) & (wv > 0)
+    keep_c = (cols >= 0) & (cols < w) & (wu > 0)
+    weight = (wv[:, :, None] * wu[:, None, :]).reshape(-1)
+    pixel = (rows[:, :, None] * w + cols[:, None, :]).reshape(-1)
+    if keep_r.all() and keep_c.all():
+        counts = np.full(len(sel), k * k, dtype=np.intp)
+    else:
+        keep = (keep_r[:, :, None] & keep_c[:, None, :]).reshape(len(sel), -1)
+        counts = keep.sum(axis=1)
+        idx = np.flatnonzero(keep)
+        weight, pixel = weight[idx], pixel[idx]
+    for a in (sel, counts, pixel, weight):
+        a.setflags(write=False)
+    if len(_SPOT_CACHE) >= 2:
+        _SPOT_CACHE.clear()
+    _SPOT_CACHE[key] = (sel, counts, pixel, weight)
+    return sel, counts, pixel, weight

@@ -3,10 +3,25 @@
 ``Simulator(config).frame(conditions, seed=...)`` returns a ``Simulation`` whose ``raw`` has
 shape ``(n_freq, 4, H, W)`` in DN. Everything follows from the config's physical parameters;
 the same config, conditions and seed give the same frame, bit for bit.
+
+Speed (``benchmarks/bench_simulator.py`` measures it against a plain reference implementation):
+
+- the noise-free signal of the last conditions is kept, so repeated frames of one capture only
+  draw noise. This is done when every effect's hooks before the taps stage are deterministic
+  (the built-in effects, or an effect class with ``deterministic_signal = True``) and no
+  ``phasors`` hook replaced the phasors;
+- when the taps and raw hooks are those of ``noise`` and ``saturation`` only (``single_tap``
+  output), the readout is fused: expected taps, noise, full well, gain, quantisation and ADC
+  clipping run over cache-sized chunks of the frame, drawing exactly the random numbers (and
+  computing exactly the float32 values) that the effects' own hooks would;
+- ``Simulator.readout_threads = 2`` draws the normals in a second thread while the first
+  processes the chunks already drawn (same numbers, bit for bit).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,9 +32,25 @@ from scipy.constants import c as SPEED_OF_LIGHT
 from tofeval import light as light_mod
 from tofeval.conditions import Conditions
 from tofeval.effects import Effect, build_effects
+from tofeval.effects import noise as noise_mod
+from tofeval.effects.ambient import AmbientLight
+from tofeval.effects.fppn import Fppn
+from tofeval.effects.integration_time_offset import IntegrationTimeOffset
+from tofeval.effects.intensity_bias import IntensityBias
+from tofeval.effects.noise import Noise
+from tofeval.effects.parallax import Parallax
+from tofeval.effects.saturation import Saturation
+from tofeval.effects.temperature import TemperatureDrift
+from tofeval.effects.wobble import Wobble
 from tofeval.forward import Context, Harmonic, Phasors, Returns
 from tofeval.scene import GroundTruth, Scene, ground_truth, scene_from_spec
-from tofeval.sensor import aggregate, expected_taps, taps_to_raw
+from tofeval.sensor import PathPhasors, TapSignal, aggregate, expected_taps, tap_signal, taps_to_raw
+
+#: effects whose hooks before the taps stage draw no random numbers (their signal can be reused)
+_DETERMINISTIC_SIGNAL = (Noise, AmbientLight, Saturation, Wobble, TemperatureDrift, Parallax,
+                         IntensityBias, IntegrationTimeOffset, Fppn)
+#: elements per chunk of the fused readout (float32: 128 KiB per buffer, stays in cache)
+_CHUNK = 32768
 
 
 @dataclass(frozen=True)
@@ -54,6 +85,10 @@ class Simulator:
                            if config.light.kind == "spots" else None)
         self._scenes: dict[str, Scene] = {}
         self._truths: dict[tuple, GroundTruth] = {}
+        self._signal_cache: tuple | None = None
+
+    #: threads of the fused readout: 2 draws the normals while the chunks drawn are processed
+    readout_threads: int = 1
 
     @property
     def effect_names(self) -> list[str]:
@@ -120,6 +155,29 @@ class Simulator:
                scene: Scene | None = None):
         """Noise-free per-pixel phasors and background: (ctx, phasors, offset_e, harmonics, spots)."""
         rng = np.random.default_rng(0) if rng is None else rng
+        ctx, phasors, offset, terms, spots = self._signal(conditions, rng, scene)
+        if isinstance(phasors, PathPhasors) and self._signal_cache is not None \
+                and self._signal_cache[2][1] is phasors:
+            # hand out copies of what the cache keeps
+            ctx = dataclasses.replace(ctx, extras=dict(ctx.extras))
+            phasors = _fresh_phasors(phasors)
+            offset = offset.copy()
+        return ctx, phasors, offset, terms, spots
+
+    def _signal_key(self, conditions: Conditions, scene: Scene | None):
+        if not all(type(e) in _DETERMINISTIC_SIGNAL or getattr(e, "deterministic_signal", False)
+                   for e in self.effects):
+            return None
+        return (conditions, id(scene), id(self.config), tuple(id(e) for e in self.effects))
+
+    def _signal(self, conditions: Conditions, rng: np.random.Generator, scene: Scene | None):
+        """``signal`` without copies; reuses the last conditions' signal when it may."""
+        key = self._signal_key(conditions, scene)
+        hit = self._signal_cache
+        if key is not None and hit is not None and hit[0] == key and hit[1] is scene:
+            ctx = hit[2][0]
+            ctx.rng = rng
+            return hit[2]
         ctx = self.context(conditions, rng, scene)
         returns, spots = self.direct_returns(ctx)
         if conditions.delay_s:
@@ -137,28 +195,68 @@ class Simulator:
                          2.0 * cfg.sensor.dark_current_e_per_s * conditions.integration_time_s)
         for eff in self.effects:
             offset = eff.background(offset, ctx)
-        return ctx, phasors, offset, terms, spots
+        result = (ctx, phasors, offset, terms, spots)
+        cacheable = (key is not None and isinstance(phasors, PathPhasors) and phasors.pristine
+                     and not phasors.electrons_replaced)
+        self._signal_cache = (key, scene, result, {}) if cacheable else None
+        return result
 
     def frame(self, conditions: Conditions, *, seed: int | np.random.Generator | None = 0,
               scene: Scene | None = None, dtype=np.float64) -> Simulation:
         """Simulate one raw frame under ``conditions``."""
         rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-        ctx, phasors, offset, terms, spots = self.signal(conditions, rng=rng, scene=scene)
         cfg = self.config
-        taps = expected_taps(phasors, offset, terms, cfg.sensor.demodulation_contrast)
-        for eff in self.effects:
-            taps = eff.taps(taps, ctx)
-        raw = taps_to_raw(taps, cfg.sensor)
-        for eff in self.effects:
-            raw = eff.raw(raw, ctx)
-        return Simulation(raw.astype(dtype, copy=False), ctx.truth, spots, conditions,
-                          ctx.emitter_m, phasors, offset)
+        plan = _readout_plan(self.effects, cfg.sensor)
+        if plan is None:
+            ctx, phasors, offset, terms, spots = self._signal(conditions, rng, scene)
+            taps = expected_taps(phasors, offset, terms, cfg.sensor.demodulation_contrast)
+            for eff in self.effects:
+                taps = eff.taps(taps, ctx)
+            raw = taps_to_raw(taps, cfg.sensor)
+            for eff in self.effects:
+                raw = eff.raw(raw, ctx)
+            raw = raw.astype(dtype, copy=False)
+        else:
+            h, w = self.intrinsics.shape
+            n_samples = len(cfg.sensor.frequencies_hz) * 4 * h * w
+            threads = self.readout_threads
+            # when the signal stage draws no random numbers, the normals are drawn meanwhile
+            early = threads > 1 and self._signal_key(conditions, scene) is not None
+            stream = _NormalStream(rng, n_samples, threads=threads) if early else None
+            try:
+                ctx, phasors, offset, terms, spots = self._signal(conditions, rng, scene)
+                inputs = self._readout_inputs(phasors, offset, terms, plan)
+                if stream is None:
+                    stream = _NormalStream(rng, n_samples, threads=threads)
+                raw = _fused_readout(inputs, plan, rng, stream, dtype=dtype)
+            finally:
+                if stream is not None:
+                    stream.join()
+        cache = self._signal_cache
+        if isinstance(phasors, PathPhasors) and cache is not None and cache[2][1] is phasors:
+            phasors, offset = _fresh_phasors(phasors), offset.copy()
+        return Simulation(raw, ctx.truth, spots, conditions, ctx.emitter_m, phasors, offset)
+
+    def _readout_inputs(self, phasors, offset, terms, plan: _ReadoutPlan) -> _ReadoutInputs:
+        """The fused readout's inputs, kept with the cached signal."""
+        cache = self._signal_cache
+        shared = cache is not None and cache[2][1] is phasors
+        inputs = cache[3].get(plan) if shared else None
+        if inputs is None:
+            ts = tap_signal(phasors, offset, terms, self.config.sensor.demodulation_contrast)
+            inputs = _readout_inputs(ts, plan)
+            if shared:
+                cache[3].clear()
+                cache[3][plan] = inputs
+        return inputs
 
     def amplitude_dn(self, conditions: Conditions, *, scene: Scene | None = None):
         """Noise-free fundamental amplitude per pixel ``(n_freq, H, W)`` in DN, and the spots."""
-        _, phasors, _, _, spots = self.signal(conditions, scene=scene)
+        _, phasors, _, _, spots = self._signal(conditions, np.random.default_rng(0), scene)
         s = self.config.sensor
-        amp = s.demodulation_contrast * np.abs(phasors.harmonic[1]) / 2.0 / s.adc_gain_e_per_dn
+        h = phasors.harmonic
+        z1 = h.peek(1) if hasattr(h, "peek") else h[1]
+        amp = s.demodulation_contrast * np.abs(z1) / 2.0 / s.adc_gain_e_per_dn
         if s.output == "differential":
             amp = 2.0 * amp
         return amp, spots
@@ -190,3 +288,218 @@ def auto_exposure(simulator: Simulator, conditions: Conditions, *, scene: Scene 
                               target_dn=ex.target_amplitude_dn, percentile=ex.percentile,
                               t_min_s=ex.integration_time_min_s, t_max_s=ex.integration_time_max_s)
     return e, conditions.replace(integration_time_s=e.integration_time_s)
+
+
+# ---- internals: reuse of the signal, fused readout ---------------------------------------------
+
+
+def _fresh_phasors(cached: PathPhasors) -> PathPhasors:
+    """A new ``PathPhasors`` over the same light paths (callers may change it freely)."""
+    out = PathPhasors(cached.signal, cached.frequencies_hz, list(cached.harmonic))
+    if cached._electrons is not None:
+        out._electrons = cached._electrons.copy()
+    out._tap_cache = cached._tap_cache
+    return out
+
+
+@dataclass(frozen=True)
+class _ReadoutPlan:
+    """The taps and raw hooks of ``noise`` and ``saturation`` as elementwise steps, in order."""
+
+    taps_steps: tuple[tuple, ...]  # ("well", full_well_e) | ("noise",)
+    raw_steps: tuple[tuple, ...]  # ("round",) | ("clip", lo, hi)
+    shot: bool
+    read_e: float
+    exact: tuple[float, float]
+    gain: float
+
+
+def _overrides(eff: Effect, hook: str) -> bool:
+    return getattr(type(eff), hook) is not getattr(Effect, hook)
+
+
+def _readout_plan(effects: list[Effect], sensor_cfg) -> _ReadoutPlan | None:
+    """The fused readout's plan, or None when an effect's taps/raw hook is not one it knows."""
+    if sensor_cfg.output != "single_tap":
+        return None
+    taps_steps: list[tuple] = []
+    raw_steps: list[tuple] = []
+    noise = None
+    for eff in effects:
+        if not (_overrides(eff, "taps") or _overrides(eff, "raw")):
+            continue
+        if type(eff) is Noise:
+            if noise is not None or not eff.active(sensor_cfg):
+                return None
+            noise = eff
+            taps_steps.append(("noise",))
+            if eff.params.quantisation:
+                raw_steps.append(("round",))
+        elif type(eff) is Saturation:
+            taps_steps.append(("well", float(sensor_cfg.full_well_e)))
+            raw_steps.append(("clip", 0.0, float(sensor_cfg.full_scale_dn)))
+        else:
+            return None
+    if noise is None:
+        return None
+    return _ReadoutPlan(tuple(taps_steps), tuple(raw_steps), noise.params.shot,
+                        noise.read_e(sensor_cfg), noise.exact_interval(sensor_cfg),
+                        float(sensor_cfg.adc_gain_e_per_dn))
+
+
+def _after_noise(x: NDArray[np.float32], plan: _ReadoutPlan) -> NDArray[np.float32]:
+    """Steps after the noise, in place: later taps hooks, gain, raw hooks (as the effects do)."""
+    seen = False
+    for step in plan.taps_steps:
+        if step[0] == "noise":
+            seen = True
+        elif seen:
+            np.minimum(x, step[1], out=x)
+    np.divide(x, plan.gain, out=x)
+    for step in plan.raw_steps:
+        if step[0] == "round":
+            np.round(x, out=x)
+        else:
+            np.clip(x, step[1], step[2], out=x)
+    return x
+
+
+@dataclass(frozen=True, eq=False)
+class _ReadoutInputs:
+    """Per-sample float32 inputs of the noise draw: clamped expected tap A electrons ``m`` and
+    the exact (Poisson) samples, raw order."""
+
+    shape: tuple[int, int]
+    n_freq: int
+    m32: NDArray[np.float32]  # (F * 4, n_pixels)
+    exact_idx: NDArray[np.intp]
+    exact_m32: NDArray[np.float32]
+
+
+def _readout_inputs(ts: TapSignal, plan: _ReadoutPlan, *,
+                    chunk: int = _CHUNK // 2) -> _ReadoutInputs:
+    """Expected tap A of every sample (and the taps hooks before the noise), as the hooks do."""
+    h, w = ts.shape
+    npix = h * w
+    before = []
+    for step in plan.taps_steps:
+        if step[0] == "noise":
+            break
+        before.append(step[1])
+    m32 = np.empty((ts.n_freq * 4, npix), dtype=np.float32)
+    c = min(chunk, max(npix, 1))
+    tmp64 = np.empty(c)
+    planes = [(f * 4 + k, ts.mod[ts.row[f, k]], ts.sign[f, k] > 0)
+              for f in range(ts.n_freq) for k in range(4)]
+    for p0 in range(0, npix, c):  # pixel chunks first: mean and mod stay in cache
+        p1 = min(p0 + c, npix)
+        a64 = tmp64[:p1 - p0]
+        mean = ts.mean[p0:p1]
+        for plane, mod, add in planes:
+            if add:
+                np.add(mean, mod[p0:p1], out=a64)
+            else:
+                np.subtract(mean, mod[p0:p1], out=a64)
+            for fw in before:
+                np.minimum(a64, fw, out=a64)
+            noise_mod.clamp32(a64, out=m32[plane, p0:p1])
+    mask = noise_mod.exact_mask(m32, plan.exact)
+    idx = np.flatnonzero(mask) if mask is not None else np.zeros(0, np.intp)
+    return _ReadoutInputs(ts.shape, ts.n_freq, m32, idx, m32.reshape(-1)[idx])
+
+
+class _NormalStream:
+    """The frame's float32 standard normals, in raw order, drawn on demand or by a thread.
+
+    With ``threads > 1`` a second thread draws them block by block from the moment the stream is
+    made; :meth:`upto` waits until the first ``n`` are there. Either way the numbers are the
+    stream's first ``total`` normals, in order (chunked draws equal one draw).
+    """
+
+    def __init__(self, rng: np.random.Generator, total: int, *, threads: int = 1,
+                 block: int = 4 * _CHUNK) -> None:
+        self.rng = rng
+        self.total = total
+        self.buffer = np.empty(total, dtype=np.float32)
+        self.block = block
+        self._done = 0
+        self._failure: list[BaseException] = []
+        self._cond = threading.Condition()
+        self._thread = None
+        if threads > 1 and total > block:
+            self._thread = threading.Thread(target=self._produce, name="tofeval-normals",
+                                            daemon=True)
+            self._thread.start()
+
+    @property
+    def started(self) -> bool:
+        return self._thread is not None
+
+    def _produce(self) -> None:
+        try:
+            for a in range(0, self.total, self.block):
+                b = min(a + self.block, self.total)
+                self.rng.standard_normal(out=self.buffer[a:b], dtype=np.float32)
+                with self._cond:
+                    self._done = b
+                    self._cond.notify_all()
+        except BaseException as e:  # re-raised in the caller's thread
+            with self._cond:
+                self._failure.append(e)
+                self._done = self.total
+                self._cond.notify_all()
+
+    def upto(self, n: int) -> None:
+        """Make sure the first ``n`` normals are drawn."""
+        if self._thread is None:
+            if n > self._done:
+                self.rng.standard_normal(out=self.buffer[self._done:n], dtype=np.float32)
+                self._done = n
+            return
+        with self._cond:
+            while self._done < n:
+                self._cond.wait()
+        if self._failure:
+            raise self._failure[0]
+
+    def join(self) -> None:
+        """Wait for the drawing thread (all normals drawn)."""
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        if self._failure:
+            raise self._failure[0]
+
+
+def _fused_readout(inputs: _ReadoutInputs, plan: _ReadoutPlan, rng: np.random.Generator,
+                   stream: _NormalStream, *, dtype, chunk: int = 2 * _CHUNK) -> NDArray:
+    """Raw frame ``(F, 4, H, W)`` from the expected taps, identical to running the hooks in order.
+
+    Uses one float32 normal per sample in raw order (``stream``), then draws one Poisson number
+    per exact sample in raw order, as ``noise.noisy_taps`` does.
+    """
+    h, w = inputs.shape
+    npix = h * w
+    planes = inputs.n_freq * 4
+    out = np.empty((planes, npix), dtype=dtype)
+    normals = stream.buffer
+    c = min(chunk, max(npix, 1))
+    in_place = out.dtype == np.float32
+    x32 = None if in_place else np.empty(c, dtype=np.float32)
+    for plane in range(planes):
+        base = plane * npix
+        for p0 in range(0, npix, c):
+            p1 = min(p0 + c, npix)
+            stream.upto(base + p1)
+            x = out[plane, p0:p1] if in_place else x32[:p1 - p0]
+            noise_mod.gaussian_part(inputs.m32[plane, p0:p1], normals[base + p0:base + p1],
+                                    shot=plan.shot, read_e=plan.read_e, out=x)
+            _after_noise(x, plan)
+            if not in_place:
+                out[plane, p0:p1] = x
+    stream.join()
+    idx = inputs.exact_idx
+    if len(idx):
+        x = noise_mod.exact_part(inputs.exact_m32, normals[idx], rng, plan.read_e)
+        out.reshape(-1)[idx] = _after_noise(x, plan)
+    return out.reshape(inputs.n_freq, 4, h, w)

@@ -1,0 +1,140 @@
+"""Shared pieces of the benchmarks: timing by interleaved repeats, result records, configs.
+
+These machines are noisy (other jobs share the cores), so a benchmark never reports a single
+time: it times its subject and its floor (or reference) alternately, ``repeats`` times, and
+reports the median of the per-repeat ratios together with the median times. A ratio of two
+timings taken back to back is much steadier than either timing alone.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class Timing:
+    """Median seconds per call of each timed function, and the median ratios to ``base``."""
+
+    seconds: dict[str, float]
+    ratios: dict[str, float]
+    repeats: int
+    base: str
+
+    def ms(self, name: str) -> float:
+        return 1e3 * self.seconds[name]
+
+
+def interleaved(functions: dict[str, Callable[[], Any]], *, base: str, repeats: int,
+                warmup: int = 1) -> Timing:
+    """Time every function ``repeats`` times, alternating, and compare each with ``base``.
+
+    Each repeat calls every function once (in a rotating order, so that none always runs
+    first); the ratio ``t[name] / t[base]`` is taken within the repeat, and the medians over
+    repeats are reported.
+    """
+    names = list(functions)
+    for _ in range(warmup):
+        for name in names:
+            functions[name]()
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for r in range(repeats):
+        order = names[r % len(names):] + names[:r % len(names)]
+        for name in order:
+            t0 = time.perf_counter()
+            functions[name]()
+            times[name].append(time.perf_counter() - t0)
+    med = {n: float(np.median(v)) for n, v in times.items()}
+    ratios = {n: float(np.median(np.asarray(times[n]) / np.asarray(times[base])))
+              for n in names if n != base}
+    return Timing(med, ratios, repeats, base)
+
+
+def loglog_slope(x, y) -> float:
+    """Least-squares slope of log(y) against log(x)."""
+    lx = np.log(np.asarray(x, dtype=np.float64))
+    ly = np.log(np.asarray(y, dtype=np.float64))
+    return float(np.polyfit(lx, ly, 1)[0])
+
+
+@dataclass
+class Check:
+    """One oracle comparison: ``value`` against ``limit`` (passes when ``value <= limit``)."""
+
+    name: str
+    value: float
+    limit: float
+    unit: str = ""
+
+    @property
+    def ok(self) -> bool:
+        return bool(math.isfinite(self.value) and self.value <= self.limit)
+
+
+@dataclass
+class Result:
+    """One benchmark's figures: ``metrics`` (name -> number), ``checks`` (oracle), notes."""
+
+    name: str
+    metrics: dict[str, float] = field(default_factory=dict)
+    checks: list[Check] = field(default_factory=list)
+    targets: dict[str, str] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    skipped: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return all(c.ok for c in self.checks)
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["ok"] = self.ok
+        for c, cj in zip(self.checks, d["checks"], strict=True):
+            cj["ok"] = c.ok
+        return d
+
+
+def machine() -> dict[str, Any]:
+    """What the figures were measured on."""
+    import scipy
+
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = (float("nan"),) * 3
+    try:
+        import cv2
+
+        cv_version = cv2.__version__
+    except ImportError:
+        cv_version = None
+    return {
+        "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+        "opencv": cv_version, "cpu_count": os.cpu_count(), "platform": platform.platform(),
+        "load_average_1_5_15": [round(x, 2) for x in load],
+    }
+
+
+def camera_config(width: int = 640, height: int = 480, *, kind: str = "spots",
+                  effects: tuple[str, ...] | None = None, params: dict | None = None):
+    """The default camera model scaled to ``width x height`` (same optics, same field of view)."""
+    from tofeval.config import EffectsConfig, TofConfig
+
+    cfg = TofConfig()
+    s = width / cfg.camera.width_px
+    cam = cfg.camera.model_copy(update={
+        "width_px": width, "height_px": height, "fx_px": cfg.camera.fx_px * s,
+        "fy_px": cfg.camera.fy_px * s, "cx_px": (width - 1) / 2, "cy_px": (height - 1) / 2})
+    update: dict[str, Any] = {"camera": cam}
+    if effects is not None or params is not None:
+        update["effects"] = EffectsConfig(
+            enabled=cfg.effects.enabled if effects is None else tuple(effects),
+            params=params or {})
+    return cfg.model_copy(update=update).with_light(kind)
