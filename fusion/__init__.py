@@ -1,0 +1,75 @@
+"""fusion: register and merge sparse captures taken on a rotation stage.
+
+A leaf package (numpy, scipy, open3d only; it never imports ``tofeval`` or ``metrics``).
+
+- :mod:`fusion.stage`: the rotation stage, its poses (pan or turntable) and simulation helpers.
+- :mod:`fusion.registration`: the registration interface, the Open3D multiway baseline and
+  pairwise ICP; :mod:`fusion.stage_constrained`: the stage-constrained back-end.
+- :mod:`fusion.axis_calibration`: the rotation axis from sphere or plane captures.
+- :mod:`fusion.merge`: transform, concatenate, voxel-average, remove outliers.
+- :mod:`fusion.io`: PLY writing (atomic) and reading at the edge.
+
+Poses are 4x4 rigid transforms that map a capture's own (camera) frame into the reference frame;
+units are SI (m, s), angles in degrees where the name says ``_deg``.
+"""
+
+from .axis_calibration import (
+    AxisCalibration,
+    axis_from_plane_normals,
+    axis_from_planes,
+    axis_from_sphere_centres,
+    axis_from_sphere_captures,
+    fit_circle_3d,
+    fit_plane,
+    fit_sphere,
+)
+from .io import read_points, write_ply
+from .merge import MergeInfo, merge, to_open3d, transform, voxel_average
+from .registration import (
+    FusionWarning,
+    Open3DMultiway,
+    PairResult,
+    Registration,
+    RegistrationResult,
+    median_spacing_m,
+    register_pair,
+)
+from .stage import (
+    RotationStage,
+    StageFit,
+    fit_stage_to_poses,
+    noisy_angles,
+    rotation_about_axis,
+)
+from .stage_constrained import StageConstrained
+
+__all__ = [
+    "AxisCalibration",
+    "FusionWarning",
+    "MergeInfo",
+    "Open3DMultiway",
+    "PairResult",
+    "Registration",
+    "RegistrationResult",
+    "RotationStage",
+    "StageConstrained",
+    "StageFit",
+    "axis_from_plane_normals",
+    "axis_from_planes",
+    "axis_from_sphere_captures",
+    "axis_from_sphere_centres",
+    "fit_circle_3d",
+    "fit_plane",
+    "fit_sphere",
+    "fit_stage_to_poses",
+    "median_spacing_m",
+    "merge",
+    "noisy_angles",
+    "read_points",
+    "register_pair",
+    "rotation_about_axis",
+    "to_open3d",
+    "transform",
+    "voxel_average",
+    "write_ply",
+]

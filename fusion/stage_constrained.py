@@ -1,0 +1,654 @@
+"""Stage-constrained registration: estimate the stage's few parameters, not 6 dof per capture.
+
+The poses of all captures are those of one :class:`~fusion.stage.RotationStage`:
+``T_i = Tr(p) Rot(a, s theta_i) Tr(-p)`` with ``s = +1`` (camera on the stage) or ``-1``
+(object on a turntable). The unknowns are
+
+- the axis direction ``a`` (2 dof: a small rotation of the prior axis about two perpendicular
+  directions),
+- the axis point ``p`` (2 dof, perpendicular to the prior axis; a shift along the axis changes
+  nothing),
+- one angle correction ``delta_i`` per capture, ``theta_i = nominal_i + delta_i``, with
+  ``delta_0 = 0`` fixed (the gauge: capture 0 keeps its nominal angle, so with a nominal angle of
+  0 the reference frame is capture 0's frame and the other angles are relative to it).
+
+For ``n`` captures that is ``n + 3`` parameters instead of ``6 (n - 1)``, which is what makes sparse
+spot captures usable: individually they barely overlap point for point, but every capture's spots
+fall on surfaces sampled densely by all the others together (the growing fused model).
+
+Algorithm (outer iterations re-find correspondences, as ICP does):
+
+1. Once: a normal for every point from its own capture, by PCA of its ``neighbours`` nearest
+   points of that capture within ``normal_radius_m`` (default 2.5 x the capture's spot spacing, so
+   that a sparse lattice still gives a two-dimensional patch). Patches that are not planar
+   (smallest / middle eigenvalue above ``planarity``: edges, corners) get no normal. Normals
+   from the fused model itself would be worse: in a pan the nearest points of other captures are
+   the same spot seen at neighbouring angles, a collinear "trail" that has no plane.
+2. Transform all captures with the current parameters (the fused model). For each (sampled)
+   point, its correspondence is the nearest point of *another* capture within the correspondence
+   distance whose normal agrees with the point's own normal to within 45 deg.
+3. Minimise the point-to-plane residuals ``n_j . (T_i x - T_j y)`` (``n_j`` the anchor's normal,
+   turned by its capture's rotation) over all parameters at once with
+   ``scipy.optimize.least_squares`` (trust region, robust ``loss`` with a scale of twice the robust
+   sigma of the residuals). Both ends of every residual move with their own capture's pose, so
+   the captures are solved jointly. The angle columns of the Jacobian are analytic
+   (``d(T_i x)/d theta_i = s a x (T_i x - p)``), the four axis columns central differences.
+4. Stop when no point moves by more than ``tolerance_m`` between outer iterations.
+
+A sequence of correspondence distances runs coarse to fine (each level to convergence).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import ClassVar, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import sparse
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from .registration import Registration, RegistrationResult, median_spacing_m
+from .stage import Mode, RotationStage, _perpendicular_basis, fit_stage_to_poses, rotation_about_axis
+
+__all__ = ["StageConstrained", "capture_normals"]
+
+
+def capture_normals(
+    points: NDArray[np.float64],
+    /,
+    *,
+    neighbours: int = 8,
+    radius_m: float,
+    planarity: float = 0.3,
+) -> NDArray[np.float64]:
+    """PCA normals of one capture; NaN where the neighbourhood is too small or not planar.
+
+    Parameters
+    ----------
+    points : ndarray of shape (N, 3)
+        Finite points of one capture, in m.
+    neighbours : int
+        Nearest points (including the point itself) of the patch.
+    radius_m : float
+        Largest distance of a patch point; at least 3 points must lie within it.
+    planarity : float
+        Largest ratio of the smallest to the middle eigenvalue of the patch covariance.
+
+    Returns
+    -------
+    ndarray of shape (N, 3)
+        Unit normals (sign arbitrary) or NaN rows.
+    """
+    n = points.shape[0]
+    out = np.full((n, 3), np.nan)
+    k = min(neighbours, n)
+    if k < 3:
+        return out
+    dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius_m, workers=-1)
+    use = np.isfinite(dist)
+    count = use.sum(axis=1)
+    idx = np.where(use, idx, 0)
+    w = use / np.maximum(count, 1)[:, None]
+    y = points[idx]
+    centre = np.einsum("mk,mkj->mj", w, y)
+    d = y - centre[:, None, :]
+    cov = np.einsum("mk,mki,mkj->mij", w, d, d)
+    vals, vecs = np.linalg.eigh(cov)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        good = (
+            (count >= 3)
+            & (vals[:, 0] <= planarity * vals[:, 1])
+            & (vals[:, 1] > 0.01 * vals[:, 2])
+        )
+    out[good] = vecs[good, :, 0]
+    return out
+
+
+def _loss_rho(z: NDArray[np.float64], loss: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Robust loss rho(z) and its derivative for z = (r / f_scale)^2 (scipy's definitions)."""
+    if loss == "linear":
+        return z, np.ones_like(z)
+    if loss == "soft_l1":
+        t = np.sqrt(1.0 + z)
+        return 2.0 * (t - 1.0), 1.0 / t
+    if loss == "huber":
+        big = z > 1.0
+        sz = np.sqrt(np.where(big, z, 1.0))
+        return np.where(big, 2.0 * sz - 1.0, z), np.where(big, 1.0 / sz, 1.0)
+    if loss == "cauchy":
+        return np.log1p(z), 1.0 / (1.0 + z)
+    if loss == "arctan":
+        return np.arctan(z), 1.0 / (1.0 + z**2)
+    msg = f"loss must be one of linear, soft_l1, huber, cauchy, arctan; got {loss!r}"
+    raise ValueError(msg)
+
+
+def _robust_gauss_newton(
+    fun: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    jac: Callable[[NDArray[np.float64]], sparse.csr_array],
+    x0: NDArray[np.float64],
+    *,
+    loss: str,
+    f_scale: float,
+    max_iterations: int = 15,
+    ftol: float = 1e-8,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], int]:
+    """Levenberg-Marquardt on the robust cost ``0.5 f^2 sum rho((r/f)^2)`` (IRLS weights).
+
+    The same cost as ``scipy.optimize.least_squares(loss=..., f_scale=...)``, solved through the
+    P x P normal equations of a *sparse* Jacobian (each residual touches two angles and the four
+    axis parameters): with tens of thousands of residuals, least_squares' dense trust-region
+    steps (an SVD of the full Jacobian, or LSMR iterations) took seconds each on a loaded 2-core
+    machine, the sparse normal equations take milliseconds.
+    """
+    x = x0.copy()
+    r = fun(x)
+
+    def cost(res: NDArray[np.float64]) -> float:
+        return 0.5 * f_scale**2 * float(np.sum(_loss_rho((res / f_scale) ** 2, loss)[0]))
+
+    c = cost(r)
+    mu = 1e-3
+    nfev = 1
+    for _ in range(max_iterations):
+        j = jac(x)
+        w = _loss_rho((r / f_scale) ** 2, loss)[1]
+        wj = sparse.diags_array(w) @ j
+        h = np.asarray((j.T @ wj).todense()) if sparse.issparse(j) else j.T @ wj
+        g = np.asarray(wj.T @ r).ravel()
+        diag = np.maximum(np.diag(h), 1e-30)
+        improved = False
+        for _ in range(10):
+            step = -np.linalg.solve(h + mu * np.diag(diag), g)
+            r_new = fun(x + step)
+            nfev += 1
+            c_new = cost(r_new)
+            if np.isfinite(c_new) and c_new <= c:
+                improved = True
+                break
+            mu *= 4.0
+        if not improved:
+            break
+        c_old = c
+        x, r, c = x + step, r_new, c_new
+        mu = max(mu / 3.0, 1e-9)
+        if c_old - c <= ftol * c_old:
+            break
+    return x, r, nfev
+
+
+class _StageModel:
+    """Parameter vector <-> poses for a stage with a fixed prior axis basis."""
+
+    def __init__(
+        self,
+        stage: RotationStage,
+        nominal_deg: NDArray[np.float64],
+        *,
+        fit_axis_direction: bool,
+        fit_axis_point: bool,
+    ) -> None:
+        self.a0 = stage.axis_direction.copy()
+        self.p0 = stage.axis_point_m.copy()
+        self.u1, self.u2 = _perpendicular_basis(self.a0)
+        self.sign = stage.sign
+        self.mode = stage.mode
+        self.nominal_rad = np.deg2rad(nominal_deg)
+        self.fit_dir = fit_axis_direction
+        self.fit_point = fit_axis_point
+        self.n = nominal_deg.size
+        self.n_axis = 2 * int(fit_axis_direction) + 2 * int(fit_axis_point)
+        self.n_par = self.n_axis + self.n - 1
+
+    def unpack(
+        self, x: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Axis direction, axis point, angles (rad) for a parameter vector."""
+        i = 0
+        a = self.a0
+        if self.fit_dir:
+            a = Rotation.from_rotvec(x[0] * self.u1 + x[1] * self.u2).apply(self.a0)
+            i = 2
+        p = self.p0
+        if self.fit_point:
+            p = self.p0 + x[i] * self.u1 + x[i + 1] * self.u2
+            i += 2
+        theta = self.nominal_rad + np.concatenate([[0.0], x[i:]])
+        return a, p, theta
+
+    def rigid(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Rotations (n, 3, 3) and translations (n, 3)."""
+        a, p, theta = self.unpack(x)
+        rot = rotation_about_axis(a, self.sign * theta)
+        return rot, p - rot @ p
+
+    def poses(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        rot, trans = self.rigid(x)
+        out = np.zeros((self.n, 4, 4))
+        out[:, :3, :3] = rot
+        out[:, :3, 3] = trans
+        out[:, 3, 3] = 1.0
+        return out
+
+    def stage(self, x: NDArray[np.float64]) -> RotationStage:
+        a, p, _ = self.unpack(x)
+        return RotationStage(a, p, self.mode)
+
+
+def _cross(u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Row-wise cross product of (M, 3) arrays (or one of them (3,)), without np.cross overhead."""
+    u0, u1, u2 = u[..., 0], u[..., 1], u[..., 2]
+    v0, v1, v2 = v[..., 0], v[..., 1], v[..., 2]
+    return np.stack([u1 * v2 - u2 * v1, u2 * v0 - u0 * v2, u0 * v1 - u1 * v0], axis=-1)
+
+
+def _dot(u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.einsum("mj,mj->m", u, v)
+
+
+class _PairProblem:
+    """Point-to-plane residuals of fixed correspondences, and their sparse Jacobian.
+
+    Residual ``m`` belongs to one source point ``x_s`` and averages its point-to-plane distances
+    to a few anchors of other captures: ``r_m = mean_k n_k . (T_s x_s - T_k y_k)`` (``n_k`` the
+    anchor's normal, turned with its capture). Averaging over anchors lowers the noise of the
+    "model" side of each residual without a normal fitted across captures.
+
+    All Jacobian entries are analytic. For a point ``X = p + R (x - p)`` of a capture at angle
+    ``theta`` (pose rotation ``R = Rot(a, s theta)``), with ``L = (X_s - p) x n_k`` and
+    ``q = u - R u`` (per capture, for ``u`` one of the two directions perpendicular to the axis):
+
+    - angles: ``dX/dtheta = s a x (X - p)`` and ``dn/dtheta = s a x n`` give
+      ``dr/dtheta_s = s a . L = -dr/dtheta_k`` (turning both ends together changes nothing);
+    - axis point ``p += t u``: ``dX/dt = q``, the normal does not change: ``dr/dt = n . (q_s - q_k)``;
+    - axis tilt ``a -> Rot(e u) a`` (this conjugates ``R``): ``dX/de = q x (X - p)`` and
+      ``dn/de = q x n``, which reduce to ``dr/de = (q_s - q_k) . L`` (exact at zero tilt from the
+      prior axis, first order in that tilt otherwise: that only affects the step, not the
+      solution).
+    """
+
+    def __init__(
+        self,
+        model: _StageModel,
+        pts: NDArray[np.float64],
+        normals_local: NDArray[np.float64],
+        bounds: NDArray[np.int64],
+        labels: NDArray[np.int64],
+        src: NDArray[np.int64],
+        dst: NDArray[np.int64],
+        row: NDArray[np.int64],
+        col: NDArray[np.int64],
+        symmetric: bool,
+    ) -> None:
+        self.model = model
+        self.pts, self.nl, self.bounds = pts, normals_local, bounds
+        self.src, self.dst = src, dst
+        self.ls, self.ld = labels[src], labels[dst]
+        self.cs, self.cd = col[self.ls], col[self.ld]
+        self.row = row
+        self.n_rows = int(row.max()) + 1 if row.size else 0
+        self.w = 1.0 / np.bincount(row, minlength=self.n_rows)[row]
+        self.m_src, self.m_dst = self.cs >= 0, self.cd >= 0
+        self.symmetric = symmetric
+        self.sigma: NDArray[np.float64] | None = None  # normal sign alignment, fixed per problem
+
+    def _apply(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+        rot, trans = self.model.rigid(x)
+        x_all = np.empty_like(self.pts)
+        n_all = np.empty_like(self.pts)
+        for i in range(rot.shape[0]):
+            sl = slice(self.bounds[i], self.bounds[i + 1])
+            x_all[sl] = self.pts[sl] @ rot[i].T + trans[i]
+            n_all[sl] = self.nl[sl] @ rot[i].T
+        xs, xd, nd = x_all[self.src], x_all[self.dst], n_all[self.dst]
+        if self.symmetric:
+            ns = n_all[self.src]
+            sigma = np.where(_dot(ns, nd) < 0, -1.0, 1.0) if self.sigma is None else self.sigma
+            self.sigma = sigma
+            return rot, xs, xd, 0.5 * (sigma[:, None] * ns + nd), sigma[:, None] * ns
+        return rot, xs, xd, nd, None
+
+    def _rows(self, per_pair: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.bincount(self.row, weights=self.w * per_pair, minlength=self.n_rows)
+
+    def residuals(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        _, xs, xd, m, _ = self._apply(x)
+        return self._rows(_dot(m, xs - xd))
+
+    def jacobian(self, x: NDArray[np.float64]) -> sparse.csr_array:
+        """Sparse Jacobian: per residual the axis parameters and the angles of its captures."""
+        model = self.model
+        a, p, _ = model.unpack(x)
+        rot, xs, xd, nd, ns = self._apply(x)
+        lever = _cross(xs - p, nd)  # (X_s - p) x m
+        if ns is not None:
+            lever += 0.5 * _cross(ns, xs - xd)
+        axis_cols = []
+        for u in (model.u1, model.u2):
+            q = u - rot @ u  # per capture
+            dq = q[self.ls] - q[self.ld]
+            if model.fit_dir:
+                axis_cols.append((0, self._rows(_dot(dq, lever))))
+            if model.fit_point:
+                axis_cols.append((1, self._rows(_dot(dq, nd))))
+        # column order: tilt u1, tilt u2, point u1, point u2 (as in _StageModel.unpack)
+        ordered = [c for kind in (0, 1) for k, c in axis_cols if k == kind]
+        v = model.sign * self.w * (lever @ a)
+        rows_axis = np.repeat(np.arange(self.n_rows), model.n_axis)
+        cols_axis = np.tile(np.arange(model.n_axis), self.n_rows)
+        vals_axis = np.column_stack(ordered).ravel() if ordered else np.zeros(0)
+        rows = np.concatenate([rows_axis, self.row[self.m_src], self.row[self.m_dst]])
+        cols = np.concatenate([cols_axis, self.cs[self.m_src], self.cd[self.m_dst]])
+        vals = np.concatenate([vals_axis, v[self.m_src], -v[self.m_dst]])
+        return sparse.csr_array((vals, (rows, cols)), shape=(self.n_rows, model.n_par))
+
+
+class StageConstrained(Registration):
+    """Stage-constrained registration (see the module docstring for the model and algorithm).
+
+    Parameters
+    ----------
+    mode : {"camera_on_stage", "object_on_turntable"}
+        Used only when no ``stage`` is passed to :meth:`register` and the stage is fitted to the
+        prior poses; a given stage carries its own mode.
+    fit_axis_direction, fit_axis_point : bool
+        Estimate the axis direction / axis point (else hold the prior's). Hold the direction when
+        it is known (a calibrated turntable) and the data are few.
+    neighbours : int
+        Points of a capture that make each normal's patch (k nearest).
+    normal_radius_m : float, optional
+        Largest patch radius; default 2.5 x the capture's median spot spacing.
+    max_correspondence_m : float or sequence of float, optional
+        Largest distance to a correspondence; a decreasing sequence runs coarse to fine. Default:
+        twice the median spot spacing within a capture.
+    max_outer_iterations : int
+        Cap on correspondence updates over all levels.
+    tolerance_m : float, optional
+        Converged when no point moves more than this between outer iterations (m). Default:
+        spacing / 300.
+    max_residuals : int or None
+        Sample at most this many source points (a fixed random subset, ``seed``), for speed.
+    loss : {"soft_l1", "huber", "cauchy", "arctan", "linear"}
+        Robust loss of ``scipy.optimize.least_squares``.
+    min_fitness : float
+        Minimum fraction of sampled points with a correspondence; below it the registration stops
+        with ``converged=False``.
+    planarity : float
+        Largest ratio of smallest to middle PCA eigenvalue of a patch that still counts as a plane.
+    seed : int
+        Seed of the residual subsample.
+    """
+
+    name: ClassVar[str] = "stage_constrained"
+
+    def __init__(
+        self,
+        *,
+        mode: Mode = "camera_on_stage",
+        fit_axis_direction: bool = True,
+        fit_axis_point: bool = True,
+        neighbours: int = 8,
+        normal_radius_m: float | None = None,
+        max_correspondence_m: float | Sequence[float] | None = None,
+        max_outer_iterations: int = 30,
+        tolerance_m: float | None = None,
+        max_residuals: int | None = None,
+        loss: Literal["soft_l1", "huber", "cauchy", "arctan", "linear"] = "soft_l1",
+        min_fitness: float = 0.2,
+        planarity: float = 0.3,
+        selection: Literal["ray", "nearest"] = "ray",
+        anchors_per_point: int = 2,
+        objective: Literal["symmetric", "point_to_plane"] = "symmetric",
+        seed: int = 0,
+    ) -> None:
+        if neighbours < 3:
+            msg = f"neighbours must be >= 3 to fit a plane, got {neighbours!r}"
+            raise ValueError(msg)
+        if max_correspondence_m is not None:
+            dists = np.atleast_1d(np.asarray(max_correspondence_m, dtype=np.float64))
+            if dists.ndim != 1 or dists.size == 0 or not (np.isfinite(dists).all() and (dists > 0).all()):
+                msg = (
+                    "max_correspondence_m must be > 0 (one value or a sequence), "
+                    f"got {max_correspondence_m!r}"
+                )
+                raise ValueError(msg)
+        for name, value in (("tolerance_m", tolerance_m), ("normal_radius_m", normal_radius_m)):
+            if value is not None and not (np.isfinite(value) and value > 0):
+                msg = f"{name} must be None or finite and > 0, got {value!r}"
+                raise ValueError(msg)
+        if max_outer_iterations < 1:
+            msg = f"max_outer_iterations must be >= 1, got {max_outer_iterations!r}"
+            raise ValueError(msg)
+        if max_residuals is not None and max_residuals < 10:
+            msg = f"max_residuals must be None or >= 10, got {max_residuals!r}"
+            raise ValueError(msg)
+        self.mode = mode
+        self.fit_axis_direction = bool(fit_axis_direction)
+        self.fit_axis_point = bool(fit_axis_point)
+        self.neighbours = int(neighbours)
+        self.normal_radius_m = normal_radius_m
+        self.max_correspondence_m = max_correspondence_m
+        self.max_outer_iterations = int(max_outer_iterations)
+        self.tolerance_m = tolerance_m
+        self.max_residuals = max_residuals
+        self.loss = loss
+        self.min_fitness = float(min_fitness)
+        self.planarity = float(planarity)
+        if selection not in ("ray", "nearest"):
+            msg = f"selection must be 'ray' or 'nearest', got {selection!r}"
+            raise ValueError(msg)
+        self.selection = selection
+        if anchors_per_point < 1:
+            msg = f"anchors_per_point must be >= 1, got {anchors_per_point!r}"
+            raise ValueError(msg)
+        self.anchors_per_point = int(anchors_per_point)
+        if objective not in ("symmetric", "point_to_plane"):
+            msg = f"objective must be 'symmetric' or 'point_to_plane', got {objective!r}"
+            raise ValueError(msg)
+        self.objective = objective
+        self.seed = int(seed)
+
+    def _register(
+        self,
+        clouds: list[NDArray[np.float64]],
+        prior: NDArray[np.float64],
+        stage: RotationStage | None,
+        angles_deg: NDArray[np.float64] | None,
+    ) -> RegistrationResult:
+        n = len(clouds)
+        if n == 1:
+            return RegistrationResult(prior.copy(), True, 1.0, 0.0, 0, 0.0, self.name, "one capture")
+        if stage is None:
+            fit = fit_stage_to_poses(prior, mode=self.mode)
+            stage, angles_deg = fit.stage, fit.angles_deg
+        assert angles_deg is not None
+        model = _StageModel(
+            stage,
+            angles_deg,
+            fit_axis_direction=self.fit_axis_direction,
+            fit_axis_point=self.fit_axis_point,
+        )
+        spacing = median_spacing_m(clouds)
+        levels = (
+            [2.0 * spacing]
+            if self.max_correspondence_m is None
+            else [float(v) for v in np.atleast_1d(self.max_correspondence_m)]
+        )
+        tol = spacing / 300 if self.tolerance_m is None else float(self.tolerance_m)
+        radius = 2.5 * spacing if self.normal_radius_m is None else float(self.normal_radius_m)
+
+        pts = np.concatenate(clouds)
+        normals_local = np.concatenate(
+            [
+                capture_normals(c, neighbours=self.neighbours, radius_m=radius, planarity=self.planarity)
+                for c in clouds
+            ]
+        )
+        labels = np.concatenate([np.full(c.shape[0], i, dtype=np.int64) for i, c in enumerate(clouds)])
+        bounds = np.cumsum([0] + [c.shape[0] for c in clouds])
+        has_normal = np.isfinite(normals_local).all(axis=1)
+        anchors = np.flatnonzero(has_normal)
+        col = np.concatenate([[-1], model.n_axis + np.arange(n - 1)]).astype(np.int64)
+        rng = np.random.default_rng(self.seed)
+        src_all = anchors
+        if self.max_residuals is not None and src_all.size > self.max_residuals:
+            src_all = np.sort(rng.choice(src_all, size=int(self.max_residuals), replace=False))
+        n_sources = max(src_all.size, 1)
+
+        def transform_all(
+            x: NDArray[np.float64],
+        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+            rot, trans = model.rigid(x)
+            out = np.empty_like(pts)
+            nrm = np.empty_like(pts)
+            for i in range(n):
+                sl = slice(bounds[i], bounds[i + 1])
+                out[sl] = pts[sl] @ rot[i].T + trans[i]
+                nrm[sl] = normals_local[sl] @ rot[i].T
+            return out, nrm
+
+        x = np.zeros(model.n_par)
+        history: list[dict[str, float]] = []
+        converged = False
+        stop = "reached max_outer_iterations"
+        fitness = 0.0
+        inlier_rmse = float("nan")
+        outer = 0
+        level = 0
+        x_all, n_all = transform_all(x)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rays_local = pts / np.linalg.norm(pts, axis=1)[:, None]
+        while outer < self.max_outer_iterations:
+            outer += 1
+            max_corr = levels[level]
+            rot, centres = model.rigid(x)
+            rays = np.empty_like(pts)
+            for i in range(n):
+                sl = slice(bounds[i], bounds[i + 1])
+                rays[sl] = rays_local[sl] @ rot[i].T
+            src, dst, row = self._correspond(
+                x_all, n_all, rays, centres, labels, anchors, src_all, max_corr
+            )
+            fitness = (int(row.max()) + 1 if row.size else 0) / n_sources
+            n_rows = int(row.max()) + 1 if row.size else 0
+            if fitness < self.min_fitness or n_rows < 3 * model.n_par:
+                stop = (
+                    f"too few correspondences: {n_rows} for {src_all.size} sampled points "
+                    f"(fitness {fitness:.3f}, minimum {self.min_fitness}; at least "
+                    f"3 x {model.n_par} parameters needed) within {max_corr * 1e3:.2f} mm"
+                )
+                break
+            problem = _PairProblem(
+                model, pts, normals_local, bounds, labels, src, dst, row, col,
+                symmetric=self.objective == "symmetric",
+            )
+            residuals, jacobian = problem.residuals, problem.jacobian
+
+            r0 = residuals(x)
+            sigma = 1.4826 * float(np.median(np.abs(r0)))
+            x_new, fun_new, nfev = _robust_gauss_newton(
+                residuals, jacobian, x, loss=self.loss, f_scale=max(2.0 * sigma, 1e-12)
+            )
+            if not np.isfinite(x_new).all():
+                stop = "non-finite parameters"
+                break
+            x_all_new, n_all = transform_all(x_new)
+            moved = float(np.linalg.norm(x_all_new - x_all, axis=1).max())
+            r1 = fun_new
+            sigma1 = 1.4826 * float(np.median(np.abs(r1)))
+            inl = np.abs(r1) <= 3.0 * sigma1
+            inlier_rmse = float(np.sqrt(np.mean(r1[inl] ** 2))) if inl.any() else float("nan")
+            history.append(
+                {
+                    "max_correspondence_m": max_corr,
+                    "correspondences": float(n_rows),
+                    "fitness": fitness,
+                    "sigma_before_m": sigma,
+                    "sigma_after_m": sigma1,
+                    "moved_m": moved,
+                    "nfev": float(nfev),
+                }
+            )
+            x, x_all = x_new, x_all_new
+            if moved <= tol:
+                if level == len(levels) - 1:
+                    converged = True
+                    stop = f"converged: largest point move {moved * 1e3:.2g} mm"
+                    break
+                level += 1
+        message = (
+            f"{stop}; {outer} outer iterations, fitness {fitness:.3f}, inlier RMSE "
+            f"{inlier_rmse * 1e3:.3f} mm, {model.n_par} parameters, tolerance {tol * 1e3:.3g} mm"
+        )
+        return RegistrationResult(
+            poses=model.poses(x),
+            converged=converged,
+            fitness=float(fitness),
+            inlier_rmse_m=inlier_rmse,
+            iterations=outer,
+            time_s=0.0,
+            backend=self.name,
+            message=message,
+            stage=model.stage(x),
+            angles_deg=np.rad2deg(model.unpack(x)[2]),
+            details={
+                "history": history,
+                "prior_stage": stage,
+                "levels_m": levels,
+                "spacing_m": spacing,
+                "points_with_normal": int(has_normal.sum()),
+            },
+        )
+
+    def _correspond(
+        self,
+        x_all: NDArray[np.float64],
+        n_all: NDArray[np.float64],
+        rays: NDArray[np.float64],
+        centres: NDArray[np.float64],
+        labels: NDArray[np.int64],
+        anchors: NDArray[np.int64],
+        src: NDArray[np.int64],
+        max_corr: float,
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+        """For each source point, up to ``anchors_per_point`` anchors of other captures.
+
+        Returns flat arrays of (source point, anchor point, residual row) for every pair; a
+        source without any valid anchor gets no row. Anchors must lie within ``max_corr`` and
+        have a normal within 45 deg of the source's.
+
+        Candidates are the 3-D nearest anchors within ``max_corr``. With ``selection="ray"`` the
+        chosen one is the candidate closest to the source point's *ray* (the line from its camera
+        centre along its viewing direction), which does not depend on the source's range noise;
+        picking the 3-D nearest instead prefers anchors towards which the noise happened to push
+        the source, and biases the angles (see the module docstring).
+        """
+        k_query = min(anchors.size, 12 if self.selection == "ray" else 8)
+        dist, idx = cKDTree(x_all[anchors]).query(
+            x_all[src], k=k_query, distance_upper_bound=max_corr, workers=-1
+        )
+        dist = dist.reshape(src.size, -1)
+        idx = idx.reshape(src.size, -1)
+        valid = np.isfinite(dist)
+        cand = anchors[np.where(valid, idx, 0)]
+        valid &= labels[cand] != labels[src][:, None]
+        cos = np.abs(np.einsum("mj,mkj->mk", n_all[src], n_all[cand]))
+        valid &= cos >= np.cos(np.deg2rad(45.0))
+        if self.selection == "ray":
+            rel = x_all[cand] - centres[labels[src]][:, None, :]
+            along = np.einsum("mkj,mj->mk", rel, rays[src])
+            score = np.einsum("mkj,mkj->mk", rel, rel) - along**2
+        else:
+            score = dist
+        score = np.where(valid, score, np.inf)
+        m = min(self.anchors_per_point, score.shape[1])
+        best = np.argsort(score, axis=1)[:, :m]
+        ok = np.isfinite(np.take_along_axis(score, best, axis=1))
+        has = ok.any(axis=1)
+        ok = ok[has]
+        chosen = np.take_along_axis(cand[has], best[has], axis=1)
+        rows = np.broadcast_to(np.arange(ok.shape[0])[:, None], ok.shape)
+        sources = np.broadcast_to(src[has][:, None], ok.shape)
+        return sources[ok], chosen[ok], rows[ok]
