@@ -143,7 +143,10 @@ def estimate_global(raw: ArrayLike, rows: ArrayLike, cols: ArrayLike, /, *,
     exclusion_px : float, optional
         Pixels nearer than this to any spot are not used. Default ``0.4 * pitch``.
     radius_px : float, optional
-        Pixels within this distance of the spot are used. Default ``1.25 * pitch``.
+        Pixels within this distance of the spot are used. Default ``0.75 * pitch``: local
+        enough not to reach across depth edges and into crowded parts of the lattice (1.25
+        pitches tripled the residual error in the floor/wall scene), wide enough for ~150
+        pixels with a 14 px pitch.
     estimator : {'plane', 'median', 'mean'}
         See the module notes.
     min_pixels : int
@@ -171,7 +174,7 @@ def estimate_global(raw: ArrayLike, rows: ArrayLike, cols: ArrayLike, /, *,
             raise InputError("estimate_global", "exclusion_px",
                              "fewer than two spots: give exclusion_px and radius_px")
     excl = 0.4 * pitch if exclusion_px is None else float(exclusion_px)
-    rad = 1.25 * pitch if radius_px is None else float(radius_px)
+    rad = 0.75 * pitch if radius_px is None else float(radius_px)
     if not (excl >= 0 and rad > excl):
         raise InputError("estimate_global", "radius_px",
                          f"need radius_px > exclusion_px >= 0 (got {rad}, {excl})")
@@ -294,5 +297,50 @@ def separate(raw: ArrayLike, rows: ArrayLike, cols: ArrayLike, /, *,
     return Separation(measured, direct, est, n_px)
 
 
+def ranges_from_phasors(z: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, intrinsics,
+                        frequencies_hz, emitter_m: ArrayLike = (0.0, 0.0, 0.0),
+                        combine: Literal["high", "weighted"] = "high") -> NDArray[np.float64]:
+    """Range along each spot's ray from its phasors, as the spot pipeline computes it.
+
+    Phase ``angle(z)`` per frequency, dual-frequency unwrapping (``pipeline.unwrap``; one
+    frequency: the wrapped distance), light path ``2 d``, exact bistatic range along the ray of
+    ``(u, v)``. Use it on ``Separation.direct`` to get the corrected ranges.
+
+    Parameters
+    ----------
+    z : array_like of complex, shape (F, N)
+    u, v : array_like of shape (N,)
+        Sub-pixel spot positions (column, row).
+    intrinsics : Intrinsics
+    frequencies_hz : sequence of F float
+    emitter_m : array_like of shape (3,)
+    combine : {'high', 'weighted'}
+        As ``PipelineConfig.unwrap_combine``.
+
+    Returns
+    -------
+    ndarray of shape (N,)
+        Range (m); NaN where a phasor is NaN.
+    """
+    from tofeval.camera import bistatic_range
+    from tofeval.pipeline.phasor import phase_from_iq, phase_to_distance_m
+    from tofeval.pipeline.unwrap import unwrap_two_frequency
+
+    z = np.atleast_2d(np.asarray(z, dtype=np.complex128))
+    f = [float(x) for x in np.atleast_1d(frequencies_hz)]
+    if z.shape[0] != len(f) or len(f) not in (1, 2):
+        raise InputError("ranges_from_phasors", "z", f"{z.shape} does not match {len(f)} frequencies")
+    phase = phase_from_iq(z.real, z.imag)
+    if len(f) == 1:
+        d = phase_to_distance_m(phase[0], f[0])
+    else:
+        amp = 0.5 * np.abs(z)
+        d = unwrap_two_frequency(phase[0], phase[1], f[0], f[1], combine=combine,
+                                 weight1=amp[0] ** 2 * f[0] ** 2,
+                                 weight2=amp[1] ** 2 * f[1] ** 2).distance_m
+    rays = intrinsics.rays_at(np.asarray(u, np.float64), np.asarray(v, np.float64)).reshape(-1, 3)
+    return bistatic_range(2.0 * d, rays, np.asarray(emitter_m, dtype=np.float64))
+
+
 __all__ = ["GlobalEstimate", "Separation", "between_spot_mask", "estimate_global",
-           "phasor_image", "separate", "spot_pitch_px"]
+           "phasor_image", "ranges_from_phasors", "separate", "spot_pitch_px"]

@@ -1,0 +1,103 @@
+"""The multipath experiment: config checks, and a reduced run through the runner."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tofeval.errors import InputError
+from tofeval.studies.multipath import (
+    MultipathExperimentConfig,
+    load_multipath_experiment,
+    parallax_range_m,
+)
+
+from .conftest import small_config
+
+EXPERIMENT = Path(__file__).resolve().parents[2] / "experiments" / "multipath.toml"
+
+
+def test_the_shipped_experiment_loads():
+    cfg = load_multipath_experiment(EXPERIMENT)
+    assert cfg.experiment.kind == "multipath"
+    assert [s.kind for s in cfg.multipath.scenes] == ["corner", "floor_and_wall"]
+    assert "multipath" in cfg.model.effects.enabled
+    # the effect's parameters in the file are valid parameters of the effect
+    from tofeval.effects import build_effects
+
+    build_effects(cfg.model.effects.enabled, cfg.model.effects.params)
+
+
+def test_bad_configs_name_the_key(tmp_path):
+    text = EXPERIMENT.read_text(encoding="utf-8")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("frames = 16  ", "framez = 16  ", 1), encoding="utf-8")
+    with pytest.raises(InputError) as err:
+        load_multipath_experiment(bad)
+    assert "multipath.framez" in str(err.value)
+    bad.write_text(text.replace('"multipath"]', '"wobble"]', 1), encoding="utf-8")
+    with pytest.raises(InputError, match="multipath"):
+        load_multipath_experiment(bad)
+    bad.write_text(text.replace("map_distance_m = 1.0", "map_distance_m = 1.1"), encoding="utf-8")
+    with pytest.raises(InputError, match="map_distance_m"):
+        load_multipath_experiment(bad)
+
+
+def test_parallax_range_reads_the_first_failure():
+    import pandas as pd
+
+    df = pd.DataFrame({"distance_m": [1.0, 2.0, 3.0, 4.0], "r": [0.0, 0.005, 0.02, 0.0]})
+    assert parallax_range_m(df, "r", 0.01) == 2.0
+    assert np.isnan(parallax_range_m(df.assign(r=[0.5, 0, 0, 0]), "r", 0.01))
+
+
+@pytest.fixture(scope="module")
+def reduced_run(tmp_path_factory):
+    from tofeval.runner import run_experiment
+
+    model = small_config("spots", effects=("noise", "saturation", "parallax", "multipath"),
+                         width=80, height=60)
+    cfg = MultipathExperimentConfig(
+        experiment={"name": "mp_reduced", "seed": 3}, model=model,
+        multipath={"distances_m": (1.0,), "map_distance_m": 1.0, "frames": 2,
+                   "plane": {"distances_m": (1.0,), "frames": 6},
+                   "parallax": {"distances_m": (1.0,), "frames": 1}})
+    out = tmp_path_factory.mktemp("runs")
+    return run_experiment(cfg, out)
+
+
+def test_reduced_run_writes_the_results_folder(reduced_run):
+    folder = reduced_run
+    for name in ("results.json", "report.html", "report.md", "config.resolved.toml",
+                 "multipath_sweep.csv", "plane_check.parquet", "parallax.csv",
+                 "map_corner.png", "error_vs_distance_floor_and_wall.png"):
+        assert (folder / name).is_file(), name
+    res = json.loads((folder / "results.json").read_text())
+    assert set(res) >= {"experiment", "kind", "seed", "scenes", "plane_check", "parallax",
+                        "summary"}
+    assert set(res["scenes"]) == {"corner", "floor_and_wall"}
+    spots = res["scenes"]["corner"]["spots"]
+    assert set(spots) >= {"distance_m", "mean_abs_error_m", "separated_mean_abs_error_m"}
+    # the resolved config loads back as the same experiment
+    again = load_multipath_experiment(folder / "config.resolved.toml")
+    assert again.multipath.distances_m == (1.0,)
+
+
+def test_reduced_run_shows_the_issue_claims(reduced_run):
+    res = json.loads((reduced_run / "results.json").read_text())
+    summ = res["summary"]
+    for scene in ("corner", "floor_and_wall"):
+        block = summ["scenes"][scene]
+        # equal power: the spots' multipath error is several times below the flood's
+        assert all(r > 3 for r in block["flood_over_spots_ratio"].values())
+        # separation removes at least half of the spots' multipath error
+        assert block["separation_halves_everywhere"]
+    assert summ["plane_never_worse_beyond_noise"]
+    # the corner's flood multipath error is centimetre level (1 - 5 cm at 1 m)
+    flood = res["scenes"]["corner"]["flood"]
+    assert 0.01 < flood["mean_abs_error_m"][0] < 0.05
+    # (parallax unwrapping against dual frequency: test_parallax_unwrap.py, at 160 x 120 px;
+    # at this 80 x 60 px camera the triangulation is 4x coarser)
+    par = res["parallax"]
+    assert par["single_parallax_gross_rate"] == [0.0] and par["dual_gross_rate"] == [0.0]
