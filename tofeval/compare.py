@@ -34,6 +34,7 @@ built-in bases are flexible: per-frequency Fourier series, polynomials, per-pixe
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import math
 import types
@@ -45,7 +46,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
-from scipy import sparse
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.effects import Effect, build_effects
@@ -174,16 +174,29 @@ def _neighbour_delta(radial: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.where(np.isfinite(out), out, 0.0)
 
 
-def _flood_pixels(shape: tuple[int, int], max_points: int | None) -> tuple[NDArray, NDArray]:
-    """The pixels kept per flood frame: all, or a regular grid of at most ``max_points``
-    (the same pixels in every frame, so per-pixel effects stay identifiable)."""
+def _flood_grid(shape: tuple[int, int], max_points: int | None) -> tuple[int, int, int]:
+    """(step, first row, first column) of the regular pixel grid kept per flood frame: every
+    pixel, or at most ``max_points`` (the same pixels in every frame, so per-pixel effects
+    stay identifiable)."""
     h, w = shape
     if max_points is None or h * w <= max_points:
-        rr, cc = np.mgrid[0:h, 0:w]
-        return rr.ravel(), cc.ravel()
+        return 1, 0, 0
     step = max(1, math.ceil(math.sqrt(h * w / max_points)))
-    rr, cc = np.mgrid[step // 2:h:step, step // 2:w:step]
-    return rr.ravel(), cc.ravel()
+    return step, step // 2, step // 2
+
+
+def _strided_intrinsics(intr, step: int, r0: int, c0: int):
+    """Intrinsics of the sub-image ``[r0::step, c0::step]``: pixel (i, j) has the ray of the
+    full image's pixel (r0 + step i, c0 + step j) (distortion acts on normalised coordinates,
+    which do not change)."""
+    from tofeval.camera import Intrinsics
+
+    if step == 1 and r0 == 0 and c0 == 0:
+        return intr
+    h = len(range(r0, intr.height, step))
+    w = len(range(c0, intr.width, step))
+    return Intrinsics(w, h, intr.fx / step, intr.fy / step, (intr.cx - c0) / step,
+                      (intr.cy - r0) / step, tuple(intr.distortion))
 
 
 def _capture_offset_m(result, spots: bool, where, ok, path, e0, wrap_m: float | None) -> float:
@@ -204,10 +217,12 @@ def _capture_offset_m(result, spots: bool, where, ok, path, e0, wrap_m: float | 
     return float(np.median(diff)) if diff.size else 0.0
 
 
-def _smooth_amplitude(amplitude: NDArray[np.float64], valid: NDArray[np.bool_], /, *,
+def _smooth_amplitude(amplitude: NDArray[np.float64], valid: NDArray[np.bool_],
+                      rows: NDArray[np.intp], cols: NDArray[np.intp], /, *,
                       sigma_px: float = 1.5) -> NDArray[np.float64]:
-    """Amplitude images ``(F, H, W)`` with their noise averaged down: a local quadratic fit of
-    log amplitude over the valid pixels of a Gaussian window (sigma 1.5 px).
+    """Amplitude ``(F, N)`` at the pixels ``[rows, cols]`` of the images ``(F, H, W)`` with its
+    noise averaged down: a local quadratic fit of log amplitude over the valid pixels of a
+    Gaussian window (sigma 1.5 px).
 
     A quadratic is exact for the smooth falloff of a flood image (vignetting, cos^n, 1/d^2 in
     log) and unbiased at the image edge and next to invalid pixels, where a plain blur is not;
@@ -226,28 +241,28 @@ def _smooth_amplitude(amplitude: NDArray[np.float64], valid: NDArray[np.bool_], 
         return cv2.filter2D(img, cv2.CV_64F, kern, borderType=cv2.BORDER_CONSTANT)
 
     m = valid.astype(np.float64)
-    h, w = valid.shape
-    mat = np.empty((h, w, k, k))
+    n = len(rows)
+    mat = np.empty((n, k, k))
     for a in range(k):
         for b in range(a, k):
-            mat[..., a, b] = mat[..., b, a] = filt(m, g * mono[a] * mono[b])
-    n_eff = mat[..., 0, 0]
-    ok = n_eff >= 0.5 * g.sum()  # enough valid neighbours for six coefficients
+            mat[:, a, b] = mat[:, b, a] = filt(m, g * mono[a] * mono[b])[rows, cols]
+    ok = mat[:, 0, 0] >= 0.5 * g.sum()  # enough valid neighbours for six coefficients
     mat[~ok] = np.eye(k)
     mat += 1e-9 * np.eye(k)
-    out = np.array(amplitude, dtype=np.float64, copy=True)
+    out = np.array(amplitude[:, rows, cols], dtype=np.float64, copy=True)
     for j in range(amplitude.shape[0]):
         with np.errstate(divide="ignore", invalid="ignore"):
             la = np.log(amplitude[j])
         good = valid & np.isfinite(la)
         la = np.where(good, la, 0.0)
-        rhs = np.stack([filt(la * good, g * mono[a]) for a in range(k)], -1)
+        rhs = np.stack([filt(la, g * mono[a])[rows, cols] for a in range(k)], -1)
         try:
-            coef = np.linalg.solve(mat, rhs[..., None])[..., 0, 0]
+            coef = np.linalg.solve(mat, rhs[..., None])[:, 0, 0]
         except np.linalg.LinAlgError:
             continue
         sm = np.exp(coef)
-        out[j] = np.where(ok & good & np.isfinite(sm), sm, amplitude[j])
+        keep = ok & good[rows, cols] & np.isfinite(sm)
+        out[j] = np.where(keep, sm, out[j])
     return out
 
 
@@ -312,7 +327,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         ``model_distance_m`` (ideal radial distance along the ray), ``model_path_m`` (ideal path
         ``|x - e| + |x|`` plus ``c * delay``), ``model_phase_rad`` (its wrapped phase at this
         frequency), ``distance_m`` (measured radial distance of this frequency, unwrapped with
-        the model), ``residual_m`` (measured minus ideal half path, m), ``neighbour_delta_m``,
+        the model, the known internal delay removed), ``residual_m`` (measured minus ideal half path, m), ``neighbour_delta_m``,
         ``emitter_x_m``, ``emitter_y_m``, ``emitter_z_m`` (as declared by camera.json), and the
         capture's conditions ``capture_distance_m`` (captures.csv ``distance_m``), ``tilt_x_deg``,
         ``tilt_y_deg``, ``temperature_c``, ``integration_time_us``, ``reflectivity``,
@@ -344,7 +359,16 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     scenes = _Scenes(mset, intr)
     spots = cam.illumination == "spots"
     if not spots:
-        fl_rows, fl_cols = _flood_pixels(intr.shape, max_points_per_frame)
+        # flood: the pipeline on a strided sub-image (pixels are processed independently, and
+        # the sub-image's intrinsics give every kept pixel its own ray): the same numbers as
+        # the full frame at the kept pixels, at a fraction of the cost
+        step, r0, c0 = _flood_grid(intr.shape, max_points_per_frame)
+        sub_device = dataclasses.replace(device, intrinsics=_strided_intrinsics(intr, step, r0, c0))
+        sub_shape = sub_device.intrinsics.shape
+        sub_r, sub_c = np.mgrid[0:sub_shape[0], 0:sub_shape[1]]
+        fl_rows = (r0 + step * sub_r).ravel()
+        fl_cols = (c0 + step * sub_c).ravel()
+        sub_r, sub_c = sub_r.ravel(), sub_c.ravel()
         fl_rays = intr.pixel_rays[fl_rows, fl_cols]
     parts: dict[str, list[NDArray]] = {}
     per_capture: list[int] = []
@@ -355,7 +379,11 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     for i in range(len(mset)):
         row = caps.iloc[i]
         raw = mset.frame(i)
-        result = process_frame(raw, device, config=config)
+        if spots:
+            result = process_frame(raw, device, config=config)
+        else:
+            raw = np.ascontiguousarray(raw[:, :, r0::step, c0::step][:, :, :sub_shape[0], :sub_shape[1]])
+            result = process_frame(raw, sub_device, config=config)
         scene, radial_map, nb_map = scenes.get(i, row)
         if spots:
             sel = np.flatnonzero(result.valid)
@@ -368,15 +396,18 @@ def points_table(source: Any, /, *, pipeline: Any = None,
             amp = np.asarray(result.amplitude_dn)[:, sel]
             amp_s = amp
         else:
-            keep = np.asarray(result.valid)[fl_rows, fl_cols]
+            valid = np.asarray(result.valid)
+            keep = valid[sub_r, sub_c]
             rows_i, cols_i = fl_rows[keep].astype(np.int64), fl_cols[keep].astype(np.int64)
+            sr, sc = sub_r[keep], sub_c[keep]
             u, v = cols_i.astype(np.float64), rows_i.astype(np.float64)
             rays = fl_rays[keep]
             t = radial_map[rows_i, cols_i]
-            phase = np.asarray(result.phase_rad)[:, rows_i, cols_i]
+            phase = np.asarray(result.phase_rad)[:, sr, sc]
             amp_full = np.asarray(result.amplitude_dn)
-            amp = amp_full[:, rows_i, cols_i]
-            amp_s = _smooth_amplitude(amp_full, np.asarray(result.valid))[:, rows_i, cols_i]
+            amp = amp_full[:, sr, sc]
+            amp_s = _smooth_amplitude(amp_full, valid, sr, sc)
+            sel = (sr, sc)
         ok = np.isfinite(t) & (t > 0) & np.all(np.isfinite(phase), axis=0) \
             & np.all(np.isfinite(amp) & (amp > 0), axis=0)
         rows_i, cols_i, u, v, rays, t = rows_i[ok], cols_i[ok], u[ok], v[ok], rays[ok], t[ok]
@@ -393,7 +424,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         # pipeline measured it (its own multi-frequency unwrapping): large global offsets
         # (temperature drift, delays) stay unwrapped, gross unwrapping errors of single points
         # cannot move a median
-        ref = _capture_offset_m(result, spots, sel if spots else (rows_i, cols_i), ok, path, e0,
+        ref = _capture_offset_m(result, spots, sel, ok, path, e0,
                                 SPEED_OF_LIGHT / (2.0 * freqs.min()) if len(freqs) == 1 else None)
         for j, f in enumerate(freqs):
             d_amb = SPEED_OF_LIGHT / (2.0 * f)
@@ -419,7 +450,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
             add("model_distance_m", t)
             add("model_path_m", path)
             add("model_phase_rad", np.mod(2.0 * np.pi * f * path / SPEED_OF_LIGHT, 2.0 * np.pi))
-            add("distance_m", bistatic_range(2.0 * meas_half, rays, e0))
+            add("distance_m", bistatic_range(2.0 * meas_half - delay_m, rays, e0))
             add("residual_m", meas_half - half)
             add("neighbour_delta_m", nb)
     n_total = sum(per_capture)
@@ -743,6 +774,7 @@ def absorb(matrix: NDArray[np.float64], weight: NDArray[np.float64],
 
 
 def _projector(labels: NDArray[np.int64], weight: NDArray[np.float64]):
+    """The weighted projection on the fixed offsets of ``labels`` (see :func:`absorb`)."""
     labels = np.asarray(labels, dtype=np.int64)
     ok = labels >= 0
     codes = np.full(labels.shape, -1, np.int64)
@@ -750,16 +782,24 @@ def _projector(labels: NDArray[np.int64], weight: NDArray[np.float64]):
         codes[ok] = pd.factorize(labels[ok])[0]
     g = int(codes.max()) + 1 if ok.any() else 0
     rows = np.flatnonzero(ok)
-    s = sparse.csr_matrix((weight[rows], (rows, codes[rows])), shape=(len(labels), g))
-    denom = np.asarray(s.multiply(s).sum(axis=0)).ravel()
+    c_ok = codes[rows]
+    w_ok = weight[rows]
+    denom = np.bincount(c_ok, weights=w_ok * w_ok, minlength=g)
     inv = np.where(denom > 0, 1.0 / np.maximum(denom, 1e-300), 0.0)
 
+    def coef(m: NDArray[np.float64]) -> NDArray[np.float64]:
+        out = np.empty((g, m.shape[1]))
+        for c in range(m.shape[1]):
+            out[:, c] = np.bincount(c_ok, weights=w_ok * m[rows, c], minlength=g)
+        return out * inv[:, None]
+
     def proj(m: NDArray[np.float64]) -> NDArray[np.float64]:
-        coef = (s.T @ m) * inv[:, None]
-        return s @ coef
+        out = np.zeros_like(m)
+        out[rows] = w_ok[:, None] * coef(m)[c_ok]
+        return out
 
     proj.n_groups = g  # type: ignore[attr-defined]
-    proj.coef = lambda m: (s.T @ m) * inv[:, None]  # type: ignore[attr-defined]
+    proj.coef = coef  # type: ignore[attr-defined]
     proj.codes = codes  # type: ignore[attr-defined]
     return proj
 

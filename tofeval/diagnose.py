@@ -38,6 +38,7 @@ Verdicts (the thresholds are calibrated per set):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -88,6 +89,7 @@ class CandidateScore:
     k: int = 0  # effective number of parameters it adds
     delta_chi2: float = 0.0
     hint: str = ""
+    covariates: tuple[str, ...] = ()
 
     def to_json(self) -> dict[str, Any]:
         return {"effect": self.effect,
@@ -173,34 +175,34 @@ def catalog_candidates(model_effects: Sequence[str], extra: Iterable[Any] = (), 
 # ------------------------------------------------------------------------------------------------
 
 class _Design:
-    """Standardised, base-absorbed design ``D = [base | candidate blocks]`` and its fold Grams."""
+    """Standardised, base-absorbed design ``D = [base | candidate blocks]`` and its fold Grams.
 
-    def __init__(self, y, base_cols, blocks, folds_of_row, n_folds):
+    Rows are sorted by fold, so that every fold is a contiguous slice (no copies).
+    """
+
+    def __init__(self, y, d, n_base, slices, fold_bounds):
         self.y = y
-        self.n_base = base_cols.shape[1]
-        self.blocks = blocks  # name -> slice in D
-        d = np.column_stack([base_cols, *[b for b in blocks.values()]]) if blocks else base_cols
-        self.slices = {}
-        start = self.n_base
-        for name, b in blocks.items():
-            self.slices[name] = slice(start, start + b.shape[1])
-            start += b.shape[1]
+        self.d = d
+        self.n_base = n_base
+        self.slices = slices  # name -> slice of D's columns
         self.p = d.shape[1]
+        n_folds = len(fold_bounds) - 1
         self.gram_f = np.zeros((n_folds, self.p, self.p))
         self.rhs_f = np.zeros((n_folds, self.p))
         self.ss_f = np.zeros(n_folds)
-        self.n_f = np.zeros(n_folds)
         for f in range(n_folds):
-            rows = folds_of_row == f
-            df = d[rows]
-            yf = y[rows]
+            a, b = fold_bounds[f], fold_bounds[f + 1]
+            df = d[a:b]
+            yf = y[a:b]
             self.gram_f[f] = df.T @ df
             self.rhs_f[f] = df.T @ yf
             self.ss_f[f] = float(yf @ yf)
-            self.n_f[f] = rows.sum()
         self.gram = self.gram_f.sum(axis=0)
         self.rhs = self.rhs_f.sum(axis=0)
         self.ss = float(self.ss_f.sum())
+
+    def block(self, name: str) -> NDArray[np.float64]:
+        return self.d[:, self.slices[name]]
 
     def cols(self, names: Sequence[str]) -> NDArray[np.intp]:
         idx = list(range(self.n_base))
@@ -372,57 +374,74 @@ def diagnose_points(points: pd.DataFrame, noise: NoiseFloor, model: Sequence[Eff
 
 def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, hold_fraction,
                      chain_fraction, false_alarm) -> Diagnosis:
-    base = compare_points(points, noise, model)
+    # rows sorted by held-out fold (whole conditions), so that folds are contiguous slices
+    groups = points["repeat_group"].to_numpy(np.int64)
     n = len(points)
+    n_cond = int(np.unique(groups).size)
+    n_folds = int(min(folds, n_cond)) if n_cond >= 3 else 1
+    fold = _fold_of_groups(groups, n_folds, seed) if n_folds > 1 else np.zeros(n, np.int64)
+    order = np.argsort(fold, kind="stable")
+    if np.any(order != np.arange(n)):
+        attrs = dict(points.attrs)
+        points = points.iloc[order].reset_index(drop=True)
+        points.attrs.update(attrs)
+        noise = dataclasses.replace(noise, sigma_m=noise.sigma_m[order], cells=noise.cells[order])
+        fold = fold[order]
+    fold_of_row = fold
+    fold_bounds = np.searchsorted(fold, np.arange(n_folds + 1))
+
+    base = compare_points(points, noise, model)
     w = 1.0 / noise.sigma_m
     # the model's terms linearised at its fitted parameters, and the residual they fit
     r = base.fit.target_m
-    y0 = r * w
     base_terms = base.fit.terms
-    base_dense = np.column_stack([t.columns for t in base_terms]) * w[:, None]
     base_labels = [t.labels for t in base_terms if t.labels is not None]
-    groups = points["repeat_group"].to_numpy(np.int64)
-    n_cond = int(np.unique(groups).size)
-    n_folds = int(min(folds, n_cond)) if n_cond >= 3 else 1
-    fold_of_row = (_fold_of_groups(groups, n_folds, seed) if n_folds > 1
-                   else np.zeros(n, np.int64))
 
     # candidate signatures
     scores: dict[str, CandidateScore] = {}
-    dense_blocks: dict[str, NDArray[np.float64]] = {}
     fe_terms: dict[str, Term] = {}
     cand_terms: dict[str, Term] = {}
+    dense_names: list[str] = []
     for eff in candidates:
-        sc = CandidateScore(eff.name, hint=getattr(eff, "separating_hint", ""))
+        sc = CandidateScore(eff.name, hint=getattr(eff, "separating_hint", ""),
+                            covariates=tuple(getattr(eff, "covariates", ())))
         try:
             sc.identifiable = bool(eff.identifiable(points))
         except (KeyError, ValueError, TypeError):
             sc.identifiable = False
+        scores[eff.name] = sc
         terms = effect_terms(points, [eff])
         if not terms:
             sc.rankable = False
-            scores[eff.name] = sc
             continue
         term = terms[0]
         cand_terms[eff.name] = term
         if term.labels is not None:
             fe_terms[eff.name] = term
         else:
-            dense_blocks[eff.name] = term.columns * w[:, None]
-        scores[eff.name] = sc
+            dense_names.append(eff.name)
 
-    # absorb the model's own fixed effects from everything
+    # one standardised matrix [y | base | candidate blocks], the model's fixed effects absorbed
+    widths = [1, sum(t.k for t in base_terms), *[cand_terms[nm].k for nm in dense_names]]
+    mat = np.empty((n, sum(widths)))
+    mat[:, 0] = r * w
+    col = 1
+    for t in base_terms:
+        mat[:, col:col + t.k] = t.columns * w[:, None]
+        col += t.k
+    slices = {}
+    for nm in dense_names:
+        k = cand_terms[nm].k
+        mat[:, col:col + k] = cand_terms[nm].columns * w[:, None]
+        slices[nm] = slice(col - 1, col - 1 + k)
+        col += k
     if base_labels:
-        mats = [y0[:, None], base_dense, *dense_blocks.values()]
-        widths = [m.shape[1] for m in mats]
-        before = np.column_stack(mats)
-        after = drop_absorbed(before, absorb(before, w, base_labels))
-        parts = np.split(after, np.cumsum(widths)[:-1], axis=1)
-        y, xb = parts[0][:, 0], parts[1]
-        dense_blocks = dict(zip(dense_blocks, parts[2:], strict=True))
-    else:
-        y, xb = y0, base_dense
-    design = _Design(y, xb, dense_blocks, fold_of_row, n_folds)
+        mat = drop_absorbed(mat, absorb(mat, w, base_labels))
+    y, d = mat[:, 0], mat[:, 1:]
+    n_base = widths[1]
+    xb = d[:, :n_base]
+    design = _Design(y, d, n_base, slices, fold_bounds)
+    dense_blocks = {nm: design.block(nm) for nm in dense_names}
     n_fe_base = sum(_n_labels(lab) for lab in base_labels)
 
     chi2_b, rank_b, beta_b = design.chi2([])
@@ -664,10 +683,20 @@ def _best_partner(ctx: _Ctx, top: CandidateScore, others: list[CandidateScore]):
 
 
 def _separating(a: CandidateScore, b: CandidateScore) -> str:
+    """The capture that would tell a from b: what each depends on varied with the other fixed."""
+    only_a = [c for c in a.covariates if c not in b.covariates]
+    only_b = [c for c in b.covariates if c not in a.covariates]
+    parts = []
+    if only_a and only_b:
+        parts.append(f"captures that vary {', '.join(only_a)} with {', '.join(only_b)} held fixed, "
+                     f"and the reverse (this set changes them together)")
+    elif only_a or only_b:
+        parts.append(f"captures that vary {', '.join(only_a or only_b)} alone")
     hints = [h for h in (a.hint, b.hint) if h]
     if hints:
-        return "; or ".join(hints)
-    return f"captures where what {a.effect} depends on varies while what {b.effect} depends on is fixed"
+        parts.append("for example " + "; or ".join(hints))
+    return "; ".join(parts) or (f"captures where what {a.effect} depends on varies while what "
+                                f"{b.effect} depends on is fixed")
 
 
 def _verdict(flagged, ranking, alpha, hold_fraction, chain_fraction, ctx: _Ctx, deps, p_global):

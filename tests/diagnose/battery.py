@@ -19,7 +19,8 @@ from tofeval.compare import noise_floor, nuisance_term, points_table
 from tofeval.config import CameraConfig, EffectsConfig, LightConfig, SpotsConfig, TofConfig
 from tofeval.simulate_set import DesignConfig, SetConfig, simulate_set
 
-WIDTH, HEIGHT = 40, 30
+WIDTH, HEIGHT = 32, 24  # flood sets
+SPOT_WIDTH, SPOT_HEIGHT = 64, 48  # spot sets: the 9 x 12 lattice 4.4 px apart
 #: a bright module (4 W): phase noise ~0.01-0.03 rad, so that even a 30-sigma wobble is a
 #: physically possible correlation waveform (harmonics well below the fundamental)
 OPTICAL_POWER_W = 4.0
@@ -36,8 +37,10 @@ UNIT = {
 BATTERY = tuple(UNIT)
 
 
-def model(kind: str = "flood", effects=("noise",), params=None, *, width=WIDTH, height=HEIGHT):
+def model(kind: str = "flood", effects=("noise",), params=None, *, width=None, height=None):
     """A small camera (the default optics scaled to ``width`` px) with the given effects."""
+    if width is None:
+        width, height = (SPOT_WIDTH, SPOT_HEIGHT) if kind == "spots" else (WIDTH, HEIGHT)
     cam = CameraConfig(width_px=width, height_px=height, fx_px=228.7 * width / 320,
                        fy_px=228.8 * width / 320, cx_px=(width - 1) / 2, cy_px=(height - 1) / 2)
     spots = SpotsConfig(rows=9, cols=12, pitch_x_deg=5.5, pitch_y_deg=5.5, divergence_deg=0.8)

@@ -58,10 +58,19 @@ class Wobble(Effect):
         key = "model_phase_rad" if "model_phase_rad" in points else "phase_rad"
         phase = np.asarray(points[key], dtype=np.float64)
         scale = SPEED_OF_LIGHT / (4 * np.pi * np.asarray(points["frequency_hz"], dtype=np.float64))
-        cols = []
-        for k in self.orders:
-            cols += [scale * np.sin(k * phase), scale * np.cos(k * phase)]
-        return per_frequency(points, np.column_stack(cols))
+        cols = np.empty((len(phase), 2 * len(self.orders)))
+        step = np.exp(4j * phase)  # orders are multiples of 4: powers by recurrence
+        z = np.ones_like(step)
+        k_now = 0
+        for i, k in enumerate(self.orders):
+            while k_now < k:
+                z *= step
+                k_now += 4
+            if k_now != k:  # an order that is not a multiple of 4 (a subclass)
+                z = np.exp(1j * k * phase)
+            cols[:, 2 * i] = scale * z.imag
+            cols[:, 2 * i + 1] = scale * z.real
+        return per_frequency(points, cols)
 
     def parameters_from_fit(self, coef):
         coef = np.atleast_1d(np.asarray(coef, dtype=np.float64))
