@@ -7,7 +7,8 @@ typo anywhere is a one-line error naming the dotted key)::
     [model]        a camera model (a ``TofConfig`` table: camera, light, sensor, exposure,
                    effects, pipeline); ``base = "file.toml"`` inside it starts from that file
                    (relative to the experiment file) and the rest of the table overrides it.
-                   ``model = "file.toml"`` (a string) uses the file as it is.
+                   ``model = "file.toml"`` (a string) uses the file as it is. The file may also be another
+                   experiment file: its ``[model]`` is taken.
     [sweep]        the wall distances, frames averaged per distance, the module temperature
     [calibration]  the paper's Section 3.2 steps run before the sweep: wobble, temperature
     [analysis]     accuracy threshold, validity rule, gross-error size
@@ -194,8 +195,9 @@ class MechanismConfig(Section):
         "same field as the model's")
     doe_efficiencies: tuple[Annotated[float, Field(gt=0, le=1)], ...] = Field(
         (), description="extra variants: the model's lattice at these DOE efficiencies")
-    reference_distance_m: Positive = Field(
-        1.0, description="G is measured here from noise-free amplitudes at equal t_int")
+    refine_rounds: int = Field(
+        1, ge=0, le=4, description="bisection rounds between each variant's last passing and "
+        "first failing distance (each halves the range's uncertainty)")
 
     @model_validator(mode="after")
     def _grids(self) -> MechanismConfig:
@@ -241,12 +243,13 @@ def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _resolve_model(data: dict[str, Any], source: Path) -> dict[str, Any]:
-    """Replace ``model = "file"`` / ``[model] base = "file"`` by the file's table."""
+def _resolve_model(data: dict[str, Any], source: Path, depth: int = 0) -> dict[str, Any]:
+    """Replace ``model = "file"`` / ``[model] base = "file"`` by the file's table, overridden.
+
+    The file is a camera model, or an experiment file whose ``[model]`` is taken (resolved in
+    turn, at most 4 files deep).
+    """
     model = data.get("model")
-    if model is None:
-        return data
-    base_name = None
     if isinstance(model, str):
         base_name, rest = model, {}
     elif isinstance(model, dict) and "base" in model:
@@ -255,10 +258,16 @@ def _resolve_model(data: dict[str, Any], source: Path) -> dict[str, Any]:
             raise InputError(source, "model.base", f"must be a file name (got {base_name!r})")
     else:
         return data
+    if depth >= 4:
+        raise InputError(source, "model.base", "model files nested more than 4 deep")
     path = Path(base_name)
     if not path.is_absolute():
         path = source.parent / path
     base = read_toml(path)
+    if isinstance(base.get("experiment"), dict):
+        base = _resolve_model({"model": base.get("model", {})}, path, depth + 1)["model"]
+    if not isinstance(base, dict):
+        raise InputError(path, "model", "is not a table")
     return {**data, "model": _deep_merge(base, rest)}
 
 
@@ -278,7 +287,7 @@ def load_experiment(path: str | Path) -> ExperimentConfig:
 
 def dump_experiment(config: ExperimentConfig) -> str:
     """TOML of the resolved experiment: the model in full, every default spelled out."""
-    return dump_config(config)
+    return dump_config(config, comments=False)
 
 
 __all__ = [

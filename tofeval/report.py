@@ -78,15 +78,22 @@ class Report:
     intro: str = ""
     sections: list[ReportSection] = field(default_factory=list)
     run_seconds: float | None = None
+    cpu_seconds: float | None = None
+    stage_seconds: dict[str, float] = field(default_factory=dict)
     workers: int | None = None
 
     def footer(self) -> str:
         parts = []
         if self.run_seconds is not None:
             parts.append(f"run time {self.run_seconds:.1f} s")
+        if self.cpu_seconds is not None:
+            parts.append(f"CPU {self.cpu_seconds:.1f} s (this process and its workers)")
         if self.workers is not None:
             parts.append(f"{self.workers} worker{'s' if self.workers != 1 else ''}")
-        return ", ".join(parts)
+        if self.stage_seconds:
+            parts.append("stages: " + ", ".join(f"{k} {v:.1f} s"
+                                                 for k, v in self.stage_seconds.items()))
+        return "; ".join(parts)
 
 
 # ---- tables ----------------------------------------------------------------------------------

@@ -288,6 +288,7 @@ class RunContext:
     progress: Progress = field(default_factory=NoProgress)
     reuse_finished: bool = False  # --resume: take a stage's finished tasks from the store
     stages_run: list[str] = field(default_factory=list)
+    stage_seconds: dict[str, float] = field(default_factory=dict)  # wall time per stage
 
     def map(self, stage: str, fn: TaskFn, params: Sequence[dict[str, Any]], *,
             shared: Any = None, json_results: bool = True) -> list[Any]:
@@ -296,6 +297,9 @@ class RunContext:
         ``json_results``: the results are JSON-able dicts, normalised by a JSON round trip and
         written to the task store; ``False`` for array results (kept in memory only).
         """
+        import time
+
+        t0 = time.perf_counter()
         if stage in self.stages_run:
             msg = f"stage {stage!r} run twice (its seeds would repeat)"
             raise ValueError(msg)
@@ -324,6 +328,7 @@ class RunContext:
                                     [seeds[i] for i in todo], on_result=finished)
         for i, r in zip(todo, results, strict=True):
             out[i] = json.loads(canonical_json(r)) if json_results else r
+        self.stage_seconds[stage] = time.perf_counter() - t0
         return out
 
 
@@ -443,6 +448,15 @@ def write_outputs(folder: Path, out: StudyOutput, *, dpi: int) -> None:
                                         encoding="utf-8")
 
 
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process and its reaped children (the workers)."""
+    import resource
+
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = None,
                    progress: Progress | None = None, now: _dt.datetime | None = None,
                    keep_partial: bool = False) -> Path:
@@ -476,8 +490,12 @@ def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = N
         ctx = RunContext(seed=config.experiment.seed, executor=executor, store=store,
                          progress=progress)
         t0 = time.perf_counter()
+        cpu0 = _cpu_seconds()
         out = study_module(config.experiment.kind).run(config, ctx)
+        executor.close()  # reap the workers so that their CPU time is counted
         out.report.run_seconds = time.perf_counter() - t0
+        out.report.cpu_seconds = _cpu_seconds() - cpu0
+        out.report.stage_seconds = dict(ctx.stage_seconds)
         out.report.workers = executor.workers
         write_outputs(partial, out, dpi=config.outputs.figure_dpi)
         final = _rename_into_place(partial, parent, stamp)

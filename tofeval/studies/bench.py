@@ -266,8 +266,9 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
                  seed: np.random.SeedSequence) -> dict[str, Any]:
     """The wall at one distance: automatic exposure, N frames, the full pipeline, the figures.
 
-    ``params``: ``system``, ``distance_m``, ``frames``, ``temperature_c``, ``reflectivity``,
-    ``ambient_w_m2``. Every frame is processed with the calibration at the module temperature.
+    ``params``: ``system`` (the key of the camera model in ``shared.models``; its light kind
+    decides flood or spot processing), ``distance_m``, ``frames``, ``temperature_c``,
+    ``reflectivity``, ``ambient_w_m2``. Every frame is processed with the calibration at the module temperature.
     A point's error is its measured minus true radial distance along its own ray (the truth is
     the wall's hit along that ray); a point enters the average when valid in at least
     ``analysis.min_valid_fraction`` of the frames, and its error is averaged over its valid
@@ -279,8 +280,8 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
 
     from tofeval.processing import process_frame, radial_errors
 
-    system = params["system"]
-    config = shared.models[system]
+    config = shared.models[params["system"]]
+    system = config.light.kind
     analysis = shared.analysis
     sim = simulator(config)
     device = Device.from_config(config)
@@ -295,11 +296,19 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
     rngs = [np.random.default_rng(s) for s in seed.spawn(n_frames)]
     frames, spot_truth = repeated_frames(sim, cond, rngs)
     scene = Plane(d)
+    if system == "spots":
+        inside = spot_truth.in_image(sim.intrinsics, margin_px=config.pipeline.border_px)
+        half_path = 0.5 * spot_truth.path_m[inside]
+    else:
+        from tofeval.scene import ground_truth
+
+        pts = ground_truth(scene, sim.intrinsics).points.reshape(-1, 3)
+        half_path = 0.5 * (np.linalg.norm(pts - device.emitter, axis=1)
+                           + np.linalg.norm(pts, axis=1))
 
     errors, amps = [], []
     n_spurious = 0
     if system == "spots":
-        inside = spot_truth.in_image(sim.intrinsics, margin_px=config.pipeline.border_px)
         true_u, true_v = spot_truth.u[inside], spot_truth.v[inside]
         n_expected = int(inside.sum())
     else:
@@ -339,7 +348,8 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
     n_samples = 4 * len(config.sensor.frequencies_hz)
     t = exposure.integration_time_s
     return {
-        "system": system,
+        "system": params["system"],
+        "light": system,
         "distance_m": d,
         "mean_error_m": trueness(per_point),
         "std_m": precision(kept_stack, axis=0) if n_frames >= 2 else float("nan"),
@@ -359,7 +369,10 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
         "points_kept": int(kept.sum()),
         "points_per_frame": float(np.isfinite(err_stack).sum() / n_frames),
         "gross_error_fraction": float(gross.mean()) if observed.size else float("nan"),
+        "gross_errors": int(gross.sum()),
+        "gross_errors_positive": int((observed[gross] > 0).sum()),
         "spurious_per_frame": n_spurious / n_frames,
+        "max_half_path_m": float(np.nanmax(half_path)) if half_path.size else float("nan"),
         "frames": n_frames,
         "temperature_c": cond.temperature_c,
     }

@@ -58,9 +58,19 @@ class SceneSpec(Section):
         default_factory=dict, description="builder keywords (m) except the swept distance")
 
     @model_validator(mode="after")
-    def _no_distance(self) -> SceneSpec:
+    def _known_params(self) -> SceneSpec:
+        import inspect
+
+        from tofeval import scenes
+
         if DISTANCE_KEY[self.kind] in self.params:
             msg = f"{DISTANCE_KEY[self.kind]} is swept by multipath.distances_m, not a parameter"
+            raise ValueError(msg)
+        known = set(inspect.signature(getattr(scenes, self.kind)).parameters)
+        unknown = sorted(set(self.params) - known)
+        if unknown:
+            msg = (f"unknown parameter(s) {unknown} of scene kind {self.kind!r} "
+                   f"(known: {', '.join(sorted(known - {DISTANCE_KEY[self.kind]}))})")
             raise ValueError(msg)
         return self
 

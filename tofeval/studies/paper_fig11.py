@@ -146,6 +146,10 @@ def run(config: ExperimentConfig, ctx: RunContext) -> StudyOutput:
             df = sweep_frame(rows + ctx.map("sweep.extension", measure_wall, more, shared=shared))
     summary = summarize(df, config)
     summary["extended_systems"] = extended
+    paper_range = df[df.distance_m <= config.sweep.distance_stop_m + 1e-9]
+    summary["gross_errors"] = {
+        s: {"count": int(g["gross_errors"].sum()), "positive": int(g["gross_errors_positive"].sum())}
+        for s, g in paper_range.groupby("system", sort=True)}
     results = {
         "experiment": config.experiment.name,
         "kind": config.experiment.kind,
@@ -368,13 +372,23 @@ def difference_text(summary: dict[str, Any], comparison: pd.DataFrame,
                    + (f" [{rec.note}]" if rec.note else "") + f"; driven by {rec.driven_by}.")
     col = _metric_column(config)
     sm = summary["range_at_accuracy_by_metric"]
-    out.append(
-        f"- the range is read from `{col}`. By the points' signed mean error (trueness, "
-        "`mean_error_m`) the ranges would be "
-        + ", ".join(f"{s} {_fmt(v, ' m')}" for s, v in sorted(sm["mean_error_m"].items()))
-        + ": wrong unwrapping pairs with 100/80 MHz (5:4) jump by one wrap up or down with "
-        "equal probability between 1.9 m and 4.5 m, so they cancel in a signed mean; they show "
-        "in the RMS, the single-frame std, the gross-error fraction and the mean |error|.")
+    text = (f"- the range is read from `{col}`. By the points' signed mean error (trueness, "
+            "`mean_error_m`) the ranges would be "
+            + ", ".join(f"{s} {_fmt(v, ' m')}" for s, v in sorted(sm["mean_error_m"].items())))
+    g = summary.get("gross_errors", {})
+    if g.get("flood", {}).get("count"):
+        f = g["flood"]
+        up = f["positive"] / f["count"]
+        text += (f". Within the paper's sweep the flood made {f['count']} gross errors (a wrong "
+                 f"unwrapping pair, |error| > {config.analysis.gross_error_m:g} m, one wrap of "
+                 f"~1.5 m), {100 * up:.0f} % of them up and {100 * (1 - up):.0f} % down. They "
+                 "are rare (see the gross-error fraction) and of both signs, so they move the "
+                 "signed mean by (fraction) x (up - down) x 1.5 m, a fraction of a millimetre; "
+                 f"but each puts ~1.5 m / {config.sweep.frames_per_distance} into its point's "
+                 "average, which the RMS squares. The paper's statement that the flood's error "
+                 "rises fast beyond ~2.8 m as the return light fails is reproduced by the RMS "
+                 "of the averaged points (noise / sqrt(N), then the wraps), not by a signed mean")
+    out.append(text + ".")
     return "\n".join(out)
 
 
@@ -387,8 +401,10 @@ def calibration_text(cal: dict[str, Any]) -> str:
             + ", ".join(f"{f / 1e6:g} MHz {1e3 * b:.1f} -> {1e3 * a:.2f} mm" for f, b, a in
                         zip(w["frequencies_hz"], w["peak_to_peak_before_m"],
                             w["peak_to_peak_after_m"], strict=True))
-            + f" (median over pixels, on the calibration frames); {w['empty_pixels']} pixels "
-            f"without a table, {w['thin_pixels']} thin")
+            + f" (median over pixels of each pixel's range on the single calibration frames: "
+            f"their noise included); {w['empty_pixels']} pixels without a table, "
+            f"{w['thin_pixels']} thin. The check that counts is the sweep's signed mean error, "
+            "the same wobble at every pixel")
     t = cal.get("temperature")
     if t:
         truth = t.get("model_k_t_m_per_c")

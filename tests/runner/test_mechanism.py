@@ -1,0 +1,61 @@
+"""The mechanism study on the tiny module: G scales with the DOE efficiency, power ratio = G."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from tofeval.experiment import parse_experiment
+from tofeval.runner import run_experiment
+from tofeval.studies.mechanism import variant_models
+
+from .conftest import FIXED_NOW, tiny_experiment_data
+
+
+@pytest.fixture(scope="module")
+def mechanism_run(tmp_path_factory):
+    data = tiny_experiment_data(calibrate=False, frames=2, distances=(0.4, 1.0, 1.6),
+                                name="tiny-mechanism")
+    data["experiment"]["kind"] = "mechanism"
+    data["mechanism"] = {"spot_grids": [[5, 6], [9, 12]], "doe_efficiencies": [0.4],
+                         "refine_rounds": 1}
+    exp = parse_experiment(data, "tiny-mechanism")
+    folder = run_experiment(exp, tmp_path_factory.mktemp("mech"), now=FIXED_NOW)
+    return exp, folder, json.loads((folder / "results.json").read_text())
+
+
+def test_variants_keep_the_lattice_extent():
+    exp = parse_experiment(tiny_experiment_data(), "tiny")
+    exp = exp.model_copy(update={"experiment": exp.experiment.model_copy(
+        update={"kind": "mechanism"})})
+    from tofeval.experiment import MechanismConfig
+
+    exp = exp.model_copy(update={"mechanism": MechanismConfig(spot_grids=((5, 6),),
+                                                               doe_efficiencies=(0.5,))})
+    v = variant_models(exp)
+    base = exp.model.light.spots
+    small = v["5x6 eta 0.80"].light.spots
+    # (cols - 1) sin(pitch) is the lattice's half-extent in direction sines (times 2)
+    assert (small.cols - 1) * math.sin(math.radians(small.pitch_x_deg)) == pytest.approx(
+        (base.cols - 1) * math.sin(math.radians(base.pitch_x_deg)))
+    assert v["9x12 eta 0.50"].light.spots.doe_efficiency == 0.5
+    assert all(m.light.kind == "spots" for m in v.values())
+
+
+def test_gain_scales_with_doe_efficiency_and_sets_the_power_ratio(mechanism_run):
+    _, folder, res = mechanism_run
+    cols = res["variants"]  # one list per column
+    var = {name: {k: cols[k][i] for k in cols} for i, name in enumerate(cols["variant"])}
+    g_full = var["9x12 eta 0.80"]["concentration_gain"]
+    g_half = var["9x12 eta 0.40"]["concentration_gain"]
+    assert g_half / g_full == pytest.approx(0.4 / 0.8, rel=1e-9)  # every spot scales by eta
+    assert var["5x6 eta 0.80"]["concentration_gain"] > 2 * g_full  # fewer, brighter spots
+    for v in var.values():
+        if math.isfinite(v["power_ratio"]):
+            assert v["power_ratio"] == pytest.approx(v["concentration_gain"], rel=0.02)
+    assert res["summary"]["power_ratio_slope"] == pytest.approx(1.0, abs=0.02)
+    assert var["5x6 eta 0.80"]["points_per_frame"] < var["9x12 eta 0.80"]["points_per_frame"]
+    for f in ("ratios.png", "resolution.png", "variants.csv", "report.html"):
+        assert (folder / f).is_file()
