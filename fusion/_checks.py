@@ -51,7 +51,7 @@ def as_clouds(clouds: Sequence[ArrayLike], name: str = "clouds") -> list[NDArray
 
 
 def as_pose(pose: ArrayLike, name: str, *, atol: float = 1e-6) -> NDArray[np.float64]:
-    """Check a 4x4 rigid transform: finite, rotation block orthonormal with det +1, last row 0 0 0 1."""
+    """Check a 4x4 rigid transform: finite, orthonormal rotation with det +1, last row 0 0 0 1."""
     arr = np.asarray(pose, dtype=np.float64)
     if arr.shape != (4, 4):
         msg = f"{name} must be a 4x4 matrix, got shape {arr.shape}"
@@ -65,7 +65,7 @@ def as_pose(pose: ArrayLike, name: str, *, atol: float = 1e-6) -> NDArray[np.flo
         or np.linalg.det(rot) < 0
         or not np.allclose(arr[3], [0.0, 0.0, 0.0, 1.0], atol=atol)
     ):
-        msg = f"{name} is not a rigid transform (orthonormal rotation, last row 0 0 0 1): {_show(arr)}"
+        msg = f"{name} is not a rigid transform (rotation, last row 0 0 0 1): {_show(arr)}"
         raise ValueError(msg)
     return arr
 

@@ -98,8 +98,19 @@ def fit_sphere(
     return centre, radius, rms
 
 
-def fit_plane(points: ArrayLike, /) -> tuple[NDArray[np.float64], float, float]:
+def fit_plane(
+    points: ArrayLike, /, *, inlier_sigmas: float | None = 3.0
+) -> tuple[NDArray[np.float64], float, float]:
     """Least-squares plane ``n . x = d`` through points, the normal turned towards the origin.
+
+    Parameters
+    ----------
+    points : array_like of shape (N, 3)
+        Points of a plane target, in m (non-finite rows ignored).
+    inlier_sigmas : float or None
+        Refit on the points within this many robust sigmas (1.4826 x median absolute residual)
+        until the inlier set settles, so that the target's edges and a stray background point do
+        not tilt the plane; ``None`` for a plain total-least-squares fit.
 
     Returns
     -------
@@ -108,19 +119,29 @@ def fit_plane(points: ArrayLike, /) -> tuple[NDArray[np.float64], float, float]:
     offset_m : float
         ``d`` in m.
     rms_m : float
-        RMS distance of the points to the plane.
+        RMS distance of the inlier points to the plane.
     """
     pts = as_cloud(points, "points")
     if pts.shape[0] < 3:
         msg = f"points must hold at least 3 finite points to fit a plane, got {pts.shape[0]}"
         raise ValueError(msg)
-    centre = pts.mean(axis=0)
-    _, sv, vt = np.linalg.svd(pts - centre, full_matrices=False)
-    normal = vt[2]
+    keep = np.ones(pts.shape[0], dtype=bool)
+    for _ in range(10):
+        centre = pts[keep].mean(axis=0)
+        _, _, vt = np.linalg.svd(pts[keep] - centre, full_matrices=False)
+        normal = vt[2]
+        resid = (pts - centre) @ normal
+        if inlier_sigmas is None:
+            break
+        sigma = 1.4826 * float(np.median(np.abs(resid[keep])))
+        new = np.abs(resid) <= inlier_sigmas * max(sigma, 1e-12)
+        if new.sum() < 3 or np.array_equal(new, keep):
+            break
+        keep = new
     d = float(normal @ centre)
     if d > 0:
         normal, d = -normal, -d
-    rms = float(sv[2] / np.sqrt(pts.shape[0]))
+    rms = float(np.sqrt(np.mean(resid[keep] ** 2)))
     return normal, d, rms
 
 
@@ -309,7 +330,7 @@ def axis_from_sphere_captures(
     mode: Mode = "object_on_turntable",
     axis_hint: ArrayLike | None = None,
 ) -> AxisCalibration:
-    """Rotation axis from captures of a sphere on the stage (fit a sphere per capture, then a circle).
+    """Rotation axis from captures of a sphere on the stage (a sphere per capture, then a circle).
 
     Parameters
     ----------
@@ -329,7 +350,9 @@ def axis_from_sphere_captures(
     if len(captures) < 3:
         msg = f"captures must hold at least 3 captures, got {len(captures)}"
         raise ValueError(msg)
-    fits = [fit_sphere(as_cloud(c, f"captures[{i}]"), radius_m=radius_m) for i, c in enumerate(captures)]
+    fits = [
+        fit_sphere(as_cloud(c, f"captures[{i}]"), radius_m=radius_m) for i, c in enumerate(captures)
+    ]
     centres = np.stack([f[0] for f in fits])
     calib = axis_from_sphere_centres(centres, angles_deg=angles_deg, mode=mode, axis_hint=axis_hint)
     return AxisCalibration(**{**calib.__dict__, "target_rms_m": np.array([f[2] for f in fits])})

@@ -46,9 +46,7 @@ def transform(points: ArrayLike, pose: ArrayLike, /) -> NDArray[np.float64]:
     return pts @ t[:3, :3].T + t[:3, 3]
 
 
-def to_open3d(
-    points: ArrayLike, /, *, normals: ArrayLike | None = None
-) -> o3d.geometry.PointCloud:
+def to_open3d(points: ArrayLike, /, *, normals: ArrayLike | None = None) -> o3d.geometry.PointCloud:
     """Wrap an (N, 3) array (and optional (N, 3) normals) as an ``open3d.geometry.PointCloud``."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
@@ -72,7 +70,7 @@ def voxel_average(
     Parameters
     ----------
     points : array_like of shape (N, 3)
-        Finite points in m.
+        Points in m; rows with a non-finite coordinate (spots without signal) are left out.
     voxel_m : float
         Voxel edge in m (> 0). Voxels are aligned on the origin: voxel index ``floor(x / voxel_m)``.
 
@@ -90,6 +88,7 @@ def voxel_average(
     if not (np.isfinite(voxel_m) and voxel_m > 0):
         msg = f"voxel_m must be a finite length > 0 in m, got {voxel_m!r}"
         raise ValueError(msg)
+    pts = pts[np.isfinite(pts).all(axis=1)]
     averaged, counts, _ = _voxel_average(pts, voxel_m)
     return averaged, counts
 
@@ -208,7 +207,9 @@ def merge(
         raise ValueError(msg)
 
     pts = np.concatenate([transform(c, t) for c, t in zip(checked, pose_arr, strict=True)])
-    capture = np.concatenate([np.full(c.shape[0], i, dtype=np.int64) for i, c in enumerate(checked)])
+    capture = np.concatenate(
+        [np.full(c.shape[0], i, dtype=np.int64) for i, c in enumerate(checked)]
+    )
     n_input = pts.shape[0]
     if voxel_m is None:
         counts = np.ones(n_input, dtype=np.int64)

@@ -54,7 +54,7 @@ def median_spacing_m(clouds: Sequence[ArrayLike], /) -> float:
         d, _ = cKDTree(pts).query(pts, k=2)
         spacings.append(float(np.median(d[:, 1])))
     if not spacings or not np.isfinite(spacings).all() or max(spacings) <= 0:
-        msg = "clouds: cannot estimate a point spacing (every capture has fewer than 2 distinct points)"
+        msg = "clouds: cannot estimate a point spacing (no capture has 2 distinct points)"
         raise ValueError(msg)
     return float(np.median(spacings))
 
@@ -178,7 +178,9 @@ class Registration(abc.ABC):
             **{**result.__dict__, "time_s": elapsed, "cpu_time_s": cpu, "backend": self.name}
         )
         if not result.converged:
-            warnings.warn(FusionWarning(f"{self.name}: not converged: {result.message}"), stacklevel=2)
+            warnings.warn(
+                FusionWarning(f"{self.name}: not converged: {result.message}"), stacklevel=2
+            )
         return result
 
     @abc.abstractmethod
@@ -189,7 +191,7 @@ class Registration(abc.ABC):
         stage: RotationStage | None,
         angles_deg: NDArray[np.float64] | None,
     ) -> RegistrationResult:
-        """Back-end work on checked input; ``time_s`` and ``backend`` are filled in by the caller."""
+        """Back-end work on checked input; the caller fills in ``time_s`` and ``backend``."""
 
 
 def _kernel(kind: Kernel, scale_m: float) -> Any:
@@ -291,7 +293,10 @@ def register_pair(
     src = as_cloud(source, "source")
     tgt = as_cloud(target, "target")
     t0 = np.eye(4) if init is None else as_pose(init, "init")
-    for name, value in (("correspondence_factor", correspondence_factor), ("min_fitness", min_fitness)):
+    for name, value in (
+        ("correspondence_factor", correspondence_factor),
+        ("min_fitness", min_fitness),
+    ):
         if not (np.isfinite(value) and value > 0):
             msg = f"{name} must be finite and > 0, got {value!r}"
             raise ValueError(msg)
@@ -319,8 +324,9 @@ def register_pair(
         # convergence check: one more pass at the last level must not move the source
         check = _reg.registration_icp(a, b, max_corr, transformation, estimation, criteria)
     moved = float(
-        np.abs(transform(src, np.asarray(check.transformation)) - transform(src, transformation))
-        .max(initial=0.0)
+        np.abs(
+            transform(src, np.asarray(check.transformation)) - transform(src, transformation)
+        ).max(initial=0.0)
     )
     fitness, rmse = float(result.fitness), float(result.inlier_rmse)
     converged = fitness >= min_fitness and moved <= tol
@@ -346,7 +352,7 @@ class Open3DMultiway(Registration):
 
     Every capture is paired with its next ``neighbours`` captures (and, with ``loop_closure``,
     the last ones with the first ones); each pair runs point-to-plane ICP with a robust kernel from
-    the prior relative pose. The pairs become edges of an ``open3d.pipelines.registration.PoseGraph``
+    the prior relative pose. The pairs become edges of a ``PoseGraph``
     (successive captures as odometry edges, the others as uncertain loop-closure edges) that
     ``global_optimization`` with Levenberg-Marquardt solves, capture 0 fixed at its prior pose.
 
@@ -354,7 +360,7 @@ class Open3DMultiway(Registration):
     ----------
     max_correspondence_m : float, optional
         ICP correspondence distance; default 1.5 x the median spot spacing (sparse captures need a
-        distance of about one spacing, since the nearest spot of the other capture can lie that far).
+        distance of about one spacing: the nearest spot of the other capture can lie that far).
     normal_radius_m : float, optional
         Radius of the normal estimation; default 2.5 x the spacing.
     kernel : {"tukey", "huber", "none"}
@@ -423,7 +429,9 @@ class Open3DMultiway(Registration):
     ) -> RegistrationResult:
         n = len(clouds)
         if n == 1:
-            return RegistrationResult(prior.copy(), True, 1.0, 0.0, 0, 0.0, self.name, "one capture")
+            return RegistrationResult(
+                prior.copy(), True, 1.0, 0.0, 0, 0.0, self.name, "one capture"
+            )
         spacing = median_spacing_m(clouds)
         max_corr = self.max_correspondence_m or 1.5 * spacing
         radius = self.normal_radius_m or 2.5 * spacing
@@ -444,9 +452,7 @@ class Open3DMultiway(Registration):
                 icp = _reg.registration_icp(pcs[i], pcs[j], max_corr, init, estimation, criteria)
                 t_ij = np.asarray(icp.transformation).copy()
                 info = _reg.get_information_matrix_from_point_clouds(pcs[i], pcs[j], max_corr, t_ij)
-                graph.edges.append(
-                    _reg.PoseGraphEdge(i, j, t_ij, info, uncertain=(j != i + 1))
-                )
+                graph.edges.append(_reg.PoseGraphEdge(i, j, t_ij, info, uncertain=(j != i + 1)))
                 pair_fitness[(i, j)] = float(icp.fitness)
                 pair_rmse[(i, j)] = float(icp.inlier_rmse)
             option = _reg.GlobalOptimizationOption(

@@ -120,7 +120,7 @@ class RotationStage:
 
     @property
     def sign(self) -> float:
-        """+1 for ``camera_on_stage``, -1 for ``object_on_turntable`` (sign of the pose rotation)."""
+        """Sign of the pose rotation: +1 ``camera_on_stage``, -1 ``object_on_turntable``."""
         return 1.0 if self.mode == "camera_on_stage" else -1.0
 
     def poses(self, angles_deg: ArrayLike, /) -> NDArray[np.float64]:

@@ -50,7 +50,13 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from .registration import Registration, RegistrationResult, median_spacing_m
-from .stage import Mode, RotationStage, _perpendicular_basis, fit_stage_to_poses, rotation_about_axis
+from .stage import (
+    Mode,
+    RotationStage,
+    _perpendicular_basis,
+    fit_stage_to_poses,
+    rotation_about_axis,
+)
 
 __all__ = ["StageConstrained", "capture_normals"]
 
@@ -98,9 +104,7 @@ def capture_normals(
     vals, vecs = np.linalg.eigh(cov)
     with np.errstate(divide="ignore", invalid="ignore"):
         good = (
-            (count >= 3)
-            & (vals[:, 0] <= planarity * vals[:, 1])
-            & (vals[:, 1] > 0.01 * vals[:, 2])
+            (count >= 3) & (vals[:, 0] <= planarity * vals[:, 1]) & (vals[:, 1] > 0.01 * vals[:, 2])
         )
     out[good] = vecs[good, :, 0]
     return out
@@ -132,8 +136,8 @@ def _robust_gauss_newton(
     *,
     loss: str,
     f_scale: float,
-    max_iterations: int = 15,
-    ftol: float = 1e-8,
+    max_iterations: int = 10,
+    ftol: float = 1e-6,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], int]:
     """Levenberg-Marquardt on the robust cost ``0.5 f^2 sum rho((r/f)^2)`` (IRLS weights).
 
@@ -262,7 +266,7 @@ class _PairProblem:
 
     - angles: ``dX/dtheta = s a x (X - p)`` and ``dn/dtheta = s a x n`` give
       ``dr/dtheta_s = s a . L = -dr/dtheta_k`` (turning both ends together changes nothing);
-    - axis point ``p += t u``: ``dX/dt = q``, the normal does not change: ``dr/dt = n . (q_s - q_k)``;
+    - axis point ``p += t u``: ``dX/dt = q``, normals do not change: ``dr/dt = n . (q_s - q_k)``;
     - axis tilt ``a -> Rot(e u) a`` (this conjugates ``R``): ``dX/de = q x (X - p)`` and
       ``dn/de = q x n``, which reduce to ``dr/de = (q_s - q_k) . L`` (exact at zero tilt from the
       prior axis, first order in that tilt otherwise: that only affects the step, not the
@@ -408,7 +412,11 @@ class StageConstrained(Registration):
             raise ValueError(msg)
         if max_correspondence_m is not None:
             dists = np.atleast_1d(np.asarray(max_correspondence_m, dtype=np.float64))
-            if dists.ndim != 1 or dists.size == 0 or not (np.isfinite(dists).all() and (dists > 0).all()):
+            if (
+                dists.ndim != 1
+                or dists.size == 0
+                or not (np.isfinite(dists).all() and (dists > 0).all())
+            ):
                 msg = (
                     "max_correspondence_m must be > 0 (one value or a sequence), "
                     f"got {max_correspondence_m!r}"
@@ -459,7 +467,9 @@ class StageConstrained(Registration):
     ) -> RegistrationResult:
         n = len(clouds)
         if n == 1:
-            return RegistrationResult(prior.copy(), True, 1.0, 0.0, 0, 0.0, self.name, "one capture")
+            return RegistrationResult(
+                prior.copy(), True, 1.0, 0.0, 0, 0.0, self.name, "one capture"
+            )
         if stage is None:
             fit = fit_stage_to_poses(prior, mode=self.mode)
             stage, angles_deg = fit.stage, fit.angles_deg
@@ -482,11 +492,15 @@ class StageConstrained(Registration):
         pts = np.concatenate(clouds)
         normals_local = np.concatenate(
             [
-                capture_normals(c, neighbours=self.neighbours, radius_m=radius, planarity=self.planarity)
+                capture_normals(
+                    c, neighbours=self.neighbours, radius_m=radius, planarity=self.planarity
+                )
                 for c in clouds
             ]
         )
-        labels = np.concatenate([np.full(c.shape[0], i, dtype=np.int64) for i, c in enumerate(clouds)])
+        labels = np.concatenate(
+            [np.full(c.shape[0], i, dtype=np.int64) for i, c in enumerate(clouds)]
+        )
         bounds = np.cumsum([0] + [c.shape[0] for c in clouds])
         has_normal = np.isfinite(normals_local).all(axis=1)
         anchors = np.flatnonzero(has_normal)
@@ -541,7 +555,15 @@ class StageConstrained(Registration):
                 )
                 break
             problem = _PairProblem(
-                model, pts, normals_local, bounds, labels, src, dst, row, col,
+                model,
+                pts,
+                normals_local,
+                bounds,
+                labels,
+                src,
+                dst,
+                row,
+                col,
                 symmetric=self.objective == "symmetric",
             )
             residuals, jacobian = problem.residuals, problem.jacobian

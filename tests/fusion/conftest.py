@@ -6,11 +6,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from fusion_scene import Scene, room_corner_scene, spot_captures, spot_directions
 from numpy.typing import NDArray
 
 import fusion as F
-
-from fusion_scene import Scene, room_corner_scene, spot_captures, spot_directions
 
 SIGMA_M = 0.002  # range noise of one spot (radial, along the ray)
 N_CAPTURES = 36
@@ -45,7 +44,9 @@ def pan_data() -> PanData:
     scene = Scene(room_corner_scene())
     directions = spot_directions(60, 45, 1.0, LATTICE_ROTATION_DEG)
     nominal_stage = F.RotationStage([0.0, 1.0, 0.0], [0.03, 0.0, -0.05])
-    true_stage = nominal_stage.perturbed(tilt_deg=AXIS_TILT_DEG, shift_m=AXIS_SHIFT_M, seed=seed + 1)
+    true_stage = nominal_stage.perturbed(
+        tilt_deg=AXIS_TILT_DEG, shift_m=AXIS_SHIFT_M, seed=seed + 1
+    )
     nominal = np.arange(N_CAPTURES) * STEP_DEG
     true_angles = F.noisy_angles(nominal, sigma_deg=ANGLE_NOISE_DEG, seed=seed + 2)
     rel = true_angles - true_angles[0]

@@ -27,14 +27,16 @@ def _box(size, centre, yaw_deg=0.0) -> o3d.geometry.TriangleMesh:
 
 
 def room_corner_scene() -> o3d.geometry.TriangleMesh:
-    """Two walls meeting in a corner ~3 m ahead, a floor 1.2 m below the camera, two boxes, a ball."""
+    """Two walls in a corner ~3 m ahead, a floor 1.2 m below the camera, two boxes, a ball."""
     corner = np.array([0.2, 0.0, 3.2])
     parts = []
     for yaw in (40.0, -50.0):  # wall planes through the corner, seen obliquely
         a = np.deg2rad(yaw)
         along = np.array([np.cos(a), 0.0, -np.sin(a)])
         centre = corner + 2.5 * along * (1 if yaw > 0 else -1)
-        parts.append(_box((5.0, 3.0, 0.05), centre + 0.025 * np.array([np.sin(a), 0, np.cos(a)]), yaw))
+        parts.append(
+            _box((5.0, 3.0, 0.05), centre + 0.025 * np.array([np.sin(a), 0, np.cos(a)]), yaw)
+        )
     parts.append(_box((8.0, 0.05, 8.0), [0.0, 1.225, 3.0]))  # floor (y down)
     parts.append(_box((0.6, 0.7, 0.5), [-0.7, 1.2 - 0.35, 2.2], 25.0))
     parts.append(_box((0.4, 1.0, 0.4), [0.9, 1.2 - 0.5, 2.6], -15.0))
@@ -52,7 +54,9 @@ def spot_directions(
     n_h: int = 60, n_v: int = 45, pitch_deg: float = 1.0, lattice_rotation_deg: float = 0.0
 ) -> NDArray[np.float64]:
     """Unit ray directions (n_h * n_v, 3) of the spot lattice in the camera frame."""
-    i, j = np.meshgrid(np.arange(n_h) - (n_h - 1) / 2, np.arange(n_v) - (n_v - 1) / 2, indexing="xy")
+    i, j = np.meshgrid(
+        np.arange(n_h) - (n_h - 1) / 2, np.arange(n_v) - (n_v - 1) / 2, indexing="xy"
+    )
     g = np.deg2rad(pitch_deg) * np.column_stack([i.ravel(), j.ravel()])
     c, s = np.cos(np.deg2rad(lattice_rotation_deg)), np.sin(np.deg2rad(lattice_rotation_deg))
     h = c * g[:, 0] - s * g[:, 1]
@@ -68,12 +72,20 @@ class Scene:
         self._rc = o3d.t.geometry.RaycastingScene()
         self._rc.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
 
-    def cast(self, origins: NDArray[np.float64], directions: NDArray[np.float64]) -> NDArray[np.float64]:
-        rays = np.hstack([np.broadcast_to(origins, directions.shape), directions]).astype(np.float32)
+    def cast(
+        self, origins: NDArray[np.float64], directions: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        rays = np.hstack([np.broadcast_to(origins, directions.shape), directions]).astype(
+            np.float32
+        )
         return self._rc.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
 
     def distance(self, points: NDArray[np.float64]) -> NDArray[np.float64]:
-        return self._rc.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy().astype(np.float64)
+        return (
+            self._rc.compute_distance(o3d.core.Tensor(points.astype(np.float32)))
+            .numpy()
+            .astype(np.float64)
+        )
 
 
 @dataclass

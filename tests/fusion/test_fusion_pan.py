@@ -53,7 +53,9 @@ def test_prior_is_really_off(pan_data):
     """The test would be empty if the encoder angles were already good enough."""
     prior_err = pan_data.nominal_deg - pan_data.true_rel_deg
     assert np.abs(prior_err).max() > 10 * ANGLE_TOL_DEG
-    assert pan_data.true_stage.axis_angle_to_deg(pan_data.nominal_stage) == pytest.approx(0.5, abs=1e-9)
+    assert pan_data.true_stage.axis_angle_to_deg(pan_data.nominal_stage) == pytest.approx(
+        0.5, abs=1e-9
+    )
     assert min(c.shape[0] for c in pan_data.clouds) > 2000
 
 
@@ -106,11 +108,13 @@ def test_open3d_baseline_figures(pan_data, open3d_result, stage_result):
     res = open3d_result
     assert np.isfinite(res.poses).all()
     rot = res.poses[:, :3, :3]
-    np.testing.assert_allclose(np.einsum("nji,njk->nik", rot, rot), np.broadcast_to(np.eye(3), rot.shape), atol=1e-9)
+    np.testing.assert_allclose(
+        np.einsum("nji,njk->nik", rot, rot), np.broadcast_to(np.eye(3), rot.shape), atol=1e-9
+    )
     fit = F.fit_stage_to_poses(res.poses, axis_hint=[0.0, 1.0, 0.0])
     err = fit.angles_deg - fit.angles_deg[0] - pan_data.true_rel_deg
     prior_err = pan_data.nominal_deg - pan_data.true_rel_deg
     assert np.abs(err).max() < np.abs(prior_err).max()  # it does improve on the prior
-    assert np.abs(err).max() > np.abs(
-        stage_result.angles_deg - pan_data.true_rel_deg
-    ).max()  # and is less accurate than the stage model on sparse captures
+    assert (
+        np.abs(err).max() > np.abs(stage_result.angles_deg - pan_data.true_rel_deg).max()
+    )  # and is less accurate than the stage model on sparse captures
