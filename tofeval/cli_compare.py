@@ -1,4 +1,4 @@
-"""Commands ``compare``, ``diagnose`` and ``simulate-set`` (issue 5): the model against measurements.
+"""Commands ``compare``, ``diagnose`` and ``simulate-set`` (issue 5): model against measurement.
 
 ``tofeval compare SET --effects a,b [--before a] [--json OUT] [--report OUT.html]``
 ``tofeval diagnose SET --effects a,b [--candidates pkg.mod:Class] [--json OUT] [--report OUT.html]``
@@ -27,7 +27,8 @@ EffectsOpt = Annotated[str, typer.Option(
     "package.module:Class")]
 ModelOpt = Annotated[Optional[Path], typer.Option(  # noqa: UP007 (typer needs Optional)
     "--model", "-m", help="model TOML: [effects] enabled/params, [pipeline] options")]
-JsonOpt = Annotated[Optional[Path], typer.Option("--json", help="write the results as JSON")]  # noqa: UP007
+JsonOpt = Annotated[Optional[Path], typer.Option(  # noqa: UP007
+    "--json", help="write the results as JSON")]
 ReportOpt = Annotated[Optional[Path], typer.Option(  # noqa: UP007
     "--report", help="write a report (.html self-contained, or .md with PNGs beside it)")]
 MaxPointsOpt = Annotated[int, typer.Option(
@@ -119,6 +120,8 @@ def register(app: typer.Typer) -> None:
                 prev_names = _split(before)
             prev = compare(set_path, effects=resolve_effects(prev_names, params, source="--before"),
                            points=points, noise=noise)
+        if noise.source != "repeats":
+            typer.echo(f"note: {noise.note}", err=True)
         for label, c in ([("before", prev)] if prev is not None else []) + [("model", after)]:
             typer.echo(f"{label}: {', '.join(c.model_effects) or 'geometry only'}: residual RMS "
                        f"{c.residual_rms_m * 1e3:.3f} mm, noise floor {c.noise_floor_m * 1e3:.3f} "
@@ -154,6 +157,8 @@ def register(app: typer.Typer) -> None:
         names, params, pipeline = _model(effects, model)
         d = diagnose(set_path, effects=names, candidates=_split(candidates), params=params,
                      pipeline=pipeline, max_points_per_frame=max_points or None, seed=seed)
+        if d.noise_source != "repeats" and d.comparison is not None:
+            typer.echo(f"note: {d.comparison.noise.note}", err=True)
         typer.echo(f"verdict: {d.verdict}: {d.message}")
         for c in d.ranking[:5]:
             typer.echo(f"  {c.effect:24s} explained {c.explained_fraction:7.3f}  delta BIC "

@@ -153,11 +153,26 @@ def open_set(source: Any, /):
     return read_set(Path(source))
 
 
-def _neighbour_delta(radial: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Mean ideal distance of the (finite) 8 neighbours minus the pixel's own, ``(H, W)``."""
+def _depth_step(radial: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Largest |ideal distance step| to any of the 8 neighbours (m, ``(H, W)``); a neighbour
+    that sees nothing is a step of 1e3 m; beyond the image edge the geometry is extrapolated."""
     h, w = radial.shape
-    pad = np.full((h + 2, w + 2), np.nan)
-    pad[1:-1, 1:-1] = radial
+    pad = np.pad(radial, 1, mode="reflect", reflect_type="odd")
+    out = np.zeros((h, w))
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            if dr or dc:
+                step = np.abs(pad[1 + dr:1 + dr + h, 1 + dc:1 + dc + w] - radial)
+                out = np.maximum(out, np.where(np.isfinite(step), step, 1e3))
+    return out
+
+
+def _neighbour_delta(radial: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Mean ideal distance of the (finite) 8 neighbours minus the pixel's own, ``(H, W)``
+    (pixels that see nothing are left out of the mean)."""
+    h, w = radial.shape
+    # odd reflection at the image edge: a linear extrapolation, no one-sided gradient term
+    pad = np.pad(radial, 1, mode="reflect", reflect_type="odd")
     total = np.zeros((h, w))
     count = np.zeros((h, w))
     for dr in (-1, 0, 1):
@@ -172,6 +187,37 @@ def _neighbour_delta(radial: NDArray[np.float64]) -> NDArray[np.float64]:
         mean = total / count
     out = mean - radial
     return np.where(np.isfinite(out), out, 0.0)
+
+
+def _neighbour_phasor(radial: NDArray[np.float64], intrinsics, emitter, frequencies_hz):
+    """Ideal phasor of the 8 neighbours over the pixel's own, ``(F, H, W)`` complex.
+
+    ``R = mean_k (t / t_k)^2 exp(i (phi_k - phi))`` from the ideal geometry (neighbours that see
+    nothing count as zero light; amplitudes by the 1/t^2 of a Lambertian target of one albedo):
+    what a pixel whose footprint reaches into its neighbours mixes in (``flying_pixels``).
+    """
+    t = np.where(np.isfinite(radial), radial, np.nan)
+    rays = intrinsics.pixel_rays
+    path = np.linalg.norm(t[..., None] * rays - emitter, axis=-1) + t
+    h, w = t.shape
+    # beyond the image edge the geometry is extrapolated linearly (odd reflection), so that a
+    # smooth surface gives R = 1 to first order there too
+    path_p = np.pad(path, 1, mode="reflect", reflect_type="odd")
+    t_p = np.pad(t, 1, mode="reflect", reflect_type="odd")
+    out = np.zeros((len(frequencies_hz), h, w), dtype=np.complex128)
+    for j, f in enumerate(frequencies_hz):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            pad = np.exp(2j * np.pi * f * path_p / SPEED_OF_LIGHT) / t_p ** 2
+        pad = np.where(np.isfinite(pad), pad, 0.0)
+        z = pad[1:-1, 1:-1]
+        acc = np.zeros((h, w), dtype=np.complex128)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                if dr or dc:
+                    acc += pad[1 + dr:1 + dr + h, 1 + dc:1 + dc + w]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[j] = np.where(z != 0, acc / 8.0 / z, 1.0)
+    return np.where(np.isfinite(out), out, 1.0)
 
 
 def _flood_grid(shape: tuple[int, int], max_points: int | None) -> tuple[int, int, int]:
@@ -269,9 +315,11 @@ def _smooth_amplitude(amplitude: NDArray[np.float64], valid: NDArray[np.bool_],
 class _Scenes:
     """Scenes of a set and their per-pixel ideal distance maps, cached by geometry."""
 
-    def __init__(self, mset, intrinsics) -> None:
+    def __init__(self, mset, intrinsics, emitter, frequencies_hz) -> None:
         self.mset = mset
         self.intrinsics = intrinsics
+        self.emitter = emitter
+        self.frequencies_hz = frequencies_hz
         self._meshes: dict[str, Any] = {}
         self._maps: dict[tuple, tuple[Any, NDArray, NDArray]] = {}
 
@@ -295,7 +343,8 @@ class _Scenes:
             radial = ground_truth(scene, self.intrinsics).radial_m
             if len(self._maps) > 64:
                 self._maps.clear()
-            hit = (scene, radial, _neighbour_delta(radial))
+            hit = (scene, radial, _neighbour_delta(radial), _depth_step(radial),
+                   _neighbour_phasor(radial, self.intrinsics, self.emitter, self.frequencies_hz))
             self._maps[key] = hit
         return hit
 
@@ -322,12 +371,16 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         (representative pixel), ``u``, ``v`` (sub-pixel position), ``ray_x``, ``ray_y``,
         ``ray_z`` (unit ray of the point), ``frequency_hz``, ``frequency_index``, ``phase_rad``
         (measured wrapped phase of this frequency), ``amplitude_dn`` (of this frequency),
+        ``depth_step_m`` (largest ideal distance step to a neighbouring pixel: depth edges),
+        ``neighbour_phasor_re``, ``neighbour_phasor_im`` (ideal phasor of the 8 neighbouring
+        pixels over the point's own, this frequency: depth edges),
         ``amplitude_smooth_dn`` (the amplitude averaged over the point's repeats and, flood,
         over neighbouring valid pixels: its noise averaged down),
         ``model_distance_m`` (ideal radial distance along the ray), ``model_path_m`` (ideal path
         ``|x - e| + |x|`` plus ``c * delay``), ``model_phase_rad`` (its wrapped phase at this
         frequency), ``distance_m`` (measured radial distance of this frequency, unwrapped with
-        the model, the known internal delay removed), ``residual_m`` (measured minus ideal half path, m), ``neighbour_delta_m``,
+        the model, the known internal delay removed), ``residual_m`` (measured minus ideal
+        half path, m), ``neighbour_delta_m``,
         ``emitter_x_m``, ``emitter_y_m``, ``emitter_z_m`` (as declared by camera.json), and the
         capture's conditions ``capture_distance_m`` (captures.csv ``distance_m``), ``tilt_x_deg``,
         ``tilt_y_deg``, ``temperature_c``, ``integration_time_us``, ``reflectivity``,
@@ -356,7 +409,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     config = pipeline or PipelineConfig()
     groups = mset.repeat_groups().to_numpy()
     caps = mset.captures
-    scenes = _Scenes(mset, intr)
+    scenes = _Scenes(mset, intr, e0, freqs)
     spots = cam.illumination == "spots"
     if not spots:
         # flood: the pipeline on a strided sub-image (pixels are processed independently, and
@@ -382,9 +435,10 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         if spots:
             result = process_frame(raw, device, config=config)
         else:
-            raw = np.ascontiguousarray(raw[:, :, r0::step, c0::step][:, :, :sub_shape[0], :sub_shape[1]])
+            raw = np.ascontiguousarray(
+                raw[:, :, r0::step, c0::step][:, :, :sub_shape[0], :sub_shape[1]])
             result = process_frame(raw, sub_device, config=config)
-        scene, radial_map, nb_map = scenes.get(i, row)
+        scene, radial_map, nb_map, step_map, nb_phasor = scenes.get(i, row)
         if spots:
             sel = np.flatnonzero(result.valid)
             rows_i = np.asarray(result.row)[sel].astype(np.int64)
@@ -420,6 +474,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         delay_m = SPEED_OF_LIGHT * float(row["delay_ns"]) * 1e-9
         path = np.linalg.norm(x - e0, axis=1) + t + delay_m
         nb = nb_map[rows_i, cols_i]
+        nb_step = step_map[rows_i, cols_i]
+        nb_z = nb_phasor[:, rows_i, cols_i]
         # unwrap each frequency next to the model shifted by the capture's median bias as the
         # pipeline measured it (its own multi-frequency unwrapping): large global offsets
         # (temperature drift, delays) stay unwrapped, gross unwrapping errors of single points
@@ -453,6 +509,9 @@ def points_table(source: Any, /, *, pipeline: Any = None,
             add("distance_m", bistatic_range(2.0 * meas_half - delay_m, rays, e0))
             add("residual_m", meas_half - half)
             add("neighbour_delta_m", nb)
+            add("depth_step_m", nb_step)
+            add("neighbour_phasor_re", nb_z[j].real)
+            add("neighbour_phasor_im", nb_z[j].imag)
     n_total = sum(per_capture)
     if n_total == 0:
         raise InputError(str(mset.path), "raw", "no valid point in any frame (no signal above "
@@ -559,7 +618,8 @@ def _curve(log_a: NDArray, var: NDArray, weight: NDArray, n_bins: int):
     """Pooled variance in amplitude-quantile bins: (bin centres, variances, dof)."""
     edges = np.unique(np.quantile(log_a, np.linspace(0, 1, n_bins + 1)))
     if edges.size < 2:
-        return np.array([np.median(log_a)]), np.array([_trimmed_mean(var)]), np.array([weight.sum()])
+        return (np.array([np.median(log_a)]), np.array([_trimmed_mean(var)]),
+                np.array([weight.sum()]))
     idx = np.clip(np.searchsorted(edges, log_a, side="right") - 1, 0, edges.size - 2)
     centres, variances, dofs = [], [], []
     for b in range(edges.size - 1):
@@ -637,8 +697,9 @@ def noise_floor(points: pd.DataFrame, /, *, residual: str = "residual_m") -> Noi
         xc, yc, dc = _curve(log_a[sel_rows][sel], var_pt[sel], dof_pt[sel], n_bins)
         rows_j = fi == j
         sigma2[rows_j] = _interp_log(log_a[rows_j], xc, yc)
-        curve_rows += [{"frequency_index": j, "amplitude_dn": float(10 ** x), "sigma_m": float(np.sqrt(y)),
-                        "dof": float(d)} for x, y, d in zip(xc, yc, dc, strict=True)]
+        curve_rows += [{"frequency_index": j, "amplitude_dn": float(10 ** x),
+                        "sigma_m": float(np.sqrt(y)), "dof": float(d)}
+                       for x, y, d in zip(xc, yc, dc, strict=True)]
     # condition factor: the variance ratio of each (condition, frequency) to the amplitude
     # curve, shrunk toward 1 with a prior weight of 20 degrees of freedom
     key = grp * n_f + fi
@@ -662,7 +723,8 @@ def _neighbour_pairs(points: pd.DataFrame, r: NDArray[np.float64]):
     """Rows and half squared differences to the nearest point of the same frame and frequency."""
     from scipy.spatial import cKDTree
 
-    key = points["capture_index"].to_numpy(np.int64) * 64 + points["frequency_index"].to_numpy(np.int64)
+    key = (points["capture_index"].to_numpy(np.int64) * 64
+           + points["frequency_index"].to_numpy(np.int64))
     u = points["u"].to_numpy(np.float64)
     v = points["v"].to_numpy(np.float64)
     rows_out, var_out = [], []
@@ -1041,7 +1103,7 @@ def _fe_components(rest: NDArray[np.float64], w: NDArray[np.float64], terms: lis
 # ------------------------------------------------------------------------------------------------
 
 def _variable_values(points: pd.DataFrame, variable: str):
-    """(values, kind) of a named variable: kind "category", "values" or "quantile"/"log"/"linear"."""
+    """(values, kind) of a named variable; kind: category, values, quantile, log or linear."""
     if variable == "distance_m":
         d = points["capture_distance_m"].to_numpy(np.float64)
         if np.all(np.isfinite(d)) and np.unique(d).size <= _MAX_CATEGORIES:
@@ -1161,7 +1223,8 @@ def sensor_map(points: pd.DataFrame, residual_m: NDArray[np.float64], /, *,
     if tile_px is None:
         tile_px = max(1, int(round(max(h, w) / 32)))
     th, tw = -(-h // tile_px), -(-w // tile_px)
-    idx = (points["row"].to_numpy(np.int64) // tile_px) * tw + points["col"].to_numpy(np.int64) // tile_px
+    idx = ((points["row"].to_numpy(np.int64) // tile_px) * tw
+           + points["col"].to_numpy(np.int64) // tile_px)
     s = np.bincount(idx, weights=np.asarray(residual_m, np.float64), minlength=th * tw)
     n = np.bincount(idx, minlength=th * tw)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -1175,7 +1238,7 @@ def sensor_map(points: pd.DataFrame, residual_m: NDArray[np.float64], /, *,
 
 def resolve_effects(effects: Iterable[Any] | str | None, params: dict | None = None, /, *,
                     source: object = "--effects") -> list[Effect]:
-    """Effect objects from names (built-in or ``package.module:Class``), objects, or a comma list."""
+    """Effect objects from names (catalog or ``package.module:Class``), objects or a comma list."""
     if effects is None:
         return []
     if isinstance(effects, str):

@@ -1,4 +1,4 @@
-"""Reports of ``tofeval compare`` and ``tofeval diagnose``: numbers first, plots after (edge module).
+"""Reports of ``tofeval compare`` and ``tofeval diagnose``: numbers first, then plots (edge).
 
 A comparison report opens with the summary (residual RMS, noise floor, chi^2 per degree of
 freedom, number of failing bins), the fitted parameters with their uncertainties and the
@@ -86,7 +86,7 @@ _FAIL_COLS = [Column("variable"), Column("frequency_mhz", "MHz", "{:.0f}"), Colu
 # ------------------------------------------------------------------------------------------------
 
 def _binned(c: Comparison, variable: str):
-    """Per frequency: bin labels, x positions, weighted means (mm), standard errors (mm), failing."""
+    """Bin labels and, per frequency, weighted mean residuals and standard errors (mm)."""
     codes, bins = bin_codes(c.points, variable)
     r = c.residual_m
     w = 1.0 / c.noise.sigma_m ** 2

@@ -18,13 +18,14 @@ Verdicts (the thresholds are calibrated per set):
 
 - ``consistent``: neither the global test (between-condition residual against the
   within-repeat noise, an F test) nor any candidate's test is significant at the level alpha*
-  chosen so that a CORRECT model is flagged in at most 5 % of sets. alpha* comes from a
-  parametric bootstrap of the whole family of test statistics under the fitted model with
+  chosen so that a CORRECT model is flagged in 2 % of sets (at most 5 %, with margin). alpha*
+  comes from a parametric bootstrap of the whole family of test statistics under the fitted
+  model with
   Gaussian noise of the measured sigmas; because every statistic is a quadratic form of the
   noise, each bootstrap draw is made exactly in the space of the design's sufficient statistics
   (``D^T e ~ N(0, D^T D)``; the rest of the between-condition chi^2 and the within chi^2 as
   independent chi^2 draws), so thousands of draws cost milliseconds. alpha* is never below the
-  Bonferroni level 0.05 / (number of tests), which is valid under any dependence.
+  Bonferroni level (target rate) / (number of tests), valid under any dependence.
 - ``missing_effect``: the top candidate is significant, explains at least
   ``hold_fraction`` (25 %) of the excess on held-out conditions, and clearly beats the runner-up
   (it explains something the runner-up cannot: an F test of the top given the runner-up; or the
@@ -123,7 +124,8 @@ class Diagnosis:
     alpha: float  # calibrated significance level
     p_global: float
     message: str
-    pair: tuple[str, str, float, float] | None = None  # top, runner-up, p(top|runner), p(runner|top)
+    #: top, runner-up, p(top given runner-up), p(runner-up given top)
+    pair: tuple[str, str, float, float] | None = None
     comparison: Comparison | None = None
     noise_source: str = "repeats"
     n_conditions: int = 0
@@ -326,7 +328,7 @@ def diagnose(source: Any, /, *, effects: Iterable[Any] | str | None = (),
         As in :func:`tofeval.compare.compare`.
     **options
         ``folds`` (5), ``n_boot`` (2000), ``seed`` (0), ``hold_fraction`` (0.25),
-        ``chain_fraction`` (0.8), ``false_alarm`` (0.05): see :func:`diagnose_points`.
+        ``chain_fraction`` (0.8), ``false_alarm`` (0.02): see :func:`diagnose_points`.
 
     Returns
     -------
@@ -346,7 +348,7 @@ def diagnose(source: Any, /, *, effects: Iterable[Any] | str | None = (),
 def diagnose_points(points: pd.DataFrame, noise: NoiseFloor, model: Sequence[Effect],
                     candidates: Sequence[Effect], /, *, folds: int = 5, n_boot: int = 2000,
                     seed: int = 0, hold_fraction: float = 0.25, chain_fraction: float = 0.8,
-                    false_alarm: float = 0.05) -> Diagnosis:
+                    false_alarm: float = 0.02) -> Diagnosis:
     """:func:`diagnose` on a point table and noise floor (see the module docstring).
 
     Parameters
@@ -364,7 +366,10 @@ def diagnose_points(points: pd.DataFrame, noise: NoiseFloor, model: Sequence[Eff
         excess on held-out conditions; else the residual is ``unexplained`` (a chance
         correlation of a catalog effect with one the catalog lacks explains only part of it).
     false_alarm : float
-        Largest rate at which a correct model may be flagged.
+        Rate at which a correct model is flagged, the target of the bootstrap calibration.
+        The default 2 % keeps the issue's limit (at most 5 %) with margin over a finite number
+        of sets: measured over 100 noise-only battery sets, calibrating at 5 % flagged exactly
+        5 of them.
     """
     with blas_threads(1):
         return _diagnose_points(points, noise, model, candidates, folds=folds, n_boot=n_boot,
@@ -467,7 +472,8 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
             beta[-(sl.stop - sl.start):]))
     for name, term in fe_terms.items():
         sc = scores[name]
-        res = _fe_candidate(y, xb, w, term, base_labels, fold_of_row, n_folds, term.columns * w[:, None])
+        res = _fe_candidate(y, xb, w, term, base_labels, fold_of_row, n_folds,
+                            term.columns * w[:, None])
         sc.k = res["k"]
         sc.delta_chi2 = chi2_b - res["chi2"]
         sc.delta_bic = -sc.delta_chi2 + sc.k * log_n
@@ -543,7 +549,8 @@ def _fe_candidate(y, xb, w, term: Term, base_labels, fold_of_row, n_folds, extra
             tr, te = fold_of_row != f, fold_of_row == f
             m_tr = np.column_stack([y[tr], full[tr]])
             a_tr = drop_absorbed(m_tr, absorb(m_tr, w[tr], [lab[tr] for lab in labels]))
-            b_f, _, _ = solve_gram(a_tr[:, 1:].T @ a_tr[:, 1:], a_tr[:, 1:].T @ a_tr[:, 0], inverse=False)
+            x_tr = a_tr[:, 1:]
+            b_f, _, _ = solve_gram(x_tr.T @ x_tr, x_tr.T @ a_tr[:, 0], inverse=False)
             rest_tr = y[tr] - full[tr] @ b_f
             fe = _fe_lookup(rest_tr, w[tr], term.labels[tr], term.labels[te])
             pred = full[te] @ b_f + w[te] * fe
@@ -552,7 +559,7 @@ def _fe_candidate(y, xb, w, term: Term, base_labels, fold_of_row, n_folds, extra
 
 
 def _fe_lookup(rest_std, w, labels_train, labels_test) -> NDArray[np.float64]:
-    """Per-label weighted mean offset (m) from training rows, looked up for test rows (0: unseen)."""
+    """Per-label weighted mean offset (m) of training rows, looked up for test rows (0: unseen)."""
     ok = labels_train >= 0
     lab = labels_train[ok]
     uniq, inv = np.unique(lab, return_inverse=True)

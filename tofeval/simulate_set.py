@@ -1,4 +1,4 @@
-"""``tofeval simulate-set CONFIG --out DIR``: a measurement set from a camera model and a capture plan.
+"""``tofeval simulate-set CONFIG --out DIR``: a measurement set from a camera model and a plan.
 
 The config is a TOML file with two tables (every key of both is checked, typos are errors):
 

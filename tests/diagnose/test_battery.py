@@ -85,8 +85,8 @@ def control(tmp_path_factory) -> pd.DataFrame:
 
 def test_control_with_nothing_hidden_is_consistent_in_95_percent(control):
     assert (control.verdict == "consistent").mean() >= 0.95, control
-    # the calibrated level is never below Bonferroni over the tests (~10) and near it
-    assert control.alpha.between(0.003, 0.02).all()
+    # the calibrated level (2 % of sets) lies between Bonferroni over ~10 tests and 1 %
+    assert control.alpha.between(0.001, 0.01).all()
     assert abs(control.chi2_per_dof.median() - 1) < 0.02
 
 
@@ -172,3 +172,30 @@ def test_diagnose_json_has_exactly_the_issue_keys(tmp_path):
     fr = [e["explained_fraction"] for e in doc["ranking"][:3]]
     assert fr[0] >= fr[1] >= fr[2]
     assert np.isfinite(doc["chi2_per_dof"])
+
+
+def test_flying_pixels_at_the_edges_of_a_box_in_front_of_a_wall(tmp_path):
+    import open3d as o3d
+
+    wall = o3d.geometry.TriangleMesh.create_box(3.0, 3.0, 0.01).translate((-1.5, -1.5, 1.4))
+    box = o3d.geometry.TriangleMesh.create_box(0.3, 0.3, 0.3).translate((-0.15, -0.15, 0.7))
+    mesh = wall + box
+    mesh.compute_triangle_normals()
+    o3d.io.write_triangle_mesh(str(tmp_path / "boxwall.ply"), mesh)
+    cfg = SetConfig(model=model("flood", ["noise", "flying_pixels"],
+                                {"flying_pixels": {"mix": 0.15}}, width=48, height=36),
+                    design=DesignConfig(kind="random", n_conditions=8, repeats=2,
+                                        scene=("boxwall.ply",), temperature_c=(20.0, 30.0),
+                                        integration_time_us=(500.0, 1000.0),
+                                        reflectivity=(0.5, 0.9)),
+                    declared_emitter_offset_m=(0.0, 0.0, 0.0), seed=1)
+    mset = simulate_set(cfg, tmp_path / "fly", base=tmp_path)
+    d = diagnose(mset, effects="noise")
+    assert d.verdict == "missing_effect" and d.ranking[0].effect == "flying_pixels", d.message
+    after = compare(mset, effects="noise,flying_pixels", points=d.comparison.points,
+                    noise=d.comparison.noise)
+    assert abs(after.parameters["flying_pixels"]["mix"] - 0.15) < 0.01  # Gauss-Newton
+    assert after.residual_rms_m < 1.05 * after.noise_floor_m
+    # on planes there is no edge: the set cannot identify it
+    plane = diagnose(make_set(tmp_path / "p", n_conditions=4), effects="noise")
+    assert not next(c for c in plane.ranking if c.effect == "flying_pixels").identifiable

@@ -1,4 +1,4 @@
-"""The command line: simulate-set -> compare -> diagnose, reports, and one-line refusals (exit 2)."""
+"""The command line: simulate-set -> compare -> diagnose, reports, one-line refusals (exit 2)."""
 
 import json
 import re

@@ -4,7 +4,6 @@ the fit recovers parameters within their uncertainties, failing bins mark the mi
 import json
 
 import numpy as np
-import pytest
 from scipy.constants import c
 
 from tofeval.compare import (
@@ -23,7 +22,8 @@ from .battery import design, make_set, model
 def test_points_table_is_exact_on_noise_free_bistatic_data(tmp_path):
     # no noise, an emitter offset declared in camera.json (parallax on in the model), tilted
     # planes and an internal delay: the residual of every point is zero to float rounding
-    cfg = SetConfig(model=model("flood", ["parallax"], {"parallax": {"offset_m": (0.03, -0.01, 0.0)}}),
+    cfg = SetConfig(model=model("flood", ["parallax"],
+                                {"parallax": {"offset_m": (0.03, -0.01, 0.0)}}),
                     design=DesignConfig(kind="factorial", repeats=1, distance_m=(0.6, 1.1),
                                         tilt_x_deg=(0.0, 20.0), delay_ns=(0.0, 1.3),
                                         integration_time_us=(800.0,)))

@@ -51,7 +51,8 @@ def test_intensity_bias_is_k_log10_amplitude_at_every_frequency():
                           {"intensity_bias": {"bias_m_per_decade": k, "reference_dn": ref}})
     expected = k * np.log10(a0 / ref)
     # noise-free: exact up to float rounding; the amplitude itself is unchanged (a delay)
-    np.testing.assert_allclose(_wrapped_diff(d1, d0, cfg.sensor.frequencies_hz), expected, atol=1e-9)
+    diff = _wrapped_diff(d1, d0, cfg.sensor.frequencies_hz)
+    np.testing.assert_allclose(diff, expected, atol=1e-9)
     np.testing.assert_allclose(a1, a0, rtol=1e-9)
 
 
@@ -188,7 +189,8 @@ def test_parallax_gauss_newton_pieces_match_the_exact_path():
 def test_wobble_basis_spans_the_square_wave_cyclic_error():
     # the error of the ideal square-wave correlation (physics.md 7) versus the ideal phase
     cfg = model("flood", (), width=4, height=3)
-    cfg = cfg.model_copy(update={"sensor": cfg.sensor.model_copy(update={"frequencies_hz": (50e6,)})})
+    sensor = cfg.sensor.model_copy(update={"frequencies_hz": (50e6,)})
+    cfg = cfg.model_copy(update={"sensor": sensor})
     d_amb = c / (2 * 50e6)
     dist = 1.0 + np.linspace(0, d_amb / 4, 97)[:-1]
     err, phase = [], []

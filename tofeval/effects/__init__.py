@@ -14,6 +14,7 @@ from pydantic import ValidationError
 
 from tofeval.effects.ambient import AmbientLight
 from tofeval.effects.base import Effect
+from tofeval.effects.flying_pixels import FlyingPixels
 from tofeval.effects.fppn import Fppn
 from tofeval.effects.integration_time_offset import IntegrationTimeOffset
 from tofeval.effects.intensity_bias import IntensityBias
@@ -28,7 +29,8 @@ from tofeval.errors import InputError
 
 REGISTRY: dict[str, type[Effect]] = {
     cls.name: cls for cls in (Noise, AmbientLight, Saturation, Wobble, TemperatureDrift, Parallax,
-                              IntensityBias, IntegrationTimeOffset, Fppn, Multipath, LensScatter)
+                              IntensityBias, IntegrationTimeOffset, Fppn, Multipath, LensScatter,
+                              FlyingPixels)
 }
 
 

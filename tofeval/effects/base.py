@@ -141,7 +141,8 @@ class Effect:
         off = off[np.isfinite(off)]
         if off.size == 0:
             return {"n_groups": 0.0}
-        return {"n_groups": float(off.size), "rms_m": float(np.sqrt(np.mean((off - off.mean()) ** 2)))}
+        rms = float(np.sqrt(np.mean((off - off.mean()) ** 2)))
+        return {"n_groups": float(off.size), "rms_m": rms}
 
     def identifiable(self, points: Any) -> bool:
         """Can this set identify the effect? Default: every covariate takes more than one value."""
@@ -193,7 +194,8 @@ def per_frequency(points: Any, columns: NDArray[np.float64]) -> NDArray[np.float
     return out
 
 
-def polynomial_columns(x: NDArray[np.float64], degree: int) -> tuple[NDArray[np.float64], float, float]:
+def polynomial_columns(x: NDArray[np.float64],
+                       degree: int) -> tuple[NDArray[np.float64], float, float]:
     """Columns ``t, t^2, ..., t^degree`` of ``t = (x - centre) / half_range`` (no constant).
 
     The degree is capped at (number of distinct finite values - 1). Returns the columns and the
@@ -209,5 +211,6 @@ def polynomial_columns(x: NDArray[np.float64], degree: int) -> tuple[NDArray[np.
     n_unique = np.unique(np.round(finite, 12)).size
     degree = max(0, min(int(degree), n_unique - 1))
     t = np.where(np.isfinite(x), (x - centre) / half, 0.0)
-    cols = np.column_stack([t ** k for k in range(1, degree + 1)]) if degree else np.zeros((x.size, 0))
+    cols = (np.column_stack([t ** k for k in range(1, degree + 1)]) if degree
+            else np.zeros((x.size, 0)))
     return cols, centre, half

@@ -27,7 +27,8 @@ class FppnParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
     sigma_m: float = Field(0.003, ge=0, description="per-pixel random offset sigma (m)")
     row_sigma_m: float = Field(0.0, ge=0, description="per-row offset sigma (m): row drivers")
-    col_sigma_m: float = Field(0.002, ge=0, description="per-column offset sigma (m): column drivers")
+    col_sigma_m: float = Field(0.002, ge=0,
+                               description="per-column offset sigma (m): column drivers")
     pattern_seed: int = Field(20240, ge=0, description="seed of the camera's fixed pattern")
 
 

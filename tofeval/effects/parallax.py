@@ -42,7 +42,8 @@ class Parallax(Effect):
         columns ``-u / 2`` (coefficients delta_x, delta_y, delta_z) and the three second-order
         terms in delta_x^2, delta_y^2, delta_x delta_y.
         """
-        rays = np.column_stack([np.asarray(points[k], np.float64) for k in ("ray_x", "ray_y", "ray_z")])
+        rays = np.column_stack([np.asarray(points[k], np.float64)
+                                for k in ("ray_x", "ray_y", "ray_z")])
         if "model_distance_m" not in points:
             return -0.5 * rays
         t = np.asarray(points["model_distance_m"], dtype=np.float64)
@@ -60,7 +61,8 @@ class Parallax(Effect):
     nonlinear = True
 
     def _geometry(self, points):
-        rays = np.column_stack([np.asarray(points[k], np.float64) for k in ("ray_x", "ray_y", "ray_z")])
+        rays = np.column_stack([np.asarray(points[k], np.float64)
+                                for k in ("ray_x", "ray_y", "ray_z")])
         t = np.asarray(points["model_distance_m"], dtype=np.float64)
         e0 = np.column_stack([np.asarray(points[k], np.float64) if k in points else np.zeros(len(t))
                               for k in ("emitter_x_m", "emitter_y_m", "emitter_z_m")])

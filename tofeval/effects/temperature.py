@@ -42,7 +42,8 @@ class TemperatureDrift(Effect):
         degree = max(0, min(self.degree, n_unique - 1))
         t = np.where(np.isfinite(t), t, 0.0)
         self.n_cols_ = degree
-        cols = np.column_stack([t ** k for k in range(1, degree + 1)]) if degree else np.zeros((len(t), 0))
+        cols = (np.column_stack([t ** k for k in range(1, degree + 1)]) if degree
+                else np.zeros((len(t), 0)))
         return per_frequency(points, cols)
 
     def parameters_from_fit(self, coef):
