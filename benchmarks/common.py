@@ -66,16 +66,20 @@ def loglog_slope(x, y) -> float:
 
 @dataclass
 class Check:
-    """One oracle comparison: ``value`` against ``limit`` (passes when ``value <= limit``)."""
+    """One oracle comparison: ``value`` against ``limit`` (passes when ``value <= limit``, or
+    ``value >= limit`` with ``at_least``)."""
 
     name: str
     value: float
     limit: float
     unit: str = ""
+    at_least: bool = False
 
     @property
     def ok(self) -> bool:
-        return bool(math.isfinite(self.value) and self.value <= self.limit)
+        if not math.isfinite(self.value):
+            return False
+        return bool(self.value >= self.limit if self.at_least else self.value <= self.limit)
 
 
 @dataclass
@@ -96,8 +100,9 @@ class Result:
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
         d["ok"] = self.ok
+        d["metrics"] = {k: float(v) for k, v in self.metrics.items()}
         for c, cj in zip(self.checks, d["checks"], strict=True):
-            cj["ok"] = c.ok
+            cj.update(value=float(c.value), limit=float(c.limit), ok=c.ok)
         return d
 
 
@@ -138,3 +143,35 @@ def camera_config(width: int = 640, height: int = 480, *, kind: str = "spots",
             enabled=cfg.effects.enabled if effects is None else tuple(effects),
             params=params or {})
     return cfg.model_copy(update=update).with_light(kind)
+
+
+def pipeline_timings(raw, fast: Callable[[], Any], reference: Callable[[], Any], *, repeats: int,
+                     ref_repeats: int, stages: Callable[[], dict[str, float]] | None = None,
+                     ) -> dict[str, float]:
+    """Time a pipeline against the copy of its raw input (OpenCV 1 and 2 threads) and against
+    its reference (1 thread). Returns ``ms_per_frame_{n}t``, ``copy_ms_{n}t``,
+    ``ratio_to_copy_{n}t``, ``ratio_to_copy`` (the better), ``reference_ms``,
+    ``speedup_vs_reference`` and, with ``stages``, its per-stage figures (1 thread)."""
+    import cv2
+
+    out: dict[str, float] = {}
+    threads_before = cv2.getNumThreads()
+    try:
+        for threads in (1, 2):
+            cv2.setNumThreads(threads)
+            t = interleaved({"copy": lambda: np.copy(raw), "fast": fast}, base="copy",
+                            repeats=repeats)
+            out[f"copy_ms_{threads}t"] = t.ms("copy")
+            out[f"ms_per_frame_{threads}t"] = t.ms("fast")
+            out[f"ratio_to_copy_{threads}t"] = t.ratios["fast"]
+        cv2.setNumThreads(1)
+        t = interleaved({"fast": fast, "reference": reference}, base="fast",
+                        repeats=ref_repeats, warmup=0)
+        out["reference_ms"] = t.ms("reference")
+        out["speedup_vs_reference"] = t.ratios["reference"]
+        if stages is not None:
+            out.update(stages())
+    finally:
+        cv2.setNumThreads(threads_before)
+    out["ratio_to_copy"] = min(out["ratio_to_copy_1t"], out["ratio_to_copy_2t"])
+    return out

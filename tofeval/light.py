@@ -116,7 +116,7 @@ _FLOOD_CACHE: dict[tuple, tuple] = {}
 
 
 def _flood_geometry(light_cfg, truth, emitter_m, etendue_m2sr):
-    """``(pixel, irradiance / pi * etendue per unit power scale, path)`` of the lit pixels (cached)."""
+    """``(pixel, irradiance / pi * etendue, path)`` of the lit pixels, per unit albedo (cached)."""
     e = np.asarray(emitter_m, dtype=np.float64)
     fc = light_cfg.flood
     key = (id(truth), id(etendue_m2sr), e.tobytes(), fc, float(light_cfg.optical_power_w))
@@ -132,7 +132,8 @@ def _flood_geometry(light_cfg, truth, emitter_m, etendue_m2sr):
         pixel = np.arange(len(valid))
     else:
         pixel = np.flatnonzero(valid)
-        points, normals, etendue, radial = points[pixel], normals[pixel], etendue[pixel], radial[pixel]
+        points, normals = points[pixel], normals[pixel]
+        etendue, radial = etendue[pixel], radial[pixel]
     vx, vy, vz = (points[:, i] - e[i] for i in range(3))
     r_e = np.sqrt(vx * vx + vy * vy + vz * vz)
     ux, uy, uz = vx / r_e, vy / r_e, vz / r_e

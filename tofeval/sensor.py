@@ -30,6 +30,7 @@ the plain per-harmonic implementation and ``benchmarks/bench_simulator.py`` chec
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Iterator, MutableMapping
 from dataclasses import dataclass
 from functools import lru_cache
@@ -134,7 +135,7 @@ class PathSignal:
         return z.reshape(len(f), h, w)
 
 
-_CHECKED: dict[int, tuple[NDArray, int, bool]] = {}
+_CHECKED: dict[int, tuple[weakref.ref, int, bool]] = {}
 
 
 def _check_pixels(pixel: NDArray[np.intp], npix: int, shape) -> bool:
@@ -142,7 +143,7 @@ def _check_pixels(pixel: NDArray[np.intp], npix: int, shape) -> bool:
     geometry) are checked once."""
     key = id(pixel)
     hit = _CHECKED.get(key)
-    if hit is not None and hit[0] is pixel and hit[1] == npix and not pixel.flags.writeable:
+    if hit is not None and hit[0]() is pixel and hit[1] == npix and not pixel.flags.writeable:
         return hit[2]
     m = len(pixel)
     if m and (pixel.min() < 0 or pixel.max() >= npix):
@@ -150,9 +151,9 @@ def _check_pixels(pixel: NDArray[np.intp], npix: int, shape) -> bool:
         raise ValueError(msg)
     increasing = m <= 1 or bool(np.all(pixel[1:] > pixel[:-1]))
     if not pixel.flags.writeable:
-        if len(_CHECKED) >= 8:
+        if len(_CHECKED) >= 16:
             _CHECKED.clear()
-        _CHECKED[key] = (pixel, npix, increasing)
+        _CHECKED[key] = (weakref.ref(pixel), npix, increasing)
     return increasing
 
 
@@ -172,7 +173,7 @@ class LazyHarmonics(MutableMapping):
         self.touched = False
 
     def peek(self, order: int) -> NDArray[np.complex128]:
-        """The image of ``order`` without marking the mapping touched (read it, do not change it)."""
+        """The image of ``order``, read without marking the mapping touched (do not change it)."""
         if order in self._values:
             return self._values[order]
         if order not in self._orders:
@@ -388,7 +389,8 @@ def tap_signal(phasors: Phasors, offset_e: NDArray[np.float64], harmonics: list[
     """Expected taps of every sample in compact form (see :class:`TapSignal`)."""
     terms = [Harmonic(int(t.order), float(t.amplitude), float(t.phase_rad)) for t in harmonics]
     if isinstance(phasors, PathPhasors) and phasors.pristine:
-        key = (tuple((t.order, t.amplitude, t.phase_rad) for t in terms), float(demodulation_contrast))
+        key = (tuple((t.order, t.amplitude, t.phase_rad) for t in terms),
+               float(demodulation_contrast))
         cached = phasors._tap_cache
         if cached is not None and cached[0] == key:
             mod = cached[1]

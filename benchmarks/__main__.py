@@ -1,0 +1,101 @@
+"""``python -m benchmarks`` (``make bench``): run every benchmark, print a table, write JSON.
+
+Options: ``--only spot_pipeline,simulator`` runs a subset; ``--smoke`` runs the tiny
+configurations of the smoke test (oracle checks only; the timings mean nothing); ``--out PATH``
+(default ``benchmarks/results.json``, written atomically). Exit status 1 if an oracle check
+fails or a benchmark raises.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import importlib
+import sys
+import time
+import traceback
+from pathlib import Path
+
+from benchmarks.common import Result, machine
+
+#: run order: the cheap, central ones first
+MODULES = ("spot_pipeline", "flood_pipeline", "simulator", "scaling", "fusion", "diagnosis")
+
+#: the figure each row of the table shows: (metric, format, target key)
+HEADLINE = {
+    "spot_pipeline": [("ms_per_frame_1t", "{:.1f} ms"), ("ratio_to_copy", "{:.2f}x copy"),
+                      ("speedup_vs_reference", "{:.0f}x faster than reference")],
+    "flood_pipeline": [("ms_per_frame_1t", "{:.1f} ms"), ("ratio_to_copy", "{:.2f}x copy"),
+                       ("speedup_vs_reference", "{:.1f}x faster than reference")],
+    "simulator": [("flood_floor_ms", "floor {:.1f} ms"), ("repeated_ratio", "repeated {:.2f}x"),
+                  ("sweep_ratio", "sweep {:.2f}x")],
+    "scaling": [("spots_slope", "spots slope {:.2f}"), ("flood_slope", "flood slope {:.2f}")],
+    "fusion": [("stage_max_angle_error_deg", "stage {:.4f} deg"),
+               ("open3d_max_angle_error_deg", "open3d {:.4f} deg"),
+               ("time_ratio_stage_over_open3d", "time {:.2f}x open3d"),
+               ("captures_slope", "slope {:.2f}")],
+    "diagnosis": [("diagnose_s", "{:.1f} s"), ("n_frames", "{:.0f} frames")],
+}
+
+
+def _row(res: Result) -> str:
+    if res.skipped:
+        return f"{res.name:<15} SKIPPED  {res.skipped}"
+    figs = []
+    for key, fmt in HEADLINE.get(res.name, []):
+        if key in res.metrics:
+            figs.append(fmt.format(res.metrics[key]))
+    n_ok = sum(c.ok for c in res.checks)
+    status = "ok" if res.ok else "FAIL"
+    return f"{res.name:<15} {status:<5} checks {n_ok}/{len(res.checks)}  " + "; ".join(figs)
+
+
+def run(names, *, smoke: bool) -> list[Result]:
+    results = []
+    for name in names:
+        t0 = time.perf_counter()
+        print(f"[{name}] running ...", flush=True)
+        try:
+            mod = importlib.import_module(f"benchmarks.bench_{name}")
+            res = mod.run(smoke=smoke)
+        except Exception as e:  # recorded; the other benchmarks still run
+            res = Result(name, skipped=f"raised {type(e).__name__}: {e}")
+            traceback.print_exc()
+        res.metrics["benchmark_wall_s"] = time.perf_counter() - t0
+        print(f"[{name}] done in {res.metrics['benchmark_wall_s']:.1f} s", flush=True)
+        results.append(res)
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
+    ap.add_argument("--only", default="", help="comma list of benchmarks (default: all)")
+    ap.add_argument("--smoke", action="store_true", help="tiny configurations (checks only)")
+    ap.add_argument("--out", default=str(Path(__file__).with_name("results.json")),
+                    help="results file (JSON, written atomically)")
+    args = ap.parse_args(argv)
+    names = [n.strip() for n in args.only.split(",") if n.strip()] or list(MODULES)
+    unknown = sorted(set(names) - set(MODULES))
+    if unknown:
+        ap.error(f"unknown benchmark(s) {unknown}; known: {', '.join(MODULES)}")
+    started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    results = run(names, smoke=args.smoke)
+    print()
+    print("benchmark       state checks   headline figures")
+    for res in results:
+        print(_row(res))
+        for c in res.checks:
+            if not c.ok:
+                print(f"    failed check: {c.name}: {c.value:.4g} (limit {c.limit:.4g} {c.unit})")
+    doc = {"started_utc": started, "smoke": args.smoke, "machine": machine(),
+           "results": {r.name: r.to_json() for r in results}}
+    from tofeval.io import write_json
+
+    path = write_json(args.out, doc, overwrite=True)
+    print(f"\nwritten {path}")
+    failed = [r.name for r in results if r.skipped or not r.ok]
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,183 @@
+"""Simulator: 640 x 480 two-frequency raw frames with noise, spots and flood.
+
+Floor: drawing the frame's random numbers, ``numpy.random.Generator.standard_normal`` in float32
+for every sample (2 x 4 x 480 x 640). Target (issue 8): within 1.5x of it, with shot noise still
+right at low counts. Two cases per light source:
+
+- ``repeated``: frames of one capture (the same conditions, new noise each frame): the
+  simulator keeps the noise-free signal and only draws noise;
+- ``sweep``: every frame at a new module temperature (the noise-free signal is recomputed; the
+  geometry - where the light lands - is kept, as in a temperature or delay sweep).
+
+Each with the readout in one thread and with the normals drawn by a second thread.
+
+Oracle (:mod:`benchmarks.reference_sim`, the plain per-harmonic implementation):
+
+- noise-free expected taps and harmonic images agree to floating-point rounding (the
+  correlation table's 1e-11 of the amplitude);
+- a noisy frame with the same seed agrees sample by sample (the fast readout computes in
+  float32: a value within rounding of a half DN may round the other way, by 1 DN);
+- the fused readout equals running the effects' taps and raw hooks one by one, bit for bit;
+- shot noise at low counts: exact Poisson statistics where the Gaussian limit fails.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from benchmarks import reference_sim
+from benchmarks.common import Check, Result, camera_config, interleaved
+
+NAME = "simulator"
+
+
+def _conditions():
+    from tofeval.conditions import Conditions
+
+    return Conditions(distance_m=1.5, integration_time_s=5e-4, temperature_c=35.0)
+
+
+def oracle_checks(kind: str, width: int, height: int) -> tuple[list[Check], dict[str, float]]:
+    from tofeval.sensor import expected_taps, taps_to_raw
+    from tofeval.simulate import Simulator
+
+    sim = Simulator(camera_config(width, height, kind=kind))
+    cond = _conditions()
+    s = sim.config.sensor
+    _, phasors, offset, terms, _ = sim.signal(cond)
+    fast = expected_taps(phasors, offset, terms, s.demodulation_contrast)
+    _, rph, roff, rterms = reference_sim.signal(sim, cond)
+    ref = reference_sim.expected_taps(rph, roff, rterms, s.demodulation_contrast)
+    scale = float(np.abs(ref.a).max())
+    taps_rel = float(max(np.abs(fast.a - ref.a).max(), np.abs(fast.b - ref.b).max()) / scale)
+    harm_rel = max(float(np.abs(phasors.harmonic[h] - rph.harmonic[h]).max()
+                         / np.abs(rph.harmonic[h]).max()) for h in rph.harmonic)
+    elec_rel = float(np.abs(phasors.electrons - rph.electrons).max() / rph.electrons.max())
+    raw_fast = sim.frame(cond, seed=3).raw
+    raw_ref = reference_sim.frame(sim, cond, seed=3)
+    d = np.abs(raw_fast - raw_ref)
+    # the effects' hooks one by one (what tofeval.studies.bench.repeated_frames does)
+    ctx, phasors, offset, terms, _ = sim.signal(cond, rng=np.random.default_rng(3))
+    taps = expected_taps(phasors, offset, terms, s.demodulation_contrast)
+    for eff in sim.effects:
+        taps = eff.taps(taps, ctx)
+    raw_hooks = taps_to_raw(taps, s)
+    for eff in sim.effects:
+        raw_hooks = eff.raw(raw_hooks, ctx)
+    sim2 = Simulator(sim.config)
+    sim2.readout_threads = 2
+    raw_2t = sim2.frame(cond, seed=3).raw
+    m = {f"{kind}_taps_rel_diff": taps_rel, f"{kind}_harmonics_rel_diff": harm_rel,
+         f"{kind}_electrons_rel_diff": elec_rel, f"{kind}_frame_max_diff_dn": float(d.max()),
+         f"{kind}_frame_diff_fraction": float(np.mean(d > 0))}
+    checks = [
+        Check(f"{kind}: noise-free taps, relative to the largest", taps_rel, 1e-10),
+        Check(f"{kind}: harmonic images, relative", harm_rel, 1e-12),
+        Check(f"{kind}: signal electrons, relative", elec_rel, 1e-12),
+        Check(f"{kind}: noisy frame, same seed: max |diff|", float(d.max()), 1.0, "DN"),
+        Check(f"{kind}: noisy frame, same seed: samples that differ", float(np.mean(d > 0)), 1e-4),
+        Check(f"{kind}: fused readout vs effect hooks, samples that differ",
+              float(np.mean(raw_hooks != raw_fast)), 0.0),
+        Check(f"{kind}: two threads vs one, samples that differ",
+              float(np.mean(raw_2t != raw_fast)), 0.0),
+    ]
+    return checks, m
+
+
+def low_count_checks(n: int = 400_000) -> tuple[list[Check], dict[str, float]]:
+    """Shot noise at low counts: exact Poisson where the Gaussian limit fails.
+
+    Without read noise a tap expecting 2 e- must read 0 with probability e^-2 (the Gaussian
+    limit gives a continuum); with 20 e- of read noise the sample's skewness stays below 1.9 %,
+    it is drawn Gaussian, and its variance is m + r^2. Tolerances: 5 binomial / sampling sigmas.
+    """
+    from tofeval.effects.noise import exact_interval, noisy_taps
+
+    rng = np.random.default_rng(11)
+    m = np.full(n, 2.0)
+    x = noisy_taps(m, rng, shot=True, read_e=0.0, exact=exact_interval(True, 0.0, None, 0.03))
+    p0 = float(np.mean(x == 0))
+    p0_true = float(np.exp(-2.0))
+    p0_sigma = np.sqrt(p0_true * (1 - p0_true) / n)
+    integer = float(np.mean(x == np.round(x)))
+    var_ratio = float(x.var() / 2.0)
+    m2 = np.full(n, 50.0)
+    y = noisy_taps(m2, rng, shot=True, read_e=20.0, exact=exact_interval(True, 20.0, None, 0.03))
+    var_read = float(y.var() / (50.0 + 400.0))
+    rel_sigma_var = np.sqrt(2.0 / n)
+    checks = [
+        Check("low counts, no read noise: |P(0) - e^-2| / binomial sigma",
+              abs(p0 - p0_true) / p0_sigma, 5.0),
+        Check("low counts, no read noise: integer electron counts", integer, 1.0, at_least=True),
+        Check("low counts: |var / mean - 1| / sampling sigma",
+              abs(var_ratio - 1) / rel_sigma_var, 5.0),
+        Check("50 e- with 20 e- read noise: |var / (m + r^2) - 1| / sigma",
+              abs(var_read - 1) / rel_sigma_var, 5.0),
+    ]
+    return checks, {"low_count_p0": p0, "low_count_p0_expected": p0_true,
+                    "low_count_var_over_mean": var_ratio, "read_noise_var_ratio": var_read}
+
+
+def timings(kind: str, width: int, height: int, repeats: int, ref_repeats: int) -> dict[str, float]:
+    from tofeval.simulate import Simulator
+
+    cfg = camera_config(width, height, kind=kind)
+    cond = _conditions()
+    shape = (len(cfg.sensor.frequencies_hz), 4, height, width)
+    rng = np.random.default_rng(0)
+    sims = {}
+    for case in ("repeated", "sweep"):
+        for threads in (1, 2):
+            sim = Simulator(cfg)
+            sim.readout_threads = threads
+            sims[f"{case}_{threads}t"] = sim
+    temps = itertools.cycle(np.linspace(10.0, 70.0, 61))
+    seeds = itertools.count(100)
+    fns = {"floor": lambda: rng.standard_normal(shape, dtype=np.float32)}
+    for name, sim in sims.items():
+        if name.startswith("repeated"):
+            fns[name] = lambda sim=sim: sim.frame(cond, seed=next(seeds), dtype=np.float32)
+        else:
+            fns[name] = lambda sim=sim: sim.frame(cond.replace(temperature_c=float(next(temps))),
+                                                  seed=next(seeds), dtype=np.float32)
+    t = interleaved(fns, base="floor", repeats=repeats, warmup=2)
+    out = {f"{kind}_floor_ms": t.ms("floor")}
+    for name in sims:
+        out[f"{kind}_{name}_ms"] = t.ms(name)
+        out[f"{kind}_{name}_ratio"] = t.ratios[name]
+    ref_sim = Simulator(cfg)
+    tr = interleaved({"fast": lambda: sims["sweep_1t"].frame(
+                          cond.replace(temperature_c=float(next(temps))), dtype=np.float32),
+                      "reference": lambda: reference_sim.frame(ref_sim, cond, seed=next(seeds))},
+                     base="fast", repeats=ref_repeats, warmup=0)
+    out[f"{kind}_reference_ms"] = tr.ms("reference")
+    out[f"{kind}_speedup_vs_reference_sweep"] = tr.ratios["reference"]
+    return out
+
+
+def run(*, smoke: bool = False) -> Result:
+    width, height = (64, 48) if smoke else (640, 480)
+    repeats, ref_repeats = (2, 1) if smoke else (11, 2)
+    res = Result(NAME, targets={"repeated_ratio": "<= 1.5 (floor: float32 normals)"})
+    res.metrics["width_px"], res.metrics["height_px"] = float(width), float(height)
+    for kind in ("flood", "spots"):
+        checks, m = oracle_checks(kind, width, height)
+        res.checks += checks
+        res.metrics.update(m)
+    checks, m = low_count_checks(20_000 if smoke else 400_000)
+    res.checks += checks
+    res.metrics.update(m)
+    for kind in ("flood", "spots"):
+        res.metrics.update(timings(kind, width, height, repeats, ref_repeats))
+    res.metrics["repeated_ratio"] = max(
+        min(res.metrics[f"{k}_repeated_1t_ratio"], res.metrics[f"{k}_repeated_2t_ratio"])
+        for k in ("flood", "spots"))
+    res.metrics["sweep_ratio"] = max(
+        min(res.metrics[f"{k}_sweep_1t_ratio"], res.metrics[f"{k}_sweep_2t_ratio"])
+        for k in ("flood", "spots"))
+    res.notes.append("frames in float32 (frame(dtype=np.float32)); default effects: noise, "
+                     "ambient_light, saturation, wobble (square, to order 15), temperature_drift, "
+                     "parallax; 'sweep' changes the module temperature every frame")
+    return res

@@ -1,0 +1,105 @@
+"""Spot pipeline: 640 x 480, two frequencies, raw -> 3D spot points with temperature and wobble
+correction and dual-frequency unwrapping (``tofeval.pipeline.process_spots``).
+
+Floor: one ``numpy.copy`` of the raw input (the memory bandwidth needed to read it once).
+Oracle: :func:`benchmarks.reference_pipeline.process_spots`, the straightforward whole-frame
+``scipy.ndimage`` implementation, on the same frame. Targets (issue 8): at most 2x the copy,
+at least 10x faster than the reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from benchmarks import reference_pipeline
+from benchmarks.common import Check, Result, interleaved, pipeline_timings
+from benchmarks.inputs import pipeline_input
+
+NAME = "spot_pipeline"
+
+
+def compare_spots(fast, ref) -> dict[str, float]:
+    """Spot sets, validity and points of the fast and the reference output."""
+    fk = list(zip(fast.row.tolist(), fast.col.tolist(), strict=True))
+    rk = {k: i for i, k in enumerate(zip(ref.rows.tolist(), ref.cols.tolist(), strict=True))}
+    ii = np.array([i for i, k in enumerate(fk) if k in rk], dtype=np.intp)
+    jj = np.array([rk[fk[i]] for i in ii], dtype=np.intp)
+    only = (len(fk) - len(ii)) + (len(rk) - len(ii))
+    if len(ii):
+        both = fast.valid[ii] & ref.valid[jj]
+        dxyz = np.abs(fast.xyz[ii][both] - ref.xyz[jj][both])
+        max_dxyz = float(dxyz.max()) if dxyz.size else 0.0
+        max_duv = float(max(np.abs(fast.u[ii] - ref.u[jj]).max(),
+                            np.abs(fast.v[ii] - ref.v[jj]).max()))
+        valid_mismatch = int(np.sum(fast.valid[ii] != ref.valid[jj]))
+    else:
+        max_dxyz = max_duv = float("nan")
+        valid_mismatch = 0
+    return {"n_spots": float(len(fk)), "n_spots_reference": float(len(rk)),
+            "spots_in_one_only": float(only), "valid_mismatch": float(valid_mismatch),
+            "max_xyz_diff_m": max_dxyz, "max_uv_diff_px": max_duv}
+
+
+def stage_times(inp, repeats: int) -> dict[str, float]:
+    """Median ms of the pipeline's stages, called one by one through the public functions."""
+    from tofeval.pipeline.phasor import amplitude_image
+    from tofeval.pipeline.spots import select_spots
+
+    cfg = inp.config
+    raw = inp.raw
+    hi = int(np.argmax(inp.frequencies_hz))
+    amp = amplitude_image(raw[hi])
+    spots = select_spots(amp, sigma_px=cfg.gaussian_sigma_px,
+                         threshold_dn=cfg.amplitude_threshold_dn,
+                         window_px=cfg.max_filter_window_px, border_px=cfg.border_px,
+                         subpixel=cfg.subpixel, centroid_radius_px=cfg.centroid_radius_px)
+    fns = {
+        "copy": lambda: np.copy(raw),
+        "amplitude_image": lambda: amplitude_image(raw[hi]),
+        "select_spots": lambda: select_spots(
+            amp, sigma_px=cfg.gaussian_sigma_px, threshold_dn=cfg.amplitude_threshold_dn,
+            window_px=cfg.max_filter_window_px, border_px=cfg.border_px, subpixel=cfg.subpixel,
+            centroid_radius_px=cfg.centroid_radius_px),
+        "spot_rays": lambda: inp.intrinsics.rays_at(spots.u, spots.v),
+    }
+    t = interleaved(fns, base="copy", repeats=repeats)
+    return {f"stage_{k}_ms": t.ms(k) for k in fns if k != "copy"}
+
+
+def run(*, smoke: bool = False) -> Result:
+    from tofeval.pipeline.process import process_spots
+
+    width, height = (160, 120) if smoke else (640, 480)
+    repeats, ref_repeats = (2, 1) if smoke else (25, 3)
+    inp = pipeline_input(width, height, "spots")
+    kw = inp.kwargs()
+    res = Result(NAME, targets={"ratio_to_copy": "<= 2", "speedup_vs_reference": ">= 10"})
+    res.metrics["width_px"], res.metrics["height_px"] = float(width), float(height)
+
+    fast_out = process_spots(inp.raw, **kw)
+    ref_out = reference_pipeline.process_spots(inp.raw, **kw)
+    cmp = compare_spots(fast_out, ref_out)
+    res.metrics.update(cmp)
+    n = max(cmp["n_spots"], 1.0)
+    res.checks += [
+        Check("spots found by one implementation only", cmp["spots_in_one_only"],
+              max(1.0, 1e-3 * n), "spots"),
+        Check("validity differs", cmp["valid_mismatch"], max(1.0, 1e-3 * n), "spots"),
+        # both read the same samples in float64; sub-pixel positions come from float32 images
+        Check("max |xyz fast - reference|", cmp["max_xyz_diff_m"], 1e-6, "m"),
+        Check("spots found (both agree on them)", cmp["n_spots"], 1.0, "spots", at_least=True),
+    ]
+    rays = inp.intrinsics.rays_at(fast_out.u, fast_out.v).reshape(-1, 3)
+    err = fast_out.radial_m - inp.distance_m / rays[:, 2]
+    if fast_out.valid.any():
+        res.metrics["radial_error_median_m"] = float(np.median(err[fast_out.valid]))
+        res.metrics["radial_error_abs_p95_m"] = float(
+            np.percentile(np.abs(err[fast_out.valid]), 95))
+
+    res.metrics.update(pipeline_timings(
+        inp.raw, lambda: process_spots(inp.raw, **kw),
+        lambda: reference_pipeline.process_spots(inp.raw, **kw),
+        repeats=repeats, ref_repeats=ref_repeats, stages=lambda: stage_times(inp, repeats)))
+    res.notes.append(f"raw input {inp.raw.dtype} {inp.raw.shape}, {inp.raw.nbytes / 1e6:.1f} MB; "
+                     "OpenCV threads 1 and 2 (numpy is single-threaded)")
+    return res
