@@ -46,6 +46,7 @@ import json
 import os
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -184,8 +185,12 @@ def _read_all(path: Path) -> dict[str, np.ndarray]:
                 return {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise InputError(path, None, "no such file") from None
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
-        raise InputError(path, None, f"not a readable .npz calibration file ({e})") from None
+    # a corrupt archive: an unknown zip version or compression method is a NotImplementedError,
+    # an "encrypted" member a RuntimeError, a corrupt deflate stream a zlib.error
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, zlib.error,
+            NotImplementedError, RuntimeError, OverflowError, MemoryError) as e:
+        msg = " ".join(str(e).split())[:200]
+        raise InputError(path, None, f"not a readable .npz calibration file ({msg})") from None
 
 
 def _string(arrays: dict[str, np.ndarray], key: str, path: Path) -> str:

@@ -11,6 +11,7 @@ import json
 import os
 import tempfile
 import zipfile
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -72,16 +73,24 @@ def load_raw(path: str | Path) -> tuple[np.ndarray, dict]:
     p = Path(path)
     if not p.is_file():
         raise InputError(p, None, "file not found")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            if "raw" not in z.files:
-                raise InputError(p, "raw", "missing array")
-            raw = z["raw"]
-            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+    try:  # our own handle: np.load(path) leaks its file when the archive is corrupt
+        with p.open("rb") as fh:
+            z = np.load(fh, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError("a single .npy array, not an .npz archive")
+            with z:
+                if "raw" not in z.files:
+                    raise InputError(p, "raw", "missing array")
+                raw = z["raw"]
+                meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
     except InputError:
         raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, json.JSONDecodeError) as e:
-        raise InputError(p, None, f"not a readable .npz frame ({type(e).__name__}: {e})") from None
+    # a corrupt archive: zipfile and zlib raise these (an unknown compression method is a
+    # NotImplementedError, an "encrypted" member a RuntimeError), np.lib.format ValueError
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error, NotImplementedError,
+            RuntimeError, KeyError, OverflowError, MemoryError) as e:
+        msg = " ".join(f"{type(e).__name__}: {e}".split())[:200]
+        raise InputError(p, None, f"not a readable .npz frame ({msg})") from None
     if not isinstance(meta, dict):
         raise InputError(p, "meta", "must be a JSON object")
     if raw.dtype.kind not in "iuf":

@@ -1,0 +1,205 @@
+"""Where a sweep's tasks run: in this process, on a local process pool, or on a Dask cluster.
+
+Every executor implements :class:`tofeval.runner.Executor`: ``map(fn, shared, params, seeds,
+on_result=...)`` returns ``[fn(shared, params[i], seeds[i]) for i in ...]`` in task order, and
+calls ``on_result(i, result)`` in the calling process as each task finishes. A task's noise
+stream is its own ``SeedSequence`` (keyed by stage and task index, never by worker), so the
+results do not depend on the executor or on the number of workers.
+
+``--executor`` spellings (:func:`executor_from_spec`):
+
+=====================  ==========================================================================
+``local`` (default)    a process pool of ``--workers`` processes (default: the CPU count)
+``serial``             every task in the calling process, in order (debugging, profiling)
+``dask-local``         starts a ``distributed.LocalCluster`` of ``--workers`` single-threaded
+                       worker processes on 127.0.0.1, closed at the end of the run
+``dask://HOST:PORT``   a running Dask scheduler (``dask scheduler`` / ``dask worker`` on other
+                       machines, each with this tofeval installed): tasks are sent there; the
+                       results folder is written here
+=====================  ==========================================================================
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import zlib
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from tofeval.errors import InputError
+from tofeval.runner import Executor, ProcessExecutor, SerialExecutor, TaskFn
+
+EXECUTOR_SPECS = ("local", "serial", "dask-local", "dask://HOST:PORT")
+
+
+def _call_shared(fn: TaskFn, shared: Any, params: dict[str, Any],
+                 seed: np.random.SeedSequence) -> Any:
+    """Run one task on a Dask worker (``shared`` arrives resolved from its scattered future)."""
+    return fn(shared, params, seed)
+
+
+class DaskExecutor(Executor):
+    """Tasks on a Dask ``distributed`` cluster: a scheduler at ``address``, or a LocalCluster.
+
+    Parameters
+    ----------
+    address : str or None
+        Scheduler address (``tcp://HOST:PORT``; ``dask://HOST:PORT`` is accepted and means
+        the same). None: start a ``distributed.LocalCluster`` of ``workers`` worker processes
+        with one thread each, on 127.0.0.1 and without a dashboard; it is closed by
+        :meth:`close`.
+    workers : int or None
+        LocalCluster only: the number of worker processes (default: the CPU count).
+    timeout_s : float
+        How long to wait for the scheduler (and, for a remote one, for a first worker).
+
+    Notes
+    -----
+    ``shared`` is scattered once per distinct value to every worker (``broadcast=True``) and
+    tasks carry only their small params and seed. Tasks are submitted with ``pure=False`` and
+    keys unique to this executor, so a re-run never picks up another client's results.
+    """
+
+    def __init__(self, address: str | None = None, *, workers: int | None = None,
+                 timeout_s: float = 60.0) -> None:
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:  # pragma: no cover - dask[distributed] is a declared extra
+            raise InputError("--executor", None, "the Dask executors need dask[distributed] "
+                             "(pip install 'tofeval[dask]')") from None
+        self._cluster = None
+        if address is None:
+            n = int(workers) if workers is not None else (os.cpu_count() or 1)
+            if n < 1:
+                raise InputError("--workers", None, f"must be at least 1 (got {n})")
+            self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                         host="127.0.0.1", dashboard_address=None)
+            try:
+                self._client = Client(self._cluster, timeout=timeout_s)
+            except BaseException:
+                self._cluster.close()
+                raise
+        else:
+            address = dask_address(address)
+            try:
+                self._client = Client(address, timeout=timeout_s)
+            except OSError as e:
+                raise InputError("--executor", None,
+                                 f"no Dask scheduler at {address} ({e})") from None
+            try:
+                self._client.wait_for_workers(1, timeout=timeout_s)
+            except (TimeoutError, OSError):
+                self._client.close()
+                raise InputError("--executor", None, f"the Dask scheduler at {address} has no "
+                                 f"worker after {timeout_s:g} s") from None
+        self.workers = max(1, len(self._client.scheduler_info()["workers"]))
+        self._shared_token: str | None = None
+        self._shared_future: Any = None
+        self._tag = f"{os.getpid()}-{id(self):x}"
+        self._calls = 0
+
+    @property
+    def client(self):
+        """The ``distributed.Client`` (for inspection and tests)."""
+        return self._client
+
+    def _scatter(self, shared: Any) -> Any:
+        payload = pickle.dumps(shared, protocol=pickle.HIGHEST_PROTOCOL)
+        token = f"{zlib.crc32(payload):08x}-{len(payload)}"
+        if token != self._shared_token:
+            if self._shared_future is not None:
+                self._shared_future.release()
+            # a list of one: scattering a dict would scatter its values one by one
+            (self._shared_future,) = self._client.scatter([shared], broadcast=True, hash=False)
+            self._shared_token = token
+        return self._shared_future
+
+    def map(self, fn: TaskFn, shared: Any, params: Sequence[dict[str, Any]],
+            seeds: Sequence[np.random.SeedSequence], *,
+            on_result: Callable[[int, Any], None] | None = None) -> list[Any]:
+        from distributed import as_completed
+
+        if len(params) != len(seeds):
+            msg = f"{len(params)} params but {len(seeds)} seeds"
+            raise ValueError(msg)
+        if not params:
+            return []
+        shared_f = self._scatter(shared)
+        self._calls += 1
+        futures = [self._client.submit(_call_shared, fn, shared_f, p, s, pure=False,
+                                       key=f"tofeval-{self._tag}-{self._calls}-{i}")
+                   for i, (p, s) in enumerate(zip(params, seeds, strict=True))]
+        index = {f.key: i for i, f in enumerate(futures)}
+        out: list[Any] = [None] * len(params)
+        try:
+            for fut in as_completed(futures):
+                i = index[fut.key]
+                out[i] = fut.result()
+                if on_result is not None:
+                    on_result(i, out[i])
+        except BaseException:
+            self._client.cancel(futures)
+            raise
+        finally:
+            for f in futures:
+                f.release()
+        return out
+
+    def close(self) -> None:
+        if getattr(self, "_client", None) is not None:
+            if self._shared_future is not None:
+                self._shared_future.release()
+                self._shared_future = None
+                self._shared_token = None
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+
+def dask_address(spec: str) -> str:
+    """``dask://HOST:PORT`` -> ``tcp://HOST:PORT``; ``tcp://`` / ``tls://`` addresses as given."""
+    s = spec.strip()
+    for scheme in ("dask://", "tcp://", "tls://"):
+        if s.startswith(scheme):
+            rest = s[len(scheme):]
+            host, sep, port = rest.rpartition(":")
+            if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+                raise InputError("--executor", None,
+                                 f"{spec!r} is not {scheme}HOST:PORT (a port 1..65535)")
+            return ("tcp://" if scheme == "dask://" else scheme) + rest
+    raise InputError("--executor", None, f"{spec!r} is not a Dask address (dask://HOST:PORT)")
+
+
+def executor_from_spec(spec: str = "local", *, workers: int | None = None) -> Executor:
+    """The executor that an ``--executor`` value names (see the module docstring).
+
+    ``workers``: processes of a local pool or a LocalCluster (default: the CPU count); a
+    remote cluster has the workers it has (giving ``workers`` there is refused).
+    """
+    if workers is not None and workers < 1:
+        raise InputError("--workers", None, f"must be at least 1 (got {workers})")
+    s = spec.strip()
+    if s == "serial":
+        if workers not in (None, 1):
+            raise InputError("--workers", None, f"--executor serial runs one task at a time "
+                             f"(got --workers {workers})")
+        return SerialExecutor()
+    if s == "local":
+        return ProcessExecutor(workers or (os.cpu_count() or 1))
+    if s == "dask-local":
+        return DaskExecutor(None, workers=workers)
+    if "://" in s:
+        if workers is not None:
+            raise InputError("--workers", None, "a running Dask cluster has the workers it "
+                             "has; start more with `dask worker` instead")
+        return DaskExecutor(s)
+    raise InputError("--executor", None,
+                     f"{spec!r} is not one of {', '.join(EXECUTOR_SPECS)}")
+
+
+__all__ = ["EXECUTOR_SPECS", "DaskExecutor", "dask_address", "executor_from_spec"]
