@@ -223,7 +223,8 @@ class AxisCalibration:
     rms_m : float
         RMS residual of the axis fit (circle fit, or plane offsets), in m.
     axis_sigma_deg : float
-        1-sigma uncertainty of the axis direction (RMS of the two tilt components), in degrees.
+        1-sigma uncertainty of the axis direction (RMS of the two tilt components), in degrees,
+        from the circle fit's covariance (NaN for planes: not estimated).
     point_sigma_m : float
         1-sigma uncertainty of the axis point perpendicular to the axis (RMS of two components).
     target_rms_m : ndarray of shape (n,)

@@ -22,17 +22,27 @@ Algorithm (outer iterations re-find correspondences, as ICP does):
    points of that capture within ``normal_radius_m`` (default 2.5 x the capture's spot spacing, so
    that a sparse lattice still gives a two-dimensional patch). Patches that are not planar
    (smallest / middle eigenvalue above ``planarity``: edges, corners) get no normal. Normals
-   from the fused model itself would be worse: in a pan the nearest points of other captures are
-   the same spot seen at neighbouring angles, a collinear "trail" that has no plane.
-2. Transform all captures with the current parameters (the fused model). For each (sampled)
-   point, its correspondence is the nearest point of *another* capture within the correspondence
-   distance whose normal agrees with the point's own normal to within 45 deg.
-3. Minimise the point-to-plane residuals ``n_j . (T_i x - T_j y)`` (``n_j`` the anchor's normal,
-   turned by its capture's rotation) over all parameters at once with
-   ``scipy.optimize.least_squares`` (trust region, robust ``loss`` with a scale of twice the robust
-   sigma of the residuals). Both ends of every residual move with their own capture's pose, so
-   the captures are solved jointly. The angle columns of the Jacobian are analytic
-   (``d(T_i x)/d theta_i = s a x (T_i x - p)``), the four axis columns central differences.
+   fitted to the fused model would be worse: in a pan the nearest points of other captures are
+   the same spot seen at neighbouring angles, a collinear "trail" without a plane, and fitting
+   across captures lets the registration collapse onto such trails.
+2. Transform all captures with the current parameters (the fused model). Every point with a
+   normal (or a fixed random subset, ``max_residuals``) is a source; its anchors are the
+   ``anchors_per_point`` points of *other* captures, among its 3-D nearest within the
+   correspondence distance and with a normal within 45 deg of its own, that lie closest to the
+   source's *ray* (``selection="ray"``: the line from its camera centre through it). A ToF range
+   error moves a point along its ray, so this choice does not depend on the source's own noise;
+   taking the 3-D nearest instead prefers anchors towards which the noise pushed the source and
+   biased the pan angles by about 0.1 deg in tests. ``selection="nearest"`` is for data that
+   are not in sensor-centred camera frames (the Stanford scans).
+3. Minimise the robust cost of the residuals ``r = mean_k m_k . (T_s x - T_k y_k)`` over all
+   parameters at once. ``m_k`` is the symmetric normal ``(n_s + n_k) / 2`` (Rusinkiewicz 2019:
+   it cancels the curvature bias of point-to-plane on curved surfaces to second order; plain
+   ``n_k`` with ``objective="point_to_plane"``), turned with the captures. Both ends of each
+   residual move with their own capture's pose, so the captures are solved jointly. The cost is
+   ``scipy.optimize.least_squares``'s robust cost (``loss``, scale twice the robust sigma of the
+   residuals), minimised by Levenberg-Marquardt on the normal equations of the analytic, sparse
+   Jacobian (see :class:`_PairProblem` and :func:`_robust_gauss_newton` for why not
+   ``least_squares`` itself).
 4. Stop when no point moves by more than ``tolerance_m`` between outer iterations.
 
 A sequence of correspondence distances runs coarse to fine (each level to convergence).
@@ -373,16 +383,32 @@ class StageConstrained(Registration):
         Converged when no point moves more than this between outer iterations (m). Default:
         spacing / 300.
     max_residuals : int or None
-        Sample at most this many source points (a fixed random subset, ``seed``), for speed.
+        Use at most this many source points (a fixed random subset, ``seed``); ``None`` (default)
+        uses every point with a normal. Each point's range noise is information about its
+        capture's angle: sub-sampling trades angle precision for speed.
     loss : {"soft_l1", "huber", "cauchy", "arctan", "linear"}
-        Robust loss of ``scipy.optimize.least_squares``.
+        Robust loss, with ``scipy.optimize.least_squares``'s definitions.
     min_fitness : float
-        Minimum fraction of sampled points with a correspondence; below it the registration stops
+        Minimum fraction of sources with a correspondence; below it the registration stops
         with ``converged=False``.
     planarity : float
         Largest ratio of smallest to middle PCA eigenvalue of a patch that still counts as a plane.
+    selection : {"ray", "nearest"}
+        How anchors are chosen among the candidates (module docstring, step 2). ``"ray"`` needs
+        captures in camera frames with the camera centre at the origin (ToF captures).
+    anchors_per_point : int
+        Anchors averaged in each residual.
+    objective : {"symmetric", "point_to_plane"}
+        Normal of each residual: the mean of source and anchor normals, or the anchor's.
     seed : int
         Seed of the residual subsample.
+
+    Notes
+    -----
+    Measured on the 36-capture pan of the tests (2700 spots each, 2 mm noise, 0.2 deg encoder
+    noise, 0.5 deg axis tilt): every angle within 0.0055 deg; over 8 other noise seeds the worst
+    capture's error averaged 0.011 deg (largest 0.018 deg); about 6 s CPU. See
+    ``tests/fusion/test_fusion_pan.py``.
     """
 
     name: ClassVar[str] = "stage_constrained"
