@@ -333,7 +333,7 @@ def demo(
 
 # Command groups that live in their own modules; each defines ``register(app)`` and keeps its
 # heavy imports inside the commands.
-_COMMAND_MODULES: tuple[str, ...] = ("tofeval.cli_run", "tofeval.cli_compare")
+_COMMAND_MODULES: tuple[str, ...] = ("tofeval.cli_run", "tofeval.cli_compare", "tofeval.cli_fuse")
 
 
 def _register_commands() -> None:

@@ -1,0 +1,82 @@
+"""``tofeval fuse`` refusals (one line, exit 2) and a small successful fuse."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def fuse(*args):
+    """``tofeval fuse ...`` through the console entry point (one-line errors, exit codes)."""
+    proc = subprocess.run([sys.executable, "-c", "from tofeval.cli import main; main()", "fuse",
+                           *map(str, args)], capture_output=True, text=True, cwd=ROOT, check=False)
+    proc.output = proc.stdout + proc.stderr
+    return proc
+
+
+def _one_line(proc):
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("tofeval: error:")]
+    assert len(lines) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    return lines[0]
+
+
+def _write_ply(path, pts):
+    import open3d as o3d
+
+    o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
+
+
+def _plane_captures(tmp_path, n=3):
+    rng = np.random.default_rng(0)
+    folder = tmp_path / "caps"
+    folder.mkdir()
+    for i in range(n):
+        xy = rng.uniform(-1, 1, (400, 2))
+        _write_ply(folder / f"c{i:02d}.ply", np.column_stack([xy, np.full(400, 2.0)]))
+    return folder
+
+
+def test_count_mismatch_is_one_line_exit_2(tmp_path):
+    folder = _plane_captures(tmp_path)
+    angles = tmp_path / "angles.csv"
+    angles.write_text("angle_deg\n0\n1\n", encoding="utf-8")
+    res = fuse(folder, angles, "--out", tmp_path / "f.ply")
+    assert res.returncode == 2, res.output
+    assert "2 angles for 3 captures" in _one_line(res)
+    assert not (tmp_path / "f.ply").exists()
+
+
+def test_all_nan_capture_is_refused(tmp_path):
+    folder = _plane_captures(tmp_path)
+    (folder / "c01.ply").unlink()
+    _write_ply(folder / "c01.ply", np.full((10, 3), np.nan))
+    angles = tmp_path / "angles.json"
+    angles.write_text(json.dumps({"angles_deg": [0, 1, 2]}), encoding="utf-8")
+    res = fuse(folder, angles, "--out", tmp_path / "f.ply")
+    assert res.returncode == 2, res.output
+    line = _one_line(res)
+    assert "c01.ply" in line and "no finite point" in line
+
+
+def test_unconverged_registration_writes_nothing(tmp_path):
+    """Tiny random clouds far apart: too few correspondences, a warning and exit 2."""
+    rng = np.random.default_rng(1)
+    folder = tmp_path / "caps"
+    folder.mkdir()
+    for i in range(3):
+        _write_ply(folder / f"c{i}.ply", rng.uniform(-5, 5, (30, 3)) + [0, 0, 10])
+    angles = tmp_path / "angles.csv"
+    angles.write_text("file,angle_deg\nc2.ply,2\nc0.ply,0\nc1.ply,1\n", encoding="utf-8")
+    out = tmp_path / "f.ply"
+    res = fuse(folder, angles, "--out", out)
+    assert res.returncode == 2, res.output
+    assert "did not converge" in _one_line(res)
+    assert "warning:" in res.stderr  # the figures, before the refusal
+    assert not out.exists()
