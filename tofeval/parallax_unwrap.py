@@ -1,4 +1,4 @@
-"""Parallax-assisted unwrapping: a spot's image position tells a coarse distance, its phase the fine one.
+"""Parallax-assisted unwrapping: a spot's position tells a coarse distance, its phase the fine one.
 
 The emitter sits at ``e`` beside the lens (baseline |e|), so spot j of the DOE lattice, leaving
 along the known direction ``d_j``, is seen at an image position that moves with distance as
@@ -20,8 +20,9 @@ several lattice pitches away from its position at infinity. For every candidate 
 around the triangulated range are tried: the phase's path ``L_n`` fixes the lit point on emitter
 ray j (``s + |e + s d_j| = L_n``), whose projection must fall on the detection; the pair is
 scored by the reprojection error in pixels, ``-|p_jn - (u, v)|^2 / (2 sigma_u^2)`` (the same
-sigma for every hypothesis, measured where the measurement lives), and the best pair wins (its margin over the
-runner-up is kept: a small margin flags a doubtful point). A wrong pick is a gross error.
+sigma for every hypothesis, measured where the measurement lives), and the best pair wins (its
+margin over the runner-up is kept: a small margin flags a doubtful point). A wrong pick is a
+gross error.
 
 Equal total exposure: one frequency at twice the integration time has the same frame time and
 optical energy as two frequencies at the integration time, with sqrt(2) less phase noise.

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from tofeval.errors import InputError
 from tofeval.scene import Mesh
 
 SCENE_KINDS = ("floor_and_wall", "corner")
@@ -42,8 +43,7 @@ def _mesh(quads: list[ArrayLike]) -> Mesh:
 def _positive(**values: float) -> None:
     for name, v in values.items():
         if not (math.isfinite(v) and v > 0):
-            msg = f"{name}={v!r} must be positive and finite"
-            raise ValueError(msg)
+            raise InputError("scene", name, f"{v!r} must be positive and finite")
 
 
 def floor_and_wall(*, wall_distance_m: float = 1.0, camera_height_m: float = 0.05,
@@ -81,8 +81,7 @@ def floor_and_wall(*, wall_distance_m: float = 1.0, camera_height_m: float = 0.0
     _positive(wall_distance_m=wall_distance_m, camera_height_m=camera_height_m,
               wall_height_m=wall_height_m, width_m=width_m)
     if not (math.isfinite(floor_behind_m) and floor_behind_m >= 0):
-        msg = f"{floor_behind_m=} must be >= 0"
-        raise ValueError(msg)
+        raise InputError("scene", "floor_behind_m", f"{floor_behind_m!r} must be >= 0")
     hw, d, h = width_m / 2, wall_distance_m, camera_height_m
     top = h - wall_height_m
     floor = [[-hw, h, -floor_behind_m], [hw, h, -floor_behind_m], [hw, h, d], [-hw, h, d]]
@@ -129,18 +128,16 @@ def build_scene(kind: str, /, **params: Any) -> Mesh:
 
     Raises
     ------
-    ValueError
+    InputError
         Unknown kind (the message lists the known ones) or bad parameters.
     """
     builders = {"floor_and_wall": floor_and_wall, "corner": corner}
     if kind not in builders:
-        msg = f"scene kind {kind!r} is not one of {', '.join(SCENE_KINDS)}"
-        raise ValueError(msg)
+        raise InputError("scene", "kind", f"{kind!r} is not one of {', '.join(SCENE_KINDS)}")
     try:
         return builders[kind](**params)
     except TypeError as e:
-        msg = f"bad parameters for scene {kind!r}: {e}"
-        raise ValueError(msg) from None
+        raise InputError("scene", kind, f"bad parameters: {e}") from None
 
 
 __all__ = ["SCENE_KINDS", "build_scene", "corner", "floor_and_wall"]

@@ -169,10 +169,9 @@ def estimate_global(raw: ArrayLike, rows: ArrayLike, cols: ArrayLike, /, *,
     if estimator not in ("plane", "median", "mean"):
         raise InputError("estimate_global", "estimator", f"{estimator!r} is not plane|median|mean")
     pitch = spot_pitch_px(r, c)
-    if exclusion_px is None or radius_px is None:
-        if not np.isfinite(pitch):
-            raise InputError("estimate_global", "exclusion_px",
-                             "fewer than two spots: give exclusion_px and radius_px")
+    if (exclusion_px is None or radius_px is None) and not np.isfinite(pitch):
+        raise InputError("estimate_global", "exclusion_px",
+                         "fewer than two spots: give exclusion_px and radius_px")
     excl = 0.4 * pitch if exclusion_px is None else float(exclusion_px)
     rad = 0.75 * pitch if radius_px is None else float(radius_px)
     if not (excl >= 0 and rad > excl):
@@ -329,7 +328,8 @@ def ranges_from_phasors(z: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, intrinsi
     z = np.atleast_2d(np.asarray(z, dtype=np.complex128))
     f = [float(x) for x in np.atleast_1d(frequencies_hz)]
     if z.shape[0] != len(f) or len(f) not in (1, 2):
-        raise InputError("ranges_from_phasors", "z", f"{z.shape} does not match {len(f)} frequencies")
+        raise InputError("ranges_from_phasors", "z",
+                         f"{z.shape} does not match {len(f)} frequencies")
     phase = phase_from_iq(z.real, z.imag)
     if len(f) == 1:
         d = phase_to_distance_m(phase[0], f[0])

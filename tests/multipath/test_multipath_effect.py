@@ -85,7 +85,8 @@ def test_polygon_form_factor_clips_the_horizon():
     n = np.array([[0.0, 0.0, 1.0]])  # horizon: z = 0 cuts the square in two
     got = _polygon_form_factor(np.zeros((1, 3)), n, quad)[0]
     m = 1200
-    y, z = np.meshgrid((np.arange(m) + 0.5) / m * 0.2 - 0.1, (np.arange(m // 2) + 0.5) / (m // 2) * 0.1)
+    y, z = np.meshgrid((np.arange(m) + 0.5) / m * 0.2 - 0.1,
+                       (np.arange(m // 2) + 0.5) / (m // 2) * 0.1)
     r2 = 0.2**2 + y**2 + z**2
     cos_x = z / np.sqrt(r2)
     cos_y = 0.2 / np.sqrt(r2)

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.camera import Intrinsics
 from tofeval.errors import InputError
 from tofeval.light import spot_directions
 from tofeval.parallax_unwrap import parallax_unwrap, triangulate
@@ -103,8 +102,7 @@ def test_bad_input():
 def test_beats_dual_frequency_at_equal_exposure_in_the_simulator():
     # a wall at 7 m: dual frequency (100/80 MHz, combined range 7.49 m) wraps for part of it
     # and runs at low SNR; one frequency at twice the integration time unwraps by parallax
-    from tofeval.studies.multipath import MultipathExperimentConfig, parallax_task
-    from tofeval.studies.multipath import Shared
+    from tofeval.studies.multipath import MultipathExperimentConfig, Shared, parallax_task
 
     model = small_config("spots", effects=("noise", "saturation", "parallax", "multipath"),
                          width=160, height=120)

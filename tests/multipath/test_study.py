@@ -42,6 +42,10 @@ def test_bad_configs_name_the_key(tmp_path):
     bad.write_text(text.replace("map_distance_m = 1.0", "map_distance_m = 1.1"), encoding="utf-8")
     with pytest.raises(InputError, match="map_distance_m"):
         load_multipath_experiment(bad)
+    bad.write_text(text.replace("camera_height_m = 0.05", "camera_hieght_m = 0.05"),
+                   encoding="utf-8")
+    with pytest.raises(InputError, match="camera_hieght_m"):
+        load_multipath_experiment(bad)
 
 
 def test_parallax_range_reads_the_first_failure():
@@ -101,3 +105,30 @@ def test_reduced_run_shows_the_issue_claims(reduced_run):
     # at this 80 x 60 px camera the triangulation is 4x coarser)
     par = res["parallax"]
     assert par["single_parallax_gross_rate"] == [0.0] and par["dual_gross_rate"] == [0.0]
+
+
+def test_scene_builders_refuse_bad_parameters():
+    from tofeval.scenes import build_scene
+
+    with pytest.raises(InputError, match="kind"):
+        build_scene("cube")
+    with pytest.raises(InputError, match="camera_height_m"):
+        build_scene("floor_and_wall", camera_height_m=-0.05)
+    with pytest.raises(InputError, match="bad parameters"):
+        build_scene("corner", radius_m=1.0)
+    assert build_scene("corner", distance_m=2.0).cast(np.zeros(3), np.array([[0, 0, 1.0]])).t[0] \
+        == pytest.approx(2.0, abs=1e-6)
+
+
+def test_multipath_effect_pickles_without_its_cache(corner_scene):
+    import pickle
+
+    from .conftest import context_for
+
+    cfg = small_config("flood")
+    sim, ctx = context_for(cfg, corner_scene)
+    eff = sim.effects[-1]
+    eff._unit_returns(ctx)
+    assert eff._cache
+    clone = pickle.loads(pickle.dumps(eff))
+    assert clone._cache == {} and clone.params == eff.params

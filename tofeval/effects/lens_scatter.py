@@ -29,7 +29,8 @@ from tofeval.forward import Context, Phasors
 
 class LensScatterParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
-    fraction: float = Field(0.02, ge=0, le=1, description="fraction of each pixel's light in the halo")
+    fraction: float = Field(0.02, ge=0, le=1,
+                            description="fraction of each pixel's light in the halo")
     sigma_px: float = Field(40.0, gt=0, description="Gaussian sigma of the halo (px)")
     components: tuple[tuple[float, float], ...] = Field(
         (), description="further halo terms (fraction, sigma_px), summed with the first")

@@ -7,32 +7,44 @@ a Lambertian radiator of radiant intensity ``rho Phi_y cos(theta_y) / pi``. A pi
 
     dE(x) = (rho Phi_y / pi) cos(theta_y) cos(theta_x) / (|x - y|^2 + a_y / pi) * V(x, y)
 
-(``a_y`` the sample's surface area: it turns the point kernel into the on-axis disc form factor
-``a / (pi r^2 + a)``, so that a receiver next to a sample stays finite), and returns it to its
-pixel like direct light: radiance ``rho E / pi`` times the pixel's etendue. The path is
-``|y - e| + |x - y| + |x|``. ``V`` is the visibility, an occlusion test of the segment by
-Open3D's ``RaycastingScene`` (mesh scenes) or by the scene's own ``cast`` (other scenes).
+(``a_y`` the sample's patch area: the on-axis disc correction ``a / (pi r^2 + a)``) and, nearer
+than ``NEAR_FIELD_PATCHES`` patch sizes, ``dE = (rho Phi_y / a_y) F(x -> patch)`` with ``F`` the
+exact form factor of the patch polygon (Lambert's contour integral, clipped to the receiver's
+horizon), so that receivers next to a sample (the corner line of two walls) stay right. It
+returns to its pixel like direct light: radiance ``rho E / pi`` times the pixel's etendue. The
+path is ``|y - e| + |x - y| + |x|``. ``V`` is the visibility, an occlusion test of the segment
+by Open3D's ``RaycastingScene`` (mesh scenes) or by the scene's own ``cast`` (other scenes).
 
-- Flood: the samples are the first hits of a ``rows x cols`` grid of emitter rays, equally
+- Flood: the samples are the footprints of a ``rows x cols`` grid of emitter rays, equally
   spaced in angle over the field of illumination; each carries ``Phi = I * dOmega`` with the
   radiant intensity ``I = eta P / Omega_FoI`` and the exact solid angle of its grid cell (so the
-  samples' power sums to the power that lands on the scene).
+  samples' power sums to the power that lands on the scene); its patch is the cell's footprint
+  on the tangent plane at the hit.
 - Spots: the samples are the spot hits; each carries its beam's whole power
   ``doe_efficiency P / N`` (a beam deposits all its power whatever the incidence angle).
 
-Fast evaluation (``indirect_returns``). The indirect irradiance is smooth over a surface, so it
-is computed exactly at the nodes of a coarse pixel grid (step ``grid_step_px``, last row and
-column included) and bilinearly interpolated inside each grid cell, where (1) the cell's pixels
-all see one smooth surface (normals within 2 degrees of the corners', depth within 1 % of the
-bilinear depth) and (2) the corners' indirect phasors at every frequency agree with their mean
-within ``refine_tolerance`` of its magnitude. Every other cell (depth or normal edges, the corner
-line of two walls, steep indirect light) is computed exactly at each of its pixels. The light
-arriving at a pixel is kept as a histogram over the path length ``|y - e| + |x - y|`` in bins
-of ``path_bin_m`` (each bin with its weighted mean path), so that it travels through the
-forward model as ordinary light paths (``Returns`` of kind MULTIPATH: every correlation
-harmonic, delay and later effect applies to it like to direct light). Binning errs on the
-phasor by ``~(k h path_bin_m)^2 / 24`` (k = 2 pi f / c, h the harmonic order): 1e-4 for the
-fundamental at 100 MHz with 5 cm bins.
+Fast evaluation (``indirect_returns``), three approximations, each with its own control:
+
+1. Receivers: the indirect irradiance is smooth over a surface, so it is computed exactly on
+   a coarse pixel grid (step ``grid_step_px``, last row and column included) and bilinearly
+   interpolated inside a cell when (a) every pixel of the cell sees the corners' smooth surface
+   (normals within 2 degrees, depth within 1 % of the bilinear depth) and (b) interpolating
+   the corners reproduces the exact light at the cell's centre and edge midpoints within
+   ``refine_tolerance`` at every frequency. Otherwise the cell is split in four (quadtree, down
+   to single pixels): depth and normal edges and steep indirect light get exact pixels.
+2. Sources: a tree over the emitter grid (``cluster_levels``: level l groups 2^l x 2^l
+   neighbours lying on one plane); a group farther than ``cluster_distance`` of its radii acts
+   as one point source at its power centroid (Barnes-Hut), nearer ones are opened.
+3. Paths: the light arriving at a pixel is kept as a histogram over ``|y - e| + |x - y|`` in
+   bins of ``path_bin_m`` (each bin with its weighted mean path), so that it travels through
+   the forward model as ordinary light paths (``Returns`` of kind MULTIPATH: every correlation
+   harmonic, electronic delay and later effect applies to it like to direct light). Binning
+   errs on the phasor by ``~(k h path_bin_m)^2 / 24`` (k = 2 pi f / c, h the harmonic order):
+   1e-4 for the fundamental at 100 MHz with 5 cm bins.
+
+Measured at 320 x 240 px (corner and floor/wall at 1 m, flood 36 x 48 samples, 300 spots):
+largest per-pixel deviation from the brute-force reference 1.1 - 1.8 % of the indirect phasor
+(image-wide 0.3 - 0.5 %), 3 - 8 s per scene on a loaded 2-core machine against 30 - 150 s.
 
 ``indirect_reference`` is the brute-force oracle: every sample at every pixel, no grid, no
 interpolation, no binning; the tests hold the fast path to it.
@@ -64,6 +76,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.effects.base import Effect
+from tofeval.errors import InputError
 from tofeval.forward import DIRECT, MULTIPATH, Context, Returns
 from tofeval.scene import GroundTruth, Plane, Scene
 
@@ -158,8 +171,7 @@ def flood_sources(scene: Scene, /, *, light_cfg, emitter_m: ArrayLike,
     """
     rows, cols = (int(v) for v in samples)
     if rows < 1 or cols < 1:
-        msg = f"{samples=} must be two positive counts"
-        raise ValueError(msg)
+        raise InputError("flood_sources", "samples", f"{samples!r} must be two positive counts")
     e = np.asarray(emitter_m, dtype=np.float64)
     fc = light_cfg.flood
     half_h, half_v = math.radians(fc.fov_h_deg) / 2, math.radians(fc.fov_v_deg) / 2
@@ -535,8 +547,9 @@ def indirect_reference(truth: GroundTruth, sources: Sources, /, *, scene: Scene,
         total = path + rad[sl][rec]
         e[idx[sl]] = np.bincount(rec, weights=wts, minlength=nr)
         for i, ki in enumerate(k):
-            z[i, idx[sl]] = (np.bincount(rec, weights=wts * np.cos(ki * total), minlength=nr)
-                             + 1j * np.bincount(rec, weights=wts * np.sin(ki * total), minlength=nr))
+            re = np.bincount(rec, weights=wts * np.cos(ki * total), minlength=nr)
+            im = np.bincount(rec, weights=wts * np.sin(ki * total), minlength=nr)
+            z[i, idx[sl]] = re + 1j * im
     return z.reshape(len(f), h, w), e.reshape(h, w)
 
 
@@ -661,7 +674,7 @@ def indirect_returns(truth: GroundTruth, sources: Sources, /, *, scene: Scene,
     """
     if grid_step_px < 1 or not path_bin_m > 0 or not refine_tolerance >= 0:
         msg = f"{grid_step_px=} must be >= 1, {path_bin_m=} > 0, {refine_tolerance=} >= 0"
-        raise ValueError(msg)
+        raise InputError("indirect_returns", "options", msg)
     h, w = truth.radial_m.shape
     valid = truth.valid
     if len(sources) == 0 or not valid.any():
@@ -805,7 +818,8 @@ def two_path_bias_m(frequency_hz: ArrayLike, /, *, relative_amplitude: float,
     f = np.asarray(frequency_hz, dtype=np.float64)
     theta = 2.0 * np.pi * f * extra_path_m / SPEED_OF_LIGHT
     a = relative_amplitude
-    return SPEED_OF_LIGHT / (4.0 * np.pi * f) * np.arctan2(a * np.sin(theta), 1.0 + a * np.cos(theta))
+    lag = np.arctan2(a * np.sin(theta), 1.0 + a * np.cos(theta))
+    return SPEED_OF_LIGHT / (4.0 * np.pi * f) * lag
 
 
 # ---- the effect --------------------------------------------------------------------------------
@@ -848,6 +862,12 @@ class Multipath(Effect):
         super().__init__(params)
         self._cache: dict = {}
         self.last_stats: IndirectStats | None = None
+
+    def __getstate__(self) -> dict:
+        # the cache holds scenes (Open3D objects) and large arrays: never pickled
+        state = dict(self.__dict__)
+        state["_cache"] = {}
+        return state
 
     def returns(self, returns: Returns, ctx: Context) -> Returns:
         p = self.params

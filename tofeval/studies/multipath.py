@@ -1,4 +1,4 @@
-"""Multipath study (issue 6): flood versus spots at equal optical power, separation, parallax unwrapping.
+"""Multipath study (issue 6): flood vs spots at equal power, separation, parallax unwrapping.
 
 Three parts, each a stage of small tasks for the runner (``tofeval.runner``):
 
@@ -317,6 +317,12 @@ def _median_std(stack) -> float:
     return float(np.median(np.sqrt(var)))
 
 
+def _mean_abs(values) -> float:
+    v = np.abs(np.asarray(values, dtype=np.float64))
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else math.nan
+
+
 def _mean_se(values) -> float:
     v = np.asarray(values, dtype=np.float64)
     v = v[np.isfinite(v)]
@@ -374,8 +380,8 @@ def scene_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSeque
         mp_err = err_mp - err_dir
         stats_rows.update(_stats(mp_err, "clean_"))
         stats_rows.update(_stats(err_dir, "clean_direct_"))
-        for k, f in enumerate(freqs):
-            stats_rows[f"clean_f{k}_mean_abs_m"] = float(np.nanmean(np.abs(per_f[k][np.isfinite(mp_err)])))
+        for k in range(len(freqs)):
+            stats_rows[f"clean_f{k}_mean_abs_m"] = _mean_abs(per_f[k][np.isfinite(mp_err)])
         stats_rows["global_ratio_median"] = float(np.nanmedian(glob[0][np.isfinite(mp_err)]))
         bias = _nanmean0([_flood_errors(r, device, scene, config) for r in noisy_raw])
         stats_rows.update(_stats(bias - err_dir, "noisy_bias_"))
@@ -390,9 +396,9 @@ def scene_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSeque
         stats_rows.update(_stats(mp_err, "clean_"))
         stats_rows.update(_stats(sep_err, "clean_separated_"))
         stats_rows.update(_stats(b_dir[0], "clean_direct_"))
-        for k, f in enumerate(freqs):
+        for k in range(len(freqs)):
             fk = per_f[k][sp.rows, sp.cols]
-            stats_rows[f"clean_f{k}_mean_abs_m"] = float(np.nanmean(np.abs(fk[np.isfinite(mp_err)])))
+            stats_rows[f"clean_f{k}_mean_abs_m"] = _mean_abs(fk[np.isfinite(mp_err)])
         stats_rows["global_ratio_median"] = float(np.nanmedian(glob[0][sp.rows, sp.cols]))
         stats_rows["between_px_median"] = float(np.median(npx)) if len(npx) else math.nan
         nb, na, _, _, _ = _spot_errors(noisy_raw, device, scene, config, study.separation,
@@ -444,7 +450,8 @@ def plane_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSeque
             "rms_bias_separated_m": float(np.sqrt(np.mean(bias_a**2))),
             "mean_bias_m": float(np.mean(bias_b)), "mean_bias_separated_m": float(np.mean(bias_a)),
             "noise_floor_rms_m": floor_b, "noise_floor_rms_separated_m": floor_a,
-            "noise_std_m": float(np.median(std_b)), "noise_std_separated_m": float(np.median(std_a)),
+            "noise_std_m": float(np.median(std_b)),
+            "noise_std_separated_m": float(np.median(std_a)),
             "mean_bias_change_m": float(np.mean(diff)),
             "mean_bias_change_se_m": float(np.std(diff, ddof=1) / np.sqrt(len(diff)))}
 
@@ -634,12 +641,15 @@ def summarize(sweep, plane, parallax, study: MultipathStudyConfig) -> dict[str, 
             block["separation_reduction"] = dict(zip([f"{d:g}" for d in s["distance_m"]],
                                                      [float(x) for x in 1 - a / b], strict=True))
             block["separation_halves_everywhere"] = bool(np.all(a <= 0.5 * b))
-            if "noisy_bias_separated_mean_abs_m" in s:
-                bn = s["noisy_bias_mean_abs_m"].to_numpy(float)
-                an = s["noisy_bias_separated_mean_abs_m"].to_numpy(float)
+            if "noisy_bias_separated_mean_m" in s:
+                # with noise: the mean over the spots of the per-spot bias (noise averages out
+                # over the spots); a reduction only where that bias is significant (> 3 SE)
+                bn = s["noisy_bias_mean_m"].to_numpy(float)
+                se = s["noisy_bias_mean_se_m"].to_numpy(float)
+                an = s["noisy_bias_separated_mean_m"].to_numpy(float)
+                red = np.where(np.abs(bn) > 3 * se, 1 - np.abs(an) / np.abs(bn), np.nan)
                 block["noisy_separation_reduction"] = dict(zip(
-                    [f"{d:g}" for d in s["distance_m"]], [float(x) for x in 1 - an / bn],
-                    strict=True))
+                    [f"{d:g}" for d in s["distance_m"]], [float(x) for x in red], strict=True))
         out["scenes"][scene] = block
     if len(plane):
         worse = plane["rms_bias_separated_m"] - plane["rms_bias_m"]
@@ -707,7 +717,8 @@ def make_figures(scene_out, sweep: pd.DataFrame, parallax: pd.DataFrame,
         d = parallax["distance_m"].to_numpy(float)
         figs["parallax_gross_rate"] = xy_figure(
             d, {"dual frequency": parallax["dual_gross_rate"].to_numpy(float),
-                "single frequency + parallax": parallax["single_parallax_gross_rate"].to_numpy(float)},
+                "single frequency + parallax":
+                    parallax["single_parallax_gross_rate"].to_numpy(float)},
             xlabel="distance (m)", ylabel="gross-error rate", logy=False,
             title="unwrapping at equal total exposure")
     return figs
@@ -741,11 +752,19 @@ def build_report(config, summary, sweep, plane, parallax):
                          + " of the spots' multipath error"
                          + (" (at least half everywhere)" if block["separation_halves_everywhere"]
                             else " (NOT half everywhere)"))
+    spots = sweep[sweep.system == "spots"] if "noisy_bias_mean_m" in sweep else sweep.iloc[:0]
+    for scene, g in spots.groupby("scene", sort=True):
+        lines.append(f"- **{scene}**, with noise ({study.frames} frames): the spots' mean bias "
+                     "before -> after separation (+- standard error) "
+                     + ", ".join(f"{1e3 * r.noisy_bias_mean_m:.3f} -> "
+                                 f"{1e3 * r.noisy_bias_separated_mean_m:.3f} "
+                                 f"(+-{1e3 * r.noisy_bias_separated_mean_se_m:.3f}) mm at "
+                                 f"{r.distance_m:g} m" for r in g.itertuples()))
     flood = sweep[(sweep.system == "flood")] if "system" in sweep else sweep.iloc[:0]
     neg = flood[flood.get("clean_negative_fraction", 0) > 0.05] if len(flood) else flood
     if len(neg):
-        lines.append("- negative multipath bias (the indirect light's extra path beyond c / 4f, "
-                     "its phase lag past pi) on more than 5 % of the flood pixels: "
+        lines.append("- negative multipath bias (much of the indirect light with an extra path "
+                     "beyond c / 2f, a phase lag past pi) on more than 5 % of the flood pixels: "
                      + ", ".join(f"{r.scene} at {r.distance_m:g} m "
                                  f"({100 * r.clean_negative_fraction:.0f} %)"
                                  for r in neg.itertuples()))
@@ -767,6 +786,7 @@ def build_report(config, summary, sweep, plane, parallax):
     sec.append(ReportSection("Findings", [Text("\n".join(lines))]))
     cols = [Column("scene"), Column("system"), Column("distance_m", "distance (m)", "{:.2f}"),
             Column("clean_mean_abs_m", "mean |err| (mm)", "{:.3f}", 1e3),
+            Column("clean_mean_m", "mean err (mm)", "{:.3f}", 1e3),
             Column("clean_p95_abs_m", "p95 |err| (mm)", "{:.3f}", 1e3),
             Column("clean_separated_mean_abs_m", "separated mean |err| (mm)", "{:.3f}", 1e3),
             Column("noisy_bias_mean_m", "noisy mean bias (mm)", "{:.3f}", 1e3),
@@ -804,5 +824,13 @@ def build_report(config, summary, sweep, plane, parallax):
                   sections=sec)
 
 
-__all__ = ["MultipathExperimentConfig", "MultipathStudyConfig", "load_multipath_experiment",
-           "plane_task", "parallax_task", "run", "run_multipath_study", "scene_task"]
+__all__ = [
+    "MultipathExperimentConfig",
+    "MultipathStudyConfig",
+    "load_multipath_experiment",
+    "parallax_task",
+    "plane_task",
+    "run",
+    "run_multipath_study",
+    "scene_task",
+]
