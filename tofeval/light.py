@@ -10,7 +10,7 @@ Electrons per sample = power * t_int * QE * lambda / (h c).
   irradiance ``I cos(theta_inc) / r_e^2`` at distance r_e from the emitter.
 - Spots: ``rows x cols`` grating orders at sine-spaced angles, each a Gaussian beam of angular
   sigma ``divergence`` carrying ``eta_doe P / N``. The whole returned power of a spot,
-  ``rho P_j cos(theta_inc) cos(theta_out) A_ap cos(theta) / (pi r_c^2)``, is spread over its image:
+  ``rho P_j cos(theta_out) A_ap cos(theta) / (pi r_c^2)``, is spread over its image:
   a Gaussian of sigma ``sqrt((div * r_e / r_c * f_px)^2 + psf^2)`` pixels (obliquity of the target
   neglected), integrated exactly over each pixel's square (erf).
 """
@@ -197,7 +197,9 @@ def spot_truth(*, light_cfg, camera_cfg, intrinsics: Intrinsics, scene, emitter_
     cos_field = np.where(visible, x[:, 2] / r_c, 0.0)
     p_j = sc.doe_efficiency * light_cfg.optical_power_w / n_spots
     with np.errstate(invalid="ignore"):
-        power = (reflectivity * p_j * cos_inc / np.pi * cos_out * camera_cfg.aperture_area_m2
+        # a beam deposits all its power whatever the incidence (the footprint grows instead);
+        # a Lambertian spot then sends rho P_j cos(theta_out) / pi per steradian to the lens
+        power = (reflectivity * p_j * (cos_inc > 0) / np.pi * cos_out * camera_cfg.aperture_area_m2
                  * cos_field / r_c**2 * camera_cfg.lens_transmission * camera_cfg.fill_factor)
     power = np.where(visible, power, 0.0)
     sigma_geo = np.radians(sc.divergence_deg) * t_e / r_c * intrinsics.fx

@@ -67,14 +67,14 @@ def test_equal_optical_power_and_spot_energy_conservation():
         per_spot[j] = returns.electrons[near].sum()
     expected = spots.power_w[inside] * ctx.electrons_per_w
     assert np.allclose(per_spot[inside], expected, rtol=1e-6)
-    # the spot's returned power: rho P_j cos^2... / (pi r^2) A_ap cos(theta) at the centre spot
+    # the spot's returned power: rho P_j cos(out) / pi * A_ap cos(field) / r^2 (all of the beam lands)
     centre = np.argmin(np.hypot(spots.u - 79.5, spots.v - 59.5) + np.where(inside, 0, 1e9))
     lc, cam = cfg.light, cfg.camera
     x = spots.points[centre]
     r = np.linalg.norm(x)
     cos = x[2] / r
     p_j = lc.spots.doe_efficiency * lc.optical_power_w / 35
-    exp_p = (0.8 * p_j * cos / math.pi * cos * cam.aperture_area_m2 * cos / r**2
+    exp_p = (0.8 * p_j / math.pi * cos * cam.aperture_area_m2 * cos / r**2
              * cam.lens_transmission * cam.fill_factor)
     assert abs(spots.power_w[centre] / exp_p - 1) < 1e-9
 
