@@ -278,10 +278,28 @@ def parse_experiment(data: dict[str, Any], source: object = "experiment") -> Exp
     return parse_config(ExperimentConfig, data, source)
 
 
-def load_experiment(path: str | Path) -> ExperimentConfig:
-    """Load an experiment TOML file (a model ``base`` file is read relative to it)."""
+# Study kinds whose config models live with their study module (loaded on demand).
+_STUDY_LOADERS = {
+    "multipath": ("tofeval.studies.multipath", "load_multipath_experiment"),
+    "fusion_rotation": ("tofeval.studies.fusion_rotation", "load_fusion_experiment"),
+}
+
+
+def load_experiment(path: str | Path):
+    """Load an experiment TOML file (a model ``base`` file is read relative to it).
+
+    ``paper_fig11`` and ``mechanism`` are validated here; the kinds of ``_STUDY_LOADERS`` by
+    their own study module's loader.
+    """
+    import importlib
+
     p = Path(path)
-    data = _resolve_model(read_toml(p), p)
+    raw = read_toml(p)
+    kind = raw.get("experiment", {}).get("kind") if isinstance(raw.get("experiment"), dict) else None
+    if kind in _STUDY_LOADERS:
+        mod, fn = _STUDY_LOADERS[kind]
+        return getattr(importlib.import_module(mod), fn)(p)
+    data = _resolve_model(raw, p)
     return parse_experiment(data, p)
 
 
