@@ -22,6 +22,7 @@ from tofeval.errors import InputError
 from tofeval.pipeline.phasor import SPEED_OF_LIGHT_M_PER_S, TWO_PI, wrap_phase
 
 _CHUNK_PX = 4096  # pixels per batch of the per-pixel wobble fit (bounds memory)
+_GATHER_PX = 4096  # pixels per batch of wobble-table reads
 
 
 def wrap_signed(phase_rad: ArrayLike, /) -> NDArray[np.float64]:
@@ -88,6 +89,16 @@ class TemperatureModel:
         """The drift as a phase at one frequency: ``4 pi f k_T (T - T_ref) / c`` (rad)."""
         drift = self.drift_m(temperature_c, rows, cols)
         return np.asarray(4.0 * np.pi * frequency_hz * drift / SPEED_OF_LIGHT_M_PER_S)
+
+    def _phase_offset_flat(
+        self, frequency_hz: float, temperature_c: float, pixels: slice | NDArray[np.intp]
+    ) -> float | NDArray[np.float64]:
+        """:meth:`phase_offset_rad` at raster pixels ``pixels`` (slice or index array)."""
+        k = self.k_t_m_per_c
+        if np.ndim(k) == 2:
+            k = np.asarray(k).reshape(-1)[pixels]
+        drift = k * (float(temperature_c) - self.t_ref_c)
+        return 4.0 * np.pi * frequency_hz * drift / SPEED_OF_LIGHT_M_PER_S
 
 
 @dataclass(frozen=True, eq=False)
@@ -236,6 +247,13 @@ def fit_temperature(
 # Wobble
 
 
+# Catmull-Rom cubic through nodes p0..p3 (p1 at f = 0, p2 at f = 1): coefficients of 1, f, f^2, f^3
+_CATMULL_ROM = np.array(
+    [[0.0, 1.0, 0.0, 0.0], [-0.5, 0.0, 0.5, 0.0], [1.0, -2.5, 2.0, -0.5], [-0.5, 1.5, -1.5, 0.5]]
+)
+_CATMULL_ROM_32 = _CATMULL_ROM.astype(np.float32)  # exact: halves
+
+
 @dataclass(frozen=True, eq=False)
 class WobbleTable:
     """Per-pixel wobble error on a uniform grid of measured phase, one table per frequency.
@@ -246,7 +264,10 @@ class WobbleTable:
         The frequency of each table, in the raw frame's frequency order.
     error_rad : ndarray of shape (n_freq, n_nodes, H, W)
         Error ``e = phi_meas - phi_true`` (rad) at measured phase ``2 pi k / n_nodes``; stored as
-        float32. NaN where a pixel has no table.
+        float32, read-only: a view into a pixel-major copy (each pixel's nodes contiguous, with
+        nodes ``n - 1`` and ``0, 1, 2`` repeated around them so that the four nodes of a cubic
+        read are adjacent and need no wrap-around; a spot reads one or two cache lines). NaN
+        where a pixel has no table.
     coverage : ndarray of int of shape (H, W), optional
         Finite calibration nodes per pixel (the least over frequencies).
     n_steps : int, optional
@@ -274,7 +295,16 @@ class WobbleTable:
                 "wobble", "interpolation", f"{self.interpolation!r} is not cubic|linear"
             )
         object.__setattr__(self, "frequencies_hz", freqs)
-        object.__setattr__(self, "error_rad", err)
+        n_freq, n, h, w = err.shape
+        # pixel-major: each pixel's nodes contiguous, nodes n - 1 before and 0, 1, 2 after them
+        by_pixel = np.moveaxis(err, 1, -1)  # (n_freq, H, W, n); a view if err is already so
+        padded = np.empty((n_freq, h, w, n + 4), dtype=np.float32)
+        padded[..., 1 : n + 1] = by_pixel
+        padded[..., 0] = by_pixel[..., n - 1]
+        padded[..., n + 1 :] = by_pixel[..., :3]
+        padded.setflags(write=False)
+        object.__setattr__(self, "_padded", padded.reshape(n_freq, h * w * (n + 4)))
+        object.__setattr__(self, "error_rad", np.moveaxis(padded[..., 1 : n + 1], -1, 1))
         if self.coverage is not None:
             cov = np.asarray(self.coverage, dtype=np.int32)
             if cov.shape != err.shape[2:]:
@@ -311,36 +341,77 @@ class WobbleTable:
         pixels. NaN phase or a pixel without a table gives NaN.
         """
         phase = np.asarray(phase_rad, dtype=np.float64)
-        table = self.error_rad[freq_index]
-        n = self.n_nodes
-        pos = np.where(np.isfinite(phase), wrap_phase(phase), 0.0) * (n / TWO_PI)
-        k = np.minimum(np.floor(pos).astype(np.intp), n - 1)
-        f = pos - k
+        finite = np.isfinite(phase)
+        h, w = self.shape
         if rows is None:
             if phase.shape != self.shape:
                 msg = f"full-frame phase shape {phase.shape} is not the table's {self.shape}"
                 raise InputError("phase_rad", "shape", msg)
-
-            def node(j: int) -> NDArray[np.float64]:
-                return np.take_along_axis(table, ((k + j) % n)[None], axis=0)[0].astype(np.float64)
+            pixels = slice(0, h * w)
         else:
             r = np.asarray(rows, dtype=np.intp)
             c = np.asarray(cols, dtype=np.intp)
+            if np.any((r < -h) | (r >= h) | (c < -w) | (c >= w)):
+                raise IndexError(f"pixel indices outside the table's {self.shape}")
+            shape = np.broadcast_shapes(phase.shape, r.shape, c.shape)
+            flat = np.where(r < 0, r + h, r) * w + np.where(c < 0, c + w, c)
+            pixels = np.broadcast_to(flat, shape).ravel()
+            phase, finite = np.broadcast_to(phase, shape), np.broadcast_to(finite, shape)
+        pos = np.where(finite, wrap_phase(phase), 0.0).ravel()
+        err = self._error_flat(pos, freq_index, pixels).reshape(phase.shape)
+        return np.where(finite, err, np.nan)
 
-            def node(j: int) -> NDArray[np.float64]:
-                return table[(k + j) % n, r, c].astype(np.float64)
+    def _error_flat(
+        self,
+        phase_rad: NDArray[np.float64],
+        freq_index: int | None,
+        pixels: slice | NDArray[np.intp],
+    ) -> NDArray[np.float32]:
+        """Error at phases in ``[0, 2 pi]`` (no NaN) of raster pixels ``pixels``.
 
-        p1, p2 = node(0), node(1)
-        if self.interpolation == "linear":
-            err = p1 + f * (p2 - p1)
+        ``phase_rad`` is ``(M,)`` for table ``freq_index``, or ``(n_freq, M)`` for every table
+        with ``freq_index=None``; ``pixels`` a slice ``start:stop`` of raster indices or an index
+        array ``(M,)``. Node ``j`` (-1..2) of grid cell ``k`` is entry ``k + 1 + j`` of the
+        pixel's padded row. The interpolating cubic (or line) is evaluated from its coefficients
+        (Catmull-Rom matrix times the nodes, then Horner) in float32, like the table: within
+        about 1e-7 of the table's magnitude of :meth:`error_at`'s float64 formula (measured in
+        tests/pipeline).
+        """
+        n = self.n_nodes
+        stride = n + 4
+        pos = np.multiply(phase_rad, n / TWO_PI)
+        cell = np.floor(pos)
+        frac = np.subtract(pos, cell, out=pos).astype(np.float32)
+        index = cell.astype(np.intp)  # phase 2 pi (cell n) reads nodes n - 1 .. n + 2
+        if isinstance(pixels, slice):
+            index += np.arange(pixels.start * stride, pixels.stop * stride, stride, dtype=np.intp)
         else:
-            p0, p3 = node(-1), node(2)
-            err = p1 + 0.5 * f * (
-                p2
-                - p0
-                + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * (3.0 * (p1 - p2) + p3 - p0))
-            )
-        return np.where(np.isfinite(phase), err, np.nan)
+            index += pixels * stride
+        if freq_index is None:
+            table = self._padded.reshape(-1)
+            index += (np.arange(len(index)) * self._padded.shape[1])[:, None]
+        else:
+            table = self._padded[freq_index]
+        index = index.reshape(-1)
+        linear = self.interpolation == "linear"
+        rows = (1, 2) if linear else (0, 1, 2, 3)
+        nodes = np.empty((len(rows), len(index)), dtype=np.float32)
+        for start in range(0, len(index), _GATHER_PX):  # the rows stay in cache for every node
+            part = slice(start, start + _GATHER_PX)
+            for out, row in zip(nodes[:, part], rows, strict=True):
+                table[row:].take(index[part], out=out)
+        frac = frac.reshape(-1)
+        if linear:
+            err = np.subtract(nodes[1], nodes[0])
+            err *= frac
+            err += nodes[0]
+        else:
+            coef = _CATMULL_ROM_32 @ nodes  # (4, M): err = c0 + c1 f + c2 f^2 + c3 f^3
+            err = coef[3]
+            for c in coef[2::-1]:
+                err *= frac
+                err += c
+        return err.reshape(phase_rad.shape)
 
     def correct(
         self,
@@ -528,7 +599,7 @@ def fit_wobble_table(
     if n_nodes < 4:
         raise InputError("fit_wobble_table", "n_nodes", f"{n_nodes=} must be >= 4")
     grid = TWO_PI * np.arange(n_nodes) / n_nodes
-    table = np.empty((n_freq, n_nodes, h * w), dtype=np.float32)
+    table = np.empty((n_freq, h * w, n_nodes), dtype=np.float32)  # pixel-major, as stored
     finite = np.isfinite(meas) & np.isfinite(true)
     coverage = finite.sum(axis=1).min(axis=0).astype(np.int32)
     chunk = max(64, _CHUNK_PX * 24 // max(n_nodes, n_steps))
@@ -545,10 +616,10 @@ def fit_wobble_table(
                 part = coef @ _fourier_design(grid, harmonics).T
             else:
                 part = _fit_linear_chunk(pm[sl], er[sl], grid)
-            table[f, :, sl] = part.T
+            table[f, sl] = part
     return WobbleTable(
         frequencies_hz=freqs,
-        error_rad=table.reshape(n_freq, n_nodes, h, w),
+        error_rad=np.moveaxis(table.reshape(n_freq, h, w, n_nodes), -1, 1),
         coverage=coverage,
         n_steps=n_steps,
         interpolation=interpolation,

@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -25,17 +26,17 @@ from tofeval.errors import InputError
 from tofeval.pipeline.corrections import Calibration
 from tofeval.pipeline.options import PipelineConfig
 from tofeval.pipeline.phasor import (
+    _amplitude_from_iq,
+    _wrap_atan2,
     amplitude_image,
-    demodulate,
-    phase_from_iq,
     phase_to_distance_m,
-    saturated_mask,
     wrap_phase,
 )
-from tofeval.pipeline.spots import select_spots, spot_phasor, spot_saturated
-from tofeval.pipeline.unwrap import unwrap_two_frequency
+from tofeval.pipeline.spots import _select_spots, spot_phasor, spot_saturated
+from tofeval.pipeline.unwrap import _unwrap_wrapped, coprime_ratio
 
 _DEFAULT_CONFIG = PipelineConfig()
+_BLOCK_PX = 1 << 15  # flood mode works on blocks of this many pixels (temporaries stay in cache)
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,9 +168,9 @@ def _check(
         raise InputError("emitter_offset_m", None, f"{e.tolist()} is not a finite (x, y, z) in m")
     if calibration is not None and calibration.wobble is not None:
         wob = calibration.wobble
-        if len(wob.frequencies_hz) != len(freqs) or not np.allclose(
-            wob.frequencies_hz, freqs, rtol=1e-9, atol=0.0
-        ):
+        if len(wob.frequencies_hz) != len(freqs) or not all(
+            abs(a - b) <= 1e-9 * abs(b) for a, b in zip(wob.frequencies_hz, freqs, strict=True)
+        ):  # np.allclose(rtol=1e-9, atol=0), 20x cheaper
             msg = f"wobble tables for {list(wob.frequencies_hz)} Hz, frame at {list(freqs)} Hz"
             raise InputError("calibration", "wobble.frequencies_hz", msg)
         if wob.shape != (h, w):
@@ -192,23 +193,29 @@ def _correct_phases(
     freqs: tuple[float, ...],
     calibration: Calibration | None,
     temperature_c: float | None,
-    rows=None,
-    cols=None,
+    pixels: slice | NDArray[np.intp],
+    *,
+    may_be_nan: bool = True,
 ) -> NDArray[np.float64]:
-    """Wobble (at the measured phase, the pixel's own table), then temperature, per frequency."""
-    if calibration is None:
+    """In place: wobble (at the measured phase, the pixel's own table), then temperature.
+
+    ``phase`` is ``(n_freq, M)`` in ``[0, 2 pi)`` or NaN, at the raster pixels ``pixels`` (a
+    slice or an index array). Wrapped once at the end: ``wrap(phi - e(phi) - drift)``.
+    """
+    if calibration is None or (calibration.wobble is None and calibration.temperature is None):
         return phase
-    out = np.empty_like(phase)
-    for k, f in enumerate(freqs):
-        p = phase[k]
-        if calibration.wobble is not None:
-            p = calibration.wobble.correct(p, k, rows, cols)
-        if calibration.temperature is not None:
-            p = wrap_phase(
-                p - calibration.temperature.phase_offset_rad(f, temperature_c, rows, cols)
-            )
-        out[k] = p
-    return out
+    if calibration.wobble is not None:
+        clean = phase
+        if may_be_nan:
+            bad = np.isnan(phase)
+            if bad.any():
+                clean = np.where(bad, 0.0, phase)
+        phase -= calibration.wobble._error_flat(clean, None, pixels)
+    if calibration.temperature is not None:
+        for k, f in enumerate(freqs):
+            phase[k] -= calibration.temperature._phase_offset_flat(f, temperature_c, pixels)
+    phase[...] = wrap_phase(phase)
+    return phase
 
 
 def _distances(
@@ -217,20 +224,24 @@ def _distances(
     freqs: tuple[float, ...],
     config: PipelineConfig,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Distance (half path) and unwrap residual; NaN residual with one frequency."""
+    """Distance (half path) and unwrap residual of phases in ``[0, 2 pi)``; NaN residual with one
+    frequency."""
     if len(freqs) == 1:
         d = phase_to_distance_m(phase[0], freqs[0])
         return d, np.full(d.shape, np.nan)
-    u = unwrap_two_frequency(
+    weights = (None, None)
+    if config.unwrap_combine == "weighted":
+        weights = (amplitude[0] ** 2 * freqs[0] ** 2, amplitude[1] ** 2 * freqs[1] ** 2)
+    d, residual, _, _ = _unwrap_wrapped(
         phase[0],
         phase[1],
         freqs[0],
         freqs[1],
-        combine=config.unwrap_combine,
-        weight1=amplitude[0] ** 2 * freqs[0] ** 2,
-        weight2=amplitude[1] ** 2 * freqs[1] ** 2,
+        coprime_ratio(freqs[0], freqs[1]),
+        config.unwrap_combine,
+        *weights,
     )
-    return u.distance_m, u.residual_m
+    return d, residual
 
 
 def _validity(
@@ -241,8 +252,11 @@ def _validity(
     config: PipelineConfig,
 ) -> NDArray[np.bool_]:
     with np.errstate(invalid="ignore"):
-        valid = np.all(amplitude >= config.amplitude_threshold_dn, axis=0)
-        valid &= np.isfinite(radial) & (radial > 0)
+        valid = amplitude[0] >= config.amplitude_threshold_dn
+        for a in amplitude[1:]:
+            valid &= a >= config.amplitude_threshold_dn
+        valid &= np.isfinite(radial)
+        valid &= radial > 0
         if config.max_unwrap_residual_m is not None:
             valid &= ~(np.abs(residual) > config.max_unwrap_residual_m)
     if saturated is not None:
@@ -300,7 +314,7 @@ def process_spots(
         amp_img = amplitude_image(raw[0])
         for k in range(1, len(freqs)):
             amp_img += amplitude_image(raw[k])
-    spots = select_spots(
+    spots = _select_spots(
         amp_img,
         sigma_px=config.gaussian_sigma_px,
         threshold_dn=config.amplitude_threshold_dn,
@@ -308,30 +322,36 @@ def process_spots(
         border_px=config.border_px,
         subpixel=config.subpixel,
         centroid_radius_px=config.centroid_radius_px,
+        finite=raw.dtype.kind in "biu",  # an integer frame has no NaN
     )
     rows, cols = spots.rows, spots.cols
+    n_freq, _, h, w = raw.shape
+    flat = rows * w + cols
     check_saturation = config.reject_saturated and full_scale_dn is not None
-    peak_samples = raw[:, :, rows, cols]  # (n_freq, 4, N): gathered once
-    s = peak_samples.astype(np.float64, copy=False)
-    zp = (s[:, 0] - s[:, 2]) + 1j * (s[:, 1] - s[:, 3])
-    peak_amplitude = 0.5 * np.abs(zp)
+    if raw.flags.c_contiguous:  # one gather of the few thousand spot pixels' samples
+        peak_samples = raw.reshape(n_freq * 4, h * w).take(flat, axis=1)
+        peak_samples = peak_samples.reshape(n_freq, 4, len(flat))
+    else:
+        peak_samples = raw[:, :, rows, cols]
+    i = np.subtract(peak_samples[:, 0], peak_samples[:, 2], dtype=np.float64)
+    q = np.subtract(peak_samples[:, 1], peak_samples[:, 3], dtype=np.float64)
+    peak_amplitude = _amplitude_from_iq(i, q)
     saturated = None
     if config.spot_phasor == "peak":
-        z, amplitude = zp, peak_amplitude
+        amplitude = peak_amplitude
         if check_saturation:
             saturated = np.any(peak_samples >= full_scale_dn, axis=(0, 1))
     else:
         z = spot_phasor(raw, rows, cols, mode=config.spot_phasor)
-        amplitude = 0.5 * np.abs(z)
+        i, q = z.real, z.imag
+        amplitude = _amplitude_from_iq(i, q)
         if check_saturation:
             saturated = spot_saturated(
                 raw, rows, cols, full_scale_dn=full_scale_dn, mode=config.spot_phasor
             )
-    phase = _correct_phases(
-        phase_from_iq(z.real, z.imag), freqs, calibration, temperature_c, rows, cols
-    )
+    phase = _correct_phases(_wrap_atan2(np.arctan2(q, i)), freqs, calibration, temperature_c, flat)
     d, residual = _distances(phase, amplitude, freqs, config)
-    rays = intrinsics.rays_at(spots.u, spots.v).reshape(-1, 3)
+    rays = _rays(intrinsics, spots.u, spots.v)
     radial = bistatic_range(2.0 * d, rays, e)
     valid = _validity(peak_amplitude, residual, radial, saturated, config)
     return SpotCloud(
@@ -371,26 +391,117 @@ def process_flood(
     raw, freqs, e = _check(
         raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c
     )
-    dm = demodulate(raw)
-    phase = _correct_phases(dm.phase_rad, freqs, calibration, temperature_c)
-    d, residual = _distances(phase, dm.amplitude, freqs, config)
-    rays = intrinsics.pixel_rays
-    radial = bistatic_range(2.0 * d, rays, e)
-    saturated = None
-    if config.reject_saturated and full_scale_dn is not None:
-        saturated = saturated_mask(raw, full_scale_dn)
-    valid = _validity(dm.amplitude, residual, radial, saturated, config)
-    radial = np.where(valid, radial, np.nan)
-    xyz = radial[..., None] * rays
+    n_freq, _, h, w = raw.shape
+    n_px = h * w
+    samples = np.ascontiguousarray(raw).reshape(n_freq, 4, n_px)
+    small_int = raw.dtype.kind in "biu" and raw.dtype.itemsize <= 4  # no NaN, no tiny atan2
+    full_scale = full_scale_dn if config.reject_saturated else None
+    rays = intrinsics.pixel_rays.reshape(n_px, 3)
+    ray_dot_e = _ray_dot_emitter(intrinsics, e)
+    amplitude = np.empty((n_freq, n_px))
+    phase = np.empty((n_freq, n_px))
+    radial = np.empty(n_px)
+    residual = np.empty(n_px)
+    valid = np.empty(n_px, dtype=bool)
+    xyz = np.empty((n_px, 3))
+    for start in range(0, n_px, _BLOCK_PX):
+        px = slice(start, min(start + _BLOCK_PX, n_px))
+        for k in range(n_freq):
+            i, q = _iq_block(samples[k, :, px], small_int)
+            if small_int:  # exact I^2 + Q^2: OpenCV's fused multiply-add rounds the same
+                amp = cv2.magnitude(i, q).reshape(-1)
+                np.multiply(amp, 0.5, out=amplitude[k, px])
+            else:
+                _amplitude_from_iq(i, q, out=amplitude[k, px])
+            _wrap_atan2(np.arctan2(q, i, out=phase[k, px]), tiny_negative=not small_int)
+        _correct_phases(
+            phase[:, px], freqs, calibration, temperature_c, px, may_be_nan=not small_int
+        )
+        d, residual[px] = _distances(phase[:, px], amplitude[:, px], freqs, config)
+        t = _bistatic_range_inplace(d, ray_dot_e, e, px)
+        saturated = None
+        if full_scale is not None:
+            block = samples[:, :, px]
+            peak = (np.max if small_int else np.fmax.reduce)(block, axis=(0, 1))
+            saturated = peak >= full_scale
+        valid[px] = v = _validity(amplitude[:, px], residual[px], t, saturated, config)
+        t[~v] = np.nan
+        radial[px] = t
+        for j in range(3):  # column by column: a broadcast with an inner axis of 3 is 2.5x slower
+            np.multiply(t, rays[px, j], out=xyz[px, j])
+    xyz = xyz.reshape(h, w, 3)
     return FloodDepth(
-        radial_m=radial,
+        radial_m=radial.reshape(h, w),
         z_m=xyz[..., 2],
         xyz=xyz,
-        amplitude_dn=dm.amplitude,
-        phase_rad=phase,
-        unwrap_residual_m=residual,
-        valid=valid,
+        amplitude_dn=amplitude.reshape(n_freq, h, w),
+        phase_rad=phase.reshape(n_freq, h, w),
+        unwrap_residual_m=residual.reshape(h, w),
+        valid=valid.reshape(h, w),
     )
+
+
+def _rays(intrinsics: Intrinsics, u: NDArray, v: NDArray) -> NDArray[np.float64]:
+    """Unit rays ``(N, 3)`` through ``(u, v)``: :meth:`Intrinsics.rays_at`, 5x faster without
+    distortion (same values to 1e-16)."""
+    if intrinsics.has_distortion:
+        return intrinsics.rays_at(u, v).reshape(-1, 3)
+    x = (u - intrinsics.cx) / intrinsics.fx
+    y = (v - intrinsics.cy) / intrinsics.fy
+    inv = x * x
+    inv += y * y
+    inv += 1.0
+    np.sqrt(inv, out=inv)
+    np.divide(1.0, inv, out=inv)
+    rays = np.empty((len(inv), 3))
+    np.multiply(x, inv, out=rays[:, 0])
+    np.multiply(y, inv, out=rays[:, 1])
+    rays[:, 2] = inv
+    return rays
+
+
+def _iq_block(s: NDArray, small_int: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``I = S1 - S3``, ``Q = S2 - S4`` in float64 from samples ``(4, M)``."""
+    if small_int and s.dtype.itemsize <= 2:  # OpenCV converts 8/16-bit integers 2x faster
+        i = cv2.subtract(s[0], s[2], dtype=cv2.CV_64F).reshape(-1)
+        q = cv2.subtract(s[1], s[3], dtype=cv2.CV_64F).reshape(-1)
+        return i, q
+    return np.subtract(s[0], s[2], dtype=np.float64), np.subtract(s[1], s[3], dtype=np.float64)
+
+
+def _bistatic_range_inplace(
+    d: NDArray[np.float64], ray_dot_e: NDArray[np.float64] | None, e: NDArray, px: slice
+) -> NDArray[np.float64]:
+    """:func:`tofeval.camera.bistatic_range` of the path ``2 d``, reusing ``d``'s memory."""
+    if ray_dot_e is None:  # e = 0: t = L / 2 = d
+        return d
+    ee = float(e @ e)
+    path = np.multiply(d, 2.0, out=d)
+    den = np.subtract(path, ray_dot_e[px])
+    den *= 2.0
+    path *= path
+    path -= ee
+    path /= den
+    return path
+
+
+_RAY_DOT_CACHE: dict[tuple[int, tuple[float, float, float]], tuple[Intrinsics, NDArray]] = {}
+
+
+def _ray_dot_emitter(intrinsics: Intrinsics, e: NDArray) -> NDArray[np.float64] | None:
+    """``ray . e`` of every pixel (raster order), cached per intrinsics and emitter; None if 0."""
+    if float(e @ e) == 0.0:
+        return None
+    key = (id(intrinsics), tuple(float(x) for x in e))
+    hit = _RAY_DOT_CACHE.get(key)
+    if hit is not None and hit[0] is intrinsics:
+        return hit[1]
+    value = (intrinsics.pixel_rays @ e).reshape(-1)
+    value.setflags(write=False)
+    if len(_RAY_DOT_CACHE) >= 8:
+        _RAY_DOT_CACHE.pop(next(iter(_RAY_DOT_CACHE)))
+    _RAY_DOT_CACHE[key] = (intrinsics, value)
+    return value
 
 
 __all__ = ["FloodDepth", "SpotCloud", "process_flood", "process_spots"]

@@ -44,34 +44,41 @@ class Spots:
         return len(self.rows)
 
 
+def _candidates_touch(
+    flat: NDArray[np.intp], cand: NDArray[np.uint8], rows: NDArray[np.intp], cols: NDArray[np.intp]
+) -> bool:
+    """Whether a candidate has a candidate among its 8 neighbours (read at the candidates only)."""
+    h, w = cand.shape
+    m = cand.ravel()
+    right = cols < w - 1
+    down = rows < h - 1
+    for offset, ok in ((1, right), (w - 1, down & (cols > 0)), (w, down), (w + 1, down & right)):
+        if np.logical_and(m.take(flat + offset, mode="clip"), ok).any():
+            return True
+    return False
+
+
 def _one_per_plateau(
-    cand: NDArray[np.bool_], amp: NDArray[np.float32]
+    flat: NDArray[np.intp], cand: NDArray[np.uint8], amp: NDArray[np.float32]
 ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
-    """One pixel per 8-connected group of candidates: highest amplitude, then nearest the middle."""
-    rows, cols = np.divmod(np.flatnonzero(cand), cand.shape[1])
-    if len(rows) == 0:
-        return rows.astype(np.intp), cols.astype(np.intp)
-    # Fast exit when no candidate touches another (the usual case with noise).
-    c = cand
-    touching = (
-        (c[:, 1:] & c[:, :-1]).any()
-        or (c[1:] & c[:-1]).any()
-        or (c[1:, 1:] & c[:-1, :-1]).any()
-        or (c[1:, :-1] & c[:-1, 1:]).any()
-    )
-    if not touching:
-        return rows.astype(np.intp), cols.astype(np.intp)
-    _, labels = cv2.connectedComponents(cand.view(np.uint8), connectivity=8)
-    lab = labels[rows, cols]
+    """One pixel per 8-connected group of candidates: highest amplitude, then nearest the middle.
+
+    ``flat`` are the candidates' raster indices (ascending), ``cand`` the candidate mask (non-zero).
+    """
+    rows, cols = np.divmod(flat, cand.shape[1])
+    if len(rows) == 0 or not _candidates_touch(flat, cand, rows, cols):
+        return rows, cols  # the usual case with noise: no candidate touches another
+    _, labels = cv2.connectedComponents(cand, connectivity=8)
+    lab = labels.ravel()[flat]
     count = np.bincount(lab)
     mid_r = np.bincount(lab, rows) / np.maximum(count, 1)
     mid_c = np.bincount(lab, cols) / np.maximum(count, 1)
     dist2 = (rows - mid_r[lab]) ** 2 + (cols - mid_c[lab]) ** 2
-    order = np.lexsort((dist2, -amp[rows, cols], lab))
+    order = np.lexsort((dist2, -amp.ravel()[flat], lab))
     first = np.ones(len(order), dtype=bool)
     first[1:] = lab[order][1:] != lab[order][:-1]
     keep = np.sort(order[first])  # back to raster order
-    return rows[keep].astype(np.intp), cols[keep].astype(np.intp)
+    return rows[keep], cols[keep]
 
 
 def _window_offsets(radius: int) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
@@ -122,25 +129,33 @@ def _log_parabola(
     amp: NDArray[np.float32], rows: NDArray[np.intp], cols: NDArray[np.intp]
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     h, w = amp.shape
-    a = amp.astype(np.float64, copy=False)
-
-    def axis_offset(lo_r, lo_c, hi_r, hi_c, ok):
-        lo = a[np.clip(lo_r, 0, h - 1), np.clip(lo_c, 0, w - 1)]
-        hi = a[np.clip(hi_r, 0, h - 1), np.clip(hi_c, 0, w - 1)]
-        mid = a[rows, cols]
-        good = ok & (lo > 0) & (hi > 0) & (mid > 0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            l_lo, l_mid, l_hi = np.log(lo), np.log(mid), np.log(hi)
-            curv = l_lo - 2.0 * l_mid + l_hi
-            off = 0.5 * (l_lo - l_hi) / curv
-        good &= curv < 0
-        return np.where(good, np.clip(off, -1.0, 1.0), 0.0)
-
-    ok_c = (cols >= 1) & (cols <= w - 2)
-    ok_r = (rows >= 1) & (rows <= h - 2)
-    du = axis_offset(rows, cols - 1, rows, cols + 1, ok_c)
-    dv = axis_offset(rows - 1, cols, rows + 1, cols, ok_r)
-    return du, dv
+    # peak, left, up, right, down (clipped at the edge) in one gather; both axes at once
+    idx = np.empty((5, len(rows)), dtype=np.intp)
+    base = idx[0]
+    np.multiply(rows, w, out=base)
+    base += cols
+    np.subtract(base, cols > 0, out=idx[1])
+    np.subtract(base, np.multiply(rows > 0, w), out=idx[2])
+    np.add(base, cols < w - 1, out=idx[3])
+    np.add(base, np.multiply(rows < h - 1, w), out=idx[4])
+    vals = amp.ravel().take(idx).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        logs = np.log(vals)
+        lo, hi = logs[1:3], logs[3:5]  # (u, v) rows
+        curv = lo - 2.0 * logs[0] + hi
+        off = 0.5 * (lo - hi) / curv
+    positive = vals > 0
+    good = np.empty((2, len(rows)), dtype=bool)
+    np.logical_and(cols >= 1, cols <= w - 2, out=good[0])
+    np.logical_and(rows >= 1, rows <= h - 2, out=good[1])
+    good &= positive[1:3]
+    good &= positive[3:5]
+    good &= positive[0]
+    good &= curv < 0
+    np.maximum(off, -1.0, out=off)  # a clip to +-1 px (NaN where not good: replaced below)
+    np.minimum(off, 1.0, out=off)
+    duv = np.where(good, off, 0.0)
+    return duv[0], duv[1]
 
 
 def select_spots(
@@ -214,7 +229,31 @@ def select_spots(
         raise InputError("select_spots", "options", msg)
     if subpixel not in ("none", "centroid", "gaussian"):
         raise InputError("select_spots", "subpixel", f"{subpixel!r} is not none|centroid|gaussian")
-    if not np.isfinite(a).all():
+    return _select_spots(
+        a,
+        sigma_px=sigma_px,
+        threshold_dn=threshold_dn,
+        window_px=window_px,
+        border_px=border_px,
+        subpixel=subpixel,
+        centroid_radius_px=centroid_radius_px,
+        finite=False,
+    )
+
+
+def _select_spots(
+    a: NDArray[np.float32],
+    *,
+    sigma_px: float,
+    threshold_dn: float,
+    window_px: int,
+    border_px: int,
+    subpixel: str,
+    centroid_radius_px: int,
+    finite: bool,
+) -> Spots:
+    """:func:`select_spots` on a checked C-contiguous float32 image; ``finite``: no NaN/inf."""
+    if not finite and not np.isfinite(a).all():
         a = np.where(np.isfinite(a), a, np.float32(0.0))
     # replicated edges: a reflected border would mirror a spot near the edge onto itself and move
     # its filtered maximum onto the edge row
@@ -224,21 +263,34 @@ def select_spots(
         else a
     )
     win = window_px | 1
-    local_max = cv2.dilate(filt, np.ones((win, win), np.uint8))
-    cand = (filt >= local_max) & (filt >= np.float32(threshold_dn))
-    rows, cols = _one_per_plateau(cand, a)
+    # candidate: filt >= its window maximum and >= the threshold, i.e. filt >= max(both)
+    bound = cv2.dilate(filt, np.ones((win, win), np.uint8))
+    np.maximum(bound, np.float32(threshold_dn), out=bound)
+    cand = cv2.compare(filt, bound, cv2.CMP_GE)  # uint8, 255 where a candidate
     h, w = a.shape
-    keep = (
-        (rows >= border_px) & (rows < h - border_px) & (cols >= border_px) & (cols < w - border_px)
-    )
-    rows, cols = rows[keep], cols[keep]
+    found = cv2.findNonZero(cand)  # int32 (x, y) in raster order, None if empty; 8x flatnonzero
+    if found is None:
+        flat = np.empty(0, dtype=np.intp)
+    else:
+        xy = found.reshape(-1, 2)
+        flat = xy[:, 1] * np.intp(w) + xy[:, 0]
+    rows, cols = _one_per_plateau(flat, cand, a)
+    if border_px > 0:
+        keep = (
+            (rows >= border_px)
+            & (rows < h - border_px)
+            & (cols >= border_px)
+            & (cols < w - border_px)
+        )
+        rows, cols = rows[keep], cols[keep]
     if subpixel == "centroid":
         du, dv = _centroid(a, rows, cols, centroid_radius_px)
     elif subpixel == "gaussian":
         du, dv = _log_parabola(a, rows, cols)
     else:
         du = dv = np.zeros(len(rows))
-    return Spots(rows=rows, cols=cols, u=cols + du, v=rows + dv, peak_amplitude=a[rows, cols])
+    peak = a.ravel().take(rows * w + cols)
+    return Spots(rows=rows, cols=cols, u=cols + du, v=rows + dv, peak_amplitude=peak)
 
 
 def _gather_window(

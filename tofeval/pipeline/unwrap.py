@@ -93,6 +93,51 @@ def _search_set(n1: int, n2: int) -> tuple[NDArray[np.int64], NDArray[np.int64],
     return m[order], k1.ravel()[order], k2.ravel()[order]
 
 
+@lru_cache(maxsize=64)
+def _pair_table(n1: int, n2: int) -> tuple[int, NDArray[np.int64], NDArray[np.int64]]:
+    """The search as a look-up table: ``(c_min, k1, k2)`` indexed by ``ceil(2 t) - c_min``.
+
+    ``t = -x`` is the target of the search. For ``t`` in the half-open cell ``((c-1)/2, c/2]``
+    the first member ``>= t`` is the same (members are integers), and the midpoints between
+    consecutive members, where the choice flips, are multiples of 1/2: cell edges. A midpoint
+    itself belongs to the lower member, as in ``|t - m_lo| <= |m_hi - t|``. Below the smallest
+    member (above the largest) the cells give the end member, as the clipped search does.
+    """
+    m, k1_of, k2_of = _search_set(n1, n2)
+    c = np.arange(2 * int(m[0]), 2 * int(m[-1]) + 2)
+    hi = np.clip(np.searchsorted(m, -(-c // 2)), 1, len(m) - 1)  # first member >= ceil(c / 2)
+    lo = hi - 1
+    pick = np.where(c <= m[lo] + m[hi], lo, hi)  # c / 2 <= midpoint
+    return int(c[0]), k1_of[pick], k2_of[pick]
+
+
+@lru_cache(maxsize=64)
+def _pair_table_float(n1: int, n2: int) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`_pair_table` with float64 counts (added to float64 phases without a cast)."""
+    c_min, k1, k2 = _pair_table(n1, n2)
+    return c_min, k1.astype(np.float64), k2.astype(np.float64)
+
+
+def _wrap_counts(
+    p1: NDArray[np.float64], p2: NDArray[np.float64], n1: int, n2: int, *, as_float: bool = False
+) -> tuple[NDArray, NDArray]:
+    """Chosen ``(n1, n2)`` for phases in ``[0, 2 pi)``; NaN phases give some pair (not -1).
+
+    ``2 t = (N1 phi2 - N2 phi1) / pi`` exactly as ``2 * (-(N2 phi1 - N1 phi2) / 2pi)`` rounds.
+    int64 counts, or float64 with ``as_float``.
+    """
+    c_min, k1, k2 = (_pair_table_float if as_float else _pair_table)(n1, n2)
+    u = np.multiply(p2, n1, out=np.empty(np.broadcast_shapes(np.shape(p1), np.shape(p2))))
+    u -= np.multiply(p1, n2)
+    u /= np.pi
+    np.ceil(u, out=u)
+    u -= c_min
+    np.fmax(u, 0.0, out=u)  # fmax / fmin also turn NaN into an end of the table
+    np.fmin(u, len(k1) - 1, out=u)
+    cell = u.astype(np.intp)
+    return np.asarray(k1.take(cell)), np.asarray(k2.take(cell))
+
+
 @dataclass(frozen=True)
 class Unwrapped:
     """Result of :func:`unwrap_two_frequency`; arrays broadcast from the phase inputs.
@@ -156,19 +201,33 @@ def unwrap_two_frequency(
     if combine not in ("high", "weighted"):
         raise InputError("unwrap_two_frequency", "combine", f"{combine!r} is not high|weighted")
     p1, p2 = np.broadcast_arrays(wrap_phase(phase1_rad), wrap_phase(phase2_rad))
-    m_sorted, k1_of, k2_of = _search_set(n1_ratio, n2_ratio)
-    target = -(n2_ratio * p1 - n1_ratio * p2) / TWO_PI
-    finite = np.isfinite(target)
-    t = np.where(finite, target, 0.0)
-    hi = np.clip(np.searchsorted(m_sorted, t), 1, len(m_sorted) - 1)
-    lo = hi - 1
-    pick = np.where(np.abs(t - m_sorted[lo]) <= np.abs(m_sorted[hi] - t), lo, hi)
-    n1 = np.where(finite, k1_of[pick], -1)
-    n2 = np.where(finite, k2_of[pick], -1)
+    finite = np.isfinite(p1) & np.isfinite(p2)
+    dist, residual, n1, n2 = _unwrap_wrapped(
+        p1, p2, f1_hz, f2_hz, (n1_ratio, n2_ratio), combine, weight1, weight2
+    )
+    n1, n2 = n1.astype(np.int64), n2.astype(np.int64)
+    if not finite.all():
+        n1 = np.where(finite, n1, -1)
+        n2 = np.where(finite, n2, -1)
+    return Unwrapped(distance_m=dist, n1=n1, n2=n2, residual_m=residual)
+
+
+def _unwrap_wrapped(p1, p2, f1_hz, f2_hz, ratio, combine, weight1=None, weight2=None):
+    """:func:`unwrap_two_frequency` on phases already in ``[0, 2 pi)`` (or NaN), options checked.
+
+    Returns ``(distance_m, residual_m, n1, n2)``, the counts as float64; NaN phases give NaN
+    distances (their counts are meaningless).
+    """
+    n1, n2 = _wrap_counts(p1, p2, *ratio, as_float=True)
     r1 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f1_hz)
     r2 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f2_hz)
-    d1 = r1 * (p1 / TWO_PI + n1)
-    d2 = r2 * (p2 / TWO_PI + n2)
+    d1 = p1 / TWO_PI
+    d1 += n1
+    d1 *= r1
+    d2 = p2 / TWO_PI
+    d2 += n2
+    d2 *= r2
+    residual = d1 - d2
     if combine == "high":
         dist = d1 if f1_hz >= f2_hz else d2
     else:
@@ -176,9 +235,7 @@ def unwrap_two_frequency(
         w2 = np.asarray(f2_hz**2 if weight2 is None else weight2, dtype=np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
             dist = (w1 * d1 + w2 * d2) / (w1 + w2)
-    return Unwrapped(
-        distance_m=np.asarray(dist, dtype=np.float64), n1=n1, n2=n2, residual_m=d1 - d2
-    )
+    return np.asarray(dist, dtype=np.float64), residual, n1, n2
 
 
 def gross_error_probability_bound(
