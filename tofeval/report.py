@@ -4,7 +4,9 @@ A :class:`Report` is text (a small Markdown subset: paragraphs, ``- `` bullet li
 ``*italic*``, ``` `code` ```), references to tables (by name, with the columns to show and their
 formats) and references to figures (by name). ``render_markdown`` links the figures as the PNG
 files next to it; ``render_html`` inlines them (base64 ``data:`` URIs) with inline CSS, so the
-HTML makes no external request and can be mailed as one file. Pure string building: no files.
+HTML makes no external request and can be mailed as one file. The renderers build strings;
+:func:`write_report` is the edge that writes the tables (.parquet, .csv), figures (.png) and
+both reports into a results folder.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 
@@ -238,6 +241,29 @@ def render_html(report: Report, tables: Mapping[str, Any], pngs: Mapping[str, by
             "<body>\n" + "\n".join(body) + "\n</body></html>\n")
 
 
+def write_report(folder: str | Path, report: Report, tables: Mapping[str, Any],
+                 figures: Mapping[str, Any], *, dpi: int = 110) -> dict[str, bytes]:
+    """Write ``<table>.parquet`` / ``.csv``, ``<figure>.png``, ``report.md``, ``report.html``.
+
+    Tables are pandas DataFrames (written without index; the CSV with ``\\n`` line ends, so
+    the same numbers give the same bytes), figures matplotlib Figures (rendered with Agg at
+    ``dpi``). Returns the PNG bytes by figure name.
+    """
+    from metrics.plots import figure_to_png_bytes
+
+    folder = Path(folder)
+    for name, df in tables.items():
+        df.to_parquet(folder / f"{name}.parquet", index=False)
+        df.to_csv(folder / f"{name}.csv", index=False, lineterminator="\n")
+    pngs = {}
+    for name, fig in figures.items():
+        pngs[name] = figure_to_png_bytes(fig, dpi=dpi)
+        (folder / f"{name}.png").write_bytes(pngs[name])
+    (folder / "report.md").write_text(render_markdown(report, tables), encoding="utf-8")
+    (folder / "report.html").write_text(render_html(report, tables, pngs), encoding="utf-8")
+    return pngs
+
+
 __all__ = [
     "Column",
     "FigureRef",
@@ -250,4 +276,5 @@ __all__ = [
     "markdown_to_html",
     "render_html",
     "render_markdown",
+    "write_report",
 ]

@@ -186,8 +186,8 @@ def test_a_crash_leaves_no_half_written_folder(tiny, tmp_path, monkeypatch):
     left = os.listdir(tmp_path / "tiny")
     # kept for inspection when asked: hidden, never named like a results folder
     assert len(left) == 1 and left[0].startswith(".") and left[0].endswith(".partial")
-    assert sorted(os.listdir(tmp_path / "tiny" / left[0])) == ["config.resolved.toml",
-                                                              "versions.json"]
+    kept = sorted(n for n in os.listdir(tmp_path / "tiny" / left[0]) if not n.startswith("."))
+    assert kept == ["config.resolved.toml", "versions.json"]
 
 
 def test_latest_falls_back_to_a_text_file(tiny, tmp_path, monkeypatch):

@@ -109,11 +109,6 @@ def calibration_frame(shared: dict[str, Any], params: dict[str, Any],
     return np.ascontiguousarray(frames[0][..., o::stride, o::stride], dtype=np.float32)
 
 
-def bench_conditions(config, cond: Conditions) -> Conditions:
-    """``cond`` with the integration time the bench frames used (for the fits)."""
-    return exposure_for(config, cond)[1]
-
-
 def subsampled_intrinsics(intrinsics, stride: int):
     """Intrinsics of the pixels ``[stride // 2 :: stride]`` in both directions, same rays.
 
@@ -380,7 +375,6 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
 
 __all__ = [
     "WallShared",
-    "bench_conditions",
     "calibrate",
     "calibration_frame",
     "conditions_params",

@@ -138,9 +138,10 @@ def run(config: ExperimentConfig, ctx: RunContext) -> StudyOutput:
     var = pd.DataFrame(table).sort_values("concentration_gain", kind="stable").reset_index(
         drop=True)
     d_amb = unambiguous_range_m(config.model.sensor.frequencies_hz)
-    # the wall distance at which the farthest point seen reaches the unambiguous range (its
+    # the wall distance at which the farthest spot seen reaches the unambiguous range (its
     # half path d_amb): the field's corners are farther than the wall by 1 / cos(field angle)
-    path_factor = float(np.nanmax(df["max_half_path_m"] / df["distance_m"]))
+    spots_rows = df[df.light == "spots"]
+    path_factor = float(np.nanmax(spots_rows["max_half_path_m"] / spots_rows["distance_m"]))
     cap_m = d_amb / path_factor
     cap = cap_m / flood["range_at_accuracy_m"]
     fits = _slopes(var, cap_m)
@@ -213,7 +214,7 @@ def _report(config, var, flood, fits, cap, cap_m, d_amb, column) -> Report:
         f"{fits['range_ratio_points']} variants whose range is below the cap (prediction 1/2, "
         "range ratio ~ sqrt(G))\n"
         f"- where the spots stop winning: no range passes the wall distance {cap_m:.2f} m at "
-        f"which the field's farthest points (its corners) reach the combined unambiguous range "
+        f"which the farthest spots seen (the field's corners) reach the combined unambiguous range "
         f"{d_amb:.2f} m of the two frequencies and alias by one whole range (range ratio at "
         f"most {cap:.2f} here, whatever G); every gain in G is paid in points per frame (N "
         "spots instead of the sensor's pixels); at G < 1 the spots lose on both counts.")
