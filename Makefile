@@ -4,7 +4,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup run test bench clean
+.PHONY: setup browser run demo test bench clean
 
 $(BIN)/.installed: pyproject.toml
 	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
@@ -18,10 +18,17 @@ $(BIN)/.installed: pyproject.toml
 
 setup: $(BIN)/.installed
 
+# Debian's Chromium, for the test that opens report.html in a real headless browser.
+browser:
+	sh scripts/install-chromium.sh
+
 run: setup
+	$(BIN)/tofeval run experiments/paper_fig11.toml --out results
+
+demo: setup
 	$(BIN)/tofeval demo --out results
 
-test: setup
+test: setup browser
 	$(BIN)/python -m pytest -q
 
 bench: setup
