@@ -349,7 +349,13 @@ _register_commands()
 def main() -> None:
     """Console entry point: one-line errors with exit code 2, Ctrl-C exits 130."""
     try:
-        app(standalone_mode=False)
+        rc = app(standalone_mode=False)
+        # click >= 8.2 with standalone_mode=False returns the exit code of an Abort (Ctrl-C:
+        # 130) or Exit instead of raising it: pass it on (a Ctrl-C must not exit 0)
+        if isinstance(rc, int) and rc != 0:
+            if rc == 130:
+                _err("tofeval: interrupted")
+            sys.exit(rc)
     except InputError as e:
         _err(f"tofeval: error: {e}")
         sys.exit(2)

@@ -158,6 +158,9 @@ def load_captures(files: list[Path], *, config: Path | None, calibration: Path |
         if finite.shape[0] == 0:
             raise InputError(f, "points", f"no finite point ({pts.shape[0]} rows): an empty or "
                              "all-NaN capture cannot be registered")
+        if finite.shape[0] < 3:  # a rigid pose needs three points that are not on one line
+            raise InputError(f, "points", f"{finite.shape[0]} finite point(s): a capture needs "
+                             "at least 3 to be registered")
         out.append(finite)
     return out
 

@@ -22,22 +22,46 @@ class _RichProgress:
         self._p.advance(self._tasks[name], n)
 
 
+def _term_as_interrupt() -> None:
+    """SIGTERM (``kill PID``) stops a run like Ctrl-C: finished tasks kept for ``--resume``."""
+    import signal
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
 def run_command(
     config: Annotated[Path, typer.Argument(help="experiment TOML (e.g. experiments/paper_fig11.toml)")],
     out: Annotated[Path, typer.Option("--out", "-o",
                                       help="results root: writes OUT/<experiment>/<timestamp>/")],
-    workers: Annotated[int, typer.Option("--workers", "-j", min=1,
-                                         help="worker processes (1: serial)")] = 1,
+    workers: Annotated[Optional[int], typer.Option(  # noqa: UP007 (typer needs Optional)
+        "--workers", "-j", min=1,
+        help="worker processes of 'local' or 'dask-local' (local: 1 runs serially; default: "
+        "the CPUs this process may use)")] = None,
+    executor_spec: Annotated[str, typer.Option(
+        "--executor", "-x", metavar="local|serial|dask-local|dask://HOST:PORT",
+        help="where tasks run: a local process pool (default), this process, a Dask "
+        "LocalCluster started for the run, or a running Dask scheduler")] = "local",
+    resume: Annotated[bool, typer.Option(
+        "--resume", help="finish the newest interrupted run of this config (same seed and "
+        "library versions) in OUT, reusing its finished tasks; none: start a new run")] = False,
     seed: Annotated[Optional[int], typer.Option(  # noqa: UP007 (typer needs Optional)
         help="override [experiment] seed (recorded in the resolved config)")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
 ) -> None:
-    """Run an experiment sweep; results never overwrite an earlier run (new timestamp)."""
+    """Run an experiment sweep; results never overwrite an earlier run (new timestamp).
+
+    Interrupted (Ctrl-C, kill, kill -9), a run leaves a hidden OUT/<experiment>/.<stamp>.<pid>.partial
+    folder with its finished tasks; run the same command with --resume to finish it.
+    """
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from tofeval import runner
+    from tofeval.executors import executor_from_spec
     from tofeval.experiment import load_experiment
-    from tofeval.runner import make_executor, run_experiment
 
     exp = load_experiment(config)
     if seed is not None:
@@ -47,16 +71,30 @@ def run_command(
             raise InputError("--seed", None, f"must be >= 0 (got {seed})")
         exp = exp.model_copy(update={"experiment": exp.experiment.model_copy(
             update={"seed": seed})})
+    spec = executor_spec.strip()
+    if workers is None and spec in ("local", "dask-local"):
+        import os
+
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
+            else (os.cpu_count() or 1)
+    _term_as_interrupt()
     console = Console(stderr=True)
-    with make_executor(workers) as executor:
+    with executor_from_spec(spec, workers=workers) as executor:
         if quiet:
-            folder = run_experiment(exp, out, executor=executor)
+            folder = runner.run_experiment(exp, out, executor=executor, resume=resume)
         else:
             columns = (TextColumn("{task.description:<24}"), BarColumn(), MofNCompleteColumn(),
                        TimeElapsedColumn())
             with Progress(*columns, console=console, transient=False) as bar:
-                folder = run_experiment(exp, out, executor=executor,
-                                        progress=_RichProgress(bar))
+                folder = runner.run_experiment(exp, out, executor=executor, resume=resume,
+                                               progress=_RichProgress(bar))
+    info = runner.LAST_RUN
+    if resume:
+        if info.resumed_from is None:
+            console.print("nothing to resume: ran it from the start")
+        else:
+            console.print(f"resumed {info.resumed_from.name}: {info.reused_tasks} finished "
+                          f"task(s) reused")
     console.print(f"wrote {folder}")
 
 

@@ -9,7 +9,8 @@ results do not depend on the executor or on the number of workers.
 ``--executor`` spellings (:func:`executor_from_spec`):
 
 =====================  ==========================================================================
-``local`` (default)    a process pool of ``--workers`` processes (default: the CPU count)
+``local`` (default)    a process pool of ``--workers`` processes (default: the CPUs this
+                       process may use; ``--workers 1`` runs in this process, serially)
 ``serial``             every task in the calling process, in order (debugging, profiling)
 ``dask-local``         starts a ``distributed.LocalCluster`` of ``--workers`` single-threaded
                        worker processes on 127.0.0.1, closed at the end of the run
@@ -30,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from tofeval.errors import InputError
-from tofeval.runner import Executor, ProcessExecutor, SerialExecutor, TaskFn
+from tofeval.runner import Executor, SerialExecutor, TaskFn, make_executor
 
 EXECUTOR_SPECS = ("local", "serial", "dask-local", "dask://HOST:PORT")
 
@@ -52,7 +53,7 @@ class DaskExecutor(Executor):
         with one thread each, on 127.0.0.1 and without a dashboard; it is closed by
         :meth:`close`.
     workers : int or None
-        LocalCluster only: the number of worker processes (default: the CPU count).
+        LocalCluster only: the number of worker processes (default: the usable CPUs).
     timeout_s : float
         How long to wait for the scheduler (and, for a remote one, for a first worker).
 
@@ -72,7 +73,7 @@ class DaskExecutor(Executor):
                              "(pip install 'tofeval[dask]')") from None
         self._cluster = None
         if address is None:
-            n = int(workers) if workers is not None else (os.cpu_count() or 1)
+            n = int(workers) if workers is not None else _usable_cpus()
             if n < 1:
                 raise InputError("--workers", None, f"must be at least 1 (got {n})")
             self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
@@ -175,10 +176,16 @@ def dask_address(spec: str) -> str:
     raise InputError("--executor", None, f"{spec!r} is not a Dask address (dask://HOST:PORT)")
 
 
+def _usable_cpus() -> int:
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def executor_from_spec(spec: str = "local", *, workers: int | None = None) -> Executor:
     """The executor that an ``--executor`` value names (see the module docstring).
 
-    ``workers``: processes of a local pool or a LocalCluster (default: the CPU count); a
+    ``workers``: processes of a local pool or a LocalCluster (default: the usable CPUs); a
     remote cluster has the workers it has (giving ``workers`` there is refused).
     """
     if workers is not None and workers < 1:
@@ -190,7 +197,7 @@ def executor_from_spec(spec: str = "local", *, workers: int | None = None) -> Ex
                              f"(got --workers {workers})")
         return SerialExecutor()
     if s == "local":
-        return ProcessExecutor(workers or (os.cpu_count() or 1))
+        return make_executor(workers or _usable_cpus())
     if s == "dask-local":
         return DaskExecutor(None, workers=workers)
     if "://" in s:

@@ -72,6 +72,11 @@ _WORKER_SHARED: dict[str, Any] = {}
 
 
 def _worker_init(token: str, payload: bytes) -> None:
+    import signal
+
+    # Ctrl-C reaches the whole process group: only the parent handles it (it stops the pool,
+    # keeps the finished tasks' files and exits); a worker just finishes or is shut down.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER_SHARED.clear()
     _WORKER_SHARED[token] = pickle.loads(payload)
 
@@ -226,10 +231,27 @@ def strict_json(x: Any) -> str:
     return json.dumps(clean(_jsonable(x)), sort_keys=True, indent=2, allow_nan=False) + "\n"
 
 
+TMP_SUFFIX = ".tmp"
+
+
 def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    """Write ``data`` to a hidden temporary sibling, then rename it to ``path`` (atomic).
+
+    Interrupted (Ctrl-C), the temporary file is removed; killed (``kill -9``), a hidden
+    ``.<name>.<pid>.tmp`` may remain, never a half-written ``path`` (``--resume`` removes it).
+    """
+    tmp = path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def atomic_text(path: str | Path, text: str) -> None:
+    """Write UTF-8 ``text`` atomically (temporary sibling, then rename)."""
+    _atomic_bytes(Path(path), text.encode("utf-8"))
 
 
 # ---- task store ------------------------------------------------------------------------------
@@ -253,7 +275,10 @@ class TaskStore:
         p = self.path(stage, index)
         if not p.is_file():
             return None
-        return json.loads(p.read_text(encoding="utf-8"))
+        try:  # written atomically, so always whole; anything else is recomputed
+            return json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
 
 
 # ---- progress --------------------------------------------------------------------------------
@@ -430,22 +455,11 @@ def resolve_latest(parent: str | Path) -> Path | None:
 
 
 def write_outputs(folder: Path, out: StudyOutput, *, dpi: int) -> None:
-    """Tables (.parquet, .csv), figures (.png), results.json, report.md, report.html."""
-    from metrics.plots import figure_to_png_bytes
+    """results.json, then the tables, figures and reports (``tofeval.report.write_report``)."""
+    from tofeval.report import write_report
 
-    from tofeval.report import render_html, render_markdown
-
-    for name, df in out.tables.items():
-        df.to_parquet(folder / f"{name}.parquet", index=False)
-        df.to_csv(folder / f"{name}.csv", index=False, lineterminator="\n")
-    pngs = {}
-    for name, fig in out.figures.items():
-        pngs[name] = figure_to_png_bytes(fig, dpi=dpi)
-        (folder / f"{name}.png").write_bytes(pngs[name])
-    (folder / "results.json").write_text(strict_json(out.results), encoding="utf-8")
-    (folder / "report.md").write_text(render_markdown(out.report, out.tables), encoding="utf-8")
-    (folder / "report.html").write_text(render_html(out.report, out.tables, pngs),
-                                        encoding="utf-8")
+    atomic_text(folder / "results.json", strict_json(out.results))
+    write_report(folder, out.report, out.tables, out.figures, dpi=dpi)
 
 
 def _cpu_seconds() -> float:
@@ -457,14 +471,101 @@ def _cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
+PARTIAL_SUFFIX = ".partial"
+_LOCK_NAME = ".lock"
+
+
+def _lock(folder: Path):
+    """An exclusive ``flock`` on ``folder/.lock`` held while a run writes there, else None.
+
+    The kernel drops it when the process dies (even by ``kill -9``), so a locked partial
+    folder belongs to a live run and an unlocked one to a finished or dead one.
+    """
+    import fcntl
+
+    fh = open(folder / _LOCK_NAME, "a+b")  # noqa: SIM115 (held for the whole run)
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        return None
+    return fh
+
+
+def _stamp_of(partial: Path) -> str:
+    """``.<stamp>.<pid>.partial`` -> ``<stamp>``."""
+    return partial.name[1:].split(".", 1)[0]
+
+
+def find_resumable(parent: str | Path, config_text: str, versions_text: str | None = None):
+    """The newest interrupted run of this exact config in ``parent``, locked for us, or None.
+
+    A candidate is a hidden ``.<stamp>.<pid>.partial`` folder whose ``config.resolved.toml``
+    is ``config_text`` byte for byte (same config, same seed) and, when ``versions_text`` is
+    given, whose ``versions.json`` equals it (the finished tasks were computed by the same
+    libraries), and that no live run holds. Returns ``(folder, lock)`` or None.
+    """
+    parent = Path(parent)
+    if not parent.is_dir():
+        return None
+    cands = sorted((p for p in parent.iterdir()
+                    if p.name.startswith(".") and p.name.endswith(PARTIAL_SUFFIX) and p.is_dir()),
+                   key=lambda p: p.name, reverse=True)
+    for cand in cands:
+        try:
+            if (cand / "config.resolved.toml").read_text(encoding="utf-8") != config_text:
+                continue
+            if versions_text is not None and \
+                    (cand / "versions.json").read_text(encoding="utf-8") != versions_text:
+                continue
+        except (OSError, UnicodeDecodeError):
+            continue
+        lock = _lock(cand)
+        if lock is not None:
+            return cand, lock
+    return None
+
+
+def _remove_temporaries(folder: Path) -> int:
+    """Delete the hidden ``*.tmp`` files a killed run left (never a finished file)."""
+    n = 0
+    for tmp in folder.rglob(f".*{TMP_SUFFIX}"):
+        if tmp.is_file():
+            tmp.unlink(missing_ok=True)
+            n += 1
+    return n
+
+
+@dataclass
+class RunInfo:
+    """How the last :func:`run_experiment` went (what ``--resume`` reports)."""
+
+    folder: Path | None = None
+    resumed_from: Path | None = None
+    reused_tasks: int = 0
+    temporaries_removed: int = 0
+
+
+LAST_RUN = RunInfo()
+
+
 def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = None,
                    progress: Progress | None = None, now: _dt.datetime | None = None,
-                   keep_partial: bool = False) -> Path:
+                   keep_partial: bool = False, resume: bool = False) -> Path:
     """Run an experiment and write its results folder; returns the folder's path.
 
     ``config`` is an :class:`tofeval.experiment.ExperimentConfig`. Everything is written into a
-    hidden sibling ``.<timestamp>.<pid>.partial`` that is renamed to its final name at the end
-    (``keep_partial``: leave it in place after a failure, for inspection or a later resume).
+    hidden sibling ``.<timestamp>.<pid>.partial`` that is renamed to its final name at the end,
+    every file in it atomically (temporary file, then rename), so no half-written file ever
+    carries a final name and an existing results folder is never overwritten.
+
+    A failure removes the partial folder (``keep_partial``: leave it, for inspection). An
+    interruption (Ctrl-C, ``KeyboardInterrupt``, ``SystemExit``) keeps it, with the finished
+    tasks' files, and so does ``kill -9``. ``resume``: continue the newest such folder of the
+    same resolved config and library versions (:func:`find_resumable`): its finished tasks
+    are read back instead of computed, the rest run with their own seeds, so the results are
+    byte-identical to an uninterrupted run; it gets the name of the interrupted run's start
+    time. Without one, a new run starts. ``LAST_RUN`` tells what happened.
     """
     import time
 
@@ -476,19 +577,32 @@ def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = N
     if parent.exists() and not parent.is_dir():
         raise InputError(parent, None, "exists and is not a folder")
     parent.mkdir(parents=True, exist_ok=True)
-    stamp = timestamp(now)
-    partial = parent / f".{stamp}.{os.getpid()}.partial"
-    if partial.exists():
-        shutil.rmtree(partial)
-    partial.mkdir()
+    config_text = dump_experiment(config)
+    versions_text = json.dumps(versions(config.experiment.seed), indent=2, sort_keys=True) + "\n"
+    info = RunInfo()
+    found = find_resumable(parent, config_text, versions_text) if resume else None
+    if found is not None:
+        partial, lock = found
+        stamp = _stamp_of(partial)
+        info.resumed_from = partial
+        info.temporaries_removed = _remove_temporaries(partial)
+    else:
+        stamp = timestamp(now)
+        partial = parent / f".{stamp}.{os.getpid()}{PARTIAL_SUFFIX}"
+        if partial.exists():
+            shutil.rmtree(partial)
+        partial.mkdir()
+        lock = _lock(partial)
+    LAST_RUN.__dict__.update(info.__dict__)
+    interrupted = False
     try:
-        (partial / "config.resolved.toml").write_text(dump_experiment(config), encoding="utf-8")
-        (partial / "versions.json").write_text(
-            json.dumps(versions(config.experiment.seed), indent=2, sort_keys=True) + "\n",
-            encoding="utf-8")
+        atomic_text(partial / "config.resolved.toml", config_text)
+        atomic_text(partial / "versions.json", versions_text)
         store = TaskStore(partial / "tasks") if config.outputs.task_files else None
+        if found is not None and store is not None:
+            info.reused_tasks = sum(1 for _ in store.root.rglob("*.json"))
         ctx = RunContext(seed=config.experiment.seed, executor=executor, store=store,
-                         progress=progress)
+                         progress=progress, reuse_finished=found is not None)
         t0 = time.perf_counter()
         cpu0 = _cpu_seconds()
         out = study_module(config.experiment.kind).run(config, ctx)
@@ -499,11 +613,22 @@ def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = N
         out.report.workers = executor.workers
         write_outputs(partial, out, dpi=config.outputs.figure_dpi)
         final = _rename_into_place(partial, parent, stamp)
+    except (KeyboardInterrupt, SystemExit):
+        interrupted = True
+        raise
     except BaseException:
-        if not keep_partial:
+        if not keep_partial and found is None:
             shutil.rmtree(partial, ignore_errors=True)
         raise
+    finally:
+        if lock is not None:
+            lock.close()
+        if interrupted:
+            _remove_temporaries(partial)
+    (final / _LOCK_NAME).unlink(missing_ok=True)
     _point_latest(parent, final)
+    info.folder = final
+    LAST_RUN.__dict__.update(info.__dict__)
     return final
 
 
@@ -513,6 +638,9 @@ __all__ = [
     "ProcessExecutor",
     "Progress",
     "RunContext",
+    "RunInfo",
+    "atomic_text",
+    "find_resumable",
     "SerialExecutor",
     "StudyOutput",
     "TaskStore",

@@ -3,23 +3,21 @@
 Every case is a user mistake: a config with a TOML syntax error, an unknown key in a nested
 section, a wrong type, a negative distance, a zero frequency, an albedo above 1; a truncated
 .npz, a frame of the wrong shape or dtype, NaN/inf raw samples; a measurement set with a missing
-column, duplicate capture ids, a scene file that does not exist, no rows. Each must give exactly
-one line on stderr (``tofeval: error: <file>: <field>: <message>``) that names the file and the
-field, exit code 2, and no traceback.
+column, duplicate capture ids, a scene file that does not exist, no rows; point clouds that are
+empty, all-NaN or a single point. Each must give exactly one line on stderr
+(``tofeval: error: <file>: <field>: <message>``) that names the file and the field, exit code 2,
+and no traceback.
 
 The subprocesses are independent: they run two at a time (the machine has 2 cores) in one
 module-scoped fixture, and each case is then checked by its own test.
 
-Point clouds: there is no ``tofeval fuse`` command; the fusion library's refusals of empty,
-all-NaN and one-point clouds are checked at the end (ValueError naming the argument).
+Point clouds go through ``tofeval fuse`` (a capture that is empty, all-NaN or a single point);
+the fusion library's own refusals (ValueError naming the argument) are checked at the end.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -31,7 +29,8 @@ from tofeval.calibration_file import save_calibration
 from tofeval.measurements import CameraInfo, write_set
 from tofeval.pipeline.corrections import Calibration, TemperatureModel
 
-ROOT = Path(__file__).resolve().parents[2]
+from .conftest import run_cli
+
 H, W = 6, 8  # a tiny camera: frames of a few hundred bytes
 
 CAMERA_TOML = f"""
@@ -45,21 +44,6 @@ cy_px = {(H - 1) / 2}
 """
 
 EXPERIMENT_HEAD = '[experiment]\nname = "bad"\nkind = "paper_fig11"\n'
-
-
-def cli_env() -> dict[str, str]:
-    """The subprocess environment: the project importable whatever the working directory."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    env.pop("FORCE_COLOR", None)
-    env["NO_COLOR"] = "1"
-    env["COLUMNS"] = "200"
-    return env
-
-
-def run_cli(args: list[str], cwd: Path, timeout_s: float = 120.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "tofeval.cli", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=timeout_s, env=cli_env())
 
 
 def _npz(path: Path, raw, meta: dict | None = None) -> Path:
@@ -162,7 +146,25 @@ def build_cases(d: Path) -> dict[str, tuple[list[str], str, str | None]]:
     frame_file = sorted((s / "frames").iterdir())[1]
     np.savez(frame_file, raw=bad)
     cases["set_nan_frame"] = (["compare", "nanframe"], frame_file.name, "raw")
+    # ---- point clouds (fuse: a folder of captures and their stage angles) --------------------
+    rng = np.random.default_rng(0)
+    good_cloud = rng.normal(size=(300, 3)) * 0.2 + [0.0, 0.0, 1.5]
+    for name, bad_cloud in [("empty", np.zeros((0, 3))), ("all_nan", np.full((4, 3), np.nan)),
+                            ("one_point", np.array([[0.0, 0.0, 1.0]]))]:
+        folder = d / f"clouds_{name}"
+        folder.mkdir()
+        _ply(folder / "c0.ply", good_cloud)
+        _ply(folder / "c1.ply", bad_cloud)
+        (d / f"{name}_angles.csv").write_text("angle_deg,file\n0,c0.ply\n1,c1.ply\n")
+        cases[f"cloud_{name}"] = (["fuse", folder.name, f"{name}_angles.csv", "-o", "f.ply"],
+                                  "c1.ply", "points")
     return cases
+
+
+def _ply(path: Path, pts: np.ndarray) -> None:
+    head = ["ply", "format ascii 1.0", f"element vertex {len(pts)}", "property float x",
+            "property float y", "property float z", "end_header"]
+    path.write_text("\n".join(head + [f"{x} {y} {z}" for x, y, z in pts]) + "\n")
 
 
 @pytest.fixture(scope="module")
@@ -180,6 +182,7 @@ CASE_NAMES = [
     "frame_truncated", "frame_shape", "frame_image", "frame_dtype", "frame_nonfinite",
     "calibration_truncated",
     "set_missing_column", "set_duplicate_ids", "set_scene_missing", "set_empty", "set_nan_frame",
+    "cloud_empty", "cloud_all_nan", "cloud_one_point",
 ]
 
 
