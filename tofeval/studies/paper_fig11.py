@@ -90,6 +90,14 @@ def summarize(df: pd.DataFrame, config: ExperimentConfig) -> dict[str, Any]:
         "range_ratio": float("nan"),
         "power_ratio": float("nan"),
     }
+    from tofeval.pipeline.unwrap import unambiguous_range_m
+
+    d_amb = unambiguous_range_m(config.model.sensor.frequencies_hz)
+    out["unambiguous_range_m"] = d_amb
+    # the wall distance where the farthest point seen (a corner of the field) reaches d_amb
+    out["alias_distance_m"] = {
+        s: d_amb / float(np.nanmax(g["max_half_path_m"] / g["distance_m"]))
+        for s, g in df.groupby("system", sort=True)}
     if {"flood", "spots"} <= set(per):
         rf, rs = per["flood"]["range_at_accuracy_m"], per["spots"]["range_at_accuracy_m"]
         out["range_ratio"] = float(ratio(rs, rf))
@@ -309,6 +317,12 @@ def build_report(config: ExperimentConfig, summary: dict[str, Any], cal: dict[st
              f"{_fmt(summary['power_ratio'])}",
              "- integration time reaches its maximum at: "
              + ", ".join(f"{s} {_fmt(tm[s], ' m')}" for s in sorted(tm))]
+    if "alias_distance_m" in summary:
+        lines.append(f"- combined unambiguous range {summary['unambiguous_range_m']:.2f} m: the "
+                     "field's farthest points pass it (and alias by one whole range) beyond a "
+                     "wall distance of " + ", ".join(
+                         f"{s} {_fmt(v, ' m')}" for s, v in sorted(
+                             summary["alias_distance_m"].items())))
     if "concentration_gain" in summary:
         g = summary["concentration_gain"]
         lines.append(f"- measured concentration gain G (AE statistic per unit t_int, spots / "
