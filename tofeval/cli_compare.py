@@ -98,14 +98,14 @@ def register(app: typer.Typer) -> None:
         where it fails: residual RMS against the noise floor, chi2/dof, failing bins."""
         import json
 
-        from tofeval.compare import compare, noise_floor, points_table, resolve_effects
+        from tofeval.compare import compare, noise_floor, points_table, resolve_effects, screen
 
         _importable_cwd()
         names, params, pipeline = _model(effects, model)
         eff = resolve_effects(names, params)  # refuse unknown effects before reading frames
         points = points_table(set_path, pipeline=pipeline,
                               max_points_per_frame=max_points or None)
-        noise = noise_floor(points)
+        points, noise = screen(points, noise_floor(points))
         after = compare(set_path, effects=eff, points=points, noise=noise)
         prev = None
         if before is not None:

@@ -67,6 +67,7 @@ __all__ = [
     "points_table",
     "resolve_effects",
     "residual_bins",
+    "screen",
     "sensor_map",
 ]
 
@@ -187,6 +188,62 @@ def _neighbour_delta(radial: NDArray[np.float64]) -> NDArray[np.float64]:
         mean = total / count
     out = mean - radial
     return np.where(np.isfinite(out), out, 0.0)
+
+
+def halo_widths_px(shape: tuple[int, int]) -> tuple[float, ...]:
+    """Gaussian sigmas (px) of the halo columns: 1 %, 4 %, 15 % and 50 % of the image diagonal
+    (at least 1 px)."""
+    diag = math.hypot(*shape)
+    return tuple(max(1.0, q * diag) for q in (0.01, 0.04, 0.15, 0.5))
+
+
+def _blur(img: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]:
+    """Gaussian blur with a zero border (light beyond the sensor is lost); wide kernels on a
+    downsampled image (a shrink by ``sigma / 4`` keeps the kernel >= 4 px wide)."""
+    import cv2
+
+    h, w = img.shape
+    factor = int(sigma_px // 4)
+    if factor < 2 or min(h, w) // factor < 4:
+        return cv2.GaussianBlur(img, (0, 0), sigma_px, borderType=cv2.BORDER_CONSTANT)
+    small = cv2.resize(img, (max(1, w // factor), max(1, h // factor)),
+                       interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigma_px / factor, borderType=cv2.BORDER_CONSTANT)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def _halo_images(raw: NDArray[np.float64], sigmas: Sequence[float]):
+    """The frame's I + iQ image ``(F, H, W)``: first the mean over each pixel's 8 neighbours,
+    then per width the image blurred, with (own-pixel weight, I + iQ)."""
+    import cv2
+
+    iq = (raw[:, 0] - raw[:, 2]) + 1j * (raw[:, 1] - raw[:, 3])
+    ring = np.ones((3, 3), np.float32)
+    ring[1, 1] = 0.0
+    ring_mean = np.empty(iq.shape, dtype=np.complex128)
+    for j in range(iq.shape[0]):
+        parts = [cv2.filter2D(np.ascontiguousarray(x, dtype=np.float32), -1, ring,
+                              borderType=cv2.BORDER_REFLECT_101)
+                 for x in (iq[j].real, iq[j].imag)]
+        ring_mean[j] = (parts[0] + 1j * parts[1]) / 8.0
+    out: list = [ring_mean]
+    for sg in sigmas:
+        blurred = np.empty(iq.shape, dtype=np.complex128)
+        for j in range(iq.shape[0]):
+            re = _blur(np.ascontiguousarray(iq[j].real, dtype=np.float32), sg)
+            im = _blur(np.ascontiguousarray(iq[j].imag, dtype=np.float32), sg)
+            blurred[j] = re + 1j * im
+        own = 1.0 / (2.0 * math.pi * sg * sg) if sg >= 1.5 else _centre_weight(sg)
+        out.append((blurred, (own, iq)))
+    return out
+
+
+def _centre_weight(sigma_px: float) -> float:
+    """Centre weight of OpenCV's discrete Gaussian kernel (separable, normalised)."""
+    import cv2
+
+    k = cv2.getGaussianKernel(2 * int(np.ceil(3 * sigma_px)) + 1, sigma_px)
+    return float(k[len(k) // 2, 0] ** 2)
 
 
 def _neighbour_phasor(radial: NDArray[np.float64], intrinsics, emitter, frequencies_hz):
@@ -373,7 +430,11 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         (measured wrapped phase of this frequency), ``amplitude_dn`` (of this frequency),
         ``depth_step_m`` (largest ideal distance step to a neighbouring pixel: depth edges),
         ``neighbour_phasor_re``, ``neighbour_phasor_im`` (ideal phasor of the 8 neighbouring
-        pixels over the point's own, this frequency: depth edges),
+        pixels over the point's own, this frequency: depth edges), ``halo<k>_re``,
+        ``halo<k>_im`` for k = 0..3 (the frame's measured I + iQ image blurred by a Gaussian of
+        ``halo_widths_px`` sigma k, own pixel left out, over the point's phasor ``2 A exp(i
+        phi_n)`` with phi_n the phase of its 8 neighbours' light: what stray light of that width
+        adds, for ``lens_scatter``),
         ``amplitude_smooth_dn`` (the amplitude averaged over the point's repeats and, flood,
         over neighbouring valid pixels: its noise averaged down),
         ``model_distance_m`` (ideal radial distance along the ray), ``model_path_m`` (ideal path
@@ -425,6 +486,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         fl_rays = intr.pixel_rays[fl_rows, fl_cols]
     parts: dict[str, list[NDArray]] = {}
     per_capture: list[int] = []
+    halo_sigmas = halo_widths_px(intr.shape)
 
     def add(name: str, value: NDArray) -> None:
         parts.setdefault(name, []).append(value)
@@ -432,6 +494,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     for i in range(len(mset)):
         row = caps.iloc[i]
         raw = mset.frame(i)
+        halos = _halo_images(raw, halo_sigmas)  # full resolution, before any subsampling
         if spots:
             result = process_frame(raw, device, config=config)
         else:
@@ -476,6 +539,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         nb = nb_map[rows_i, cols_i]
         nb_step = step_map[rows_i, cols_i]
         nb_z = nb_phasor[:, rows_i, cols_i]
+        halo_at = [(hk[:, rows_i, cols_i], own) for hk, own in halos[1:]]
+        ring_at = halos[0][:, rows_i, cols_i]
         # unwrap each frequency next to the model shifted by the capture's median bias as the
         # pipeline measured it (its own multi-frequency unwrapping): large global offsets
         # (temperature drift, delays) stay unwrapped, gross unwrapping errors of single points
@@ -512,6 +577,17 @@ def points_table(source: Any, /, *, pipeline: Any = None,
             add("depth_step_m", nb_step)
             add("neighbour_phasor_re", nb_z[j].real)
             add("neighbour_phasor_im", nb_z[j].imag)
+            # the halo of the frame's own light at several widths, over the point's phasor:
+            # its amplitude (noise averaged down) and the phase of its 8 neighbours' light
+            # (which shares every smooth bias of the point, not its noise: the point's own
+            # pixel is also left out of the halo)
+            # (at a depth edge the neighbours see another surface: their measured light is
+            # turned back by the ideal geometry's neighbour/own phasor ratio)
+            own = 2.0 * amp_s[j] * np.exp(1j * np.angle(ring_at[j] / nb_z[j]))
+            for k, (hk, (own_w, iq)) in enumerate(halo_at):
+                ratio = (hk[j] - own_w * iq[j][rows_i, cols_i]) / own
+                add(f"halo{k}_re", ratio.real)
+                add(f"halo{k}_im", ratio.imag)
     n_total = sum(per_capture)
     if n_total == 0:
         raise InputError(str(mset.path), "raw", "no valid point in any frame (no signal above "
@@ -535,6 +611,9 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     cnt = np.bincount(cells)
     table["amplitude_smooth_dn"] = (np.bincount(cells, weights=table["amplitude_smooth_dn"])
                                     / cnt)[cells]
+    table.attrs["halo_sigmas_px"] = tuple(halo_sigmas)
+    table.attrs["halo_own_weights"] = tuple(float(own) for _, (own, _) in halos[1:]) \
+        if len(mset) else ()
     table.attrs["set"] = str(mset.path)
     table.attrs["n_frames"] = len(mset)
     table.attrs["illumination"] = cam.illumination
@@ -717,6 +796,27 @@ def noise_floor(points: pd.DataFrame, /, *, residual: str = "residual_m") -> Noi
     gf = pd.DataFrame({"repeat_group": present // n_f, "frequency_index": present % n_f,
                        "factor": factor[present], "dof": dof_k[present]})
     return NoiseFloor(sigma, source, cells, n_cells, within_dof, pd.DataFrame(curve_rows), gf)
+
+
+def screen(points: pd.DataFrame, noise: NoiseFloor, /, *,
+           max_phase_noise_rad: float = 0.5) -> tuple[pd.DataFrame, NoiseFloor]:
+    """Drop the points too dim to measure a phase: single-frame phase noise above
+    ``max_phase_noise_rad`` (there the phase error is far from Gaussian and wraps, and such
+    points carry almost no weight anyway). Returns the kept rows and their noise floor."""
+    f = points["frequency_hz"].to_numpy(np.float64)
+    sigma_rad = noise.sigma_m * 4.0 * np.pi * f / SPEED_OF_LIGHT
+    keep = np.isfinite(sigma_rad) & (sigma_rad <= max_phase_noise_rad)
+    if keep.all():
+        return points, noise
+    if not keep.any():
+        raise InputError(points.attrs.get("set", "points"), "raw",
+                         f"no point with a phase noise below {max_phase_noise_rad} rad (too dim)")
+    attrs = dict(points.attrs)
+    kept = points[keep].reset_index(drop=True)
+    kept.attrs.update(attrs)
+    cells = pd.factorize(noise.cells[keep])[0].astype(np.int64)
+    return kept, dataclasses.replace(noise, sigma_m=noise.sigma_m[keep], cells=cells,
+                                     n_cells=int(cells.max()) + 1)
 
 
 def _neighbour_pairs(points: pd.DataFrame, r: NDArray[np.float64]):
@@ -1381,5 +1481,5 @@ def compare(source: Any, /, *, effects: Iterable[Any] | str | None = (), params:
     if points is None:
         points = points_table(source, pipeline=pipeline, max_points_per_frame=max_points_per_frame)
     if noise is None:
-        noise = noise_floor(points)
+        points, noise = screen(points, noise_floor(points))
     return compare_points(points, noise, eff)

@@ -64,6 +64,7 @@ from tofeval.compare import (
     noise_floor,
     points_table,
     resolve_effects,
+    screen,
     solve_gram,
 )
 from tofeval.effects import REGISTRY, Effect, effect_class
@@ -341,7 +342,7 @@ def diagnose(source: Any, /, *, effects: Iterable[Any] | str | None = (),
     if points is None:
         points = points_table(source, pipeline=pipeline, max_points_per_frame=max_points_per_frame)
     if noise is None:
-        noise = noise_floor(points)
+        points, noise = screen(points, noise_floor(points))
     return diagnose_points(points, noise, model, cands, **options)
 
 

@@ -33,8 +33,14 @@ UNIT = {
     "integration_time_offset": {"k_m_per_ms": 1.0, "t_ref_us": 400.0},
     "fppn": {"sigma_m": 1.0, "row_sigma_m": 0.0, "col_sigma_m": 0.6},
     "parallax": {"offset_m": (1.0, 0.0, 0.0)},
+    "lens_scatter": {"fraction": 1.0, "sigma_px": 8.0},
 }
-BATTERY = tuple(UNIT)
+#: hidden at 3, 10 and 30 sigma
+BATTERY = ("wobble", "temperature_drift", "intensity_bias", "integration_time_offset", "fppn",
+           "parallax")
+#: hidden at 3 sigma only: a physical halo (fraction < 0.2) cannot reach 10 sigma in these
+#: scenes (it needs a fraction of 0.42; the halo's bias lives on the image's depth contrast)
+WEAK = ("lens_scatter",)
 
 
 def model(kind: str = "flood", effects=("noise",), params=None, *, width=None, height=None):
@@ -66,11 +72,46 @@ def _scaled(name: str, amplitude: float) -> dict:
                 "harmonics": tuple((h, a * amplitude, p) for h, a, p in unit["harmonics"])}
     if name == "parallax":
         return {"offset_m": tuple(amplitude * x for x in unit["offset_m"])}
+    if name == "lens_scatter":
+        return {"fraction": unit["fraction"] * amplitude, "sigma_px": unit["sigma_px"]}
     out = dict(unit)
     for k in out:
         if k.endswith("_m") or k in ("k_t_m_per_c", "bias_m_per_decade", "k_m_per_ms"):
             out[k] = unit[k] * amplitude
     return out
+
+
+#: effects that need a scene with image content: boxes in front of a wall at three depths
+SCENE_DESIGN = {"lens_scatter": {"scene": ("box0.ply", "box1.ply", "box2.ply"),
+                                 "distance_m": (1.0,)}}
+
+
+def box_scenes(folder: Path) -> Path:
+    """Write three meshes (a 0.3 m box 0.6 / 0.8 / 1.0 m away, a wall at 1.4 m) into ``folder``."""
+    import open3d as o3d
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, z in enumerate((0.6, 0.8, 1.0)):
+        path = folder / f"box{i}.ply"
+        if path.is_file():
+            continue
+        wall = o3d.geometry.TriangleMesh.create_box(3.0, 3.0, 0.01).translate((-1.5, -1.5, 1.4))
+        box = o3d.geometry.TriangleMesh.create_box(0.3, 0.3, 0.3).translate((-0.2, -0.1, z))
+        mesh = wall + box
+        mesh.compute_triangle_normals()
+        o3d.io.write_triangle_mesh(str(path), mesh)
+    return folder
+
+
+def _design_for(names, design_seed: int, **design_kw) -> tuple[DesignConfig, Path | None]:
+    extra = {}
+    for n in names:
+        extra.update(SCENE_DESIGN.get(n, {}))
+    extra.update(design_kw)
+    base = box_scenes(Path(tempfile.gettempdir()) / "tofeval_battery_scenes") \
+        if any(str(sc).endswith(".ply") for sc in extra.get("scene", ())) else None
+    return design(design_seed, **extra), base
 
 
 def make_set(out, hidden: dict[str, float] | None = None, *, kind: str = "flood", seed: int = 0,
@@ -80,16 +121,19 @@ def make_set(out, hidden: dict[str, float] | None = None, *, kind: str = "flood"
     effects = ["noise", *hidden, *extra_effects]
     params = {n: _scaled(n, a) for n, a in hidden.items()}
     params.update(extra_params or {})
-    cfg = SetConfig(model=model(kind, effects, params), design=design(design_seed, **design_kw),
+    des, base = _design_for(hidden, design_seed, **design_kw)
+    cfg = SetConfig(model=model(kind, effects, params), design=des,
                     seed=seed, declared_emitter_offset_m=(0.0, 0.0, 0.0))
-    return simulate_set(cfg, out, overwrite=True)
+    return simulate_set(cfg, out, overwrite=True, base=base)
 
 
 @functools.lru_cache(maxsize=None)
-def noise_sigma_m(kind: str = "flood", design_seed: int = 0) -> float:
-    """The noise floor of the design without any hidden effect."""
+def noise_sigma_m(kind: str = "flood", design_seed: int = 0, scene_of: str = "") -> float:
+    """The noise floor of the design (of effect ``scene_of``'s scenes) without hidden effects."""
     with tempfile.TemporaryDirectory() as tmp:
-        pts = points_table(make_set(Path(tmp) / "s", kind=kind, design_seed=design_seed))
+        des, base = _design_for([scene_of], design_seed)
+        cfg = SetConfig(model=model(kind), design=des, declared_emitter_offset_m=(0.0, 0.0, 0.0))
+        pts = points_table(simulate_set(cfg, Path(tmp) / "s", base=base))
         return noise_floor(pts).rms_m
 
 
@@ -98,10 +142,10 @@ def unit_rms_m(name: str, kind: str = "flood", design_seed: int = 0) -> float:
     """RMS bias (m) of an effect at unit amplitude, beyond what the nuisance terms absorb."""
     amp = 1e-3  # small: first-order regime for wobble; linear for the others
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = SetConfig(model=model(kind, [name], {name: _scaled(name, amp)}),
-                        design=design(design_seed, repeats=1),
+        des, base = _design_for([name], design_seed, repeats=1)
+        cfg = SetConfig(model=model(kind, [name], {name: _scaled(name, amp)}), design=des,
                         declared_emitter_offset_m=(0.0, 0.0, 0.0))
-        pts = points_table(simulate_set(cfg, Path(tmp) / "u"))
+        pts = points_table(simulate_set(cfg, Path(tmp) / "u", base=base))
     r = pts["residual_m"].to_numpy()
     x = nuisance_term(pts).columns
     beta, *_ = np.linalg.lstsq(x, r, rcond=None)
@@ -110,4 +154,6 @@ def unit_rms_m(name: str, kind: str = "flood", design_seed: int = 0) -> float:
 
 def amplitude_for(name: str, n_sigma: float, kind: str = "flood", design_seed: int = 0) -> float:
     """Amplitude parameter that hides ``name`` at ``n_sigma`` noise sigmas."""
-    return n_sigma * noise_sigma_m(kind, design_seed) / unit_rms_m(name, kind, design_seed)
+    scene_of = name if name in SCENE_DESIGN else ""
+    return n_sigma * noise_sigma_m(kind, design_seed, scene_of) / unit_rms_m(name, kind,
+                                                                             design_seed)

@@ -3,7 +3,9 @@ hidden at 3, 10 and 30 noise sigmas over several seeds; a 40-seed control with n
 two effects at once; an effect outside the catalog; two effects the design cannot tell apart.
 
 Sizes are chosen to keep the whole directory within ~3 minutes on 2 cores: a 32 x 24 flood
-camera, 12 conditions x 2 repeats (24 frames, ~37k points), plus a spot-mode subset.
+camera, 12 conditions x 2 repeats (24 frames, ~37k points), plus a spot-mode subset. Not in the
+battery: multipath (its ray-cast light needs concave meshes, which this battery does not
+size) and lens scatter above 3 sigma (see battery.WEAK).
 """
 
 import itertools
@@ -18,7 +20,7 @@ from tofeval.compare import compare
 from tofeval.diagnose import diagnose
 from tofeval.simulate_set import DesignConfig, SetConfig, simulate_set
 
-from .battery import BATTERY, _scaled, amplitude_for, make_set, model, noise_sigma_m
+from .battery import BATTERY, WEAK, _scaled, amplitude_for, make_set, model, noise_sigma_m
 
 SEEDS = {3: 2, 10: 4, 30: 2}
 HIDDEN_EFFECT_DIR = Path(__file__).resolve().parents[2] / "experiments" / "hidden_effect"
@@ -42,6 +44,8 @@ def _run(tmp: Path, name: str, n_sigma: float, seed: int, kind: str = "flood") -
 def battery(tmp_path_factory) -> pd.DataFrame:
     tmp = tmp_path_factory.mktemp("battery")
     rows = [_run(tmp, name, k, s) for name in BATTERY for k, n in SEEDS.items() for s in range(n)]
+    # lens scatter in scenes with depth contrast (boxes before a wall), at 3 sigma
+    rows += [_run(tmp, name, 3, s) for name in WEAK for s in range(2)]
     # spot mode (a 9 x 12 lattice): the global and amplitude effects
     rows += [_run(tmp, name, 10, s, "spots") for name in ("temperature_drift", "intensity_bias",
                                                           "integration_time_offset", "wobble")
@@ -55,8 +59,9 @@ def test_the_hidden_effect_is_ranked_first_at_10_and_30_sigma(battery):
         rate = flood[flood.n_sigma == k].rank1.mean()
         assert rate >= 0.95, flood[flood.n_sigma == k]
     assert battery[battery.kind == "spots"].rank1.mean() >= 0.95
-    # at 3 sigma the sets still carry ~10^5 points: identification stays near certain
+    # at 3 sigma the sets still carry ~10^4-10^5 points: identification stays near certain
     assert flood[flood.n_sigma == 3].rank1.mean() >= 0.9
+    assert set(flood.effect) == {*BATTERY, *WEAK}
 
 
 def test_the_verdict_names_the_missing_effect(battery):

@@ -30,7 +30,7 @@ def test_points_table_is_exact_on_noise_free_bistatic_data(tmp_path):
     mset = simulate_set(cfg, tmp_path / "s")
     assert mset.camera.emitter_offset_m == (0.03, -0.01, 0.0)
     pts = points_table(mset)
-    assert len(pts) > 0.9 * 8 * 2 * 40 * 30
+    assert len(pts) > 0.9 * 8 * 2 * mset.camera.width * mset.camera.height
     assert np.max(np.abs(pts["residual_m"])) < 1e-6
     # measured distance_m is the radial range along the ray (bistatic inverse), = ideal here
     np.testing.assert_allclose(pts["distance_m"], pts["model_distance_m"], atol=2e-6)

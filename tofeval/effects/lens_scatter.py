@@ -135,6 +135,15 @@ class LensScatter(Effect):
         return Phasors(harmonic, electrons)
 
     def basis(self, points):
+        # With the point table of tofeval.compare, the halo is the frame's OWN light blurred at
+        # four widths (columns halo<k>_*): the bias of a fraction f_k of light spread that wide
+        # is c/(4 pi f) Im(H_k / Z) to first order, so the coefficients are the halo fractions
+        # and the same at every frequency and in every capture (the image content changes,
+        # the lens does not).
+        if self._halo(points) is not None:
+            ratios, scale = self._halo(points)
+            self.basis_names_ = tuple(f"fraction_halo{k}" for k in range(len(ratios)))
+            return np.column_stack([scale * r.imag for r in ratios])
         # The ideal phase and the noise-averaged amplitude when the point table has them
         # (tofeval.compare): columns built from the MEASURED phase correlate with its noise,
         # which biases the fit and makes the diagnosis' F tests reject a correct model.
@@ -155,6 +164,45 @@ class LensScatter(Effect):
             names += [f"halo_im_{fk:.0f}hz_dn", f"halo_re_{fk:.0f}hz_dn"]
         self.basis_names_ = tuple(names)
         return np.column_stack(cols)
+
+    # ---- Gauss-Newton refinement (tofeval.compare point tables) --------------------------------
+    @property
+    def nonlinear(self) -> bool:  # type: ignore[override]
+        return True
+
+    @staticmethod
+    def _halo(points):
+        """The halo ratios G_k * Z / Z (own pixel included) per width, and c / (4 pi f)."""
+        cols = getattr(points, "columns", ())
+        if not all(f"halo{k}_im" in cols for k in range(4)):
+            return None
+        own = tuple(getattr(points, "attrs", {}).get("halo_own_weights", (0.0,) * 4))
+        ratios = [np.asarray(points[f"halo{k}_re"], dtype=np.float64) + own[k]
+                  + 1j * np.asarray(points[f"halo{k}_im"], dtype=np.float64) for k in range(4)]
+        f = np.asarray(points["frequency_hz"], dtype=np.float64)
+        return ratios, SPEED_OF_LIGHT / (4.0 * np.pi * f)
+
+    def _mixed(self, points, coef):
+        ratios, scale = self._halo(points)
+        coef = np.asarray(coef, dtype=np.float64)[:len(ratios)]
+        mixed = 1.0 + sum(c * (r - 1.0) for c, r in zip(coef, ratios, strict=True))
+        return ratios, scale, mixed
+
+    def basis_at(self, points, coef):
+        """d bias / d fraction_k = c / (4 pi f) Im((R_k - 1) / (1 + sum_j f_j (R_j - 1)))."""
+        if self._halo(points) is None:
+            return self.basis(points)
+        ratios, scale, mixed = self._mixed(points, coef)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cols = [scale * np.imag((r - 1.0) / mixed) for r in ratios]
+        return np.where(np.isfinite(np.column_stack(cols)), np.column_stack(cols), 0.0)
+
+    def predict(self, points, coef):
+        """Exact bias c / (4 pi f) arg((1 - sum f) Z + sum f_k G_k * Z) / Z of the halo."""
+        if self._halo(points) is None:
+            return super().predict(points, coef)
+        _, scale, mixed = self._mixed(points, coef)
+        return scale * np.angle(mixed)
 
     def parameters_from_fit(self, coef):
         names = getattr(self, "basis_names_", None)

@@ -35,7 +35,8 @@ class Wobble(Effect):
     Params = WobbleParams
     covariates = ("distance_m",)
     signature = "periodic in distance with period d_amb/4, the same at every pixel"
-    orders = tuple(range(4, 44, 4))
+    #: 2: unequal phase steps (a 90-degree step that is not); 4, 8, ..: the harmonics' aliases
+    orders = (2, *range(4, 44, 4))
     separating_hint = ("a distance sweep over at least a quarter of the unambiguous range "
                        "(or a delay sweep): wobble is periodic in distance, nothing else is")
 
@@ -48,25 +49,28 @@ class Wobble(Effect):
         return [*harmonics, *extra]
 
     def basis(self, points):
-        """A Fourier series of the IDEAL phase, orders 4, 8, ..., 40, per frequency.
+        """A Fourier series of the IDEAL phase, orders 2, 4, 8, ..., 40, per frequency.
 
         Coefficients are phase errors in rad (columns are scaled by c / (4 pi f) to metres). The
         four-sample aliasing puts every odd harmonic of any waveform on multiples of 4 phi; the
         phase error arg(1 + sum a_h e^(i (h -/+ 1) phi)) of strong harmonics (sum a_h ~ 0.7)
-        still converges to < 1 % by order 40.
+        still converges to < 1 % by order 40. Order 2 is the error of phase steps that are not
+        exactly 90 degrees.
         """
         key = "model_phase_rad" if "model_phase_rad" in points else "phase_rad"
         phase = np.asarray(points[key], dtype=np.float64)
         scale = SPEED_OF_LIGHT / (4 * np.pi * np.asarray(points["frequency_hz"], dtype=np.float64))
         cols = np.empty((len(phase), 2 * len(self.orders)))
-        step = np.exp(4j * phase)  # orders are multiples of 4: powers by recurrence
-        z = np.ones_like(step)
+        step = np.exp(4j * phase)  # the multiples of 4 by recurrence, others directly
+        z4 = np.ones_like(step)
         k_now = 0
         for i, k in enumerate(self.orders):
-            while k_now < k:
-                z *= step
-                k_now += 4
-            if k_now != k:  # an order that is not a multiple of 4 (a subclass)
+            if k % 4 == 0 and k >= k_now:
+                while k_now < k:
+                    z4 = z4 * step
+                    k_now += 4
+                z = z4
+            else:
                 z = np.exp(1j * k * phase)
             cols[:, 2 * i] = scale * z.imag
             cols[:, 2 * i + 1] = scale * z.real
@@ -80,7 +84,8 @@ class Wobble(Effect):
             block = coef[j * len(per):(j + 1) * len(per)]
             out.update({f"f{j}_{n}": float(v) for n, v in zip(per, block, strict=True)})
             amp = np.hypot(block[0::2], block[1::2])
-            out[f"f{j}_amplitude4_rad"] = float(amp[0])
+            if 4 in self.orders:
+                out[f"f{j}_amplitude4_rad"] = float(amp[self.orders.index(4)])
         return out
 
     def identifiable(self, points) -> bool:
