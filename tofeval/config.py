@@ -273,8 +273,7 @@ def _emit(model: BaseModel, path: list[str], lines: list[str]) -> None:
         if value is None:
             lines.append(f"# {name} = (unset)")
             continue
-        text = tomli_w.dumps({name: _drop_none(value)}).strip()
-        lines.append(" ".join(text.split()))  # arrays on one line
+        lines.append(f"{name} = {_inline(_drop_none(value))}")
     for name, value, description in dict_tables:
         lines += ["", f"# {description}" if description else f"# {name}"]
         lines.append(f"# [{'.'.join([*path, name, '<effect name>'])}] tables, e.g. "
@@ -284,6 +283,23 @@ def _emit(model: BaseModel, path: list[str], lines: list[str]) -> None:
                       tomli_w.dumps(_drop_none(table)).strip()]
     for name, value in sections:
         _emit(value, [*path, name], lines)
+
+
+def _inline(value: Any) -> str:
+    """A TOML value on one line (inline tables and arrays)."""
+    import tomli_w
+
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{_key(k)} = {_inline(v)}" for k, v in value.items()) + " }"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_inline(v) for v in value) + "]"
+    return tomli_w.dumps({"v": value}).strip()[len("v = "):]
+
+
+def _key(k: str) -> str:
+    import re
+
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else '"' + k.replace('"', '\\"') + '"'
 
 
 def _drop_none(d: Any) -> Any:
