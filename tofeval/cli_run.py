@@ -53,8 +53,9 @@ def run_command(
 ) -> None:
     """Run an experiment sweep; results never overwrite an earlier run (new timestamp).
 
-    Interrupted (Ctrl-C, kill, kill -9), a run leaves a hidden OUT/<experiment>/.<stamp>.<pid>.partial
-    folder with its finished tasks; run the same command with --resume to finish it.
+    Interrupted (Ctrl-C, kill, kill -9), a run leaves a hidden folder
+    OUT/<experiment>/.<stamp>.<pid>.partial with its finished tasks; run the same command with
+    --resume to finish it.
     """
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn

@@ -193,7 +193,8 @@ def test_every_case_is_listed(tmp_path):
 @pytest.mark.parametrize("name", CASE_NAMES)
 def test_one_line_naming_file_and_field_exit_2(outcomes, name):
     (args, file_name, field), r = outcomes[name]
-    detail = f"tofeval {' '.join(args)}\nrc={r.returncode}\nstderr:\n{r.stderr}\nstdout:\n{r.stdout}"
+    detail = (f"tofeval {' '.join(args)}\nrc={r.returncode}\nstderr:\n{r.stderr}\n"
+              f"stdout:\n{r.stdout}")
     assert "Traceback" not in r.stderr + r.stdout, detail
     assert r.returncode == 2, detail
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]

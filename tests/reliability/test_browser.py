@@ -38,7 +38,8 @@ WIDTH = 1280
 def chromium_path():
     path, how = ensure_chromium()
     if path is None:
-        msg = f"chromium is not installed and scripts/install-chromium.sh could not install it ({how})"
+        msg = ("chromium is not installed and scripts/install-chromium.sh could not install "
+               f"it ({how})")
         if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
             pytest.fail(msg)
         pytest.skip(msg)

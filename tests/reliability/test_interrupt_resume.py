@@ -45,7 +45,8 @@ def reference(work) -> dict[str, bytes]:
     folder = (work / "ref" / NAME / "latest").resolve()
     files = result_files(folder)
     assert {"results.json", "sweep.csv", "sweep.parquet", "summary.csv"} <= set(files)
-    assert len(json.loads(files["results.json"])["systems"]["flood"]["distance_m"]) == len(DISTANCES)
+    flood = json.loads(files["results.json"])["systems"]["flood"]
+    assert len(flood["distance_m"]) == len(DISTANCES)
     return files
 
 
