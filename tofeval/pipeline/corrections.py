@@ -247,11 +247,33 @@ def fit_temperature(
 # Wobble
 
 
-# Catmull-Rom cubic through nodes p0..p3 (p1 at f = 0, p2 at f = 1): coefficients of 1, f, f^2, f^3
-_CATMULL_ROM = np.array(
-    [[0.0, 1.0, 0.0, 0.0], [-0.5, 0.0, 0.5, 0.0], [1.0, -2.5, 2.0, -0.5], [-0.5, 1.5, -1.5, 0.5]]
-)
-_CATMULL_ROM_32 = _CATMULL_ROM.astype(np.float32)  # exact: halves
+def _catmull_rom(nodes: NDArray[np.float32], frac: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Catmull-Rom cubic through nodes ``p0..p3`` (rows of ``nodes``) at ``frac`` in ``[0, 1]``.
+
+    ``c0 + f (c1 + f (c2 + f c3))`` with ``c0 = p1``, ``c1 = (p2 - p0) / 2``,
+    ``c3 = (p3 - p0) / 2 + 3 (p1 - p2) / 2``, ``c2 = c1 - c3 + p0 - p1``: the same cubic as
+    :meth:`WobbleTable.error_at`'s nested form, in element-wise operations (a 4 x 4 matrix
+    product would go through BLAS, whose threads spin for milliseconds on a busy machine).
+    """
+    p0, p1, p2, p3 = nodes
+    c1 = np.subtract(p2, p0)
+    c1 *= np.float32(0.5)
+    c3 = np.subtract(p3, p0)
+    c3 *= np.float32(0.5)
+    d12 = np.subtract(p1, p2)
+    d12 *= np.float32(1.5)
+    c3 += d12
+    c2 = np.subtract(p0, p1, out=d12)
+    c2 += c1
+    c2 -= c3
+    err = c3
+    err *= frac
+    err += c2
+    err *= frac
+    err += c1
+    err *= frac
+    err += p1
+    return err
 
 
 @dataclass(frozen=True, eq=False)
@@ -406,11 +428,7 @@ class WobbleTable:
             err *= frac
             err += nodes[0]
         else:
-            coef = _CATMULL_ROM_32 @ nodes  # (4, M): err = c0 + c1 f + c2 f^2 + c3 f^3
-            err = coef[3]
-            for c in coef[2::-1]:
-                err *= frac
-                err += c
+            err = _catmull_rom(nodes, frac)
         return err.reshape(phase_rad.shape)
 
     def correct(

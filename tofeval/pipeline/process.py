@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from tofeval.camera import Intrinsics, bistatic_range
+from tofeval.camera import Intrinsics
 from tofeval.errors import InputError
 from tofeval.pipeline.corrections import Calibration
 from tofeval.pipeline.options import PipelineConfig
@@ -232,7 +232,7 @@ def _distances(
     weights = (None, None)
     if config.unwrap_combine == "weighted":
         weights = (amplitude[0] ** 2 * freqs[0] ** 2, amplitude[1] ** 2 * freqs[1] ** 2)
-    d, residual, _, _ = _unwrap_wrapped(
+    d, residual, _ = _unwrap_wrapped(
         phase[0],
         phase[1],
         freqs[0],
@@ -352,7 +352,7 @@ def process_spots(
     phase = _correct_phases(_wrap_atan2(np.arctan2(q, i)), freqs, calibration, temperature_c, flat)
     d, residual = _distances(phase, amplitude, freqs, config)
     rays = _rays(intrinsics, spots.u, spots.v)
-    radial = bistatic_range(2.0 * d, rays, e)
+    radial = _bistatic_range_inplace(d, _dot3(rays, e) if float(e @ e) else None, e)
     valid = _validity(peak_amplitude, residual, radial, saturated, config)
     return SpotCloud(
         xyz=radial[:, None] * rays,
@@ -418,7 +418,7 @@ def process_flood(
             phase[:, px], freqs, calibration, temperature_c, px, may_be_nan=not small_int
         )
         d, residual[px] = _distances(phase[:, px], amplitude[:, px], freqs, config)
-        t = _bistatic_range_inplace(d, ray_dot_e, e, px)
+        t = _bistatic_range_inplace(d, None if ray_dot_e is None else ray_dot_e[px], e)
         saturated = None
         if full_scale is not None:
             block = samples[:, :, px]
@@ -470,19 +470,28 @@ def _iq_block(s: NDArray, small_int: bool) -> tuple[NDArray[np.float64], NDArray
 
 
 def _bistatic_range_inplace(
-    d: NDArray[np.float64], ray_dot_e: NDArray[np.float64] | None, e: NDArray, px: slice
+    d: NDArray[np.float64], ray_dot_e: NDArray[np.float64] | None, e: NDArray
 ) -> NDArray[np.float64]:
-    """:func:`tofeval.camera.bistatic_range` of the path ``2 d``, reusing ``d``'s memory."""
+    """:func:`tofeval.camera.bistatic_range` of the path ``2 d`` (``ray_dot_e``: ``ray . e``, None
+    if ``e = 0``), reusing ``d``'s memory: ``t = (L^2 - |e|^2) / (2 (L - ray . e))``."""
     if ray_dot_e is None:  # e = 0: t = L / 2 = d
         return d
     ee = float(e @ e)
     path = np.multiply(d, 2.0, out=d)
-    den = np.subtract(path, ray_dot_e[px])
+    den = np.subtract(path, ray_dot_e)
     den *= 2.0
     path *= path
     path -= ee
     path /= den
     return path
+
+
+def _dot3(rays: NDArray[np.float64], e: NDArray) -> NDArray[np.float64]:
+    """``rays @ e`` for rays ``(..., 3)``, element-wise (BLAS threads spin on a busy machine)."""
+    out = rays[..., 0] * float(e[0])
+    out += rays[..., 1] * float(e[1])
+    out += rays[..., 2] * float(e[2])
+    return out
 
 
 _RAY_DOT_CACHE: dict[tuple[int, tuple[float, float, float]], tuple[Intrinsics, NDArray]] = {}
@@ -496,7 +505,7 @@ def _ray_dot_emitter(intrinsics: Intrinsics, e: NDArray) -> NDArray[np.float64] 
     hit = _RAY_DOT_CACHE.get(key)
     if hit is not None and hit[0] is intrinsics:
         return hit[1]
-    value = (intrinsics.pixel_rays @ e).reshape(-1)
+    value = _dot3(intrinsics.pixel_rays, e).reshape(-1)
     value.setflags(write=False)
     if len(_RAY_DOT_CACHE) >= 8:
         _RAY_DOT_CACHE.pop(next(iter(_RAY_DOT_CACHE)))

@@ -105,8 +105,9 @@ def _centroid(
         ok = total > 0
         safe = np.where(ok, total, 1.0)
         vals = vals.astype(np.float64)
-        du[ii] = np.where(ok, (dx.astype(np.float64) @ vals) / safe, 0.0)
-        dv[ii] = np.where(ok, (dy.astype(np.float64) @ vals) / safe, 0.0)
+        # weighted sums without BLAS (its threads spin for milliseconds on a busy machine)
+        du[ii] = np.where(ok, (dx[:, None] * vals).sum(axis=0) / safe, 0.0)
+        dv[ii] = np.where(ok, (dy[:, None] * vals).sum(axis=0) / safe, 0.0)
     # Near the edge: the window shrinks symmetrically to what fits.
     jj = np.flatnonzero(~inner)
     if len(jj):
@@ -120,8 +121,8 @@ def _centroid(
         total = wgt.sum(axis=1)
         ok = total > 0
         safe = np.where(ok, total, 1.0)
-        du[jj] = np.where(ok, (wgt @ dx) / safe, 0.0)
-        dv[jj] = np.where(ok, (wgt @ dy) / safe, 0.0)
+        du[jj] = np.where(ok, (wgt * dx).sum(axis=1) / safe, 0.0)
+        dv[jj] = np.where(ok, (wgt * dy).sum(axis=1) / safe, 0.0)
     return du, dv
 
 

@@ -104,38 +104,48 @@ def _pair_table(n1: int, n2: int) -> tuple[int, NDArray[np.int64], NDArray[np.in
     member (above the largest) the cells give the end member, as the clipped search does.
     """
     m, k1_of, k2_of = _search_set(n1, n2)
-    c = np.arange(2 * int(m[0]), 2 * int(m[-1]) + 2)
+    # every cell of the members' range, and at least the cells of phases in [0, 2 pi) (the
+    # fast paths read the tables with take(mode="clip"), so the cells beyond are the ends)
+    c = np.arange(min(2 * int(m[0]), 1 - 2 * n2), max(2 * int(m[-1]) + 1, 2 * n1) + 1)
     hi = np.clip(np.searchsorted(m, -(-c // 2)), 1, len(m) - 1)  # first member >= ceil(c / 2)
     lo = hi - 1
     pick = np.where(c <= m[lo] + m[hi], lo, hi)  # c / 2 <= midpoint
     return int(c[0]), k1_of[pick], k2_of[pick]
 
 
-@lru_cache(maxsize=64)
-def _pair_table_float(n1: int, n2: int) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
-    """:func:`_pair_table` with float64 counts (added to float64 phases without a cast)."""
-    c_min, k1, k2 = _pair_table(n1, n2)
-    return c_min, k1.astype(np.float64), k2.astype(np.float64)
-
-
-def _wrap_counts(
-    p1: NDArray[np.float64], p2: NDArray[np.float64], n1: int, n2: int, *, as_float: bool = False
-) -> tuple[NDArray, NDArray]:
-    """Chosen ``(n1, n2)`` for phases in ``[0, 2 pi)``; NaN phases give some pair (not -1).
+def _wrap_cells(p1: NDArray[np.float64], p2: NDArray[np.float64], n1: int, n2: int) -> NDArray:
+    """Index ``ceil(2 t) - c_min`` into :func:`_pair_table` of phases in ``[0, 2 pi)``.
 
     ``2 t = (N1 phi2 - N2 phi1) / pi`` exactly as ``2 * (-(N2 phi1 - N1 phi2) / 2pi)`` rounds.
-    int64 counts, or float64 with ``as_float``.
+    Read the tables with ``take(mode="clip")``: out-of-range cells are the end members (as in
+    the clipped search) and NaN phases, cast to the most negative integer, the first.
     """
-    c_min, k1, k2 = (_pair_table_float if as_float else _pair_table)(n1, n2)
+    c_min = _pair_table(n1, n2)[0]
     u = np.multiply(p2, n1, out=np.empty(np.broadcast_shapes(np.shape(p1), np.shape(p2))))
     u -= np.multiply(p1, n2)
     u /= np.pi
     np.ceil(u, out=u)
     u -= c_min
-    np.fmax(u, 0.0, out=u)  # fmax / fmin also turn NaN into an end of the table
-    np.fmin(u, len(k1) - 1, out=u)
-    cell = u.astype(np.intp)
-    return np.asarray(k1.take(cell)), np.asarray(k2.take(cell))
+    with np.errstate(invalid="ignore"):  # NaN -> some integer; its distance stays NaN
+        return u.astype(np.intp)
+
+
+def _wrap_counts(
+    p1: NDArray[np.float64], p2: NDArray[np.float64], n1: int, n2: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Chosen ``(n1, n2)`` for phases in ``[0, 2 pi)``; NaN phases give some pair (not -1)."""
+    _, k1, k2 = _pair_table(n1, n2)
+    cell = _wrap_cells(p1, p2, n1, n2)
+    return np.asarray(k1.take(cell, mode="clip")), np.asarray(k2.take(cell, mode="clip"))
+
+
+@lru_cache(maxsize=64)
+def _pair_distance_table(
+    n1: int, n2: int, r1: float, r2: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``r_i n_i`` of each cell of :func:`_pair_table` (m)."""
+    _, k1, k2 = _pair_table(n1, n2)
+    return k1 * r1, k2 * r2
 
 
 @dataclass(frozen=True)
@@ -202,10 +212,12 @@ def unwrap_two_frequency(
         raise InputError("unwrap_two_frequency", "combine", f"{combine!r} is not high|weighted")
     p1, p2 = np.broadcast_arrays(wrap_phase(phase1_rad), wrap_phase(phase2_rad))
     finite = np.isfinite(p1) & np.isfinite(p2)
-    dist, residual, n1, n2 = _unwrap_wrapped(
+    dist, residual, cell = _unwrap_wrapped(
         p1, p2, f1_hz, f2_hz, (n1_ratio, n2_ratio), combine, weight1, weight2
     )
-    n1, n2 = n1.astype(np.int64), n2.astype(np.int64)
+    _, k1, k2 = _pair_table(n1_ratio, n2_ratio)
+    n1 = np.asarray(k1.take(cell, mode="clip"))
+    n2 = np.asarray(k2.take(cell, mode="clip"))
     if not finite.all():
         n1 = np.where(finite, n1, -1)
         n2 = np.where(finite, n2, -1)
@@ -215,18 +227,17 @@ def unwrap_two_frequency(
 def _unwrap_wrapped(p1, p2, f1_hz, f2_hz, ratio, combine, weight1=None, weight2=None):
     """:func:`unwrap_two_frequency` on phases already in ``[0, 2 pi)`` (or NaN), options checked.
 
-    Returns ``(distance_m, residual_m, n1, n2)``, the counts as float64; NaN phases give NaN
-    distances (their counts are meaningless).
+    Returns ``(distance_m, residual_m, cell)``: ``cell`` indexes :func:`_pair_table`
+    (``mode="clip"``); NaN phases give NaN distances (their cells are meaningless).
     """
-    n1, n2 = _wrap_counts(p1, p2, *ratio, as_float=True)
     r1 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f1_hz)
     r2 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f2_hz)
-    d1 = p1 / TWO_PI
-    d1 += n1
-    d1 *= r1
-    d2 = p2 / TWO_PI
-    d2 += n2
-    d2 *= r2
+    cell = _wrap_cells(p1, p2, *ratio)
+    offset1, offset2 = _pair_distance_table(*ratio, r1, r2)
+    d1 = np.multiply(p1, r1 / TWO_PI)  # r1 (phi1 / 2 pi + n1), to rounding
+    d1 += offset1.take(cell, mode="clip")
+    d2 = np.multiply(p2, r2 / TWO_PI)
+    d2 += offset2.take(cell, mode="clip")
     residual = d1 - d2
     if combine == "high":
         dist = d1 if f1_hz >= f2_hz else d2
@@ -235,7 +246,7 @@ def _unwrap_wrapped(p1, p2, f1_hz, f2_hz, ratio, combine, weight1=None, weight2=
         w2 = np.asarray(f2_hz**2 if weight2 is None else weight2, dtype=np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
             dist = (w1 * d1 + w2 * d2) / (w1 + w2)
-    return np.asarray(dist, dtype=np.float64), residual, n1, n2
+    return np.asarray(dist, dtype=np.float64), residual, cell
 
 
 def gross_error_probability_bound(
