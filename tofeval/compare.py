@@ -320,6 +320,38 @@ def _capture_offset_m(result, spots: bool, where, ok, path, e0, wrap_m: float | 
     return float(np.median(diff)) if diff.size else 0.0
 
 
+def _consistent_offset_m(guess_m: float, phase: NDArray[np.float64], path: NDArray[np.float64],
+                         freqs: NDArray[np.float64]) -> float:
+    """The frame's common offset (m) that agrees with every frequency's wrapped phases.
+
+    Per frequency j the circular mean of (wrapped distance - ideal half path) fixes the offset
+    modulo that frequency's unambiguous range; of the offsets within 16 unambiguous ranges of
+    the pipeline's ``guess_m``, the one that agrees best with all frequencies is kept (near-ties:
+    the one nearest the guess). A frame where most points' dual-frequency unwrapping failed alike
+    (strong wobble pushes the frequencies apart) cannot move it by a wrap.
+    """
+    if len(freqs) < 2 or phase.shape[1] == 0:
+        return guess_m
+    d_amb = SPEED_OF_LIGHT / (2.0 * freqs)
+    delta = []
+    for j, f in enumerate(freqs):
+        x = SPEED_OF_LIGHT * phase[j] / (4.0 * np.pi * f) - 0.5 * path
+        mean = np.mean(np.exp(2j * np.pi * x / d_amb[j]))
+        delta.append(float(d_amb[j] / (2 * np.pi) * np.angle(mean)))
+    span = 16.0 * float(d_amb.max())
+    n_max = int(np.ceil(span / d_amb[0]))
+    nearest = delta[0] + d_amb[0] * np.round((guess_m - delta[0]) / d_amb[0])
+    cand = nearest + d_amb[0] * np.arange(-n_max, n_max + 1)
+    cand = cand[np.abs(cand - guess_m) <= span]
+    cost = np.zeros(cand.size)
+    for j in range(len(freqs)):
+        r = cand - delta[j]
+        cost += np.abs(r - d_amb[j] * np.round(r / d_amb[j]))
+    best = cost.min()
+    near = cand[cost <= best + 0.02 * float(d_amb.min())]
+    return float(near[np.argmin(np.abs(near - guess_m))])
+
+
 def _smooth_amplitude(amplitude: NDArray[np.float64], valid: NDArray[np.bool_],
                       rows: NDArray[np.intp], cols: NDArray[np.intp], /, *,
                       sigma_px: float = 1.5) -> NDArray[np.float64]:
@@ -419,7 +451,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         calibration is applied: the model's effects stand in for it.
     max_points_per_frame : int or None
         Flood sets keep a regular grid of at most this many pixels per frame, the same pixels in
-        every frame (None: every pixel). Spot sets keep every spot.
+        every frame; spot sets with more spots keep those on a fixed pseudo-random subset of
+        pixels (None: every pixel or spot).
 
     Returns
     -------
@@ -504,6 +537,13 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         scene, radial_map, nb_map, step_map, nb_phasor = scenes.get(i, row)
         if spots:
             sel = np.flatnonzero(result.valid)
+            if max_points_per_frame is not None and len(sel) > max_points_per_frame:
+                # a fixed pseudo-random subset of the sensor's pixels: the same spot keeps
+                # its place in every frame, so per-pixel effects stay identifiable
+                m = -(-len(sel) // max_points_per_frame)
+                key = (np.asarray(result.row)[sel].astype(np.int64) * 7919
+                       + np.asarray(result.col)[sel].astype(np.int64) * 104729)
+                sel = sel[key % m == 0]
             rows_i = np.asarray(result.row)[sel].astype(np.int64)
             cols_i = np.asarray(result.col)[sel].astype(np.int64)
             u, v = np.asarray(result.u)[sel], np.asarray(result.v)[sel]
@@ -547,6 +587,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         # cannot move a median
         ref = _capture_offset_m(result, spots, sel, ok, path, e0,
                                 SPEED_OF_LIGHT / (2.0 * freqs.min()) if len(freqs) == 1 else None)
+        ref = _consistent_offset_m(ref, phase, path, freqs)
         for j, f in enumerate(freqs):
             d_amb = SPEED_OF_LIGHT / (2.0 * f)
             half = 0.5 * path

@@ -499,6 +499,11 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
     flagged = p_min < alpha
 
     ranking = sorted(scores.values(), key=_rank_key)
+    # the top candidate's parameters from the full (Gauss-Newton) fit when it is nonlinear
+    top_eff = next((e for e in candidates if ranking and e.name == ranking[0].effect), None)
+    if top_eff is not None and top_eff.nonlinear and ranking[0].rankable and ranking[0].k > 0:
+        refined = compare_points(points, noise, [*model, top_eff])
+        ranking[0].parameters = dict(refined.parameters.get(top_eff.name, ranking[0].parameters))
     deps = depends_on(points, e_base, dof=n - rank_b - n_fe_base)
     ctx = _Ctx(design, y, xb, w, cand_terms, dense_blocks, base_labels, fold_of_row, n_folds,
                within, df_within, cv_base, excess_cv)

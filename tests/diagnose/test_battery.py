@@ -27,9 +27,10 @@ HIDDEN_EFFECT_DIR = Path(__file__).resolve().parents[2] / "experiments" / "hidde
 
 
 def _run(tmp: Path, name: str, n_sigma: float, seed: int, kind: str = "flood") -> dict:
+    # the effect's size is calibrated on this seed's own design (its conditions differ)
     mset = make_set(tmp / f"{name}_{n_sigma}_{seed}_{kind}",
-                    {name: amplitude_for(name, n_sigma, kind)}, seed=seed, design_seed=seed,
-                    kind=kind)
+                    {name: amplitude_for(name, n_sigma, kind, seed)}, seed=seed,
+                    design_seed=seed, kind=kind)
     d = diagnose(mset, effects="noise", seed=seed)
     after = compare(mset, effects=["noise", name], points=d.comparison.points,
                     noise=d.comparison.noise)
@@ -71,7 +72,11 @@ def test_the_verdict_names_the_missing_effect(battery):
 
 
 def test_adding_the_effect_brings_the_residual_to_the_noise_floor(battery):
-    assert (battery.before_ratio > 1.2).all()
+    # before: the hidden effect near its nominal size, residual ~ sqrt(1 + n^2) noise floors
+    # (sizes are calibrated at small amplitude; a 1.3 m hidden baseline grows sublinearly, and
+    # the fitted weights of the model differ from the calibration's plain projection)
+    nominal = np.sqrt(1 + battery.n_sigma**2)
+    assert ((battery.before_ratio / nominal).between(0.6, 1.4)).all(), battery
     assert (battery.after_ratio < 1.2).all(), battery[battery.after_ratio >= 1.2]
     assert battery.after_ratio.median() < 1.02
 

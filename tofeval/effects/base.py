@@ -35,8 +35,12 @@ an effect that defines only ``basis`` keeps working):
   path emitter -> scene -> camera, including ``delay_ns``), ``emitter_x_m``, ``emitter_y_m``,
   ``emitter_z_m`` (the emitter position the set declares), ``frequency_index``, ``frame``,
   ``capture_index``, ``capture_distance_m`` (captures.csv ``distance_m``), ``delay_ns``,
-  ``tilt_x_deg``, ``tilt_y_deg``, ``scene``, ``material``, ``neighbour_delta_m`` (mean ideal radial
-  distance of the 8 neighbouring pixels minus the point's own: depth edges);
+  ``tilt_x_deg``, ``tilt_y_deg``, ``scene``, ``material``, ``amplitude_smooth_dn`` (amplitude
+  with its noise averaged down: use it, not ``amplitude_dn``, in a basis), and image-content
+  columns: ``neighbour_delta_m``, ``depth_step_m``, ``neighbour_phasor_re/_im`` (depth edges),
+  ``halo<k>_re/_im`` (the frame's own light blurred at four widths: stray light). A basis must
+  not be built from the measured phase of the point itself (``phase_rad``): its noise is the
+  residual's, and a column that carries it "explains" noise (use ``model_phase_rad``);
 - ``groups(points)`` returns integer labels ``(n,)``: one free distance offset per distinct label
   (fixed effects, e.g. one per pixel), or None. Labels < 0 mean "no offset for this point". This
   is how an effect with thousands of free offsets (a per-pixel pattern) is fitted without a
@@ -46,7 +50,8 @@ an effect that defines only ``basis`` keeps working):
   a condition held fixed (``intensity_bias``: amplitude at a fixed distance);
 - ``separating_hint``: one line telling which capture separates this effect from look-alikes;
 - ``nonlinear`` with ``basis_at(points, coef)`` and ``predict(points, coef)``: an effect whose
-  bias is not linear in its parameters (``parallax``: the emitter position) is refined by
+  bias is not linear in its parameters (``parallax``: the emitter position; ``flying_pixels``,
+  ``lens_scatter``: mixing fractions) is refined by
   Gauss-Newton: ``basis`` gives the starting linearisation, then the bias is re-linearised at
   the current parameters ``coef[:k']`` (``k'`` the number of columns ``basis_at`` returns).
 """
