@@ -156,7 +156,13 @@ def _spot_errors(cfg, scene, *, noise_seed=None, frames=1):
         before.append(ranges_from_phasors(s.measured, sp.u, sp.v, **kw) - direct)
         after.append(ranges_from_phasors(s.direct, sp.u, sp.v, **kw) - direct)
     assert np.nanmedian(np.abs(direct - truth)) < 1e-3  # (spot position vs ray: small)
-    return np.array(before), np.array(after)
+    # a spot straddling a depth edge (floor/wall) mixes two direct depths: that is the
+    # flying-pixel effect, not multipath, and no global-light estimate can undo it
+    mixed = ~(np.abs(direct - truth) < 5e-3)
+    b, a = np.array(before), np.array(after)
+    b[:, mixed] = np.nan
+    a[:, mixed] = np.nan
+    return b, a
 
 
 @pytest.mark.parametrize("scene_name", ["corner_scene", "floor_scene"])
