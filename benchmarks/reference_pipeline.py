@@ -187,7 +187,7 @@ def process_spots(raw, *, intrinsics, frequencies_hz, emitter_offset_m, calibrat
     rows, cols, a = find_spots(spot_amp, config)
     if config.subpixel != "gaussian":
         msg = "the reference implements the default sub-pixel method ('gaussian') only"
-        raise NotImplementedError(msg)
+        raise ValueError(msg)
     du, dv = _log_parabola(a, rows, cols)
     u, v = cols + du, rows + dv
     rays = intrinsics.rays_at(u, v).reshape(-1, 3)

@@ -7,6 +7,7 @@ the hit's albedo scale. Everything is in the camera frame, metres.
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,11 +31,12 @@ class Hits:
         return np.isfinite(self.t)
 
 
-class Scene:
+class Scene(abc.ABC):
     """Base class: anything that can be ray cast."""
 
+    @abc.abstractmethod
     def cast(self, origins: ArrayLike, directions: ArrayLike) -> Hits:
-        raise NotImplementedError  # abstract: Plane and Mesh implement it
+        """First hit of each unit ray: distance ``t`` (inf: none) and the normal facing the ray."""
 
 
 @dataclass(frozen=True)
