@@ -212,30 +212,35 @@ def _blur(img: NDArray[np.float32], sigma_px: float) -> NDArray[np.float32]:
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
-def _halo_images(raw: NDArray[np.float64], sigmas: Sequence[float]):
-    """The frame's I + iQ image ``(F, H, W)``: first the mean over each pixel's 8 neighbours,
-    then per width the image blurred, with (own-pixel weight, I + iQ)."""
+def _halo_at(raw: NDArray[np.float64], rows: NDArray[np.intp], cols: NDArray[np.intp],
+             sigmas: Sequence[float]):
+    """The frame's I + iQ light around the pixels ``[rows, cols]`` (full-resolution ``raw``).
+
+    Returns ``(ring, halos)``: ``ring`` ``(F, N)`` the mean over each pixel's 8 neighbours, and
+    per width ``(blurred (F, N), own-pixel weight, own I + iQ (F, N))``.
+    """
     import cv2
 
-    iq = (raw[:, 0] - raw[:, 2]) + 1j * (raw[:, 1] - raw[:, 3])
-    ring = np.ones((3, 3), np.float32)
-    ring[1, 1] = 0.0
-    ring_mean = np.empty(iq.shape, dtype=np.complex128)
-    for j in range(iq.shape[0]):
-        parts = [cv2.filter2D(np.ascontiguousarray(x, dtype=np.float32), -1, ring,
-                              borderType=cv2.BORDER_REFLECT_101)
-                 for x in (iq[j].real, iq[j].imag)]
-        ring_mean[j] = (parts[0] + 1j * parts[1]) / 8.0
-    out: list = [ring_mean]
+    n_f = raw.shape[0]
+    re = [np.ascontiguousarray(raw[j, 0] - raw[j, 2], dtype=np.float32) for j in range(n_f)]
+    im = [np.ascontiguousarray(raw[j, 1] - raw[j, 3], dtype=np.float32) for j in range(n_f)]
+    own = np.array([re[j][rows, cols] + 1j * im[j][rows, cols] for j in range(n_f)])
+    kernel = np.ones((3, 3), np.float32)
+    kernel[1, 1] = 0.0
+
+    def at(img):
+        return img[rows, cols].astype(np.float64)
+
+    ring = np.array([(at(cv2.filter2D(re[j], -1, kernel, borderType=cv2.BORDER_REFLECT_101))
+                      + 1j * at(cv2.filter2D(im[j], -1, kernel,
+                                             borderType=cv2.BORDER_REFLECT_101))) / 8.0
+                     for j in range(n_f)])
+    halos = []
     for sg in sigmas:
-        blurred = np.empty(iq.shape, dtype=np.complex128)
-        for j in range(iq.shape[0]):
-            re = _blur(np.ascontiguousarray(iq[j].real, dtype=np.float32), sg)
-            im = _blur(np.ascontiguousarray(iq[j].imag, dtype=np.float32), sg)
-            blurred[j] = re + 1j * im
-        own = 1.0 / (2.0 * math.pi * sg * sg) if sg >= 1.5 else _centre_weight(sg)
-        out.append((blurred, (own, iq)))
-    return out
+        blurred = np.array([at(_blur(re[j], sg)) + 1j * at(_blur(im[j], sg)) for j in range(n_f)])
+        weight = 1.0 / (2.0 * math.pi * sg * sg) if sg >= 1.5 else _centre_weight(sg)
+        halos.append((blurred, weight, own))
+    return ring, halos
 
 
 def _centre_weight(sigma_px: float) -> float:
@@ -520,6 +525,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     parts: dict[str, list[NDArray]] = {}
     per_capture: list[int] = []
     halo_sigmas = halo_widths_px(intr.shape)
+    halo_weights: tuple[float, ...] = (0.0,) * len(halo_sigmas)
 
     def add(name: str, value: NDArray) -> None:
         parts.setdefault(name, []).append(value)
@@ -527,7 +533,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     for i in range(len(mset)):
         row = caps.iloc[i]
         raw = mset.frame(i)
-        halos = _halo_images(raw, halo_sigmas)  # full resolution, before any subsampling
+        raw_full = raw  # the halo columns use the full-resolution frame
         if spots:
             result = process_frame(raw, device, config=config)
         else:
@@ -579,8 +585,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         nb = nb_map[rows_i, cols_i]
         nb_step = step_map[rows_i, cols_i]
         nb_z = nb_phasor[:, rows_i, cols_i]
-        halo_at = [(hk[:, rows_i, cols_i], own) for hk, own in halos[1:]]
-        ring_at = halos[0][:, rows_i, cols_i]
+        ring_at, halo_at = _halo_at(raw_full, rows_i, cols_i, halo_sigmas)
+        halo_weights = tuple(wk for _, wk, _ in halo_at)
         # unwrap each frequency next to the model shifted by the capture's median bias as the
         # pipeline measured it (its own multi-frequency unwrapping): large global offsets
         # (temperature drift, delays) stay unwrapped, gross unwrapping errors of single points
@@ -625,8 +631,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
             # (at a depth edge the neighbours see another surface: their measured light is
             # turned back by the ideal geometry's neighbour/own phasor ratio)
             own = 2.0 * amp_s[j] * np.exp(1j * np.angle(ring_at[j] / nb_z[j]))
-            for k, (hk, (own_w, iq)) in enumerate(halo_at):
-                ratio = (hk[j] - own_w * iq[j][rows_i, cols_i]) / own
+            for k, (hk, own_w, iq) in enumerate(halo_at):
+                ratio = (hk[j] - own_w * iq[j]) / own
                 add(f"halo{k}_re", ratio.real)
                 add(f"halo{k}_im", ratio.imag)
     n_total = sum(per_capture)
@@ -653,8 +659,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     table["amplitude_smooth_dn"] = (np.bincount(cells, weights=table["amplitude_smooth_dn"])
                                     / cnt)[cells]
     table.attrs["halo_sigmas_px"] = tuple(halo_sigmas)
-    table.attrs["halo_own_weights"] = tuple(float(own) for _, (own, _) in halos[1:]) \
-        if len(mset) else ()
+    table.attrs["halo_own_weights"] = halo_weights
     table.attrs["set"] = str(mset.path)
     table.attrs["n_frames"] = len(mset)
     table.attrs["illumination"] = cam.illumination
