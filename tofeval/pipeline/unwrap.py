@@ -97,6 +97,8 @@ def _search_set(n1: int, n2: int) -> tuple[NDArray[np.int64], NDArray[np.int64],
 def _pair_table(n1: int, n2: int) -> tuple[int, NDArray[np.int64], NDArray[np.int64]]:
     """The search as a look-up table: ``(c_min, k1, k2)`` indexed by ``ceil(2 t) - c_min``.
 
+    Entry 0 is not a cell: NaN phases land there (counts -1, distances NaN).
+
     ``t = -x`` is the target of the search. For ``t`` in the half-open cell ``((c-1)/2, c/2]``
     the first member ``>= t`` is the same (members are integers), and the midpoints between
     consecutive members, where the choice flips, are multiples of 1/2: cell edges. A midpoint
@@ -110,7 +112,9 @@ def _pair_table(n1: int, n2: int) -> tuple[int, NDArray[np.int64], NDArray[np.in
     hi = np.clip(np.searchsorted(m, -(-c // 2)), 1, len(m) - 1)  # first member >= ceil(c / 2)
     lo = hi - 1
     pick = np.where(c <= m[lo] + m[hi], lo, hi)  # c / 2 <= midpoint
-    return int(c[0]), k1_of[pick], k2_of[pick]
+    # entry 0: NaN phases (cast to the most negative integer, or 0, then clipped): counts -1
+    first = np.array([-1])
+    return int(c[0]) - 1, np.concatenate([first, k1_of[pick]]), np.concatenate([first, k2_of[pick]])
 
 
 def _wrap_cells(p1: NDArray[np.float64], p2: NDArray[np.float64], n1: int, n2: int) -> NDArray:
@@ -118,7 +122,7 @@ def _wrap_cells(p1: NDArray[np.float64], p2: NDArray[np.float64], n1: int, n2: i
 
     ``2 t = (N1 phi2 - N2 phi1) / pi`` exactly as ``2 * (-(N2 phi1 - N1 phi2) / 2pi)`` rounds.
     Read the tables with ``take(mode="clip")``: out-of-range cells are the end members (as in
-    the clipped search) and NaN phases, cast to the most negative integer, the first.
+    the clipped search); NaN phases, cast to the most negative integer (or 0), read entry 0.
     """
     c_min = _pair_table(n1, n2)[0]
     u = np.multiply(p2, n1, out=np.empty(np.broadcast_shapes(np.shape(p1), np.shape(p2))))
@@ -143,9 +147,11 @@ def _wrap_counts(
 def _pair_distance_table(
     n1: int, n2: int, r1: float, r2: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``r_i n_i`` of each cell of :func:`_pair_table` (m)."""
+    """``r_i n_i`` of each cell of :func:`_pair_table` (m); NaN in entry 0 (NaN phases)."""
     _, k1, k2 = _pair_table(n1, n2)
-    return k1 * r1, k2 * r2
+    d1, d2 = k1 * r1, k2 * r2
+    d1[0] = d2[0] = np.nan
+    return d1, d2
 
 
 @dataclass(frozen=True)
@@ -211,16 +217,12 @@ def unwrap_two_frequency(
     if combine not in ("high", "weighted"):
         raise InputError("unwrap_two_frequency", "combine", f"{combine!r} is not high|weighted")
     p1, p2 = np.broadcast_arrays(wrap_phase(phase1_rad), wrap_phase(phase2_rad))
-    finite = np.isfinite(p1) & np.isfinite(p2)
     dist, residual, cell = _unwrap_wrapped(
         p1, p2, f1_hz, f2_hz, (n1_ratio, n2_ratio), combine, weight1, weight2
     )
     _, k1, k2 = _pair_table(n1_ratio, n2_ratio)
-    n1 = np.asarray(k1.take(cell, mode="clip"))
+    n1 = np.asarray(k1.take(cell, mode="clip"))  # -1 where a phase is NaN
     n2 = np.asarray(k2.take(cell, mode="clip"))
-    if not finite.all():
-        n1 = np.where(finite, n1, -1)
-        n2 = np.where(finite, n2, -1)
     return Unwrapped(distance_m=dist, n1=n1, n2=n2, residual_m=residual)
 
 
@@ -228,7 +230,7 @@ def _unwrap_wrapped(p1, p2, f1_hz, f2_hz, ratio, combine, weight1=None, weight2=
     """:func:`unwrap_two_frequency` on phases already in ``[0, 2 pi)`` (or NaN), options checked.
 
     Returns ``(distance_m, residual_m, cell)``: ``cell`` indexes :func:`_pair_table`
-    (``mode="clip"``); NaN phases give NaN distances (their cells are meaningless).
+    (``mode="clip"``); a NaN phase (of either frequency) gives NaN distances.
     """
     r1 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f1_hz)
     r2 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f2_hz)
