@@ -192,6 +192,8 @@ def simulate_set(config: SetConfig, out: str | Path, /, *, base: str | Path | No
         for rep in range(config.design.repeats):
             i = len(rows)
             row = cond.to_row()
+            for key in ("integration_time_us", "delay_ns"):  # us <-> s round trips: 12 digits
+                row[key] = float(f"{row[key]:.12g}")
             row.update({"capture_id": f"c{k:04d}_r{rep}", "file": f"frames/f{i:05d}.npz",
                         "scene": scene_col, "frame": rep})
             if cond.scene != "plane" and not np.isfinite(row["distance_m"]):
