@@ -14,6 +14,8 @@ must not change results beyond floating-point rounding; the tolerances say which
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 from pipeline_synth import (
@@ -309,6 +311,13 @@ def test_wobble_table_reads_match_the_float64_formula(interpolation, n_nodes):
         )
     with pytest.raises(IndexError):
         tab.error_at(np.zeros(1), 0, [h], [0])
+    # pickled once (the padded tables), not twice; the copy reads the same
+    blob = pickle.dumps(tab)
+    assert len(blob) < 1.2 * err.nbytes * (n_nodes + 4) / n_nodes + 2000
+    back = pickle.loads(blob)
+    np.testing.assert_array_equal(back.error_rad, err)
+    assert back.interpolation == interpolation and not back.error_rad.flags.writeable
+    np.testing.assert_array_equal(back.error_at(phase[1], 1), tab.error_at(phase[1], 1))
 
 
 def _spot_image(shape, rng):

@@ -324,15 +324,27 @@ class WobbleTable:
         padded[..., 1 : n + 1] = by_pixel
         padded[..., 0] = by_pixel[..., n - 1]
         padded[..., n + 1 :] = by_pixel[..., :3]
-        padded.setflags(write=False)
-        object.__setattr__(self, "_padded", padded.reshape(n_freq, h * w * (n + 4)))
-        object.__setattr__(self, "error_rad", np.moveaxis(padded[..., 1 : n + 1], -1, 1))
+        self._set_padded(padded)
         if self.coverage is not None:
             cov = np.asarray(self.coverage, dtype=np.int32)
             if cov.shape != err.shape[2:]:
                 msg = f"shape {cov.shape} is not the table's pixel shape {err.shape[2:]}"
                 raise InputError("wobble", "coverage", msg)
             object.__setattr__(self, "coverage", cov)
+
+    def _set_padded(self, padded: NDArray[np.float32]) -> None:
+        """Keep the padded pixel-major tables ``(n_freq, H, W, n + 4)``; error_rad views them."""
+        n_freq, h, w, stride = padded.shape
+        padded.setflags(write=False)
+        object.__setattr__(self, "_padded", padded.reshape(n_freq, h * w * stride))
+        object.__setattr__(self, "error_rad", np.moveaxis(padded[..., 1 : stride - 3], -1, 1))
+
+    def __reduce__(self):
+        # pickle the padded tables once (not error_rad as a second, transposed copy)
+        h, w = self.shape
+        padded = self._padded.reshape(len(self.frequencies_hz), h, w, self.n_nodes + 4)
+        fields = (self.frequencies_hz, self.coverage, self.n_steps, self.interpolation)
+        return (_wobble_from_padded, (padded, *fields))
 
     @property
     def n_nodes(self) -> int:
@@ -441,6 +453,20 @@ class WobbleTable:
         """Corrected phase ``wrap(phi - e(phi))`` in ``[0, 2 pi)``; see :meth:`error_at`."""
         phase = np.asarray(phase_rad, dtype=np.float64)
         return wrap_phase(phase - self.error_at(phase, freq_index, rows, cols))
+
+
+def _wobble_from_padded(padded, frequencies_hz, coverage, n_steps, interpolation) -> WobbleTable:
+    """Unpickle a :class:`WobbleTable` from its padded tables, without copying them."""
+    table = object.__new__(WobbleTable)
+    for name, value in (
+        ("frequencies_hz", frequencies_hz),
+        ("coverage", coverage),
+        ("n_steps", n_steps),
+        ("interpolation", interpolation),
+    ):
+        object.__setattr__(table, name, value)
+    table._set_padded(np.require(padded, dtype=np.float32, requirements="C"))
+    return table
 
 
 def _fourier_design(phase: NDArray, harmonics: int) -> NDArray[np.float64]:

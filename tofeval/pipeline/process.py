@@ -10,6 +10,16 @@ A point is valid when its amplitude reaches ``amplitude_threshold_dn`` at every 
 sample it uses is saturated (``reject_saturated`` with ``full_scale_dn`` given), the two
 frequencies agree within ``max_unwrap_residual_m`` (if set), its calibration entries exist and the
 range is finite and positive.
+
+Speed (issue 8): the spot mode computes phases at the spot pixels only, from one gather of their
+samples; the flood mode runs every step on blocks of ``_BLOCK_PX`` pixels, so that the
+temporaries stay in cache. What remains is memory traffic: in flood mode each pixel reads one or
+two cache lines of its wobble table per frequency (96 float32 nodes a pixel: 246 MB at
+640 x 480 x 2 frequencies, far beyond any cache) and writes 73 bytes of float64 results; the
+spot mode's fixed cost is the float32 amplitude image, its Gaussian blur and maximum filter.
+Everything is computed in float64 except the wobble table reads (float32, like the table: about
+1e-7 of the table's magnitude, 1e-9 m) and the spot-finding image (float32). No BLAS call (its
+threads spin for milliseconds on a busy machine).
 """
 
 from __future__ import annotations

@@ -12,10 +12,12 @@ Search (exact, vectorised, no loop over pixels):
 
 The map ``(n1, n2) -> m`` is one-to-one on the search set, so minimising ``|d1 - d2|`` over the
 ``N1 N2`` pairs is choosing the member of the set ``M = {N2 n1 - N1 n2}`` nearest to ``-x``: a
-``searchsorted`` in the sorted ``M``. Not every integer is in ``M`` (5:4 has 20 of the 32 integers
-in [-15, 16]); this makes some wrong pairs unreachable, see :func:`gross_error_probability`. The
-search is not cyclic: a true distance within the noise of 0 or of ``D`` wraps one phase out of the
-search set and gives a gross error.
+``searchsorted`` in the sorted ``M``, done here as one look-up in a table of the half-integer
+cells of ``-x`` (the choice flips only at midpoints between members, which are multiples of 1/2;
+tests/pipeline check it against ``searchsorted`` at every decision edge). Not every integer is in
+``M`` (5:4 has 20 of the 32 integers in [-15, 16]); this makes some wrong pairs unreachable, see
+:func:`gross_error_probability`. The search is not cyclic: a true distance within the noise of 0
+or of ``D`` wraps one phase out of the search set and gives a gross error.
 """
 
 from __future__ import annotations
