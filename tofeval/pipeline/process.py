@@ -332,7 +332,8 @@ def process_spots(
         border_px=config.border_px,
         subpixel=config.subpixel,
         centroid_radius_px=config.centroid_radius_px,
-        finite=raw.dtype.kind in "biu",  # an integer frame has no NaN
+        # no NaN/inf: an integer frame, or a finite maximum (an amplitude image is >= 0)
+        finite=raw.dtype.kind in "biu" or bool(np.isfinite(amp_img.max())),
     )
     rows, cols = spots.rows, spots.cols
     n_freq, _, h, w = raw.shape
