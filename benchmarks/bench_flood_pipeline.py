@@ -62,7 +62,7 @@ def stage_times(inp, repeats: int) -> dict[str, float]:
 
 
 def run(*, smoke: bool = False) -> Result:
-    from tofeval.pipeline.process import process_flood
+    from tofeval.pipeline.flood import process_flood
 
     width, height = (160, 120) if smoke else (640, 480)
     repeats, ref_repeats = (2, 1) if smoke else (9, 3)

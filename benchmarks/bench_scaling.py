@@ -24,7 +24,7 @@ SIZES = ((320, 240), (640, 480), (1280, 960))
 def run(*, smoke: bool = False) -> Result:
     import cv2
 
-    from tofeval.pipeline.process import process_flood, process_spots
+    from tofeval.pipeline import process_flood, process_spots
 
     sizes = ((80, 60), (160, 120), (320, 240)) if smoke else SIZES
     repeats = 2 if smoke else 9

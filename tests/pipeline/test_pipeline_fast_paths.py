@@ -43,7 +43,7 @@ from tofeval.pipeline import (
     wrap_phase,
     wrap_signed,
 )
-from tofeval.pipeline import process as process_module
+from tofeval.pipeline import flood as flood_module
 from tofeval.pipeline.phasor import _wrap_atan2
 from tofeval.pipeline.unwrap import _search_set, _wrap_counts
 
@@ -445,7 +445,7 @@ def test_process_flood_matches_the_plain_pipeline(case, monkeypatch):
         config=cfg,
         full_scale_dn=4095.0,
     )
-    monkeypatch.setattr(process_module, "_BLOCK_PX", 256)
+    monkeypatch.setattr(flood_module, "_BLOCK_PX", 256)
     out = process_flood(raw, **kw)
     radial, phase, amplitude, residual, valid = plain_flood(
         raw, k, freqs, e, cal, 41.0, cfg, 4095.0
@@ -463,7 +463,7 @@ def test_process_flood_matches_the_plain_pipeline(case, monkeypatch):
     np.testing.assert_allclose(out.amplitude_dn, amplitude, rtol=1e-15, atol=0)
     np.testing.assert_allclose(out.unwrap_residual_m, residual, atol=2 * tol, rtol=0)
     # the block size changes nothing
-    monkeypatch.setattr(process_module, "_BLOCK_PX", 1 << 15)
+    monkeypatch.setattr(flood_module, "_BLOCK_PX", 1 << 15)
     again = process_flood(raw, **kw)
     np.testing.assert_array_equal(again.radial_m, out.radial_m)
     np.testing.assert_array_equal(again.phase_rad, out.phase_rad)

@@ -27,6 +27,7 @@ from tofeval.pipeline import (
     process_spots,
     wrap_phase,
 )
+from tofeval.pipeline import flood as flood_module
 from tofeval.pipeline import process as process_module
 
 FREQS = (100e6, 80e6)
@@ -292,6 +293,6 @@ def test_nan_raw_gives_invalid_points_not_errors():
 
 def test_every_config_field_is_used():
     """Each PipelineConfig field is read by the orchestrators (no silently dead option)."""
-    source = inspect.getsource(process_module)
+    source = inspect.getsource(process_module) + inspect.getsource(flood_module)
     for name in PipelineConfig.model_fields:
         assert f"config.{name}" in source, name

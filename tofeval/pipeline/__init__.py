@@ -25,7 +25,8 @@ from tofeval.pipeline.phasor import (
     saturated_mask,
     wrap_phase,
 )
-from tofeval.pipeline.process import FloodDepth, SpotCloud, process_flood, process_spots
+from tofeval.pipeline.flood import process_flood
+from tofeval.pipeline.process import FloodDepth, SpotCloud, process_spots
 from tofeval.pipeline.spots import Spots, select_spots, spot_phasor, spot_saturated
 from tofeval.pipeline.unwrap import (
     Unwrapped,
