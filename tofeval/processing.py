@@ -14,7 +14,7 @@ def process_frame(raw: np.ndarray, device: Device, /, *, calibration=None,
     Returns ``SpotCloud`` or ``FloodDepth`` (``tofeval.pipeline.process``).
     """
     from tofeval.pipeline.options import PipelineConfig
-    from tofeval.pipeline.process import process_flood, process_spots
+    from tofeval.pipeline import process_flood, process_spots
 
     fn = process_spots if device.illumination == "spots" else process_flood
     return fn(raw, intrinsics=device.intrinsics, frequencies_hz=device.frequencies_hz,
