@@ -41,14 +41,20 @@ def _grid(start: float, stop: float, step: float) -> list[float]:
     return [round(start + k * step, 9) for k in range(n + 1)]
 
 
-class ExperimentInfo(Section):
-    """Name (the results sub-folder), kind (the study that runs it), seed."""
+class StudyInfo(Section):
+    """``[experiment]`` of every study: name (the results sub-folder), seed, description; each
+    study's subclass adds its ``kind``."""
 
     name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,79}$",
                       description="results go to OUT/<name>/<timestamp>/")
-    kind: Literal["paper_fig11", "mechanism"]
     seed: int = Field(0, ge=0, description="root of every task's noise stream (SeedSequence)")
     description: str = ""
+
+
+class ExperimentInfo(StudyInfo):
+    """Name (the results sub-folder), kind (the study that runs it), seed."""
+
+    kind: Literal["paper_fig11", "mechanism"]
 
 
 class SweepConfig(Section):
@@ -243,7 +249,7 @@ def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _resolve_model(data: dict[str, Any], source: Path, depth: int = 0) -> dict[str, Any]:
+def resolve_model(data: dict[str, Any], source: Path, depth: int = 0) -> dict[str, Any]:
     """Replace ``model = "file"`` / ``[model] base = "file"`` by the file's table, overridden.
 
     The file is a camera model, or an experiment file whose ``[model]`` is taken (resolved in
@@ -265,10 +271,23 @@ def _resolve_model(data: dict[str, Any], source: Path, depth: int = 0) -> dict[s
         path = source.parent / path
     base = read_toml(path)
     if isinstance(base.get("experiment"), dict):
-        base = _resolve_model({"model": base.get("model", {})}, path, depth + 1)["model"]
+        base = resolve_model({"model": base.get("model", {})}, path, depth + 1)["model"]
     if not isinstance(base, dict):
         raise InputError(path, "model", "is not a table")
     return {**data, "model": _deep_merge(base, rest)}
+
+
+_resolve_model = resolve_model  # the name tofeval.cli_fuse and older code import
+
+
+def load_study_config(config_cls: type[Section], path: str | Path) -> Section:
+    """Read, resolve (``[model] base = "file"``) and validate a study's experiment file with its
+    own config model; errors name the file and the dotted key."""
+    p = Path(path)
+    data = resolve_model(read_toml(p), p)
+    if not isinstance(data.get("experiment"), dict):
+        raise InputError(p, "experiment", "missing table: [experiment] with name")
+    return parse_config(config_cls, data, p)
 
 
 def parse_experiment(data: dict[str, Any], source: object = "experiment") -> ExperimentConfig:
@@ -299,7 +318,7 @@ def load_experiment(path: str | Path):
     if kind in _STUDY_LOADERS:
         mod, fn = _STUDY_LOADERS[kind]
         return getattr(importlib.import_module(mod), fn)(p)
-    data = _resolve_model(raw, p)
+    data = resolve_model(raw, p)
     return parse_experiment(data, p)
 
 
@@ -318,10 +337,13 @@ __all__ = [
     "MechanismConfig",
     "OutputsConfig",
     "ReferenceConfig",
+    "StudyInfo",
     "SweepConfig",
     "TemperatureCalibrationConfig",
     "WobbleCalibrationConfig",
     "dump_experiment",
     "load_experiment",
+    "load_study_config",
     "parse_experiment",
+    "resolve_model",
 ]

@@ -72,7 +72,25 @@ def repeated_frames(sim, conditions: Conditions, rngs: list[np.random.Generator]
     its own generator. Equal to ``[sim.frame(conditions, seed=g).raw for g in rngs]`` when no
     effect draws random numbers before the taps stage (true of every built-in effect).
     """
-    ctx, phasors, offset, terms, spots = sim.signal(conditions, rng=rngs[0])
+    run = repeated_signal_frames(sim, conditions, rngs)
+    return run.frames, run.spots
+
+
+@dataclass(frozen=True)
+class RepeatedFrames:
+    """Frames of one static condition and the noise-free light they share."""
+
+    frames: list[NDArray]
+    ctx: Any
+    phasors: Any
+    spots: Any
+
+
+def repeated_signal_frames(sim, conditions: Conditions, rngs: list[np.random.Generator], *,
+                           scene=None) -> RepeatedFrames:
+    """:func:`repeated_frames` of ``scene`` (default: the condition's plane), with the context
+    and the noise-free phasors of the shared signal (the multipath study compares them)."""
+    ctx, phasors, offset, terms, spots = sim.signal(conditions, rng=rngs[0], scene=scene)
     sensor = sim.config.sensor
     base = expected_taps(phasors, offset, terms, sensor.demodulation_contrast)
     frames = []
@@ -85,7 +103,7 @@ def repeated_frames(sim, conditions: Conditions, rngs: list[np.random.Generator]
         for eff in sim.effects:
             raw = eff.raw(raw, ctx)
         frames.append(raw)
-    return frames, spots
+    return RepeatedFrames(frames, ctx, phasors, spots)
 
 
 # ---- calibration frames (paper 3.2) -----------------------------------------------------------
@@ -374,6 +392,7 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
 
 
 __all__ = [
+    "RepeatedFrames",
     "WallShared",
     "calibrate",
     "calibration_frame",
@@ -381,5 +400,6 @@ __all__ = [
     "exposure_for",
     "measure_wall",
     "repeated_frames",
+    "repeated_signal_frames",
     "simulator",
 ]

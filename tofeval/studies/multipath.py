@@ -37,8 +37,9 @@ import numpy as np
 import pandas as pd
 from pydantic import Field, model_validator
 
-from tofeval.config import Section, TofConfig, parse_config, read_toml
+from tofeval.config import Section, TofConfig
 from tofeval.errors import InputError
+from tofeval.experiment import StudyInfo, load_study_config
 
 Positive = Annotated[float, Field(gt=0)]
 SceneKind = Literal["corner", "floor_and_wall"]
@@ -138,11 +139,8 @@ class MultipathStudyConfig(Section):
         return self
 
 
-class MultipathInfo(Section):
-    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,79}$")
+class MultipathInfo(StudyInfo):
     kind: Literal["multipath"] = "multipath"
-    seed: int = Field(0, ge=0)
-    description: str = ""
 
 
 class MultipathOutputs(Section):
@@ -168,13 +166,7 @@ class MultipathExperimentConfig(Section):
 
 def load_multipath_experiment(path: str | Path) -> MultipathExperimentConfig:
     """Load ``experiments/multipath.toml``-like files (``[model] base = "file"`` supported)."""
-    from tofeval.experiment import _resolve_model  # one resolver for every experiment file
-
-    p = Path(path)
-    data = _resolve_model(read_toml(p), p)
-    if not isinstance(data.get("experiment"), dict):
-        raise InputError(p, "experiment", "missing table: [experiment] with name")
-    return parse_config(MultipathExperimentConfig, data, p)
+    return load_study_config(MultipathExperimentConfig, path)
 
 
 # ---- the tasks -------------------------------------------------------------------------------
@@ -222,23 +214,10 @@ def _simulators(config: TofConfig):
 
 def _frames(sim, cond, scene, rngs):
     """Raw frames of one static scene: the light once, the taps and noise per generator."""
-    from tofeval.forward import Taps
-    from tofeval.sensor import expected_taps, taps_to_raw
+    from tofeval.studies.bench import repeated_signal_frames
 
-    ctx, phasors, offset, terms, spots = sim.signal(cond, rng=rngs[0], scene=scene)
-    sensor = sim.config.sensor
-    base = expected_taps(phasors, offset, terms, sensor.demodulation_contrast)
-    out = []
-    for rng in rngs:
-        ctx.rng = rng
-        taps = Taps(base.a.copy(), base.b.copy())
-        for eff in sim.effects:
-            taps = eff.taps(taps, ctx)
-        raw = taps_to_raw(taps, sensor)
-        for eff in sim.effects:
-            raw = eff.raw(raw, ctx)
-        out.append(raw)
-    return out, ctx, phasors
+    run = repeated_signal_frames(sim, cond, rngs, scene=scene)
+    return run.frames, run.ctx, run.phasors
 
 
 def _device(config: TofConfig):
