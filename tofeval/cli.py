@@ -6,6 +6,7 @@ traceback. Heavy imports happen inside the commands so that ``tofeval --help`` i
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -43,9 +44,9 @@ def _root(
 
 
 def _load(config: Path | None):
-    from tofeval.config import TofConfig, load_config
+    from tofeval.processing import load_model
 
-    return TofConfig() if config is None else load_config(config)
+    return load_model(config)
 
 
 def _err(msg: str) -> None:
@@ -97,13 +98,25 @@ def simulate(
         if light not in ("spots", "flood"):
             raise InputError("--light", None, f"{light!r} is not 'spots' or 'flood'")
         cfg = cfg.with_light(light)
+    options = {"--distance": distance_m, "--tilt-x": tilt_x_deg, "--tilt-y": tilt_y_deg,
+               "--temperature": temperature_c, "--reflectivity": reflectivity,
+               "--ambient": ambient_w_m2, "--integration-time-us": integration_time_us}
+    for name, value in options.items():
+        if value is not None and not math.isfinite(value):
+            raise InputError(name, None, f"{value!r} is not a finite number")
+    if distance_m <= 0:
+        raise InputError("--distance", None, f"{distance_m!r} m must be positive")
+    if integration_time_us is not None and integration_time_us <= 0:
+        raise InputError("--integration-time-us", None, f"{integration_time_us!r} must be positive")
     try:
         cond = Conditions(distance_m=distance_m, tilt_x_deg=tilt_x_deg, tilt_y_deg=tilt_y_deg,
                           temperature_c=temperature_c, reflectivity=reflectivity,
                           ambient_w_m2=ambient_w_m2, scene=scene,
                           integration_time_s=(integration_time_us or 1000.0) * 1e-6)
-    except ValueError as e:
-        raise InputError("command line", None, str(e)) from None
+    except ValueError as e:  # name the option, not the Conditions field
+        fields = {"reflectivity": "--reflectivity", "ambient_w_m2": "--ambient"}
+        option = next((o for f, o in fields.items() if str(e).startswith(f)), "command line")
+        raise InputError(option, None, str(e)) from None
     sim = Simulator(cfg, scene_base=Path.cwd())
     if integration_time_us is None:
         _, cond = auto_exposure(sim, cond)
@@ -117,25 +130,9 @@ def simulate(
 
 
 def _load_frame(path: Path, cfg):
-    """A raw .npz and the Device that processes it (the frame's own meta overrides the config)."""
-    from tofeval.device import Device
-    from tofeval.io import load_raw
+    from tofeval.processing import load_frame
 
-    raw, meta = load_raw(path)
-    dev = Device.from_config(cfg)
-    freqs = meta.get("frequencies_hz", list(dev.frequencies_hz))
-    if len(freqs) != raw.shape[0]:
-        raise InputError(path, "raw", f"shape {raw.shape} does not match {len(freqs)} frequencies")
-    if raw.shape[2:] != dev.intrinsics.shape:
-        raise InputError(path, "raw", f"shape {raw.shape}: image {raw.shape[2:]} is not the "
-                         f"camera's {dev.intrinsics.shape} (height, width)")
-    import dataclasses
-
-    dev = dataclasses.replace(
-        dev, frequencies_hz=tuple(map(float, freqs)),
-        illumination=meta.get("illumination", dev.illumination),
-        emitter_offset_m=tuple(meta.get("emitter_offset_m", dev.emitter_offset_m)))
-    return raw, meta, dev
+    return load_frame(path, cfg)
 
 
 @app.command()

@@ -2,9 +2,43 @@
 
 from __future__ import annotations
 
+import dataclasses
+from pathlib import Path
+
 import numpy as np
 
 from tofeval.device import Device
+from tofeval.errors import InputError
+
+
+def load_model(path: str | Path | None):
+    """The camera model of a config file, or the built-in default (``TofConfig()``) for None."""
+    from tofeval.config import TofConfig, load_config
+
+    return TofConfig() if path is None else load_config(path)
+
+
+def load_frame(path: str | Path, config, /):
+    """A raw ``.npz`` frame, its metadata and the Device that processes it.
+
+    The frame's own metadata (frequencies, illumination, emitter offset) overrides the camera
+    model ``config``; a frame whose shape does not fit them is refused naming the file.
+    """
+    from tofeval.io import load_raw
+
+    raw, meta = load_raw(path)
+    dev = Device.from_config(config)
+    freqs = meta.get("frequencies_hz", list(dev.frequencies_hz))
+    if len(freqs) != raw.shape[0]:
+        raise InputError(path, "raw", f"shape {raw.shape} does not match {len(freqs)} frequencies")
+    if raw.shape[2:] != dev.intrinsics.shape:
+        raise InputError(path, "raw", f"shape {raw.shape}: image {raw.shape[2:]} is not the "
+                         f"camera's {dev.intrinsics.shape} (height, width)")
+    dev = dataclasses.replace(
+        dev, frequencies_hz=tuple(map(float, freqs)),
+        illumination=meta.get("illumination", dev.illumination),
+        emitter_offset_m=tuple(meta.get("emitter_offset_m", dev.emitter_offset_m)))
+    return raw, meta, dev
 
 
 def process_frame(raw: np.ndarray, device: Device, /, *, calibration=None,

@@ -94,6 +94,15 @@ def build_cases(d: Path) -> dict[str, tuple[list[str], str, str | None]]:
     cases["zero_frequency"] = (
         ["dump-config", "-c", toml("f0.toml", "[sensor]\nfrequencies_hz = [0.0, 8e7]\n")],
         "f0.toml", "sensor.frequencies_hz")
+    # ---- command-line values: the message names the option -----------------------------------
+    cases["simulate_negative_distance"] = (
+        ["simulate", "--distance", "-1", "-c", "cam.toml", "-o", "s1.npz"], "--distance", None)
+    cases["simulate_nan_temperature"] = (
+        ["simulate", "--temperature", "nan", "-c", "cam.toml", "-o", "s2.npz"], "--temperature",
+        None)
+    cases["simulate_albedo_above_1"] = (
+        ["simulate", "--reflectivity", "1.5", "-c", "cam.toml", "-o", "s3.npz"], "--reflectivity",
+        None)
     # ---- configs: an experiment (tofeval run) -----------------------------------------------
     cases["run_negative_distance"] = (
         ["run", toml("eneg.toml", EXPERIMENT_HEAD + "[sweep]\ndistance_start_m = -1.0\n"),
@@ -178,6 +187,7 @@ def outcomes(tmp_path_factory):
 
 CASE_NAMES = [
     "toml_syntax", "unknown_nested_key", "wrong_type", "zero_frequency",
+    "simulate_negative_distance", "simulate_nan_temperature", "simulate_albedo_above_1",
     "run_negative_distance", "run_albedo_above_1", "run_unknown_nested_key",
     "frame_truncated", "frame_shape", "frame_image", "frame_dtype", "frame_nonfinite",
     "calibration_truncated",
