@@ -6,3 +6,9 @@ degrees; distances called ``radial`` run along the pixel ray, ``z`` is the optic
 """
 
 __version__ = "0.1.0"
+
+import os as _os
+
+# numba's parallel kernels: OpenMP first, then its own work queue. Its default order tries TBB
+# first and warns when the TBB it finds is older than it supports (true of common installs).
+_os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp workqueue tbb")

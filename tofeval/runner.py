@@ -71,19 +71,22 @@ def task_seed(root_seed: int, stage: str, index: int) -> np.random.SeedSequence:
 _WORKER_SHARED: dict[str, Any] = {}
 
 
-def _worker_init(token: str, payload: bytes) -> None:
+def _worker_init() -> None:
     import signal
 
     # Ctrl-C reaches the whole process group: only the parent handles it (it stops the pool,
     # keeps the finished tasks' files and exits); a worker just finishes or is shut down.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _WORKER_SHARED.clear()
-    _WORKER_SHARED[token] = pickle.loads(payload)
 
 
-def _worker_call(fn: TaskFn, token: str, params: dict[str, Any],
+def _worker_call(fn: TaskFn, token: str, payload_path: str, params: dict[str, Any],
                  seed: np.random.SeedSequence) -> Any:
-    return fn(_WORKER_SHARED[token], params, seed)
+    shared = _WORKER_SHARED.get(token)
+    if shared is None:  # first task of this stage in this worker: read the stage's shared value
+        _WORKER_SHARED.clear()  # one stage at a time: the previous stage's value can go
+        with open(payload_path, "rb") as f:
+            shared = _WORKER_SHARED[token] = pickle.load(f)
+    return fn(shared, params, seed)
 
 
 class Executor(ABC):
@@ -129,8 +132,10 @@ class SerialExecutor(Executor):
 class ProcessExecutor(Executor):
     """A local process pool (``concurrent.futures.ProcessPoolExecutor``, spawn start method).
 
-    ``shared`` is pickled once and handed to each worker by the pool's initializer; a new pool is
-    started for each stage whose ``shared`` differs, so tasks carry only their small params.
+    One pool serves every stage of a run (a spawned worker spends seconds importing numpy,
+    SciPy and Open3D, and keeps its simulators cached across stages). Each stage's ``shared`` is
+    pickled once to a private temporary file; a worker reads it on its first task of the stage,
+    so tasks carry only their small params.
     """
 
     def __init__(self, workers: int) -> None:
@@ -138,20 +143,27 @@ class ProcessExecutor(Executor):
             raise InputError("--workers", None, f"must be at least 1 (got {workers})")
         self.workers = int(workers)
         self._pool: ProcessPoolExecutor | None = None
-        self._token: str | None = None
+        self._dir: str | None = None
+        self._payloads: dict[str, str] = {}
 
-    def _pool_for(self, shared: Any) -> tuple[ProcessPoolExecutor, str]:
+    def _pool_for(self, shared: Any) -> tuple[ProcessPoolExecutor, str, str]:
         import multiprocessing as mp
+        import tempfile
 
         payload = pickle.dumps(shared, protocol=pickle.HIGHEST_PROTOCOL)
         token = f"{zlib.crc32(payload):08x}-{len(payload)}"
-        if self._pool is None or token != self._token:
-            self.close()
+        if self._pool is None:
             self._pool = ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=mp.get_context("spawn"),
-                initializer=_worker_init, initargs=(token, payload))
-            self._token = token
-        return self._pool, token
+                initializer=_worker_init)
+            self._dir = tempfile.mkdtemp(prefix="tofeval-shared-")
+        path = self._payloads.get(token)
+        if path is None:
+            path = str(Path(self._dir) / f"{token}.pickle")
+            with open(path, "wb") as f:
+                f.write(payload)
+            self._payloads[token] = path
+        return self._pool, token, path
 
     def map(self, fn, shared, params, seeds, *, on_result=None):
         if len(params) != len(seeds):
@@ -159,8 +171,8 @@ class ProcessExecutor(Executor):
             raise ValueError(msg)
         if not params:
             return []
-        pool, token = self._pool_for(shared)
-        futures = {pool.submit(_worker_call, fn, token, p, s): i
+        pool, token, path = self._pool_for(shared)
+        futures = {pool.submit(_worker_call, fn, token, path, p, s): i
                    for i, (p, s) in enumerate(zip(params, seeds, strict=True))}
         out: list[Any] = [None] * len(params)
         pending = set(futures)
@@ -183,7 +195,10 @@ class ProcessExecutor(Executor):
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
-            self._token = None
+        if self._dir is not None:
+            shutil.rmtree(self._dir, ignore_errors=True)
+            self._dir = None
+            self._payloads.clear()
 
 
 def make_executor(workers: int) -> Executor:
