@@ -51,11 +51,17 @@ def _energy_scale(values: np.ndarray) -> tuple[float, str]:
     return _ENERGY_PREFIXES[-1]
 
 
-def fig11_figure(systems: Mapping[str, pd.DataFrame], /, *, title: str | None = None) -> Figure:
+_ERROR_LABELS = {"mean_error_m": "|mean error|", "mean_abs_error_m": "mean |error|",
+                 "rmse_m": "RMS error"}
+
+
+def fig11_figure(systems: Mapping[str, pd.DataFrame], /, *, title: str | None = None,
+                 error_column: str = "mean_error_m") -> Figure:
     """Four panels against distance, one curve per system (the layout of the paper's Fig. 11).
 
-    Panels: (a) ``|mean depth error|`` with a ``+- std`` band, in mm; (b) amplitude in DN;
-    (c) integration time in us; (d) energy per frame (prefix chosen from the data).
+    Panels: (a) the depth error ``|error_column|`` (default the mean error) with a ``+- std``
+    band, in mm; (b) amplitude in DN; (c) integration time in us; (d) energy per frame (prefix
+    chosen from the data).
 
     Parameters
     ----------
@@ -66,6 +72,9 @@ def fig11_figure(systems: Mapping[str, pd.DataFrame], /, *, title: str | None = 
         order; NaN values leave gaps.
     title : str, optional
         Figure title.
+    error_column : str, optional
+        The error panel (a) plots: ``mean_error_m`` (default), or another column in m such as
+        ``rmse_m`` or ``mean_abs_error_m`` (the metric a study reads its range from).
 
     Returns
     -------
@@ -73,13 +82,14 @@ def fig11_figure(systems: Mapping[str, pd.DataFrame], /, *, title: str | None = 
         A 2 x 2 figure; its axes are in ``fig.axes`` in the order (a)-(d).
     """
     _check_mapping(systems, "systems")
+    columns = tuple(dict.fromkeys((*FIG11_COLUMNS, error_column)))
     for name, df in systems.items():
-        require_frame(df, f"systems[{name!r}]", FIG11_COLUMNS)
+        require_frame(df, f"systems[{name!r}]", columns)
 
     curves = {
         name: {
             c: df.sort_values("distance_m")[c].to_numpy(dtype=np.float64, na_value=np.nan)
-            for c in FIG11_COLUMNS
+            for c in columns
         }
         for name, df in systems.items()
     }
@@ -90,7 +100,7 @@ def fig11_figure(systems: Mapping[str, pd.DataFrame], /, *, title: str | None = 
     ax_err, ax_amp, ax_t, ax_e = fig.subplots(2, 2).ravel()
     for name, c in curves.items():
         d = c["distance_m"]
-        abs_err_mm = 1e3 * np.abs(c["mean_error_m"])
+        abs_err_mm = 1e3 * np.abs(c[error_column])
         std_mm = 1e3 * c["std_m"]
         (line,) = ax_err.plot(d, abs_err_mm, marker="o", markersize=3, label=name)
         ax_err.fill_between(
@@ -105,7 +115,8 @@ def fig11_figure(systems: Mapping[str, pd.DataFrame], /, *, title: str | None = 
         ax_t.plot(d, c["integration_time_us"], marker="o", markersize=3, label=name)
         ax_e.plot(d, energy_factor * c["energy_per_frame_j"], marker="o", markersize=3, label=name)
     labels = (
-        (ax_err, "(a) depth error", "|mean error| (mm), band: +- std"),
+        (ax_err, "(a) depth error",
+         f"{_ERROR_LABELS.get(error_column, error_column)} (mm), band: +- std"),
         (ax_amp, "(b) amplitude", "amplitude (DN)"),
         (ax_t, "(c) integration time", "integration time (us)"),
         (ax_e, "(d) energy per frame", f"energy per frame ({energy_unit})"),

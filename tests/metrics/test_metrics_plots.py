@@ -82,6 +82,18 @@ def test_fig11_tolerates_nan_and_rejects_missing_columns():
         fig11_figure({"flood": df.to_numpy()})
 
 
+def test_fig11_error_panel_plots_the_chosen_metric():
+    """A study that reads its range from the RMS error shows the RMS error in panel (a)."""
+    df = system(1.0).assign(rmse_m=lambda d: 2.0 * d["mean_error_m"] + 0.003)
+    fig = fig11_figure({"flood": df}, error_column="rmse_m")
+    x, y = fig.axes[0].get_lines()[0].get_data()
+    np.testing.assert_allclose(x, DISTANCE_M)
+    np.testing.assert_allclose(y, 1e3 * (2.0 * (0.001 + 0.0005 * DISTANCE_M**2) + 0.003))
+    assert fig.axes[0].get_ylabel().startswith("RMS error (mm)")
+    with pytest.raises(ValueError, match=r"lacks column\(s\) \['rmse_m'\]"):
+        fig11_figure({"flood": system(1.0)}, error_column="rmse_m")
+
+
 def test_error_maps_share_one_colour_scale():
     rng = np.random.default_rng(50)
     flood = 0.002 * rng.standard_normal((24, 32))

@@ -267,7 +267,8 @@ def make_figures(df: pd.DataFrame, config: ExperimentConfig) -> dict[str, Any]:
 
     systems = {s: g.reset_index(drop=True) for s, g in df.groupby("system", sort=True)}
     figs = {"fig11": fig11_figure(systems, title=f"{config.experiment.name}: flood vs spots "
-                                  f"({config.sweep.frames_per_distance} frames per distance)")}
+                                  f"({config.sweep.frames_per_distance} frames per distance)",
+                                  error_column=_metric_column(config))}
     grid = np.array(sorted(set(df["distance_m"])))
 
     def on_grid(g: pd.DataFrame, col: str) -> np.ndarray:
