@@ -106,7 +106,7 @@ def signal(sim, conditions, *, rng=None):
     """The simulator's noise-free stage with the reference radiometry and sums.
 
     Returns ``(ctx, phasors, offset_e, harmonics)``; the effects' hooks run in the simulator's
-    order (emitter, correlation, returns, phasors, background).
+    order (emitter, correlation, returns, common delay, phasors, background).
     """
     rng = np.random.default_rng(0) if rng is None else rng
     cfg = sim.config
@@ -125,10 +125,12 @@ def signal(sim, conditions, *, rng=None):
         ctx.extras["spots"] = spots
         returns = spot_returns(spots, intrinsics=sim.intrinsics,
                                electrons_per_w=ctx.electrons_per_w)
-    if conditions.delay_s:
-        returns = returns.with_delay(SPEED_OF_LIGHT * conditions.delay_s)
     for eff in sim.effects:
         returns = eff.returns(returns, ctx)
+    common = SPEED_OF_LIGHT * conditions.delay_s  # delays common to every path, added to each
+    for eff in sim.effects:
+        common = eff.delay(common, ctx)
+    returns = returns.with_delay(common)
     terms = sim.harmonics(ctx)
     phasors = aggregate(returns, sim.intrinsics.shape, ctx.frequencies_hz, [t.order for t in terms])
     for eff in sim.effects:

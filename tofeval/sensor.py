@@ -21,8 +21,11 @@ the plain per-harmonic implementation and ``benchmarks/bench_simulator.py`` chec
   ``g(x - pi) = -g(x)`` and samples 3 and 4 are samples 1 and 2 negated.
 - Light paths come in runs of equal phase (every pixel of one spot shares the spot's path length):
   the waveform is evaluated once per run and the runs are spread over their pixels by one sparse
-  product (runs as columns of a CSC matrix of electrons). Pixels with one path each (flood) need
-  no scatter at all.
+  product (runs as columns of a CSC matrix of electrons, built once per geometry).
+  Pixels with one path each (flood) need no scatter at all.
+- A delay common to every path (temperature drift, internal delay) is kept apart
+  (``PathSignal.common_delay_m``), so a sweep of module temperature reuses the light paths and
+  only evaluates the waveform at the shifted phases.
 - :func:`aggregate` returns :class:`PathPhasors`, whose harmonic images are computed only when
   something asks for them (an effect's ``phasors`` hook, diagnostics). Untouched, the taps come
   from the light paths directly.
@@ -32,7 +35,7 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Iterator, MutableMapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
@@ -55,9 +58,11 @@ class PathSignal:
     """The light paths of one frame, arranged for fast per-pixel sums.
 
     ``pixel`` (M,) flat pixel index, ``electrons`` (M,), ``run_start`` (R + 1,) boundaries of runs
-    of consecutive paths with the same total path ``run_path_m`` (R,) (path + delay, m).
+    of consecutive paths with the same path ``run_path_m`` (R,) (path + per-path delay, m).
     ``direct``: every pixel has at most one path and paths are in increasing pixel order (then
-    runs are single paths); otherwise ``matrix`` is the (n_pixels, R) CSC matrix of electrons.
+    runs are single paths). ``common_delay_m``: an electronic delay common to every path (as
+    path length, m: internal delay, temperature drift), added to every run's path when phases are
+    computed; a new common delay reuses everything else (:meth:`with_common_delay`).
     """
 
     shape: tuple[int, int]
@@ -66,7 +71,10 @@ class PathSignal:
     run_start: NDArray[np.intp]
     run_path_m: NDArray[np.float64]
     direct: bool
-    matrix: object | None  # scipy.sparse.csc_array or None
+    common_delay_m: float = 0.0
+    #: made on first use and shared by :meth:`with_common_delay`: the (n_pixels, R) CSC matrix of
+    #: the runs' electrons (not direct)
+    _shared: dict = field(default_factory=dict, repr=False)
 
     @property
     def n_pixels(self) -> int:
@@ -78,29 +86,53 @@ class PathSignal:
         return self.direct and len(self.pixel) == self.n_pixels
 
     @classmethod
-    def from_returns(cls, returns: Returns, shape: tuple[int, int]) -> PathSignal:
+    def from_returns(cls, returns: Returns, shape: tuple[int, int], *,
+                     common_delay_m: float = 0.0) -> PathSignal:
         h, w = shape
         npix = h * w
         pixel = np.asarray(returns.pixel, dtype=np.intp)
-        electrons = np.asarray(returns.electrons, dtype=np.float64)
+        electrons = np.ascontiguousarray(returns.electrons, dtype=np.float64)
         total = np.add(returns.path_m, returns.delay_m, dtype=np.float64)
         m = len(pixel)
+        common = float(common_delay_m)
         increasing = _check_pixels(pixel, npix, shape)
         if increasing:
             start = np.arange(m + 1, dtype=np.intp)
-            return cls(shape, pixel, electrons, start, total, True, None)
-        from scipy.sparse import csc_array
-
+            return cls(shape, pixel, electrons, start, total, True, common)
         cut = np.flatnonzero(total[1:] != total[:-1])
         if len(cut) + 1 <= m // 2:
             cut += 1
             start = np.concatenate([[0], cut, [m]]).astype(np.intp)
             run_total = total[start[:-1]]
-        else:  # no useful runs: every path its own column
+        else:  # no useful runs: every path its own run
             start = np.arange(m + 1, dtype=np.intp)
             run_total = total
-        matrix = csc_array((electrons, pixel, start), shape=(npix, len(start) - 1))
-        return cls(shape, pixel, electrons, start, run_total, False, matrix)
+        return cls(shape, pixel, electrons, start, run_total, False, common)
+
+    def with_common_delay(self, common_delay_m: float) -> PathSignal:
+        """The same paths under another common delay (nothing is copied)."""
+        return replace(self, common_delay_m=float(common_delay_m))
+
+    def spread(self, run_values: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``out[q, p] = sum over paths j into pixel p of electrons_j * run_values[q, run(j)]``.
+
+        ``run_values`` ``(Q, R)``; returns ``(Q, n_pixels)`` (rows strided when not direct: the
+        transpose of the sparse product's ``(n_pixels, Q)``). Runs are summed in order.
+        """
+        values = np.asarray(run_values, dtype=np.float64)
+        if self.direct:
+            out = np.zeros((values.shape[0], self.n_pixels))
+            out[:, self.pixel] = values * self.electrons
+            return out
+        matrix = self._shared.get("matrix")
+        if matrix is None:
+            from scipy.sparse import csc_array
+
+            matrix = csc_array((self.electrons, self.pixel, self.run_start),
+                               shape=(self.n_pixels, len(self.run_path_m)))
+            self._shared["matrix"] = matrix
+        # (n_pixels, Q) C order: the Q sums of a pixel side by side (the fastest product)
+        return np.asarray(matrix @ np.ascontiguousarray(values.T)).T
 
     def electron_image(self) -> NDArray[np.float64]:
         """Total signal electrons per pixel, ``(H, W)``."""
@@ -110,8 +142,12 @@ class PathSignal:
             out = np.zeros(self.n_pixels)
             out[self.pixel] = self.electrons
             return out.reshape(self.shape)
-        ones = np.ones((len(self.run_path_m), 1))
-        return np.asarray(self.matrix @ ones)[:, 0].reshape(self.shape)
+        return self.spread(np.ones((1, len(self.run_path_m))))[0].reshape(self.shape)
+
+    def run_phase_rad(self, order: int, frequency_hz: float) -> NDArray[np.float64]:
+        """``order * 2 pi f (path + common delay) / c`` of every run, ``(R,)``."""
+        scale = 2.0 * np.pi * float(frequency_hz) * order / SPEED_OF_LIGHT
+        return scale * (self.run_path_m + self.common_delay_m)
 
     def harmonic_image(self, order: int, frequencies_hz) -> NDArray[np.complex128]:
         """``sum_paths N_p exp(i order phi_p)`` per frequency, ``(F, H, W)`` complex."""
@@ -120,19 +156,26 @@ class PathSignal:
         z = np.zeros((len(f), self.n_pixels), dtype=np.complex128)
         if self.direct:
             for i, fi in enumerate(f):
-                phi = (2.0 * np.pi * fi * order / SPEED_OF_LIGHT) * self.run_path_m
+                phi = self.run_phase_rad(order, fi)
                 z.real[i, self.pixel] = self.electrons * np.cos(phi)
                 z.imag[i, self.pixel] = self.electrons * np.sin(phi)
             return z.reshape(len(f), h, w)
-        cols = np.empty((len(self.run_path_m), 2 * len(f)))
+        cols = np.empty((2 * len(f), len(self.run_path_m)))
         for i, fi in enumerate(f):
-            phi = (2.0 * np.pi * fi * order / SPEED_OF_LIGHT) * self.run_path_m
-            cols[:, 2 * i] = np.cos(phi)
-            cols[:, 2 * i + 1] = np.sin(phi)
-        y = np.asarray(self.matrix @ cols)
-        z.real[:] = y[:, 0::2].T
-        z.imag[:] = y[:, 1::2].T
+            phi = self.run_phase_rad(order, fi)
+            np.cos(phi, out=cols[2 * i])
+            np.sin(phi, out=cols[2 * i + 1])
+        y = self.spread(cols)
+        z.real[:] = y[0::2]
+        z.imag[:] = y[1::2]
         return z.reshape(len(f), h, w)
+
+
+def _kernels():
+    """The compiled kernels (imported on first use: numba takes a second to import)."""
+    from tofeval import sim_kernel
+
+    return sim_kernel
 
 
 _CHECKED: dict[int, tuple[weakref.ref, int, bool]] = {}
@@ -251,13 +294,16 @@ class PathPhasors(Phasors):
                 f"harmonic={self.harmonic!r})")
 
 
-def aggregate(returns: Returns, shape: tuple[int, int], frequencies_hz, orders) -> Phasors:
+def aggregate(returns: Returns, shape: tuple[int, int], frequencies_hz, orders, *,
+              common_delay_m: float = 0.0) -> Phasors:
     """Sum light paths into per-pixel phasors for each harmonic order and frequency.
 
     Returns a :class:`PathPhasors`: the images ``harmonic[h][f] = sum_paths N_p e^{i h phi_f}``
-    and ``electrons`` are computed when first read.
+    and ``electrons`` are computed when first read. ``common_delay_m`` (path length, m) is added
+    to every path's ``path_m + delay_m``.
     """
-    return PathPhasors(PathSignal.from_returns(returns, shape), frequencies_hz, orders)
+    signal = PathSignal.from_returns(returns, shape, common_delay_m=common_delay_m)
+    return PathPhasors(signal, frequencies_hz, orders)
 
 
 # ---- correlation table -------------------------------------------------------------------------
@@ -306,43 +352,23 @@ def _correlation_table(terms: tuple[tuple[int, float, float], ...], n_offsets: i
     return coef, n
 
 
-def _waveform(path_m: NDArray[np.float64], frequency_hz: float, coef, n: int, *,
-              out: NDArray[np.float64] | None = None, scale: NDArray[np.float64] | None = None,
-              chunk: int = 8192) -> NDArray[np.float64]:
-    """Tabulated ``g(phi - theta_k)`` at ``phi = 2 pi f path / c``: ``(n_offsets, len(path))``.
+def _waveform(path_m: NDArray[np.float64], frequency_hz: float, coef, *, common_m: float = 0.0,
+              scale: NDArray[np.float64] | None = None,
+              out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """Tabulated ``g(phi - theta_k)`` at ``phi = 2 pi f (path + common) / c``, times ``scale``.
 
-    ``scale`` (len(path),) multiplies the result (the paths' electrons). Computed in chunks
-    that stay in cache; one gather of a cell's coefficients per path.
+    Returns ``(len(path), n_offsets)`` (``out`` if given), pixel-major. One gather of a cell's
+    coefficients per path (:func:`tofeval.sim_kernel.waveform`).
     """
-    n_off = coef.shape[2]
+    n = coef.shape[0]
     r = len(path_m)
     if out is None:
-        out = np.empty((n_off, r))
+        out = np.empty((r, coef.shape[2]))
     step = frequency_hz * n / SPEED_OF_LIGHT
-    c = min(chunk, max(r, 1))
-    u = np.empty(c)
-    cell = np.empty(c)
-    idx = np.empty(c, dtype=np.intp)
-    cbuf = np.empty((c, 4, n_off))
-    for a in range(0, r, c):
-        b = min(a + c, r)
-        m = b - a
-        t = np.multiply(path_m[a:b], step, out=u[:m])
-        fl = np.floor(t, out=cell[:m])
-        t -= fl  # position in the cell
-        ii = idx[:m]
-        np.copyto(ii, fl, casting="unsafe")
-        ii &= n - 1
-        cc = np.take(coef, ii, axis=0, out=cbuf[:m])
-        for k in range(n_off):
-            o = np.multiply(cc[:, 3, k], t, out=out[k, a:b])
-            o += cc[:, 2, k]
-            o *= t
-            o += cc[:, 1, k]
-            o *= t
-            o += cc[:, 0, k]
-            if scale is not None:
-                o *= scale[a:b]
+    if scale is None:
+        scale = np.ones(r)
+    _kernels().waveform(np.ascontiguousarray(path_m, dtype=np.float64), float(common_m), step,
+                        coef, np.ascontiguousarray(scale, dtype=np.float64), out)
     return out
 
 
@@ -354,8 +380,8 @@ class TapSignal:
     """Expected taps in compact form: ``tap A[f, k] = mean + sign[f, k] * mod[row[f, k]]``.
 
     ``mean`` (n_pixels,) electrons per tap (signal and background over two), ``mod`` (J, n_pixels)
-    modulated electrons (may be a strided view), ``row`` and ``sign`` (F, 4) int; tap B is
-    ``mean - sign * mod[row]``.
+    modulated electrons (may be a strided view: from the light paths, the transpose of a
+    pixel-major array), ``row`` and ``sign`` (F, 4) int; tap B is ``mean - sign * mod[row]``.
     """
 
     shape: tuple[int, int]
@@ -408,32 +434,31 @@ def tap_signal(phasors: Phasors, offset_e: NDArray[np.float64], harmonics: list[
 
 
 def _mod_from_paths(phasors: PathPhasors, terms: list[Harmonic], contrast: float):
+    """``mod`` ``(J, n_pixels)``, the transpose of a pixel-major ``(n_pixels, J)`` array."""
     sig = phasors.signal
     freqs = phasors.frequencies_hz
     n_off, _, _ = _layout(terms, len(freqs))
     key = tuple((t.order, t.amplitude, t.phase_rad) for t in terms)
-    coef, n = _correlation_table(key, n_off, contrast / 2.0)
+    coef, _ = _correlation_table(key, n_off, contrast / 2.0)
     n_rows = n_off * len(freqs)
-    if sig.direct:
-        if sig.full:
-            mod = np.empty((n_rows, sig.n_pixels))
-            for i, f in enumerate(freqs):
-                _waveform(sig.run_path_m, float(f), coef, n, out=mod[i * n_off:(i + 1) * n_off],
-                          scale=sig.electrons)
-            return mod
-        mod = np.zeros((n_rows, sig.n_pixels))
+    common = sig.common_delay_m
+    if sig.full:
+        mod = np.empty((sig.n_pixels, n_rows))
         for i, f in enumerate(freqs):
-            g = _waveform(sig.run_path_m, float(f), coef, n, scale=sig.electrons)
-            mod[i * n_off:(i + 1) * n_off, sig.pixel] = g
-        return mod
-    per_run = np.empty((len(sig.run_path_m), n_rows + 1))
+            _waveform(sig.run_path_m, float(f), coef, common_m=common, scale=sig.electrons,
+                      out=mod[:, i * n_off:(i + 1) * n_off])
+        return mod.T
+    need_electrons = phasors._electrons is None  # summed in the same pass (a row of ones)
+    per_run = np.empty((len(sig.run_path_m), n_rows + need_electrons))
     for i, f in enumerate(freqs):
-        per_run[:, i * n_off:(i + 1) * n_off] = _waveform(sig.run_path_m, float(f), coef, n).T
-    per_run[:, n_rows] = 1.0
-    y = np.asarray(sig.matrix @ per_run)
-    if phasors._electrons is None:
-        phasors._electrons = y[:, n_rows].reshape(sig.shape)
-    return y[:, :n_rows].T
+        _waveform(sig.run_path_m, float(f), coef, common_m=common,
+                  out=per_run[:, i * n_off:(i + 1) * n_off])
+    if need_electrons:
+        per_run[:, n_rows] = 1.0
+    y = sig.spread(per_run.T)
+    if need_electrons:
+        phasors._electrons = y[n_rows].reshape(sig.shape)
+    return y[:n_rows]
 
 
 def _mod_from_images(phasors: Phasors, terms: list[Harmonic], contrast: float):

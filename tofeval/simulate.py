@@ -62,8 +62,11 @@ class Simulation:
     spots: light_mod.SpotTruth | None  # spot mode: where every spot landed
     conditions: Conditions
     emitter_m: NDArray[np.float64]
-    phasors: Phasors  # noise-free per-pixel signal (diagnostics: direct/global light maps)
-    offset_e: NDArray[np.float64]  # unmodulated background electrons per sample (both taps)
+    #: noise-free per-pixel signal (diagnostics: direct/global light maps); ``offset_e``:
+    #: unmodulated background electrons per sample (both taps). Both may be read-only views of
+    #: the simulator's kept signal: copy them to change them.
+    phasors: Phasors
+    offset_e: NDArray[np.float64]
 
     @property
     def frequencies_hz(self):
@@ -86,6 +89,7 @@ class Simulator:
         self._scenes: dict[str, Scene] = {}
         self._truths: dict[tuple, GroundTruth] = {}
         self._signal_cache: tuple | None = None
+        self._paths_cache: tuple | None = None
 
     #: threads of the fused readout: 2 draws the normals while the chunks drawn are processed
     readout_threads: int = 1
@@ -170,24 +174,59 @@ class Simulator:
             return None
         return (conditions, id(scene), id(self.config), tuple(id(e) for e in self.effects))
 
+    def _paths_key(self, conditions: Conditions, scene: Scene | None):
+        """Key of the light paths, the same for conditions that differ only in a common delay.
+
+        The built-in effects read the module temperature and the internal delay only in their
+        ``delay`` hooks; with any other effect, or one that changes the phasors, None.
+        """
+        if not all(type(e) in _DETERMINISTIC_SIGNAL and not _overrides(e, "phasors")
+                   for e in self.effects):
+            return None
+        return self._signal_key(conditions.replace(temperature_c=0.0, delay_s=0.0), scene)
+
+    def common_delay_m(self, ctx: Context) -> float:
+        """Delay common to every light path, as path length (m): the conditions' internal delay
+        ``delay_s`` and the effects' ``delay`` hooks."""
+        d = SPEED_OF_LIGHT * ctx.conditions.delay_s
+        for eff in self.effects:
+            d = eff.delay(d, ctx)
+        return float(d)
+
     def _signal(self, conditions: Conditions, rng: np.random.Generator, scene: Scene | None):
-        """``signal`` without copies; reuses the last conditions' signal when it may."""
+        """``signal`` without copies; reuses the last conditions' signal when it may, and the
+        light paths of conditions that differ only in a common delay."""
         key = self._signal_key(conditions, scene)
         hit = self._signal_cache
         if key is not None and hit is not None and hit[0] == key and hit[1] is scene:
             ctx = hit[2][0]
             ctx.rng = rng
             return hit[2]
+        paths_key = self._paths_key(conditions, scene)
+        paths = self._paths_cache
+        reuse = (paths_key is not None and paths is not None and paths[0] == paths_key
+                 and paths[1] is scene)
+        if reuse:
+            result = self._signal_from_paths(paths[2], conditions, rng)
+        else:
+            result = self._signal_from_scene(conditions, rng, scene)
+        phasors = result[1]
+        cacheable = (key is not None and isinstance(phasors, PathPhasors) and phasors.pristine
+                     and not phasors.electrons_replaced)
+        self._signal_cache = (key, scene, result, {}) if cacheable else None
+        if not reuse:
+            self._paths_cache = (paths_key, scene, result) if cacheable and paths_key else None
+        return result
+
+    def _signal_from_scene(self, conditions: Conditions, rng: np.random.Generator,
+                           scene: Scene | None):
         ctx = self.context(conditions, rng, scene)
         returns, spots = self.direct_returns(ctx)
-        if conditions.delay_s:
-            # internal modulation delay (calibration sweeps): the light leaves later by delay_s
-            returns = returns.with_delay(SPEED_OF_LIGHT * conditions.delay_s)
         for eff in self.effects:
             returns = eff.returns(returns, ctx)
         terms = self.harmonics(ctx)
         phasors = aggregate(returns, self.intrinsics.shape, ctx.frequencies_hz,
-                            [t.order for t in terms])
+                            [t.order for t in terms], common_delay_m=self.common_delay_m(ctx))
         for eff in self.effects:
             phasors = eff.phasors(phasors, ctx)
         cfg = self.config
@@ -195,11 +234,22 @@ class Simulator:
                          2.0 * cfg.sensor.dark_current_e_per_s * conditions.integration_time_s)
         for eff in self.effects:
             offset = eff.background(offset, ctx)
-        result = (ctx, phasors, offset, terms, spots)
-        cacheable = (key is not None and isinstance(phasors, PathPhasors) and phasors.pristine
-                     and not phasors.electrons_replaced)
-        self._signal_cache = (key, scene, result, {}) if cacheable else None
-        return result
+        return (ctx, phasors, offset, terms, spots)
+
+    def _signal_from_paths(self, cached: tuple, conditions: Conditions,
+                           rng: np.random.Generator):
+        """The signal of ``conditions`` from the kept light paths of conditions that differ
+        only in a common delay (temperature, internal delay): a new common delay, the rest
+        shared (the background and the electron image do not depend on it)."""
+        ctx0, phasors0, offset, _, spots = cached
+        ctx = dataclasses.replace(ctx0, conditions=conditions, rng=rng, extras=dict(ctx0.extras))
+        terms = self.harmonics(ctx)
+        signal = phasors0.signal.with_common_delay(self.common_delay_m(ctx))
+        phasors = PathPhasors(signal, ctx.frequencies_hz, [t.order for t in terms])
+        phasors._electrons = phasors0.electrons
+        for eff in self.effects:
+            phasors = eff.phasors(phasors, ctx)
+        return (ctx, phasors, offset, terms, spots)
 
     def frame(self, conditions: Conditions, *, seed: int | np.random.Generator | None = 0,
               scene: Scene | None = None, dtype=np.float64) -> Simulation:
@@ -234,7 +284,8 @@ class Simulator:
                     stream.join()
         cache = self._signal_cache
         if isinstance(phasors, PathPhasors) and cache is not None and cache[2][1] is phasors:
-            phasors, offset = _fresh_phasors(phasors), offset.copy()
+            # the kept signal's arrays, read-only (a copy each would cost a pass per frame)
+            phasors, offset = _fresh_phasors(phasors, copy=False), _read_only(offset)
         return Simulation(raw, ctx.truth, spots, conditions, ctx.emitter_m, phasors, offset)
 
     def _readout_inputs(self, phasors, offset, terms, plan: _ReadoutPlan) -> _ReadoutInputs:
@@ -293,13 +344,20 @@ def auto_exposure(simulator: Simulator, conditions: Conditions, *, scene: Scene 
 # ---- internals: reuse of the signal, fused readout ---------------------------------------------
 
 
-def _fresh_phasors(cached: PathPhasors) -> PathPhasors:
-    """A new ``PathPhasors`` over the same light paths (callers may change it freely)."""
+def _fresh_phasors(cached: PathPhasors, *, copy: bool = True) -> PathPhasors:
+    """A new ``PathPhasors`` over the same light paths (callers may change it freely; with
+    ``copy=False`` its electron image is a read-only view of the cached one)."""
     out = PathPhasors(cached.signal, cached.frequencies_hz, list(cached.harmonic))
     if cached._electrons is not None:
-        out._electrons = cached._electrons.copy()
+        out._electrons = cached._electrons.copy() if copy else _read_only(cached._electrons)
     out._tap_cache = cached._tap_cache
     return out
+
+
+def _read_only(a: NDArray) -> NDArray:
+    v = a.view()
+    v.flags.writeable = False
+    return v
 
 
 @dataclass(frozen=True)
@@ -312,6 +370,18 @@ class _ReadoutPlan:
     read_e: float
     exact: tuple[float, float]
     gain: float
+
+    @property
+    def well_before_e(self) -> float:
+        """Full well applied before the noise (``inf``: none)."""
+        wells = [s[1] for s in self.taps_steps[:self.taps_steps.index(("noise",))]]
+        return min(wells, default=np.inf)
+
+    @property
+    def well_after_e(self) -> float:
+        """Full well applied after the noise (``inf``: none)."""
+        wells = [s[1] for s in self.taps_steps[self.taps_steps.index(("noise",)) + 1:]]
+        return min(wells, default=np.inf)
 
 
 def _overrides(eff: Effect, hook: str) -> bool:
@@ -336,6 +406,8 @@ def _readout_plan(effects: list[Effect], sensor_cfg) -> _ReadoutPlan | None:
             if eff.params.quantisation:
                 raw_steps.append(("round",))
         elif type(eff) is Saturation:
+            if any(step[0] == "well" for step in taps_steps):
+                return None  # one full well and one ADC range (the kernel's steps)
             taps_steps.append(("well", float(sensor_cfg.full_well_e)))
             raw_steps.append(("clip", 0.0, float(sensor_cfg.full_scale_dn)))
         else:
@@ -376,33 +448,17 @@ class _ReadoutInputs:
     exact_m32: NDArray[np.float32]
 
 
-def _readout_inputs(ts: TapSignal, plan: _ReadoutPlan, *,
-                    chunk: int = _CHUNK // 2) -> _ReadoutInputs:
-    """Expected tap A of every sample (and the taps hooks before the noise), as the hooks do."""
+def _readout_inputs(ts: TapSignal, plan: _ReadoutPlan) -> _ReadoutInputs:
+    """Expected tap A of every sample (and the taps hooks before the noise), as the hooks do:
+    ``mean +/- mod`` in float64, the full well before the noise, float32, clamped at 0
+    (:func:`tofeval.sim_kernel.tap_a32`)."""
+    from tofeval import sim_kernel
+
     h, w = ts.shape
     npix = h * w
-    before = []
-    for step in plan.taps_steps:
-        if step[0] == "noise":
-            break
-        before.append(step[1])
     m32 = np.empty((ts.n_freq * 4, npix), dtype=np.float32)
-    c = min(chunk, max(npix, 1))
-    tmp64 = np.empty(c)
-    planes = [(f * 4 + k, ts.mod[ts.row[f, k]], ts.sign[f, k] > 0)
-              for f in range(ts.n_freq) for k in range(4)]
-    for p0 in range(0, npix, c):  # pixel chunks first: mean and mod stay in cache
-        p1 = min(p0 + c, npix)
-        a64 = tmp64[:p1 - p0]
-        mean = ts.mean[p0:p1]
-        for plane, mod, add in planes:
-            if add:
-                np.add(mean, mod[p0:p1], out=a64)
-            else:
-                np.subtract(mean, mod[p0:p1], out=a64)
-            for fw in before:
-                np.minimum(a64, fw, out=a64)
-            noise_mod.clamp32(a64, out=m32[plane, p0:p1])
+    sim_kernel.tap_a32(np.ascontiguousarray(ts.mean), ts.mod.T, ts.row.reshape(-1).astype(np.intp),
+                       ts.sign.reshape(-1) > 0, plan.well_before_e, m32)
     mask = noise_mod.exact_mask(m32, plan.exact)
     idx = np.flatnonzero(mask) if mask is not None else np.zeros(0, np.intp)
     return _ReadoutInputs(ts.shape, ts.n_freq, m32, idx, m32.reshape(-1)[idx])
@@ -476,8 +532,11 @@ def _fused_readout(inputs: _ReadoutInputs, plan: _ReadoutPlan, rng: np.random.Ge
     """Raw frame ``(F, 4, H, W)`` from the expected taps, identical to running the hooks in order.
 
     Uses one float32 normal per sample in raw order (``stream``), then draws one Poisson number
-    per exact sample in raw order, as ``noise.noisy_taps`` does.
+    per exact sample in raw order, as ``noise.noisy_taps`` does. The Gaussian part and the steps
+    after it run chunk by chunk in :func:`tofeval.sim_kernel.readout32`.
     """
+    from tofeval import sim_kernel
+
     h, w = inputs.shape
     npix = h * w
     planes = inputs.n_freq * 4
@@ -486,15 +545,14 @@ def _fused_readout(inputs: _ReadoutInputs, plan: _ReadoutPlan, rng: np.random.Ge
     c = min(chunk, max(npix, 1))
     in_place = out.dtype == np.float32
     x32 = None if in_place else np.empty(c, dtype=np.float32)
+    args = _kernel_args(plan)
     for plane in range(planes):
         base = plane * npix
         for p0 in range(0, npix, c):
             p1 = min(p0 + c, npix)
             stream.upto(base + p1)
             x = out[plane, p0:p1] if in_place else x32[:p1 - p0]
-            noise_mod.gaussian_part(inputs.m32[plane, p0:p1], normals[base + p0:base + p1],
-                                    shot=plan.shot, read_e=plan.read_e, out=x)
-            _after_noise(x, plan)
+            sim_kernel.readout32(inputs.m32[plane, p0:p1], normals[base + p0:base + p1], *args, x)
             if not in_place:
                 out[plane, p0:p1] = x
     stream.join()
@@ -503,3 +561,18 @@ def _fused_readout(inputs: _ReadoutInputs, plan: _ReadoutPlan, rng: np.random.Ge
         x = noise_mod.exact_part(inputs.exact_m32, normals[idx], rng, plan.read_e)
         out.reshape(-1)[idx] = _after_noise(x, plan)
     return out.reshape(inputs.n_freq, 4, h, w)
+
+
+def _kernel_args(plan: _ReadoutPlan) -> tuple:
+    """The plan's scalars for :func:`tofeval.sim_kernel.readout32`, after the normal and
+    before ``out``: the float32 values numpy uses for the Python scalars of
+    :func:`_after_noise`."""
+    rounds = [i for i, step in enumerate(plan.raw_steps) if step[0] == "round"]
+    clips = [step for step in plan.raw_steps if step[0] == "clip"]
+    lo, hi = (clips[0][1], clips[0][2]) if clips else (-np.inf, np.inf)
+    clip_at = next((i for i, step in enumerate(plan.raw_steps) if step[0] == "clip"), -1)
+    round_before = bool(rounds) and (clip_at < 0 or rounds[0] < clip_at)
+    round_after = bool(rounds) and not round_before
+    f32 = np.float32
+    return (bool(plan.shot), f32(plan.read_e), f32(plan.read_e * plan.read_e),
+            f32(plan.well_after_e), f32(plan.gain), round_before, f32(lo), f32(hi), round_after)

@@ -11,7 +11,12 @@ Hooks, in the order the simulator calls them (see ``tofeval.forward`` for the da
 
 - ``emitter(e, ctx)``: the emitter position used for light paths (parallax);
 - ``correlation(harmonics, ctx)``: the terms of the correlation waveform (wobble);
-- ``returns(returns, ctx)``: add or change light paths (multipath, temperature delays);
+- ``returns(returns, ctx)``: add or change light paths (multipath, per-pixel delays);
+- ``delay(delay_m, ctx)``: an electronic delay common to every light path, as path length in m
+  (temperature drift, integration-time offset); the simulator adds the sum (and the conditions'
+  internal ``delay_s``) to every path after all ``returns`` hooks, so the paths those hooks
+  see carry only their own delays. Keeping it apart lets a sweep of module temperature reuse
+  the light paths;
 - ``phasors(phasors, ctx)``: change per-pixel phasors (lens scatter, intensity bias, FPPN);
 - ``background(offset_e, ctx)``: unmodulated electrons per sample per tap pair (ambient light);
 - ``taps(taps, ctx)``: expected tap electrons -> noisy / clipped electrons (noise, saturation);
@@ -100,6 +105,9 @@ class Effect:
 
     def returns(self, returns: Returns, ctx: Context) -> Returns:
         return returns
+
+    def delay(self, delay_m: float, ctx: Context) -> float:
+        return delay_m
 
     def phasors(self, phasors: Phasors, ctx: Context) -> Phasors:
         return phasors

@@ -41,8 +41,8 @@ class IntegrationTimeOffset(Effect):
         p = self.params
         return p.k_m_per_ms * (integration_time_s * 1e3 - p.t_ref_us * 1e-3)
 
-    def returns(self, returns, ctx):
-        return returns.with_delay(2.0 * self.offset_m(ctx.conditions.integration_time_s))
+    def delay(self, delay_m, ctx):
+        return delay_m + 2.0 * self.offset_m(ctx.conditions.integration_time_s)
 
     def basis(self, points):
         t = np.asarray(points["integration_time_us"], dtype=np.float64)

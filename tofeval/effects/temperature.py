@@ -1,7 +1,8 @@
 """``temperature_drift``: driver and pixel delays grow with module temperature (physics.md 6).
 
 Measured distance = true + k_T (T - T_ref), the same at every pixel and frequency; modelled as
-an electronic delay of 2 k_T (T - T_ref) of path length.
+an electronic delay of 2 k_T (T - T_ref) of path length, common to every light path (the
+``delay`` hook).
 """
 
 from __future__ import annotations
@@ -26,9 +27,9 @@ class TemperatureDrift(Effect):
     covariates = ("temperature_c",)
     signature = "offset linear (or smooth) in temperature, global"
 
-    def returns(self, returns, ctx):
+    def delay(self, delay_m, ctx):
         dt = ctx.conditions.temperature_c - self.params.t_ref_c
-        return returns.with_delay(2.0 * self.params.k_t_m_per_c * dt)
+        return delay_m + 2.0 * self.params.k_t_m_per_c * dt
 
     separating_hint = ("captures at several module temperatures with everything else fixed "
                        "(an incubator sweep)")
