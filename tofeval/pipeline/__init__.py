@@ -2,40 +2,98 @@
 
 Pure computation on arrays (no files, no plots). The calibration file lives in
 :mod:`tofeval.calibration_file`.
+
+Names load on first use (PEP 562): ``import tofeval.pipeline.options`` (which every config import
+does) then costs nothing of the numerical stack (SciPy, OpenCV, numba).
 """
 
-from tofeval.pipeline.corrections import (
-    Calibration,
-    TemperatureFit,
-    TemperatureModel,
-    WobbleTable,
-    fit_temperature,
-    fit_wobble_table,
-    wrap_signed,
-)
-from tofeval.pipeline.options import PipelineConfig
-from tofeval.pipeline.phasor import (
-    Demodulated,
-    amplitude_image,
-    demodulate,
-    demodulate_at,
-    distance_to_phase_rad,
-    phase_from_iq,
-    phase_to_distance_m,
-    saturated_mask,
-    wrap_phase,
-)
-from tofeval.pipeline.flood import process_flood
-from tofeval.pipeline.process import FloodDepth, SpotCloud, process_spots
-from tofeval.pipeline.spots import Spots, select_spots, spot_phasor, spot_saturated
-from tofeval.pipeline.unwrap import (
-    Unwrapped,
-    coprime_ratio,
-    gross_error_probability,
-    gross_error_probability_bound,
-    unambiguous_range_m,
-    unwrap_two_frequency,
-)
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+_EXPORTS = {
+    "Calibration": "tofeval.pipeline.corrections",
+    "Demodulated": "tofeval.pipeline.phasor",
+    "FloodDepth": "tofeval.pipeline.process",
+    "PipelineConfig": "tofeval.pipeline.options",
+    "SpotCloud": "tofeval.pipeline.process",
+    "Spots": "tofeval.pipeline.spots",
+    "TemperatureFit": "tofeval.pipeline.corrections",
+    "TemperatureModel": "tofeval.pipeline.corrections",
+    "Unwrapped": "tofeval.pipeline.unwrap",
+    "WobbleTable": "tofeval.pipeline.corrections",
+    "amplitude_image": "tofeval.pipeline.phasor",
+    "coprime_ratio": "tofeval.pipeline.unwrap",
+    "demodulate": "tofeval.pipeline.phasor",
+    "demodulate_at": "tofeval.pipeline.phasor",
+    "distance_to_phase_rad": "tofeval.pipeline.phasor",
+    "fit_temperature": "tofeval.pipeline.corrections",
+    "fit_wobble_table": "tofeval.pipeline.corrections",
+    "gross_error_probability": "tofeval.pipeline.unwrap",
+    "gross_error_probability_bound": "tofeval.pipeline.unwrap",
+    "phase_from_iq": "tofeval.pipeline.phasor",
+    "phase_to_distance_m": "tofeval.pipeline.phasor",
+    "process_flood": "tofeval.pipeline.flood",
+    "process_spots": "tofeval.pipeline.process",
+    "saturated_mask": "tofeval.pipeline.phasor",
+    "select_spots": "tofeval.pipeline.spots",
+    "spot_phasor": "tofeval.pipeline.spots",
+    "spot_saturated": "tofeval.pipeline.spots",
+    "unambiguous_range_m": "tofeval.pipeline.unwrap",
+    "unwrap_two_frequency": "tofeval.pipeline.unwrap",
+    "wrap_phase": "tofeval.pipeline.phasor",
+    "wrap_signed": "tofeval.pipeline.corrections",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'tofeval.pipeline' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_EXPORTS])
+
+
+if TYPE_CHECKING:  # static checkers and IDEs see the eager imports
+    from tofeval.pipeline.corrections import (
+        Calibration,
+        TemperatureFit,
+        TemperatureModel,
+        WobbleTable,
+        fit_temperature,
+        fit_wobble_table,
+        wrap_signed,
+    )
+    from tofeval.pipeline.options import PipelineConfig
+    from tofeval.pipeline.phasor import (
+        Demodulated,
+        amplitude_image,
+        demodulate,
+        demodulate_at,
+        distance_to_phase_rad,
+        phase_from_iq,
+        phase_to_distance_m,
+        saturated_mask,
+        wrap_phase,
+    )
+    from tofeval.pipeline.flood import process_flood
+    from tofeval.pipeline.process import FloodDepth, SpotCloud, process_spots
+    from tofeval.pipeline.spots import Spots, select_spots, spot_phasor, spot_saturated
+    from tofeval.pipeline.unwrap import (
+        Unwrapped,
+        coprime_ratio,
+        gross_error_probability,
+        gross_error_probability_bound,
+        unambiguous_range_m,
+        unwrap_two_frequency,
+    )
+
 
 __all__ = [
     "Calibration",
