@@ -41,7 +41,14 @@ from tofeval.pipeline.phasor import (
     phase_to_distance_m,
     wrap_phase,
 )
-from tofeval.pipeline.spots import _select_spots, spot_phasor, spot_saturated
+from tofeval.pipeline.spot_kernel import peak_phasors, spot_candidates
+from tofeval.pipeline.spots import (
+    Spots,
+    _select_spots,
+    _spots_from_candidates,
+    spot_phasor,
+    spot_saturated,
+)
 from tofeval.pipeline.unwrap import _unwrap_wrapped, coprime_ratio
 
 _DEFAULT_CONFIG = PipelineConfig()
@@ -317,40 +324,27 @@ def process_spots(
         raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c
     )
     if config.spot_amplitude == "highest_frequency":
-        amp_img = amplitude_image(raw[int(np.argmax(freqs))])
+        spot_freqs = (int(np.argmax(freqs)),)
     else:
-        amp_img = amplitude_image(raw[0])
-        for k in range(1, len(freqs)):
-            amp_img += amplitude_image(raw[k])
-    spots = _select_spots(
-        amp_img,
-        sigma_px=config.gaussian_sigma_px,
-        threshold_dn=config.amplitude_threshold_dn,
-        window_px=config.max_filter_window_px,
-        border_px=config.border_px,
-        subpixel=config.subpixel,
-        centroid_radius_px=config.centroid_radius_px,
-        # no NaN/inf: an integer frame, or a finite maximum (an amplitude image is >= 0)
-        finite=raw.dtype.kind in "biu" or bool(np.isfinite(amp_img.max())),
-    )
+        spot_freqs = tuple(range(len(freqs)))
+    spots = _find_spots(raw, spot_freqs, config)
     rows, cols = spots.rows, spots.cols
     n_freq, _, h, w = raw.shape
     flat = rows * w + cols
     check_saturation = config.reject_saturated and full_scale_dn is not None
-    if raw.flags.c_contiguous:  # one gather of the few thousand spot pixels' samples
-        peak_samples = raw.reshape(n_freq * 4, h * w).take(flat, axis=1)
-        peak_samples = peak_samples.reshape(n_freq, 4, len(flat))
+    peak_check = check_saturation and config.spot_phasor == "peak"
+    # one pass over the few thousand spot pixels' samples (numba; a strided frame: numpy)
+    peak = peak_phasors(raw, flat, full_scale_dn=full_scale_dn if peak_check else None)
+    if peak is not None:
+        i, q, peak_amplitude, saturated = peak
     else:
         peak_samples = raw[:, :, rows, cols]
-    i = np.subtract(peak_samples[:, 0], peak_samples[:, 2], dtype=np.float64)
-    q = np.subtract(peak_samples[:, 1], peak_samples[:, 3], dtype=np.float64)
-    peak_amplitude = _amplitude_from_iq(i, q)
-    saturated = None
-    if config.spot_phasor == "peak":
-        amplitude = peak_amplitude
-        if check_saturation:
-            saturated = np.any(peak_samples >= full_scale_dn, axis=(0, 1))
-    else:
+        i = np.subtract(peak_samples[:, 0], peak_samples[:, 2], dtype=np.float64)
+        q = np.subtract(peak_samples[:, 1], peak_samples[:, 3], dtype=np.float64)
+        peak_amplitude = _amplitude_from_iq(i, q)
+        saturated = np.any(peak_samples >= full_scale_dn, axis=(0, 1)) if peak_check else None
+    amplitude = peak_amplitude
+    if config.spot_phasor != "peak":
         z = spot_phasor(raw, rows, cols, mode=config.spot_phasor)
         i, q = z.real, z.imag
         amplitude = _amplitude_from_iq(i, q)
@@ -374,6 +368,39 @@ def process_spots(
         phase_rad=phase,
         valid=valid,
         unwrap_residual_m=residual,
+    )
+
+
+def _find_spots(raw: np.ndarray, spot_freqs: tuple[int, ...], config: PipelineConfig) -> Spots:
+    """Spots on the sum of the amplitude images of ``spot_freqs``: the one-pass kernel of
+    :mod:`tofeval.pipeline.spot_kernel` where it reproduces the OpenCV path bit for bit, else
+    ``amplitude_image`` and ``_select_spots``."""
+    options = dict(
+        border_px=config.border_px,
+        subpixel=config.subpixel,
+        centroid_radius_px=config.centroid_radius_px,
+    )
+    found = spot_candidates(
+        raw,
+        spot_freqs,
+        sigma_px=config.gaussian_sigma_px,
+        threshold_dn=config.amplitude_threshold_dn,
+        window_px=config.max_filter_window_px,
+    )
+    if found is not None:
+        amp_img, flat, touch = found
+        return _spots_from_candidates(amp_img, flat, None, touch=touch, **options)
+    amp_img = amplitude_image(raw[spot_freqs[0]])
+    for k in spot_freqs[1:]:
+        amp_img += amplitude_image(raw[k])
+    return _select_spots(
+        amp_img,
+        sigma_px=config.gaussian_sigma_px,
+        threshold_dn=config.amplitude_threshold_dn,
+        window_px=config.max_filter_window_px,
+        # no NaN/inf: an integer frame, or a finite maximum (an amplitude image is >= 0)
+        finite=raw.dtype.kind in "biu" or bool(np.isfinite(amp_img.max())),
+        **options,
     )
 
 

@@ -59,15 +59,26 @@ def _candidates_touch(
 
 
 def _one_per_plateau(
-    flat: NDArray[np.intp], cand: NDArray[np.uint8], amp: NDArray[np.float32]
+    flat: NDArray[np.intp],
+    cand: NDArray[np.uint8] | None,
+    amp: NDArray[np.float32],
+    *,
+    touch: bool | None = None,
 ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """One pixel per 8-connected group of candidates: highest amplitude, then nearest the middle.
 
-    ``flat`` are the candidates' raster indices (ascending), ``cand`` the candidate mask (non-zero).
+    ``flat`` are the candidates' raster indices (ascending), ``cand`` the candidate mask (non-zero;
+    None: built from ``flat`` when needed), ``touch`` whether two candidates are 8-neighbours
+    (None: tested here).
     """
-    rows, cols = np.divmod(flat, cand.shape[1])
-    if len(rows) == 0 or not _candidates_touch(flat, cand, rows, cols):
+    rows, cols = np.divmod(flat, amp.shape[1])
+    if touch is None:
+        touch = len(rows) > 0 and _candidates_touch(flat, cand, rows, cols)
+    if not touch:
         return rows, cols  # the usual case with noise: no candidate touches another
+    if cand is None:
+        cand = np.zeros(amp.shape, dtype=np.uint8)
+        cand.ravel()[flat] = 255
     _, labels = cv2.connectedComponents(cand, connectivity=8)
     lab = labels.ravel()[flat]
     count = np.bincount(lab)
@@ -275,7 +286,30 @@ def _select_spots(
     else:
         xy = found.reshape(-1, 2)
         flat = xy[:, 1] * np.intp(w) + xy[:, 0]
-    rows, cols = _one_per_plateau(flat, cand, a)
+    return _spots_from_candidates(
+        a,
+        flat,
+        cand,
+        border_px=border_px,
+        subpixel=subpixel,
+        centroid_radius_px=centroid_radius_px,
+    )
+
+
+def _spots_from_candidates(
+    a: NDArray[np.float32],
+    flat: NDArray[np.intp],
+    cand: NDArray[np.uint8] | None,
+    *,
+    touch: bool | None = None,
+    border_px: int,
+    subpixel: str,
+    centroid_radius_px: int,
+) -> Spots:
+    """The rest of :func:`_select_spots` from the candidates (raster indices ``flat``, ascending;
+    ``cand`` and ``touch`` as in :func:`_one_per_plateau`) on the amplitude image ``a`` (finite)."""
+    h, w = a.shape
+    rows, cols = _one_per_plateau(flat, cand, a, touch=touch)
     if border_px > 0:
         keep = (
             (rows >= border_px)

@@ -1,0 +1,381 @@
+"""Spot finding in one pass over the raw frame (numba): amplitude image, Gaussian filter, maximum
+filter and the candidate test, row by row.
+
+:func:`spot_candidates` gives what ``cv2`` computes in
+:func:`tofeval.pipeline.spots._select_spots` (``amplitude_image`` -> ``cv2.GaussianBlur`` ->
+``cv2.dilate`` -> ``cv2.compare`` -> ``cv2.findNonZero``) to the last bit, without the four
+whole-frame intermediate images: each raw row is read once, the filtered rows live in small ring
+buffers, and only the candidates leave the kernel. The floating-point operations are those of
+the libraries it replaces, in their order:
+
+- amplitude (:func:`tofeval.pipeline.phasor.amplitude_image`, float32): ``I/2 = S1/2 - S3/2``,
+  ``Q/2`` likewise, ``A = sqrt((I/2)^2 + (Q/2)^2)``, each operation rounded to float32 (no FMA);
+  the sum over frequencies for ``spot_amplitude='sum'`` in frequency order. A non-finite
+  amplitude becomes 0, as in ``_select_spots``.
+- Gaussian filter (OpenCV's separable float32 filter, replicated border): the row pass is
+  ``s = k_0 x_0``, then ``s = fma(x_j, k_j, s)`` for ``j = 1 .. n-1`` (left to right); the
+  column pass of the symmetric kernel is ``s = k_c x_c``, then
+  ``s = fma(x_{c-j} + x_{c+j}, k_{c+j}, s)`` for ``j = 1 .. n/2``. That is OpenCV's code
+  (``RowFilter`` / ``SymmColumnFilter`` with their SIMD helpers) for kernels of 7 taps or more;
+  :func:`blur_kernel` returns None for the shorter kernels, which OpenCV filters differently.
+- candidate: ``filt >= float32(threshold)`` and ``filt >=`` every value of its window (the window
+  clipped to the image, like ``cv2.dilate``'s default border).
+
+Verified bit for bit against the OpenCV path on random images of many shapes (odd widths, a
+single row or column) and sigmas in ``tests/pipeline/test_spot_kernel.py``.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numba import njit, types
+from numba.extending import intrinsic
+
+#: raw dtypes whose amplitude the kernel computes exactly as ``amplitude_image`` does (every
+#: sample converts exactly to float32)
+EXACT_DTYPES = frozenset(np.dtype(t) for t in (np.float32, np.uint8, np.int8, np.uint16, np.int16))
+
+
+_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+@intrinsic
+def _fma32(typingctx, x, y, z):
+    """``x * y + z`` rounded once (float32): LLVM's ``llvm.fma.f32``."""
+    sig = types.float32(types.float32, types.float32, types.float32)
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+
+    return sig, codegen
+
+
+def blur_kernel(sigma_px: float) -> np.ndarray | None:
+    """The float32 taps of ``cv2.GaussianBlur(a, (0, 0), sigma_px)`` on a float32 image.
+
+    Returns ``[1]`` for ``sigma_px == 0`` (no filter) and None when OpenCV would use its short
+    symmetric filters (fewer than 7 taps, ``sigma_px`` below about 0.57 px), which round
+    differently: the caller then keeps the OpenCV path.
+    """
+    if sigma_px == 0:
+        return np.ones(1, dtype=np.float32)
+    n_taps = int(np.rint(sigma_px * 8 + 1)) | 1  # OpenCV: cvRound(sigma * 4 * 2 + 1) | 1
+    if n_taps < 7:
+        return None
+    return cv2.getGaussianKernel(n_taps, sigma_px, ktype=cv2.CV_32F).ravel()
+
+
+@njit(cache=True)
+def _amplitude_row(s0, s1, s2, s3, out, accumulate):
+    """Float32 amplitude of one row of the four samples, written to (or added to) ``out``."""
+    half = np.float32(0.5)
+    for c in range(out.shape[0]):
+        hi = np.float32(s0[c]) * half - np.float32(s2[c]) * half
+        hq = np.float32(s1[c]) * half - np.float32(s3[c]) * half
+        a = np.sqrt(hi * hi + hq * hq)
+        out[c] = out[c] + a if accumulate else a
+
+
+@njit(cache=True)
+def _finite_or_zero(x):
+    for c in range(x.shape[0]):
+        if not np.isfinite(x[c]):
+            x[c] = np.float32(0.0)
+
+
+@njit(cache=True)
+def _copy(src, dst):
+    """``dst[:] = src`` (a numba slice assignment is several times slower than this loop)."""
+    for c in range(src.shape[0]):
+        dst[c] = src[c]
+
+
+@njit(cache=True)
+def _pad_edges(row, padded):
+    """``row`` into the middle of ``padded``, its end values replicated into the margins."""
+    kh = (padded.shape[0] - row.shape[0]) // 2
+    w = row.shape[0]
+    for c in range(kh):
+        padded[c] = row[0]
+        padded[kh + w + c] = row[w - 1]
+    _copy(row, padded[kh : kh + w])
+
+
+@njit(cache=True)
+def _row_filter(padded, taps, out):
+    """OpenCV's float32 row filter: ``s = padded[c] k_0``, then ``s = fma(padded[c + j], k_j, s)``
+    for ``j = 1 .. n - 1`` in order."""
+    w = out.shape[0]
+    k0 = taps[0]
+    for c in range(w):
+        out[c] = padded[c] * k0
+    for j in range(1, taps.shape[0]):
+        kj = taps[j]
+        x = padded[j : j + w]
+        for c in range(w):
+            out[c] = _fma32(x[c], kj, out[c])
+
+
+@njit(cache=True)
+def _column_filter(ring, ring_row, taps, out):
+    """OpenCV's symmetric float32 column filter: ``s = x_0 k_c``, then
+    ``s = fma(x_{-j} + x_{+j}, k_{c+j}, s)`` for ``j = 1 .. kh`` in order; the row at offset
+    ``j`` is ``ring[ring_row[kh + j]]``."""
+    kh = taps.shape[0] // 2
+    w = out.shape[0]
+    mid = ring[ring_row[kh]]
+    centre = taps[kh]
+    for c in range(w):
+        out[c] = mid[c] * centre
+    for j in range(1, kh + 1):
+        lo = ring[ring_row[kh - j]]
+        hi = ring[ring_row[kh + j]]
+        kj = taps[kh + j]
+        for c in range(w):
+            out[c] = _fma32(lo[c] + hi[c], kj, out[c])
+
+
+@njit(cache=True)
+def _window_flags(ring, ring_row, n_rows, padded_max, window_max, threshold, flag):
+    """Flags of row ``ring[ring_row[0]]``, into ``flag[1 : w + 1]``: ``x >= threshold`` and
+    ``x >=`` the maximum of its window, whose rows inside the image are
+    ``ring[ring_row[:n_rows]]``. ``padded_max`` holds ``hw`` cells of -inf on each side (the
+    window's columns outside the image); the window is ``2 hw + 1`` wide. Returns whether any
+    flag is set."""
+    w = window_max.shape[0]
+    hw = (padded_max.shape[0] - w) // 2
+    vmax = padded_max[hw : hw + w]
+    cur = ring[ring_row[0]]
+    if n_rows == 1:
+        _copy(cur, vmax)
+    else:
+        other = ring[ring_row[1]]
+        for c in range(w):
+            vmax[c] = max(cur[c], other[c])
+    for r in range(2, n_rows):
+        other = ring[ring_row[r]]
+        for c in range(w):
+            vmax[c] = max(vmax[c], other[c])
+    if hw == 0:
+        _copy(vmax, window_max)
+    else:
+        right = padded_max[1 : 1 + w]
+        for c in range(w):
+            window_max[c] = max(padded_max[c], right[c])
+    for j in range(2, 2 * hw + 1):
+        x = padded_max[j : j + w]
+        for c in range(w):
+            window_max[c] = max(window_max[c], x[c])
+    out = flag[1 : w + 1]
+    count = 0
+    for c in range(w):
+        ok = (cur[c] >= window_max[c]) & (cur[c] >= threshold)
+        out[c] = ok
+        count += ok
+    return count > 0
+
+
+@njit(cache=True)
+def _append_flags(flag, prev, base, candidates, n):
+    """Append the raster indices ``base + c`` of the set flags (``flag[c + 1]``) to
+    ``candidates[n:]``; also whether one touches another: its left neighbour, or one of the
+    three above it in the previous row's ``prev`` (same layout). ``flag`` is zero outside
+    ``1 .. w`` and a whole number of 8-byte words long: it is scanned a word at a time."""
+    touch = False
+    words = flag.view(np.uint64)
+    for i in range(words.shape[0]):
+        if words[i] == 0:
+            continue
+        for b in range(8 * i, 8 * i + 8):
+            if flag[b]:
+                candidates[n] = base + b - 1
+                n += 1
+                if flag[b - 1] or prev[b - 1] or prev[b] or prev[b + 1]:
+                    touch = True
+    return n, touch
+
+
+@njit(cache=True, nogil=True)
+def spot_candidates_kernel(raw, freq_index, taps, threshold, window, amplitude, candidates):
+    """Amplitude image and spot candidates of a raw frame (see the module docstring).
+
+    Parameters
+    ----------
+    raw : ndarray of shape (n_freq, 4, H, W)
+        C-contiguous samples (a dtype of ``EXACT_DTYPES``).
+    freq_index : ndarray of int64, shape (n,)
+        Frequencies whose amplitudes are summed (in this order).
+    taps : ndarray of float32, shape (n_taps,)
+        Gaussian taps (odd ``n_taps``; ``[1]``: no filter).
+    threshold : float32
+    window : int
+        Odd side of the maximum filter.
+    amplitude : ndarray of float32, shape (H, W)
+        Output: the amplitude image (non-finite values as 0).
+    candidates : ndarray of int64, shape (H * W,)
+        Output: raster indices of the candidates, ascending, in ``candidates[:n]``.
+
+    Returns
+    -------
+    n : int
+        Number of candidates.
+    touch : bool
+        Whether two candidates are 8-neighbours (plateaus to merge).
+    """
+    h, w = amplitude.shape
+    n_taps = taps.shape[0]
+    kh = n_taps // 2
+    hw = window // 2
+    padded = np.empty(w + 2 * kh, dtype=np.float32)
+    smooth = np.empty((n_taps, w), dtype=np.float32)  # row-filtered rows, ring: row % n_taps
+    filt = np.empty((window, w), dtype=np.float32)  # filtered rows, ring: row % window
+    smooth_row = np.empty(n_taps, dtype=np.int64)
+    filt_row = np.empty(window, dtype=np.int64)
+    padded_max = np.full(w + 2 * hw, -np.inf, dtype=np.float32)
+    window_max = np.empty(w, dtype=np.float32)
+    # candidate flags of this row and of the previous one (swapped), column c at c + 1, zero
+    # around, a whole number of 8-byte words
+    flags = np.zeros((2, 8 * ((w + 2 + 7) // 8)), dtype=np.uint8)
+    n = 0
+    touch = False
+    next_amp = 0  # next raw row to read
+    next_filt = 0  # next row to filter
+    for t in range(h):
+        while next_filt <= min(t + hw, h - 1):
+            while next_amp <= min(next_filt + kh, h - 1):
+                r = next_amp
+                row = amplitude[r]
+                for j in range(freq_index.shape[0]):
+                    k = freq_index[j]
+                    _amplitude_row(raw[k, 0, r], raw[k, 1, r], raw[k, 2, r], raw[k, 3, r], row, j > 0)
+                _finite_or_zero(row)
+                if n_taps == 1:
+                    _copy(row, smooth[0])
+                else:
+                    _pad_edges(row, padded)
+                    _row_filter(padded, taps, smooth[r % n_taps])
+                next_amp += 1
+            f = next_filt
+            for j in range(n_taps):
+                smooth_row[j] = min(max(f + j - kh, 0), h - 1) % n_taps
+            _column_filter(smooth, smooth_row, taps, filt[f % window])
+            next_filt += 1
+        # the tested row first, then the other rows of its window inside the image
+        filt_row[0] = t % window
+        n_rows = 1
+        for r in range(max(t - hw, 0), min(t + hw, h - 1) + 1):
+            if r != t:
+                filt_row[n_rows] = r % window
+                n_rows += 1
+        flag, prev = flags[t % 2], flags[(t + 1) % 2]
+        if _window_flags(filt, filt_row, n_rows, padded_max, window_max, threshold, flag):
+            n, touch_row = _append_flags(flag, prev, t * w, candidates, n)
+            touch |= touch_row
+    return n, touch
+
+
+def spot_candidates(
+    raw: np.ndarray, freq_index: tuple[int, ...], /, *, sigma_px: float, threshold_dn: float,
+    window_px: int,
+) -> tuple[np.ndarray, np.ndarray, bool] | None:
+    """Amplitude image and spot candidates of ``raw`` as ``_select_spots`` finds them.
+
+    Parameters
+    ----------
+    raw : ndarray of shape (n_freq, 4, H, W)
+        Checked raw frame.
+    freq_index : tuple of int
+        Frequencies whose amplitude images are summed (one: that frequency's).
+    sigma_px, threshold_dn, window_px
+        As in :func:`tofeval.pipeline.spots.select_spots`.
+
+    Returns
+    -------
+    (amplitude, flat, touch) or None
+        ``amplitude`` ndarray of float32, shape (H, W): the summed amplitude image with
+        non-finite values as 0; ``flat`` ndarray of int, shape (n,): the candidates' raster
+        indices, ascending; ``touch``: whether two candidates are 8-neighbours. None when the
+        kernel does not reproduce the OpenCV path bit for bit (a raw dtype outside
+        ``EXACT_DTYPES``, a non-contiguous frame, a Gaussian of fewer than 7 taps): use
+        ``amplitude_image`` and ``_select_spots`` then.
+    """
+    taps = blur_kernel(sigma_px)
+    if taps is None or raw.dtype not in EXACT_DTYPES or not raw.flags.c_contiguous:
+        return None
+    h, w = raw.shape[-2:]
+    amplitude = np.empty((h, w), dtype=np.float32)
+    candidates = np.empty(h * w, dtype=np.intp)
+    n, touch = spot_candidates_kernel(
+        raw, np.asarray(freq_index, dtype=np.int64), taps, np.float32(threshold_dn),
+        window_px | 1, amplitude, candidates,
+    )
+    return amplitude, candidates[:n], bool(touch)
+
+
+@njit(cache=True, nogil=True)
+def _peak_phasor_kernel(samples, flat, full_scale, check_saturation, i, q, amplitude, saturated):
+    """``I``, ``Q`` (float64), amplitude and saturation of the pixels ``flat`` of ``samples``
+    ``(n_freq, 4, H * W)``: the operations of ``process_spots``' numpy gather, in its order."""
+    n_freq = samples.shape[0]
+    for j in range(flat.shape[0]):
+        p = flat[j]
+        bad = False
+        for k in range(n_freq):
+            s0 = samples[k, 0, p]
+            s1 = samples[k, 1, p]
+            s2 = samples[k, 2, p]
+            s3 = samples[k, 3, p]
+            ij = np.float64(s0) - np.float64(s2)
+            qj = np.float64(s1) - np.float64(s3)
+            i[k, j] = ij
+            q[k, j] = qj
+            a = ij * ij
+            a += qj * qj
+            amplitude[k, j] = np.sqrt(a) * 0.5
+            if check_saturation:
+                bad |= (s0 >= full_scale) | (s1 >= full_scale) | (s2 >= full_scale)
+                bad |= s3 >= full_scale
+        saturated[j] = bad
+
+
+def peak_phasors(
+    raw: np.ndarray, flat: np.ndarray, /, *, full_scale_dn: float | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None:
+    """Phasor of each spot's peak pixel in one pass over its samples.
+
+    Parameters
+    ----------
+    raw : ndarray of shape (n_freq, 4, H, W)
+        C-contiguous raw frame (else None is returned: gather with numpy).
+    flat : ndarray of int, shape (N,)
+        Raster indices of the pixels (in range).
+    full_scale_dn : float or None
+        Saturation level (a sample ``>=`` it, compared in numpy's promoted dtype); None: no test.
+
+    Returns
+    -------
+    (i, q, amplitude, saturated) or None
+        ``I = S1 - S3`` and ``Q = S2 - S4`` (float64, shape (n_freq, N)), the amplitude
+        ``sqrt(I^2 + Q^2) / 2`` and, with ``full_scale_dn``, ``saturated`` (bool, shape (N,)).
+    """
+    if not raw.flags.c_contiguous or not (raw.dtype.kind in "iu" or raw.dtype in _FLOATS):
+        return None
+    n_freq = raw.shape[0]
+    n = len(flat)
+    check = full_scale_dn is not None
+    full_scale = np.float64(0.0)
+    if check:
+        try:  # the dtype numpy compares in: float32 with a Python float, float64 with an integer
+            full_scale = np.result_type(raw.dtype, full_scale_dn).type(full_scale_dn)
+        except (OverflowError, TypeError, ValueError):
+            return None
+    i = np.empty((n_freq, n))
+    q = np.empty((n_freq, n))
+    amplitude = np.empty((n_freq, n))
+    saturated = np.empty(n, dtype=np.bool_)
+    _peak_phasor_kernel(
+        raw.reshape(n_freq, 4, -1), np.asarray(flat, dtype=np.intp), full_scale, check,
+        i, q, amplitude, saturated,
+    )
+    return i, q, amplitude, saturated if check else None
