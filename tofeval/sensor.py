@@ -20,8 +20,8 @@ the plain per-harmonic implementation and ``benchmarks/bench_simulator.py`` chec
   (error below ``1e-11`` of the amplitude, see :func:`_correlation_table`). With odd harmonics only,
   ``g(x - pi) = -g(x)`` and samples 3 and 4 are samples 1 and 2 negated.
 - Light paths come in runs of equal phase (every pixel of one spot shares the spot's path length):
-  the waveform is evaluated once per run and the runs are spread over their pixels by one sparse
-  product (runs as columns of a CSC matrix of electrons, built once per geometry).
+  the waveform is evaluated once per run and the runs are summed pixel by pixel (the product of
+  the runs' CSC matrix of electrons, as a gather over the paths sorted by pixel once per geometry).
   Pixels with one path each (flood) need no scatter at all.
 - A delay common to every path (temperature drift, internal delay) is kept apart
   (``PathSignal.common_delay_m``), so a sweep of module temperature reuses the light paths and
@@ -72,8 +72,7 @@ class PathSignal:
     run_path_m: NDArray[np.float64]
     direct: bool
     common_delay_m: float = 0.0
-    #: made on first use and shared by :meth:`with_common_delay`: the (n_pixels, R) CSC matrix of
-    #: the runs' electrons (not direct)
+    #: made on first use and shared by :meth:`with_common_delay`: the paths pixel by pixel
     _shared: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -116,23 +115,30 @@ class PathSignal:
     def spread(self, run_values: NDArray[np.float64]) -> NDArray[np.float64]:
         """``out[q, p] = sum over paths j into pixel p of electrons_j * run_values[q, run(j)]``.
 
-        ``run_values`` ``(Q, R)``; returns ``(Q, n_pixels)`` (rows strided when not direct: the
-        transpose of the sparse product's ``(n_pixels, Q)``). Runs are summed in order.
+        ``run_values`` ``(Q, R)``; returns ``(Q, n_pixels)`` (when not direct, the transpose of
+        a pixel-major ``(n_pixels, Q)``). Runs are summed in order
+        (:func:`tofeval.sim_kernel.gather_runs`).
         """
         values = np.asarray(run_values, dtype=np.float64)
         if self.direct:
             out = np.zeros((values.shape[0], self.n_pixels))
             out[:, self.pixel] = values * self.electrons
             return out
-        matrix = self._shared.get("matrix")
-        if matrix is None:
-            from scipy.sparse import csc_array
+        k = _kernels()
+        out = np.empty((self.n_pixels, values.shape[0]))
+        k.gather_runs(*self.by_pixel(), np.ascontiguousarray(values.T), 0, out)
+        return out.T
 
-            matrix = csc_array((self.electrons, self.pixel, self.run_start),
-                               shape=(self.n_pixels, len(self.run_path_m)))
-            self._shared["matrix"] = matrix
-        # (n_pixels, Q) C order: the Q sums of a pixel side by side (the fastest product)
-        return np.asarray(matrix @ np.ascontiguousarray(values.T)).T
+    def by_pixel(self):
+        """The paths pixel by pixel, ``(pixel_start, path_run, path_electrons)``
+        (:func:`tofeval.sim_kernel.paths_by_pixel`; made once, shared by
+        :meth:`with_common_delay`)."""
+        layout = self._shared.get("by_pixel")
+        if layout is None:
+            layout = _kernels().paths_by_pixel(self.run_start, self.pixel, self.electrons,
+                                               self.n_pixels)
+            self._shared["by_pixel"] = layout
+        return layout
 
     def electron_image(self) -> NDArray[np.float64]:
         """Total signal electrons per pixel, ``(H, W)``."""
@@ -459,6 +465,45 @@ def _mod_from_paths(phasors: PathPhasors, terms: list[Harmonic], contrast: float
     if need_electrons:
         phasors._electrons = y[n_rows].reshape(sig.shape)
     return y[:n_rows]
+
+
+def tap_a32_from_paths(phasors: Phasors, offset_e: NDArray[np.float64],
+                       harmonics: list[Harmonic], demodulation_contrast: float, *,
+                       well_e: float = np.inf) -> NDArray[np.float32] | None:
+    """Expected tap A electrons of every sample, float32 ``(F * 4, n_pixels)``, from the paths.
+
+    The numbers of :func:`tap_signal` followed by ``np.minimum(tap A, well_e)`` and
+    ``tofeval.effects.noise.clamp32``, bit for bit, without storing the modulated electrons
+    (:func:`tofeval.sim_kernel.paths_tap_a32`, :func:`~tofeval.sim_kernel.runs_tap_a32`).
+    None when the phasors are not pristine light paths (or are direct but not one per pixel):
+    then use :func:`tap_signal`.
+    """
+    if not (isinstance(phasors, PathPhasors) and phasors.pristine):
+        return None
+    sig = phasors.signal
+    if sig.direct and not sig.full:
+        return None
+    terms = [Harmonic(int(t.order), float(t.amplitude), float(t.phase_rad)) for t in harmonics]
+    freqs = phasors.frequencies_hz
+    n_off, row, sign = _layout(terms, len(freqs))
+    key = tuple((t.order, t.amplitude, t.phase_rad) for t in terms)
+    coef, n = _correlation_table(key, n_off, demodulation_contrast / 2.0)
+    electrons = np.asarray(phasors.electrons, dtype=np.float64)
+    mean = ((electrons + np.broadcast_to(offset_e, electrons.shape)) / 2.0).reshape(-1)
+    out = np.empty((len(freqs) * 4, sig.n_pixels), dtype=np.float32)
+    plane_row, plane_add = row.reshape(-1), sign.reshape(-1) > 0
+    k = _kernels()
+    if sig.full:
+        steps = np.asarray(freqs, dtype=np.float64) * n / SPEED_OF_LIGHT
+        k.paths_tap_a32(sig.run_path_m, sig.common_delay_m, steps, coef, sig.electrons, mean,
+                        plane_row, plane_add, float(well_e), out)
+        return out
+    per_run = np.empty((len(sig.run_path_m), n_off * len(freqs)))
+    for i, f in enumerate(freqs):
+        _waveform(sig.run_path_m, float(f), coef, common_m=sig.common_delay_m,
+                  out=per_run[:, i * n_off:(i + 1) * n_off])
+    k.runs_tap_a32(*sig.by_pixel(), per_run, mean, plane_row, plane_add, float(well_e), out)
+    return out
 
 
 def _mod_from_images(phasors: Phasors, terms: list[Harmonic], contrast: float):

@@ -9,11 +9,17 @@ the frame's random numbers meanwhile.
 
 - :func:`waveform`: the correlation waveform of every light path, from the cubic Hermite table
   of :func:`tofeval.sensor._correlation_table`, at the path's phase;
-- :func:`tap_a32`: expected tap A electrons of every sample, float32, clamped at 0;
+- :func:`paths_by_pixel`, :func:`gather_runs`: runs of paths with one phase (a spot's pixels)
+  summed pixel by pixel;
+- :func:`tap_a32`: expected tap A electrons of every sample, float32, clamped at 0; fused with
+  the waveform (:func:`paths_tap_a32`, one path per pixel) or the runs' sums
+  (:func:`runs_tap_a32`), so that the modulated electrons are never stored whole;
 - :func:`readout32`: shot and read noise, full well, gain, rounding and ADC clipping, float32.
 
-Compile time (first call ever; later processes load the cache from ``__pycache__``) is about a
-second per kernel; ``tests/sim/test_sim_kernel.py`` reports it.
+Compile time: the first frame ever compiles the kernels it uses (measured: 6.5 s for a flood
+frame, 4 s more for spots, load average 5 on 2 cores); later processes load them from
+``__pycache__`` (``cache=True``) in 0.2 to 1.5 s. ``numba`` itself is imported on first use
+(``tofeval.sensor._kernels``), not when ``tofeval`` is.
 """
 
 from __future__ import annotations
@@ -58,6 +64,51 @@ def waveform(path_m, common_m, step, coef, scale, out):  # pragma: no cover - co
 
 
 @njit(cache=True, nogil=True)
+def paths_by_pixel(run_start, pixel, electrons, n_pixels):  # pragma: no cover - compiled
+    """The paths reordered pixel by pixel (a counting sort, stable: runs in order per pixel).
+
+    Returns ``(pixel_start (n_pixels + 1,), path_run (M,) int32, path_electrons (M,))``: the
+    paths into pixel ``p`` are ``pixel_start[p] <= j < pixel_start[p + 1]``, from run
+    ``path_run[j]`` with ``path_electrons[j]``.
+    """
+    m = pixel.shape[0]
+    start = np.zeros(n_pixels + 1, dtype=np.intp)
+    for j in range(m):
+        start[pixel[j] + 1] += 1
+    for p in range(n_pixels):
+        start[p + 1] += start[p]
+    fill = start[:-1].copy()
+    path_run = np.empty(m, dtype=np.int32)
+    path_e = np.empty(m, dtype=np.float64)
+    for r in range(run_start.shape[0] - 1):
+        for j in range(run_start[r], run_start[r + 1]):
+            k = fill[pixel[j]]
+            fill[pixel[j]] = k + 1
+            path_run[k] = r
+            path_e[k] = electrons[j]
+    return start, path_run, path_e
+
+
+@njit(cache=True, nogil=True)
+def gather_runs(pixel_start, path_run, path_e, run_values, p0, out):  # pragma: no cover
+    """``out[i, q] = sum_j path_e[j] * run_values[path_run[j], q]`` over the paths of pixel
+    ``p0 + i`` (the layout of :func:`paths_by_pixel`), ``out`` ``(n, Q)``, ``run_values``
+    ``(R, Q)``. Each sum starts at 0 and adds the runs in order: the operations of the CSC
+    product of the runs' electrons with ``run_values``, run by run.
+    """
+    n_q = run_values.shape[1]
+    for i in range(out.shape[0]):
+        row = out[i]
+        for q in range(n_q):
+            row[q] = 0.0
+        for j in range(pixel_start[p0 + i], pixel_start[p0 + i + 1]):
+            e = path_e[j]
+            v = run_values[path_run[j]]
+            for q in range(n_q):
+                row[q] += e * v[q]
+
+
+@njit(cache=True, nogil=True)
 def tap_a32(mean, mod, plane_row, plane_add, well_e, out):  # pragma: no cover - compiled
     """Expected tap A electrons of every sample as float32, clamped at 0.
 
@@ -67,23 +118,65 @@ def tap_a32(mean, mod, plane_row, plane_add, well_e, out):  # pragma: no cover -
     ``tofeval.effects.noise.clamp32`` compute (NaN stays NaN). Pixel blocks outermost, so a
     block's ``mean`` and ``mod`` are read from cache by every plane.
     """
-    n_planes, n_pix = out.shape
-    zero = np.float32(0.0)
+    n_pix = out.shape[1]
     for i0 in range(0, n_pix, _BLOCK):
         i1 = min(i0 + _BLOCK, n_pix)
-        for p in range(n_planes):
-            r = plane_row[p]
-            o = out[p]
-            if plane_add[p]:
-                for i in range(i0, i1):
-                    a = mean[i] + mod[i, r]
-                    x = np.float32(well_e if a > well_e else a)
-                    o[i] = zero if x < zero else x
-            else:
-                for i in range(i0, i1):
-                    a = mean[i] - mod[i, r]
-                    x = np.float32(well_e if a > well_e else a)
-                    o[i] = zero if x < zero else x
+        _tap_block(mean, mod[i0:i1], i0, plane_row, plane_add, well_e, out)
+
+
+@njit(cache=True, nogil=True)
+def paths_tap_a32(path_m, common_m, steps, coef, electrons, mean, plane_row, plane_add, well_e,
+                  out):  # pragma: no cover - compiled
+    """:func:`tap_a32` of one path per pixel (the flood), the waveform computed block by block.
+
+    ``mod[i, f * K + k] = waveform(path_m, common_m, steps[f], coef, electrons)[i, k]`` is
+    never stored whole: each pixel block's rows are made in a small buffer and used at once
+    (the same operations as :func:`waveform` then :func:`tap_a32`).
+    """
+    n_pix = out.shape[1]
+    n_off = coef.shape[2]
+    block = np.empty((_BLOCK, steps.shape[0] * n_off))
+    for i0 in range(0, n_pix, _BLOCK):
+        i1 = min(i0 + _BLOCK, n_pix)
+        buf = block[:i1 - i0]
+        for f in range(steps.shape[0]):
+            waveform(path_m[i0:i1], common_m, steps[f], coef, electrons[i0:i1],
+                     buf[:, f * n_off:(f + 1) * n_off])
+        _tap_block(mean, buf, i0, plane_row, plane_add, well_e, out)
+
+
+@njit(cache=True, nogil=True)
+def runs_tap_a32(pixel_start, path_run, path_e, run_values, mean, plane_row, plane_add, well_e,
+                 out):  # pragma: no cover - compiled
+    """:func:`tap_a32` of runs spread over pixels (spots): :func:`gather_runs` block by block,
+    used at once (never stored whole)."""
+    n_pix = out.shape[1]
+    block = np.empty((_BLOCK, run_values.shape[1]))
+    for i0 in range(0, n_pix, _BLOCK):
+        i1 = min(i0 + _BLOCK, n_pix)
+        buf = block[:i1 - i0]
+        gather_runs(pixel_start, path_run, path_e, run_values, i0, buf)
+        _tap_block(mean, buf, i0, plane_row, plane_add, well_e, out)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _tap_block(mean, mod, i0, plane_row, plane_add, well_e, out):  # pragma: no cover
+    """Planes of pixels ``i0 .. i0 + len(mod)`` of :func:`tap_a32` (``mod`` the block's rows)."""
+    zero = np.float32(0.0)
+    n = mod.shape[0]
+    for p in range(out.shape[0]):
+        r = plane_row[p]
+        o = out[p]
+        if plane_add[p]:
+            for i in range(n):
+                a = mean[i0 + i] + mod[i, r]
+                x = np.float32(well_e if a > well_e else a)
+                o[i0 + i] = zero if x < zero else x
+        else:
+            for i in range(n):
+                a = mean[i0 + i] - mod[i, r]
+                x = np.float32(well_e if a > well_e else a)
+                o[i0 + i] = zero if x < zero else x
 
 
 @njit(cache=True, nogil=True)

@@ -20,6 +20,7 @@ Speed (``benchmarks/bench_simulator.py`` measures it against a plain reference i
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import threading
 from dataclasses import dataclass
@@ -242,7 +243,8 @@ class Simulator:
         only in a common delay (temperature, internal delay): a new common delay, the rest
         shared (the background and the electron image do not depend on it)."""
         ctx0, phasors0, offset, _, spots = cached
-        ctx = dataclasses.replace(ctx0, conditions=conditions, rng=rng, extras=dict(ctx0.extras))
+        ctx = copy.copy(ctx0)  # keeps what context() set beyond the fields (electrons_per_w)
+        ctx.conditions, ctx.rng, ctx.extras = conditions, rng, dict(ctx0.extras)
         terms = self.harmonics(ctx)
         signal = phasors0.signal.with_common_delay(self.common_delay_m(ctx))
         phasors = PathPhasors(signal, ctx.frequencies_hz, [t.order for t in terms])
@@ -294,8 +296,9 @@ class Simulator:
         shared = cache is not None and cache[2][1] is phasors
         inputs = cache[3].get(plan) if shared else None
         if inputs is None:
-            ts = tap_signal(phasors, offset, terms, self.config.sensor.demodulation_contrast)
-            inputs = _readout_inputs(ts, plan)
+            m32 = _expected_tap_a32(phasors, offset, terms,
+                                    self.config.sensor.demodulation_contrast, plan)
+            inputs = _readout_inputs(m32, self.intrinsics.shape, plan)
             if shared:
                 cache[3].clear()
                 cache[3][plan] = inputs
@@ -448,20 +451,31 @@ class _ReadoutInputs:
     exact_m32: NDArray[np.float32]
 
 
-def _readout_inputs(ts: TapSignal, plan: _ReadoutPlan) -> _ReadoutInputs:
-    """Expected tap A of every sample (and the taps hooks before the noise), as the hooks do:
-    ``mean +/- mod`` in float64, the full well before the noise, float32, clamped at 0
-    (:func:`tofeval.sim_kernel.tap_a32`)."""
-    from tofeval import sim_kernel
-
-    h, w = ts.shape
-    npix = h * w
-    m32 = np.empty((ts.n_freq * 4, npix), dtype=np.float32)
-    sim_kernel.tap_a32(np.ascontiguousarray(ts.mean), ts.mod.T, ts.row.reshape(-1).astype(np.intp),
-                       ts.sign.reshape(-1) > 0, plan.well_before_e, m32)
+def _readout_inputs(m32: NDArray[np.float32], shape: tuple[int, int],
+                    plan: _ReadoutPlan) -> _ReadoutInputs:
+    """The fused readout's inputs from the expected tap A of every sample (float32, after the
+    taps hooks before the noise): the samples to draw exactly."""
     mask = noise_mod.exact_mask(m32, plan.exact)
     idx = np.flatnonzero(mask) if mask is not None else np.zeros(0, np.intp)
-    return _ReadoutInputs(ts.shape, ts.n_freq, m32, idx, m32.reshape(-1)[idx])
+    return _ReadoutInputs(shape, m32.shape[0] // 4, m32, idx, m32.reshape(-1)[idx])
+
+
+def _expected_tap_a32(phasors, offset, terms, contrast: float, plan: _ReadoutPlan):
+    """Expected tap A of every sample ``(F * 4, n_pixels)`` float32, clamped at 0, after the
+    full well before the noise: straight from the light paths when it can, else from
+    :func:`tofeval.sensor.tap_signal` (:func:`tofeval.sim_kernel.tap_a32`)."""
+    from tofeval import sim_kernel
+    from tofeval.sensor import tap_a32_from_paths
+
+    well = plan.well_before_e
+    m32 = tap_a32_from_paths(phasors, offset, terms, contrast, well_e=well)
+    if m32 is not None:
+        return m32
+    ts = tap_signal(phasors, offset, terms, contrast)
+    m32 = np.empty((ts.n_freq * 4, ts.mean.shape[0]), dtype=np.float32)
+    sim_kernel.tap_a32(np.ascontiguousarray(ts.mean), ts.mod.T, ts.row.reshape(-1),
+                       ts.sign.reshape(-1) > 0, well, m32)
+    return m32
 
 
 class _NormalStream:
