@@ -32,6 +32,7 @@ from tofeval.errors import InputError
 from tofeval.pipeline.corrections import (
     Calibration,
     TemperatureModel,
+    fit_global_wobble_table,
     fit_temperature,
     fit_wobble_table,
     wrap_signed,
@@ -121,14 +122,13 @@ def _true_path_m(scene: Scene, device: Device) -> NDArray[np.float64]:
     return np.linalg.norm(truth.points - device.emitter, axis=-1) + truth.radial_m
 
 
-def fit_wobble(frames: Frames, device: Device, *, scene_for: Callable[[Conditions], Scene],
-               amplitude_threshold_dn: float, harmonics: int = 8, n_nodes: int = 96,
-               method: str = "fourier", steps: int | None = None):
-    """Per-pixel wobble tables from delay-sweep frames of a known plane (any order, any delays).
+def sweep_phases(frames: Frames, device: Device, *, scene_for: Callable[[Conditions], Scene],
+                 amplitude_threshold_dn: float) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Measured and true phase of every pixel in delay-sweep frames of a known plane.
 
-    Every frame contributes a node to every frequency's table; the frames of a paper-style sweep
-    (``wobble_sweep_conditions``) give each frequency 24 evenly spaced nodes of its own period
-    plus the other frequency's 24. Returns ``(WobbleTable, WobbleReport)``.
+    Returns ``(phase_meas, phase_true)``, each float32 ``(n_freq, n_frames, H, W)``, NaN where
+    the amplitude is below the threshold; the true phase is that of the exact light path
+    ``|x - e| + |x|`` plus the frame's internal delay.
     """
     freqs = np.asarray(device.frequencies_hz, dtype=np.float64)
     meas, true = [], []
@@ -143,14 +143,40 @@ def fit_wobble(frames: Frames, device: Device, *, scene_for: Callable[[Condition
         ok = dem.amplitude >= amplitude_threshold_dn
         meas.append(np.where(ok, dem.phase_rad, np.nan).astype(np.float32))
         true.append(np.where(ok, phase_true, np.nan).astype(np.float32))
-    if len(meas) < 2 * harmonics + 1:
-        raise InputError("wobble sweep", "frames",
-                         f"{len(meas)} frames; a Fourier fit of order {harmonics} needs "
-                         f"{2 * harmonics + 1} or more")
-    pm = np.stack(meas, axis=1)  # (F, n, H, W)
-    pt = np.stack(true, axis=1)
-    table = fit_wobble_table(pm, pt, frequencies_hz=freqs, harmonics=harmonics, n_nodes=n_nodes,
-                             method=method)
+    if not meas:
+        raise InputError("wobble sweep", "frames", "no frames")
+    return np.stack(meas, axis=1), np.stack(true, axis=1)
+
+
+WOBBLE_MODELS = ("per_pixel", "global_offset")
+
+
+def fit_wobble(frames: Frames, device: Device, *, scene_for: Callable[[Conditions], Scene],
+               amplitude_threshold_dn: float, harmonics: int = 8, n_nodes: int = 96,
+               method: str = "fourier", steps: int | None = None, model: str = "per_pixel"):
+    """Wobble tables from delay-sweep frames of a known plane (any order, any delays).
+
+    Every frame contributes a node to every frequency's table; the frames of a paper-style sweep
+    (``wobble_sweep_conditions``) give each frequency 24 evenly spaced nodes of its own period
+    plus the other frequency's 24. ``model``: 'per_pixel' (the paper: every pixel its own table,
+    ``fit_wobble_table`` with ``method`` and ``harmonics``) or 'global_offset' (one table per
+    frequency plus a phase offset per pixel, ``fit_global_wobble_table``; ``method`` and
+    ``harmonics`` are not used). Returns ``(table, WobbleReport)``.
+    """
+    if model not in WOBBLE_MODELS:
+        raise InputError("fit_wobble", "model", f"{model!r} is not {' | '.join(WOBBLE_MODELS)}")
+    freqs = np.asarray(device.frequencies_hz, dtype=np.float64)
+    pm, pt = sweep_phases(frames, device, scene_for=scene_for,
+                          amplitude_threshold_dn=amplitude_threshold_dn)
+    if model == "global_offset":
+        table = fit_global_wobble_table(pm, pt, frequencies_hz=freqs, n_nodes=n_nodes)
+    else:
+        if pm.shape[1] < 2 * harmonics + 1:
+            raise InputError("wobble sweep", "frames",
+                             f"{pm.shape[1]} frames; a Fourier fit of order {harmonics} needs "
+                             f"{2 * harmonics + 1} or more")
+        table = fit_wobble_table(pm, pt, frequencies_hz=freqs, harmonics=harmonics,
+                                 n_nodes=n_nodes, method=method)
     n_steps = pm.shape[1] if steps is None else steps
     report = _wobble_report(table, pm, pt, freqs, n_steps)
     return table, report
@@ -247,8 +273,13 @@ def _diffused(config):
 
 def calibrate_wobble_simulated(config, *, steps: int = 24, distance_m: float = 1.0,
                                temperature_c: float | None = None, seed: int = 0,
-                               harmonics: int = 8, n_nodes: int = 96, method: str = "fourier"):
-    """Paper 3.2 step 2 on the simulated bench: returns ``(Calibration, WobbleReport)``."""
+                               harmonics: int = 8, n_nodes: int = 96, method: str = "fourier",
+                               model: str = "per_pixel"):
+    """Paper 3.2 step 2 on the simulated bench: returns ``(Calibration, WobbleReport)``.
+
+    ``model``: 'per_pixel' (the paper's per-pixel tables) or 'global_offset' (one table per
+    frequency and a phase offset per pixel); see :func:`fit_wobble`.
+    """
     t_ref = _reference_temperature(config) if temperature_c is None else temperature_c
     cfg = _diffused(config)
     device = Device.from_config(cfg)
@@ -260,9 +291,10 @@ def calibrate_wobble_simulated(config, *, steps: int = 24, distance_m: float = 1
         simulate_bench(cfg, conds, seed=seed), device,
         scene_for=lambda c: Plane(c.distance_m, c.tilt_x_deg, c.tilt_y_deg),
         amplitude_threshold_dn=config.pipeline.amplitude_threshold_dn, harmonics=harmonics,
-        n_nodes=n_nodes, method=method, steps=len(conds))
+        n_nodes=n_nodes, method=method, steps=len(conds), model=model)
     meta = {"wobble_temperature_c": t_ref, "wobble_distance_m": distance_m,
-            "wobble_steps": steps, "wobble_method": method, "source": "simulated bench"}
+            "wobble_steps": steps, "wobble_method": method, "wobble_model": model,
+            "source": "simulated bench"}
     return Calibration(temperature=None, wobble=table, meta=meta), report
 
 

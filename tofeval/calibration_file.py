@@ -12,15 +12,22 @@ Keys
           "temperature": null | {"k_t_m_per_c": float | null, "t_ref_c": float,
                                  "per_pixel": bool},
           "wobble": null | {"frequencies_hz": [float, ...], "n_nodes": int,
-                            "n_steps": int | null, "interpolation": "cubic" | "linear"},
+                            "n_steps": int | null, "interpolation": "cubic" | "linear",
+                            "kind": "per_pixel" | "global_offset"},   # kind absent: per_pixel
           "camera": null | {"height_px": int, "width_px": int},
           "provenance": {...}              # Calibration.meta: free JSON (who, when, sweep, ...)
         }
 
-``wobble_error_rad`` (present iff ``meta.wobble`` is not null)
+``wobble_error_rad`` (present iff ``meta.wobble.kind`` is per_pixel)
     float32, shape ``(n_freq, n_nodes, H, W)``: wobble phase error (rad) of each pixel at measured
     phase ``2 pi k / n_nodes``, ``k = 0 .. n_nodes - 1``, one table per frequency in the order of
     ``frequencies_hz``. NaN where a pixel has no table.
+``wobble_table_rad``, ``wobble_offset_rad`` (present iff ``meta.wobble.kind`` is global_offset)
+    float32, shapes ``(n_freq, n_nodes)`` and ``(n_freq, H, W)``: the wobble error of pixel
+    ``(row, col)`` at measured phase ``phi`` is ``wobble_offset_rad[f, row, col] + g_f(phi)``,
+    ``g_f`` the periodic read of ``wobble_table_rad[f]`` (nodes at ``2 pi k / n_nodes``). NaN
+    offsets where a pixel has no calibration. Files without ``kind`` (written before it existed)
+    are per_pixel.
 ``wobble_coverage`` (optional, with the wobble)
     int32, shape ``(H, W)``: finite calibration nodes per pixel (least over frequencies).
 ``temperature_k_t_m_per_c`` (present iff ``meta.temperature.per_pixel``)
@@ -53,7 +60,12 @@ from typing import Any
 import numpy as np
 
 from tofeval.errors import InputError
-from tofeval.pipeline.corrections import Calibration, TemperatureModel, WobbleTable
+from tofeval.pipeline.corrections import (
+    Calibration,
+    GlobalWobbleTable,
+    TemperatureModel,
+    WobbleTable,
+)
 
 FORMAT = "tofeval.calibration/1"
 
@@ -91,8 +103,13 @@ def _meta_and_arrays(cal: Calibration, path: Path) -> tuple[dict[str, Any], dict
             "n_nodes": int(w.n_nodes),
             "n_steps": None if w.n_steps is None else int(w.n_steps),
             "interpolation": w.interpolation,
+            "kind": "global_offset" if isinstance(w, GlobalWobbleTable) else "per_pixel",
         }
-        arrays["wobble_error_rad"] = np.asarray(w.error_rad, dtype=np.float32)
+        if isinstance(w, GlobalWobbleTable):
+            arrays["wobble_table_rad"] = np.asarray(w.table_rad, dtype=np.float32)
+            arrays["wobble_offset_rad"] = np.asarray(w.offset_rad, dtype=np.float32)
+        else:
+            arrays["wobble_error_rad"] = np.asarray(w.error_rad, dtype=np.float32)
         if w.coverage is not None:
             arrays["wobble_coverage"] = np.asarray(w.coverage, dtype=np.int32)
         shapes.append(w.shape)
@@ -213,6 +230,18 @@ def _number(d: dict, key: str, path: Path, field: str, *, optional: bool = False
     return v
 
 
+def _float_array(arrays, key: str, expected: tuple, what: str, path: Path) -> np.ndarray:
+    _require(key in arrays, path, key, "missing (meta has a wobble entry)")
+    a = arrays[key]
+    _require(
+        a.dtype.kind == "f" and a.shape == expected,
+        path,
+        key,
+        f"shape {a.shape} dtype {a.dtype} is not float {expected} {what} from the meta",
+    )
+    return a
+
+
 def load_calibration(path: str | os.PathLike, /) -> Calibration:
     """Read a calibration file written by :func:`save_calibration`.
 
@@ -281,17 +310,8 @@ def load_calibration(path: str | os.PathLike, /) -> Calibration:
         n_steps = _number(wm, "n_steps", path, "meta.wobble", optional=True)
         interp = wm.get("interpolation", "cubic")
         _require(interp in ("cubic", "linear"), path, "meta.wobble", f"interpolation {interp!r}")
-        key = "wobble_error_rad"
-        _require(key in arrays, path, key, "missing (meta has a wobble entry)")
-        err = arrays[key]
-        expected = (len(freqs), int(n_nodes), *(shape or ()))
-        _require(
-            err.dtype.kind == "f" and err.shape == expected,
-            path,
-            key,
-            f"shape {err.shape} dtype {err.dtype} is not float {expected} "
-            "(n_freq, n_nodes, H, W) from the meta",
-        )
+        kind = wm.get("kind", "per_pixel")
+        _require(kind in ("per_pixel", "global_offset"), path, "meta.wobble", f"kind {kind!r}")
         cov = arrays.get("wobble_coverage")
         if cov is not None:
             _require(
@@ -300,13 +320,23 @@ def load_calibration(path: str | os.PathLike, /) -> Calibration:
                 "wobble_coverage",
                 f"shape {cov.shape} dtype {cov.dtype} is not integer {shape}",
             )
-        wobble = WobbleTable(
-            frequencies_hz=tuple(float(f) for f in freqs),
-            error_rad=err,
-            coverage=cov,
-            n_steps=None if n_steps is None else int(n_steps),
-            interpolation=interp,
-        )
+        common = {
+            "frequencies_hz": tuple(float(f) for f in freqs),
+            "coverage": cov,
+            "n_steps": None if n_steps is None else int(n_steps),
+            "interpolation": interp,
+        }
+        if kind == "per_pixel":
+            err = _float_array(arrays, "wobble_error_rad", (len(freqs), int(n_nodes), *(shape or ())),
+                               "(n_freq, n_nodes, H, W)", path)  # fmt: skip
+            wobble = WobbleTable(error_rad=err, **common)
+        else:
+            table = _float_array(arrays, "wobble_table_rad", (len(freqs), int(n_nodes)),
+                                 "(n_freq, n_nodes)", path)  # fmt: skip
+            offset = _float_array(arrays, "wobble_offset_rad", (len(freqs), *(shape or ())),
+                                  "(n_freq, H, W)", path)  # fmt: skip
+            _require(bool(np.all(np.isfinite(table))), path, "wobble_table_rad", "is not finite")
+            wobble = GlobalWobbleTable(table_rad=table, offset_rad=offset, **common)
     provenance = meta["provenance"]
     _require(isinstance(provenance, dict), path, "meta.provenance", "is not an object")
     return Calibration(temperature=temperature, wobble=wobble, meta=provenance)

@@ -43,7 +43,8 @@ from tofeval.pipeline import (
     wrap_phase,
     wrap_signed,
 )
-from tofeval.pipeline import flood as flood_module
+from tofeval.pipeline import flood_kernel as flood_kernel_module
+from tofeval.pipeline.corrections import GlobalWobbleTable
 from tofeval.pipeline.phasor import _wrap_atan2
 from tofeval.pipeline.unwrap import _search_set, _wrap_counts
 
@@ -112,7 +113,7 @@ def plain_correct(phase, freqs, calibration, temperature_c, rows=None, cols=None
     for k, f in enumerate(freqs):
         p = phase[k]
         if calibration.wobble is not None:
-            tab = np.asarray(calibration.wobble.error_rad[k])
+            tab = _plain_tables(calibration.wobble)[k]
             if rows is None:
                 e = plain_error(tab, p, calibration.wobble.interpolation)
             else:
@@ -126,6 +127,13 @@ def plain_correct(phase, freqs, calibration, temperature_c, rows=None, cols=None
             )
         out[k] = p
     return out
+
+
+def _plain_tables(wobble):
+    """Per-pixel tables ``(n_freq, n_nodes, H, W)``: a global table plus offsets in float64."""
+    if isinstance(wobble, GlobalWobbleTable):
+        return wobble.offset_rad[:, None].astype(np.float64) + wobble.table_rad[:, :, None, None]
+    return np.asarray(wobble.error_rad)
 
 
 def plain_valid(amplitude, residual, radial, saturated, config):
@@ -356,7 +364,12 @@ def test_spot_candidates_and_plateaus_match_the_boolean_image_reference(case):
 # the orchestrators
 
 
-def _calibration(shape, rng, *, interpolation="cubic", per_pixel=False, n_freq=2):
+def _calibration(shape, rng, *, interpolation="cubic", per_pixel=False, n_freq=2, kind="table"):
+    if kind == "global":  # one table per frequency, an offset per pixel and frequency
+        table = 0.04 * np.sin(4 * TWO_PI * np.arange(96) / 96 + np.arange(n_freq)[:, None])
+        wob = GlobalWobbleTable(FREQS[:n_freq], table, 0.1 * rng.standard_normal((n_freq, *shape)),
+                                interpolation=interpolation)  # fmt: skip
+        return Calibration(temperature=TemperatureModel(0.014, 25.0), wobble=wob)
     err = (
         0.04 * np.sin(4 * TWO_PI * np.arange(96) / 96)[None, :, None, None]
         + 0.004 * rng.standard_normal((n_freq, 96, *shape))
@@ -371,7 +384,7 @@ def _calibration(shape, rng, *, interpolation="cubic", per_pixel=False, n_freq=2
 def _distance_tol(calibration, freqs):
     if calibration is None or calibration.wobble is None:
         return 1e-12
-    table_max = float(np.nanmax(np.abs(calibration.wobble.error_rad)))
+    table_max = float(np.nanmax(np.abs(_plain_tables(calibration.wobble))))
     return 1e-12 + 1e-6 * table_max * c / (4 * np.pi * min(freqs))
 
 
@@ -385,6 +398,8 @@ FLOOD_CASES = {
         config=dict(unwrap_combine="weighted", max_unwrap_residual_m=0.03),
     ),
     "no calibration, e = 0": dict(calibration=False, emitter=np.zeros(3)),
+    "global table, float64 NaN": dict(kind="global", dtype=np.float64, nan=True),
+    "global table, linear, one frequency": dict(kind="global", interpolation="linear", n_freq=1),
     "float32, distortion": dict(dtype=np.float32, distortion=(0.05, -0.01, 0.001, 0.0, 0.0)),
 }
 
@@ -431,6 +446,7 @@ def test_process_flood_matches_the_plain_pipeline(case, monkeypatch):
             interpolation=opts.get("interpolation", "cubic"),
             per_pixel=opts.get("per_pixel", False),
             n_freq=n_freq,
+            kind=opts.get("kind", "table"),
         )
     )
     cfg = PipelineConfig(**opts.get("config", {}))
@@ -445,8 +461,10 @@ def test_process_flood_matches_the_plain_pipeline(case, monkeypatch):
         config=cfg,
         full_scale_dn=4095.0,
     )
-    monkeypatch.setattr(flood_module, "_BLOCK_PX", 256)
-    out = process_flood(raw, **kw)
+    # blocks of 256 pixels and parallel chunks of 512: the last of each is partial
+    monkeypatch.setattr(flood_kernel_module, "BLOCK_PX", 256)
+    monkeypatch.setattr(flood_kernel_module, "CHUNK_PX", 512)
+    out = process_flood(raw, **kw, threads=1)
     radial, phase, amplitude, residual, valid = plain_flood(
         raw, k, freqs, e, cal, 41.0, cfg, 4095.0
     )
@@ -455,18 +473,19 @@ def test_process_flood_matches_the_plain_pipeline(case, monkeypatch):
     np.testing.assert_array_equal(out.valid, valid)
     np.testing.assert_allclose(out.radial_m, radial, atol=tol, rtol=0)
     np.testing.assert_allclose(out.xyz, radial[..., None] * k.pixel_rays, atol=tol, rtol=0)
-    phase_tol = 1e-12 if cal is None else 1e-6 * float(np.nanmax(np.abs(cal.wobble.error_rad)))
+    phase_tol = 1e-12 if cal is None else 1e-6 * float(np.nanmax(np.abs(_plain_tables(cal.wobble))))
     # modulo 2 pi: a phase within rounding of 0 may come out just below 2 pi on either side
     assert np.array_equal(np.isnan(out.phase_rad), np.isnan(phase))
     both = np.isfinite(phase)
     assert np.max(np.abs(wrap_signed(out.phase_rad - phase)[both])) <= phase_tol + 1e-12
     np.testing.assert_allclose(out.amplitude_dn, amplitude, rtol=1e-15, atol=0)
     np.testing.assert_allclose(out.unwrap_residual_m, residual, atol=2 * tol, rtol=0)
-    # the block size changes nothing
-    monkeypatch.setattr(flood_module, "_BLOCK_PX", 1 << 15)
-    again = process_flood(raw, **kw)
-    np.testing.assert_array_equal(again.radial_m, out.radial_m)
-    np.testing.assert_array_equal(again.phase_rad, out.phase_rad)
+    # neither the block size nor the threads change anything
+    for block, threads in ((1 << 15, 1), (256, 2)):
+        monkeypatch.setattr(flood_kernel_module, "BLOCK_PX", block)
+        again = process_flood(raw, **kw, threads=threads)
+        for name in ("radial_m", "xyz", "phase_rad", "amplitude_dn", "unwrap_residual_m", "valid"):
+            np.testing.assert_array_equal(getattr(again, name), getattr(out, name))
 
 
 SPOT_CASES = {

@@ -671,6 +671,330 @@ def fit_wobble_table(
 
 
 # --------------------------------------------------------------------------------------------
+# Wobble: one table per frequency and a fixed phase offset per pixel
+
+
+def _periodic_read(
+    padded: NDArray[np.float32], phase: NDArray[np.float64], n_nodes: int, linear: bool
+) -> NDArray[np.float64]:
+    """Float64 periodic read of ONE padded table ``(n_nodes + 4,)`` at phases in ``[0, 2 pi]``."""
+    pos = np.multiply(phase, n_nodes / TWO_PI)
+    cell = np.floor(pos)
+    f = pos - cell
+    j = cell.astype(np.intp)
+    p1 = padded.take(j + 1).astype(np.float64)
+    p2 = padded.take(j + 2).astype(np.float64)
+    if linear:
+        return p1 + f * (p2 - p1)
+    p0 = padded.take(j).astype(np.float64)
+    p3 = padded.take(j + 3).astype(np.float64)
+    return p1 + 0.5 * f * (
+        p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * (3.0 * (p1 - p2) + p3 - p0))
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class GlobalWobbleTable:
+    """Wobble as ONE table per frequency plus a fixed phase offset per pixel and frequency.
+
+    ``e_px(phi_meas) = offset_rad[f, row, col] + g_f(phi_meas)``: the wobble is a function of
+    the phase the pixel's demodulator sees, and pixels differ by a fixed delay (clock tree,
+    row/column drivers: FPPN). If the demodulator sees ``psi = phi_true + delta_px`` and measures
+    ``phi_meas = psi + w(psi)``, then ``phi_meas - phi_true = delta_px + g(phi_meas)`` with
+    ``g(phi_meas) = w(psi)``: one ``g`` for every pixel, exactly. Same interface as
+    :class:`WobbleTable` (``error_at``, ``correct``, ``_error_flat``, ``shape``, ``thin``).
+
+    Parameters
+    ----------
+    frequencies_hz : sequence of float
+        The frequency of each table, in the raw frame's frequency order.
+    table_rad : ndarray of shape (n_freq, n_nodes)
+        ``g`` (rad) at measured phase ``2 pi k / n_nodes`` (stored float32, read-only); its mean
+        over the nodes is the fit's gauge (zero from :func:`fit_global_wobble_table`).
+    offset_rad : ndarray of shape (n_freq, H, W)
+        The pixel's offset (rad, float32, read-only); NaN where a pixel has no calibration.
+    coverage, n_steps, interpolation
+        As :class:`WobbleTable`.
+
+    Examples
+    --------
+    >>> tab = GlobalWobbleTable((100e6,), np.zeros((1, 8)), np.full((1, 2, 3), 0.25))
+    >>> float(tab.error_at(np.full((2, 3), 1.0), 0)[1, 2])
+    0.25
+    """
+
+    frequencies_hz: tuple[float, ...]
+    table_rad: NDArray[np.float32]
+    offset_rad: NDArray[np.float32]
+    coverage: NDArray[np.int32] | None = None
+    n_steps: int | None = None
+    interpolation: Literal["cubic", "linear"] = "cubic"
+
+    def __post_init__(self) -> None:
+        freqs = tuple(float(f) for f in np.atleast_1d(self.frequencies_hz))
+        table = np.array(self.table_rad, dtype=np.float32)
+        offset = np.array(self.offset_rad, dtype=np.float32, order="C")
+        if table.ndim != 2 or table.shape[0] != len(freqs) or table.shape[1] < 4:
+            msg = f"shape {table.shape} is not (n_freq={len(freqs)}, n_nodes >= 4)"
+            raise InputError("wobble", "table_rad", msg)
+        if not np.all(np.isfinite(table)):
+            raise InputError("wobble", "table_rad", "the global table must be finite")
+        if offset.ndim != 3 or offset.shape[0] != len(freqs):
+            msg = f"shape {offset.shape} is not (n_freq={len(freqs)}, H, W)"
+            raise InputError("wobble", "offset_rad", msg)
+        if self.interpolation not in ("cubic", "linear"):
+            raise InputError(
+                "wobble", "interpolation", f"{self.interpolation!r} is not cubic|linear"
+            )
+        n = table.shape[1]
+        padded = np.empty((len(freqs), n + 4), dtype=np.float32)
+        padded[:, 1 : n + 1] = table
+        padded[:, 0] = table[:, n - 1]
+        padded[:, n + 1 :] = table[:, :3]
+        for a in (table, offset, padded):
+            a.setflags(write=False)
+        object.__setattr__(self, "frequencies_hz", freqs)
+        object.__setattr__(self, "table_rad", table)
+        object.__setattr__(self, "offset_rad", offset)
+        object.__setattr__(self, "_padded", padded)
+        object.__setattr__(self, "_offset_flat", offset.reshape(len(freqs), -1))
+        if self.coverage is not None:
+            cov = np.asarray(self.coverage, dtype=np.int32)
+            if cov.shape != offset.shape[1:]:
+                msg = f"shape {cov.shape} is not the table's pixel shape {offset.shape[1:]}"
+                raise InputError("wobble", "coverage", msg)
+            object.__setattr__(self, "coverage", cov)
+
+    def __reduce__(self):
+        fields = (self.frequencies_hz, self.table_rad, self.offset_rad, self.coverage)
+        return (GlobalWobbleTable, (*fields, self.n_steps, self.interpolation))
+
+    @property
+    def n_nodes(self) -> int:
+        return self.table_rad.shape[1]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(H, W)`` of the offsets."""
+        return self.offset_rad.shape[1], self.offset_rad.shape[2]
+
+    @property
+    def thin(self) -> NDArray[np.bool_] | None:
+        """Pixels with fewer finite calibration nodes than the sweep had (None if unknown)."""
+        if self.coverage is None or self.n_steps is None:
+            return None
+        return self.coverage < self.n_steps
+
+    def error_at(
+        self,
+        phase_rad: ArrayLike,
+        freq_index: int,
+        rows: ArrayLike | None = None,
+        cols: ArrayLike | None = None,
+    ) -> NDArray[np.float64]:
+        """``offset + g(phase)`` at the measured phase, as :meth:`WobbleTable.error_at`."""
+        phase = np.asarray(phase_rad, dtype=np.float64)
+        h, w = self.shape
+        if rows is None:
+            if phase.shape != self.shape:
+                msg = f"full-frame phase shape {phase.shape} is not the table's {self.shape}"
+                raise InputError("phase_rad", "shape", msg)
+            offset = self.offset_rad[freq_index]
+        else:
+            r = np.asarray(rows, dtype=np.intp)
+            c = np.asarray(cols, dtype=np.intp)
+            if np.any((r < -h) | (r >= h) | (c < -w) | (c >= w)):
+                raise IndexError(f"pixel indices outside the table's {self.shape}")
+            offset = self.offset_rad[freq_index][r, c]
+            phase = np.broadcast_to(phase, np.broadcast_shapes(phase.shape, offset.shape))
+        finite = np.isfinite(phase)
+        pos = np.where(finite, wrap_phase(phase), 0.0)
+        g = _periodic_read(
+            self._padded[freq_index], pos, self.n_nodes, self.interpolation == "linear"
+        )
+        return np.where(finite, offset + g, np.nan)
+
+    def _error_flat(
+        self,
+        phase_rad: NDArray[np.float64],
+        freq_index: int | None,
+        pixels: slice | NDArray[np.intp],
+    ) -> NDArray[np.float64]:
+        """Error at phases in ``[0, 2 pi]`` (no NaN) of raster pixels ``pixels``; the arguments
+        of :meth:`WobbleTable._error_flat`. Float64 (the offsets and nodes are float32)."""
+        linear = self.interpolation == "linear"
+        if freq_index is not None:
+            g = _periodic_read(self._padded[freq_index], phase_rad, self.n_nodes, linear)
+            return g + self._offset_flat[freq_index][pixels]
+        out = np.empty(np.shape(phase_rad))
+        for k in range(len(out)):
+            out[k] = _periodic_read(self._padded[k], phase_rad[k], self.n_nodes, linear)
+            out[k] += self._offset_flat[k][pixels]
+        return out
+
+    def correct(
+        self,
+        phase_rad: ArrayLike,
+        freq_index: int,
+        rows: ArrayLike | None = None,
+        cols: ArrayLike | None = None,
+    ) -> NDArray[np.float64]:
+        """Corrected phase ``wrap(phi - e(phi))`` in ``[0, 2 pi)``; see :meth:`error_at`."""
+        phase = np.asarray(phase_rad, dtype=np.float64)
+        return wrap_phase(phase - self.error_at(phase, freq_index, rows, cols))
+
+    def per_pixel(self) -> WobbleTable:
+        """The same correction as a per-pixel :class:`WobbleTable` (``offset + g`` at every
+        node; the cubic and the line both reproduce a constant, so reads agree to float32
+        rounding of the sum)."""
+        err = self.offset_rad[:, None, :, :] + self.table_rad[:, :, None, None]
+        return WobbleTable(self.frequencies_hz, err, coverage=self.coverage,
+                           n_steps=self.n_steps, interpolation=self.interpolation)  # fmt: skip
+
+
+def _interp_weights(pos: NDArray[np.float64], n_nodes: int, linear: bool):
+    """Node indices ``(J, M)`` and weights ``(J, M)`` of the periodic read at phases ``pos``:
+    the cubic (J = 4, Catmull-Rom basis) or the line (J = 2); the weights sum to 1."""
+    x = pos * (n_nodes / TWO_PI)
+    cell = np.floor(x)
+    f = x - cell
+    k = cell.astype(np.intp)
+    if linear:
+        return np.stack([k % n_nodes, (k + 1) % n_nodes]), np.stack([1.0 - f, f])
+    f2, f3 = f * f, f * f * f
+    w = np.stack([0.5 * (-f + 2 * f2 - f3), 1.0 + 0.5 * (-5 * f2 + 3 * f3),
+                  0.5 * (f + 4 * f2 - 3 * f3), 0.5 * (f3 - f2)])  # fmt: skip
+    return np.stack([(k + j) % n_nodes for j in (-1, 0, 1, 2)]), w
+
+
+def fit_global_wobble_table(
+    phase_meas_rad: ArrayLike,
+    phase_true_rad: ArrayLike,
+    /,
+    *,
+    frequencies_hz: ArrayLike,
+    n_nodes: int = 96,
+    interpolation: Literal["cubic", "linear"] = "cubic",
+) -> GlobalWobbleTable:
+    """A :class:`GlobalWobbleTable` from a delay sweep: least squares over all pixels' nodes.
+
+    Parameters
+    ----------
+    phase_meas_rad, phase_true_rad : array_like of shape (n_freq, n_steps, H, W)
+        As :func:`fit_wobble_table`; NaN nodes are left out.
+    frequencies_hz : array_like of shape (n_freq,)
+    n_nodes : int, optional
+        Nodes of the global table (it stays in L1 whatever its size: 96 float32 are 400 bytes).
+    interpolation : {'cubic', 'linear'}, optional
+        How the table is read; the fit uses the same basis, so the table read IS the model.
+
+    Returns
+    -------
+    GlobalWobbleTable
+        Offsets NaN where a pixel has no finite node; ``coverage`` as :func:`fit_wobble_table`.
+
+    Notes
+    -----
+    Per frequency, every finite node ``s`` of every pixel ``p`` is one equation
+    ``wrap(meas - true) = o_p + sum_j w_j(meas) g_j``, ``w_j`` the interpolation weights of the
+    table read at the measured phase. The unknowns are the ``P`` offsets and the ``n_nodes``
+    table values; the offsets are eliminated (Schur complement of the normal equations, which
+    are accumulated pixel chunk by pixel chunk, so memory stays bounded), the ``n_nodes`` system
+    is solved with the gauge ``sum_j g_j = 0`` (a constant in ``g`` and in every offset are the
+    same thing: the weights sum to 1), and each offset is its pixel's mean residual.
+
+    Why this averages the calibration noise: each pixel's offset is the mean of its own
+    ``n_steps`` nodes (noise ``sigma / sqrt(n_steps)``), while ``g`` comes from all ``P n_steps``
+    nodes; a per-pixel series of ``2 h + 1`` unknowns keeps ``sigma sqrt((2 h + 1) / n_steps)``.
+    And because the pixels' measured phases differ (offsets, the plane's range across the
+    image), the nodes of all pixels sample ``g`` densely: no 24-node aliasing (see
+    :func:`fit_wobble_table`'s notes), so ``g`` may be fitted in the measured phase directly.
+    The noise of the measured phase (the regressor) biases ``g`` only at second order,
+    ``g'' sigma^2 / 2``. A pixel's errors are centred on their circular mean before the
+    fit, so offsets near +-pi do not wrap between nodes.
+    """
+    meas = np.asarray(phase_meas_rad, dtype=np.float64)
+    true = np.asarray(phase_true_rad, dtype=np.float64)
+    freqs = tuple(float(f) for f in np.atleast_1d(frequencies_hz))
+    if meas.ndim != 4 or meas.shape != true.shape or meas.shape[0] != len(freqs):
+        msg = (
+            f"measured {meas.shape} and true {true.shape} phases must both be "
+            f"(n_freq={len(freqs)}, n_steps, H, W)"
+        )
+        raise InputError("phase_meas_rad", "shape", msg)
+    if n_nodes < 4:
+        raise InputError("fit_global_wobble_table", "n_nodes", f"{n_nodes=} must be >= 4")
+    if interpolation not in ("cubic", "linear"):
+        msg = f"{interpolation!r} is not cubic|linear"
+        raise InputError("fit_global_wobble_table", "interpolation", msg)
+    linear = interpolation == "linear"
+    n_freq, n_steps, h, w = meas.shape
+    n_px = h * w
+    finite = np.isfinite(meas) & np.isfinite(true)
+    coverage = finite.sum(axis=1).min(axis=0).astype(np.int32)
+    tables = np.zeros((n_freq, n_nodes))
+    offsets = np.full((n_freq, n_px), np.nan)
+    chunk = max(64, _CHUNK_PX * 24 // max(n_steps, 1))
+    for f in range(n_freq):
+        pm = meas[f].reshape(n_steps, n_px)
+        er = wrap_signed(meas[f] - true[f]).reshape(n_steps, n_px)
+        ok = finite[f].reshape(n_steps, n_px)
+        count = ok.sum(axis=0).astype(np.float64)
+        with np.errstate(invalid="ignore"):  # centre each pixel on its circular mean
+            centre = np.angle(np.where(ok, np.exp(1j * np.where(ok, er, 0.0)), 0).sum(axis=0))
+            er = np.where(ok, wrap_signed(er - centre) + centre, 0.0)
+        pos = np.where(ok, wrap_phase(np.where(ok, pm, 0.0)), 0.0)
+        normal = np.zeros((n_nodes, n_nodes))  # C - B^T D^-1 B, accumulated
+        rhs = np.zeros(n_nodes)  # b_g - B^T D^-1 b_o
+        sums_e = (er * ok).sum(axis=0)  # b_o per pixel
+        for start in range(0, n_px, chunk):
+            sl = slice(start, min(start + chunk, n_px))
+            m = sl.stop - sl.start
+            idx, wts = _interp_weights(pos[:, sl], n_nodes, linear)  # (J, S, m)
+            wts = wts * ok[None, :, sl]
+            e = er[:, sl]
+            flat_idx = idx.reshape(len(idx), -1)
+            flat_w = wts.reshape(len(wts), -1)
+            for a in range(len(idx)):
+                rhs += np.bincount(flat_idx[a], flat_w[a] * e.reshape(-1), minlength=n_nodes)
+                for b in range(len(idx)):
+                    pair = flat_idx[a] * n_nodes + flat_idx[b]
+                    normal += np.bincount(pair, flat_w[a] * flat_w[b],
+                                          minlength=n_nodes * n_nodes).reshape(n_nodes, n_nodes)
+            px_of = np.broadcast_to(np.arange(m), idx.shape[1:])  # (S, m)
+            bmat = np.zeros((m, n_nodes))
+            for a in range(len(idx)):
+                bmat += np.bincount((px_of * n_nodes + idx[a]).reshape(-1),
+                                    wts[a].reshape(-1), minlength=m * n_nodes).reshape(m, n_nodes)
+            cnt = count[sl]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                scaled = np.where(cnt[:, None] > 0, bmat / cnt[:, None], 0.0)
+            normal -= bmat.T @ scaled
+            rhs -= scaled.T @ sums_e[sl]
+        # gauge: the null vector is the constant (weights sum to 1); add 1 1^T, a tiny ridge
+        # for nodes no measured phase reached
+        ridge = 1e-12 * max(float(np.trace(normal)), 1e-300) / n_nodes
+        g = np.linalg.solve(normal + 1.0 + ridge * np.eye(n_nodes), rhs)
+        g -= g.mean()
+        tables[f] = g
+        for start in range(0, n_px, chunk):
+            sl = slice(start, min(start + chunk, n_px))
+            idx, wts = _interp_weights(pos[:, sl], n_nodes, linear)
+            model = (wts * g[idx]).sum(axis=0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                offsets[f, sl] = np.where(ok[:, sl], er[:, sl] - model, 0.0).sum(axis=0) / count[sl]
+        offsets[f, count == 0] = np.nan
+    return GlobalWobbleTable(
+        frequencies_hz=freqs,
+        table_rad=tables,
+        offset_rad=wrap_signed(offsets).reshape(n_freq, h, w),
+        coverage=coverage,
+        n_steps=n_steps,
+        interpolation=interpolation,
+    )
+
+
+# --------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True, eq=False)
@@ -678,15 +1002,17 @@ class Calibration:
     """What the pipeline corrects with; ``meta`` is provenance (saved in the calibration file)."""
 
     temperature: TemperatureModel | None = None
-    wobble: WobbleTable | None = None
+    wobble: WobbleTable | GlobalWobbleTable | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
 
 __all__ = [
     "Calibration",
+    "GlobalWobbleTable",
     "TemperatureFit",
     "TemperatureModel",
     "WobbleTable",
+    "fit_global_wobble_table",
     "fit_temperature",
     "fit_wobble_table",
     "wrap_signed",

@@ -1,35 +1,27 @@
 """Flood-mode pipeline: every pixel of ONE raw frame to depth (see :mod:`tofeval.pipeline.process`
 for the order of the steps and the validity rules, shared with the spot mode).
 
-Speed (issue 8): every step runs on blocks of ``_BLOCK_PX`` pixels, so that the temporaries stay
-in cache. What remains is memory traffic: each pixel reads one or two cache lines of its wobble
-table per frequency and writes its float64 results.
+Speed (issue 8): one fused numba kernel (:mod:`tofeval.pipeline.flood_kernel`) does every step
+of a pixel in one pass: the raw samples are read once and every result written once, nothing
+else goes through memory except the wobble table. With a per-pixel :class:`WobbleTable` each
+pixel reads one or two cache lines of its own table per frequency (246 MB at 640 x 480 x 2: far
+beyond any cache); a :class:`GlobalWobbleTable` reads one small table (in L1) and one offset per
+pixel and frequency. Rays are computed per pixel when the intrinsics have no distortion.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tofeval.camera import Intrinsics
-from tofeval.pipeline.corrections import Calibration
+from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable
 from tofeval.pipeline.options import PipelineConfig
-from tofeval.pipeline.phasor import _amplitude_from_iq, _wrap_atan2
-from tofeval.pipeline.process import (
-    _DEFAULT_CONFIG,
-    FloodDepth,
-    _bistatic_range_inplace,
-    _check,
-    _correct_phases,
-    _distances,
-    _dot3,
-    _validity,
-)
-
-_BLOCK_PX = 1 << 15  # blocks of this many pixels (temporaries stay in cache)
+from tofeval.pipeline.phasor import SPEED_OF_LIGHT_M_PER_S, TWO_PI
+from tofeval.pipeline.process import _DEFAULT_CONFIG, FloodDepth, _check
+from tofeval.pipeline.unwrap import _pair_distance_table, _pair_table, coprime_ratio
 
 
 def process_flood(
@@ -43,10 +35,13 @@ def process_flood(
     temperature_c: float | None = None,
     config: PipelineConfig = _DEFAULT_CONFIG,
     full_scale_dn: float | None = None,
+    threads: int | None = None,
 ) -> FloodDepth:
     """Flood-mode pipeline on one raw frame: every pixel; parameters as :func:`process_spots`.
 
-    The spot-selection options of ``config`` are not used.
+    The spot-selection options of ``config`` are not used. ``threads``: threads of the kernel,
+    None for ``numba.get_num_threads()`` (set it with ``numba.set_num_threads`` or
+    ``NUMBA_NUM_THREADS``); 1 runs it serially.
 
     Returns
     -------
@@ -58,41 +53,33 @@ def process_flood(
     n_freq, _, h, w = raw.shape
     n_px = h * w
     samples = np.ascontiguousarray(raw).reshape(n_freq, 4, n_px)
-    small_int = raw.dtype.kind in "biu" and raw.dtype.itemsize <= 4  # no NaN, no tiny atan2
-    full_scale = full_scale_dn if config.reject_saturated else None
-    rays = intrinsics.pixel_rays.reshape(n_px, 3)
-    ray_dot_e = _ray_dot_emitter(intrinsics, e)
+    if samples.dtype.kind not in "iuf" or samples.dtype == np.float16:
+        samples = samples.astype(np.float64)  # float16 / bool: through float64 (exact)
     amplitude = np.empty((n_freq, n_px))
     phase = np.empty((n_freq, n_px))
     radial = np.empty(n_px)
     residual = np.empty(n_px)
     valid = np.empty(n_px, dtype=bool)
     xyz = np.empty((n_px, 3))
-    for start in range(0, n_px, _BLOCK_PX):
-        px = slice(start, min(start + _BLOCK_PX, n_px))
-        for k in range(n_freq):
-            i, q = _iq_block(samples[k, :, px], small_int)
-            if small_int:  # exact I^2 + Q^2: OpenCV's fused multiply-add rounds the same
-                amp = cv2.magnitude(i, q).reshape(-1)
-                np.multiply(amp, 0.5, out=amplitude[k, px])
-            else:
-                _amplitude_from_iq(i, q, out=amplitude[k, px])
-            _wrap_atan2(np.arctan2(q, i, out=phase[k, px]), tiny_negative=not small_int)
-        _correct_phases(
-            phase[:, px], freqs, calibration, temperature_c, px, may_be_nan=not small_int
-        )
-        d, residual[px] = _distances(phase[:, px], amplitude[:, px], freqs, config)
-        t = _bistatic_range_inplace(d, None if ray_dot_e is None else ray_dot_e[px], e)
-        saturated = None
-        if full_scale is not None:
-            block = samples[:, :, px]
-            peak = (np.max if small_int else np.fmax.reduce)(block, axis=(0, 1))
-            saturated = peak >= full_scale
-        valid[px] = v = _validity(amplitude[:, px], residual[px], t, saturated, config)
-        t[~v] = np.nan
-        radial[px] = t
-        for j in range(3):  # column by column: a broadcast with an inner axis of 3 is 2.5x slower
-            np.multiply(t, rays[px, j], out=xyz[px, j])
+    args = (
+        samples,
+        *_wobble_args(calibration, n_freq),
+        *_temperature_args(calibration, freqs, temperature_c, n_px),
+        *_unwrap_args(freqs, config),
+        *_geometry_args(intrinsics, e),
+        float(config.amplitude_threshold_dn),
+        np.nan if config.max_unwrap_residual_m is None else float(config.max_unwrap_residual_m),
+        _full_scale(full_scale_dn, config, samples.dtype),
+        amplitude,
+        phase,
+        radial,
+        residual,
+        valid,
+        xyz,
+    )
+    from tofeval.pipeline.flood_kernel import flood_kernel  # numba: imported when first used
+
+    flood_kernel(*args, threads=threads)
     xyz = xyz.reshape(h, w, 3)
     return FloodDepth(
         radial_m=radial.reshape(h, w),
@@ -105,32 +92,79 @@ def process_flood(
     )
 
 
-def _iq_block(s: NDArray, small_int: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``I = S1 - S3``, ``Q = S2 - S4`` in float64 from samples ``(4, M)``."""
-    if small_int and s.dtype.itemsize <= 2:  # OpenCV converts 8/16-bit integers 2x faster
-        i = cv2.subtract(s[0], s[2], dtype=cv2.CV_64F).reshape(-1)
-        q = cv2.subtract(s[1], s[3], dtype=cv2.CV_64F).reshape(-1)
-        return i, q
-    return np.subtract(s[0], s[2], dtype=np.float64), np.subtract(s[1], s[3], dtype=np.float64)
+_NO_F32 = np.zeros((1, 1), dtype=np.float32)
+_NO_F64 = np.zeros(1)
+_NO_RAYS = np.zeros((1, 3))
+_NO_OFFSETS = np.zeros((2, 1))
 
 
-_RAY_DOT_CACHE: dict[tuple[int, tuple[float, float, float]], tuple[Intrinsics, NDArray]] = {}
+def _wobble_args(calibration: Calibration | None, n_freq: int) -> tuple:
+    """``wob_kind, wob_table, wob_stride, wob_nodes, wob_linear, wob_offset`` of the kernel."""
+    wob = None if calibration is None else calibration.wobble
+    if wob is None:
+        return 0, _NO_F32, 0, 4, False, _NO_F32
+    linear = wob.interpolation == "linear"
+    if isinstance(wob, GlobalWobbleTable):
+        return 2, wob._padded, 0, wob.n_nodes, linear, wob._offset_flat
+    return 1, wob._padded, wob.n_nodes + 4, wob.n_nodes, linear, _NO_F32
 
 
-def _ray_dot_emitter(intrinsics: Intrinsics, e: NDArray) -> NDArray[np.float64] | None:
-    """``ray . e`` of every pixel (raster order), cached per intrinsics and emitter; None if 0."""
-    if float(e @ e) == 0.0:
-        return None
-    key = (id(intrinsics), tuple(float(x) for x in e))
-    hit = _RAY_DOT_CACHE.get(key)
-    if hit is not None and hit[0] is intrinsics:
-        return hit[1]
-    value = _dot3(intrinsics.pixel_rays, e).reshape(-1)
-    value.setflags(write=False)
-    if len(_RAY_DOT_CACHE) >= 8:
-        _RAY_DOT_CACHE.pop(next(iter(_RAY_DOT_CACHE)))
-    _RAY_DOT_CACHE[key] = (intrinsics, value)
-    return value
+def _temperature_args(calibration, freqs, temperature_c, n_px: int) -> tuple:
+    """``temp_kind, temp_off, temp_k, temp_dt, four_pi_f`` of the kernel (the operations of
+    :meth:`TemperatureModel._phase_offset_flat`)."""
+    four_pi_f = np.array([4.0 * np.pi * f for f in freqs])
+    model = None if calibration is None else calibration.temperature
+    if model is None:
+        return 0, _NO_F64, _NO_F64, 0.0, four_pi_f
+    k = model.k_t_m_per_c
+    dt = float(temperature_c) - model.t_ref_c
+    if np.ndim(k) == 2:
+        return 2, _NO_F64, np.ascontiguousarray(k, dtype=np.float64).reshape(n_px), dt, four_pi_f
+    off = np.array([model._phase_offset_flat(f, temperature_c, slice(None)) for f in freqs])
+    return 1, off, _NO_F64, dt, four_pi_f
+
+
+def _unwrap_args(freqs, config: PipelineConfig) -> tuple:
+    """``one_freq_scale, n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq``."""
+    if len(freqs) == 1:
+        return (SPEED_OF_LIGHT_M_PER_S / (4.0 * np.pi * freqs[0]), 1, 1, 0, _NO_OFFSETS,
+                0.0, 0.0, 0, 0.0, 0.0)  # fmt: skip
+    f1, f2 = freqs
+    n1, n2 = coprime_ratio(f1, f2)
+    r1 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f1)
+    r2 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f2)
+    c_min = _pair_table(n1, n2)[0]
+    offsets = np.stack(_pair_distance_table(n1, n2, r1, r2))
+    if config.unwrap_combine == "high":
+        combine = 0 if f1 >= f2 else 1
+    else:
+        combine = 2
+    return (0.0, n1, n2, c_min, offsets, r1 / TWO_PI, r2 / TWO_PI, combine, f1**2, f2**2)
+
+
+def _geometry_args(intrinsics: Intrinsics, e: NDArray) -> tuple:
+    """``e0, e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx, cy, width`` of the kernel: rays
+    computed per pixel without distortion (the formula of ``Intrinsics.rays_at``), else read."""
+    ee = float(e @ e)
+    if intrinsics.has_distortion:
+        rays_kind, rays = 1, intrinsics.pixel_rays.reshape(-1, 3)
+    else:
+        rays_kind, rays = 0, _NO_RAYS
+    k = intrinsics
+    return (float(e[0]), float(e[1]), float(e[2]), ee, ee != 0.0, rays_kind, rays,
+            float(k.fx), float(k.fy), float(k.cx), float(k.cy), int(k.width))  # fmt: skip
+
+
+def _full_scale(full_scale_dn: float | None, config: PipelineConfig, dtype: np.dtype) -> float:
+    """The saturation level as the kernel compares it (NaN: no test). Float samples compare
+    with the level rounded to their dtype, as numpy does with a Python float."""
+    if full_scale_dn is None or not config.reject_saturated:
+        return np.nan
+    if dtype.kind == "f":
+        return float(dtype.type(full_scale_dn))
+    return float(full_scale_dn)
+
+
 
 
 __all__ = ["process_flood"]
