@@ -467,6 +467,10 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         ``ray_z`` (unit ray of the point), ``frequency_hz``, ``frequency_index``, ``phase_rad``
         (measured wrapped phase of this frequency), ``amplitude_dn`` (of this frequency),
         ``depth_step_m`` (largest ideal distance step to a neighbouring pixel: depth edges),
+        spot sets only: ``global_re``, ``global_im`` (the light between the spots, per pixel,
+        times the pixels the spot phasor sums, over the spot's own phasor:
+        ``tofeval.separation.Separation.global_ratio``; NaN where too few pixels lie between
+        spots; the ``multipath`` signature reads it),
         ``neighbour_phasor_re``, ``neighbour_phasor_im`` (ideal phasor of the 8 neighbouring
         pixels over the point's own, this frequency: depth edges), ``halo<k>_re``,
         ``halo<k>_im`` for k = 0..3 (the frame's measured I + iQ image blurred by a Gaussian of
@@ -495,6 +499,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     from tofeval.device import Device
     from tofeval.pipeline.options import PipelineConfig
     from tofeval.processing import process_frame
+    from tofeval.separation import separate
 
     mset = open_set(source)
     cam = mset.camera
@@ -586,6 +591,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         nb_step = step_map[rows_i, cols_i]
         nb_z = nb_phasor[:, rows_i, cols_i]
         ring_at, halo_at = _halo_at(raw_full, rows_i, cols_i, halo_sigmas)
+        if spots:  # the between-spot (global) light over each spot's own phasor
+            rho = separate(raw_full, rows_i, cols_i, mode=config.spot_phasor).global_ratio
         halo_weights = tuple(wk for _, wk, _ in halo_at)
         # unwrap each frequency next to the model shifted by the capture's median bias as the
         # pipeline measured it (its own multi-frequency unwrapping): large global offsets
@@ -624,6 +631,9 @@ def points_table(source: Any, /, *, pipeline: Any = None,
             add("depth_step_m", nb_step)
             add("neighbour_phasor_re", nb_z[j].real)
             add("neighbour_phasor_im", nb_z[j].imag)
+            if spots:
+                add("global_re", rho[j].real)
+                add("global_im", rho[j].imag)
             # the halo of the frame's own light at several widths, over the point's phasor:
             # its amplitude (noise averaged down) and the phase of its 8 neighbours' light
             # (which shares every smooth bias of the point, not its noise: the point's own

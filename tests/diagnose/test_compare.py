@@ -145,3 +145,35 @@ def test_nan_free_fit_on_a_degenerate_model(tmp_path):
     assert np.all(np.isfinite(fit.residual_m))
     assert np.isfinite(fit.chi2_per_dof)
     assert design(0).n_conditions == 12
+
+
+def test_spot_points_carry_the_global_light_between_the_spots(tmp_path):
+    """A uniform background phasor G added to every pixel of a noise-free spot set shows up in
+    ``global_re/global_im`` as exactly G over the spot's own phasor (the plane estimator is exact
+    on a uniform background; the spots' own tails are what the set without G reports)."""
+    from tofeval.measurements import write_set
+
+    clean = simulate_set(SetConfig(model=model("spots", []), design=design(n_conditions=3,
+                                                                          repeats=1)),
+                         tmp_path / "clean")
+    g = 150.0 * np.exp(1j * 2.1)  # I + iQ of the added light per pixel, DN
+    theta = np.deg2rad([0.0, 90.0, 180.0, 270.0])
+    add = (np.abs(g) / 2) * np.cos(np.angle(g) - theta)  # S_k += |g|/2 cos(psi - theta_k)
+    frames = [clean.frame(i).astype(np.float64) + add[None, :, None, None]
+              for i in range(len(clean))]
+    lit = write_set(tmp_path / "lit", clean.camera, clean.captures, frames)
+    keys = ["capture_index", "frequency_index", "row", "col"]
+    a, b = points_table(clean), points_table(lit)
+    assert {"global_re", "global_im"} <= set(b.columns)
+    both = a.merge(b, on=keys, suffixes=("_0", "_g"))
+    assert len(both) > 0.9 * len(a)
+    z0 = 2 * both["amplitude_dn_0"] * np.exp(1j * both["phase_rad_0"])
+    zg = 2 * both["amplitude_dn_g"] * np.exp(1j * both["phase_rad_g"])
+    rho0 = both["global_re_0"] + 1j * both["global_im_0"]
+    rho = both["global_re_g"] + 1j * both["global_im_g"]
+    ok = np.isfinite(rho) & np.isfinite(rho0)
+    assert ok.mean() > 0.9
+    # (G + tails) / Z_g, with the tails the clean set's rho0 * Z0
+    err = (rho - (g + rho0 * z0) / zg)[ok]
+    assert np.max(np.abs(err)) < 1e-6 * np.max(np.abs(g / zg[ok]))
+    assert np.median(np.abs(g / zg[ok])) > 0.01  # the added light is not negligible
