@@ -41,32 +41,62 @@ def compare_spots(fast, ref) -> dict[str, float]:
 
 
 def stage_times(inp, repeats: int) -> dict[str, float]:
-    """Median ms of the pipeline's stages, called one by one through the public functions."""
-    from tofeval.pipeline.phasor import amplitude_image
-    from tofeval.pipeline.spots import select_spots
+    """Median ms of the pipeline's stages (one thread), called one by one; ``opencv_*``: the
+    whole-frame OpenCV path that the spot kernel replaces (still used for a frame it does not
+    reproduce bit for bit)."""
+    from tofeval.pipeline import process as P
+    from tofeval.pipeline.phasor import _wrap_atan2, amplitude_image
+    from tofeval.pipeline.spot_kernel import peak_phasors, spot_candidates
+    from tofeval.pipeline.spots import _spots_from_candidates, select_spots
 
     cfg = inp.config
     raw = inp.raw
-    hi = int(np.argmax(inp.frequencies_hz))
-    amp = amplitude_image(raw[hi])
-    spots = select_spots(amp, sigma_px=cfg.gaussian_sigma_px,
-                         threshold_dn=cfg.amplitude_threshold_dn,
-                         window_px=cfg.max_filter_window_px, border_px=cfg.border_px,
-                         subpixel=cfg.subpixel, centroid_radius_px=cfg.centroid_radius_px)
+    freqs = tuple(inp.frequencies_hz)
+    hi = int(np.argmax(freqs))
+    e = np.asarray(inp.emitter_offset_m, dtype=np.float64)
+    find = dict(sigma_px=cfg.gaussian_sigma_px, threshold_dn=cfg.amplitude_threshold_dn,
+                window_px=cfg.max_filter_window_px)
+    rest = dict(border_px=cfg.border_px, subpixel=cfg.subpixel,
+                centroid_radius_px=cfg.centroid_radius_px)
+    amp, cand, touch = spot_candidates(raw, (hi,), **find, threads=1)
+    spots = _spots_from_candidates(amp, cand, None, touch=touch, **rest)
+    flat = spots.rows * raw.shape[-1] + spots.cols
+    i, q, peak_amp, sat = peak_phasors(raw, flat, full_scale_dn=inp.full_scale_dn)
+    phase0 = _wrap_atan2(np.arctan2(q, i))
+
+    def corrections():
+        return P._correct_phases(_wrap_atan2(np.arctan2(q, i)), freqs, inp.calibration,
+                                 inp.temperature_c, flat)
+
+    phase = corrections()
+    d, residual = P._distances(phase, peak_amp, freqs, cfg)
+
+    def points():
+        rays = P._rays(inp.intrinsics, spots.u, spots.v)
+        radial = P._bistatic_range_inplace(d.copy(), P._dot3(rays, e), e)
+        valid = P._validity(peak_amp, residual, radial, sat, cfg)
+        return radial[:, None] * rays, valid
+
+    a_cv = amplitude_image(raw[hi])
     fns = {
         "copy": lambda: np.copy(raw),
-        "amplitude_image": lambda: amplitude_image(raw[hi]),
-        "select_spots": lambda: select_spots(
-            amp, sigma_px=cfg.gaussian_sigma_px, threshold_dn=cfg.amplitude_threshold_dn,
-            window_px=cfg.max_filter_window_px, border_px=cfg.border_px, subpixel=cfg.subpixel,
-            centroid_radius_px=cfg.centroid_radius_px),
-        "spot_rays": lambda: inp.intrinsics.rays_at(spots.u, spots.v),
+        "spot_kernel": lambda: spot_candidates(raw, (hi,), **find, threads=1),
+        "plateaus_subpixel": lambda: _spots_from_candidates(amp, cand, None, touch=touch,
+                                                            **rest),
+        "peak_phasors": lambda: peak_phasors(raw, flat, full_scale_dn=inp.full_scale_dn),
+        "atan2_corrections": corrections,
+        "unwrap": lambda: P._distances(phase0.copy(), peak_amp, freqs, cfg),
+        "rays_range_points": points,
+        "opencv_amplitude_image": lambda: amplitude_image(raw[hi]),
+        "opencv_select_spots": lambda: select_spots(a_cv, **find, **rest),
     }
     t = interleaved(fns, base="copy", repeats=repeats)
     return {f"stage_{k}_ms": t.ms(k) for k in fns if k != "copy"}
 
 
 def run(*, smoke: bool = False) -> Result:
+    import cv2
+
     from tofeval.pipeline.process import process_spots
 
     width, height = (160, 120) if smoke else (640, 480)
@@ -96,10 +126,13 @@ def run(*, smoke: bool = False) -> Result:
         res.metrics["radial_error_abs_p95_m"] = float(
             np.percentile(np.abs(err[fast_out.valid]), 95))
 
+    def fast():  # the spot kernel's threads follow the timing loop's (OpenCV) thread count
+        return process_spots(inp.raw, **kw, threads=cv2.getNumThreads())
+
     res.metrics.update(pipeline_timings(
-        inp.raw, lambda: process_spots(inp.raw, **kw),
+        inp.raw, fast,
         lambda: reference_pipeline.process_spots(inp.raw, **kw),
         repeats=repeats, ref_repeats=ref_repeats, stages=lambda: stage_times(inp, repeats)))
     res.notes.append(f"raw input {inp.raw.dtype} {inp.raw.shape}, {inp.raw.nbytes / 1e6:.1f} MB; "
-                     "OpenCV threads 1 and 2 (numpy is single-threaded)")
+                     "threads 1 and 2: OpenCV's and the spot kernel's bands (numpy is single-threaded)")
     return res

@@ -16,6 +16,7 @@ import pytest
 
 import tofeval.pipeline.process as process_module
 from tofeval.camera import Intrinsics
+from tofeval.errors import InputError
 from tofeval.pipeline import PipelineConfig, amplitude_image, process_spots
 from tofeval.pipeline.spot_kernel import blur_kernel, peak_phasors, spot_candidates
 from tofeval.pipeline.spots import _candidates_touch
@@ -111,6 +112,29 @@ def test_spot_images_with_plateaus_and_touching_candidates():
             assert touch  # the flat tops are candidates side by side
 
 
+@pytest.mark.parametrize("threads", [2, 3])
+def test_bands_of_rows_give_the_same_candidates(threads):
+    """Threads split the rows into bands; plateaus that straddle a band edge still touch."""
+    rng = np.random.default_rng(threads)
+    h, w = 100, 37
+    raw = random_frame(rng, (h, w), np.float32, ties=True)
+    edges = np.linspace(0, h, threads + 1).astype(int)[1:-1]
+    for t in edges:  # a flat top across each band edge
+        top = (slice(None), slice(None), slice(t - 1, t + 1), slice(10, 12))
+        raw[top] = np.array([3000.0, 100.0, 0.0, 100.0])[:, None, None]  # A = 1500
+    for sigma, window in ((0.0, 3), (1.0, 3), (1.5, 5)):
+        opts = dict(sigma_px=sigma, threshold_dn=150.0, window_px=window)
+        one = spot_candidates(raw, (0, 1), **opts, threads=1)
+        many = spot_candidates(raw, (0, 1), **opts, threads=threads)
+        np.testing.assert_array_equal(many[0], one[0])
+        np.testing.assert_array_equal(many[1], one[1])
+        assert many[2] == one[2]
+        want_a, want_mask = opencv_candidates(raw, (0, 1), **opts)
+        np.testing.assert_array_equal(many[1], np.flatnonzero(want_mask))
+        if sigma == 0.0:
+            assert many[2] and all(want_mask[t - 1 : t + 1, 10:12].all() for t in edges)
+
+
 def test_short_gaussians_and_other_dtypes_keep_the_opencv_path():
     assert blur_kernel(0.5) is None and blur_kernel(0.56) is None  # 5 taps: OpenCV's small filter
     assert len(blur_kernel(0.6)) == 7 and len(blur_kernel(1.0)) == 9 and len(blur_kernel(0.0)) == 1
@@ -185,9 +209,19 @@ def test_process_spots_with_and_without_the_kernels_are_identical(case, dtype, m
         full_scale_dn=4095.0,
     )
     fast = process_spots(raw, **kw)
+    two = process_spots(raw, **kw, threads=2)
+    for name in ("row", "col", "u", "v", "xyz", "valid"):
+        np.testing.assert_array_equal(getattr(two, name), getattr(fast, name), err_msg=name)
     monkeypatch.setattr(process_module, "spot_candidates", lambda *a, **o: None)
     monkeypatch.setattr(process_module, "peak_phasors", lambda *a, **o: None)
     plain = process_spots(raw, **kw)
     assert len(fast) > 50 and fast.valid.sum() > 30 and (~fast.valid).sum() > 0
     for name in ("row", "col", "u", "v", "xyz", "radial_m", "amplitude_dn", "phase_rad", "valid"):
         np.testing.assert_array_equal(getattr(fast, name), getattr(plain, name), err_msg=name)
+
+
+@pytest.mark.parametrize("threads", [0, -1, 1.5, True, "2"])
+def test_process_spots_refuses_a_bad_thread_count(threads):
+    k = Intrinsics(8, 6, 5.0, 5.0, 3.5, 2.5, (0.0, 0.0, 0.0, 0.0, 0.0))
+    with pytest.raises(InputError, match="threads"):
+        process_spots(np.zeros((1, 4, 6, 8)), intrinsics=k, frequencies_hz=[1e8], threads=threads)

@@ -290,6 +290,7 @@ def process_spots(
     temperature_c: float | None = None,
     config: PipelineConfig = _DEFAULT_CONFIG,
     full_scale_dn: float | None = None,
+    threads: int = 1,
 ) -> SpotCloud:
     """Spot-mode pipeline (the paper's multi-point projector) on one raw frame.
 
@@ -309,6 +310,12 @@ def process_spots(
     config : PipelineConfig, optional
     full_scale_dn : float, optional
         ADC full scale for the saturation test; None skips it.
+    threads : int, optional
+        Threads of the spot-finding kernel (bands of rows, ``numba.prange``); the default 1
+        runs in the calling thread. More pays on an idle machine only: at 640 x 480 two bands
+        took 0.73x the time of one at best, but their median was several times one band's on a
+        machine loaded to 5 runnable processes per 2 cores (a band waits for a descheduled
+        thread), and a runner's worker processes already fill the cores.
 
     Returns
     -------
@@ -323,11 +330,13 @@ def process_spots(
     raw, freqs, e = _check(
         raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c
     )
+    if isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1:
+        raise InputError("threads", None, f"{threads!r} is not a positive integer")
     if config.spot_amplitude == "highest_frequency":
         spot_freqs = (int(np.argmax(freqs)),)
     else:
         spot_freqs = tuple(range(len(freqs)))
-    spots = _find_spots(raw, spot_freqs, config)
+    spots = _find_spots(raw, spot_freqs, config, threads)
     rows, cols = spots.rows, spots.cols
     n_freq, _, h, w = raw.shape
     flat = rows * w + cols
@@ -371,7 +380,9 @@ def process_spots(
     )
 
 
-def _find_spots(raw: np.ndarray, spot_freqs: tuple[int, ...], config: PipelineConfig) -> Spots:
+def _find_spots(
+    raw: np.ndarray, spot_freqs: tuple[int, ...], config: PipelineConfig, threads: int
+) -> Spots:
     """Spots on the sum of the amplitude images of ``spot_freqs``: the one-pass kernel of
     :mod:`tofeval.pipeline.spot_kernel` where it reproduces the OpenCV path bit for bit, else
     ``amplitude_image`` and ``_select_spots``."""
@@ -386,6 +397,7 @@ def _find_spots(raw: np.ndarray, spot_freqs: tuple[int, ...], config: PipelineCo
         sigma_px=config.gaussian_sigma_px,
         threshold_dn=config.amplitude_threshold_dn,
         window_px=config.max_filter_window_px,
+        threads=threads,
     )
     if found is not None:
         amp_img, flat, touch = found

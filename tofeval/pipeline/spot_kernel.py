@@ -27,6 +27,8 @@ single row or column) and sigmas in ``tests/pipeline/test_spot_kernel.py``.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import cv2
 import numpy as np
 from numba import njit, types
@@ -196,9 +198,20 @@ def _append_flags(flag, prev, base, candidates, n):
     return n, touch
 
 
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _pool(n_threads: int) -> ThreadPoolExecutor:
+    """A lazily created pool of ``n_threads`` threads, kept for the next frames."""
+    if n_threads not in _POOLS:
+        _POOLS[n_threads] = ThreadPoolExecutor(n_threads, thread_name_prefix="tofeval-spots")
+    return _POOLS[n_threads]
+
+
 @njit(cache=True, nogil=True)
-def spot_candidates_kernel(raw, freq_index, taps, threshold, window, amplitude, candidates):
-    """Amplitude image and spot candidates of a raw frame (see the module docstring).
+def _candidate_rows(raw, freq_index, taps, threshold, window, amplitude, candidates, t0, t1):
+    """Amplitude rows ``t0 .. t1 - 1`` of a raw frame and the spot candidates in them (see the
+    module docstring), reading the raw rows that their filters reach.
 
     Parameters
     ----------
@@ -212,22 +225,26 @@ def spot_candidates_kernel(raw, freq_index, taps, threshold, window, amplitude, 
     window : int
         Odd side of the maximum filter.
     amplitude : ndarray of float32, shape (H, W)
-        Output: the amplitude image (non-finite values as 0).
-    candidates : ndarray of int64, shape (H * W,)
+        Output, rows ``t0 .. t1 - 1``: the amplitude image (non-finite values as 0).
+    candidates : ndarray of int64, shape (>= (t1 - t0) * W,)
         Output: raster indices of the candidates, ascending, in ``candidates[:n]``.
+    t0, t1 : int
+        Rows of this band.
 
     Returns
     -------
     n : int
         Number of candidates.
     touch : bool
-        Whether two candidates are 8-neighbours (plateaus to merge).
+        Whether two candidates are 8-neighbours (plateaus to merge); row ``t0``'s are tested
+        against row ``t0 - 1`` too.
     """
     h, w = amplitude.shape
     n_taps = taps.shape[0]
     kh = n_taps // 2
     hw = window // 2
     padded = np.empty(w + 2 * kh, dtype=np.float32)
+    halo = np.empty(w, dtype=np.float32)  # amplitude rows outside t0 .. t1 - 1
     smooth = np.empty((n_taps, w), dtype=np.float32)  # row-filtered rows, ring: row % n_taps
     filt = np.empty((window, w), dtype=np.float32)  # filtered rows, ring: row % window
     smooth_row = np.empty(n_taps, dtype=np.int64)
@@ -239,13 +256,14 @@ def spot_candidates_kernel(raw, freq_index, taps, threshold, window, amplitude, 
     flags = np.zeros((2, 8 * ((w + 2 + 7) // 8)), dtype=np.uint8)
     n = 0
     touch = False
-    next_amp = 0  # next raw row to read
-    next_filt = 0  # next row to filter
-    for t in range(h):
+    first = max(t0 - 1, 0)  # first row tested (flags only, before t0)
+    next_filt = max(first - hw, 0)  # next row to filter
+    next_amp = max(next_filt - kh, 0)  # next raw row to read
+    for t in range(first, t1):
         while next_filt <= min(t + hw, h - 1):
             while next_amp <= min(next_filt + kh, h - 1):
                 r = next_amp
-                row = amplitude[r]
+                row = amplitude[r] if t0 <= r < t1 else halo
                 for j in range(freq_index.shape[0]):
                     k = freq_index[j]
                     _amplitude_row(raw[k, 0, r], raw[k, 1, r], raw[k, 2, r], raw[k, 3, r], row, j > 0)
@@ -270,14 +288,16 @@ def spot_candidates_kernel(raw, freq_index, taps, threshold, window, amplitude, 
                 n_rows += 1
         flag, prev = flags[t % 2], flags[(t + 1) % 2]
         if _window_flags(filt, filt_row, n_rows, padded_max, window_max, threshold, flag):
-            n, touch_row = _append_flags(flag, prev, t * w, candidates, n)
-            touch |= touch_row
+            if t >= t0:
+                n, touch_row = _append_flags(flag, prev, t * w, candidates, n)
+                touch |= touch_row
     return n, touch
 
 
 def spot_candidates(
     raw: np.ndarray, freq_index: tuple[int, ...], /, *, sigma_px: float, threshold_dn: float,
     window_px: int,
+    threads: int = 1,
 ) -> tuple[np.ndarray, np.ndarray, bool] | None:
     """Amplitude image and spot candidates of ``raw`` as ``_select_spots`` finds them.
 
@@ -289,6 +309,9 @@ def spot_candidates(
         Frequencies whose amplitude images are summed (one: that frequency's).
     sigma_px, threshold_dn, window_px
         As in :func:`tofeval.pipeline.spots.select_spots`.
+    threads : int, optional
+        Bands of rows run in parallel (at most one per 32 rows): the calling thread and
+        ``threads - 1`` pool threads.
 
     Returns
     -------
@@ -304,13 +327,29 @@ def spot_candidates(
     if taps is None or raw.dtype not in EXACT_DTYPES or not raw.flags.c_contiguous:
         return None
     h, w = raw.shape[-2:]
+    n_bands = max(1, min(int(threads), h // 32))  # bands of at least 32 rows
+    bands = np.linspace(0, h, n_bands + 1).astype(np.int64)
     amplitude = np.empty((h, w), dtype=np.float32)
     candidates = np.empty(h * w, dtype=np.intp)
-    n, touch = spot_candidates_kernel(
-        raw, np.asarray(freq_index, dtype=np.int64), taps, np.float32(threshold_dn),
-        window_px | 1, amplitude, candidates,
+    args = (raw, np.asarray(freq_index, dtype=np.int64), taps, np.float32(threshold_dn),
+            window_px | 1, amplitude)
+    if n_bands == 1:
+        n, touch = _candidate_rows(*args, candidates, 0, h)
+        return amplitude, candidates[:n], bool(touch)
+    # band b writes its amplitude rows and its candidates from candidates[bands[b] * w] on;
+    # the kernel releases the GIL, so the bands run in parallel in a small thread pool
+    def band(b):
+        t0, t1 = int(bands[b]), int(bands[b + 1])
+        return _candidate_rows(*args, candidates[t0 * w :], t0, t1)
+
+    others = [_pool(n_bands - 1).submit(band, b) for b in range(1, n_bands)]
+    results = [band(0), *(f.result() for f in others)]
+    count = [n for n, _ in results]
+    touch = any(t for _, t in results)
+    flat = np.concatenate(
+        [candidates[t0 * w : t0 * w + n] for t0, n in zip(bands[:-1], count, strict=True)]
     )
-    return amplitude, candidates[:n], bool(touch)
+    return amplitude, flat, bool(touch)
 
 
 @njit(cache=True, nogil=True)
