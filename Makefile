@@ -16,7 +16,10 @@ $(BIN)/.installed: pyproject.toml
 	$(BIN)/pip install -q -e '.[test]'
 	touch $@
 
+# numba compiles the kernels on first use and caches them on disk: compile them once here, not
+# inside the first run (or in every parallel worker of it). A few seconds once they are cached.
 setup: $(BIN)/.installed
+	$(BIN)/python -m tofeval.warmup
 
 # Debian's Chromium, for the test that opens report.html in a real headless browser.
 browser:
