@@ -199,11 +199,43 @@ def process_spots(raw, *, intrinsics, frequencies_hz, emitter_offset_m, calibrat
     return ReferenceSpots(rows, cols, u, v, radial[:, None] * rays, radial, valid)
 
 
+def correct_all_global(phase: np.ndarray, freqs, calibration, temperature_c) -> np.ndarray:
+    """:func:`correct_all` for a ``GlobalWobbleTable``: each pixel's error is its offset plus the
+    one table of its frequency, read at the measured phase."""
+    w = calibration.wobble
+    out = np.empty_like(phase)
+    for k, f in enumerate(freqs):
+        p = phase[k]
+        g = w.table_rad[k].astype(np.float64)[:, None, None]  # (n_nodes, 1, 1): every pixel
+        err = w.offset_rad[k].astype(np.float64) + wobble_error_all(g, p, w.interpolation)
+        p = np.mod(p - err, TWO_PI)
+        if calibration.temperature is not None:
+            t = calibration.temperature
+            drift = np.asarray(t.k_t_m_per_c) * (temperature_c - t.t_ref_c)
+            p = np.mod(p - 4 * np.pi * f * drift / SPEED_OF_LIGHT, TWO_PI)
+        out[k] = p
+    return out
+
+
+def flood_distances_all(raw, freqs, calibration, temperature_c):
+    """:func:`distances_all` with either kind of wobble table (per pixel, or global + offsets)."""
+    if calibration is None or not hasattr(calibration.wobble, "table_rad"):
+        return distances_all(raw, freqs, calibration, temperature_c)
+    phase, amp = demodulate_all(raw)
+    phase = correct_all_global(phase, freqs, calibration, temperature_c)
+    if len(freqs) == 2:
+        dist, resid = unwrap_all(phase[0], phase[1], freqs[0], freqs[1])
+    else:
+        dist = SPEED_OF_LIGHT * phase[0] / (4 * np.pi * freqs[0])
+        resid = np.full(dist.shape, np.nan)
+    return amp, dist, resid
+
+
 def process_flood(raw, *, intrinsics, frequencies_hz, emitter_offset_m, calibration,
                   temperature_c, config, full_scale_dn):
     """Flood mode, plainly: ``(radial_m (H, W) NaN where invalid, valid)``."""
     freqs = [float(f) for f in frequencies_hz]
-    amp, dist, resid = distances_all(raw, freqs, calibration, temperature_c)
+    amp, dist, resid = flood_distances_all(raw, freqs, calibration, temperature_c)
     rays = intrinsics.pixel_rays
     radial = bistatic(2.0 * dist, rays, emitter_offset_m)
     valid = np.all(amp >= config.amplitude_threshold_dn, axis=0)

@@ -253,3 +253,25 @@ def test_compact_model_corrects_a_simulated_sweep_as_well_as_the_per_pixel_one(s
     assert np.all(r_gl < 1.2 * noise_m / np.sqrt(n_nodes))
     assert np.all(np.abs(r_pp / (noise_m * np.sqrt(17 / n_nodes)) - 1) < 0.25)
     assert np.all(r_gl < 0.35 * r_pp)
+
+
+def test_spot_pipeline_with_global_table_equals_its_per_pixel_table():
+    from pipeline_synth import gaussian_blobs, lattice_centres, raw_from_phase
+
+    from tofeval.camera import Intrinsics
+    from tofeval.pipeline import process_spots
+
+    rng = np.random.default_rng(7)
+    h, w = 36, 48
+    meas, true, _ = _synthetic_sweep((h, w), rng)
+    tab = fit_global_wobble_table(meas, true, frequencies_hz=FREQS)
+    k = Intrinsics(w, h, 40.0, 40.0, (w - 1) / 2, (h - 1) / 2, (0.0,) * 5)
+    img, _ = gaussian_blobs((h, w), lattice_centres((h, w), 6, 3, rng), 1.0, 300.0, radius_px=4)
+    raw = raw_from_phase(rng.uniform(0, TWO_PI, (2, h, w)), img, 100.0)
+    kw = dict(intrinsics=k, frequencies_hz=FREQS)
+    a = process_spots(raw, calibration=Calibration(wobble=tab), **kw)
+    b = process_spots(raw, calibration=Calibration(wobble=tab.per_pixel()), **kw)
+    assert len(a) == len(b) > 30
+    np.testing.assert_array_equal(a.row, b.row)
+    # float32 rounding of offset + node in the per-pixel copy: 2e-7 rad
+    assert np.max(np.abs(wrap_signed(a.phase_rad - b.phase_rad))) < 2e-7

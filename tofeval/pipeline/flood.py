@@ -2,8 +2,8 @@
 for the order of the steps and the validity rules, shared with the spot mode).
 
 Speed (issue 8): one fused numba kernel (:mod:`tofeval.pipeline.flood_kernel`) does every step
-of a pixel in one pass: the raw samples are read once and every result written once, nothing
-else goes through memory except the wobble table. With a per-pixel :class:`WobbleTable` each
+block by block: the raw samples are read once and every result written once, nothing else goes
+through memory except the wobble table. With a per-pixel :class:`WobbleTable` each
 pixel reads one or two cache lines of its own table per frequency (246 MB at 640 x 480 x 2: far
 beyond any cache); a :class:`GlobalWobbleTable` reads one small table (in L1) and one offset per
 pixel and frequency. Rays are computed per pixel when the intrinsics have no distortion.
@@ -53,8 +53,8 @@ def process_flood(
     n_freq, _, h, w = raw.shape
     n_px = h * w
     samples = np.ascontiguousarray(raw).reshape(n_freq, 4, n_px)
-    if samples.dtype.kind not in "iuf" or samples.dtype == np.float16:
-        samples = samples.astype(np.float64)  # float16 / bool: through float64 (exact)
+    if samples.dtype not in _KERNEL_DTYPES:  # one compiled kernel per dtype: the usual three
+        samples = samples.astype(np.float64)  # exact for up to 32-bit integers, float16, bool
     amplitude = np.empty((n_freq, n_px))
     phase = np.empty((n_freq, n_px))
     radial = np.empty(n_px)
@@ -92,6 +92,7 @@ def process_flood(
     )
 
 
+_KERNEL_DTYPES = (np.dtype(np.uint16), np.dtype(np.float32), np.dtype(np.float64))
 _NO_F32 = np.zeros((1, 1), dtype=np.float32)
 _NO_F64 = np.zeros(1)
 _NO_RAYS = np.zeros((1, 3))

@@ -1,4 +1,10 @@
-"""The flood pipeline as one fused numba kernel: raw samples to depth in a single pass per pixel.
+"""The flood pipeline as one fused numba kernel: raw samples to depth in one pass over memory.
+
+The pixels run in blocks of ``BLOCK_PX`` (raster order); each step is one short loop over the
+block, whose temporaries stay in L1/L2, so the raw samples are read once and every result is
+written once. The arithmetic loops vectorise (LLVM, AVX2 width 4 here); the table reads
+(gathers: wobble nodes, unwrapping distances) are scalar loops of their own, because numba
+cannot tell LLVM that the tables do not alias the outputs.
 
 Per pixel and frequency: ``I = S1 - S3``, ``Q = S2 - S4``, ``A = sqrt(I^2 + Q^2) / 2``,
 ``phi = atan2(Q, I)`` wrapped to ``[0, 2 pi)``, the wobble correction at the measured phase (the
@@ -9,29 +15,32 @@ validity rules and ``xyz = t * ray``. The order of every floating-point operatio
 the numpy pipeline it replaces (:mod:`tofeval.pipeline.process`), so that results agree to the
 last bit except where noted:
 
-- ``atan2`` is :func:`_atan2`, a vectorisable float64 rational-free form: octant reduction to
+- ``atan2`` is :func:`_atan2`, a vectorisable float64 form without a library call: octant reduction to
   ``t in [0, tan(pi/8)]`` and ``atan t = t + t^3 P(t^2)``, ``P`` a degree-10 polynomial (Chebyshev
   fit of the Taylor series; its own error < 1e-17 rad). Its total error is a few units in the last
   place of the result: measured < 1e-15 rad against ``numpy.arctan2`` over 10^7 phasors
-  (tests/pipeline/test_flood_kernel.py), i.e. < 1e-16 m of distance.
+  (tests/pipeline/test_flood_kernel.py), i.e. < 3e-16 m of distance at 100 MHz.
 - the wobble cubic is evaluated in float64 from the float32 table nodes (the numpy path evaluates
   it in float32): closer to the float64 formula of :meth:`WobbleTable.error_at`.
 
 No fastmath: the NaN tests (no signal, NaN samples) and the exact rounding of ``I^2 + Q^2`` (an
 FMA would change amplitudes at threshold ties) must stay as written.
 
-Threads: :func:`flood_kernel` splits the pixels into chunks over ``numba.prange``;
-``numba.set_num_threads`` chooses how many threads run (one thread: the chunks run in order).
+Threads: :func:`flood_kernel` splits the pixels into runs of whole chunks, one per thread, and
+runs the (GIL-free) kernel on each from a small thread pool; ``threads`` (default
+``numba.get_num_threads()``) chooses how many.
 """
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
-from contextlib import contextmanager
+from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
-from numba import njit, prange
+from numba import njit
 from scipy.constants import c as SPEED_OF_LIGHT
 
 TWO_PI = 2.0 * math.pi
@@ -53,7 +62,7 @@ _P8 = -0.05085262191673112
 _P9 = 0.0392297356127924
 _P10 = -0.019178279436638367
 
-#: pixels per chunk of the parallel loop (about 100 kB of float32 samples)
+#: pixels per chunk of the threads' split (about 100 kB of float32 samples)
 CHUNK_PX = 4096
 #: pixels per block of the serial loop: the block's phases and amplitudes stay in L1
 BLOCK_PX = 2048
@@ -166,46 +175,39 @@ def _gather(table, k, base, stride, cell, m, nodes):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _apply(phase, k, lo, m, nodes, frac, linear, use_offset, offset, temp_kind, temp_off,
-           temp_k, temp_dt, four_pi_f):  # fmt: skip
-    """In place: ``wrap(phi - e(phi) - drift)`` of the block (the order of
-    :func:`tofeval.pipeline.process._correct_phases`), ``e`` the Catmull-Rom (or linear) read
-    of the gathered nodes in float64, plus the pixel's offset for a global table."""
-    for j in range(m):
-        px = lo + j
-        p = phase[k, px]
-        f = frac[j]
-        p0 = np.float64(nodes[0, j])
-        p1 = np.float64(nodes[1, j])
-        p2 = np.float64(nodes[2, j])
-        p3 = np.float64(nodes[3, j])
-        if linear:
-            e = p1 + f * (p2 - p1)
-        else:
+def _apply(phase, nodes0, nodes1, nodes2, nodes3, frac, m, linear, offset):
+    """In place on the block's phases ``phase[:m]`` (1-D views): ``phi - e(phi)``, ``e`` the
+    Catmull-Rom (or linear) read of the gathered nodes in float64 plus the pixel's offset (a
+    global table; zeros for per-pixel tables). NaN phases stay NaN."""
+    if linear:
+        for j in range(m):
+            p1 = np.float64(nodes1[j])
+            e = p1 + frac[j] * (np.float64(nodes2[j]) - p1)
+            phase[j] -= np.float64(offset[j]) + e
+    else:
+        for j in range(m):
+            f = frac[j]
+            p0 = np.float64(nodes0[j])
+            p1 = np.float64(nodes1[j])
+            p2 = np.float64(nodes2[j])
+            p3 = np.float64(nodes3[j])
             e = p1 + 0.5 * f * (
                 p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * (3.0 * (p1 - p2) + p3 - p0))
             )
-        if use_offset:
-            e = np.float64(offset[k, px]) + e
-        p -= e
-        if temp_kind == 1:
-            p -= temp_off
-        elif temp_kind == 2:
-            p -= four_pi_f * (temp_k[px] * temp_dt) / SPEED_OF_LIGHT
-        phase[k, px] = _wrap(p)
+            phase[j] -= np.float64(offset[j]) + e
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _temperature_only(phase, k, lo, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f):
-    """In place: ``wrap(phi - drift)`` of the block (no wobble table)."""
+def _temperature_only(phase, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f):
+    """In place on the block's phases ``phase[:m]`` (1-D): ``wrap(phi - drift)``: after the wobble
+    (the order of :func:`tofeval.pipeline.process._correct_phases`), or alone."""
     for j in range(m):
-        px = lo + j
-        p = phase[k, px]
+        p = phase[j]
         if temp_kind == 1:
             p -= temp_off
         elif temp_kind == 2:
-            p -= four_pi_f * (temp_k[px] * temp_dt) / SPEED_OF_LIGHT
-        phase[k, px] = _wrap(p)
+            p -= four_pi_f * (temp_k[j] * temp_dt) / SPEED_OF_LIGHT
+        phase[j] = _wrap(p)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -302,17 +304,18 @@ def _validity(amplitude, lo, m, dist, sat, threshold, max_residual, ok_out):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _store(lo, m, dist, ray, ok, radial, residual, valid, xyz):
-    """Write the block's results: range, residual, validity, ``xyz = t ray``."""
+def _store(m, dist, ray, ok, radial, residual, valid, xyz):
+    """Write the block's results (1-D views from the block's first pixel; ``xyz`` flat):
+    range, residual, validity, ``xyz = t ray``."""
     for j in range(m):
-        px = lo + j
+        radial[j] = dist[0, j]
+        residual[j] = dist[1, j]
+        valid[j] = ok[j]
+    for j in range(m):
         t = dist[0, j]
-        radial[px] = t
-        residual[px] = dist[1, j]
-        valid[px] = ok[j]
-        xyz[px, 0] = t * ray[0, j]
-        xyz[px, 1] = t * ray[1, j]
-        xyz[px, 2] = t * ray[2, j]
+        xyz[3 * j] = t * ray[0, j]
+        xyz[3 * j + 1] = t * ray[1, j]
+        xyz[3 * j + 2] = t * ray[2, j]
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -337,6 +340,8 @@ def _flood_range(
     pair = np.zeros((2, block_px))
     dist = np.zeros((2, block_px))
     ray = np.zeros((3, block_px))
+    zeros = np.zeros(block_px, dtype=np.float32)
+    xyz_flat = xyz.reshape(-1)
     for lo in range(start, stop, block_px):
         m = min(block_px, stop - lo)
         sat[:] = 0
@@ -350,10 +355,11 @@ def _flood_range(
                     _gather(wob_table, k, lo, wob_stride, cell, m, nodes)
                 else:
                     _gather(wob_table, k, 0, 0, cell, m, nodes)
-                _apply(phase, k, lo, m, nodes, frac, wob_linear, wob_kind == 2, wob_offset,
-                       temp_kind, temp_off[k], temp_k, temp_dt, four_pi_f[k])  # fmt: skip
-            elif temp_kind != 0:
-                _temperature_only(phase, k, lo, m, temp_kind, temp_off[k], temp_k, temp_dt,
+                _apply(phase[k, lo:], nodes[0], nodes[1], nodes[2], nodes[3], frac, m, wob_linear,
+                       wob_offset[k, lo:] if wob_kind == 2 else zeros)  # fmt: skip
+            if wob_kind != 0 or temp_kind != 0:  # the temperature drift, then the wrap
+                _temperature_only(phase[k, lo:], m, temp_kind, temp_off[k],
+                                  temp_k[lo:] if temp_kind == 2 else temp_k, temp_dt,
                                   four_pi_f[k])  # fmt: skip
         if n_freq == 1:
             for j in range(m):
@@ -366,47 +372,7 @@ def _flood_range(
         _geometry(lo, m, dist, e0, e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx, cy, width,
                   ray)  # fmt: skip
         _validity(amplitude, lo, m, dist, sat, threshold, max_residual, ok)
-        _store(lo, m, dist, ray, ok, radial, residual, valid, xyz)
-
-
-@njit(cache=True, error_model="numpy", nogil=True, parallel=True)
-def _flood_chunks(
-    samples, wob_kind, wob_table, wob_stride, wob_nodes, wob_linear,
-    wob_offset, temp_kind, temp_off, temp_k, temp_dt, four_pi_f, one_freq_scale,
-    n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq,
-    e0, e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx, cy, width,
-    threshold, max_residual, full_scale, amplitude, phase, radial, residual, valid, xyz,
-    block_px, chunk_px,
-):  # fmt: skip
-    n_px = samples.shape[2]
-    n_chunks = (n_px + chunk_px - 1) // chunk_px
-    for c in prange(n_chunks):
-        _flood_range(
-            c * chunk_px, min(n_px, (c + 1) * chunk_px), samples, wob_kind, wob_table,
-            wob_stride, wob_nodes, wob_linear, wob_offset, temp_kind, temp_off, temp_k,
-            temp_dt, four_pi_f, one_freq_scale, n1, n2, c_min, offsets, r1_2pi,
-            r2_2pi, combine, f1sq, f2sq, e0, e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx,
-            cy, width, threshold, max_residual, full_scale, amplitude, phase, radial,
-            residual, valid, xyz, block_px,
-        )  # fmt: skip
-
-
-@njit(cache=True, error_model="numpy", nogil=True)
-def _flood_serial(
-    samples, wob_kind, wob_table, wob_stride, wob_nodes, wob_linear,
-    wob_offset, temp_kind, temp_off, temp_k, temp_dt, four_pi_f, one_freq_scale,
-    n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq,
-    e0, e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx, cy, width,
-    threshold, max_residual, full_scale, amplitude, phase, radial, residual, valid, xyz,
-    block_px,
-):  # fmt: skip
-    _flood_range(
-        0, samples.shape[2], samples, wob_kind, wob_table, wob_stride, wob_nodes,
-        wob_linear, wob_offset, temp_kind, temp_off, temp_k, temp_dt, four_pi_f,
-        one_freq_scale, n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq, e0,
-        e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx, cy, width, threshold, max_residual,
-        full_scale, amplitude, phase, radial, residual, valid, xyz, block_px,
-    )  # fmt: skip
+        _store(m, dist, ray, ok, radial[lo:], residual[lo:], valid[lo:], xyz_flat[3 * lo :])
 
 
 def flood_kernel(*args, threads: int | None = None) -> None:
@@ -417,22 +383,24 @@ def flood_kernel(*args, threads: int | None = None) -> None:
     :func:`tofeval.pipeline.flood.process_flood` prepares them.
     """
     n = numba.get_num_threads() if threads is None else int(threads)
-    if n <= 1:
-        _flood_serial(*args, BLOCK_PX)
-    else:
-        with _threads(n):
-            _flood_chunks(*args, BLOCK_PX, CHUNK_PX)
+    n_px = args[0].shape[2]
+    if n <= 1 or n_px <= CHUNK_PX:
+        _flood_range(0, n_px, *args, BLOCK_PX)
+        return
+    # the kernel releases the GIL: n Python threads share the chunks, each a contiguous run
+    # of whole chunks (no compile of a parallel variant, no second thread pool)
+    chunks = -(-n_px // CHUNK_PX)
+    bounds = [min(n_px, CHUNK_PX * (chunks * i // n)) for i in range(n + 1)]
+    pool = _pool(n)
+    jobs = [pool.submit(_flood_range, lo, hi, *args, BLOCK_PX)
+            for lo, hi in itertools.pairwise(bounds) if hi > lo]
+    for job in jobs:
+        job.result()
 
 
-@contextmanager
-def _threads(n: int):
-    """``numba.set_num_threads(n)`` for the duration (capped at the pool size)."""
-    before = numba.get_num_threads()
-    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-    try:
-        yield
-    finally:
-        numba.set_num_threads(before)
+@functools.lru_cache(maxsize=4)
+def _pool(n: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=n, thread_name_prefix="tofeval-flood")
 
 
 def atan2(y, x):

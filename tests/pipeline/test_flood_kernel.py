@@ -1,0 +1,85 @@
+"""The fused flood kernel (tofeval/pipeline/flood_kernel.py): its atan2, its special values, and
+the kernel against the numpy pipeline it replaced.
+
+The kernel's atan2 is a polynomial with range reduction (no library call, so that the loop
+vectorises). Its documented bound: within 1e-15 rad of ``numpy.arctan2`` (itself within an ulp
+of the exact value), i.e. a few ulp of results up to pi.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tofeval.pipeline import flood_kernel
+from tofeval.pipeline.phasor import _wrap_atan2
+
+
+def test_atan2_within_1e_15_of_numpy_over_ten_million_phasors():
+    rng = np.random.default_rng(0)
+    n = 2_000_000
+    for scale in (1.0, 1e-3, 1e6):  # amplitudes of DN, tiny and huge
+        phi = rng.uniform(-np.pi, np.pi, n)
+        amp = scale * rng.uniform(0.01, 100.0, n)
+        y, x = amp * np.sin(phi), amp * np.cos(phi)
+        err = np.abs(flood_kernel.atan2(y, x) - np.arctan2(y, x))
+        assert err.max() < 1e-15, (scale, err.max())
+    # the octant edges and the reduction edge tan(pi/8), approached from both sides
+    t = np.tan(np.pi / 8) * (1 + np.linspace(-1e-12, 1e-12, 100001))
+    for y, x in ((t, np.ones_like(t)), (np.ones_like(t), t), (-t, -np.ones_like(t))):
+        assert np.abs(flood_kernel.atan2(y, x) - np.arctan2(y, x)).max() < 1e-15
+    a = np.linspace(0.999999, 1.000001, 100001)
+    assert np.abs(flood_kernel.atan2(a, np.ones_like(a)) - np.arctan2(a, 1.0)).max() < 1e-15
+
+
+def test_atan2_special_values_are_those_of_c99():
+    inf, nan = np.inf, np.nan
+    y = np.array([0.0, -0.0, 0.0, -0.0, 1.0, -1.0, 0.0, 0.0, inf, inf, -inf, -inf, 1.0, inf,
+                  nan, 1.0, nan, 1e-300, 5e-324, 3.0])  # fmt: skip
+    x = np.array([0.0, 0.0, -0.0, -0.0, 0.0, 0.0, 1.0, -1.0, inf, -inf, inf, -inf, inf, 1.0,
+                  1.0, nan, nan, 1.0, -1.0, -1e-300])  # fmt: skip
+    ours = flood_kernel.atan2(y, x)
+    ref = np.arctan2(y, x)
+    np.testing.assert_array_equal(np.isnan(ours), np.isnan(ref))
+    np.testing.assert_allclose(ours, ref, atol=1e-15, rtol=0)
+    np.testing.assert_array_equal(np.signbit(ours), np.signbit(ref))  # signed zeros
+
+
+def test_kernel_equals_the_numpy_pipeline_on_a_full_frame_of_integers():
+    """uint16 frame, per-pixel tables, emitter offset, saturation: the kernel against the old
+    numpy pipeline's formulas (tests/pipeline/test_pipeline_fast_paths.py has the oracle cases;
+    this one is larger and checks the wrap of phases near 0 and 2 pi)."""
+    from pipeline_synth import raw_from_phase
+
+    from tofeval.camera import Intrinsics
+    from tofeval.pipeline import process_flood, wrap_phase
+
+    rng = np.random.default_rng(3)
+    h, w = 48, 64
+    k = Intrinsics(w, h, 50.0, 50.0, (w - 1) / 2, (h - 1) / 2, (0.0,) * 5)
+    phase = rng.uniform(0, 2 * np.pi, (2, h, w))
+    phase[:, :4] = rng.choice([0.0, 1e-9, 2 * np.pi - 1e-9, np.pi / 2, np.pi], (2, 4, w))
+    raw = np.clip(np.rint(raw_from_phase(phase, 400.0, 1000.0)), 0, 4095).astype(np.uint16)
+    raw[1, 2, ::5, ::7] = 4095
+    out = process_flood(raw, intrinsics=k, frequencies_hz=(100e6, 80e6), full_scale_dn=4095.0)
+    s = raw.astype(np.float64)
+    i, q = s[:, 0] - s[:, 2], s[:, 1] - s[:, 3]
+    np.testing.assert_array_equal(out.amplitude_dn, np.sqrt(i * i + q * q) * 0.5)
+    ref = _wrap_atan2(np.arctan2(q, i))
+    assert np.all((out.phase_rad >= 0) & (out.phase_rad < 2 * np.pi))
+    assert np.abs(out.phase_rad - ref).max() < 1e-15
+    np.testing.assert_array_equal(wrap_phase(out.phase_rad), out.phase_rad)
+    assert (~out.valid[::5, ::7]).all()
+
+
+@pytest.mark.parametrize("dtype", [np.int16, np.float16, np.bool_])
+def test_other_sample_dtypes_go_through_float64(dtype):
+    from tofeval.camera import Intrinsics
+    from tofeval.pipeline import process_flood
+
+    k = Intrinsics(5, 4, 5.0, 5.0, 2.0, 1.5, (0.0,) * 5)
+    raw = np.zeros((1, 4, 4, 5), dtype=dtype)
+    raw[0, 0] = 1
+    out = process_flood(raw, intrinsics=k, frequencies_hz=(100e6,))
+    np.testing.assert_array_equal(out.amplitude_dn, 0.5)
+    np.testing.assert_array_equal(out.phase_rad, 0.0)
