@@ -167,9 +167,9 @@ def run(*, smoke: bool = False) -> Result:
             res.metrics[f"copy_ms_{kind}_{threads}t"] = t.ms("copy")
             res.metrics[f"ms_per_frame_{kind}_{threads}t"] = t.ms("fast")
             res.metrics[f"ratio_to_copy_{kind}_{threads}t"] = t.ratios["fast"]
-    for threads in (1, 2):  # the headline names: the per-pixel table (the default calibration)
-        res.metrics[f"ms_per_frame_{threads}t"] = res.metrics[f"ms_per_frame_per_pixel_{threads}t"]
-        res.metrics[f"ratio_to_copy_{threads}t"] = res.metrics[f"ratio_to_copy_per_pixel_{threads}t"]
+    for n in (1, 2):  # the headline names: the per-pixel table (the default calibration)
+        res.metrics[f"ms_per_frame_{n}t"] = res.metrics[f"ms_per_frame_per_pixel_{n}t"]
+        res.metrics[f"ratio_to_copy_{n}t"] = res.metrics[f"ratio_to_copy_per_pixel_{n}t"]
     res.metrics["ratio_to_copy"] = min(res.metrics["ratio_to_copy_1t"],
                                        res.metrics["ratio_to_copy_2t"])
     res.metrics["ratio_to_copy_global"] = min(res.metrics["ratio_to_copy_global_1t"],

@@ -327,8 +327,9 @@ def load_calibration(path: str | os.PathLike, /) -> Calibration:
             "interpolation": interp,
         }
         if kind == "per_pixel":
-            err = _float_array(arrays, "wobble_error_rad", (len(freqs), int(n_nodes), *(shape or ())),
-                               "(n_freq, n_nodes, H, W)", path)  # fmt: skip
+            expected = (len(freqs), int(n_nodes), *(shape or ()))
+            err = _float_array(arrays, "wobble_error_rad", expected, "(n_freq, n_nodes, H, W)",
+                               path)  # fmt: skip
             wobble = WobbleTable(error_rad=err, **common)
         else:
             table = _float_array(arrays, "wobble_table_rad", (len(freqs), int(n_nodes)),

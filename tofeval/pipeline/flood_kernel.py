@@ -9,14 +9,14 @@ cannot tell LLVM that the tables do not alias the outputs.
 Per pixel and frequency: ``I = S1 - S3``, ``Q = S2 - S4``, ``A = sqrt(I^2 + Q^2) / 2``,
 ``phi = atan2(Q, I)`` wrapped to ``[0, 2 pi)``, the wobble correction at the measured phase (the
 pixel's own table, or the global table plus the pixel's offset), the temperature offset and the
-wrap; then the dual-frequency unwrapping (the look-up of :func:`tofeval.pipeline.unwrap._pair_table`,
-the same cells as :func:`tofeval.pipeline.unwrap._unwrap_wrapped`), the bistatic range, the
+wrap; then the dual-frequency unwrapping (the look-up of
+:func:`tofeval.pipeline.unwrap._pair_table`, the same cells as :func:`tofeval.pipeline.unwrap._unwrap_wrapped`), the bistatic range, the
 validity rules and ``xyz = t * ray``. The order of every floating-point operation is the one of
 the numpy pipeline it replaces (:mod:`tofeval.pipeline.process`), so that results agree to the
 last bit except where noted:
 
-- ``atan2`` is :func:`_atan2`, a vectorisable float64 form without a library call: octant reduction to
-  ``t in [0, tan(pi/8)]`` and ``atan t = t + t^3 P(t^2)``, ``P`` a degree-10 polynomial (Chebyshev
+- ``atan2`` is :func:`_atan2`, a vectorisable float64 form without a library call: octant
+  reduction to ``t in [0, tan(pi/8)]`` and ``atan t = t + t^3 P(t^2)``, ``P`` a degree-10 polynomial (Chebyshev
   fit of the Taylor series; its own error < 1e-17 rad). Its total error is a few units in the last
   place of the result: measured < 1e-15 rad against ``numpy.arctan2`` over 10^7 phasors
   (tests/pipeline/test_flood_kernel.py), i.e. < 3e-16 m of distance at 100 MHz.
@@ -191,9 +191,8 @@ def _apply(phase, nodes0, nodes1, nodes2, nodes3, frac, m, linear, offset):
             p1 = np.float64(nodes1[j])
             p2 = np.float64(nodes2[j])
             p3 = np.float64(nodes3[j])
-            e = p1 + 0.5 * f * (
-                p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * (3.0 * (p1 - p2) + p3 - p0))
-            )
+            c3 = 3.0 * (p1 - p2) + p3 - p0
+            e = p1 + 0.5 * f * (p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * c3))
             phase[j] -= np.float64(offset[j]) + e
 
 
