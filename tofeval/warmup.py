@@ -37,10 +37,10 @@ def _calibrations(device) -> list:
     per_pixel = corr.WobbleTable(frequencies_hz=device.frequencies_hz,
                                  error_rad=np.zeros((n_freq, 8, h, w), dtype=np.float32))
     temperature = corr.TemperatureModel(k_t_m_per_c=0.0, t_ref_c=25.0)
-    tables = [per_pixel]
-    compact = getattr(corr, "GlobalWobbleTable", None)
-    if compact is not None and hasattr(compact, "zeros"):
-        tables.append(compact.zeros(device.frequencies_hz, (h, w)))
+    compact = corr.GlobalWobbleTable(frequencies_hz=device.frequencies_hz,
+                                     table_rad=np.zeros((n_freq, 8)),
+                                     offset_rad=np.zeros((n_freq, h, w)))
+    tables = [per_pixel, compact]
     cals = [None, corr.Calibration(temperature=temperature)]
     cals += [corr.Calibration(wobble=t, temperature=temperature) for t in tables]
     return cals
