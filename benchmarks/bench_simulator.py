@@ -6,8 +6,9 @@ right at low counts. Two cases per light source:
 
 - ``repeated``: frames of one capture (the same conditions, new noise each frame): the
   simulator keeps the noise-free signal and only draws noise;
-- ``sweep``: every frame at a new module temperature (the noise-free signal is recomputed; the
-  geometry - where the light lands - is kept, as in a temperature or delay sweep).
+- ``sweep``: every frame at a new module temperature: the light paths are kept and only the
+  common delay changes (``Effect.delay``), so the waveform at the new phases and the expected
+  taps are recomputed (``sweep_signal_only``: that stage alone, as a ratio to the floor).
 
 Each with the readout in one thread and with the normals drawn by a second thread.
 
@@ -18,6 +19,7 @@ Oracle (:mod:`benchmarks.reference_sim`, the plain per-harmonic implementation):
 - a noisy frame with the same seed agrees sample by sample (the fast readout computes in
   float32: a value within rounding of a half DN may round the other way, by 1 DN);
 - the fused readout equals running the effects' taps and raw hooks one by one, bit for bit;
+- a new temperature from the kept light paths equals a fresh simulator's frame, bit for bit;
 - shot noise at low counts: exact Poisson statistics where the Gaussian limit fails.
 """
 
@@ -69,6 +71,10 @@ def oracle_checks(kind: str, width: int, height: int) -> tuple[list[Check], dict
     sim2 = Simulator(sim.config)
     sim2.readout_threads = 2
     raw_2t = sim2.frame(cond, seed=3).raw
+    # a temperature sweep reuses the light paths: the same frame as a fresh simulator's
+    warm = cond.replace(temperature_c=52.5)
+    raw_sweep = sim2.frame(warm, seed=4).raw
+    raw_fresh = Simulator(sim.config).frame(warm, seed=4).raw
     m = {f"{kind}_taps_rel_diff": taps_rel, f"{kind}_harmonics_rel_diff": harm_rel,
          f"{kind}_electrons_rel_diff": elec_rel, f"{kind}_frame_max_diff_dn": float(d.max()),
          f"{kind}_frame_diff_fraction": float(np.mean(d > 0))}
@@ -82,6 +88,8 @@ def oracle_checks(kind: str, width: int, height: int) -> tuple[list[Check], dict
               float(np.mean(raw_hooks != raw_fast)), 0.0),
         Check(f"{kind}: two threads vs one, samples that differ",
               float(np.mean(raw_2t != raw_fast)), 0.0),
+        Check(f"{kind}: new temperature from kept light paths vs fresh simulator, samples "
+              "that differ", float(np.mean(raw_sweep != raw_fresh)), 0.0),
     ]
     return checks, m
 
@@ -142,9 +150,13 @@ def timings(kind: str, width: int, height: int, repeats: int, ref_repeats: int) 
         else:
             fns[name] = lambda sim=sim: sim.frame(cond.replace(temperature_c=float(next(temps))),
                                                   seed=next(seeds), dtype=np.float32)
+    # the sweep's extra stage alone: the signal of a new temperature, up to float32 tap A
+    stage_sim = Simulator(cfg)
+    fns["sweep_signal_only"] = lambda: _signal_stage(
+        stage_sim, cond.replace(temperature_c=float(next(temps))))
     t = interleaved(fns, base="floor", repeats=repeats, warmup=2)
     out = {f"{kind}_floor_ms": t.ms("floor")}
-    for name in sims:
+    for name in [*sims, "sweep_signal_only"]:
         out[f"{kind}_{name}_ms"] = t.ms(name)
         out[f"{kind}_{name}_ratio"] = t.ratios[name]
     ref_sim = Simulator(cfg)
@@ -157,10 +169,23 @@ def timings(kind: str, width: int, height: int, repeats: int, ref_repeats: int) 
     return out
 
 
+def _signal_stage(sim, conditions):
+    """What a new module temperature costs before the readout: the signal (kept light paths, a
+    new common delay) and the expected tap A of every sample in float32."""
+    from tofeval.simulate import _expected_tap_a32, _readout_plan
+
+    plan = _readout_plan(sim.effects, sim.config.sensor)
+    _, phasors, offset, terms, _ = sim._signal(conditions, np.random.default_rng(0), None)
+    return _expected_tap_a32(phasors, offset, terms, sim.config.sensor.demodulation_contrast,
+                             plan)
+
+
 def run(*, smoke: bool = False) -> Result:
     width, height = (64, 48) if smoke else (640, 480)
     repeats, ref_repeats = (2, 1) if smoke else (11, 2)
-    res = Result(NAME, targets={"repeated_ratio": "<= 1.5 (floor: float32 normals)"})
+    res = Result(NAME, targets={
+        "repeated_ratio": "<= 1.5 (floor: float32 normals; better of 1 and 2 threads)",
+        "sweep_ratio_1t": "<= 1.5 (a new module temperature every frame, one thread)"})
     res.metrics["width_px"], res.metrics["height_px"] = float(width), float(height)
     for kind in ("flood", "spots"):
         checks, m = oracle_checks(kind, width, height)
@@ -177,6 +202,9 @@ def run(*, smoke: bool = False) -> Result:
     res.metrics["sweep_ratio"] = max(
         min(res.metrics[f"{k}_sweep_1t_ratio"], res.metrics[f"{k}_sweep_2t_ratio"])
         for k in ("flood", "spots"))
+    for case in ("repeated", "sweep"):
+        res.metrics[f"{case}_ratio_1t"] = max(res.metrics[f"{k}_{case}_1t_ratio"]
+                                              for k in ("flood", "spots"))
     res.notes.append("frames in float32 (frame(dtype=np.float32)); default effects: noise, "
                      "ambient_light, saturation, wobble (square, to order 15), temperature_drift, "
                      "parallax; 'sweep' changes the module temperature every frame")

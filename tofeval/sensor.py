@@ -124,9 +124,8 @@ class PathSignal:
             out = np.zeros((values.shape[0], self.n_pixels))
             out[:, self.pixel] = values * self.electrons
             return out
-        k = _kernels()
         out = np.empty((self.n_pixels, values.shape[0]))
-        k.gather_runs(*self.by_pixel(), np.ascontiguousarray(values.T), 0, out)
+        _kernels().gather_runs(*self.by_pixel(), np.ascontiguousarray(values.T), 0, out)
         return out.T
 
     def by_pixel(self):
@@ -363,13 +362,13 @@ def _waveform(path_m: NDArray[np.float64], frequency_hz: float, coef, *, common_
               out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
     """Tabulated ``g(phi - theta_k)`` at ``phi = 2 pi f (path + common) / c``, times ``scale``.
 
-    Returns ``(len(path), n_offsets)`` (``out`` if given), pixel-major. One gather of a cell's
-    coefficients per path (:func:`tofeval.sim_kernel.waveform`).
+    Returns ``(n_offsets, len(path))`` (``out`` if given). One gather of a cell's coefficients
+    per path (:func:`tofeval.sim_kernel.waveform`).
     """
     n = coef.shape[0]
     r = len(path_m)
     if out is None:
-        out = np.empty((r, coef.shape[2]))
+        out = np.empty((coef.shape[2], r))
     step = frequency_hz * n / SPEED_OF_LIGHT
     if scale is None:
         scale = np.ones(r)
@@ -386,8 +385,8 @@ class TapSignal:
     """Expected taps in compact form: ``tap A[f, k] = mean + sign[f, k] * mod[row[f, k]]``.
 
     ``mean`` (n_pixels,) electrons per tap (signal and background over two), ``mod`` (J, n_pixels)
-    modulated electrons (may be a strided view: from the light paths, the transpose of a
-    pixel-major array), ``row`` and ``sign`` (F, 4) int; tap B is ``mean - sign * mod[row]``.
+    modulated electrons (may be a strided view), ``row`` and ``sign`` (F, 4) int; tap B is
+    ``mean - sign * mod[row]``.
     """
 
     shape: tuple[int, int]
@@ -440,7 +439,6 @@ def tap_signal(phasors: Phasors, offset_e: NDArray[np.float64], harmonics: list[
 
 
 def _mod_from_paths(phasors: PathPhasors, terms: list[Harmonic], contrast: float):
-    """``mod`` ``(J, n_pixels)``, the transpose of a pixel-major ``(n_pixels, J)`` array."""
     sig = phasors.signal
     freqs = phasors.frequencies_hz
     n_off, _, _ = _layout(terms, len(freqs))
@@ -449,61 +447,22 @@ def _mod_from_paths(phasors: PathPhasors, terms: list[Harmonic], contrast: float
     n_rows = n_off * len(freqs)
     common = sig.common_delay_m
     if sig.full:
-        mod = np.empty((sig.n_pixels, n_rows))
+        mod = np.empty((n_rows, sig.n_pixels))
         for i, f in enumerate(freqs):
             _waveform(sig.run_path_m, float(f), coef, common_m=common, scale=sig.electrons,
-                      out=mod[:, i * n_off:(i + 1) * n_off])
-        return mod.T
+                      out=mod[i * n_off:(i + 1) * n_off])
+        return mod
     need_electrons = phasors._electrons is None  # summed in the same pass (a row of ones)
-    per_run = np.empty((len(sig.run_path_m), n_rows + need_electrons))
+    per_run = np.empty((n_rows + need_electrons, len(sig.run_path_m)))
     for i, f in enumerate(freqs):
         _waveform(sig.run_path_m, float(f), coef, common_m=common,
-                  out=per_run[:, i * n_off:(i + 1) * n_off])
+                  out=per_run[i * n_off:(i + 1) * n_off])
     if need_electrons:
-        per_run[:, n_rows] = 1.0
-    y = sig.spread(per_run.T)
+        per_run[n_rows] = 1.0
+    y = sig.spread(per_run)
     if need_electrons:
         phasors._electrons = y[n_rows].reshape(sig.shape)
     return y[:n_rows]
-
-
-def tap_a32_from_paths(phasors: Phasors, offset_e: NDArray[np.float64],
-                       harmonics: list[Harmonic], demodulation_contrast: float, *,
-                       well_e: float = np.inf) -> NDArray[np.float32] | None:
-    """Expected tap A electrons of every sample, float32 ``(F * 4, n_pixels)``, from the paths.
-
-    The numbers of :func:`tap_signal` followed by ``np.minimum(tap A, well_e)`` and
-    ``tofeval.effects.noise.clamp32``, bit for bit, without storing the modulated electrons
-    (:func:`tofeval.sim_kernel.paths_tap_a32`, :func:`~tofeval.sim_kernel.runs_tap_a32`).
-    None when the phasors are not pristine light paths (or are direct but not one per pixel):
-    then use :func:`tap_signal`.
-    """
-    if not (isinstance(phasors, PathPhasors) and phasors.pristine):
-        return None
-    sig = phasors.signal
-    if sig.direct and not sig.full:
-        return None
-    terms = [Harmonic(int(t.order), float(t.amplitude), float(t.phase_rad)) for t in harmonics]
-    freqs = phasors.frequencies_hz
-    n_off, row, sign = _layout(terms, len(freqs))
-    key = tuple((t.order, t.amplitude, t.phase_rad) for t in terms)
-    coef, n = _correlation_table(key, n_off, demodulation_contrast / 2.0)
-    electrons = np.asarray(phasors.electrons, dtype=np.float64)
-    mean = ((electrons + np.broadcast_to(offset_e, electrons.shape)) / 2.0).reshape(-1)
-    out = np.empty((len(freqs) * 4, sig.n_pixels), dtype=np.float32)
-    plane_row, plane_add = row.reshape(-1), sign.reshape(-1) > 0
-    k = _kernels()
-    if sig.full:
-        steps = np.asarray(freqs, dtype=np.float64) * n / SPEED_OF_LIGHT
-        k.paths_tap_a32(sig.run_path_m, sig.common_delay_m, steps, coef, sig.electrons, mean,
-                        plane_row, plane_add, float(well_e), out)
-        return out
-    per_run = np.empty((len(sig.run_path_m), n_off * len(freqs)))
-    for i, f in enumerate(freqs):
-        _waveform(sig.run_path_m, float(f), coef, common_m=sig.common_delay_m,
-                  out=per_run[:, i * n_off:(i + 1) * n_off])
-    k.runs_tap_a32(*sig.by_pixel(), per_run, mean, plane_row, plane_add, float(well_e), out)
-    return out
 
 
 def _mod_from_images(phasors: Phasors, terms: list[Harmonic], contrast: float):

@@ -11,9 +11,7 @@ the frame's random numbers meanwhile.
   of :func:`tofeval.sensor._correlation_table`, at the path's phase;
 - :func:`paths_by_pixel`, :func:`gather_runs`: runs of paths with one phase (a spot's pixels)
   summed pixel by pixel;
-- :func:`tap_a32`: expected tap A electrons of every sample, float32, clamped at 0; fused with
-  the waveform (:func:`paths_tap_a32`, one path per pixel) or the runs' sums
-  (:func:`runs_tap_a32`), so that the modulated electrons are never stored whole;
+- :func:`tap_a32`: expected tap A electrons of every sample, float32, clamped at 0;
 - :func:`readout32`: shot and read noise, full well, gain, rounding and ADC clipping, float32.
 
 Compile time: the first frame ever compiles the kernels it uses (measured: 6.5 s for a flood
@@ -40,13 +38,13 @@ def _cubic(coef, i, k, t):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def waveform(path_m, common_m, step, coef, scale, out):  # pragma: no cover - compiled
-    """``out[j, k] = g_k(x_j) * scale[j]`` with ``x_j = (path_m[j] + common_m) * step`` in cells.
+    """``out[k, j] = g_k(x_j) * scale[j]`` with ``x_j = (path_m[j] + common_m) * step`` in cells.
 
     ``coef`` ``(n, 4, K)`` float64 (n a power of two, K = 2 or 4 offsets): cell
     ``i = floor(x) mod n`` holds ``g = c0 + t (c1 + t (c2 + t c3))``, ``t = x - floor(x)``;
     evaluated as ``((c3 t + c2) t + c1) t + c0``, then times ``scale[j]``. ``out``
-    ``(len(path_m), K)``, pixel-major like the taps' ``mod``. The offsets are written out (a
-    loop over them runs 4x slower).
+    ``(K, len(path_m))``, the taps' ``mod`` rows. The offsets are written out (a loop over
+    them runs 4x slower).
     """
     mask = coef.shape[0] - 1
     four = coef.shape[2] == 4
@@ -56,11 +54,11 @@ def waveform(path_m, common_m, step, coef, scale, out):  # pragma: no cover - co
         t = x - fl
         i = np.int64(fl) & mask
         s = scale[j]
-        out[j, 0] = _cubic(coef, i, 0, t) * s
-        out[j, 1] = _cubic(coef, i, 1, t) * s
+        out[0, j] = _cubic(coef, i, 0, t) * s
+        out[1, j] = _cubic(coef, i, 1, t) * s
         if four:
-            out[j, 2] = _cubic(coef, i, 2, t) * s
-            out[j, 3] = _cubic(coef, i, 3, t) * s
+            out[2, j] = _cubic(coef, i, 2, t) * s
+            out[3, j] = _cubic(coef, i, 3, t) * s
 
 
 @njit(cache=True, nogil=True)
@@ -112,8 +110,8 @@ def gather_runs(pixel_start, path_run, path_e, run_values, p0, out):  # pragma: 
 def tap_a32(mean, mod, plane_row, plane_add, well_e, out):  # pragma: no cover - compiled
     """Expected tap A electrons of every sample as float32, clamped at 0.
 
-    ``out[p, i] = max(float32(min(mean[i] +/- mod[i, plane_row[p]], well_e)), 0)`` with ``+``
-    where ``plane_add[p]`` (``mod`` pixel-major ``(n_pixels, J)``): what ``mean + mod`` (or
+    ``out[p, i] = max(float32(min(mean[i] +/- mod[plane_row[p], i], well_e)), 0)`` with ``+``
+    where ``plane_add[p]`` (``mod`` ``(J, n_pixels)``): what ``mean + mod`` (or
     ``mean - mod``) in float64, ``np.minimum`` by the full well (``inf``: none) and
     ``tofeval.effects.noise.clamp32`` compute (NaN stays NaN). Pixel blocks outermost, so a
     block's ``mean`` and ``mod`` are read from cache by every plane.
@@ -121,60 +119,25 @@ def tap_a32(mean, mod, plane_row, plane_add, well_e, out):  # pragma: no cover -
     n_pix = out.shape[1]
     for i0 in range(0, n_pix, _BLOCK):
         i1 = min(i0 + _BLOCK, n_pix)
-        _tap_block(mean, mod[i0:i1], i0, plane_row, plane_add, well_e, out)
-
-
-@njit(cache=True, nogil=True)
-def paths_tap_a32(path_m, common_m, steps, coef, electrons, mean, plane_row, plane_add, well_e,
-                  out):  # pragma: no cover - compiled
-    """:func:`tap_a32` of one path per pixel (the flood), the waveform computed block by block.
-
-    ``mod[i, f * K + k] = waveform(path_m, common_m, steps[f], coef, electrons)[i, k]`` is
-    never stored whole: each pixel block's rows are made in a small buffer and used at once
-    (the same operations as :func:`waveform` then :func:`tap_a32`).
-    """
-    n_pix = out.shape[1]
-    n_off = coef.shape[2]
-    block = np.empty((_BLOCK, steps.shape[0] * n_off))
-    for i0 in range(0, n_pix, _BLOCK):
-        i1 = min(i0 + _BLOCK, n_pix)
-        buf = block[:i1 - i0]
-        for f in range(steps.shape[0]):
-            waveform(path_m[i0:i1], common_m, steps[f], coef, electrons[i0:i1],
-                     buf[:, f * n_off:(f + 1) * n_off])
-        _tap_block(mean, buf, i0, plane_row, plane_add, well_e, out)
-
-
-@njit(cache=True, nogil=True)
-def runs_tap_a32(pixel_start, path_run, path_e, run_values, mean, plane_row, plane_add, well_e,
-                 out):  # pragma: no cover - compiled
-    """:func:`tap_a32` of runs spread over pixels (spots): :func:`gather_runs` block by block,
-    used at once (never stored whole)."""
-    n_pix = out.shape[1]
-    block = np.empty((_BLOCK, run_values.shape[1]))
-    for i0 in range(0, n_pix, _BLOCK):
-        i1 = min(i0 + _BLOCK, n_pix)
-        buf = block[:i1 - i0]
-        gather_runs(pixel_start, path_run, path_e, run_values, i0, buf)
-        _tap_block(mean, buf, i0, plane_row, plane_add, well_e, out)
+        _tap_block(mean, mod[:, i0:i1], i0, plane_row, plane_add, well_e, out)
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _tap_block(mean, mod, i0, plane_row, plane_add, well_e, out):  # pragma: no cover
-    """Planes of pixels ``i0 .. i0 + len(mod)`` of :func:`tap_a32` (``mod`` the block's rows)."""
+    """Planes of pixels ``i0 .. i0 + n`` of :func:`tap_a32` (``mod`` ``(J, n)``: the block's)."""
     zero = np.float32(0.0)
-    n = mod.shape[0]
+    n = mod.shape[1]
     for p in range(out.shape[0]):
-        r = plane_row[p]
+        m = mod[plane_row[p]]
         o = out[p]
         if plane_add[p]:
             for i in range(n):
-                a = mean[i0 + i] + mod[i, r]
+                a = mean[i0 + i] + m[i]
                 x = np.float32(well_e if a > well_e else a)
                 o[i0 + i] = zero if x < zero else x
         else:
             for i in range(n):
-                a = mean[i0 + i] - mod[i, r]
+                a = mean[i0 + i] - m[i]
                 x = np.float32(well_e if a > well_e else a)
                 o[i0 + i] = zero if x < zero else x
 

@@ -10,18 +10,23 @@ Speed (``benchmarks/bench_simulator.py`` measures it against a plain reference i
   draw noise. This is done when every effect's hooks before the taps stage are deterministic
   (the built-in effects, or an effect class with ``deterministic_signal = True``) and no
   ``phasors`` hook replaced the phasors;
+- the light paths are kept too, and conditions that differ only in the module temperature or
+  the internal delay reuse them: those enter as a delay common to every path (``delay_s`` and
+  the effects' ``delay`` hooks), so a temperature or delay sweep only evaluates the correlation
+  waveform at the shifted phases. Done when every effect is a built-in one (they read the
+  temperature only in ``delay``) and none has a ``phasors`` hook;
 - when the taps and raw hooks are those of ``noise`` and ``saturation`` only (``single_tap``
-  output), the readout is fused: expected taps, noise, full well, gain, quantisation and ADC
-  clipping run over cache-sized chunks of the frame, drawing exactly the random numbers (and
-  computing exactly the float32 values) that the effects' own hooks would;
+  output), the readout is fused: expected taps (from the light paths), noise, full
+  well, gain, quantisation and ADC clipping run in compiled kernels (``tofeval.sim_kernel``)
+  over cache-sized chunks of the frame, drawing exactly the random numbers (and computing
+  exactly the float32 values) that the effects' own hooks would;
 - ``Simulator.readout_threads = 2`` draws the normals in a second thread while the first
-  processes the chunks already drawn (same numbers, bit for bit).
+  computes the signal and processes the chunks already drawn (same numbers, bit for bit).
 """
 
 from __future__ import annotations
 
 import copy
-import dataclasses
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +50,7 @@ from tofeval.effects.temperature import TemperatureDrift
 from tofeval.effects.wobble import Wobble
 from tofeval.forward import Context, Harmonic, Phasors, Returns
 from tofeval.scene import GroundTruth, Scene, ground_truth, scene_from_spec
-from tofeval.sensor import PathPhasors, TapSignal, aggregate, expected_taps, tap_signal, taps_to_raw
+from tofeval.sensor import PathPhasors, aggregate, expected_taps, tap_signal, taps_to_raw
 
 #: effects whose hooks before the taps stage draw no random numbers (their signal can be reused)
 _DETERMINISTIC_SIGNAL = (Noise, AmbientLight, Saturation, Wobble, TemperatureDrift, Parallax,
@@ -164,7 +169,8 @@ class Simulator:
         if isinstance(phasors, PathPhasors) and self._signal_cache is not None \
                 and self._signal_cache[2][1] is phasors:
             # hand out copies of what the cache keeps
-            ctx = dataclasses.replace(ctx, extras=dict(ctx.extras))
+            ctx = copy.copy(ctx)  # keeps electrons_per_w (set beyond the dataclass fields)
+            ctx.extras = dict(ctx.extras)
             phasors = _fresh_phasors(phasors)
             offset = offset.copy()
         return ctx, phasors, offset, terms, spots
@@ -462,19 +468,14 @@ def _readout_inputs(m32: NDArray[np.float32], shape: tuple[int, int],
 
 def _expected_tap_a32(phasors, offset, terms, contrast: float, plan: _ReadoutPlan):
     """Expected tap A of every sample ``(F * 4, n_pixels)`` float32, clamped at 0, after the
-    full well before the noise: straight from the light paths when it can, else from
-    :func:`tofeval.sensor.tap_signal` (:func:`tofeval.sim_kernel.tap_a32`)."""
+    full well before the noise (:func:`tofeval.sim_kernel.tap_a32` over
+    :func:`tofeval.sensor.tap_signal`: the numbers of the hooks, bit for bit)."""
     from tofeval import sim_kernel
-    from tofeval.sensor import tap_a32_from_paths
 
-    well = plan.well_before_e
-    m32 = tap_a32_from_paths(phasors, offset, terms, contrast, well_e=well)
-    if m32 is not None:
-        return m32
     ts = tap_signal(phasors, offset, terms, contrast)
     m32 = np.empty((ts.n_freq * 4, ts.mean.shape[0]), dtype=np.float32)
-    sim_kernel.tap_a32(np.ascontiguousarray(ts.mean), ts.mod.T, ts.row.reshape(-1),
-                       ts.sign.reshape(-1) > 0, well, m32)
+    sim_kernel.tap_a32(np.ascontiguousarray(ts.mean), ts.mod, ts.row.reshape(-1),
+                       ts.sign.reshape(-1) > 0, plan.well_before_e, m32)
     return m32
 
 

@@ -7,6 +7,8 @@ the correlation's Fourier series to the table's stated tolerance. A sweep of mod
 its phase shift must be the drift's delay, 4 pi f k_T dT / c, to rounding.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.constants import c
@@ -18,8 +20,8 @@ from tofeval.conditions import Conditions
 from tofeval.config import EffectsConfig
 from tofeval.effects import noise as noise_mod
 from tofeval.forward import Harmonic
-from tofeval.sensor import _correlation_table, expected_taps, tap_a32_from_paths, tap_signal
-from tofeval.simulate import Simulator
+from tofeval.sensor import _correlation_table, expected_taps, tap_signal
+from tofeval.simulate import Simulator, _expected_tap_a32, _readout_plan
 
 F32 = np.float32
 
@@ -80,14 +82,14 @@ def test_waveform_matches_numpy_and_the_fourier_series(n_off):
     path = 0.5 + 6.0 * rng.random(20_000)
     scale = rng.random(20_000)
     f = 80e6
-    out = np.empty((len(path), n_off))
+    out = np.empty((n_off, len(path)))
     K.waveform(path, 0.0123, f * n / c, coef, scale, out)
-    np.testing.assert_array_equal(out, _numpy_waveform(path, 0.0123, f * n / c, coef, scale))
+    np.testing.assert_array_equal(out.T, _numpy_waveform(path, 0.0123, f * n / c, coef, scale))
     # the correlation itself: 0.4 * sum a cos(h (phi - k pi/2) + psi), table error < 1e-11
     phi = 2 * np.pi * f * (path + 0.0123) / c
     for k in range(n_off):
         g = sum(a * np.cos(h * (phi - k * np.pi / 2) + ps) for h, a, ps in terms)
-        err = np.abs(out[:, k] - 0.4 * g * scale).max()
+        err = np.abs(out[k] - 0.4 * g * scale).max()
         assert err < 1e-11 * 0.4 * sum(a for _, a, _ in terms)
 
 
@@ -107,21 +109,24 @@ def test_gather_runs_equals_the_csc_product_bit_for_bit():
 
 
 @pytest.mark.parametrize("kind", ["flood", "spots"])
-def test_tap_a32_from_paths_equals_the_tap_signal_path(kind):
+def test_expected_tap_a32_equals_the_hooks_taps(kind):
     cfg = small_config(kind, effects=("noise", "saturation", "wobble", "temperature_drift",
                                       "parallax"), width=64, height=48)
     sim = Simulator(cfg)
     cond = Conditions(distance_m=1.2, integration_time_s=2e-3, temperature_c=41.0)
     _, phasors, offset, terms, _ = sim.signal(cond)
-    fw = cfg.sensor.full_well_e
-    got = tap_a32_from_paths(phasors, offset, terms, 0.8, well_e=fw)
+    fw = 2000.0  # a full well before the noise clips the brightest taps
+    plan = _readout_plan(sim.effects, cfg.sensor)
+    plan = dataclasses.replace(plan, taps_steps=(("well", fw), *plan.taps_steps))
+    got = _expected_tap_a32(phasors, offset, terms, 0.8, plan)
     taps = expected_taps(phasors, offset, terms, 0.8)
     want = noise_mod.clamp32(np.minimum(taps.a, fw)).reshape(got.shape)
     np.testing.assert_array_equal(got, want)
-    assert float(np.max(want)) > 100  # the scene is lit: not a comparison of zeros
+    assert float(np.max(want)) == fw and float(np.median(want)) > 10  # lit, some clipped
     ts = tap_signal(phasors, offset, terms, 0.8)
     m32 = np.empty_like(got)
-    K.tap_a32(ts.mean, ts.mod.T, ts.row.reshape(-1), ts.sign.reshape(-1) > 0, fw, m32)
+    K.tap_a32(ts.mean, np.ascontiguousarray(ts.mod), ts.row.reshape(-1),
+              ts.sign.reshape(-1) > 0, fw, m32)
     np.testing.assert_array_equal(m32, want)
 
 
