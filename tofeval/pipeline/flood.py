@@ -35,13 +35,14 @@ def process_flood(
     temperature_c: float | None = None,
     config: PipelineConfig = _DEFAULT_CONFIG,
     full_scale_dn: float | None = None,
-    threads: int | None = None,
+    threads: int = 1,
 ) -> FloodDepth:
     """Flood-mode pipeline on one raw frame: every pixel; parameters as :func:`process_spots`.
 
-    The spot-selection options of ``config`` are not used. ``threads``: threads of the kernel,
-    None for ``numba.get_num_threads()`` (set it with ``numba.set_num_threads`` or
-    ``NUMBA_NUM_THREADS``); 1 runs it serially.
+    The spot-selection options of ``config`` are not used. ``threads``: threads of the kernel
+    (default 1: on the shared 2-core machine a second thread did not pay, benchmarks/
+    bench_flood_pipeline.py measures both; the runner's workers are processes already). The
+    results do not depend on it.
 
     Returns
     -------

@@ -27,8 +27,8 @@ No fastmath: the NaN tests (no signal, NaN samples) and the exact rounding of ``
 FMA would change amplitudes at threshold ties) must stay as written.
 
 Threads: :func:`flood_kernel` splits the pixels into runs of whole chunks, one per thread, and
-runs the (GIL-free) kernel on each from a small thread pool; ``threads`` (default
-``numba.get_num_threads()``) chooses how many.
+runs the (GIL-free) kernel on each from a small thread pool; ``threads`` chooses how many
+(results identical for any number).
 """
 
 from __future__ import annotations
@@ -38,7 +38,6 @@ import itertools
 import math
 from concurrent.futures import ThreadPoolExecutor
 
-import numba
 import numpy as np
 from numba import njit
 from scipy.constants import c as SPEED_OF_LIGHT
@@ -374,14 +373,13 @@ def _flood_range(
         _store(m, dist, ray, ok, radial[lo:], residual[lo:], valid[lo:], xyz_flat[3 * lo :])
 
 
-def flood_kernel(*args, threads: int | None = None) -> None:
+def flood_kernel(*args, threads: int = 1) -> None:
     """Run the fused kernel on every pixel, writing the output arrays in place.
 
-    ``threads``: None uses ``numba.get_num_threads()``; 1 runs the serial kernel (no thread
-    pool). The positional arguments are those of :func:`_flood_range` without ``start, stop``;
+    ``threads``: 1 runs the kernel in the calling thread (no thread pool). The positional arguments are those of :func:`_flood_range` without ``start, stop``;
     :func:`tofeval.pipeline.flood.process_flood` prepares them.
     """
-    n = numba.get_num_threads() if threads is None else int(threads)
+    n = int(threads)
     n_px = args[0].shape[2]
     if n <= 1 or n_px <= CHUNK_PX:
         _flood_range(0, n_px, *args, BLOCK_PX)
