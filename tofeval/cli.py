@@ -214,21 +214,27 @@ def calibrate_wobble(
     config: ConfigOpt = None,
     harmonics: Annotated[int, typer.Option(help="Fourier order of the per-pixel fit")] = 8,
     method: Annotated[str, typer.Option(help="fourier | linear (the paper's eq. 10)")] = "fourier",
+    model: Annotated[str, typer.Option(
+        help="per_pixel (a table per pixel, the paper) | global_offset (one table per frequency "
+             "+ a phase offset per pixel: averages the sweep's noise over the array)")] = "per_pixel",
     overwrite: OverwriteOpt = False,
 ) -> None:
-    """Per-pixel wobble tables from a 24-step internal-delay sweep at 100 cm (paper 3.2)."""
-    from tofeval.calibration import calibrate_wobble_simulated, fit_wobble
+    """Wobble tables from a 24-step internal-delay sweep at 100 cm (paper 3.2)."""
+    from tofeval.calibration import WOBBLE_MODELS, calibrate_wobble_simulated, fit_wobble
     from tofeval.calibration_file import save_calibration
     from tofeval.device import Device
     from tofeval.pipeline.corrections import Calibration
 
     if method not in ("fourier", "linear"):
         raise InputError("--method", None, f"{method!r} is not 'fourier' or 'linear'")
+    if model not in WOBBLE_MODELS:
+        raise InputError("--model", None, f"{model!r} is not {' | '.join(WOBBLE_MODELS)}")
     if out.exists() and not overwrite:
         raise InputError(out, None, "exists already (pass --overwrite to replace it)")
     cfg = _load(config)
     if set_path is None:
-        cal, rep = calibrate_wobble_simulated(cfg, harmonics=harmonics, method=method)
+        cal, rep = calibrate_wobble_simulated(cfg, harmonics=harmonics, method=method,
+                                              model=model)
     else:
         from tofeval.measurements import read_set
 
@@ -237,8 +243,9 @@ def calibrate_wobble(
         temps = sorted(set(ms.captures["temperature_c"]))
         table, rep = fit_wobble(_set_frames(ms), dev, scene_for=_set_scene_for(ms),
                                 amplitude_threshold_dn=cfg.pipeline.amplitude_threshold_dn,
-                                harmonics=harmonics, method=method)
+                                harmonics=harmonics, method=method, model=model)
         cal = Calibration(wobble=table, meta={"source": str(set_path), "wobble_method": method,
+                                              "wobble_model": model,
                                               "wobble_temperature_c": float(temps[0])})
     save_calibration(out, cal, overwrite=overwrite)
     for f, b, a in zip(rep.frequencies_hz, rep.peak_to_peak_before_m, rep.peak_to_peak_after_m,

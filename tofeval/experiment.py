@@ -108,11 +108,13 @@ class WobbleCalibrationConfig(Section):
     harmonics: int = Field(8, ge=1, le=24, description="Fourier orders of the per-pixel fit")
     n_nodes: int = Field(48, ge=4, le=1024, description="nodes of the stored table")
     method: Literal["fourier", "linear"] = "fourier"
-    pixels: Literal["own", "pooled"] = Field(
+    pixels: Literal["own", "pooled", "global_offset"] = Field(
         "own", description="'own': every pixel its own table (the paper); 'pooled': the median "
         "of the tables of every pool_stride_px-th pixel, the same table for every pixel (the "
         "wobble is a property of the waveform; a single-frame per-pixel table keeps that "
-        "frame's noise as a fixed error of the pixel)")
+        "frame's noise as a fixed error of the pixel); 'global_offset': one table per frequency "
+        "fitted over every pixel plus a phase offset per pixel (the pixel's fixed delay, FPPN), "
+        "compact and fast to apply")
     pool_stride_px: int = Field(4, ge=1, le=64, description="'pooled': pixel stride of the fit")
     temperature_c: float | None = Field(
         None, description="module temperature during the sweep; None: the drift's t_ref_c")

@@ -108,3 +108,50 @@ def test_simulate_process_round_trip(tmp_path):
     assert abs(np.median(z) - 1.5) < 0.05  # uncalibrated wobble is a few cm
     # no overwrite without the flag
     assert_one_line_error(run("process", f, "--out", out), str(out), "exists")
+
+
+SMALL_CAMERA = """
+[camera]
+width_px = 80
+height_px = 60
+fx_px = 57.2
+fy_px = 57.2
+cx_px = 39.5
+cy_px = 29.5
+[light]
+kind = "flood"
+"""
+
+
+@pytest.mark.parametrize("model", ["per_pixel", "global_offset"])
+def test_calibrate_then_process_removes_wobble_and_drift(tmp_path, model):
+    """The calibration engineer's day on the simulated bench: wobble tables, then k_T, then a
+    frame 15 degC warmer than the wobble sweep at 1.23 m. Uncorrected, the default module's
+    drift (5 mm/degC) and wobble (44 mm p-p at 100 MHz) put the median z centimetres off; with
+    the calibration it is within 3 mm (the noise of a median over ~4800 pixels is < 0.1 mm; the
+    rest is the calibration's own residual, 1-3 mm in held-out tests)."""
+    cam = tmp_path / "cam.toml"
+    cam.write_text(SMALL_CAMERA)
+    wob, cal = tmp_path / "wobble.npz", tmp_path / "cal.npz"
+    p = run("calibrate", "wobble", "-c", cam, "--model", model, "--out", wob)
+    assert p.returncode == 0, p.stderr
+    p = run("calibrate", "temperature", "-c", cam, "--calibration", wob, "--out", cal)
+    assert p.returncode == 0, p.stderr
+    frame = tmp_path / "f.npz"
+    p = run("simulate", "-c", cam, "--distance", "1.23", "--temperature", "40", "--out", frame)
+    assert p.returncode == 0, p.stderr
+    import open3d as o3d
+
+    z = {}
+    for name, extra in (("raw", []), ("cal", ["--calibration", cal])):
+        out = tmp_path / f"{name}.ply"
+        p = run("process", frame, "-c", cam, "--temperature", "40", "--out", out, *extra)
+        assert p.returncode == 0, p.stderr
+        z[name] = np.median(np.asarray(o3d.io.read_point_cloud(str(out)).points)[:, 2])
+    assert abs(z["raw"] - 1.23) > 0.02, z
+    assert abs(z["cal"] - 1.23) < 0.003, z
+    from tofeval.calibration_file import load_calibration
+
+    c = load_calibration(cal)
+    kind = {"per_pixel": "WobbleTable", "global_offset": "GlobalWobbleTable"}[model]
+    assert type(c.wobble).__name__ == kind and c.temperature is not None

@@ -206,7 +206,8 @@ def calibrate(config, ctx) -> tuple[Any, dict[str, Any]]:
             zip(conds, raws, strict=True), device,
             scene_for=lambda c: Plane(c.distance_m, c.tilt_x_deg, c.tilt_y_deg),
             amplitude_threshold_dn=model.pipeline.amplitude_threshold_dn,
-            harmonics=w.harmonics, n_nodes=w.n_nodes, method=w.method, steps=len(conds))
+            harmonics=w.harmonics, n_nodes=w.n_nodes, method=w.method, steps=len(conds),
+            model="global_offset" if w.pixels == "global_offset" else "per_pixel")
         if stride > 1:
             table = pooled_table(table, diffused.camera.intrinsics().shape)
         meta = {"wobble_temperature_c": t_ref, "wobble_distance_m": w.distance_m,
