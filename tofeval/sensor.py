@@ -115,8 +115,7 @@ class PathSignal:
     def spread(self, run_values: NDArray[np.float64]) -> NDArray[np.float64]:
         """``out[q, p] = sum over paths j into pixel p of electrons_j * run_values[q, run(j)]``.
 
-        ``run_values`` ``(Q, R)``; returns ``(Q, n_pixels)`` (when not direct, the transpose of
-        a pixel-major ``(n_pixels, Q)``). Runs are summed in order
+        ``run_values`` ``(Q, R)``; returns ``(Q, n_pixels)``. Runs are summed in order
         (:func:`tofeval.sim_kernel.gather_runs`).
         """
         values = np.asarray(run_values, dtype=np.float64)
@@ -124,9 +123,12 @@ class PathSignal:
             out = np.zeros((values.shape[0], self.n_pixels))
             out[:, self.pixel] = values * self.electrons
             return out
-        out = np.empty((self.n_pixels, values.shape[0]))
-        _kernels().gather_runs(*self.by_pixel(), np.ascontiguousarray(values.T), 0, out)
-        return out.T
+        n_q = values.shape[0]
+        padded = np.zeros((len(self.run_path_m), -(-n_q // 4) * 4))  # (R, Q up to 4k)
+        padded[:, :n_q] = values.T
+        out = np.empty((padded.shape[1], self.n_pixels))
+        _kernels().gather_runs(*self.by_pixel(), padded, out)
+        return out[:n_q]
 
     def by_pixel(self):
         """The paths pixel by pixel, ``(pixel_start, path_run, path_electrons)``

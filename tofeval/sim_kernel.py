@@ -25,9 +25,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-#: pixels per block of :func:`tap_a32` (the block's mean and modulated rows stay in cache)
-_BLOCK = 4096
-
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -88,22 +85,31 @@ def paths_by_pixel(run_start, pixel, electrons, n_pixels):  # pragma: no cover -
 
 
 @njit(cache=True, nogil=True)
-def gather_runs(pixel_start, path_run, path_e, run_values, p0, out):  # pragma: no cover
-    """``out[i, q] = sum_j path_e[j] * run_values[path_run[j], q]`` over the paths of pixel
-    ``p0 + i`` (the layout of :func:`paths_by_pixel`), ``out`` ``(n, Q)``, ``run_values``
-    ``(R, Q)``. Each sum starts at 0 and adds the runs in order: the operations of the CSC
-    product of the runs' electrons with ``run_values``, run by run.
+def gather_runs(pixel_start, path_run, path_e, run_values, out):  # pragma: no cover - compiled
+    """``out[q, p] = sum_j path_e[j] * run_values[path_run[j], q]`` over the paths of pixel p.
+
+    The layout of :func:`paths_by_pixel`; ``run_values`` ``(R, Q)`` and ``out`` ``(Q, n_pixels)``
+    with Q a multiple of 4 (pad with zeros). Each sum starts at 0 and adds the runs in order:
+    the operations of the CSC product of the runs' electrons with ``run_values``, run by run.
+    Four sums at a time in registers (a loop over Q runs 2x slower).
     """
-    n_q = run_values.shape[1]
-    for i in range(out.shape[0]):
-        row = out[i]
-        for q in range(n_q):
-            row[q] = 0.0
-        for j in range(pixel_start[p0 + i], pixel_start[p0 + i + 1]):
-            e = path_e[j]
-            v = run_values[path_run[j]]
-            for q in range(n_q):
-                row[q] += e * v[q]
+    for q in range(0, run_values.shape[1], 4):
+        for p in range(out.shape[1]):
+            a0 = 0.0
+            a1 = 0.0
+            a2 = 0.0
+            a3 = 0.0
+            for j in range(pixel_start[p], pixel_start[p + 1]):
+                e = path_e[j]
+                v = run_values[path_run[j]]
+                a0 += e * v[q]
+                a1 += e * v[q + 1]
+                a2 += e * v[q + 2]
+                a3 += e * v[q + 3]
+            out[q, p] = a0
+            out[q + 1, p] = a1
+            out[q + 2, p] = a2
+            out[q + 3, p] = a3
 
 
 @njit(cache=True, nogil=True)
@@ -113,33 +119,23 @@ def tap_a32(mean, mod, plane_row, plane_add, well_e, out):  # pragma: no cover -
     ``out[p, i] = max(float32(min(mean[i] +/- mod[plane_row[p], i], well_e)), 0)`` with ``+``
     where ``plane_add[p]`` (``mod`` ``(J, n_pixels)``): what ``mean + mod`` (or
     ``mean - mod``) in float64, ``np.minimum`` by the full well (``inf``: none) and
-    ``tofeval.effects.noise.clamp32`` compute (NaN stays NaN). Pixel blocks outermost, so a
-    block's ``mean`` and ``mod`` are read from cache by every plane.
+    ``tofeval.effects.noise.clamp32`` compute (NaN stays NaN). One plain loop per plane (it
+    vectorises; a version in cache-sized pixel blocks measured 3.6x slower).
     """
-    n_pix = out.shape[1]
-    for i0 in range(0, n_pix, _BLOCK):
-        i1 = min(i0 + _BLOCK, n_pix)
-        _tap_block(mean, mod[:, i0:i1], i0, plane_row, plane_add, well_e, out)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _tap_block(mean, mod, i0, plane_row, plane_add, well_e, out):  # pragma: no cover
-    """Planes of pixels ``i0 .. i0 + n`` of :func:`tap_a32` (``mod`` ``(J, n)``: the block's)."""
     zero = np.float32(0.0)
-    n = mod.shape[1]
     for p in range(out.shape[0]):
         m = mod[plane_row[p]]
         o = out[p]
         if plane_add[p]:
-            for i in range(n):
-                a = mean[i0 + i] + m[i]
+            for i in range(mean.shape[0]):
+                a = mean[i] + m[i]
                 x = np.float32(well_e if a > well_e else a)
-                o[i0 + i] = zero if x < zero else x
+                o[i] = zero if x < zero else x
         else:
-            for i in range(n):
-                a = mean[i0 + i] - m[i]
+            for i in range(mean.shape[0]):
+                a = mean[i] - m[i]
                 x = np.float32(well_e if a > well_e else a)
-                o[i0 + i] = zero if x < zero else x
+                o[i] = zero if x < zero else x
 
 
 @njit(cache=True, nogil=True)

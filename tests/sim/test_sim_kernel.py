@@ -103,9 +103,12 @@ def test_gather_runs_equals_the_csc_product_bit_for_bit():
     electrons = rng.random(len(pixel)) * 1e3
     values = rng.standard_normal((n_runs, 5))
     want = csc_array((electrons, pixel, start), shape=(n_pix, n_runs)) @ values
-    got = np.empty((n_pix, 5))
-    K.gather_runs(*K.paths_by_pixel(start, pixel, electrons, n_pix), values, 0, got)
-    np.testing.assert_array_equal(got, want)
+    padded = np.zeros((n_runs, 8))
+    padded[:, :5] = values
+    got = np.empty((8, n_pix))
+    K.gather_runs(*K.paths_by_pixel(start, pixel, electrons, n_pix), padded, got)
+    np.testing.assert_array_equal(got[:5].T, want)
+    assert not got[5:].any()
 
 
 @pytest.mark.parametrize("kind", ["flood", "spots"])
