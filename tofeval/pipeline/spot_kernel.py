@@ -24,11 +24,15 @@ the libraries it replaces, in their order:
 Verified bit for bit against the OpenCV path on random images of many shapes (odd widths, a
 single row or column) and sigmas in ``tests/pipeline/test_spot_kernel.py``.
 
-Speed: each row passes through small vectorised loops that stay in L1; the row helpers are
-inlined into the kernel (``inline="always"``, measured 8 % faster than calls) and the Gaussian
-taps are a tuple, so that the row filter's loop over them unrolls and its sum stays in a
+Speed: each row passes through small vectorised loops whose buffers stay in L1; the row
+helpers are inlined into the kernel (``inline="always"``, measured 8 % faster than calls) and the
+Gaussian taps are a tuple, so that the row filter's loop over them unrolls and its sum stays in a
 register. Numba slice assignments (``a[:] = b``) are several times slower than the explicit
-loops used here. Compiling takes several seconds per raw dtype (cached on disk).
+loops used here. At 640 x 480 (float32, sigma 1 px, window 3; two cores shared with other jobs,
+load average about 3) the kernel takes about 1.2 ms where the OpenCV path took 2.2 ms: reading
+the four sample planes about 0.3 ms (the memory floor), the row and column filters 0.3 ms, the
+window test 0.4 ms. Compiling takes about 6 s of CPU for the first raw dtype and 2-4 s for each
+further dtype or number of taps; ``cache=True`` keeps the machine code on disk.
 """
 
 from __future__ import annotations
@@ -145,8 +149,8 @@ def _window_flags(ring, ring_row, n_rows, padded_max, window_max, threshold, fla
     """Flags of row ``ring[ring_row[0]]``, into ``flag[1 : w + 1]``: ``x >= threshold`` and
     ``x >=`` the maximum of its window, whose rows inside the image are
     ``ring[ring_row[:n_rows]]``. ``padded_max`` holds ``hw`` cells of -inf on each side (the
-    window's columns outside the image); the window is ``2 hw + 1`` wide. Returns whether any
-    flag is set."""
+    window's columns outside the image); the window is ``2 hw + 1`` wide. The values are
+    finite (a maximum without NaN handling)."""
     w = window_max.shape[0]
     hw = (padded_max.shape[0] - w) // 2
     vmax = padded_max[hw : hw + w]
@@ -156,28 +160,24 @@ def _window_flags(ring, ring_row, n_rows, padded_max, window_max, threshold, fla
     else:
         other = ring[ring_row[1]]
         for c in range(w):
-            vmax[c] = max(cur[c], other[c])
+            vmax[c] = cur[c] if cur[c] > other[c] else other[c]
     for r in range(2, n_rows):
         other = ring[ring_row[r]]
         for c in range(w):
-            vmax[c] = max(vmax[c], other[c])
+            vmax[c] = vmax[c] if vmax[c] > other[c] else other[c]
     if hw == 0:
         _copy(vmax, window_max)
     else:
         right = padded_max[1 : 1 + w]
         for c in range(w):
-            window_max[c] = max(padded_max[c], right[c])
+            window_max[c] = padded_max[c] if padded_max[c] > right[c] else right[c]
     for j in range(2, 2 * hw + 1):
         x = padded_max[j : j + w]
         for c in range(w):
-            window_max[c] = max(window_max[c], x[c])
+            window_max[c] = window_max[c] if window_max[c] > x[c] else x[c]
     out = flag[1 : w + 1]
-    count = 0
     for c in range(w):
-        ok = (cur[c] >= window_max[c]) & (cur[c] >= threshold)
-        out[c] = ok
-        count += ok
-    return count > 0
+        out[c] = (cur[c] >= window_max[c]) & (cur[c] >= threshold)
 
 
 @njit(cache=True, inline="always")
@@ -288,10 +288,10 @@ def _candidate_rows(raw, freq_index, taps, threshold, window, amplitude, candida
                 filt_row[n_rows] = r % window
                 n_rows += 1
         flag, prev = flags[t % 2], flags[(t + 1) % 2]
-        if _window_flags(filt, filt_row, n_rows, padded_max, window_max, threshold, flag):
-            if t >= t0:
-                n, touch_row = _append_flags(flag, prev, t * w, candidates, n)
-                touch |= touch_row
+        _window_flags(filt, filt_row, n_rows, padded_max, window_max, threshold, flag)
+        if t >= t0:  # (counting the flags first costs more than the word scan)
+            n, touch_row = _append_flags(flag, prev, t * w, candidates, n)
+            touch |= touch_row
     return n, touch
 
 
