@@ -134,5 +134,6 @@ def run(*, smoke: bool = False) -> Result:
         lambda: reference_pipeline.process_spots(inp.raw, **kw),
         repeats=repeats, ref_repeats=ref_repeats, stages=lambda: stage_times(inp, repeats)))
     res.notes.append(f"raw input {inp.raw.dtype} {inp.raw.shape}, {inp.raw.nbytes / 1e6:.1f} MB; "
-                     "threads 1 and 2: OpenCV's and the spot kernel's bands (numpy is single-threaded)")
+                     "threads 1 and 2: OpenCV's and the spot kernel's bands (numpy is "
+                     "single-threaded)")
     return res

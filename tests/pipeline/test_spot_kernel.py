@@ -178,7 +178,9 @@ def test_peak_phasors_equal_the_numpy_gather(dtype):
 
 CONFIGS = {
     "default": {},
-    "sum, centroid, window 5": dict(spot_amplitude="sum", subpixel="centroid", max_filter_window_px=5),
+    "sum, centroid, window 5": dict(
+        spot_amplitude="sum", subpixel="centroid", max_filter_window_px=5
+    ),
     "no blur, sum3x3": dict(gaussian_sigma_px=0.0, spot_phasor="sum3x3", subpixel="none"),
     "sigma 0.5 (OpenCV path)": dict(gaussian_sigma_px=0.5),
 }

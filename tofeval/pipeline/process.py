@@ -11,15 +11,18 @@ sample it uses is saturated (``reject_saturated`` with ``full_scale_dn`` given),
 frequencies agree within ``max_unwrap_residual_m`` (if set), its calibration entries exist and the
 range is finite and positive.
 
-Speed (issue 8): the spot mode computes phases at the spot pixels only, from one gather of their
-samples; the flood mode runs every step on blocks of ``_BLOCK_PX`` pixels, so that the
-temporaries stay in cache. What remains is memory traffic: in flood mode each pixel reads one or
-two cache lines of its wobble table per frequency (96 float32 nodes a pixel: 246 MB at
-640 x 480 x 2 frequencies, far beyond any cache) and writes 73 bytes of float64 results; the
-spot mode's fixed cost is the float32 amplitude image, its Gaussian blur and maximum filter.
-Everything is computed in float64 except the wobble table reads (float32, like the table: about
-1e-7 of the table's magnitude, 1e-9 m) and the spot-finding image (float32). No BLAS call (its
-threads spin for milliseconds on a busy machine).
+Speed (issue 8): the spot mode finds its spots in one pass over the raw rows of the spot-finding
+frequency (:mod:`tofeval.pipeline.spot_kernel`: amplitude image, Gaussian, maximum filter and
+threshold, bit for bit the OpenCV path, which stays for the frames the kernel does not cover)
+and computes phases at the spot pixels only, from one gather of their samples
+(:func:`~tofeval.pipeline.spot_kernel.peak_phasors`); the flood mode lives in
+:mod:`tofeval.pipeline.flood`. At 640 x 480 (2405 spots) a spot frame costs about 2-2.9x one
+copy of the raw input on the shared 2-core machine (load average 3): the kernel about half of
+it, then the sub-pixel log-parabola, the wobble table reads (random, one cache line per spot and
+frequency in a 246 MB table), the unwrapping and the rays. Everything is computed in float64
+except the wobble table reads (float32, like the table: about 1e-7 of the table's magnitude,
+1e-9 m) and the spot-finding image (float32). No BLAS call (its threads spin for milliseconds on
+a busy machine).
 """
 
 from __future__ import annotations
