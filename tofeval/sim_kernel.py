@@ -14,17 +14,17 @@ the frame's random numbers meanwhile.
 - :func:`tap_a32`: expected tap A electrons of every sample, float32, clamped at 0;
 - :func:`readout32`: shot and read noise, full well, gain, rounding and ADC clipping, float32.
 
-Compile time: the first frame ever compiles the kernels it uses (measured: 6.5 s for a flood
-frame, 4 s more for spots, load average 5 on 2 cores); later processes load them from
-``__pycache__`` (``cache=True``) in 0.2 to 1.5 s. ``numba`` itself is imported on first use
-(``tofeval.sensor._kernels``), not when ``tofeval`` is.
+Compile time: the first frame ever compiles the kernels it uses (measured at load average 3 on
+2 cores: 2.5 s for a 64 x 48 flood frame, 2.5 s more for spots); later processes load them from
+``__pycache__`` (``cache=True``): the first flood frame then takes 0.6 s, of which 0.5 s is
+importing numba. ``numba`` is imported on first use (``tofeval.sensor._kernels``), not when
+``tofeval`` is.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
-
 
 
 @njit(cache=True, nogil=True, inline="always")
