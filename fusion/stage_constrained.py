@@ -70,6 +70,9 @@ from .stage import (
 
 __all__ = ["StageConstrained", "capture_normals"]
 
+#: largest dense Jacobian (entries, 8 bytes each: 40 MB) before the sparse form is used
+_DENSE_JACOBIAN_MAX = 5_000_000
+
 
 def capture_normals(
     points: NDArray[np.float64],
@@ -169,9 +172,14 @@ def _robust_gauss_newton(
     for _ in range(max_iterations):
         j = jac(x)
         w = _loss_rho((r / f_scale) ** 2, loss)[1]
-        wj = sparse.diags_array(w) @ j
-        h = np.asarray((j.T @ wj).todense()) if sparse.issparse(j) else j.T @ wj
-        g = np.asarray(wj.T @ r).ravel()
+        if sparse.issparse(j):
+            wj = sparse.diags_array(w) @ j
+            h = np.asarray((j.T @ wj).todense())
+            g = np.asarray(wj.T @ r).ravel()
+        else:  # einsum, not BLAS: as fast here, and no threads spinning on a busy machine
+            wj = w[:, None] * j
+            h = np.einsum("ij,ik->jk", j, wj, optimize=False)
+            g = np.einsum("ij,i->j", wj, r, optimize=False)
         diag = np.maximum(np.diag(h), 1e-30)
         improved = False
         for _ in range(10):
@@ -191,6 +199,24 @@ def _robust_gauss_newton(
         if c_old - c <= ftol * c_old:
             break
     return x, r, nfev
+
+
+def _with_angle_prior(residuals, jacobian, model: _StageModel, scale: float):
+    """Append the prior rows ``scale * delta_i`` (one per free angle) to a residual function."""
+    n_ang = model.n - 1
+    block = np.zeros((n_ang, model.n_par))
+    block[:, model.n_axis :] = scale * np.eye(n_ang)
+
+    def fun(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.concatenate([residuals(x), scale * x[model.n_axis :]])
+
+    def jac(x: NDArray[np.float64]):
+        j = jacobian(x)
+        if sparse.issparse(j):
+            return sparse.vstack([j, sparse.csr_array(block)], format="csr")
+        return np.vstack([j, block])
+
+    return fun, jac
 
 
 class _StageModel:
@@ -331,8 +357,13 @@ class _PairProblem:
         _, xs, xd, m, _ = self._apply(x)
         return self._rows(_dot(m, xs - xd))
 
-    def jacobian(self, x: NDArray[np.float64]) -> sparse.csr_array:
-        """Sparse Jacobian: per residual the axis parameters and the angles of its captures."""
+    def jacobian(self, x: NDArray[np.float64]) -> NDArray[np.float64] | sparse.csr_array:
+        """Jacobian: per residual the axis parameters and the angles of its captures.
+
+        Dense (``n_rows x n_par``) up to ``_DENSE_JACOBIAN_MAX`` entries (the normal equations
+        are then one product, several times faster than sparse products for tens of
+        parameters), sparse above it.
+        """
         model = self.model
         a, p, _ = model.unpack(x)
         rot, xs, xd, nd, ns = self._apply(x)
@@ -350,6 +381,16 @@ class _PairProblem:
         # column order: tilt u1, tilt u2, point u1, point u2 (as in _StageModel.unpack)
         ordered = [c for kind in (0, 1) for k, c in axis_cols if k == kind]
         v = model.sign * self.w * (lever @ a)
+        if self.n_rows * model.n_par <= _DENSE_JACOBIAN_MAX:
+            # dense: one bincount over (row, column) cells, then the normal equations
+            flat = np.concatenate([self.row[self.m_src] * model.n_par + self.cs[self.m_src],
+                                   self.row[self.m_dst] * model.n_par + self.cd[self.m_dst]])
+            vals = np.concatenate([v[self.m_src], -v[self.m_dst]])
+            jac = np.bincount(flat, weights=vals, minlength=self.n_rows * model.n_par)
+            jac = jac.reshape(self.n_rows, model.n_par)
+            for k, c in enumerate(ordered):
+                jac[:, k] = c
+            return jac
         rows_axis = np.repeat(np.arange(self.n_rows), model.n_axis)
         cols_axis = np.tile(np.arange(model.n_axis), self.n_rows)
         vals_axis = np.column_stack(ordered).ravel() if ordered else np.zeros(0)
@@ -381,7 +422,9 @@ class StageConstrained(Registration):
         Cap on correspondence updates over all levels.
     tolerance_m : float, optional
         Converged when no point moves more than this between outer iterations (m). Default:
-        spacing / 300.
+        spacing / 300, or three moves in a row below a tenth of the data residuals' robust sigma
+        (sparse captures of small objects keep flipping a few correspondences: a limit cycle
+        whose moves are far below the fit's own uncertainty).
     max_residuals : int or None
         Use at most this many source points (a fixed random subset, ``seed``); ``None`` (default)
         uses every point with a normal. Each point's range noise is information about its
@@ -402,6 +445,12 @@ class StageConstrained(Registration):
         Normal of each residual: the mean of source and anchor normals, or the anchor's.
     seed : int
         Seed of the residual subsample.
+    angle_sigma_deg : float, optional
+        Standard deviation of the prior angles (the encoder's error, deg). When given, every
+        angle correction ``delta_i`` also pays ``(delta_i / angle_sigma_deg)^2`` in units of the
+        data residuals' robust variance: a maximum a posteriori estimate that keeps the prior
+        where the captures cannot measure an angle better than the encoder (a sparse object on a
+        turntable), and changes nothing where they can (``None``, the default: no prior).
 
     Notes
     -----
@@ -432,6 +481,7 @@ class StageConstrained(Registration):
         anchors_per_point: int = 2,
         objective: Literal["symmetric", "point_to_plane"] = "symmetric",
         seed: int = 0,
+        angle_sigma_deg: float | None = None,
     ) -> None:
         if neighbours < 3:
             msg = f"neighbours must be >= 3 to fit a plane, got {neighbours!r}"
@@ -483,6 +533,10 @@ class StageConstrained(Registration):
             raise ValueError(msg)
         self.objective = objective
         self.seed = int(seed)
+        if angle_sigma_deg is not None and not (np.isfinite(angle_sigma_deg) and angle_sigma_deg > 0):
+            msg = f"angle_sigma_deg must be None or finite and > 0, got {angle_sigma_deg!r}"
+            raise ValueError(msg)
+        self.angle_sigma_deg = None if angle_sigma_deg is None else float(angle_sigma_deg)
 
     def _register(
         self,
@@ -596,6 +650,10 @@ class StageConstrained(Registration):
 
             r0 = residuals(x)
             sigma = 1.4826 * float(np.median(np.abs(r0)))
+            if self.angle_sigma_deg is not None:
+                residuals, jacobian = _with_angle_prior(
+                    residuals, jacobian, model, sigma / np.deg2rad(self.angle_sigma_deg)
+                )
             x_new, fun_new, nfev = _robust_gauss_newton(
                 residuals, jacobian, x, loss=self.loss, f_scale=max(2.0 * sigma, 1e-12)
             )
@@ -604,7 +662,7 @@ class StageConstrained(Registration):
                 break
             x_all_new, n_all = transform_all(x_new)
             moved = float(np.linalg.norm(x_all_new - x_all, axis=1).max())
-            r1 = fun_new
+            r1 = fun_new[:n_rows]  # the data residuals (prior rows, if any, follow them)
             sigma1 = 1.4826 * float(np.median(np.abs(r1)))
             inl = np.abs(r1) <= 3.0 * sigma1
             inlier_rmse = float(np.sqrt(np.mean(r1[inl] ** 2))) if inl.any() else float("nan")
@@ -620,10 +678,15 @@ class StageConstrained(Registration):
                 }
             )
             x, x_all = x_new, x_all_new
-            if moved <= tol:
+            # a limit cycle: three moves in a row below a tenth of the residuals' robust sigma
+            # change the fit far less than its own uncertainty (a few correspondences flip)
+            cycle = self.tolerance_m is None and len(history) >= 3 and all(
+                h["moved_m"] <= 0.1 * h["sigma_after_m"] for h in history[-3:])
+            if moved <= tol or cycle:
                 if level == len(levels) - 1:
                     converged = True
-                    stop = f"converged: largest point move {moved * 1e3:.2g} mm"
+                    stop = (f"converged: largest point move {moved * 1e3:.2g} mm"
+                            + (" (limit cycle of the correspondences)" if moved > tol else ""))
                     break
                 level += 1
         message = (
@@ -673,7 +736,7 @@ class StageConstrained(Registration):
         picking the 3-D nearest instead prefers anchors towards which the noise happened to push
         the source, and biases the angles (see the module docstring).
         """
-        k_query = min(anchors.size, 12 if self.selection == "ray" else 8)
+        k_query = min(anchors.size, max(12 if self.selection == "ray" else 8, 3 * self.anchors_per_point))
         dist, idx = cKDTree(x_all[anchors]).query(
             x_all[src], k=k_query, distance_upper_bound=max_corr, workers=-1
         )

@@ -100,8 +100,8 @@ def test_single_capture_is_its_prior(small_pan):
 
 @pytest.mark.parametrize("symmetric", [True, False])
 @pytest.mark.parametrize("mode", ["camera_on_stage", "object_on_turntable"])
-def test_jacobian_matches_finite_differences(symmetric, mode):
-    """Oracle: the analytic sparse Jacobian against central differences of the residuals."""
+def test_jacobian_matches_finite_differences(symmetric, mode, monkeypatch):
+    """Oracle: the analytic Jacobian (dense and sparse forms) against central differences."""
     rng = np.random.default_rng(8)
     n = 4
     stage = F.RotationStage([0.1, 1.0, -0.2], [0.05, 0.0, -0.1], mode=mode)
@@ -120,7 +120,14 @@ def test_jacobian_matches_finite_differences(symmetric, mode):
     col = np.concatenate([[-1], model.n_axis + np.arange(n - 1)])
     problem = _PairProblem(model, pts, nrm, bounds, labels, src, dst, row, col, symmetric=symmetric)
     x = rng.normal(0.0, 0.01, model.n_par)
-    jac = problem.jacobian(x).toarray()
+    import fusion.stage_constrained as sc
+
+    jac = problem.jacobian(x)
+    assert isinstance(jac, np.ndarray)  # small problems take the dense form
+    monkeypatch.setattr(sc, "_DENSE_JACOBIAN_MAX", 0)
+    sparse_jac = problem.jacobian(x)
+    assert not isinstance(sparse_jac, np.ndarray)
+    np.testing.assert_allclose(sparse_jac.toarray(), jac, rtol=0, atol=1e-15)
     num = np.empty_like(jac)
     h = 1e-6
     for c in range(model.n_par):
@@ -142,3 +149,16 @@ def test_open3d_backend_on_exact_prior_stays(small_pan):
     # (2 mm range noise, ~500 spots per pair: ~0.1 mm; bound 2 mm)
     for t_est, t_true in zip(res.poses, stage.poses(angles), strict=True):
         assert np.abs(t_est - t_true)[:3, 3].max() < 2e-3
+
+
+def test_angle_prior_holds_unmeasurable_angles_and_leaves_measured_ones(small_pan):
+    """MAP prior of 0.2 deg: where the data measure the angles far better, it changes nothing."""
+    clouds, stage, angles = small_pan
+    free = F.StageConstrained(anchors_per_point=4).register(clouds, stage=stage, angles_deg=angles)
+    tied = F.StageConstrained(anchors_per_point=4, angle_sigma_deg=0.2).register(
+        clouds, stage=stage, angles_deg=angles)
+    assert free.converged and tied.converged
+    # the data measure these angles ~100x better than 0.2 deg: the prior moves them by < 1e-3 deg
+    np.testing.assert_allclose(tied.angles_deg, free.angles_deg, rtol=0, atol=2e-3)
+    with pytest.raises(ValueError, match="angle_sigma_deg"):
+        F.StageConstrained(angle_sigma_deg=0.0)

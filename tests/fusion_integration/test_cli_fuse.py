@@ -80,3 +80,43 @@ def test_unconverged_registration_writes_nothing(tmp_path):
     assert "did not converge" in _one_line(res)
     assert "warning:" in res.stderr  # the figures, before the refusal
     assert not out.exists()
+
+
+def test_successful_fuse_writes_cloud_report_and_picture(tmp_path, pan):
+    """6 pipeline captures of the pan -> PLY + JSON report + PNG, every figure checked."""
+    import matplotlib.image
+
+    setup, clouds = pan
+    k = 6
+    folder = tmp_path / "caps"
+    folder.mkdir()
+    for i in range(k):
+        _write_ply(folder / f"cap{i:02d}.ply", clouds[i])
+    stage = setup.nominal_stage
+    angles = tmp_path / "angles.json"
+    angles.write_text(json.dumps({
+        "angles_deg": setup.nominal_deg[:k].tolist(), "mode": "camera_on_stage",
+        "axis_direction": stage.axis_direction.tolist(),
+        "axis_point_m": stage.axis_point_m.tolist()}), encoding="utf-8")
+    out, png = tmp_path / "fused.ply", tmp_path / "fused.png"
+    res = fuse(folder, angles, "--out", out, "--picture", png)
+    assert res.returncode == 0, res.output
+    import open3d as o3d
+
+    fused = np.asarray(o3d.io.read_point_cloud(str(out)).points)
+    n_in = sum(c.shape[0] for c in clouds[:k])
+    # spots of different captures never share a 1 mm voxel; the outlier filter drops a few %
+    assert 0.9 * n_in <= fused.shape[0] <= n_in
+    report = json.loads(out.with_suffix(".json").read_text(encoding="utf-8"))
+    assert report["converged"] is True and report["backend"] == "stage_constrained"
+    assert report["points"]["input"] == n_in and report["points"]["fused"] == fused.shape[0]
+    err = np.asarray(report["fitted_angles_deg"]) - report["fitted_angles_deg"][0] \
+        - setup.true_rel_deg[:k]
+    prior = np.abs(setup.nominal_deg[:k] - setup.true_rel_deg[:k]).max()
+    assert prior > 0.2 and np.abs(err).max() < 0.05, (prior, err)  # CRB ~0.01 deg here; measured 0.01
+    assert report["fitted_axis"]["tilt_from_nominal_deg"] > 0.1  # the 0.5 deg misalignment
+    # the fused cloud lies where capture 0 sees it: its points, in capture 0's frame
+    np.testing.assert_allclose(np.median(fused, axis=0), np.median(clouds[0], axis=0), atol=0.3)
+    assert report["spacing_m"]["fused"] < 0.5 * report["spacing_m"]["one_capture_median"]
+    img = matplotlib.image.imread(png)[..., :3]
+    assert img.shape[0] > 100 and (np.abs(img - 1.0).sum(axis=2) > 0.25).mean() > 0.01

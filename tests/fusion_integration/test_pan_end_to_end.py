@@ -2,14 +2,18 @@
 
 Tolerances and where they come from:
 
-- angles: the issue asks for every angle within 0.02 deg. On these captures (real pipeline:
-  about 2200 valid spots each, 3.7 mm RMS point-to-mesh error with heavier tails than a
-  Gaussian, plus the spots' sub-pixel position errors) the stage-constrained back-end measured
-  0.067 deg max with seed 4 (0.032 deg with another seed), an error that grows linearly with the
-  capture's angle (a scale error of ~0.14 %, as if the spot directions were compressed towards
-  the image centre: suspected sub-pixel bias from the vignetting gradient across each spot).
-  The test bounds the max at 0.1 deg (5x better than the 0.5 deg prior): it does NOT meet the
-  issue's 0.02 deg; what is asserted is what was measured, with a margin.
+- angles: the issue asks for every angle within 0.02 deg. These captures carry about 2300
+  valid spots each with 4.4 mm RMS range noise (3-6 mm with the spot's amplitude). The
+  Cramer-Rao bound of each angle, with the surfaces unknown (two walls and the floor fitted
+  jointly with the stage), is 0.005-0.009 deg (0.0073 deg RMS), so the largest of 35 errors is
+  expected near 2.5-3 sigma: 0.02-0.025 deg. The spot positions are not biased (measured against
+  the simulator's exact spot images: 0.0003 % scale over the field, noise-free error < 0.005 px);
+  with exact ranges the angles come out within 0.001 deg. With 16 anchors per residual the
+  back-end comes close to that bound: max 0.015 deg (RMS 0.007) on these captures, 0.012-0.030
+  deg over five noise realisations (with the former 4 anchors: 0.02-0.039 deg and an axis off
+  by 0.12-0.2 deg, an error growing along the pan because each capture was tied only to its
+  neighbours in the interleave).
+  Bounds: max 0.03 deg (3.7 sigma of the bound), RMS 0.012 deg (1.6 x the bound).
 - fused accuracy: the RMS distance of the fused points to the mesh must not exceed one
   capture's (median over captures) by more than 5 % (the RMS over ~2000 points has a relative
   Monte-Carlo error of ~2 %, the outlier filter only removes points).
@@ -34,7 +38,8 @@ def stage_result(pan, experiment):
     from tofeval.studies.fusion_rotation import make_backend
 
     setup, clouds = pan
-    reg = make_backend("stage_constrained", experiment.fusion.registration, "camera_on_stage")
+    reg = make_backend("stage_constrained", experiment.fusion.registration, "camera_on_stage",
+                       anchors_per_point=experiment.fusion.pan.anchors_per_point)
     assert isinstance(reg, StageConstrained)
     return reg.register(clouds, stage=setup.nominal_stage, angles_deg=setup.nominal_deg)
 
@@ -55,10 +60,11 @@ def test_stage_constrained_recovers_angles_and_axis(pan, stage_result):
     res = stage_result
     assert res.converged, res.message
     err = res.angles_deg - res.angles_deg[0] - setup.true_rel_deg
-    assert np.abs(err).max() < 0.1, np.round(err, 4)
-    assert np.sqrt(np.mean(err**2)) < 0.06
-    assert res.stage.axis_angle_to_deg(setup.true_stage) < 0.3  # 0.5 deg misalignment
-    assert setup.true_stage.axis_distance_to_m(res.stage) < 3e-3
+    assert np.abs(err).max() < 0.03, np.round(err, 4)
+    assert np.sqrt(np.mean(err**2)) < 0.012
+    # axis: bound 0.006-0.013 deg and 0.1-0.4 mm; measured 0.033 deg and 0.6 mm (of 0.5 deg, 3 mm)
+    assert res.stage.axis_angle_to_deg(setup.true_stage) < 0.1
+    assert setup.true_stage.axis_distance_to_m(res.stage) < 1.5e-3
     assert res.cpu_time_s < 30.0
 
 

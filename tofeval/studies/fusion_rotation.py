@@ -80,6 +80,9 @@ class PanCase(Section):
     counts: tuple[int, ...] = Field((1, 4, 9, 16, 25, 36), min_length=1,
                                     description="fuse the first k captures for each k")
     region_margin_px: NonNegative = Field(12.0, description="common region: inside the image by this")
+    anchors_per_point: int | None = Field(
+        None, ge=1, le=24, description="stage back-end anchors per residual for this case "
+        "(None: registration.stage.anchors_per_point)")
 
 
 class TurntableCase(Section):
@@ -92,14 +95,22 @@ class TurntableCase(Section):
     n_captures: int = Field(36, ge=2, le=400)
     errors: StageErrors = StageErrors()
     counts: tuple[int, ...] = Field((1, 3, 6, 12, 24, 36), min_length=1)
+    anchors_per_point: int | None = Field(
+        None, ge=1, le=24, description="stage back-end anchors per residual for this case "
+        "(None: registration.stage.anchors_per_point)")
 
 
 class StageOptions(Section):
     """``fusion.stage_constrained.StageConstrained`` options."""
 
     loss: Literal["soft_l1", "huber", "cauchy", "arctan", "linear"] = "cauchy"
-    anchors_per_point: int = Field(4, ge=1, le=12)
+    anchors_per_point: int = Field(16, ge=1, le=24, description=(
+        "anchors of other captures averaged in each residual: enough to tie every capture to "
+        "captures far from it in angle (4 leave a chain of neighbours whose errors add up)"))
     max_outer_iterations: int = Field(30, ge=1, le=200)
+    angle_prior_sigma_deg: Positive | None = Field(
+        None, description="encoder error assumed by the back-end (deg): a prior on the angles; "
+        "None: no prior")
 
 
 class Open3DOptions(Section):
@@ -409,15 +420,18 @@ def _truth(shared: Shared, name: str) -> _Truth:
     return _TRUTHS[key]
 
 
-def make_backend(name: str, reg: RegistrationConfig, mode: str, /):
-    """A registration back-end (``fusion.registration.Registration``) with these options."""
+def make_backend(name: str, reg: RegistrationConfig, mode: str, /, *,
+                 anchors_per_point: int | None = None):
+    """A registration back-end (``fusion.registration.Registration``) with these options
+    (``anchors_per_point``: a case's override of ``reg.stage.anchors_per_point``)."""
     from fusion.registration import Open3DMultiway
     from fusion.stage_constrained import StageConstrained
 
     if name == "stage_constrained":
         return StageConstrained(mode=mode, loss=reg.stage.loss,
-                                anchors_per_point=reg.stage.anchors_per_point,
-                                max_outer_iterations=reg.stage.max_outer_iterations)
+                                anchors_per_point=anchors_per_point or reg.stage.anchors_per_point,
+                                max_outer_iterations=reg.stage.max_outer_iterations,
+                                angle_sigma_deg=reg.stage.angle_prior_sigma_deg)
     return Open3DMultiway(neighbours=reg.open3d.neighbours, kernel=reg.open3d.kernel,
                           loop_closure=mode == "object_on_turntable")
 
@@ -482,7 +496,8 @@ def _register_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedS
                   for c, t in zip(clouds, setup.true_poses[:k], strict=True)]
         row["single_rms_m"] = float(np.median([np.sqrt(np.mean(d**2)) for d in single]))
         return row
-    reg = make_backend(backend, shared.study.registration, setup.nominal_stage.mode)
+    reg = make_backend(backend, shared.study.registration, setup.nominal_stage.mode,
+                       anchors_per_point=getattr(shared.study, name).anchors_per_point)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", FusionWarning)
         res = reg.register(clouds, stage=setup.nominal_stage, angles_deg=setup.nominal_deg[:k])
