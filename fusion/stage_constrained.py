@@ -458,6 +458,16 @@ class StageConstrained(Registration):
     noise, 0.5 deg axis tilt): every angle within 0.0055 deg; over 8 other noise seeds the worst
     capture's error averaged 0.011 deg (largest 0.018 deg); about 6 s CPU. See
     ``tests/fusion/test_fusion_pan.py``.
+
+    ``anchors_per_point`` matters on interleaved pans: a source's anchors closest to its ray
+    come from the captures nearest it in the interleave, so with few anchors each capture is
+    tied to a chain of neighbours and the errors add up along the pan (an angle error growing
+    with the angle, with the axis rolled). On simulated pipeline captures of a room corner
+    (2300 spots, 4.4 mm range noise; Cramer-Rao bound with the surfaces unknown 0.0073 deg
+    RMS) the worst angle error over five noise realisations was 0.020-0.039 deg with 4 anchors,
+    0.015-0.039 with 12 and 0.012-0.030 with 16 (RMS 0.0055-0.014), axis 0.12-0.2 deg off with
+    4 anchors and 0.02-0.03 deg with 12-16; about 20 s CPU with 16 anchors. Small sparse objects
+    (a turntable) want few, near anchors instead: far ones sit on other curved parts.
     """
 
     name: ClassVar[str] = "stage_constrained"
