@@ -1,9 +1,8 @@
-"""``tofeval fuse`` refusals (one line, exit 2) and a small successful fuse."""
+"""``tofeval fuse`` refusals (one line, exit 2) and a successful fuse of pipeline captures."""
 
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -13,9 +12,30 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def fuse(*args):
-    """``tofeval fuse ...`` through the console entry point (one-line errors, exit codes)."""
-    proc = subprocess.run([sys.executable, "-c", "from tofeval.cli import main; main()", "fuse",
-                           *map(str, args)], capture_output=True, text=True, cwd=ROOT, check=False)
+    """``tofeval fuse ...`` through the console entry point ``tofeval.cli.main``, in this process
+    (one-line errors and exit codes as in a shell; a child interpreter would add 4 s per call)."""
+    import contextlib
+    import io
+    import os
+    import types
+
+    from tofeval.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    argv, cwd = sys.argv, os.getcwd()
+    code = 0
+    try:
+        sys.argv = ["tofeval", "fuse", *map(str, args)]
+        os.chdir(ROOT)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                main()
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        sys.argv = argv
+        os.chdir(cwd)
+    proc = types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
     proc.output = proc.stdout + proc.stderr
     return proc
 
