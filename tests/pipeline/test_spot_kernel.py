@@ -174,6 +174,9 @@ def test_peak_phasors_equal_the_numpy_gather(dtype):
         assert sat[-1] and not sat[-2]
     assert peak_phasors(raw, flat, full_scale_dn=None)[3] is None
     assert peak_phasors(np.asfortranarray(raw), flat, full_scale_dn=full_scale) is None
+    swapped = raw.astype(raw.dtype.newbyteorder())  # numba reads native byte order only
+    assert peak_phasors(swapped, flat, full_scale_dn=full_scale) is None
+    assert spot_candidates(swapped, (1,), sigma_px=1.0, threshold_dn=1.0, window_px=3) is None
 
 
 CONFIGS = {
@@ -211,6 +214,9 @@ def test_process_spots_with_and_without_the_kernels_are_identical(case, dtype, m
         full_scale_dn=4095.0,
     )
     fast = process_spots(raw, **kw)
+    if case == "default":  # a big-endian frame (numpy paths) gives the same points
+        swapped = process_spots(raw.astype(raw.dtype.newbyteorder()), **kw)
+        np.testing.assert_array_equal(swapped.xyz, fast.xyz)
     two = process_spots(raw, **kw, threads=2)
     for name in ("row", "col", "u", "v", "xyz", "valid"):
         np.testing.assert_array_equal(getattr(two, name), getattr(fast, name), err_msg=name)

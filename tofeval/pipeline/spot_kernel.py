@@ -25,14 +25,15 @@ Verified bit for bit against the OpenCV path on random images of many shapes (od
 single row or column) and sigmas in ``tests/pipeline/test_spot_kernel.py``.
 
 Speed: each row passes through small vectorised loops whose buffers stay in L1; the row
-helpers are inlined into the kernel (``inline="always"``, measured 8 % faster than calls) and the
-Gaussian taps are a tuple, so that the row filter's loop over them unrolls and its sum stays in a
-register. Numba slice assignments (``a[:] = b``) are several times slower than the explicit
+helpers are inlined into the kernel (``inline="always"``, measured 8 % faster than calls). The
+Gaussian taps are an array: as a tuple (the row filter's loop over them unrolled, its sum in a
+register) the kernel was 3-5 % faster but compiled once per number of taps. Numba slice
+assignments (``a[:] = b``) are several times slower than the explicit
 loops used here. At 640 x 480 (float32, sigma 1 px, window 3; two cores shared with other jobs,
 load average about 3) the kernel takes about 1.2 ms where the OpenCV path took 2.2 ms: reading
 the four sample planes about 0.3 ms (the memory floor), the row and column filters 0.3 ms, the
-window test 0.4 ms. Compiling takes about 6 s of CPU for the first raw dtype and 2-4 s for each
-further dtype or number of taps; ``cache=True`` keeps the machine code on disk.
+window test 0.4 ms. Compiling takes about 5 s of CPU for the first raw dtype and 2-4 s for each
+further one; ``cache=True`` keeps the machine code on disk (loaded in about 0.5 s).
 """
 
 from __future__ import annotations
@@ -115,14 +116,16 @@ def _copy(src, dst):
 @njit(cache=True, inline="always")
 def _row_filter(padded, taps, out):
     """OpenCV's float32 row filter: ``s = padded[c] k_0``, then ``s = fma(padded[c + j], k_j, s)``
-    for ``j = 1 .. n - 1`` in order. ``taps`` is a tuple: the loop over it unrolls, ``s`` stays
-    in a register."""
+    for ``j = 1 .. n - 1`` in order, one pass over the row per tap."""
+    w = out.shape[0]
     k0 = taps[0]
-    for c in range(out.shape[0]):
-        s = padded[c] * k0
-        for j in range(1, len(taps)):
-            s = _fma32(padded[c + j], taps[j], s)
-        out[c] = s
+    for c in range(w):
+        out[c] = padded[c] * k0
+    for j in range(1, len(taps)):
+        kj = taps[j]
+        x = padded[j : j + w]
+        for c in range(w):
+            out[c] = _fma32(x[c], kj, out[c])
 
 
 @njit(cache=True, inline="always")
@@ -332,7 +335,7 @@ def spot_candidates(
     bands = np.linspace(0, h, n_bands + 1).astype(np.int64)
     amplitude = np.empty((h, w), dtype=np.float32)
     candidates = np.empty(h * w, dtype=np.intp)
-    args = (raw, np.asarray(freq_index, dtype=np.int64), tuple(taps), np.float32(threshold_dn),
+    args = (raw, np.asarray(freq_index, dtype=np.int64), taps, np.float32(threshold_dn),
             window_px | 1, amplitude)
     if n_bands == 1:
         n, touch = _candidate_rows(*args, candidates, 0, h)
@@ -387,7 +390,8 @@ def peak_phasors(
     Parameters
     ----------
     raw : ndarray of shape (n_freq, 4, H, W)
-        C-contiguous raw frame (else None is returned: gather with numpy).
+        C-contiguous raw frame of integers or float32/64 in native byte order (else None is
+        returned: gather with numpy).
     flat : ndarray of int, shape (N,)
         Raster indices of the pixels (in range).
     full_scale_dn : float or None
@@ -399,7 +403,8 @@ def peak_phasors(
         ``I = S1 - S3`` and ``Q = S2 - S4`` (float64, shape (n_freq, N)), the amplitude
         ``sqrt(I^2 + Q^2) / 2`` and, with ``full_scale_dn``, ``saturated`` (bool, shape (N,)).
     """
-    if not raw.flags.c_contiguous or not (raw.dtype.kind in "iu" or raw.dtype in _FLOATS):
+    kind_ok = raw.dtype.isnative and (raw.dtype.kind in "iu" or raw.dtype in _FLOATS)
+    if not raw.flags.c_contiguous or not kind_ok:
         return None
     n_freq = raw.shape[0]
     n = len(flat)
