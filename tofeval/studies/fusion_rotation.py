@@ -611,6 +611,9 @@ def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
             "single_capture_rms_m": float(ref["single_rms_m"]),
             "true_pose_fused_rms_m": float(ref["fused_rms_m"]),
             "true_pose_density_gain": float(ref["density_gain"]),
+            "prior_angle_error_max_deg": float(np.abs(
+                case_setup(study, config.model, name, config.experiment.seed).nominal_deg
+                - case_setup(study, config.model, name, config.experiment.seed).true_rel_deg).max()),
         }
         for b, r in by_backend.items():
             if b == "true_poses":
@@ -647,7 +650,8 @@ def _section(name: str, case, summary: dict[str, Any], sub: pd.DataFrame):
     lines = [f"- {case.n_captures} captures; one capture's depth noise (RMS point-to-mesh "
              f"distance at its true pose, median over captures): "
              f"{summary['single_capture_rms_m'] * 1e3:.2f} mm; fused at the true poses: "
-             f"{summary['true_pose_fused_rms_m'] * 1e3:.2f} mm."]
+             f"{summary['true_pose_fused_rms_m'] * 1e3:.2f} mm; the encoder's (prior) largest "
+             f"angle error: {summary['prior_angle_error_max_deg']:.3f} deg."]
     for b in ("stage_constrained", "open3d_multiway"):
         s = summary.get(b)
         if s is None:
