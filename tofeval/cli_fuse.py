@@ -135,13 +135,13 @@ def load_captures(files: list[Path], *, config: Path | None, calibration: Path |
     clouds = []
     if files[0].suffix.lower() in RAW_SUFFIXES:
         from tofeval.calibration_file import load_calibration
-        from tofeval.cli import _load, _load_frame
+        from tofeval.processing import load_frame, load_model
         from tofeval.processing import process_frame
 
-        cfg = _load(config)
+        cfg = load_model(config)
         cal = None if calibration is None else load_calibration(calibration)
         for f in files:
-            raw, meta, dev = _load_frame(f, cfg)
+            raw, meta, dev = load_frame(f, cfg)
             t = temperature_c if temperature_c is not None else \
                 meta.get("conditions", {}).get("temperature_c")
             res = process_frame(raw, dev, calibration=cal, temperature_c=t, config=cfg.pipeline)

@@ -45,8 +45,9 @@ import numpy as np
 import pandas as pd
 from pydantic import Field, model_validator
 
-from tofeval.config import Section, TofConfig, parse_config, read_toml
+from tofeval.config import Section, TofConfig
 from tofeval.errors import InputError
+from tofeval.experiment import StudyInfo, load_study_config
 
 Positive = Annotated[float, Field(gt=0)]
 NonNegative = Annotated[float, Field(ge=0)]
@@ -162,11 +163,8 @@ class FusionStudyConfig(Section):
         return self
 
 
-class FusionInfo(Section):
-    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,79}$")
+class FusionInfo(StudyInfo):
     kind: Literal["fusion_rotation"] = "fusion_rotation"
-    seed: int = Field(0, ge=0)
-    description: str = ""
 
 
 class FusionOutputs(Section):
@@ -192,13 +190,7 @@ class FusionExperimentConfig(Section):
 
 def load_fusion_experiment(path: str | Path) -> FusionExperimentConfig:
     """Load ``experiments/fusion_rotation.toml``-like files (``[model] base = "file"`` supported)."""
-    from tofeval.experiment import _resolve_model  # one resolver for every experiment file
-
-    p = Path(path)
-    data = _resolve_model(read_toml(p), p)
-    if not isinstance(data.get("experiment"), dict):
-        raise InputError(p, "experiment", "missing table: [experiment] with name")
-    return parse_config(FusionExperimentConfig, data, p)
+    return load_study_config(FusionExperimentConfig, path)
 
 
 # ---- scenes, stages, truth -------------------------------------------------------------------
