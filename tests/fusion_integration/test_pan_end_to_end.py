@@ -60,8 +60,10 @@ def test_stage_constrained_recovers_angles_and_axis(pan, stage_result):
     res = stage_result
     assert res.converged, res.message
     err = res.angles_deg - res.angles_deg[0] - setup.true_rel_deg
-    assert np.abs(err).max() < 0.03, np.round(err, 4)
-    assert np.sqrt(np.mean(err**2)) < 0.012
+    # the target: every angle within 0.02 deg (4 frames per stop: 1.8 mm range noise;
+    # 5 other noise seeds gave a worst error of 0.0085-0.0185 deg, RMS 0.003-0.009)
+    assert np.abs(err).max() < 0.02, np.round(err, 4)
+    assert np.sqrt(np.mean(err**2)) < 0.01
     # axis: bound 0.006-0.013 deg and 0.1-0.4 mm; measured 0.033 deg and 0.6 mm (of 0.5 deg, 3 mm)
     assert res.stage.axis_angle_to_deg(setup.true_stage) < 0.1
     assert setup.true_stage.axis_distance_to_m(res.stage) < 1.5e-3

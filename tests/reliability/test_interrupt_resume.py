@@ -27,7 +27,9 @@ import pytest
 from .conftest import cli_command, cli_env, result_files, run_cli, small_experiment_toml
 
 NAME = "sweep"
-DISTANCES = (0.5, 0.9, 1.3, 1.7, 2.1)  # 10 wall tasks (2 systems), ~0.3 s each
+# 2 systems x 8 distances = 16 wall tasks (~0.1-0.3 s each): enough left to run when the
+# interrupt lands after the first few task files (a short sweep can finish in between)
+DISTANCES = (0.5, 0.7, 0.9, 1.1, 1.3, 1.5, 1.7, 1.9)  # evenly spaced: a start/stop/step grid
 
 
 @pytest.fixture(scope="module")

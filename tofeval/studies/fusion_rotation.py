@@ -84,6 +84,9 @@ class PanCase(Section):
     anchors_per_point: int | None = Field(
         None, ge=1, le=24, description="stage back-end anchors per residual for this case "
         "(None: registration.stage.anchors_per_point)")
+    frames_per_capture: int = Field(
+        1, ge=1, le=64, description="raw frames averaged at each stage stop (sample by sample: "
+        "the range noise falls as 1/sqrt(n), as with a longer exposure that cannot saturate)")
 
 
 class TurntableCase(Section):
@@ -99,6 +102,9 @@ class TurntableCase(Section):
     anchors_per_point: int | None = Field(
         None, ge=1, le=24, description="stage back-end anchors per residual for this case "
         "(None: registration.stage.anchors_per_point)")
+    frames_per_capture: int = Field(
+        1, ge=1, le=64, description="raw frames averaged at each stage stop (sample by sample: "
+        "the range noise falls as 1/sqrt(n), as with a longer exposure that cannot saturate)")
 
 
 class StageOptions(Section):
@@ -296,7 +302,9 @@ def locked_exposure(model: TofConfig, study: FusionStudyConfig, name: str, seed:
 def simulate_capture(model: TofConfig, study: FusionStudyConfig, name: str, index: int, *,
                      seed: int, integration_time_s: float,
                      noise_seed: int | np.random.Generator) -> np.ndarray:
-    """One capture: raw frame of the scene at the true pose -> spot pipeline -> valid points.
+    """One capture: raw frame(s) of the scene at the true pose -> spot pipeline -> valid points.
+
+    The case's ``frames_per_capture`` frames are averaged sample by sample before the pipeline.
 
     Returns
     -------
@@ -310,8 +318,17 @@ def simulate_capture(model: TofConfig, study: FusionStudyConfig, name: str, inde
     setup = case_setup(study, model, name, seed)
     sim = _simulator(model)
     scene = scene_in_capture_frame(setup.scene, setup.true_poses[index])
-    frame = sim.frame(_conditions(study, name, integration_time_s), seed=noise_seed, scene=scene)
-    res = process_frame(frame.raw, Device.from_config(model), config=model.pipeline,
+    cond = _conditions(study, name, integration_time_s)
+    rng = noise_seed if isinstance(noise_seed, np.random.Generator) \
+        else np.random.default_rng(noise_seed)
+    n_frames = getattr(study, name).frames_per_capture
+    raw = sim.frame(cond, seed=rng, scene=scene).raw
+    if n_frames > 1:  # the stop's frames averaged sample by sample (one stream of noise)
+        raw = raw.astype(np.float64)
+        for _ in range(n_frames - 1):
+            raw += sim.frame(cond, seed=rng, scene=scene).raw
+        raw /= n_frames
+    res = process_frame(raw, Device.from_config(model), config=model.pipeline,
                         temperature_c=study.temperature_c)
     return np.asarray(res.xyz[res.valid], dtype=np.float64)
 
