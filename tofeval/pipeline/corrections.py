@@ -276,8 +276,34 @@ def _catmull_rom(nodes: NDArray[np.float32], frac: NDArray[np.float32]) -> NDArr
     return err
 
 
+class _WobbleCorrection:
+    """What both table kinds share: ``coverage``/``n_steps`` and ``error_at`` give ``thin`` and
+    ``correct``."""
+
+    coverage: NDArray[np.int32] | None
+    n_steps: int | None
+
+    @property
+    def thin(self) -> NDArray[np.bool_] | None:
+        """Pixels with fewer finite calibration nodes than the sweep had (None if unknown)."""
+        if self.coverage is None or self.n_steps is None:
+            return None
+        return self.coverage < self.n_steps
+
+    def correct(
+        self,
+        phase_rad: ArrayLike,
+        freq_index: int,
+        rows: ArrayLike | None = None,
+        cols: ArrayLike | None = None,
+    ) -> NDArray[np.float64]:
+        """Corrected phase ``wrap(phi - e(phi))`` in ``[0, 2 pi)``; see :meth:`error_at`."""
+        phase = np.asarray(phase_rad, dtype=np.float64)
+        return wrap_phase(phase - self.error_at(phase, freq_index, rows, cols))
+
+
 @dataclass(frozen=True, eq=False)
-class WobbleTable:
+class WobbleTable(_WobbleCorrection):
     """Per-pixel wobble error on a uniform grid of measured phase, one table per frequency.
 
     Parameters
@@ -354,13 +380,6 @@ class WobbleTable:
     def shape(self) -> tuple[int, int]:
         """``(H, W)`` of the tables."""
         return self.error_rad.shape[2], self.error_rad.shape[3]
-
-    @property
-    def thin(self) -> NDArray[np.bool_] | None:
-        """Pixels with fewer finite calibration nodes than the sweep had (None if unknown)."""
-        if self.coverage is None or self.n_steps is None:
-            return None
-        return self.coverage < self.n_steps
 
     def error_at(
         self,
@@ -442,18 +461,6 @@ class WobbleTable:
         else:
             err = _catmull_rom(nodes, frac)
         return err.reshape(phase_rad.shape)
-
-    def correct(
-        self,
-        phase_rad: ArrayLike,
-        freq_index: int,
-        rows: ArrayLike | None = None,
-        cols: ArrayLike | None = None,
-    ) -> NDArray[np.float64]:
-        """Corrected phase ``wrap(phi - e(phi))`` in ``[0, 2 pi)``; see :meth:`error_at`."""
-        phase = np.asarray(phase_rad, dtype=np.float64)
-        return wrap_phase(phase - self.error_at(phase, freq_index, rows, cols))
-
 
 def _wobble_from_padded(padded, frequencies_hz, coverage, n_steps, interpolation) -> WobbleTable:
     """Unpickle a :class:`WobbleTable` from its padded tables, without copying them."""
@@ -694,7 +701,7 @@ def _periodic_read(
 
 
 @dataclass(frozen=True, eq=False)
-class GlobalWobbleTable:
+class GlobalWobbleTable(_WobbleCorrection):
     """Wobble as ONE table per frequency plus a fixed phase offset per pixel and frequency.
 
     ``e_px(phi_meas) = offset_rad[f, row, col] + g_f(phi_meas)``: the wobble is a function of
@@ -778,13 +785,6 @@ class GlobalWobbleTable:
         """``(H, W)`` of the offsets."""
         return self.offset_rad.shape[1], self.offset_rad.shape[2]
 
-    @property
-    def thin(self) -> NDArray[np.bool_] | None:
-        """Pixels with fewer finite calibration nodes than the sweep had (None if unknown)."""
-        if self.coverage is None or self.n_steps is None:
-            return None
-        return self.coverage < self.n_steps
-
     def error_at(
         self,
         phase_rad: ArrayLike,
@@ -831,17 +831,6 @@ class GlobalWobbleTable:
             out[k] = _periodic_read(self._padded[k], phase_rad[k], self.n_nodes, linear)
             out[k] += self._offset_flat[k][pixels]
         return out
-
-    def correct(
-        self,
-        phase_rad: ArrayLike,
-        freq_index: int,
-        rows: ArrayLike | None = None,
-        cols: ArrayLike | None = None,
-    ) -> NDArray[np.float64]:
-        """Corrected phase ``wrap(phi - e(phi))`` in ``[0, 2 pi)``; see :meth:`error_at`."""
-        phase = np.asarray(phase_rad, dtype=np.float64)
-        return wrap_phase(phase - self.error_at(phase, freq_index, rows, cols))
 
     def per_pixel(self) -> WobbleTable:
         """The same correction as a per-pixel :class:`WobbleTable` (``offset + g`` at every
