@@ -56,13 +56,22 @@ def _partials(parent: Path) -> list[Path]:
     return sorted(p for p in parent.iterdir() if p.name.endswith(".partial"))
 
 
+def _fresh_sigint() -> None:
+    """In the child before exec: SIGINT delivered and handled as in a terminal. A child inherits
+    its parent's signal mask and ignored signals; after the rest of the suite the pytest process
+    may carry a blocked SIGINT (threads of the libraries it loaded), and the run would then never
+    see the Ctrl-C this test sends."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start_and_interrupt(work: Path, out: str, args: list[str], *, min_tasks: int,
                          sig: int, group: bool) -> tuple[int, Path]:
     """Start ``tofeval run``, wait until ``min_tasks`` task files exist, send ``sig``."""
     parent = work / out / NAME
     proc = subprocess.Popen(cli_command("run", "sweep.toml", "-o", out, "-q", *args), cwd=work,
                             env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_fresh_sigint)
     try:
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline:
