@@ -230,8 +230,9 @@ def _number(d: dict, key: str, path: Path, field: str, *, optional: bool = False
     return v
 
 
-def _float_array(arrays, key: str, expected: tuple, what: str, path: Path) -> np.ndarray:
-    _require(key in arrays, path, key, "missing (meta has a wobble entry)")
+def _float_array(arrays, key: str, expected: tuple, what: str, path: Path, *,
+                 because: str = "meta has a wobble entry") -> np.ndarray:
+    _require(key in arrays, path, key, f"missing ({because})")
     a = arrays[key]
     _require(
         a.dtype.kind == "f" and a.shape == expected,
@@ -280,15 +281,8 @@ def load_calibration(path: str | os.PathLike, /) -> Calibration:
         _require(isinstance(tm, dict), path, "meta.temperature", "is not an object")
         t_ref = _number(tm, "t_ref_c", path, "meta.temperature")
         if tm.get("per_pixel"):
-            key = "temperature_k_t_m_per_c"
-            _require(key in arrays, path, key, "missing (meta says per_pixel)")
-            k = arrays[key]
-            _require(
-                k.dtype.kind == "f" and k.shape == shape,
-                path,
-                key,
-                f"shape {k.shape} dtype {k.dtype} is not float {shape}",
-            )
+            k = _float_array(arrays, "temperature_k_t_m_per_c", shape, "(H, W)", path,
+                             because="meta says per_pixel")
         else:
             k = _number(tm, "k_t_m_per_c", path, "meta.temperature")
         temperature = TemperatureModel(k, t_ref)
