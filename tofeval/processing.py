@@ -45,7 +45,8 @@ def process_frame(raw: np.ndarray, device: Device, /, *, calibration=None,
                   temperature_c: float | None = None, config=None):
     """Spot mode (one point per spot) or flood mode (full-frame depth), by ``device.illumination``.
 
-    Returns ``SpotCloud`` or ``FloodDepth`` (``tofeval.pipeline.process``).
+    Returns ``SpotCloud`` (``tofeval.pipeline.process``) or ``FloodDepth``
+    (``tofeval.pipeline.flood``).
     """
     from tofeval.pipeline.options import PipelineConfig
     from tofeval.pipeline import process_flood, process_spots

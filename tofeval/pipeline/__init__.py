@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 _EXPORTS = {
     "Calibration": "tofeval.pipeline.corrections",
     "Demodulated": "tofeval.pipeline.phasor",
-    "FloodDepth": "tofeval.pipeline.process",
+    "FloodDepth": "tofeval.pipeline.flood",
     "GlobalWobbleTable": "tofeval.pipeline.corrections",
     "PipelineConfig": "tofeval.pipeline.options",
     "SpotCloud": "tofeval.pipeline.process",
@@ -86,8 +86,8 @@ if TYPE_CHECKING:  # static checkers and IDEs see the eager imports
         saturated_mask,
         wrap_phase,
     )
-    from tofeval.pipeline.flood import process_flood
-    from tofeval.pipeline.process import FloodDepth, SpotCloud, process_spots
+    from tofeval.pipeline.flood import FloodDepth, process_flood
+    from tofeval.pipeline.process import SpotCloud, process_spots
     from tofeval.pipeline.spots import Spots, select_spots, spot_phasor, spot_saturated
     from tofeval.pipeline.unwrap import (
         Unwrapped,

@@ -12,6 +12,7 @@ pixel and frequency. Rays are computed per pixel when the intrinsics have no dis
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -20,8 +21,44 @@ from tofeval.camera import Intrinsics
 from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable
 from tofeval.pipeline.options import PipelineConfig
 from tofeval.pipeline.phasor import SPEED_OF_LIGHT_M_PER_S, TWO_PI
-from tofeval.pipeline.process import _DEFAULT_CONFIG, FloodDepth, _check
+from tofeval.pipeline.process import _DEFAULT_CONFIG, _check
 from tofeval.pipeline.unwrap import _pair_distance_table, _pair_table, coprime_ratio
+
+
+@dataclass(frozen=True, eq=False)
+class FloodDepth:
+    """Depth of one flood-mode frame.
+
+    Attributes
+    ----------
+    radial_m : ndarray of shape (H, W)
+        Range along each pixel's unit ray (m); NaN where invalid.
+    z_m : ndarray of shape (H, W)
+        Optical-axis coordinate (m); NaN where invalid.
+    xyz : ndarray of shape (H, W, 3)
+        Camera-frame points (m); NaN where invalid.
+    amplitude_dn : ndarray of shape (n_freq, H, W)
+    phase_rad : ndarray of shape (n_freq, H, W)
+        Corrected wrapped phase.
+    unwrap_residual_m : ndarray of shape (H, W)
+        ``d1 - d2``; NaN with one frequency.
+    valid : ndarray of bool, shape (H, W)
+    """
+
+    radial_m: NDArray[np.float64]
+    z_m: NDArray[np.float64]
+    xyz: NDArray[np.float64]
+    amplitude_dn: NDArray[np.float64]
+    phase_rad: NDArray[np.float64]
+    unwrap_residual_m: NDArray[np.float64]
+    valid: NDArray[np.bool_]
+
+    def to_open3d(self):  # -> open3d.geometry.PointCloud
+        """The valid points as an ``open3d.geometry.PointCloud`` (raster order)."""
+        import open3d as o3d
+
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.xyz[self.valid]))
+
 
 
 def process_flood(
@@ -169,4 +206,4 @@ def _full_scale(full_scale_dn: float | None, config: PipelineConfig, dtype: np.d
 
 
 
-__all__ = ["process_flood"]
+__all__ = ["FloodDepth", "process_flood"]

@@ -128,41 +128,6 @@ class SpotCloud:
         return pd.DataFrame(cols)
 
 
-@dataclass(frozen=True, eq=False)
-class FloodDepth:
-    """Depth of one flood-mode frame.
-
-    Attributes
-    ----------
-    radial_m : ndarray of shape (H, W)
-        Range along each pixel's unit ray (m); NaN where invalid.
-    z_m : ndarray of shape (H, W)
-        Optical-axis coordinate (m); NaN where invalid.
-    xyz : ndarray of shape (H, W, 3)
-        Camera-frame points (m); NaN where invalid.
-    amplitude_dn : ndarray of shape (n_freq, H, W)
-    phase_rad : ndarray of shape (n_freq, H, W)
-        Corrected wrapped phase.
-    unwrap_residual_m : ndarray of shape (H, W)
-        ``d1 - d2``; NaN with one frequency.
-    valid : ndarray of bool, shape (H, W)
-    """
-
-    radial_m: NDArray[np.float64]
-    z_m: NDArray[np.float64]
-    xyz: NDArray[np.float64]
-    amplitude_dn: NDArray[np.float64]
-    phase_rad: NDArray[np.float64]
-    unwrap_residual_m: NDArray[np.float64]
-    valid: NDArray[np.bool_]
-
-    def to_open3d(self):  # -> open3d.geometry.PointCloud
-        """The valid points as an ``open3d.geometry.PointCloud`` (raster order)."""
-        import open3d as o3d
-
-        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.xyz[self.valid]))
-
-
 def _check(
     raw: ArrayLike,
     intrinsics: Intrinsics,
@@ -463,4 +428,4 @@ def _dot3(rays: NDArray[np.float64], e: NDArray) -> NDArray[np.float64]:
     return out
 
 
-__all__ = ["FloodDepth", "SpotCloud", "process_spots"]
+__all__ = ["SpotCloud", "process_spots"]
