@@ -41,13 +41,18 @@ def compare_spots(fast, ref) -> dict[str, float]:
 
 
 def stage_times(inp, repeats: int) -> dict[str, float]:
-    """Median ms of the pipeline's stages (one thread), called one by one; ``opencv_*``: the
-    whole-frame OpenCV path that the spot kernel replaces (still used for a frame it does not
-    reproduce bit for bit)."""
+    """Median ms of the pipeline's stages (one thread), called one by one: the spot kernel
+    (candidates), then the per-spot part as a whole (``per_spot``: border, sub-pixel, gather,
+    the fused kernel; ``per_spot_numpy``: the numpy path it replaced, kept for
+    ``spot_phasor='sum3x3'``) and its pieces (``positions``: border and the sub-pixel
+    neighbours with their logs; ``peak_phasors``: the gather of the peak pixels' samples;
+    ``spot_points``: the fused kernel). ``opencv_*``: the whole-frame OpenCV path that the spot
+    kernel replaces (still used for a frame it does not reproduce bit for bit)."""
     from tofeval.pipeline import process as P
-    from tofeval.pipeline.phasor import _wrap_atan2, amplitude_image
+    from tofeval.pipeline import spot_points_kernel as K
+    from tofeval.pipeline.phasor import amplitude_image
     from tofeval.pipeline.spot_kernel import peak_phasors, spot_candidates
-    from tofeval.pipeline.spots import _spots_from_candidates, select_spots
+    from tofeval.pipeline.spots import select_spots
 
     cfg = inp.config
     raw = inp.raw
@@ -59,34 +64,41 @@ def stage_times(inp, repeats: int) -> dict[str, float]:
     rest = dict(border_px=cfg.border_px, subpixel=cfg.subpixel,
                 centroid_radius_px=cfg.centroid_radius_px)
     amp, cand, touch = spot_candidates(raw, (hi,), **find, threads=1)
-    spots = _spots_from_candidates(amp, cand, None, touch=touch, **rest)
-    flat = spots.rows * raw.shape[-1] + spots.cols
-    i, q, peak_amp, sat = peak_phasors(raw, flat, full_scale_dn=inp.full_scale_dn)
-    phase0 = _wrap_atan2(np.arctan2(q, i))
+    args = (raw, amp, cand, None, touch, inp.intrinsics, freqs, e, inp.calibration,
+            inp.temperature_c, cfg, inp.full_scale_dn)
+    captured = {}  # the arguments of the kernels in this frame
+    kernels = {name: getattr(K, name) for name in ("_spot_positions", "_spot_points")}
 
-    def corrections():
-        return P._correct_phases(_wrap_atan2(np.arctan2(q, i)), freqs, inp.calibration,
-                                 inp.temperature_c, flat)
+    def spy(name):
+        def call(*a):
+            captured[name] = a
+            return kernels[name](*a)
+        return call
 
-    phase = corrections()
-    d, residual = P._distances(phase, peak_amp, freqs, cfg)
+    try:
+        for name in kernels:
+            setattr(K, name, spy(name))
+        P._fused_spot_cloud(*args)
+    finally:
+        for name, kernel in kernels.items():
+            setattr(K, name, kernel)
+    positions = captured["_spot_positions"]
+    kept = captured["_spot_points"][4]
 
-    def points():
-        rays = P._rays(inp.intrinsics, spots.u, spots.v)
-        radial = P._bistatic_range_inplace(d.copy(), P._dot3(rays, e), e)
-        valid = P._validity(peak_amp, residual, radial, sat, cfg)
-        return radial[:, None] * rays, valid
+    def positions_and_logs():
+        K._spot_positions(*positions)
+        with np.errstate(divide="ignore"):
+            return np.log(positions[-1])
 
     a_cv = amplitude_image(raw[hi])
     fns = {
         "copy": lambda: np.copy(raw),
         "spot_kernel": lambda: spot_candidates(raw, (hi,), **find, threads=1),
-        "plateaus_subpixel": lambda: _spots_from_candidates(amp, cand, None, touch=touch,
-                                                            **rest),
-        "peak_phasors": lambda: peak_phasors(raw, flat, full_scale_dn=inp.full_scale_dn),
-        "atan2_corrections": corrections,
-        "unwrap": lambda: P._distances(phase0.copy(), peak_amp, freqs, cfg),
-        "rays_range_points": points,
+        "per_spot": lambda: P._fused_spot_cloud(*args),
+        "per_spot_numpy": lambda: P._numpy_spot_cloud(*args),
+        "positions": positions_and_logs,
+        "peak_phasors": lambda: peak_phasors(raw, kept, full_scale_dn=inp.full_scale_dn),
+        "spot_points": lambda: K._spot_points(*captured["_spot_points"]),
         "opencv_amplitude_image": lambda: amplitude_image(raw[hi]),
         "opencv_select_spots": lambda: select_spots(a_cv, **find, **rest),
     }

@@ -13,31 +13,33 @@ range is finite and positive.
 
 Speed (issue 8): the spot mode finds its spots in one pass over the raw rows of the spot-finding
 frequency (:mod:`tofeval.pipeline.spot_kernel`: amplitude image, Gaussian, maximum filter and
-threshold, bit for bit the OpenCV path, which stays for the frames the kernel does not cover)
-and computes phases at the spot pixels only, from one gather of their samples
-(:func:`~tofeval.pipeline.spot_kernel.peak_phasors`); the flood mode lives in
-:mod:`tofeval.pipeline.flood`. At 640 x 480 (2405 spots) a spot frame costs about 2-2.9x one
-copy of the raw input on the shared 2-core machine (load average 3): the kernel about half of
-it, then the sub-pixel log-parabola, the wobble table reads (random, one cache line per spot and
-frequency in a 246 MB table), the unwrapping and the rays. Everything is computed in float64
-except the wobble table reads (float32, like the table: about 1e-7 of the table's magnitude,
-1e-9 m) and the spot-finding image (float32). No BLAS call (its threads spin for milliseconds on
-a busy machine).
+threshold, bit for bit the OpenCV path, which stays for the frames the kernel does not cover),
+reads the spot pixels' samples in one gather
+(:func:`~tofeval.pipeline.spot_kernel.peak_phasors`) and turns them into points in fused numba
+kernels (:mod:`tofeval.pipeline.spot_points_kernel`: border, sub-pixel position, phase,
+corrections, unwrapping, rays, range, validity; the numpy path stays for
+``spot_phasor='sum3x3'``). The flood mode lives in :mod:`tofeval.pipeline.flood`. Everything is
+computed in float64 except the per-pixel wobble table's cubic (float32, like the table: about
+1e-7 of the table's magnitude, 1e-9 m) and the spot-finding image (float32). No BLAS call (its
+threads spin for milliseconds on a busy machine).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tofeval.camera import Intrinsics
 from tofeval.errors import InputError
-from tofeval.pipeline.corrections import Calibration
+from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable, WobbleTable
 from tofeval.pipeline.options import PipelineConfig
 from tofeval.pipeline.phasor import (
+    SPEED_OF_LIGHT_M_PER_S,
+    TWO_PI,
     _amplitude_from_iq,
     _wrap_atan2,
     amplitude_image,
@@ -46,13 +48,18 @@ from tofeval.pipeline.phasor import (
 )
 from tofeval.pipeline.spot_kernel import peak_phasors, spot_candidates
 from tofeval.pipeline.spots import (
-    Spots,
-    _select_spots,
+    _candidate_pixels,
+    _one_per_plateau,
     _spots_from_candidates,
     spot_phasor,
     spot_saturated,
 )
-from tofeval.pipeline.unwrap import _unwrap_wrapped, coprime_ratio
+from tofeval.pipeline.unwrap import (
+    _pair_distance_table,
+    _pair_table,
+    _unwrap_wrapped,
+    coprime_ratio,
+)
 
 _DEFAULT_CONFIG = PipelineConfig()
 
@@ -304,22 +311,36 @@ def process_spots(
         spot_freqs = (int(np.argmax(freqs)),)
     else:
         spot_freqs = tuple(range(len(freqs)))
-    spots = _find_spots(raw, spot_freqs, config, threads)
+    amp_img, flat, cand, touch = _find_candidates(raw, spot_freqs, config, threads)
+    args = (raw, amp_img, flat, cand, touch, intrinsics, freqs, e, calibration, temperature_c,
+            config, full_scale_dn)  # fmt: skip
+    cloud = _fused_spot_cloud(*args)
+    if cloud is None:
+        cloud = _numpy_spot_cloud(*args)
+    return cloud
+
+
+def _subpixel_options(config: PipelineConfig) -> dict:
+    return dict(
+        border_px=config.border_px,
+        subpixel=config.subpixel,
+        centroid_radius_px=config.centroid_radius_px,
+    )
+
+
+def _numpy_spot_cloud(
+    raw, amp_img, flat, cand, touch, intrinsics, freqs, e, calibration, temperature_c, config,
+    full_scale_dn,
+) -> SpotCloud:  # fmt: skip
+    """The spots' points by numpy, a few calls per step on arrays of all the spots: the path of
+    the configurations :func:`_fused_spot_cloud` does not cover (``spot_phasor='sum3x3'``)."""
+    spots = _spots_from_candidates(amp_img, flat, cand, touch=touch, **_subpixel_options(config))
     rows, cols = spots.rows, spots.cols
-    n_freq, _, h, w = raw.shape
+    w = raw.shape[-1]
     flat = rows * w + cols
     check_saturation = config.reject_saturated and full_scale_dn is not None
     peak_check = check_saturation and config.spot_phasor == "peak"
-    # one pass over the few thousand spot pixels' samples (numba; a strided frame: numpy)
-    peak = peak_phasors(raw, flat, full_scale_dn=full_scale_dn if peak_check else None)
-    if peak is not None:
-        i, q, peak_amplitude, saturated = peak
-    else:
-        peak_samples = raw[:, :, rows, cols]
-        i = np.subtract(peak_samples[:, 0], peak_samples[:, 2], dtype=np.float64)
-        q = np.subtract(peak_samples[:, 1], peak_samples[:, 3], dtype=np.float64)
-        peak_amplitude = _amplitude_from_iq(i, q)
-        saturated = np.any(peak_samples >= full_scale_dn, axis=(0, 1)) if peak_check else None
+    i, q, peak_amplitude, saturated = _gather(raw, flat, full_scale_dn if peak_check else None)
     amplitude = peak_amplitude
     if config.spot_phasor != "peak":
         z = spot_phasor(raw, rows, cols, mode=config.spot_phasor)
@@ -348,17 +369,207 @@ def process_spots(
     )
 
 
-def _find_spots(
-    raw: np.ndarray, spot_freqs: tuple[int, ...], config: PipelineConfig, threads: int
-) -> Spots:
-    """Spots on the sum of the amplitude images of ``spot_freqs``: the one-pass kernel of
-    :mod:`tofeval.pipeline.spot_kernel` where it reproduces the OpenCV path bit for bit, else
-    ``amplitude_image`` and ``_select_spots``."""
-    options = dict(
-        border_px=config.border_px,
-        subpixel=config.subpixel,
-        centroid_radius_px=config.centroid_radius_px,
+def _gather(
+    raw: np.ndarray, flat: NDArray[np.intp], full_scale_dn: float | None
+) -> tuple[NDArray, NDArray, NDArray, NDArray | None]:
+    """``I, Q``, amplitude ``(n_freq, N)`` and saturation ``(N,)`` (None without
+    ``full_scale_dn``) of the pixels ``flat``: one numba pass over their samples, numpy for a
+    frame it cannot read (strided, non-native byte order)."""
+    peak = peak_phasors(raw, flat, full_scale_dn=full_scale_dn)
+    if peak is not None:
+        return peak
+    rows, cols = np.divmod(flat, raw.shape[-1])
+    samples = raw[:, :, rows, cols]
+    i = np.subtract(samples[:, 0], samples[:, 2], dtype=np.float64)
+    q = np.subtract(samples[:, 1], samples[:, 3], dtype=np.float64)
+    saturated = None
+    if full_scale_dn is not None:
+        saturated = np.any(samples >= full_scale_dn, axis=(0, 1))
+    return i, q, _amplitude_from_iq(i, q), saturated
+
+
+def _placeholder(shape, dtype=np.float64) -> np.ndarray:
+    a = np.zeros(shape, dtype=dtype)
+    a.setflags(write=False)
+    return a
+
+
+# arguments of the kernel that a configuration does not use (read-only like the tables they
+# stand for: one numba type whatever the configuration)
+_NO_F64 = _placeholder(1)
+_NO_RAYS = _placeholder((1, 3))
+_NO_BOOL = _placeholder(1, np.bool_)
+_NO_F32 = _placeholder((1, 1), np.float32)
+_NO_OFFSETS = _placeholder((2, 1))
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    """``a`` as a read-only C-contiguous array (a view when it can): every table argument of
+    the kernel then has the same numba type, whatever its origin (one compiled kernel)."""
+    a = np.ascontiguousarray(a)
+    if a.flags.writeable:
+        a = a.view()
+        a.setflags(write=False)
+    return a
+
+
+def _fused_spot_cloud(
+    raw, amp_img, flat, cand, touch, intrinsics, freqs, e, calibration, temperature_c, config,
+    full_scale_dn,
+) -> SpotCloud | None:  # fmt: skip
+    """The spots' points by the fused per-spot kernel
+    (:mod:`tofeval.pipeline.spot_points_kernel`), or None for a configuration it does not cover
+    (``spot_phasor`` other than 'peak', a wobble correction of another type)."""
+    wob = None if calibration is None else calibration.wobble
+    if config.spot_phasor != "peak" or not (
+        wob is None or isinstance(wob, WobbleTable | GlobalWobbleTable)
+    ):
+        return None
+    from tofeval.pipeline.spot_points_kernel import (
+        SUBPIXEL_GAUSSIAN,
+        SUBPIXEL_GIVEN,
+        SUBPIXEL_NONE,
+        _spot_points,
+        _spot_positions,
     )
+
+    n_freq, _, h, w = raw.shape
+    rays = _NO_RAYS
+    u_in = v_in = _NO_F64
+    border = config.border_px
+    distortion = _has_distortion(intrinsics)
+    if config.subpixel == "centroid" or distortion:
+        # positions (and undistorted rays) by numpy, then the kernel from the positions on
+        spots = _spots_from_candidates(amp_img, flat, cand, touch=touch,
+                                       **_subpixel_options(config))  # fmt: skip
+        pixels = spots.rows * w + spots.cols
+        u_in, v_in, border, subpixel = spots.u, spots.v, 0, SUBPIXEL_GIVEN
+        if distortion:
+            rays = np.ascontiguousarray(intrinsics.rays_at(u_in, v_in).reshape(-1, 3))
+    else:
+        pixels = flat
+        if touch is not False:  # plateaus to merge (or not tested: the OpenCV path)
+            rows, cols = _one_per_plateau(flat, cand, amp_img, touch=touch)
+            pixels = rows * w + cols
+        subpixel = SUBPIXEL_GAUSSIAN if config.subpixel == "gaussian" else SUBPIXEL_NONE
+    pixels = np.ascontiguousarray(pixels, dtype=np.intp)
+    n_all = len(pixels)
+    rows = np.empty(n_all, dtype=np.intp)
+    cols = np.empty(n_all, dtype=np.intp)
+    kept = np.empty(n_all, dtype=np.intp)
+    gaussian = subpixel == SUBPIXEL_GAUSSIAN
+    vals = np.empty((5, n_all if gaussian else 1))
+    n = _spot_positions(amp_img, pixels, int(border), gaussian, rows, cols, kept, vals)
+    if n < n_all:  # spots outside the border
+        rows, cols, kept = rows[:n].copy(), cols[:n].copy(), kept[:n].copy()
+        vals = np.ascontiguousarray(vals[:, :n]) if gaussian else vals
+    logs = vals
+    if gaussian:  # numpy's logs, as spots._log_parabola takes them
+        with np.errstate(divide="ignore"):
+            logs = np.log(vals)
+    check = config.reject_saturated and full_scale_dn is not None
+    i, q, peak_amplitude, saturated = _gather(raw, kept, full_scale_dn if check else None)
+    if wob is None:
+        wob_args = (0, _NO_F32, 0, 4, False, _NO_F32)
+    elif isinstance(wob, GlobalWobbleTable):
+        wob_args = (2, wob._padded, 0, wob.n_nodes, wob.interpolation == "linear",
+                    wob._offset_flat)  # fmt: skip
+    else:
+        wob_args = (1, wob._padded, wob.n_nodes + 4, wob.n_nodes,
+                    wob.interpolation == "linear", _NO_F32)  # fmt: skip
+    temp_kind, temp_off, temp_k, temp_dt = _temperature_kernel_args(
+        calibration, freqs, temperature_c, h * w
+    )
+    ee = float(e @ e)
+    out = dict(
+        u=np.empty(n),
+        v=np.empty(n),
+        amplitude=np.empty((n_freq, n)),
+        phase=np.empty((n_freq, n)),
+        radial=np.empty(n),
+        residual=np.empty(n),
+        valid=np.empty(n, dtype=np.bool_),
+        xyz=np.empty((n, 3)),
+    )
+    _spot_points(
+        h, w, rows, cols, kept, n, subpixel, vals, logs, _readonly(u_in), _readonly(v_in),
+        np.ascontiguousarray(i), np.ascontiguousarray(q), np.ascontiguousarray(peak_amplitude),
+        _NO_BOOL if saturated is None else _readonly(saturated), saturated is not None,
+        wob_args[0], _readonly(wob_args[1]), *wob_args[2:5], _readonly(wob_args[5]),
+        temp_kind, temp_off, _readonly(temp_k), temp_dt, _four_pi_f(freqs),
+        *_unwrap_kernel_args(freqs, config.unwrap_combine),
+        float(e[0]), float(e[1]), float(e[2]), ee, ee != 0.0,
+        0 if rays is _NO_RAYS else 1, _readonly(rays),
+        float(intrinsics.fx), float(intrinsics.fy), float(intrinsics.cx), float(intrinsics.cy),
+        float(config.amplitude_threshold_dn),
+        np.nan if config.max_unwrap_residual_m is None else float(config.max_unwrap_residual_m),
+        *out.values(),
+    )  # fmt: skip
+    return SpotCloud(
+        xyz=out["xyz"],
+        radial_m=out["radial"],
+        u=out["u"],
+        v=out["v"],
+        row=rows,
+        col=cols,
+        amplitude_dn=out["amplitude"],
+        phase_rad=out["phase"],
+        valid=out["valid"],
+        unwrap_residual_m=out["residual"],
+    )
+
+
+def _temperature_kernel_args(calibration, freqs, temperature_c, n_px: int) -> tuple:
+    """``temp_kind, temp_off, temp_k, temp_dt`` of the kernel: the operations of
+    :meth:`TemperatureModel._phase_offset_flat` (kind 1: a global coefficient, the phase offset
+    per frequency; kind 2: per pixel, ``k_T`` and ``T - T_ref``)."""
+    model = None if calibration is None else calibration.temperature
+    if model is None:
+        return 0, _NO_F64, _NO_F64, 0.0
+    k = model.k_t_m_per_c
+    dt = float(temperature_c) - model.t_ref_c
+    if np.ndim(k) == 2:
+        return 2, _NO_F64, np.ascontiguousarray(k, dtype=np.float64).reshape(n_px), dt
+    off = np.array([model._phase_offset_flat(f, temperature_c, slice(None)) for f in freqs])
+    off.setflags(write=False)
+    return 1, off, _NO_F64, dt
+
+
+@lru_cache(maxsize=16)
+def _four_pi_f(freqs: tuple[float, ...]) -> NDArray[np.float64]:
+    out = np.array([4.0 * np.pi * f for f in freqs])  # as 4.0 * np.pi * f * drift / c rounds
+    out.setflags(write=False)
+    return out
+
+
+@lru_cache(maxsize=16)
+def _unwrap_kernel_args(freqs: tuple[float, ...], combine: str) -> tuple:
+    """``one_freq_scale, n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq`` of the
+    kernel: the constants of :func:`_distances` (``phase_to_distance_m``, ``_unwrap_wrapped``)."""
+    if len(freqs) == 1:
+        scale = SPEED_OF_LIGHT_M_PER_S / (4.0 * np.pi * freqs[0])
+        return scale, 1, 1, 0, _NO_OFFSETS, 0.0, 0.0, 0, 0.0, 0.0
+    f1, f2 = freqs
+    n1, n2 = coprime_ratio(f1, f2)
+    r1 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f1)
+    r2 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f2)
+    offsets = np.stack(_pair_distance_table(n1, n2, r1, r2))
+    offsets.setflags(write=False)
+    kind = (0 if f1 >= f2 else 1) if combine == "high" else 2
+    return 0.0, n1, n2, _pair_table(n1, n2)[0], offsets, r1 / TWO_PI, r2 / TWO_PI, kind, f1**2, f2**2
+
+
+def _find_candidates(
+    raw: np.ndarray, spot_freqs: tuple[int, ...], config: PipelineConfig, threads: int
+) -> tuple[NDArray[np.float32], NDArray[np.intp], NDArray[np.uint8] | None, bool | None]:
+    """Spot candidates on the sum of the amplitude images of ``spot_freqs``: the one-pass kernel
+    of :mod:`tofeval.pipeline.spot_kernel` where it reproduces the OpenCV path bit for bit, else
+    ``amplitude_image`` and ``spots._candidate_pixels``.
+
+    Returns ``(amplitude, flat, cand, touch)``: the amplitude image (finite), the candidates'
+    raster indices (ascending), and either ``touch`` (kernel: whether two candidates are
+    8-neighbours; ``cand`` None) or the candidate mask ``cand`` (OpenCV; ``touch`` None).
+    """
     found = spot_candidates(
         raw,
         spot_freqs,
@@ -369,25 +580,30 @@ def _find_spots(
     )
     if found is not None:
         amp_img, flat, touch = found
-        return _spots_from_candidates(amp_img, flat, None, touch=touch, **options)
+        return amp_img, flat, None, touch
     amp_img = amplitude_image(raw[spot_freqs[0]])
     for k in spot_freqs[1:]:
         amp_img += amplitude_image(raw[k])
-    return _select_spots(
+    amp_img, flat, cand = _candidate_pixels(
         amp_img,
         sigma_px=config.gaussian_sigma_px,
         threshold_dn=config.amplitude_threshold_dn,
         window_px=config.max_filter_window_px,
         # no NaN/inf: an integer frame, or a finite maximum (an amplitude image is >= 0)
         finite=raw.dtype.kind in "biu" or bool(np.isfinite(amp_img.max())),
-        **options,
     )
+    return amp_img, flat, cand, None
+
+
+def _has_distortion(intrinsics: Intrinsics) -> bool:
+    """``intrinsics.has_distortion`` from the coefficients' tuple (20x cheaper than its array)."""
+    return any(float(x) != 0.0 for x in intrinsics.distortion)
 
 
 def _rays(intrinsics: Intrinsics, u: NDArray, v: NDArray) -> NDArray[np.float64]:
     """Unit rays ``(N, 3)`` through ``(u, v)``: :meth:`Intrinsics.rays_at`, 5x faster without
     distortion (same values to 1e-16)."""
-    if intrinsics.has_distortion:
+    if _has_distortion(intrinsics):
         return intrinsics.rays_at(u, v).reshape(-1, 3)
     x = (u - intrinsics.cx) / intrinsics.fx
     y = (v - intrinsics.cy) / intrinsics.fy

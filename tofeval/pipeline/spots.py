@@ -265,6 +265,24 @@ def _select_spots(
     finite: bool,
 ) -> Spots:
     """:func:`select_spots` on a checked C-contiguous float32 image; ``finite``: no NaN/inf."""
+    a, flat, cand = _candidate_pixels(
+        a, sigma_px=sigma_px, threshold_dn=threshold_dn, window_px=window_px, finite=finite
+    )
+    return _spots_from_candidates(
+        a,
+        flat,
+        cand,
+        border_px=border_px,
+        subpixel=subpixel,
+        centroid_radius_px=centroid_radius_px,
+    )
+
+
+def _candidate_pixels(
+    a: NDArray[np.float32], *, sigma_px: float, threshold_dn: float, window_px: int, finite: bool
+) -> tuple[NDArray[np.float32], NDArray[np.intp], NDArray[np.uint8]]:
+    """The candidates of :func:`_select_spots` (OpenCV): the image with non-finite values as 0,
+    the candidates' raster indices (ascending) and the candidate mask (255 where one)."""
     if not finite and not np.isfinite(a).all():
         a = np.where(np.isfinite(a), a, np.float32(0.0))
     # replicated edges: a reflected border would mirror a spot near the edge onto itself and move
@@ -279,21 +297,14 @@ def _select_spots(
     bound = cv2.dilate(filt, np.ones((win, win), np.uint8))
     np.maximum(bound, np.float32(threshold_dn), out=bound)
     cand = cv2.compare(filt, bound, cv2.CMP_GE)  # uint8, 255 where a candidate
-    h, w = a.shape
+    w = a.shape[1]
     found = cv2.findNonZero(cand)  # int32 (x, y) in raster order, None if empty; 8x flatnonzero
     if found is None:
         flat = np.empty(0, dtype=np.intp)
     else:
         xy = found.reshape(-1, 2)
         flat = xy[:, 1] * np.intp(w) + xy[:, 0]
-    return _spots_from_candidates(
-        a,
-        flat,
-        cand,
-        border_px=border_px,
-        subpixel=subpixel,
-        centroid_radius_px=centroid_radius_px,
-    )
+    return a, flat, cand
 
 
 def _spots_from_candidates(

@@ -1,0 +1,308 @@
+"""The per-spot half of the spot pipeline as fused numba kernels: spot pixels to 3D points.
+
+After the spot kernel (:mod:`tofeval.pipeline.spot_kernel`) has found the candidates (and the
+plateaus are merged), :func:`_spot_positions` keeps the spots inside the border and reads the
+amplitudes the sub-pixel log-parabola needs; after the gather of the peak pixels' phasors
+(:func:`~tofeval.pipeline.spot_kernel.peak_phasors`), :func:`_spot_points` does everything else
+in blocks of :data:`BLOCK_SPOTS` spots: the sub-pixel position, the wrapped phase, the wobble
+read (a per-pixel :class:`~tofeval.pipeline.corrections.WobbleTable` or a
+:class:`~tofeval.pipeline.corrections.GlobalWobbleTable`, Catmull-Rom or linear), the
+temperature offset and the wrap, the dual-frequency unwrapping, the ray through the sub-pixel
+position, the bistatic range, the validity rules and ``xyz``. They replace about 150 numpy
+calls on arrays of a few thousand spots (a call overhead and temporaries each).
+
+The floating-point operations are those of the numpy path of
+:func:`tofeval.pipeline.process.process_spots` (``spots._log_parabola``,
+``process._correct_phases`` with ``WobbleTable._error_flat`` / ``GlobalWobbleTable._error_flat``
+and ``TemperatureModel._phase_offset_flat``, ``process._distances`` / ``unwrap._unwrap_wrapped``,
+``process._rays``, ``process._bistatic_range_inplace``, ``process._validity``), in their order,
+so that the results are the same to the last bit except ``atan2``: the kernel's is
+:func:`tofeval.pipeline.flood_kernel._atan2` (within 1e-15 rad of ``numpy.arctan2``, 2e-16 m at
+100 MHz). The logs of the log-parabola are numpy's (taken between the two kernels: libm's
+differ from numpy's SIMD log by one unit in the last place in about 1e-4 of the values). The
+per-pixel table's cubic (or line) is evaluated in float32, as ``WobbleTable._error_flat`` does,
+the global table's in float64, as ``GlobalWobbleTable._error_flat`` does. No fastmath (the NaN
+tests and the rounding of every operation must stay as written).
+
+Blocks: a loop over the spots doing every step for one spot is latency-bound (the phase, the
+table read, the unwrapping and the range depend on each other: 2.4x slower, measured at 640 x 480); one
+short loop per step over a block pipelines, the arithmetic loops vectorise and the table
+reads of a block overlap.
+
+The kernels do not depend on the raw dtype (the gathered phasors are float64) and every table
+argument is passed read-only: each compiles once (``cache=True`` keeps them on disk). Rays are
+computed per spot without distortion (the formula of ``Intrinsics.rays_at``), else read.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from scipy.constants import c as SPEED_OF_LIGHT
+
+from tofeval.pipeline.flood_kernel import _atan2
+
+TWO_PI = 2.0 * math.pi
+
+#: sub-pixel modes of :func:`_spot_points`: none (pixel centre), the 3-point log-parabola
+#: (``subpixel='gaussian'``), or positions given by the caller (``u_in``, ``v_in``)
+SUBPIXEL_NONE, SUBPIXEL_GAUSSIAN, SUBPIXEL_GIVEN = 0, 1, 2
+
+
+@njit(cache=True, error_model="numpy", nogil=True, inline="always")
+def _wrap(x: float) -> float:
+    """:func:`tofeval.pipeline.phasor.wrap_phase` of one value (the same operations)."""
+    p = x - TWO_PI * np.floor(x * (1.0 / TWO_PI))
+    if p < 0.0:
+        p += TWO_PI
+    if p >= TWO_PI:
+        p = 0.0
+    return p
+
+
+#: spots per block: each step is one short loop over the block (its temporaries in L1), so that
+#: the arithmetic pipelines (and vectorises) and the table reads of a block overlap
+BLOCK_SPOTS = 256
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _spot_positions(amp, pixels, border, gaussian, rows, cols, kept, vals):
+    """The spots inside the border, in order: ``rows[:n]``, ``cols[:n]`` and their raster index
+    ``kept[:n]``; with ``gaussian``, ``vals[:, :n]`` the amplitudes (float64) of the peak and its
+    left, upper, right and lower neighbours, clipped at the image edge (the gather of
+    ``spots._log_parabola``). Returns ``n``."""
+    h, w = amp.shape
+    n = 0
+    for j in range(pixels.shape[0]):
+        px = pixels[j]
+        r = int(np.floor((px + 0.5) / w))  # exact (px < 2^52), cheaper than an integer division
+        c = px - r * w
+        if r < border or r >= h - border or c < border or c >= w - border:
+            continue
+        rows[n] = r
+        cols[n] = c
+        kept[n] = px
+        if gaussian:
+            vals[0, n] = amp[r, c]
+            vals[1, n] = amp[r, c - 1 if c > 0 else c]
+            vals[2, n] = amp[r - 1 if r > 0 else r, c]
+            vals[3, n] = amp[r, c + 1 if c < w - 1 else c]
+            vals[4, n] = amp[r + 1 if r < h - 1 else r, c]
+        n += 1
+    return n
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _spot_points(
+    h, w, rows, cols, pixels, n, subpixel, vals, logs, u_in, v_in,
+    i_in, q_in, a_in, sat_in, check_saturation,
+    wob_kind, wob_table, wob_stride, wob_nodes, wob_linear, wob_offset,
+    temp_kind, temp_off, temp_k, temp_dt, four_pi_f,
+    one_freq_scale, n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq,
+    e0, e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx, cy, threshold, max_residual,
+    u, v, amplitude, phase, radial, residual, valid, xyz,
+):  # fmt: skip
+    """Points of the spots ``0 .. n - 1`` found by :func:`_spot_positions` (``rows``, ``cols``,
+    raster index ``pixels``), with ``i_in, q_in, a_in`` ``(n_freq, n)`` the phasor and amplitude
+    of their peak pixels and ``sat_in`` ``(n,)`` its saturation; outputs ``[:n]``.
+
+    ``subpixel``: :data:`SUBPIXEL_GAUSSIAN` from ``vals`` and their ``logs`` ``(5, n)``,
+    :data:`SUBPIXEL_GIVEN` from ``u_in, v_in`` ``(n,)``, else the pixel centres. ``rays``
+    ``(n, 3)`` is read with ``rays_kind == 1``. The other arguments are those of
+    :func:`tofeval.pipeline.flood_kernel._flood_range`.
+    """
+    n_freq = i_in.shape[0]
+    correct = wob_kind != 0 or temp_kind != 0
+    check_residual = max_residual == max_residual  # NaN: no limit
+    block = BLOCK_SPOTS
+    cell = np.empty(block, dtype=np.int64)
+    pos = np.empty(block)
+    nodes = np.empty((4, block), dtype=np.float32)
+    extra = np.empty(block)  # global table: the pixel's offset; per-pixel k_T
+    dist = np.empty(block)
+    ok = np.empty(block, dtype=np.bool_)
+    n_cells = offsets.shape[1]
+    for lo in range(0, n, block):
+        m = min(block, n - lo)
+        # sub-pixel position (spots._log_parabola: the same operations, numpy's logs)
+        for j in range(m):
+            s = lo + j
+            r = rows[s]
+            c = cols[s]
+            if subpixel == SUBPIXEL_GIVEN:
+                u[s] = u_in[s]
+                v[s] = v_in[s]
+            elif subpixel == SUBPIXEL_GAUSSIAN:
+                mid_ok = vals[0, s] > 0.0
+                l0 = logs[0, s]
+                du = 0.0
+                curv = logs[1, s] - 2.0 * l0 + logs[3, s]
+                if (1 <= c) & (c <= w - 2) & mid_ok & (vals[1, s] > 0.0) & (vals[3, s] > 0.0) & (
+                    curv < 0.0
+                ):
+                    du = min(max(0.5 * (logs[1, s] - logs[3, s]) / curv, -1.0), 1.0)
+                dv = 0.0
+                curv = logs[2, s] - 2.0 * l0 + logs[4, s]
+                if (1 <= r) & (r <= h - 2) & mid_ok & (vals[2, s] > 0.0) & (vals[4, s] > 0.0) & (
+                    curv < 0.0
+                ):
+                    dv = min(max(0.5 * (logs[2, s] - logs[4, s]) / curv, -1.0), 1.0)
+                u[s] = c + du
+                v[s] = r + dv
+            else:
+                u[s] = c + 0.0
+                v[s] = r + 0.0
+        for j in range(m):
+            ok[j] = True
+        for k in range(n_freq):
+            # wrapped phase (process: _wrap_atan2(arctan2(q, i)))
+            for j in range(m):
+                a = a_in[k, lo + j]
+                amplitude[k, lo + j] = a
+                ok[j] &= a >= threshold
+            for j in range(m):
+                p = _atan2(q_in[k, lo + j], i_in[k, lo + j])
+                p += TWO_PI if p < 0.0 else 0.0
+                phase[k, lo + j] = 0.0 if p >= TWO_PI else p
+            # wobble at the measured phase: cells, node gather (a loop of loads only), read
+            if wob_kind != 0:
+                scale = wob_nodes / TWO_PI
+                for j in range(m):
+                    p = phase[k, lo + j]
+                    x = (p if p == p else 0.0) * scale
+                    c = np.floor(x)
+                    pos[j] = x - c
+                    cell[j] = int(c)
+                if wob_kind == 1:
+                    for j in range(m):
+                        i = cell[j] + pixels[lo + j] * wob_stride
+                        nodes[0, j] = wob_table[k, i]
+                        nodes[1, j] = wob_table[k, i + 1]
+                        nodes[2, j] = wob_table[k, i + 2]
+                        nodes[3, j] = wob_table[k, i + 3]
+                else:
+                    for j in range(m):
+                        i = cell[j]
+                        nodes[0, j] = wob_table[k, i]
+                        nodes[1, j] = wob_table[k, i + 1]
+                        nodes[2, j] = wob_table[k, i + 2]
+                        nodes[3, j] = wob_table[k, i + 3]
+                        extra[j] = wob_offset[k, pixels[lo + j]]
+                if wob_kind == 1 and wob_linear:  # WobbleTable._error_flat: float32
+                    for j in range(m):
+                        frac = np.float32(pos[j])
+                        n0 = nodes[1, j]
+                        err = (nodes[2, j] - n0) * frac + n0
+                        phase[k, lo + j] -= np.float64(err)
+                elif wob_kind == 1:  # corrections._catmull_rom: float32
+                    for j in range(m):
+                        frac = np.float32(pos[j])
+                        p0 = nodes[0, j]
+                        p1 = nodes[1, j]
+                        p2 = nodes[2, j]
+                        p3 = nodes[3, j]
+                        c1 = (p2 - p0) * np.float32(0.5)
+                        c3 = (p3 - p0) * np.float32(0.5) + (p1 - p2) * np.float32(1.5)
+                        c2 = p0 - p1 + c1 - c3
+                        err = ((c3 * frac + c2) * frac + c1) * frac + p1
+                        phase[k, lo + j] -= np.float64(err)
+                elif wob_linear:  # GlobalWobbleTable._error_flat: float64
+                    for j in range(m):
+                        f = pos[j]
+                        q1 = np.float64(nodes[1, j])
+                        g = q1 + f * (np.float64(nodes[2, j]) - q1)
+                        phase[k, lo + j] -= g + np.float64(extra[j])
+                else:
+                    for j in range(m):
+                        f = pos[j]
+                        q0 = np.float64(nodes[0, j])
+                        q1 = np.float64(nodes[1, j])
+                        q2 = np.float64(nodes[2, j])
+                        q3 = np.float64(nodes[3, j])
+                        c3 = 3.0 * (q1 - q2) + q3 - q0
+                        g = q1 + 0.5 * f * (q2 - q0 + f * (2.0 * q0 - 5.0 * q1 + 4.0 * q2 - q3
+                                                           + f * c3))  # fmt: skip
+                        phase[k, lo + j] -= g + np.float64(extra[j])
+            # temperature, then the wrap (process._correct_phases)
+            if temp_kind == 1:
+                for j in range(m):
+                    phase[k, lo + j] -= temp_off[k]
+            elif temp_kind == 2:
+                for j in range(m):
+                    extra[j] = temp_k[pixels[lo + j]]
+                for j in range(m):
+                    phase[k, lo + j] -= four_pi_f[k] * (extra[j] * temp_dt) / SPEED_OF_LIGHT
+            if correct:
+                for j in range(m):
+                    phase[k, lo + j] = _wrap(phase[k, lo + j])
+        # distance (half path) and unwrap residual (process._distances)
+        if n_freq == 1:
+            for j in range(m):
+                dist[j] = phase[0, lo + j] * one_freq_scale
+                residual[lo + j] = math.nan
+        else:
+            for j in range(m):
+                x = phase[1, lo + j] * n1
+                x -= phase[0, lo + j] * n2
+                x /= math.pi
+                x = min(max(np.ceil(x) - c_min, 0.0), n_cells - 1.0)
+                cell[j] = int(x) if x == x else 0
+            for j in range(m):
+                pos[j] = offsets[0, cell[j]]
+                extra[j] = offsets[1, cell[j]]
+            for j in range(m):
+                s = lo + j
+                d1 = phase[0, s] * r1_2pi + pos[j]
+                d2 = phase[1, s] * r2_2pi + extra[j]
+                residual[s] = d1 - d2
+                if combine == 0:
+                    d = d1
+                elif combine == 1:
+                    d = d2
+                else:
+                    a1 = a_in[0, s]
+                    a2 = a_in[1, s]
+                    w1 = (a1 * a1) * f1sq
+                    w2 = (a2 * a2) * f2sq
+                    d = (w1 * d1 + w2 * d2) / (w1 + w2)
+                dist[j] = d
+        # ray through (u, v) (process._rays), range along it (process._bistatic_range_inplace),
+        # validity (process._validity; invalid points keep their values), xyz
+        for j in range(m):
+            s = lo + j
+            if rays_kind == 0:
+                x = (u[s] - cx) / fx
+                y = (v[s] - cy) / fy
+                q = x * x
+                q += y * y
+                q += 1.0
+                inv = 1.0 / math.sqrt(q)
+                rx = x * inv
+                ry = y * inv
+                rz = inv
+            else:
+                rx = rays[s, 0]
+                ry = rays[s, 1]
+                rz = rays[s, 2]
+            t = dist[j]
+            if has_e:
+                rde = rx * e0
+                rde += ry * e1
+                rde += rz * e2
+                path = t * 2.0
+                t = (path * path - ee) / ((path - rde) * 2.0)
+            good = ok[j] & (t > 0.0) & (t < math.inf)
+            if check_residual:
+                good &= not (abs(residual[s]) > max_residual)
+            if check_saturation:
+                good &= not sat_in[s]
+            valid[s] = good
+            radial[s] = t
+            xyz[s, 0] = t * rx
+            xyz[s, 1] = t * ry
+            xyz[s, 2] = t * rz
+
+
+__all__ = ["BLOCK_SPOTS", "SUBPIXEL_GAUSSIAN", "SUBPIXEL_GIVEN", "SUBPIXEL_NONE"]
