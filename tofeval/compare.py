@@ -392,7 +392,7 @@ def _smooth_amplitude(amplitude: NDArray[np.float64], valid: NDArray[np.bool_],
     out = np.array(amplitude[:, rows, cols], dtype=np.float64, copy=True)
     for j in range(amplitude.shape[0]):
         with np.errstate(divide="ignore", invalid="ignore"):
-            la = np.log(amplitude[j])
+            la = np.log(amplitude[j], dtype=np.float64)  # float32 images: filtered in float64
         good = valid & np.isfinite(la)
         la = np.where(good, la, 0.0)
         rhs = np.stack([filt(la, g * mono[a])[rows, cols] for a in range(k)], -1)
@@ -571,8 +571,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
             u, v = cols_i.astype(np.float64), rows_i.astype(np.float64)
             rays = fl_rays[keep]
             t = radial_map[rows_i, cols_i]
-            phase = np.asarray(result.phase_rad)[:, sr, sc]
-            amp_full = np.asarray(result.amplitude_dn)
+            phase = np.asarray(result.phase_rad, dtype=np.float64)[:, sr, sc]  # float32 images
+            amp_full = np.asarray(result.amplitude_dn, dtype=np.float64)
             amp = amp_full[:, sr, sc]
             amp_s = _smooth_amplitude(amp_full, valid, sr, sc)
             sel = (sr, sc)

@@ -14,6 +14,11 @@ import pytest
 from tofeval.pipeline import flood_kernel
 from tofeval.pipeline.phasor import _wrap_atan2
 
+#: float32 rounding: relative (one unit in the last place), and of a phase in [0, 2 pi) (half
+#: an ulp at 2 pi)
+F32_EPS = float(np.finfo(np.float32).eps)
+F32_PHASE_RAD = 0.5 * float(np.spacing(np.float32(2 * np.pi)))
+
 
 def test_atan2_within_1e_15_of_numpy_over_ten_million_phasors():
     rng = np.random.default_rng(0)
@@ -30,6 +35,10 @@ def test_atan2_within_1e_15_of_numpy_over_ten_million_phasors():
         assert np.abs(flood_kernel.atan2(y, x) - np.arctan2(y, x)).max() < 1e-15
     a = np.linspace(0.999999, 1.000001, 100001)
     assert np.abs(flood_kernel.atan2(a, np.ones_like(a)) - np.arctan2(a, 1.0)).max() < 1e-15
+    # near the largest double: the reduction's sum mn + mx would overflow without its halving
+    big = np.finfo(np.float64).max * np.array([1.0, 0.9, 0.5, 0.3])
+    y, x = np.meshgrid(big, -big)
+    assert np.abs(flood_kernel.atan2(y, x) - np.arctan2(y, x)).max() < 1e-15
 
 
 def test_atan2_special_values_are_those_of_c99():
@@ -52,7 +61,7 @@ def test_kernel_equals_the_numpy_pipeline_on_a_full_frame_of_integers():
     from pipeline_synth import raw_from_phase
 
     from tofeval.camera import Intrinsics
-    from tofeval.pipeline import process_flood, wrap_phase
+    from tofeval.pipeline import process_flood, wrap_phase, wrap_signed
 
     rng = np.random.default_rng(3)
     h, w = 48, 64
@@ -64,10 +73,12 @@ def test_kernel_equals_the_numpy_pipeline_on_a_full_frame_of_integers():
     out = process_flood(raw, intrinsics=k, frequencies_hz=(100e6, 80e6), full_scale_dn=4095.0)
     s = raw.astype(np.float64)
     i, q = s[:, 0] - s[:, 2], s[:, 1] - s[:, 3]
-    np.testing.assert_array_equal(out.amplitude_dn, np.sqrt(i * i + q * q) * 0.5)
+    # amplitude and phase images are stored in float32 (computed in float64): one rounding
+    assert out.amplitude_dn.dtype == out.phase_rad.dtype == np.float32
+    np.testing.assert_allclose(out.amplitude_dn, np.sqrt(i * i + q * q) * 0.5, rtol=F32_EPS, atol=0)
     ref = _wrap_atan2(np.arctan2(q, i))
     assert np.all((out.phase_rad >= 0) & (out.phase_rad < 2 * np.pi))
-    assert np.abs(out.phase_rad - ref).max() < 1e-15
+    assert np.abs(wrap_signed(out.phase_rad - ref)).max() <= F32_PHASE_RAD
     np.testing.assert_array_equal(wrap_phase(out.phase_rad), out.phase_rad)
     assert (~out.valid[::5, ::7]).all()
 

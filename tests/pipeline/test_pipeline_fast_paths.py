@@ -474,12 +474,16 @@ def test_process_flood_matches_the_plain_pipeline(case, monkeypatch):
     np.testing.assert_allclose(out.radial_m, radial, atol=tol, rtol=0)
     np.testing.assert_allclose(out.xyz, radial[..., None] * k.pixel_rays, atol=tol, rtol=0)
     phase_tol = 1e-12 if cal is None else 1e-6 * float(np.nanmax(np.abs(_plain_tables(cal.wobble))))
+    # the phase, amplitude and residual images are stored in float32 (computed in float64): one
+    # rounding more, half an ulp at 2 pi for a phase, one ulp relative for the others
+    f32_phase = 0.5 * float(np.spacing(np.float32(TWO_PI)))
+    f32_eps = float(np.finfo(np.float32).eps)
     # modulo 2 pi: a phase within rounding of 0 may come out just below 2 pi on either side
     assert np.array_equal(np.isnan(out.phase_rad), np.isnan(phase))
     both = np.isfinite(phase)
-    assert np.max(np.abs(wrap_signed(out.phase_rad - phase)[both])) <= phase_tol + 1e-12
-    np.testing.assert_allclose(out.amplitude_dn, amplitude, rtol=1e-15, atol=0)
-    np.testing.assert_allclose(out.unwrap_residual_m, residual, atol=2 * tol, rtol=0)
+    assert np.max(np.abs(wrap_signed(out.phase_rad - phase)[both])) <= phase_tol + f32_phase
+    np.testing.assert_allclose(out.amplitude_dn, amplitude, rtol=f32_eps, atol=0)
+    np.testing.assert_allclose(out.unwrap_residual_m, residual, atol=2 * tol, rtol=f32_eps)
     # neither the block size nor the threads change anything
     for block, threads in ((1 << 15, 1), (256, 2)):
         monkeypatch.setattr(flood_kernel_module, "BLOCK_PX", block)

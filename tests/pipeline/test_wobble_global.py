@@ -171,8 +171,10 @@ def test_flood_pipeline_with_global_table_equals_its_per_pixel_table():
     b = process_flood(raw, calibration=Calibration(temperature=temp, wobble=tab.per_pixel()), **kw)
     both = np.isfinite(wrap_signed(a.phase_rad - b.phase_rad))
     assert both.all()
-    # float32 rounding of offset + node: 2e-7 rad, i.e. 2e-7 * c / (4 pi f) m
-    assert np.max(np.abs(wrap_signed(a.phase_rad - b.phase_rad))) < 2e-7
+    # float32 rounding of offset + node: 2e-7 rad, i.e. 2e-7 * c / (4 pi f) m; the phase images
+    # are stored in float32 (half an ulp at 2 pi each: 2.4e-7 rad)
+    f32_phase = 0.5 * float(np.spacing(np.float32(TWO_PI)))
+    assert np.max(np.abs(wrap_signed(a.phase_rad - b.phase_rad))) < 2e-7 + 2 * f32_phase
     same = a.valid & b.valid
     assert same.sum() > 0.9 * same.size
     assert np.max(np.abs(a.radial_m - b.radial_m)[same]) < 2e-7 * c / (4 * np.pi * 80e6) + 1e-12

@@ -6,13 +6,18 @@ block by block: the raw samples are read once and every result written once, not
 through memory except the wobble table. With a per-pixel :class:`WobbleTable` each
 pixel reads one or two cache lines of its own table per frequency (246 MB at 640 x 480 x 2: far
 beyond any cache); a :class:`GlobalWobbleTable` reads one small table (in L1) and one offset per
-pixel and frequency. Rays are computed per pixel when the intrinsics have no distortion.
+pixel and frequency (its cells' cubic coefficients are computed once per table). The bistatic
+range reads ``r . e`` per pixel, computed once per camera and emitter. Outputs: the range in
+float64, the validity, and the amplitude, corrected phase and unwrap residual images in float32;
+the points ``xyz`` are formed from the range when asked for (:class:`FloodDepth`).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -31,34 +36,44 @@ class FloodDepth:
 
     Attributes
     ----------
-    radial_m : ndarray of shape (H, W)
+    radial_m : ndarray of float64, shape (H, W)
         Range along each pixel's unit ray (m); NaN where invalid.
-    z_m : ndarray of shape (H, W)
-        Optical-axis coordinate (m); NaN where invalid.
-    xyz : ndarray of shape (H, W, 3)
-        Camera-frame points (m); NaN where invalid.
-    amplitude_dn : ndarray of shape (n_freq, H, W)
-    phase_rad : ndarray of shape (n_freq, H, W)
-        Corrected wrapped phase.
-    unwrap_residual_m : ndarray of shape (H, W)
+    amplitude_dn : ndarray of float32, shape (n_freq, H, W)
+    phase_rad : ndarray of float32, shape (n_freq, H, W)
+        Corrected wrapped phase (computed in float64, stored in float32: 4e-7 rad).
+    unwrap_residual_m : ndarray of float32, shape (H, W)
         ``d1 - d2``; NaN with one frequency.
     valid : ndarray of bool, shape (H, W)
+    pixel_rays : ndarray of float64, shape (H, W, 3)
+        The unit ray of every pixel (``Intrinsics.pixel_rays``, shared, read-only).
+
+    ``xyz`` and ``z_m`` are formed from ``radial_m`` and ``pixel_rays`` when first read (and
+    kept): a frame's points cost as much memory traffic as the whole pipeline, and many uses
+    need the range only.
     """
 
     radial_m: NDArray[np.float64]
-    z_m: NDArray[np.float64]
-    xyz: NDArray[np.float64]
-    amplitude_dn: NDArray[np.float64]
-    phase_rad: NDArray[np.float64]
-    unwrap_residual_m: NDArray[np.float64]
+    amplitude_dn: NDArray[np.float32]
+    phase_rad: NDArray[np.float32]
+    unwrap_residual_m: NDArray[np.float32]
     valid: NDArray[np.bool_]
+    pixel_rays: NDArray[np.float64]
+
+    @cached_property
+    def xyz(self) -> NDArray[np.float64]:
+        """Camera-frame points (m), ``ndarray of shape (H, W, 3)``; NaN where invalid."""
+        return self.radial_m[..., None] * self.pixel_rays
+
+    @cached_property
+    def z_m(self) -> NDArray[np.float64]:
+        """Optical-axis coordinate (m), ``ndarray of shape (H, W)``; NaN where invalid."""
+        return self.radial_m * self.pixel_rays[..., 2]  # the bits of xyz[..., 2]
 
     def to_open3d(self):  # -> open3d.geometry.PointCloud
         """The valid points as an ``open3d.geometry.PointCloud`` (raster order)."""
         import open3d as o3d
 
         return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.xyz[self.valid]))
-
 
 
 def process_flood(
@@ -93,47 +108,43 @@ def process_flood(
     samples = np.ascontiguousarray(raw).reshape(n_freq, 4, n_px)
     if samples.dtype not in _KERNEL_DTYPES:  # one compiled kernel per dtype: the usual three
         samples = samples.astype(np.float64)  # exact for up to 32-bit integers, float16, bool
-    amplitude = np.empty((n_freq, n_px))
-    phase = np.empty((n_freq, n_px))
+    amplitude = np.empty((n_freq, n_px), dtype=np.float32)
+    phase = np.empty((n_freq, n_px), dtype=np.float32)
+    residual = np.empty(n_px, dtype=np.float32)
     radial = np.empty(n_px)
-    residual = np.empty(n_px)
     valid = np.empty(n_px, dtype=bool)
-    xyz = np.empty((n_px, 3))
+    threshold = float(config.amplitude_threshold_dn)
     args = (
         samples,
         *_wobble_args(calibration, n_freq),
         *_temperature_args(calibration, freqs, temperature_c, n_px),
         *_unwrap_args(freqs, config),
         *_geometry_args(intrinsics, e),
-        float(config.amplitude_threshold_dn),
+        (2.0 * threshold) ** 2 if threshold > 0 else threshold,  # I^2 + Q^2 >= (2 A_min)^2
         np.nan if config.max_unwrap_residual_m is None else float(config.max_unwrap_residual_m),
         _full_scale(full_scale_dn, config, samples.dtype),
         amplitude,
         phase,
-        radial,
         residual,
+        radial,
         valid,
-        xyz,
     )
     from tofeval.pipeline.flood_kernel import flood_kernel  # numba: imported when first used
 
     flood_kernel(*args, threads=threads)
-    xyz = xyz.reshape(h, w, 3)
     return FloodDepth(
         radial_m=radial.reshape(h, w),
-        z_m=xyz[..., 2],
-        xyz=xyz,
         amplitude_dn=amplitude.reshape(n_freq, h, w),
         phase_rad=phase.reshape(n_freq, h, w),
         unwrap_residual_m=residual.reshape(h, w),
         valid=valid.reshape(h, w),
+        pixel_rays=intrinsics.pixel_rays,
     )
 
 
 _KERNEL_DTYPES = (np.dtype(np.uint16), np.dtype(np.float32), np.dtype(np.float64))
 _NO_F32 = np.zeros((1, 1), dtype=np.float32)
 _NO_F64 = np.zeros(1)
-_NO_RAYS = np.zeros((1, 3))
 _NO_OFFSETS = np.zeros((2, 1))
 
 
@@ -144,8 +155,30 @@ def _wobble_args(calibration: Calibration | None, n_freq: int) -> tuple:
         return 0, _NO_F32, 0, 4, False, _NO_F32
     linear = wob.interpolation == "linear"
     if isinstance(wob, GlobalWobbleTable):
-        return 2, wob._padded, 0, wob.n_nodes, linear, wob._offset_flat
+        return 2, _cell_coefficients(wob), 0, wob.n_nodes, linear, wob._offset_flat
     return 1, wob._padded, wob.n_nodes + 4, wob.n_nodes, linear, _NO_F32
+
+
+@functools.lru_cache(maxsize=8)
+def _cell_coefficients(wob: GlobalWobbleTable) -> NDArray[np.float64]:
+    """``(F, 4 * n_nodes)``: per cell of a global table, the coefficients ``c0..c3`` of its
+    piece ``e = c0 + f (c1 + f (c2 + f c3))`` (``f`` the fraction of the cell), in float64 from
+    the float32 nodes ``p0..p3`` around it: Catmull-Rom ``c0 = p1``, ``c1 = (p2 - p0) / 2``,
+    ``c2 = (2 p0 - 5 p1 + 4 p2 - p3) / 2``, ``c3 = (3 (p1 - p2) + p3 - p0) / 2``; linear
+    ``c0 = p1``, ``c1 = p2 - p1``. The same function as :meth:`GlobalWobbleTable.error_at`
+    (to float64 rounding)."""
+    n = wob.n_nodes
+    nodes = wob._padded.astype(np.float64)
+    p0, p1, p2, p3 = (nodes[:, j : j + n] for j in range(4))
+    if wob.interpolation == "linear":
+        zero = np.zeros_like(p1)
+        c = (p1, p2 - p1, zero, zero)
+    else:
+        c = (p1, 0.5 * (p2 - p0), 0.5 * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3),
+             0.5 * (3.0 * (p1 - p2) + p3 - p0))  # fmt: skip
+    out = np.stack(c, axis=-1).reshape(len(nodes), 4 * n)
+    out.setflags(write=False)
+    return out
 
 
 def _temperature_args(calibration, freqs, temperature_c, n_px: int) -> tuple:
@@ -154,7 +187,7 @@ def _temperature_args(calibration, freqs, temperature_c, n_px: int) -> tuple:
     four_pi_f = np.array([4.0 * np.pi * f for f in freqs])
     model = None if calibration is None else calibration.temperature
     if model is None:
-        return 0, _NO_F64, _NO_F64, 0.0, four_pi_f
+        return 0, np.zeros(len(freqs)), _NO_F64, 0.0, four_pi_f
     k = model.k_t_m_per_c
     dt = float(temperature_c) - model.t_ref_c
     if np.ndim(k) == 2:
@@ -182,16 +215,24 @@ def _unwrap_args(freqs, config: PipelineConfig) -> tuple:
 
 
 def _geometry_args(intrinsics: Intrinsics, e: NDArray) -> tuple:
-    """``e0, e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx, cy, width`` of the kernel: rays
-    computed per pixel without distortion (the formula of ``Intrinsics.rays_at``), else read."""
+    """``has_e, ray_dot_e, ee`` of the kernel: the bistatic range needs ``r . e`` per pixel
+    (``r`` its unit ray), a property of the camera, kept between frames."""
     ee = float(e @ e)
-    if intrinsics.has_distortion:
-        rays_kind, rays = 1, intrinsics.pixel_rays.reshape(-1, 3)
-    else:
-        rays_kind, rays = 0, _NO_RAYS
-    k = intrinsics
-    return (float(e[0]), float(e[1]), float(e[2]), ee, ee != 0.0, rays_kind, rays,
-            float(k.fx), float(k.fy), float(k.cx), float(k.cy), int(k.width))  # fmt: skip
+    if ee == 0.0:
+        return False, _NO_F64, 0.0
+    return True, _ray_dot_emitter(intrinsics, tuple(float(x) for x in e)), ee
+
+
+@functools.lru_cache(maxsize=8)
+def _ray_dot_emitter(intrinsics: Intrinsics, e: tuple[float, float, float]) -> NDArray:
+    """``r . e`` of every pixel's unit ray, ``(H * W,)`` (in the order of the spot mode's
+    ``_dot3``: ``r0 e0 + r1 e1 + r2 e2``)."""
+    r = intrinsics.pixel_rays.reshape(-1, 3)
+    out = r[:, 0] * e[0]
+    out += r[:, 1] * e[1]
+    out += r[:, 2] * e[2]
+    out.setflags(write=False)
+    return out
 
 
 def _full_scale(full_scale_dn: float | None, config: PipelineConfig, dtype: np.dtype) -> float:

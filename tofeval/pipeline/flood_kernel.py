@@ -1,32 +1,42 @@
 """The flood pipeline as one fused numba kernel: raw samples to depth in one pass over memory.
 
 The pixels run in blocks of ``BLOCK_PX`` (raster order); each step is one short loop over the
-block, whose temporaries stay in L1/L2, so the raw samples are read once and every result is
-written once. The arithmetic loops vectorise (LLVM, AVX2 width 4 here); the table reads
-(gathers: wobble nodes, unwrapping distances) are scalar loops of their own, because numba
-cannot tell LLVM that the tables do not alias the outputs.
+block, whose float64 temporaries stay in L1/L2, so the raw samples are read once and
+every result is written once. The arithmetic loops vectorise (LLVM, AVX2/AVX-512 here); the
+table reads (gathers: wobble nodes, unwrapping distances) are scalar loops of their own, because
+numba cannot tell LLVM that the tables do not alias the outputs.
 
 Per pixel and frequency: ``I = S1 - S3``, ``Q = S2 - S4``, ``A = sqrt(I^2 + Q^2) / 2``,
 ``phi = atan2(Q, I)`` wrapped to ``[0, 2 pi)``, the wobble correction at the measured phase (the
 pixel's own table, or the global table plus the pixel's offset), the temperature offset and the
 wrap; then the dual-frequency unwrapping (the look-up of
-:func:`tofeval.pipeline.unwrap._pair_table`, the same cells as :func:`tofeval.pipeline.unwrap._unwrap_wrapped`), the bistatic range, the
-validity rules and ``xyz = t * ray``. The order of every floating-point operation is the one of
-the numpy pipeline it replaces (:mod:`tofeval.pipeline.process`), so that results agree to the
-last bit except where noted:
+:func:`tofeval.pipeline.unwrap._pair_table`, the same cells as
+:func:`tofeval.pipeline.unwrap._unwrap_wrapped`), the bistatic range and the validity rules.
+Everything is computed in float64, in the order of the numpy operations of
+:mod:`tofeval.pipeline.process` (the spot mode's), except where noted:
 
 - ``atan2`` is :func:`_atan2`, a vectorisable float64 form without a library call: octant
-  reduction to ``t in [0, tan(pi/8)]`` and ``atan t = t + t^3 P(t^2)``, ``P`` a degree-10 polynomial (Chebyshev
-  fit of the Taylor series; its own error < 1e-17 rad). Its total error is a few units in the last
-  place of the result: measured < 1e-15 rad against ``numpy.arctan2`` over 10^7 phasors
+  reduction to ``t in [0, tan(pi/8)]`` with one division, and ``atan t = t + t^3 P(t^2)``, ``P``
+  a degree-10 polynomial (Chebyshev fit of the Taylor series, its own error < 1e-17 rad)
+  evaluated by Estrin's scheme with fused multiply-adds. Its total error is a few units in the
+  last place: measured < 1e-15 rad against ``numpy.arctan2`` over 10^7 phasors
   (tests/pipeline/test_flood_kernel.py), i.e. < 3e-16 m of distance at 100 MHz.
 - the wobble cubic is evaluated in float64 from the float32 table nodes (the numpy path evaluates
   it in float32): closer to the float64 formula of :meth:`WobbleTable.error_at`.
+- the bistatic term ``ray . e`` is ``(x e0 + y e1 + e2) / |(x, y, 1)|`` (one division instead of
+  three): within an ulp of the unit ray's dot product.
+
+What is written: the range (float64), the validity, and the per-frequency amplitude and
+corrected phase and the unwrap residual rounded to float32 (diagnostic images: 6e-8 relative,
+4e-7 rad, far below any noise), 25 bytes per pixel at two frequencies. The points ``xyz`` are
+not: :class:`tofeval.pipeline.flood.FloodDepth` forms them from the range and the pixel rays
+when asked (24 bytes per pixel more would cost as much as the whole kernel's arithmetic).
 
 No fastmath: the NaN tests (no signal, NaN samples) and the exact rounding of ``I^2 + Q^2`` (an
-FMA would change amplitudes at threshold ties) must stay as written.
+FMA would change amplitudes at threshold ties) must stay as written; the only FMAs are those of
+the ``atan2`` polynomial, written out.
 
-Threads: :func:`flood_kernel` splits the pixels into runs of whole chunks, one per thread, and
+Threads: :func:`flood_kernel` splits the rows into runs of whole chunks, one per thread, and
 runs the (GIL-free) kernel on each from a small thread pool; ``threads`` chooses how many
 (results identical for any number).
 """
@@ -39,13 +49,16 @@ import math
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 from scipy.constants import c as SPEED_OF_LIGHT
 
 TWO_PI = 2.0 * math.pi
 HALF_PI = 0.5 * math.pi
 QUARTER_PI = 0.25 * math.pi
 TAN_PI_8 = math.sqrt(2.0) - 1.0
+#: above this the octant reduction halves both components first (their sum would overflow)
+_HUGE = 2.0**1022
 
 # atan(t) = t + t^3 P(t^2) on 0 <= t <= tan(pi/8): Chebyshev fit (degree 10 in z = t^2) of
 # the Taylor series (atan t - t) / t^3 = -1/3 + z/5 - z^2/7 + ...; max |error| of t^3 P 8e-18.
@@ -61,10 +74,21 @@ _P8 = -0.05085262191673112
 _P9 = 0.0392297356127924
 _P10 = -0.019178279436638367
 
-#: pixels per chunk of the threads' split (about 100 kB of float32 samples)
+#: pixels per chunk of the threads' split
 CHUNK_PX = 4096
-#: pixels per block of the serial loop: the block's phases and amplitudes stay in L1
+#: pixels per block of the serial loop: the block's temporaries stay in L1/L2
 BLOCK_PX = 2048
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """``a * b + c`` rounded once (LLVM's ``llvm.fma``: one instruction on x86-64 with FMA3)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+
+    return sig, codegen
 
 
 @njit(cache=True, error_model="numpy")
@@ -79,26 +103,32 @@ def _atan2(y: float, x: float) -> float:
     swap = ay > ax
     mx = ay if swap else ax
     mn = ax if swap else ay
-    a = mn / mx
-    if mx == 0.0:
-        a = 0.0
-    if mn == math.inf:
-        a = 1.0
-    big = a > TAN_PI_8
-    t = (a - 1.0) / (a + 1.0) if big else a
+    if mx > _HUGE:  # exact halving: mn + mx stays finite
+        mx *= 0.5
+        mn *= 0.5
+    # atan(mn / mx), reduced to t <= tan(pi/8): t = (a - 1) / (a + 1) with a = mn / mx above
+    big = mn > TAN_PI_8 * mx
+    num = mn - mx if big else mn
+    den = mn + mx if big else mx
+    t = num / den
+    if mx == 0.0:  # atan2(+-0, +-0)
+        t = 0.0
+    if mn == math.inf:  # both infinite: a = 1
+        t = 0.0
+        big = True
     z = t * t
-    p = _P10
-    p = p * z + _P9
-    p = p * z + _P8
-    p = p * z + _P7
-    p = p * z + _P6
-    p = p * z + _P5
-    p = p * z + _P4
-    p = p * z + _P3
-    p = p * z + _P2
-    p = p * z + _P1
-    p = p * z + _P0
-    r = t + t * z * p
+    z2 = z * z
+    z4 = z2 * z2
+    a01 = _fma(_P1, z, _P0)
+    a23 = _fma(_P3, z, _P2)
+    a45 = _fma(_P5, z, _P4)
+    a67 = _fma(_P7, z, _P6)
+    a89 = _fma(_P9, z, _P8)
+    b0 = _fma(a23, z2, a01)
+    b1 = _fma(a67, z2, a45)
+    b2 = _fma(_P10, z2, a89)
+    p = _fma(_fma(b2, z4, b1), z4, b0)
+    r = _fma(t * z, p, t)
     if big:
         r = QUARTER_PI + r
     if swap:
@@ -123,37 +153,64 @@ def _wrap(x: float) -> float:
     return p
 
 
+# Every loop below is one short pass over the block with few arrays (1-D views), so that LLVM
+# vectorises it: with many arrays in one loop its run-time alias checks exceed their limit and
+# the loop stays scalar (the validity and stores in one loop took 4.7x the time of the split).
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
-def _demodulate(samples, k, lo, hi, amplitude, phase):
-    """``A`` and the wrapped ``atan2`` phase of pixels ``lo:hi`` of frequency ``k``."""
-    for px in range(lo, hi):
-        i = np.float64(samples[k, 0, px]) - np.float64(samples[k, 2, px])
-        q = np.float64(samples[k, 1, px]) - np.float64(samples[k, 3, px])
+def _demodulate(s0, s1, s2, s3, m, power, phase):
+    """``I^2 + Q^2`` and the wrapped ``atan2`` phase of the block (samples: 1-D views)."""
+    for j in range(m):
+        i = np.float64(s0[j]) - np.float64(s2[j])
+        q = np.float64(s1[j]) - np.float64(s3[j])
         a = i * i
         a += q * q
-        amplitude[k, px] = math.sqrt(a) * 0.5
+        power[j] = a
         p = _atan2(q, i)
         p += TWO_PI if p < 0.0 else 0.0
-        phase[k, px] = 0.0 if p >= TWO_PI else p
+        phase[j] = 0.0 if p >= TWO_PI else p
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _saturation(samples, k, lo, hi, full_scale, sat):
-    """``sat[px - lo] |= any sample of frequency k >= full_scale`` (NaN: not saturated)."""
-    for px in range(lo, hi):
-        hit = np.float64(samples[k, 0, px]) >= full_scale
-        hit |= np.float64(samples[k, 1, px]) >= full_scale
-        hit |= np.float64(samples[k, 2, px]) >= full_scale
-        hit |= np.float64(samples[k, 3, px]) >= full_scale
-        sat[px - lo] |= np.uint8(hit)
+def _amplitude(power, m, out):
+    """``A = sqrt(I^2 + Q^2) / 2`` in float32 (8 lanes per instruction, not 4)."""
+    for j in range(m):
+        out[j] = np.sqrt(np.float32(power[j])) * np.float32(0.5)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _cells(phase, k, lo, m, n_nodes, cell, frac):
+def _saturation(s0, s1, s2, s3, m, full_scale, sat):
+    """``sat[j] |= any of the pixel's four samples >= full_scale`` (NaN: not saturated)."""
+    for j in range(m):
+        hit = np.float64(s0[j]) >= full_scale
+        hit |= np.float64(s1[j]) >= full_scale
+        hit |= np.float64(s2[j]) >= full_scale
+        hit |= np.float64(s3[j]) >= full_scale
+        sat[j] |= np.uint8(hit)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _to_float32(src, m, dst):
+    for j in range(m):
+        dst[j] = np.float32(src[j])
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _phase_to_float32(src, m, dst):
+    """Phases in ``[0, 2 pi)`` to float32, still in ``[0, 2 pi)``: a phase that rounds up to
+    2 pi (within 2.4e-7 rad below it) is stored as 0, the same angle."""
+    for j in range(m):
+        x = np.float32(src[j])
+        dst[j] = np.float32(0.0) if np.float64(x) >= TWO_PI else x  # NaN stays NaN
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _cells(phase, m, n_nodes, cell, frac):
     """Grid cell and fraction of the table read at the block's phases (NaN: cell 0, frac 0)."""
     scale = n_nodes / TWO_PI
     for j in range(m):
-        p = phase[k, lo + j]
+        p = phase[j]
         p = p if p == p else 0.0
         pos = p * scale
         c = np.floor(pos)
@@ -162,22 +219,23 @@ def _cells(phase, k, lo, m, n_nodes, cell, frac):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _gather(table, k, base, stride, cell, m, nodes):
+def _gather(table, base, stride, cell, m, nodes):
     """``nodes[:, j]``: the four padded-table entries of cell ``cell[j]`` of row
-    ``base + j * stride`` (``stride`` 0: one global table row) (a scalar loop: a gather)."""
+    ``base + j * stride`` of ``table`` (1-D; ``stride`` 0: one global table) (a scalar loop: a
+    gather)."""
     for j in range(m):
         i = (base + j) * stride + cell[j]
-        nodes[0, j] = table[k, i]
-        nodes[1, j] = table[k, i + 1]
-        nodes[2, j] = table[k, i + 2]
-        nodes[3, j] = table[k, i + 3]
+        nodes[0, j] = table[i]
+        nodes[1, j] = table[i + 1]
+        nodes[2, j] = table[i + 2]
+        nodes[3, j] = table[i + 3]
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _apply(phase, nodes0, nodes1, nodes2, nodes3, frac, m, linear, offset):
-    """In place on the block's phases ``phase[:m]`` (1-D views): ``phi - e(phi)``, ``e`` the
-    Catmull-Rom (or linear) read of the gathered nodes in float64 plus the pixel's offset (a
-    global table; zeros for per-pixel tables). NaN phases stay NaN."""
+def _wobble(phase, nodes0, nodes1, nodes2, nodes3, frac, offset, m, linear):
+    """In place on the block's phases: ``phi - (offset + e(phi))``, ``e`` the Catmull-Rom (or
+    linear) read of the gathered nodes in float64, ``offset`` the pixel's (a global table; zeros
+    for per-pixel tables). NaN phases stay NaN."""
     if linear:
         for j in range(m):
             p1 = np.float64(nodes1[j])
@@ -196,9 +254,31 @@ def _apply(phase, nodes0, nodes1, nodes2, nodes3, frac, m, linear, offset):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _temperature_only(phase, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f):
-    """In place on the block's phases ``phase[:m]`` (1-D): ``wrap(phi - drift)``: after the wobble
-    (the order of :func:`tofeval.pipeline.process._correct_phases`), or alone."""
+def _gather_coefficients(coefs, cell, m, c):
+    """``c[:, j]``: the four polynomial coefficients of cell ``cell[j]`` of a global table
+    (``coefs``: 1-D, four per cell) (a scalar loop: a gather)."""
+    for j in range(m):
+        i = 4 * cell[j]
+        c[0, j] = coefs[i]
+        c[1, j] = coefs[i + 1]
+        c[2, j] = coefs[i + 2]
+        c[3, j] = coefs[i + 3]
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _wobble_global(phase, c0, c1, c2, c3, frac, offset, m):
+    """In place on the block's phases: ``phi - (offset + e(phi))``, ``e`` the cell's cubic
+    ``c0 + f (c1 + f (c2 + f c3))`` (the Catmull-Rom or linear piece of a global table)."""
+    for j in range(m):
+        f = frac[j]
+        e = c0[j] + f * (c1[j] + f * (c2[j] + f * c3[j]))
+        phase[j] -= np.float64(offset[j]) + e
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _temperature(phase, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f):
+    """In place on the block's phases: ``wrap(phi - drift)``: after the wobble (the order of
+    :func:`tofeval.pipeline.process._correct_phases`), or alone."""
     for j in range(m):
         p = phase[j]
         if temp_kind == 1:
@@ -209,14 +289,12 @@ def _temperature_only(phase, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _unwrap_cells(phase, lo, m, n1, n2, c_min, n_cells, cell):
+def _unwrap_cells(p1, p2, m, n1, n2, c_min, n_cells, cell):
     """Cell of :func:`tofeval.pipeline.unwrap._pair_table` of the block's phase pairs (the
     operations of ``_wrap_cells``, clipped like ``take(mode="clip")``; NaN: entry 0)."""
     for j in range(m):
-        p1 = phase[0, lo + j]
-        p2 = phase[1, lo + j]
-        u = p2 * n1
-        u -= p1 * n2
+        u = p2[j] * n1
+        u -= p1[j] * n2
         u /= math.pi
         u = np.ceil(u) - c_min
         u = min(max(u, 0.0), n_cells - 1.0)
@@ -232,151 +310,143 @@ def _unwrap_offsets(offsets, cell, m, pair):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _unwrap(phase, amplitude, lo, m, pair, r1_2pi, r2_2pi, combine, f1sq, f2sq, out):
-    """``out[0] = d``, ``out[1] = d1 - d2`` of the block (``_unwrap_wrapped``)."""
+def _unwrap(p1, p2, o1, o2, m, r1_2pi, r2_2pi, d1_out, residual_out):
+    """``d1`` (into ``d1_out``) and the residual ``d1 - d2`` of the block (``_unwrap_wrapped``)."""
     for j in range(m):
-        px = lo + j
-        d1 = phase[0, px] * r1_2pi + pair[0, j]
-        d2 = phase[1, px] * r2_2pi + pair[1, j]
-        out[1, j] = d1 - d2
-        if combine == 0:
-            d = d1
-        elif combine == 1:
-            d = d2
-        else:
-            a1 = amplitude[0, px]
-            a2 = amplitude[1, px]
-            w1 = (a1 * a1) * f1sq
-            w2 = (a2 * a2) * f2sq
-            d = (w1 * d1 + w2 * d2) / (w1 + w2)
-        out[0, j] = d
+        d1 = p1[j] * r1_2pi + o1[j]
+        d2 = p2[j] * r2_2pi + o2[j]
+        d1_out[j] = d1
+        residual_out[j] = d1 - d2
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _geometry(lo, m, dist, e0, e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx, cy, width,
-              ray_out):  # fmt: skip
-    """Range ``t`` (into ``dist``, in place) along the pixel's ray (exact bistatic geometry),
-    and the ray into ``ray_out[0:3]``: computed without distortion (``Intrinsics.rays_at``'s
-    formula), else read."""
+def _combine(d, residual, power1, power2, m, combine, f1sq, f2sq):
+    """In place: ``d`` from ``d1`` (``d``) and ``d2 = d1 - residual``: the one of the higher
+    frequency, or the amplitude-weighted mean ``(w1 d1 + w2 d2) / (w1 + w2)``,
+    ``w = A^2 f^2 = (I^2 + Q^2) f^2 / 4``."""
+    if combine == 0:
+        return
     for j in range(m):
-        px = lo + j
-        if rays_kind == 0:
-            row = np.floor((px + 0.5) / width)  # exact: px < 2^52
-            x = (px - row * width - cx) / fx
-            y = (row - cy) / fy
-            norm = math.sqrt(x * x + y * y + 1.0)
-            rx = x / norm
-            ry = y / norm
-            rz = 1.0 / norm
+        d1 = d[j]
+        d2 = d1 - residual[j]
+        if combine == 1:
+            d[j] = d2
         else:
-            rx = rays[px, 0]
-            ry = rays[px, 1]
-            rz = rays[px, 2]
-        ray_out[0, j] = rx
-        ray_out[1, j] = ry
-        ray_out[2, j] = rz
-        if has_e:
-            d = dist[0, j]
-            rde = rx * e0
-            rde += ry * e1
-            rde += rz * e2
-            path = d * 2.0
-            den = (path - rde) * 2.0
-            dist[0, j] = (path * path - ee) / den
+            w1 = (power1[j] * 0.25) * f1sq
+            w2 = (power2[j] * 0.25) * f2sq
+            d[j] = (w1 * d1 + w2 * d2) / (w1 + w2)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _validity(amplitude, lo, m, dist, sat, threshold, max_residual, ok_out):
-    """The rules of :func:`tofeval.pipeline.process._validity`; invalid ranges become NaN."""
-    n_freq = amplitude.shape[0]
+def _bistatic(d, ray_dot_e, m, ee):
+    """In place: the half path to the range ``t`` along the pixel's unit ray ``r`` from the
+    exact bistatic geometry ``|t r - e| + t = L``: ``t = (L^2 - e.e) / (2 (L - r.e))``."""
+    for j in range(m):
+        path = d[j] * 2.0
+        den = (path - ray_dot_e[j]) * 2.0
+        d[j] = (path * path - ee) / den
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _validity(d, residual, sat, power1, power2, m, power_threshold, max_residual, ok):
+    """The rules of :func:`tofeval.pipeline.process._validity`, the amplitude test as
+    ``I^2 + Q^2 >= (2 A_min)^2`` (``power2 is power1`` with one frequency)."""
     check_residual = max_residual == max_residual  # NaN: no limit
     for j in range(m):
-        t = dist[0, j]
-        ok = (t > 0.0) & (t < math.inf) & (sat[j] == 0)
-        for k in range(n_freq):
-            ok &= amplitude[k, lo + j] >= threshold
+        t = d[j]
+        good = (t > 0.0) & (t < math.inf) & (sat[j] == 0) & (power1[j] >= power_threshold)
+        good &= power2[j] >= power_threshold
         if check_residual:
-            ok &= not (abs(dist[1, j]) > max_residual)
-        ok_out[j] = ok
-        dist[0, j] = t if ok else math.nan
+            good &= not (abs(residual[j]) > max_residual)
+        ok[j] = good
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _store(m, dist, ray, ok, radial, residual, valid, xyz):
-    """Write the block's results (1-D views from the block's first pixel; ``xyz`` flat):
-    range, residual, validity, ``xyz = t ray``."""
+def _store_range(d, ok, m, radial, valid):
+    """The range (NaN where invalid) and the validity (``valid``: a uint8 view)."""
     for j in range(m):
-        radial[j] = dist[0, j]
-        residual[j] = dist[1, j]
+        radial[j] = d[j] if ok[j] else math.nan
+    for j in range(m):
         valid[j] = ok[j]
-    for j in range(m):
-        t = dist[0, j]
-        xyz[3 * j] = t * ray[0, j]
-        xyz[3 * j + 1] = t * ray[1, j]
-        xyz[3 * j + 2] = t * ray[2, j]
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _flood_range(
     start, stop, samples, wob_kind, wob_table, wob_stride, wob_nodes, wob_linear,
     wob_offset, temp_kind, temp_off, temp_k, temp_dt, four_pi_f, one_freq_scale,
-    n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq,
-    e0, e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx, cy, width,
-    threshold, max_residual, full_scale, amplitude, phase, radial, residual, valid, xyz,
+    n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq, has_e, ray_dot_e, ee,
+    power_threshold, max_residual, full_scale, amplitude, phase_out, residual, radial, valid,
     block_px,
 ):  # fmt: skip
     """Pixels ``start:stop`` (raster order), in blocks of ``block_px`` whose temporaries stay
-    in L1/L2; each step is one short loop over the block: the arithmetic loops vectorise, the
-    table reads (gathers) run as scalar loops of their own."""
+    in L1/L2; each step is one short loop over the block. ``wob_kind``: 0 none, 1 per-pixel
+    tables (``wob_table``: padded nodes), 2 a global table (``wob_table``: the coefficients of
+    its cells, ``wob_offset``: the pixels' offsets)."""
     n_freq = samples.shape[0]
     check_saturation = full_scale == full_scale
+    power = np.zeros((n_freq, block_px))
+    phase = np.zeros((n_freq, block_px))
     sat = np.zeros(block_px, dtype=np.uint8)
-    ok = np.zeros(block_px, dtype=np.bool_)
+    ok = np.zeros(block_px, dtype=np.uint8)
     cell = np.zeros(block_px, dtype=np.int64)
     frac = np.zeros(block_px)
     nodes = np.zeros((4, block_px), dtype=np.float32)
+    coef = np.zeros((4, block_px))
     pair = np.zeros((2, block_px))
-    dist = np.zeros((2, block_px))
-    ray = np.zeros((3, block_px))
+    d = np.zeros(block_px)
+    res = np.full(block_px, np.nan)
     zeros = np.zeros(block_px, dtype=np.float32)
-    xyz_flat = xyz.reshape(-1)
+    valid_u8 = valid.view(np.uint8)
     for lo in range(start, stop, block_px):
         m = min(block_px, stop - lo)
-        sat[:] = 0
+        hi = lo + m
+        sat[:m] = 0
         for k in range(n_freq):
-            _demodulate(samples, k, lo, lo + m, amplitude, phase)
+            s0 = samples[k, 0, lo:hi]
+            s1 = samples[k, 1, lo:hi]
+            s2 = samples[k, 2, lo:hi]
+            s3 = samples[k, 3, lo:hi]
+            ph = phase[k]
+            _demodulate(s0, s1, s2, s3, m, power[k], ph)
+            _amplitude(power[k], m, amplitude[k, lo:hi])
             if check_saturation:
-                _saturation(samples, k, lo, lo + m, full_scale, sat)
+                _saturation(s0, s1, s2, s3, m, full_scale, sat)
             if wob_kind != 0:
-                _cells(phase, k, lo, m, wob_nodes, cell, frac)
+                _cells(ph, m, wob_nodes, cell, frac)
                 if wob_kind == 1:
-                    _gather(wob_table, k, lo, wob_stride, cell, m, nodes)
+                    _gather(wob_table[k], lo, wob_stride, cell, m, nodes)
+                    _wobble(ph, nodes[0], nodes[1], nodes[2], nodes[3], frac, zeros, m,
+                            wob_linear)  # fmt: skip
                 else:
-                    _gather(wob_table, k, 0, 0, cell, m, nodes)
-                _apply(phase[k, lo:], nodes[0], nodes[1], nodes[2], nodes[3], frac, m, wob_linear,
-                       wob_offset[k, lo:] if wob_kind == 2 else zeros)  # fmt: skip
+                    _gather_coefficients(wob_table[k], cell, m, coef)
+                    _wobble_global(ph, coef[0], coef[1], coef[2], coef[3], frac,
+                                   wob_offset[k, lo:hi], m)  # fmt: skip
             if wob_kind != 0 or temp_kind != 0:  # the temperature drift, then the wrap
-                _temperature_only(phase[k, lo:], m, temp_kind, temp_off[k],
-                                  temp_k[lo:] if temp_kind == 2 else temp_k, temp_dt,
-                                  four_pi_f[k])  # fmt: skip
+                _temperature(ph, m, temp_kind, temp_off[k],
+                             temp_k[lo:hi] if temp_kind == 2 else temp_k, temp_dt,
+                             four_pi_f[k])  # fmt: skip
+            _phase_to_float32(ph, m, phase_out[k, lo:hi])
         if n_freq == 1:
             for j in range(m):
-                dist[0, j] = phase[0, lo + j] * one_freq_scale
-                dist[1, j] = math.nan
+                d[j] = phase[0, j] * one_freq_scale
         else:
-            _unwrap_cells(phase, lo, m, n1, n2, c_min, offsets.shape[1], cell)
+            _unwrap_cells(phase[0], phase[1], m, n1, n2, c_min, offsets.shape[1], cell)
             _unwrap_offsets(offsets, cell, m, pair)
-            _unwrap(phase, amplitude, lo, m, pair, r1_2pi, r2_2pi, combine, f1sq, f2sq, dist)
-        _geometry(lo, m, dist, e0, e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx, cy, width,
-                  ray)  # fmt: skip
-        _validity(amplitude, lo, m, dist, sat, threshold, max_residual, ok)
-        _store(m, dist, ray, ok, radial[lo:], residual[lo:], valid[lo:], xyz_flat[3 * lo :])
+            _unwrap(phase[0], phase[1], pair[0], pair[1], m, r1_2pi, r2_2pi, d, res)
+            _combine(d, res, power[0], power[1], m, combine, f1sq, f2sq)
+        if has_e:
+            _bistatic(d, ray_dot_e[lo:hi], m, ee)
+        _validity(d, res, sat, power[0], power[n_freq - 1], m, power_threshold, max_residual,
+                  ok)  # fmt: skip
+        _store_range(d, ok, m, radial[lo:hi], valid_u8[lo:hi])
+        _to_float32(res, m, residual[lo:hi])
 
 
 def flood_kernel(*args, threads: int = 1) -> None:
     """Run the fused kernel on every pixel, writing the output arrays in place.
 
-    ``threads``: 1 runs the kernel in the calling thread (no thread pool). The positional arguments are those of :func:`_flood_range` without ``start, stop``;
+    ``threads``: 1 runs the kernel in the calling thread (no thread pool). The positional
+    arguments are those of :func:`_flood_range` without ``start, stop`` and ``block_px``;
     :func:`tofeval.pipeline.flood.process_flood` prepares them.
     """
     n = int(threads)
@@ -390,7 +460,7 @@ def flood_kernel(*args, threads: int = 1) -> None:
     bounds = [min(n_px, CHUNK_PX * (chunks * i // n)) for i in range(n + 1)]
     pool = _pool(n)
     jobs = [pool.submit(_flood_range, lo, hi, *args, BLOCK_PX)
-            for lo, hi in itertools.pairwise(bounds) if hi > lo]
+            for lo, hi in itertools.pairwise(bounds) if hi > lo]  # fmt: skip
     for job in jobs:
         job.result()
 
@@ -414,4 +484,4 @@ def _atan2_array(y, x, out):
         out[j] = _atan2(y[j], x[j])
 
 
-__all__ = ["CHUNK_PX", "atan2", "flood_kernel"]
+__all__ = ["BLOCK_PX", "CHUNK_PX", "atan2", "flood_kernel"]
