@@ -399,6 +399,9 @@ FLOOD_CASES = {
     ),
     "no calibration, e = 0": dict(calibration=False, emitter=np.zeros(3)),
     "global table, float64 NaN": dict(kind="global", dtype=np.float64, nan=True),
+    "global table, per-pixel k, weighted": dict(
+        kind="global", per_pixel=True, config=dict(unwrap_combine="weighted")
+    ),
     "global table, linear, one frequency": dict(kind="global", interpolation="linear", n_freq=1),
     "float32, distortion": dict(dtype=np.float32, distortion=(0.05, -0.01, 0.001, 0.0, 0.0)),
 }

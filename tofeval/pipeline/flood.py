@@ -191,7 +191,8 @@ def _temperature_args(calibration, freqs, temperature_c, n_px: int) -> tuple:
     k = model.k_t_m_per_c
     dt = float(temperature_c) - model.t_ref_c
     if np.ndim(k) == 2:
-        return 2, _NO_F64, np.ascontiguousarray(k, dtype=np.float64).reshape(n_px), dt, four_pi_f
+        per_pixel = np.ascontiguousarray(k, dtype=np.float64).reshape(n_px)
+        return 2, np.zeros(len(freqs)), per_pixel, dt, four_pi_f
     off = np.array([model._phase_offset_flat(f, temperature_c, slice(None)) for f in freqs])
     return 1, off, _NO_F64, dt, four_pi_f
 

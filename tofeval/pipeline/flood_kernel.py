@@ -266,13 +266,23 @@ def _gather_coefficients(coefs, cell, m, c):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _wobble_global(phase, c0, c1, c2, c3, frac, offset, m):
+def _wobble_global(phase, c0, c1, c2, c3, frac, offset, m, drift, last):
     """In place on the block's phases: ``phi - (offset + e(phi))``, ``e`` the cell's cubic
-    ``c0 + f (c1 + f (c2 + f c3))`` (the Catmull-Rom or linear piece of a global table)."""
-    for j in range(m):
-        f = frac[j]
-        e = c0[j] + f * (c1[j] + f * (c2[j] + f * c3[j]))
-        phase[j] -= np.float64(offset[j]) + e
+    ``c0 + f (c1 + f (c2 + f c3))`` (the Catmull-Rom or linear piece of a global table); with
+    ``last``, then :func:`_temperature`'s step in the same pass: ``- drift`` (the temperature's
+    phase offset, 0: none) and the wrap."""
+    if last:
+        for j in range(m):
+            f = frac[j]
+            e = c0[j] + f * (c1[j] + f * (c2[j] + f * c3[j]))
+            p = phase[j] - (np.float64(offset[j]) + e)
+            p -= drift
+            phase[j] = _wrap(p)
+    else:
+        for j in range(m):
+            f = frac[j]
+            e = c0[j] + f * (c1[j] + f * (c2[j] + f * c3[j]))
+            phase[j] -= np.float64(offset[j]) + e
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -411,17 +421,19 @@ def _flood_range(
             _amplitude(power[k], m, amplitude[k, lo:hi])
             if check_saturation:
                 _saturation(s0, s1, s2, s3, m, full_scale, sat)
+            temp_now = wob_kind == 1 or temp_kind != 0  # the drift, then the wrap
             if wob_kind != 0:
                 _cells(ph, m, wob_nodes, cell, frac)
                 if wob_kind == 1:
                     _gather(wob_table[k], lo, wob_stride, cell, m, nodes)
                     _wobble(ph, nodes[0], nodes[1], nodes[2], nodes[3], frac, zeros, m,
                             wob_linear)  # fmt: skip
-                else:
+                else:  # a constant drift and the wrap in the same pass
                     _gather_coefficients(wob_table[k], cell, m, coef)
                     _wobble_global(ph, coef[0], coef[1], coef[2], coef[3], frac,
-                                   wob_offset[k, lo:hi], m)  # fmt: skip
-            if wob_kind != 0 or temp_kind != 0:  # the temperature drift, then the wrap
+                                   wob_offset[k, lo:hi], m, temp_off[k], temp_kind != 2)
+                    temp_now = temp_kind == 2
+            if temp_now:
                 _temperature(ph, m, temp_kind, temp_off[k],
                              temp_k[lo:hi] if temp_kind == 2 else temp_k, temp_dt,
                              four_pi_f[k])  # fmt: skip
