@@ -42,14 +42,14 @@ def compare_spots(fast, ref) -> dict[str, float]:
 
 def stage_times(inp, repeats: int) -> dict[str, float]:
     """Median ms of the pipeline's stages (one thread), called one by one: the spot kernel
-    (candidates), then the per-spot part as a whole (``per_spot``: border, sub-pixel, gather,
-    the fused kernel; ``per_spot_numpy``: the numpy path it replaced, kept for
-    ``spot_phasor='sum3x3'``) and its pieces (``positions``: border and the sub-pixel
-    neighbours with their logs; ``peak_phasors``: the gather of the peak pixels' samples;
-    ``spot_points``: the fused kernel). ``opencv_*``: the whole-frame OpenCV path that the spot
+    (candidates and the gather of their phasors; ``_without_gather``: candidates only), then the
+    per-spot part as a whole (``per_spot``: border, sub-pixel, the fused kernel;
+    ``per_spot_numpy``: the numpy path it replaced, kept for ``spot_phasor='sum3x3'``, with its
+    own gather) and its pieces (``positions``: border and the sub-pixel neighbours with their
+    logs; ``spot_points``: the fused kernel; ``peak_phasors``: the separate gather of the spot
+    pixels' samples, for comparison). ``opencv_*``: the whole-frame OpenCV path that the spot
     kernel replaces (still used for a frame it does not reproduce bit for bit)."""
     from tofeval.pipeline import process as P
-    from tofeval.pipeline import spot_points_kernel as K
     from tofeval.pipeline.phasor import amplitude_image
     from tofeval.pipeline.spot_kernel import peak_phasors, spot_candidates
     from tofeval.pipeline.spots import select_spots
@@ -63,11 +63,12 @@ def stage_times(inp, repeats: int) -> dict[str, float]:
                 window_px=cfg.max_filter_window_px)
     rest = dict(border_px=cfg.border_px, subpixel=cfg.subpixel,
                 centroid_radius_px=cfg.centroid_radius_px)
-    amp, cand, touch = spot_candidates(raw, (hi,), **find, threads=1)
+    gather = dict(gather=True, full_scale_dn=inp.full_scale_dn)
+    amp, cand, touch, records = spot_candidates(raw, (hi,), **find, threads=1, **gather)
     args = (raw, amp, cand, None, touch, inp.intrinsics, freqs, e, inp.calibration,
             inp.temperature_c, cfg, inp.full_scale_dn)
     captured = {}  # the arguments of the kernels in this frame
-    kernels = {name: getattr(K, name) for name in ("_spot_positions", "_spot_points")}
+    kernels = {name: getattr(P, name) for name in ("_spot_positions", "_spot_points")}
 
     def spy(name):
         def call(*a):
@@ -77,28 +78,29 @@ def stage_times(inp, repeats: int) -> dict[str, float]:
 
     try:
         for name in kernels:
-            setattr(K, name, spy(name))
-        P._fused_spot_cloud(*args)
+            setattr(P, name, spy(name))
+        P._fused_spot_cloud(*args, records=records)
     finally:
         for name, kernel in kernels.items():
-            setattr(K, name, kernel)
+            setattr(P, name, kernel)
     positions = captured["_spot_positions"]
     kept = captured["_spot_points"][4]
 
     def positions_and_logs():
-        K._spot_positions(*positions)
+        kernels["_spot_positions"](*positions)
         with np.errstate(divide="ignore"):
             return np.log(positions[-1])
 
     a_cv = amplitude_image(raw[hi])
     fns = {
         "copy": lambda: np.copy(raw),
-        "spot_kernel": lambda: spot_candidates(raw, (hi,), **find, threads=1),
-        "per_spot": lambda: P._fused_spot_cloud(*args),
+        "spot_kernel": lambda: spot_candidates(raw, (hi,), **find, threads=1, **gather),
+        "spot_kernel_without_gather": lambda: spot_candidates(raw, (hi,), **find, threads=1),
+        "per_spot": lambda: P._fused_spot_cloud(*args, records=records),
         "per_spot_numpy": lambda: P._numpy_spot_cloud(*args),
         "positions": positions_and_logs,
         "peak_phasors": lambda: peak_phasors(raw, kept, full_scale_dn=inp.full_scale_dn),
-        "spot_points": lambda: K._spot_points(*captured["_spot_points"]),
+        "spot_points": lambda: kernels["_spot_points"](*captured["_spot_points"]),
         "opencv_amplitude_image": lambda: amplitude_image(raw[hi]),
         "opencv_select_spots": lambda: select_spots(a_cv, **find, **rest),
     }

@@ -179,6 +179,39 @@ def test_peak_phasors_equal_the_numpy_gather(dtype):
     assert spot_candidates(swapped, (1,), sigma_px=1.0, threshold_dn=1.0, window_px=3) is None
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.uint16, np.int16])
+@pytest.mark.parametrize("threads", [1, 3])
+def test_candidate_records_equal_the_numpy_gather(dtype, threads):
+    """The phasor records the spot kernel gathers at its candidates (every frequency, the
+    saturation test in numpy's promoted dtype) equal numpy's gather, for any band split."""
+    rng = np.random.default_rng(5 + threads)
+    h, w = 70, 29
+    raw = random_frame(rng, (h, w), dtype)
+    full_scale = 700.3 if np.dtype(dtype).kind == "f" else 700
+    opts = dict(sigma_px=1.0, threshold_dn=150.0, window_px=3, threads=threads)
+    _, flat, _ = spot_candidates(raw, (1,), **opts)
+    if dtype == np.float32:  # float32(700.3) < 700.3: saturated in float32 (numpy) only
+        r, c = divmod(int(flat[3]), w)
+        raw[0, 2, r, c] = np.float32(700.3)
+    for level in (full_scale, None):
+        a, flat2, touch, rec = spot_candidates(raw, (1,), **opts, gather=True,
+                                               full_scale_dn=level)  # fmt: skip
+        np.testing.assert_array_equal(flat2, flat)
+        rows, cols = np.divmod(flat, w)
+        s = raw[:, :, rows, cols]
+        i = np.subtract(s[:, 0], s[:, 2], dtype=np.float64)
+        q = np.subtract(s[:, 1], s[:, 3], dtype=np.float64)
+        np.testing.assert_array_equal(rec[:, 0::3][:, :2], i.T)
+        np.testing.assert_array_equal(rec[:, 1::3], q.T)
+        np.testing.assert_array_equal(rec[:, 2::3], (np.sqrt(i * i + q * q) * 0.5).T)
+        sat = np.any(s >= full_scale, axis=(0, 1)) if level is not None else np.zeros(len(flat))
+        np.testing.assert_array_equal(rec[:, 6], sat)
+        assert level is None or 0 < sat.sum() < len(flat)
+        if dtype == np.float32 and level is not None:
+            assert rec[3, 6] == 1.0
+    assert len(flat) > 50
+
+
 CONFIGS = {
     "default": {},
     "sum, centroid, window 5": dict(

@@ -138,7 +138,7 @@ def test_fused_spot_kernel_equals_the_numpy_path(case, monkeypatch):
         full_scale_dn=opts.get("full_scale", 4095.0),
     )
     fused = process_spots(raw, **kw)
-    monkeypatch.setattr(process_module, "_fused_spot_cloud", lambda *a: None)
+    monkeypatch.setattr(process_module, "_fused_spot_cloud", lambda *a, **o: None)
     plain = process_spots(raw, **kw)
     assert len(fused) > 40 and 20 < fused.valid.sum() < len(fused)
     for name in ("row", "col", "valid", "amplitude_dn"):

@@ -26,6 +26,7 @@ threads spin for milliseconds on a busy machine).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -47,6 +48,13 @@ from tofeval.pipeline.phasor import (
     wrap_phase,
 )
 from tofeval.pipeline.spot_kernel import peak_phasors, spot_candidates
+from tofeval.pipeline.spot_points_kernel import (
+    SUBPIXEL_GAUSSIAN,
+    SUBPIXEL_GIVEN,
+    SUBPIXEL_NONE,
+    _spot_points,
+    _spot_positions,
+)
 from tofeval.pipeline.spots import (
     _candidate_pixels,
     _one_per_plateau,
@@ -143,8 +151,16 @@ def _check(
     calibration: Calibration | None,
     temperature_c: float | None,
 ) -> tuple[np.ndarray, tuple[float, ...], NDArray[np.float64]]:
-    freqs = tuple(float(f) for f in np.atleast_1d(np.asarray(frequencies_hz, dtype=np.float64)))
-    if len(freqs) not in (1, 2) or not all(np.isfinite(f) and f > 0 for f in freqs):
+    # (plain Python where the input allows: a numpy call costs microseconds per frame)
+    if isinstance(frequencies_hz, tuple | list) and all(
+        isinstance(f, int | float) for f in frequencies_hz
+    ):
+        freqs = tuple(float(f) for f in frequencies_hz)
+    else:
+        freqs = tuple(
+            float(f) for f in np.atleast_1d(np.asarray(frequencies_hz, dtype=np.float64))
+        )
+    if len(freqs) not in (1, 2) or not all(math.isfinite(f) and f > 0 for f in freqs):
         raise InputError(
             "frequencies_hz", None, f"{list(freqs)} is not 1 or 2 positive frequencies"
         )
@@ -154,7 +170,7 @@ def _check(
         msg = f"{raw.shape} is not (n_freq={len(freqs)}, 4, H={h}, W={w})"
         raise InputError("raw", "shape", msg)
     e = np.asarray(emitter_offset_m, dtype=np.float64)
-    if e.shape != (3,) or not np.all(np.isfinite(e)):
+    if e.shape != (3,) or not all(math.isfinite(x) for x in e.tolist()):
         raise InputError("emitter_offset_m", None, f"{e.tolist()} is not a finite (x, y, z) in m")
     if calibration is not None and calibration.wobble is not None:
         wob = calibration.wobble
@@ -168,11 +184,15 @@ def _check(
                 "calibration", "wobble.shape", f"{wob.shape} is not the sensor's {(h, w)}"
             )
     if calibration is not None and calibration.temperature is not None:
-        if temperature_c is None or not np.isfinite(temperature_c):
+        if temperature_c is None or not (
+            math.isfinite(temperature_c)
+            if isinstance(temperature_c, int | float)
+            else np.isfinite(temperature_c)
+        ):
             msg = "the calibration has a temperature model: give the module temperature_c"
             raise InputError("temperature_c", None, msg)
-        k = calibration.temperature.k_t_m_per_c
-        if np.ndim(k) == 2 and np.shape(k) != (h, w):
+        k = calibration.temperature.k_t_m_per_c  # a float or an (H, W) array
+        if isinstance(k, np.ndarray) and k.ndim == 2 and k.shape != (h, w):
             msg = f"per-pixel coefficient shape {np.shape(k)} is not the sensor's {(h, w)}"
             raise InputError("calibration", "temperature.k_t_m_per_c", msg)
     return raw, freqs, e
@@ -308,13 +328,17 @@ def process_spots(
     if isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1:
         raise InputError("threads", None, f"{threads!r} is not a positive integer")
     if config.spot_amplitude == "highest_frequency":
-        spot_freqs = (int(np.argmax(freqs)),)
+        spot_freqs = (freqs.index(max(freqs)),)  # the first maximum, as np.argmax
     else:
         spot_freqs = tuple(range(len(freqs)))
-    amp_img, flat, cand, touch = _find_candidates(raw, spot_freqs, config, threads)
+    check_saturation = config.reject_saturated and full_scale_dn is not None
+    amp_img, flat, cand, touch, records = _find_candidates(
+        raw, spot_freqs, config, threads, gather=config.spot_phasor == "peak",
+        full_scale_dn=full_scale_dn if check_saturation else None,
+    )  # fmt: skip
     args = (raw, amp_img, flat, cand, touch, intrinsics, freqs, e, calibration, temperature_c,
             config, full_scale_dn)  # fmt: skip
-    cloud = _fused_spot_cloud(*args)
+    cloud = _fused_spot_cloud(*args, records=records)
     if cloud is None:
         cloud = _numpy_spot_cloud(*args)
     return cloud
@@ -388,6 +412,19 @@ def _gather(
     return i, q, _amplitude_from_iq(i, q), saturated
 
 
+def _records(raw: np.ndarray, flat: NDArray[np.intp], full_scale_dn: float | None) -> NDArray:
+    """The phasor records ``(N, 3 n_freq + 1)`` of :func:`spot_kernel._gather_record` at the
+    pixels ``flat``, from :func:`_gather`."""
+    i, q, amplitude, saturated = _gather(raw, flat, full_scale_dn)
+    n3 = 3 * raw.shape[0]
+    rec = np.empty((len(flat), n3 + 1))
+    rec[:, 0:n3:3] = i.T
+    rec[:, 1:n3:3] = q.T
+    rec[:, 2:n3:3] = amplitude.T
+    rec[:, n3] = 0.0 if saturated is None else saturated
+    return rec
+
+
 def _placeholder(shape, dtype=np.float64) -> np.ndarray:
     a = np.zeros(shape, dtype=dtype)
     a.setflags(write=False)
@@ -398,7 +435,6 @@ def _placeholder(shape, dtype=np.float64) -> np.ndarray:
 # stand for: one numba type whatever the configuration)
 _NO_F64 = _placeholder(1)
 _NO_RAYS = _placeholder((1, 3))
-_NO_BOOL = _placeholder(1, np.bool_)
 _NO_F32 = _placeholder((1, 1), np.float32)
 _NO_OFFSETS = _placeholder((2, 1))
 
@@ -415,24 +451,18 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 def _fused_spot_cloud(
     raw, amp_img, flat, cand, touch, intrinsics, freqs, e, calibration, temperature_c, config,
-    full_scale_dn,
+    full_scale_dn, *, records=None,
 ) -> SpotCloud | None:  # fmt: skip
-    """The spots' points by the fused per-spot kernel
-    (:mod:`tofeval.pipeline.spot_points_kernel`), or None for a configuration it does not cover
-    (``spot_phasor`` other than 'peak', a wobble correction of another type)."""
+    """The spots' points by the fused per-spot kernels
+    (:mod:`tofeval.pipeline.spot_points_kernel`), or None for a configuration they do not cover
+    (``spot_phasor`` other than 'peak', a wobble correction of another type). ``records``: the
+    phasor records of the candidates ``flat`` gathered by the spot kernel (None: gathered
+    here)."""
     wob = None if calibration is None else calibration.wobble
     if config.spot_phasor != "peak" or not (
         wob is None or isinstance(wob, WobbleTable | GlobalWobbleTable)
     ):
         return None
-    from tofeval.pipeline.spot_points_kernel import (
-        SUBPIXEL_GAUSSIAN,
-        SUBPIXEL_GIVEN,
-        SUBPIXEL_NONE,
-        _spot_points,
-        _spot_positions,
-    )
-
     n_freq, _, h, w = raw.shape
     rays = _NO_RAYS
     u_in = v_in = _NO_F64
@@ -457,18 +487,23 @@ def _fused_spot_cloud(
     rows = np.empty(n_all, dtype=np.intp)
     cols = np.empty(n_all, dtype=np.intp)
     kept = np.empty(n_all, dtype=np.intp)
+    index = np.empty(n_all, dtype=np.intp)
     gaussian = subpixel == SUBPIXEL_GAUSSIAN
     vals = np.empty((5, n_all if gaussian else 1))
-    n = _spot_positions(amp_img, pixels, int(border), gaussian, rows, cols, kept, vals)
-    if n < n_all:  # spots outside the border
-        rows, cols, kept = rows[:n].copy(), cols[:n].copy(), kept[:n].copy()
-        vals = np.ascontiguousarray(vals[:, :n]) if gaussian else vals
+    n = _spot_positions(amp_img, pixels, int(border), gaussian, rows, cols, kept, index, vals)
+    if n < n_all:  # spots outside the border (views: no copies)
+        rows, cols, kept, index = rows[:n], cols[:n], kept[:n], index[:n]
     logs = vals
-    if gaussian:  # numpy's logs, as spots._log_parabola takes them
-        with np.errstate(divide="ignore"):
+    if gaussian:  # numpy's logs, as spots._log_parabola takes them (the kernel reads [:, :n])
+        with np.errstate(divide="ignore", invalid="ignore"):
             logs = np.log(vals)
     check = config.reject_saturated and full_scale_dn is not None
-    i, q, peak_amplitude, saturated = _gather(raw, kept, full_scale_dn if check else None)
+    if records is None:  # (the OpenCV path, or a frame the spot kernel cannot read)
+        records = _records(raw, kept, full_scale_dn if check else None)
+        index = np.arange(n, dtype=np.intp)
+    elif pixels is not flat:  # merged plateaus, or positions by numpy: entries of flat
+        index = np.searchsorted(flat, pixels)[index]
+    index = np.ascontiguousarray(index, dtype=np.intp)
     if wob is None:
         wob_args = (0, _NO_F32, 0, 4, False, _NO_F32)
     elif isinstance(wob, GlobalWobbleTable):
@@ -480,7 +515,7 @@ def _fused_spot_cloud(
     temp_kind, temp_off, temp_k, temp_dt = _temperature_kernel_args(
         calibration, freqs, temperature_c, h * w
     )
-    ee = float(e @ e)
+    ee = _squared_norm(tuple(e.tolist()))
     out = dict(
         u=np.empty(n),
         v=np.empty(n),
@@ -493,8 +528,7 @@ def _fused_spot_cloud(
     )
     _spot_points(
         h, w, rows, cols, kept, n, subpixel, vals, logs, _readonly(u_in), _readonly(v_in),
-        np.ascontiguousarray(i), np.ascontiguousarray(q), np.ascontiguousarray(peak_amplitude),
-        _NO_BOOL if saturated is None else _readonly(saturated), saturated is not None,
+        records, index, check,
         wob_args[0], _readonly(wob_args[1]), *wob_args[2:5], _readonly(wob_args[5]),
         temp_kind, temp_off, _readonly(temp_k), temp_dt, _four_pi_f(freqs),
         *_unwrap_kernel_args(freqs, config.unwrap_combine),
@@ -519,6 +553,13 @@ def _fused_spot_cloud(
     )
 
 
+@lru_cache(maxsize=16)
+def _squared_norm(e: tuple[float, float, float]) -> float:
+    """``float(e @ e)`` as :func:`_numpy_spot_cloud` computes it (numpy's dot), cached."""
+    a = np.array(e)
+    return float(a @ a)
+
+
 def _temperature_kernel_args(calibration, freqs, temperature_c, n_px: int) -> tuple:
     """``temp_kind, temp_off, temp_k, temp_dt`` of the kernel: the operations of
     :meth:`TemperatureModel._phase_offset_flat` (kind 1: a global coefficient, the phase offset
@@ -528,9 +569,10 @@ def _temperature_kernel_args(calibration, freqs, temperature_c, n_px: int) -> tu
         return 0, _NO_F64, _NO_F64, 0.0
     k = model.k_t_m_per_c
     dt = float(temperature_c) - model.t_ref_c
-    if np.ndim(k) == 2:
+    if isinstance(k, np.ndarray):  # (H, W): TemperatureModel keeps a float or a 2-D array
         return 2, _NO_F64, np.ascontiguousarray(k, dtype=np.float64).reshape(n_px), dt
-    off = np.array([model._phase_offset_flat(f, temperature_c, slice(None)) for f in freqs])
+    # TemperatureModel._phase_offset_flat of a global k: the same Python float operations
+    off = np.array([4.0 * np.pi * f * (k * dt) / SPEED_OF_LIGHT_M_PER_S for f in freqs])
     off.setflags(write=False)
     return 1, off, _NO_F64, dt
 
@@ -560,15 +602,18 @@ def _unwrap_kernel_args(freqs: tuple[float, ...], combine: str) -> tuple:
 
 
 def _find_candidates(
-    raw: np.ndarray, spot_freqs: tuple[int, ...], config: PipelineConfig, threads: int
-) -> tuple[NDArray[np.float32], NDArray[np.intp], NDArray[np.uint8] | None, bool | None]:
+    raw: np.ndarray, spot_freqs: tuple[int, ...], config: PipelineConfig, threads: int, *,
+    gather: bool = False, full_scale_dn: float | None = None,
+) -> tuple:  # fmt: skip
     """Spot candidates on the sum of the amplitude images of ``spot_freqs``: the one-pass kernel
     of :mod:`tofeval.pipeline.spot_kernel` where it reproduces the OpenCV path bit for bit, else
     ``amplitude_image`` and ``spots._candidate_pixels``.
 
-    Returns ``(amplitude, flat, cand, touch)``: the amplitude image (finite), the candidates'
-    raster indices (ascending), and either ``touch`` (kernel: whether two candidates are
-    8-neighbours; ``cand`` None) or the candidate mask ``cand`` (OpenCV; ``touch`` None).
+    Returns ``(amplitude, flat, cand, touch, records)``: the amplitude image (finite), the
+    candidates' raster indices (ascending), and either ``touch`` (kernel: whether two
+    candidates are 8-neighbours; ``cand`` None) or the candidate mask ``cand`` (OpenCV;
+    ``touch`` None); ``records``: with ``gather`` and the kernel, the candidates' phasor
+    records (saturation at ``full_scale_dn``), else None.
     """
     found = spot_candidates(
         raw,
@@ -577,10 +622,12 @@ def _find_candidates(
         threshold_dn=config.amplitude_threshold_dn,
         window_px=config.max_filter_window_px,
         threads=threads,
+        gather=gather,
+        full_scale_dn=full_scale_dn,
     )
     if found is not None:
-        amp_img, flat, touch = found
-        return amp_img, flat, None, touch
+        amp_img, flat, touch, *records = found
+        return amp_img, flat, None, touch, records[0] if records else None
     amp_img = amplitude_image(raw[spot_freqs[0]])
     for k in spot_freqs[1:]:
         amp_img += amplitude_image(raw[k])
@@ -592,7 +639,7 @@ def _find_candidates(
         # no NaN/inf: an integer frame, or a finite maximum (an amplitude image is >= 0)
         finite=raw.dtype.kind in "biu" or bool(np.isfinite(amp_img.max())),
     )
-    return amp_img, flat, cand, None
+    return amp_img, flat, cand, None, None
 
 
 def _has_distortion(intrinsics: Intrinsics) -> bool:

@@ -184,11 +184,40 @@ def _window_flags(ring, ring_row, n_rows, padded_max, window_max, threshold, fla
 
 
 @njit(cache=True, inline="always")
-def _append_flags(flag, prev, base, candidates, n):
+def _gather_record(raw, r, c, full_scale, check_saturation, record):
+    """The phasor of pixel ``(r, c)`` at every frequency into ``record``: ``I, Q, A`` of
+    frequency ``k`` at ``3 k .. 3 k + 2`` (float64: ``I = S1 - S3``, ``Q = S2 - S4``,
+    ``A = sqrt(I^2 + Q^2) / 2``), then 1.0 if a sample is ``>= full_scale`` (with
+    ``check_saturation``), else 0.0: the operations of ``process_spots``' numpy gather."""
+    n_freq = raw.shape[0]
+    bad = False
+    for k in range(n_freq):
+        s0 = raw[k, 0, r, c]
+        s1 = raw[k, 1, r, c]
+        s2 = raw[k, 2, r, c]
+        s3 = raw[k, 3, r, c]
+        ij = np.float64(s0) - np.float64(s2)
+        qj = np.float64(s1) - np.float64(s3)
+        a = ij * ij
+        a += qj * qj
+        record[3 * k] = ij
+        record[3 * k + 1] = qj
+        record[3 * k + 2] = np.sqrt(a) * 0.5
+        if check_saturation:
+            bad |= (s0 >= full_scale) | (s1 >= full_scale) | (s2 >= full_scale)
+            bad |= s3 >= full_scale
+    record[3 * n_freq] = 1.0 if bad else 0.0
+
+
+@njit(cache=True, inline="always")
+def _append_flags(flag, prev, base, candidates, n, raw, row, gather, full_scale,
+                  check_saturation, records):  # fmt: skip
     """Append the raster indices ``base + c`` of the set flags (``flag[c + 1]``) to
     ``candidates[n:]``; also whether one touches another: its left neighbour, or one of the
     three above it in the previous row's ``prev`` (same layout). ``flag`` is zero outside
-    ``1 .. w`` and a whole number of 8-byte words long: it is scanned a word at a time."""
+    ``1 .. w`` and a whole number of 8-byte words long: it is scanned a word at a time. With
+    ``gather``, the candidate's phasor record (:func:`_gather_record`) of raw row ``row`` goes
+    to ``records[n]`` (the spot-finding frequency's samples are still in cache)."""
     touch = False
     words = flag.view(np.uint64)
     for i in range(words.shape[0]):
@@ -197,6 +226,8 @@ def _append_flags(flag, prev, base, candidates, n):
         for b in range(8 * i, 8 * i + 8):
             if flag[b]:
                 candidates[n] = base + b - 1
+                if gather:
+                    _gather_record(raw, row, b - 1, full_scale, check_saturation, records[n])
                 n += 1
                 if flag[b - 1] or prev[b - 1] or prev[b] or prev[b + 1]:
                     touch = True
@@ -216,7 +247,8 @@ def _pool(n_threads: int) -> ThreadPoolExecutor:
 
 
 @njit(cache=True, nogil=True)
-def _candidate_rows(raw, freq_index, taps, threshold, window, amplitude, candidates, t0, t1):
+def _candidate_rows(raw, freq_index, taps, threshold, window, gather, full_scale,
+                    check_saturation, amplitude, candidates, records, t0, t1):  # fmt: skip
     """Amplitude rows ``t0 .. t1 - 1`` of a raw frame and the spot candidates in them (see the
     module docstring), reading the raw rows that their filters reach.
 
@@ -235,6 +267,10 @@ def _candidate_rows(raw, freq_index, taps, threshold, window, amplitude, candida
         Output, rows ``t0 .. t1 - 1``: the amplitude image (non-finite values as 0).
     candidates : ndarray of int64, shape (>= (t1 - t0) * W,)
         Output: raster indices of the candidates, ascending, in ``candidates[:n]``.
+    gather, full_scale, check_saturation
+        With ``gather``, each candidate's phasor record (:func:`_gather_record`) goes to
+        ``records``, ndarray of float64, shape (>= (t1 - t0) * W, 3 n_freq + 1), in the order of
+        ``candidates``.
     t0, t1 : int
         Rows of this band.
 
@@ -293,7 +329,8 @@ def _candidate_rows(raw, freq_index, taps, threshold, window, amplitude, candida
         flag, prev = flags[t % 2], flags[(t + 1) % 2]
         _window_flags(filt, filt_row, n_rows, padded_max, window_max, threshold, flag)
         if t >= t0:  # (counting the flags first costs more than the word scan)
-            n, touch_row = _append_flags(flag, prev, t * w, candidates, n)
+            n, touch_row = _append_flags(flag, prev, t * w, candidates, n, raw, t, gather,
+                                         full_scale, check_saturation, records)  # fmt: skip
             touch |= touch_row
     return n, touch
 
@@ -302,7 +339,9 @@ def spot_candidates(
     raw: np.ndarray, freq_index: tuple[int, ...], /, *, sigma_px: float, threshold_dn: float,
     window_px: int,
     threads: int = 1,
-) -> tuple[np.ndarray, np.ndarray, bool] | None:
+    gather: bool = False,
+    full_scale_dn: float | None = None,
+) -> tuple | None:
     """Amplitude image and spot candidates of ``raw`` as ``_select_spots`` finds them.
 
     Parameters
@@ -316,44 +355,73 @@ def spot_candidates(
     threads : int, optional
         Bands of rows run in parallel (at most one per 32 rows): the calling thread and
         ``threads - 1`` pool threads.
+    gather : bool, optional
+        Also read each candidate's phasor at every frequency, while its row is in cache.
+    full_scale_dn : float, optional
+        With ``gather``: the saturation level (a sample ``>=`` it, compared in numpy's
+        promoted dtype); None: no test.
 
     Returns
     -------
-    (amplitude, flat, touch) or None
+    (amplitude, flat, touch) or, with ``gather``, (amplitude, flat, touch, records); or None
         ``amplitude`` ndarray of float32, shape (H, W): the summed amplitude image with
         non-finite values as 0; ``flat`` ndarray of int, shape (n,): the candidates' raster
-        indices, ascending; ``touch``: whether two candidates are 8-neighbours. None when the
-        kernel does not reproduce the OpenCV path bit for bit (a raw dtype outside
-        ``EXACT_DTYPES``, a non-contiguous frame, a Gaussian of fewer than 7 taps): use
+        indices, ascending; ``touch``: whether two candidates are 8-neighbours; ``records``
+        ndarray of float64, shape (n, 3 n_freq + 1): per candidate ``I, Q, A`` of each
+        frequency (as :func:`peak_phasors`), then 1.0 where saturated (0.0 without
+        ``full_scale_dn``). None when the kernel does not reproduce the OpenCV path bit for bit
+        (a raw dtype outside ``EXACT_DTYPES``, a non-contiguous frame, a Gaussian of fewer
+        than 7 taps, a saturation level the dtype cannot compare with): use
         ``amplitude_image`` and ``_select_spots`` then.
     """
     taps = blur_kernel(sigma_px)
     if taps is None or raw.dtype not in EXACT_DTYPES or not raw.flags.c_contiguous:
+        return None
+    level = _saturation_level(raw.dtype, full_scale_dn if gather else None)
+    if level is None:
         return None
     h, w = raw.shape[-2:]
     n_bands = max(1, min(int(threads), h // 32))  # bands of at least 32 rows
     bands = np.linspace(0, h, n_bands + 1).astype(np.int64)
     amplitude = np.empty((h, w), dtype=np.float32)
     candidates = np.empty(h * w, dtype=np.intp)
+    n_rec = 3 * raw.shape[0] + 1
+    records = np.empty((h * w if gather else 1, n_rec))  # pages touched only where written
     args = (raw, np.asarray(freq_index, dtype=np.int64), taps, np.float32(threshold_dn),
-            window_px | 1, amplitude)
+            window_px | 1, bool(gather), level, full_scale_dn is not None, amplitude)
     if n_bands == 1:
-        n, touch = _candidate_rows(*args, candidates, 0, h)
+        n, touch = _candidate_rows(*args, candidates, records, 0, h)
+        if gather:
+            return amplitude, candidates[:n], bool(touch), records[:n]
         return amplitude, candidates[:n], bool(touch)
     # band b writes its amplitude rows and its candidates from candidates[bands[b] * w] on;
     # the kernel releases the GIL, so the bands run in parallel in a small thread pool
     def band(b):
         t0, t1 = int(bands[b]), int(bands[b + 1])
-        return _candidate_rows(*args, candidates[t0 * w :], t0, t1)
+        return _candidate_rows(*args, candidates[t0 * w :],
+                               records[t0 * w :] if gather else records, t0, t1)  # fmt: skip
 
     others = [_pool(n_bands - 1).submit(band, b) for b in range(1, n_bands)]
     results = [band(0), *(f.result() for f in others)]
     count = [n for n, _ in results]
     touch = any(t for _, t in results)
-    flat = np.concatenate(
-        [candidates[t0 * w : t0 * w + n] for t0, n in zip(bands[:-1], count, strict=True)]
-    )
+    starts = [int(t0) * w for t0 in bands[:-1]]
+    flat = np.concatenate([candidates[a : a + n] for a, n in zip(starts, count, strict=True)])
+    if gather:
+        rec = np.concatenate([records[a : a + n] for a, n in zip(starts, count, strict=True)])
+        return amplitude, flat, bool(touch), rec
     return amplitude, flat, bool(touch)
+
+
+def _saturation_level(dtype: np.dtype, full_scale_dn: float | None):
+    """The saturation level as numpy compares it with samples of ``dtype`` (float32 with a
+    Python float, float64 with an integer); 0 in that type without a level; None if numpy
+    cannot compare them (an overflow)."""
+    try:
+        kind = np.result_type(dtype, 0.0 if full_scale_dn is None else full_scale_dn).type
+        return kind(0.0 if full_scale_dn is None else full_scale_dn)
+    except (OverflowError, TypeError, ValueError):
+        return None
 
 
 @njit(cache=True, nogil=True)
@@ -409,12 +477,9 @@ def peak_phasors(
     n_freq = raw.shape[0]
     n = len(flat)
     check = full_scale_dn is not None
-    full_scale = np.float64(0.0)
-    if check:
-        try:  # the dtype numpy compares in: float32 with a Python float, float64 with an integer
-            full_scale = np.result_type(raw.dtype, full_scale_dn).type(full_scale_dn)
-        except (OverflowError, TypeError, ValueError):
-            return None
+    full_scale = _saturation_level(raw.dtype, full_scale_dn)
+    if full_scale is None:
+        return None
     i = np.empty((n_freq, n))
     q = np.empty((n_freq, n))
     amplitude = np.empty((n_freq, n))

@@ -68,9 +68,9 @@ BLOCK_SPOTS = 256
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _spot_positions(amp, pixels, border, gaussian, rows, cols, kept, vals):
-    """The spots inside the border, in order: ``rows[:n]``, ``cols[:n]`` and their raster index
-    ``kept[:n]``; with ``gaussian``, ``vals[:, :n]`` the amplitudes (float64) of the peak and its
+def _spot_positions(amp, pixels, border, gaussian, rows, cols, kept, index, vals):
+    """The spots inside the border, in order: ``rows[:n]``, ``cols[:n]``, their raster index
+    ``kept[:n]`` and their entry in ``pixels`` ``index[:n]``; with ``gaussian``, ``vals[:, :n]`` the amplitudes (float64) of the peak and its
     left, upper, right and lower neighbours, clipped at the image edge (the gather of
     ``spots._log_parabola``). Returns ``n``."""
     h, w = amp.shape
@@ -84,6 +84,7 @@ def _spot_positions(amp, pixels, border, gaussian, rows, cols, kept, vals):
         rows[n] = r
         cols[n] = c
         kept[n] = px
+        index[n] = j
         if gaussian:
             vals[0, n] = amp[r, c]
             vals[1, n] = amp[r, c - 1 if c > 0 else c]
@@ -97,7 +98,7 @@ def _spot_positions(amp, pixels, border, gaussian, rows, cols, kept, vals):
 @njit(cache=True, error_model="numpy", nogil=True)
 def _spot_points(
     h, w, rows, cols, pixels, n, subpixel, vals, logs, u_in, v_in,
-    i_in, q_in, a_in, sat_in, check_saturation,
+    records, index, check_saturation,
     wob_kind, wob_table, wob_stride, wob_nodes, wob_linear, wob_offset,
     temp_kind, temp_off, temp_k, temp_dt, four_pi_f,
     one_freq_scale, n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq,
@@ -105,15 +106,16 @@ def _spot_points(
     u, v, amplitude, phase, radial, residual, valid, xyz,
 ):  # fmt: skip
     """Points of the spots ``0 .. n - 1`` found by :func:`_spot_positions` (``rows``, ``cols``,
-    raster index ``pixels``), with ``i_in, q_in, a_in`` ``(n_freq, n)`` the phasor and amplitude
-    of their peak pixels and ``sat_in`` ``(n,)`` its saturation; outputs ``[:n]``.
+    raster index ``pixels``); ``records[index[s]]`` is spot ``s``'s peak-pixel record (``I, Q, A``
+    of each frequency, then its saturation flag: :func:`tofeval.pipeline.spot_kernel.
+    _gather_record`, read with ``check_saturation``); outputs ``[:n]``.
 
     ``subpixel``: :data:`SUBPIXEL_GAUSSIAN` from ``vals`` and their ``logs`` ``(5, n)``,
     :data:`SUBPIXEL_GIVEN` from ``u_in, v_in`` ``(n,)``, else the pixel centres. ``rays``
     ``(n, 3)`` is read with ``rays_kind == 1``. The other arguments are those of
     :func:`tofeval.pipeline.flood_kernel._flood_range`.
     """
-    n_freq = i_in.shape[0]
+    n_freq = (records.shape[1] - 1) // 3
     correct = wob_kind != 0 or temp_kind != 0
     check_residual = max_residual == max_residual  # NaN: no limit
     block = BLOCK_SPOTS
@@ -123,6 +125,10 @@ def _spot_points(
     extra = np.empty(block)  # global table: the pixel's offset; per-pixel k_T
     dist = np.empty(block)
     ok = np.empty(block, dtype=np.bool_)
+    li = np.empty((n_freq, block))  # the block's records, by component
+    lq = np.empty((n_freq, block))
+    la = np.empty((n_freq, block))
+    lsat = np.empty(block)
     n_cells = offsets.shape[1]
     for lo in range(0, n, block):
         m = min(block, n - lo)
@@ -154,16 +160,23 @@ def _spot_points(
             else:
                 u[s] = c + 0.0
                 v[s] = r + 0.0
+        for j in range(m):  # the block's records (a gather)
+            rec = records[index[lo + j]]
+            for k in range(n_freq):
+                li[k, j] = rec[3 * k]
+                lq[k, j] = rec[3 * k + 1]
+                la[k, j] = rec[3 * k + 2]
+            lsat[j] = rec[3 * n_freq]
         for j in range(m):
             ok[j] = True
         for k in range(n_freq):
             # wrapped phase (process: _wrap_atan2(arctan2(q, i)))
             for j in range(m):
-                a = a_in[k, lo + j]
+                a = la[k, j]
                 amplitude[k, lo + j] = a
                 ok[j] &= a >= threshold
             for j in range(m):
-                p = _atan2(q_in[k, lo + j], i_in[k, lo + j])
+                p = _atan2(lq[k, j], li[k, j])
                 p += TWO_PI if p < 0.0 else 0.0
                 phase[k, lo + j] = 0.0 if p >= TWO_PI else p
             # wobble at the measured phase: cells, node gather (a loop of loads only), read
@@ -262,8 +275,8 @@ def _spot_points(
                 elif combine == 1:
                     d = d2
                 else:
-                    a1 = a_in[0, s]
-                    a2 = a_in[1, s]
+                    a1 = la[0, j]
+                    a2 = la[1, j]
                     w1 = (a1 * a1) * f1sq
                     w2 = (a2 * a2) * f2sq
                     d = (w1 * d1 + w2 * d2) / (w1 + w2)
@@ -297,7 +310,7 @@ def _spot_points(
             if check_residual:
                 good &= not (abs(residual[s]) > max_residual)
             if check_saturation:
-                good &= not sat_in[s]
+                good &= lsat[j] == 0.0
             valid[s] = good
             radial[s] = t
             xyz[s, 0] = t * rx
