@@ -92,9 +92,9 @@ def process_flood(
     """Flood-mode pipeline on one raw frame: every pixel; parameters as :func:`process_spots`.
 
     The spot-selection options of ``config`` are not used. ``threads``: threads of the kernel
-    (default 1: on the shared 2-core machine a second thread did not pay, benchmarks/
-    bench_flood_pipeline.py measures both; the runner's workers are processes already). The
-    results do not depend on it.
+    (default 1: the runner's workers are processes already, and on a busy machine a second
+    thread waits for a core; on an idle one 2 threads take about 0.55x the time of one,
+    benchmarks/bench_flood_pipeline.py measures both). The results do not depend on it.
 
     Returns
     -------
