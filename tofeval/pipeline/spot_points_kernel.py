@@ -124,6 +124,7 @@ def _spot_points(
     nodes = np.empty((4, block), dtype=np.float32)
     extra = np.empty(block)  # global table: the pixel's offset; per-pixel k_T
     dist = np.empty(block)
+    ray = np.empty((3, block))
     ok = np.empty(block, dtype=np.bool_)
     li = np.empty((n_freq, block))  # the block's records, by component
     lq = np.empty((n_freq, block))
@@ -132,34 +133,33 @@ def _spot_points(
     n_cells = offsets.shape[1]
     for lo in range(0, n, block):
         m = min(block, n - lo)
-        # sub-pixel position (spots._log_parabola: the same operations, numpy's logs)
-        for j in range(m):
-            s = lo + j
-            r = rows[s]
-            c = cols[s]
-            if subpixel == SUBPIXEL_GIVEN:
-                u[s] = u_in[s]
-                v[s] = v_in[s]
-            elif subpixel == SUBPIXEL_GAUSSIAN:
-                mid_ok = vals[0, s] > 0.0
+        # sub-pixel position (spots._log_parabola: the same operations, numpy's logs; the
+        # offsets computed everywhere and selected, as numpy does: the loop vectorises)
+        if subpixel == SUBPIXEL_GIVEN:
+            for j in range(m):
+                u[lo + j] = u_in[lo + j]
+                v[lo + j] = v_in[lo + j]
+        elif subpixel == SUBPIXEL_GAUSSIAN:
+            for j in range(m):
+                s = lo + j
+                r = rows[s]
+                c = cols[s]
                 l0 = logs[0, s]
-                du = 0.0
+                mid_ok = vals[0, s] > 0.0
                 curv = logs[1, s] - 2.0 * l0 + logs[3, s]
-                if (1 <= c) & (c <= w - 2) & mid_ok & (vals[1, s] > 0.0) & (vals[3, s] > 0.0) & (
-                    curv < 0.0
-                ):
-                    du = min(max(0.5 * (logs[1, s] - logs[3, s]) / curv, -1.0), 1.0)
-                dv = 0.0
+                off = min(max(0.5 * (logs[1, s] - logs[3, s]) / curv, -1.0), 1.0)
+                good = (c >= 1) & (c <= w - 2) & mid_ok & (vals[1, s] > 0.0)
+                good &= (vals[3, s] > 0.0) & (curv < 0.0)
+                u[s] = c + (off if good else 0.0)
                 curv = logs[2, s] - 2.0 * l0 + logs[4, s]
-                if (1 <= r) & (r <= h - 2) & mid_ok & (vals[2, s] > 0.0) & (vals[4, s] > 0.0) & (
-                    curv < 0.0
-                ):
-                    dv = min(max(0.5 * (logs[2, s] - logs[4, s]) / curv, -1.0), 1.0)
-                u[s] = c + du
-                v[s] = r + dv
-            else:
-                u[s] = c + 0.0
-                v[s] = r + 0.0
+                off = min(max(0.5 * (logs[2, s] - logs[4, s]) / curv, -1.0), 1.0)
+                good = (r >= 1) & (r <= h - 2) & mid_ok & (vals[2, s] > 0.0)
+                good &= (vals[4, s] > 0.0) & (curv < 0.0)
+                v[s] = r + (off if good else 0.0)
+        else:
+            for j in range(m):
+                u[lo + j] = cols[lo + j] + 0.0
+                v[lo + j] = rows[lo + j] + 0.0
         for j in range(m):  # the block's records (a gather)
             rec = records[index[lo + j]]
             for k in range(n_freq):
@@ -282,40 +282,43 @@ def _spot_points(
                     d = (w1 * d1 + w2 * d2) / (w1 + w2)
                 dist[j] = d
         # ray through (u, v) (process._rays), range along it (process._bistatic_range_inplace),
-        # validity (process._validity; invalid points keep their values), xyz
-        for j in range(m):
-            s = lo + j
-            if rays_kind == 0:
-                x = (u[s] - cx) / fx
-                y = (v[s] - cy) / fy
+        # validity (process._validity; invalid points keep their values), xyz: one loop each
+        if rays_kind == 0:
+            for j in range(m):
+                x = (u[lo + j] - cx) / fx
+                y = (v[lo + j] - cy) / fy
                 q = x * x
                 q += y * y
                 q += 1.0
                 inv = 1.0 / math.sqrt(q)
-                rx = x * inv
-                ry = y * inv
-                rz = inv
-            else:
-                rx = rays[s, 0]
-                ry = rays[s, 1]
-                rz = rays[s, 2]
+                ray[0, j] = x * inv
+                ray[1, j] = y * inv
+                ray[2, j] = inv
+        else:
+            for j in range(m):
+                ray[0, j] = rays[lo + j, 0]
+                ray[1, j] = rays[lo + j, 1]
+                ray[2, j] = rays[lo + j, 2]
+        if has_e:
+            for j in range(m):
+                rde = ray[0, j] * e0
+                rde += ray[1, j] * e1
+                rde += ray[2, j] * e2
+                path = dist[j] * 2.0
+                dist[j] = (path * path - ee) / ((path - rde) * 2.0)
+        for j in range(m):
             t = dist[j]
-            if has_e:
-                rde = rx * e0
-                rde += ry * e1
-                rde += rz * e2
-                path = t * 2.0
-                t = (path * path - ee) / ((path - rde) * 2.0)
             good = ok[j] & (t > 0.0) & (t < math.inf)
             if check_residual:
-                good &= not (abs(residual[s]) > max_residual)
+                good &= not (abs(residual[lo + j]) > max_residual)
             if check_saturation:
                 good &= lsat[j] == 0.0
-            valid[s] = good
-            radial[s] = t
-            xyz[s, 0] = t * rx
-            xyz[s, 1] = t * ry
-            xyz[s, 2] = t * rz
-
+            valid[lo + j] = good
+            radial[lo + j] = t
+        for j in range(m):
+            t = dist[j]
+            xyz[lo + j, 0] = t * ray[0, j]
+            xyz[lo + j, 1] = t * ray[1, j]
+            xyz[lo + j, 2] = t * ray[2, j]
 
 __all__ = ["BLOCK_SPOTS", "SUBPIXEL_GAUSSIAN", "SUBPIXEL_GIVEN", "SUBPIXEL_NONE"]
