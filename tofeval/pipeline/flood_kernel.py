@@ -1,10 +1,13 @@
 """The flood pipeline as one fused numba kernel: raw samples to depth in one pass over memory.
 
 The pixels run in blocks of ``BLOCK_PX`` (raster order); each step is one short loop over the
-block, whose float64 temporaries stay in L1/L2, so the raw samples are read once and
-every result is written once. The arithmetic loops vectorise (LLVM, AVX2/AVX-512 here); the
-table reads (gathers: wobble nodes, unwrapping distances) are scalar loops of their own, because
-numba cannot tell LLVM that the tables do not alias the outputs.
+block, whose float64 temporaries stay in L1/L2, so the raw samples are read once and every
+result is written once. A loop touches few arrays: LLVM vectorises it (AVX2 here) only when its
+run-time alias checks between them stay within a limit (the validity test and the stores in one
+loop took 4.7x the time of the split). The table reads (gathers: wobble nodes or coefficients,
+unwrapping distances) are scalar loops of their own, because numba cannot tell LLVM that the
+tables do not alias the outputs; per-pixel wobble tables (hundreds of MB) are prefetched a few
+pixels ahead.
 
 Per pixel and frequency: ``I = S1 - S3``, ``Q = S2 - S4``, ``A = sqrt(I^2 + Q^2) / 2``,
 ``phi = atan2(Q, I)`` wrapped to ``[0, 2 pi)``, the wobble correction at the measured phase (the
@@ -21,22 +24,25 @@ Everything is computed in float64, in the order of the numpy operations of
   evaluated by Estrin's scheme with fused multiply-adds. Its total error is a few units in the
   last place: measured < 1e-15 rad against ``numpy.arctan2`` over 10^7 phasors
   (tests/pipeline/test_flood_kernel.py), i.e. < 3e-16 m of distance at 100 MHz.
-- the wobble cubic is evaluated in float64 from the float32 table nodes (the numpy path evaluates
-  it in float32): closer to the float64 formula of :meth:`WobbleTable.error_at`.
-- the bistatic term ``ray . e`` is ``(x e0 + y e1 + e2) / |(x, y, 1)|`` (one division instead of
-  three): within an ulp of the unit ray's dot product.
+- a per-pixel table's cubic is evaluated in float64 from the float32 nodes (the numpy path
+  evaluates it in float32): closer to the float64 formula of :meth:`WobbleTable.error_at`; a
+  global table's cells are read as float64 polynomial coefficients computed once per table
+  (:func:`tofeval.pipeline.flood._cell_coefficients`), the same function to float64 rounding.
+- the amplitude test is ``I^2 + Q^2 >= (2 A_min)^2`` (no square root in float64; the amplitude
+  image is the float32 square root), and the weights of ``unwrap_combine = "weighted"`` are
+  ``(I^2 + Q^2) / 4 f^2``: the same decisions except at ties within an ulp.
 
 What is written: the range (float64), the validity, and the per-frequency amplitude and
 corrected phase and the unwrap residual rounded to float32 (diagnostic images: 6e-8 relative,
-4e-7 rad, far below any noise), 25 bytes per pixel at two frequencies. The points ``xyz`` are
+2.4e-7 rad, far below any noise), 25 bytes per pixel at two frequencies. The points ``xyz`` are
 not: :class:`tofeval.pipeline.flood.FloodDepth` forms them from the range and the pixel rays
-when asked (24 bytes per pixel more would cost as much as the whole kernel's arithmetic).
+when asked (24 bytes per pixel more).
 
 No fastmath: the NaN tests (no signal, NaN samples) and the exact rounding of ``I^2 + Q^2`` (an
 FMA would change amplitudes at threshold ties) must stay as written; the only FMAs are those of
 the ``atan2`` polynomial, written out.
 
-Threads: :func:`flood_kernel` splits the rows into runs of whole chunks, one per thread, and
+Threads: :func:`flood_kernel` splits the pixels into runs of whole chunks, one per thread, and
 runs the (GIL-free) kernel on each from a small thread pool; ``threads`` chooses how many
 (results identical for any number).
 """
