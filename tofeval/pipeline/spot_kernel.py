@@ -29,7 +29,12 @@ helpers are inlined into the kernel (``inline="always"``, measured 8 % faster th
 Gaussian taps are an array: as a tuple (the row filter's loop over them unrolled, its sum in a
 register) the kernel was 3-5 % faster but compiled once per number of taps. Numba slice
 assignments (``a[:] = b``) are several times slower than the explicit
-loops used here. At 640 x 480 (float32, sigma 1 px, window 3; two cores shared with other jobs,
+loops used here. The default 3 x 3 window is tested in two passes over the row (its vertical,
+then its horizontal maximum and the comparisons) and the flags are read a set bit at a time
+(trailing zeros of each 8-byte word): together 5-8 % of the kernel, measured. The candidates'
+phasor records (``gather``) are read when their row is found: the spot-finding frequency's
+samples are then in cache (prefetching the other frequencies' samples two rows ahead did not
+pay, measured). At 640 x 480 (float32, sigma 1 px, window 3; two cores shared with other jobs,
 load average about 3) the kernel takes about 1.2 ms where the OpenCV path took 2.2 ms: reading
 the four sample planes about 0.3 ms (the memory floor), the row and column filters 0.3 ms, the
 window test 0.4 ms. Compiling takes about 5 s of CPU for the first raw dtype and 2-4 s for each
@@ -44,6 +49,7 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 from numba import njit, types
+from numba.cpython.unsafe.numbers import trailing_zeros
 from numba.extending import intrinsic
 
 #: raw dtypes whose amplitude the kernel computes exactly as ``amplitude_image`` does (every
@@ -158,6 +164,19 @@ def _window_flags(ring, ring_row, n_rows, padded_max, window_max, threshold, fla
     hw = (padded_max.shape[0] - w) // 2
     vmax = padded_max[hw : hw + w]
     cur = ring[ring_row[0]]
+    out = flag[1 : w + 1]
+    if n_rows == 3 and hw == 1:  # the default 3 x 3 window inside the image: two passes
+        up = ring[ring_row[1]]
+        down = ring[ring_row[2]]
+        for c in range(w):
+            m = cur[c] if cur[c] > up[c] else up[c]
+            vmax[c] = m if m > down[c] else down[c]
+        right = padded_max[2 : 2 + w]
+        for c in range(w):
+            m = padded_max[c] if padded_max[c] > vmax[c] else vmax[c]
+            m = m if m > right[c] else right[c]
+            out[c] = (cur[c] >= m) & (cur[c] >= threshold)
+        return
     if n_rows == 1:
         _copy(cur, vmax)
     else:
@@ -178,7 +197,6 @@ def _window_flags(ring, ring_row, n_rows, padded_max, window_max, threshold, fla
         x = padded_max[j : j + w]
         for c in range(w):
             window_max[c] = window_max[c] if window_max[c] > x[c] else x[c]
-    out = flag[1 : w + 1]
     for c in range(w):
         out[c] = (cur[c] >= window_max[c]) & (cur[c] >= threshold)
 
@@ -221,16 +239,15 @@ def _append_flags(flag, prev, base, candidates, n, raw, row, gather, full_scale,
     touch = False
     words = flag.view(np.uint64)
     for i in range(words.shape[0]):
-        if words[i] == 0:
-            continue
-        for b in range(8 * i, 8 * i + 8):
-            if flag[b]:
-                candidates[n] = base + b - 1
-                if gather:
-                    _gather_record(raw, row, b - 1, full_scale, check_saturation, records[n])
-                n += 1
-                if flag[b - 1] or prev[b - 1] or prev[b] or prev[b + 1]:
-                    touch = True
+        word = words[i]
+        while word != 0:  # a flag is byte 0 or 1: one bit per set byte (little-endian)
+            b = 8 * i + (trailing_zeros(word) >> 3)
+            word &= word - np.uint64(1)
+            candidates[n] = base + b - 1
+            if gather:
+                _gather_record(raw, row, b - 1, full_scale, check_saturation, records[n])
+            n += 1
+            touch |= (flag[b - 1] | prev[b - 1] | prev[b] | prev[b + 1]) != 0
     return n, touch
 
 
