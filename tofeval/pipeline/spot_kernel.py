@@ -122,16 +122,29 @@ def _copy(src, dst):
 @njit(cache=True, inline="always")
 def _row_filter(padded, taps, out):
     """OpenCV's float32 row filter: ``s = padded[c] k_0``, then ``s = fma(padded[c + j], k_j, s)``
-    for ``j = 1 .. n - 1`` in order, one pass over the row per tap."""
+    for ``j = 1 .. n - 1`` in order, one pass over the row per four taps."""
     w = out.shape[0]
     k0 = taps[0]
     for c in range(w):
         out[c] = padded[c] * k0
-    for j in range(1, len(taps)):
+    n_taps = len(taps)
+    j = 1
+    while j + 3 < n_taps:  # four taps per pass (the same chain of FMAs, fewer loads/stores)
+        k1, k2, k3, k4 = taps[j], taps[j + 1], taps[j + 2], taps[j + 3]
+        x1 = padded[j : j + w]
+        x2 = padded[j + 1 : j + 1 + w]
+        x3 = padded[j + 2 : j + 2 + w]
+        x4 = padded[j + 3 : j + 3 + w]
+        for c in range(w):
+            s = _fma32(x2[c], k2, _fma32(x1[c], k1, out[c]))
+            out[c] = _fma32(x4[c], k4, _fma32(x3[c], k3, s))
+        j += 4
+    while j < n_taps:
         kj = taps[j]
         x = padded[j : j + w]
         for c in range(w):
             out[c] = _fma32(x[c], kj, out[c])
+        j += 1
 
 
 @njit(cache=True, inline="always")
@@ -145,10 +158,21 @@ def _column_filter(ring, ring_row, taps, out):
     centre = taps[kh]
     for c in range(w):
         out[c] = mid[c] * centre
-    for j in range(1, kh + 1):
-        lo = ring[ring_row[kh - j]]
-        hi = ring[ring_row[kh + j]]
-        kj = taps[kh + j]
+    j = 1
+    while j + 1 <= kh:  # two tap pairs per pass (the same chain of FMAs)
+        lo1 = ring[ring_row[kh - j]]
+        hi1 = ring[ring_row[kh + j]]
+        lo2 = ring[ring_row[kh - j - 1]]
+        hi2 = ring[ring_row[kh + j + 1]]
+        k1 = taps[kh + j]
+        k2 = taps[kh + j + 1]
+        for c in range(w):
+            out[c] = _fma32(lo2[c] + hi2[c], k2, _fma32(lo1[c] + hi1[c], k1, out[c]))
+        j += 2
+    if j == kh:
+        lo = ring[ring_row[0]]
+        hi = ring[ring_row[2 * kh]]
+        kj = taps[2 * kh]
         for c in range(w):
             out[c] = _fma32(lo[c] + hi[c], kj, out[c])
 
