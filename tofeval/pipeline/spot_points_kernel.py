@@ -161,12 +161,12 @@ def _spot_points(
                 u[lo + j] = cols[lo + j] + 0.0
                 v[lo + j] = rows[lo + j] + 0.0
         for j in range(m):  # the block's records (a gather)
-            rec = records[index[lo + j]]
+            g = index[lo + j]
             for k in range(n_freq):
-                li[k, j] = rec[3 * k]
-                lq[k, j] = rec[3 * k + 1]
-                la[k, j] = rec[3 * k + 2]
-            lsat[j] = rec[3 * n_freq]
+                li[k, j] = records[g, 3 * k]
+                lq[k, j] = records[g, 3 * k + 1]
+                la[k, j] = records[g, 3 * k + 2]
+            lsat[j] = records[g, 3 * n_freq]
         for j in range(m):
             ok[j] = True
         for k in range(n_freq):
