@@ -37,8 +37,9 @@ samples are then in cache (prefetching the other frequencies' samples two rows a
 pay, measured). At 640 x 480 (float32, sigma 1 px, window 3; two cores shared with other jobs,
 load average about 3) the kernel takes about 1.2 ms where the OpenCV path took 2.2 ms: reading
 the four sample planes about 0.3 ms (the memory floor), the row and column filters 0.3 ms, the
-window test 0.4 ms. Compiling takes about 5 s of CPU for the first raw dtype and 2-4 s for each
-further one; ``cache=True`` keeps the machine code on disk (loaded in about 0.5 s).
+window test 0.4 ms. Compiling takes about 6-7 s of CPU for each raw dtype (with the record
+gather; 4.5-5.5 s before it, measured in fresh processes with an empty ``NUMBA_CACHE_DIR`` at
+load 1); ``cache=True`` keeps the machine code on disk (loaded in about 0.5 s).
 """
 
 from __future__ import annotations

@@ -30,8 +30,16 @@ short loop per step over a block pipelines, the arithmetic loops vectorise and t
 reads of a block overlap.
 
 The kernels do not depend on the raw dtype (the gathered phasors are float64) and every table
-argument is passed read-only: each compiles once (``cache=True`` keeps them on disk). Rays are
-computed per spot without distortion (the formula of ``Intrinsics.rays_at``), else read.
+argument is passed read-only: each compiles once, about 6 s of CPU for both (measured in a
+fresh process with an empty ``NUMBA_CACHE_DIR``, load 1; ``cache=True`` keeps them on disk).
+Rays are computed per spot without distortion (the formula of ``Intrinsics.rays_at``), else
+read.
+
+Speed at 640 x 480 (2405 spots, two frequencies, per-pixel wobble tables of 100 entries,
+temperature, emitter offset; load about 1): :func:`_spot_points` 0.22-0.25 ms, of it the
+wobble read (cells, node gather from the 246 MB tables, cubic) about a quarter, the rays,
+range and validity a fifth, the sub-pixel step a sixth; :func:`_spot_positions` and numpy's
+logs about 0.1 ms; the numpy path they replace took 1.2 ms in the same runs.
 """
 
 from __future__ import annotations
