@@ -44,6 +44,7 @@ load 1); ``cache=True`` keeps the machine code on disk (loaded in about 0.5 s).
 
 from __future__ import annotations
 
+import functools
 import os
 from concurrent.futures import ThreadPoolExecutor
 
@@ -72,12 +73,13 @@ def _fma32(typingctx, x, y, z):
     return sig, codegen
 
 
+@functools.lru_cache(maxsize=16)
 def blur_kernel(sigma_px: float) -> np.ndarray | None:
     """The float32 taps of ``cv2.GaussianBlur(a, (0, 0), sigma_px)`` on a float32 image.
 
     Returns ``[1]`` for ``sigma_px == 0`` (no filter) and None when OpenCV would use its short
     symmetric filters (fewer than 7 taps, ``sigma_px`` below about 0.57 px), which round
-    differently: the caller then keeps the OpenCV path.
+    differently: the caller then keeps the OpenCV path. Cached: do not modify the taps.
     """
     if sigma_px == 0:
         return np.ones(1, dtype=np.float32)
@@ -424,7 +426,7 @@ def spot_candidates(
         return None
     h, w = raw.shape[-2:]
     n_bands = max(1, min(int(threads), h // 32))  # bands of at least 32 rows
-    bands = np.linspace(0, h, n_bands + 1).astype(np.int64)
+    bands = [b * h // n_bands for b in range(n_bands + 1)]  # (any split gives the same result)
     amplitude = np.empty((h, w), dtype=np.float32)
     candidates = np.empty(h * w, dtype=np.intp)
     n_rec = 3 * raw.shape[0] + 1
@@ -447,7 +449,7 @@ def spot_candidates(
     results = [band(0), *(f.result() for f in others)]
     count = [n for n, _ in results]
     touch = any(t for _, t in results)
-    starts = [int(t0) * w for t0 in bands[:-1]]
+    starts = [t0 * w for t0 in bands[:-1]]
     flat = np.concatenate([candidates[a : a + n] for a, n in zip(starts, count, strict=True)])
     if gather:
         rec = np.concatenate([records[a : a + n] for a, n in zip(starts, count, strict=True)])
@@ -455,6 +457,7 @@ def spot_candidates(
     return amplitude, flat, bool(touch)
 
 
+@functools.lru_cache(maxsize=64)
 def _saturation_level(dtype: np.dtype, full_scale_dn: float | None):
     """The saturation level as numpy compares it with samples of ``dtype`` (float32 with a
     Python float, float64 with an integer); 0 in that type without a level; None if numpy
