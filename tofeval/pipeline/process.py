@@ -332,6 +332,8 @@ def process_spots(
         spot_freqs = (freqs.index(max(freqs)),)  # the first maximum, as np.argmax
     else:
         spot_freqs = tuple(range(len(freqs)))
+    if full_scale_dn is not None:  # one compiled kernel for 4095 and 4095.0 (the same test)
+        full_scale_dn = float(full_scale_dn)
     check_saturation = config.reject_saturated and full_scale_dn is not None
     amp_img, flat, cand, touch, records = _find_candidates(
         raw, spot_freqs, config, threads, gather=config.spot_phasor == "peak",
