@@ -1,5 +1,6 @@
-"""The fused flood kernel (tofeval/pipeline/flood_kernel.py): its atan2, its special values, and
-the kernel against the numpy pipeline it replaced.
+"""The fused flood kernel (tofeval/pipeline/flood_kernel.py): the kernels' atan2
+(tofeval/pipeline/kernel_math.py), its special values, and the kernel against the numpy
+pipeline it replaced.
 
 The kernel's atan2 is a polynomial with range reduction (no library call, so that the loop
 vectorises). Its documented bound: within 1e-15 rad of ``numpy.arctan2`` (itself within an ulp
@@ -11,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tofeval.pipeline import flood_kernel
+from tofeval.pipeline import kernel_math
 from tofeval.pipeline.phasor import _wrap_atan2
 
 #: float32 rounding: relative (one unit in the last place), and of a phase in [0, 2 pi) (half
@@ -27,18 +28,18 @@ def test_atan2_within_1e_15_of_numpy_over_ten_million_phasors():
         phi = rng.uniform(-np.pi, np.pi, n)
         amp = scale * rng.uniform(0.01, 100.0, n)
         y, x = amp * np.sin(phi), amp * np.cos(phi)
-        err = np.abs(flood_kernel.atan2(y, x) - np.arctan2(y, x))
+        err = np.abs(kernel_math.atan2_array(y, x) - np.arctan2(y, x))
         assert err.max() < 1e-15, (scale, err.max())
     # the octant edges and the reduction edge tan(pi/8), approached from both sides
     t = np.tan(np.pi / 8) * (1 + np.linspace(-1e-12, 1e-12, 100001))
     for y, x in ((t, np.ones_like(t)), (np.ones_like(t), t), (-t, -np.ones_like(t))):
-        assert np.abs(flood_kernel.atan2(y, x) - np.arctan2(y, x)).max() < 1e-15
+        assert np.abs(kernel_math.atan2_array(y, x) - np.arctan2(y, x)).max() < 1e-15
     a = np.linspace(0.999999, 1.000001, 100001)
-    assert np.abs(flood_kernel.atan2(a, np.ones_like(a)) - np.arctan2(a, 1.0)).max() < 1e-15
+    assert np.abs(kernel_math.atan2_array(a, np.ones_like(a)) - np.arctan2(a, 1.0)).max() < 1e-15
     # near the largest double: the reduction's sum mn + mx would overflow without its halving
     big = np.finfo(np.float64).max * np.array([1.0, 0.9, 0.5, 0.3])
     y, x = np.meshgrid(big, -big)
-    assert np.abs(flood_kernel.atan2(y, x) - np.arctan2(y, x)).max() < 1e-15
+    assert np.abs(kernel_math.atan2_array(y, x) - np.arctan2(y, x)).max() < 1e-15
 
 
 def test_atan2_special_values_are_those_of_c99():
@@ -47,7 +48,7 @@ def test_atan2_special_values_are_those_of_c99():
                   nan, 1.0, nan, 1e-300, 5e-324, 3.0])  # fmt: skip
     x = np.array([0.0, 0.0, -0.0, -0.0, 0.0, 0.0, 1.0, -1.0, inf, -inf, inf, -inf, inf, 1.0,
                   1.0, nan, nan, 1.0, -1.0, -1e-300])  # fmt: skip
-    ours = flood_kernel.atan2(y, x)
+    ours = kernel_math.atan2_array(y, x)
     ref = np.arctan2(y, x)
     np.testing.assert_array_equal(np.isnan(ours), np.isnan(ref))
     np.testing.assert_allclose(ours, ref, atol=1e-15, rtol=0)

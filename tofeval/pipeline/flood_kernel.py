@@ -18,12 +18,9 @@ wrap; then the dual-frequency unwrapping (the look-up of
 Everything is computed in float64, in the order of the numpy operations of
 :mod:`tofeval.pipeline.process` (the spot mode's), except where noted:
 
-- ``atan2`` is :func:`_atan2`, a vectorisable float64 form without a library call: octant
-  reduction to ``t in [0, tan(pi/8)]`` with one division, and ``atan t = t + t^3 P(t^2)``, ``P``
-  a degree-10 polynomial (Chebyshev fit of the Taylor series, its own error < 1e-17 rad)
-  evaluated by Estrin's scheme with fused multiply-adds. Its total error is a few units in the
-  last place: measured < 1e-15 rad against ``numpy.arctan2`` over 10^7 phasors
-  (tests/pipeline/test_flood_kernel.py), i.e. < 3e-16 m of distance at 100 MHz.
+- ``atan2`` is :func:`tofeval.pipeline.kernel_math.atan2`: a vectorisable float64 form (a
+  polynomial, no library call) within 1e-15 rad of ``numpy.arctan2``, i.e. < 3e-16 m of
+  distance at 100 MHz.
 - a per-pixel table's cubic is evaluated in float64 from the float32 nodes (the numpy path
   evaluates it in float32): closer to the float64 formula of :meth:`WobbleTable.error_at`; a
   global table's cells are read as float64 polynomial coefficients computed once per table
@@ -55,32 +52,12 @@ import math
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.core import cgutils
-from numba.extending import intrinsic
+from numba import njit
 from scipy.constants import c as SPEED_OF_LIGHT
 
-TWO_PI = 2.0 * math.pi
-HALF_PI = 0.5 * math.pi
-QUARTER_PI = 0.25 * math.pi
-TAN_PI_8 = math.sqrt(2.0) - 1.0
-#: above this the octant reduction halves both components first (their sum would overflow)
-_HUGE = 2.0**1022
+from tofeval.pipeline.kernel_math import atan2, prefetch, wrap
 
-# atan(t) = t + t^3 P(t^2) on 0 <= t <= tan(pi/8): Chebyshev fit (degree 10 in z = t^2) of
-# the Taylor series (atan t - t) / t^3 = -1/3 + z/5 - z^2/7 + ...; max |error| of t^3 P 8e-18.
-_P0 = -0.3333333333333333
-_P1 = 0.1999999999999502
-_P2 = -0.14285714284610704
-_P3 = 0.11111111012533093
-_P4 = -0.0909090450557536
-_P5 = 0.07692182038862705
-_P6 = -0.06664500336555067
-_P7 = 0.05858085894190755
-_P8 = -0.05085262191673112
-_P9 = 0.0392297356127924
-_P10 = -0.019178279436638367
+TWO_PI = 2.0 * math.pi
 
 #: pixels per chunk of the threads' split
 CHUNK_PX = 4096
@@ -88,101 +65,6 @@ CHUNK_PX = 4096
 BLOCK_PX = 2048
 #: how far ahead (pixels) the per-pixel wobble tables are prefetched (16-32 best, measured)
 PREFETCH_PX = 16
-
-
-@intrinsic
-def _fma(typingctx, a, b, c):
-    """``a * b + c`` rounded once (LLVM's ``llvm.fma``: one instruction on x86-64 with FMA3)."""
-    sig = types.float64(types.float64, types.float64, types.float64)
-
-    def codegen(context, builder, signature, args):
-        return builder.fma(*args)
-
-    return sig, codegen
-
-
-@intrinsic
-def _prefetch(typingctx, array, index):
-    """Ask the CPU to bring ``array[index]`` (1-D) into its caches (LLVM's ``llvm.prefetch``: a
-    hint, never a fault, whatever the index)."""
-    sig = types.void(array, types.intp)
-
-    def codegen(context, builder, signature, args):
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]],
-                                       wraparound=False, boundscheck=False)  # fmt: skip
-        i8p = ir.IntType(8).as_pointer()
-        i32 = ir.IntType(32)
-        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
-        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
-        # read, high temporal locality, data cache
-        builder.call(fn, [builder.bitcast(ptr, i8p), i32(0), i32(3), i32(1)])
-        return context.get_dummy_value()
-
-    return sig, codegen
-
-
-@njit(cache=True, error_model="numpy")
-def _atan2(y: float, x: float) -> float:
-    """``atan2(y, x)`` in ``[-pi, pi]`` without a library call (vectorisable); NaN in, NaN out.
-
-    Signed zeros and infinities as in C99: ``atan2(+-0, -0) = +-pi``, ``atan2(+-inf, +-inf)``
-    the odd multiples of pi/4.
-    """
-    ax = abs(x)
-    ay = abs(y)
-    swap = ay > ax
-    mx = ay if swap else ax
-    mn = ax if swap else ay
-    if mx > _HUGE:  # exact halving: mn + mx stays finite
-        mx *= 0.5
-        mn *= 0.5
-    # atan(mn / mx), reduced to t <= tan(pi/8): t = (a - 1) / (a + 1) with a = mn / mx above
-    big = mn > TAN_PI_8 * mx
-    num = mn - mx if big else mn
-    den = mn + mx if big else mx
-    t = num / den
-    if mx == 0.0:  # atan2(+-0, +-0)
-        t = 0.0
-    if mn == math.inf:  # both infinite: a = 1
-        t = 0.0
-        big = True
-    z = t * t
-    z2 = z * z
-    z4 = z2 * z2
-    a01 = _fma(_P1, z, _P0)
-    a23 = _fma(_P3, z, _P2)
-    a45 = _fma(_P5, z, _P4)
-    a67 = _fma(_P7, z, _P6)
-    a89 = _fma(_P9, z, _P8)
-    b0 = _fma(a23, z2, a01)
-    b1 = _fma(a67, z2, a45)
-    b2 = _fma(_P10, z2, a89)
-    p = _fma(_fma(b2, z4, b1), z4, b0)
-    r = _fma(t * z, p, t)
-    if big:
-        r = QUARTER_PI + r
-    if swap:
-        r = HALF_PI - r
-    if math.copysign(1.0, x) < 0.0:
-        r = math.pi - r
-    if math.copysign(1.0, y) < 0.0:
-        r = -r
-    if x != x or y != y:
-        r = math.nan
-    return r
-
-
-@njit(cache=True, error_model="numpy")
-def _wrap(x: float) -> float:
-    """:func:`tofeval.pipeline.phasor.wrap_phase` of one value (the same operations)."""
-    p = x - TWO_PI * np.floor(x * (1.0 / TWO_PI))
-    if p < 0.0:
-        p += TWO_PI
-    if p >= TWO_PI:
-        p = 0.0
-    return p
 
 
 # Every loop below is one short pass over the block with few arrays (1-D views), so that LLVM
@@ -199,7 +81,7 @@ def _demodulate(s0, s1, s2, s3, m, power, phase):
         a = i * i
         a += q * q
         power[j] = a
-        p = _atan2(q, i)
+        p = atan2(q, i)
         p += TWO_PI if p < 0.0 else 0.0
         phase[j] = 0.0 if p >= TWO_PI else p
 
@@ -261,7 +143,7 @@ def _gather(table, base, stride, cell, m, nodes):
     last = m - 1
     for j in range(m):
         ahead = min(j + PREFETCH_PX, last)
-        _prefetch(table, (base + ahead) * stride + cell[ahead])
+        prefetch(table, (base + ahead) * stride + cell[ahead])
         i = (base + j) * stride + cell[j]
         nodes[0, j] = table[i]
         nodes[1, j] = table[i + 1]
@@ -315,7 +197,7 @@ def _wobble_global(phase, c0, c1, c2, c3, frac, offset, m, drift, last):
             e = c0[j] + f * (c1[j] + f * (c2[j] + f * c3[j]))
             p = phase[j] - (np.float64(offset[j]) + e)
             p -= drift
-            phase[j] = _wrap(p)
+            phase[j] = wrap(p)
     else:
         for j in range(m):
             f = frac[j]
@@ -333,7 +215,7 @@ def _temperature(phase, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f):
             p -= temp_off
         elif temp_kind == 2:
             p -= four_pi_f * (temp_k[j] * temp_dt) / SPEED_OF_LIGHT
-        phase[j] = _wrap(p)
+        phase[j] = wrap(p)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -520,18 +402,4 @@ def _pool(n: int) -> ThreadPoolExecutor:
     return ThreadPoolExecutor(max_workers=n, thread_name_prefix="tofeval-flood")
 
 
-def atan2(y, x):
-    """:func:`_atan2` on arrays (for tests and measurements): ``ndarray`` of float64."""
-    y, x = np.broadcast_arrays(np.asarray(y, dtype=np.float64), np.asarray(x, dtype=np.float64))
-    out = np.empty(y.shape)
-    _atan2_array(y.ravel(), x.ravel(), out.reshape(-1))
-    return out
-
-
-@njit(cache=True, error_model="numpy")
-def _atan2_array(y, x, out):
-    for j in range(len(out)):
-        out[j] = _atan2(y[j], x[j])
-
-
-__all__ = ["BLOCK_PX", "CHUNK_PX", "atan2", "flood_kernel"]
+__all__ = ["BLOCK_PX", "CHUNK_PX", "flood_kernel"]

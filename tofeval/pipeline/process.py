@@ -601,7 +601,8 @@ def _unwrap_kernel_args(freqs: tuple[float, ...], combine: str) -> tuple:
     offsets = np.stack(_pair_distance_table(n1, n2, r1, r2))
     offsets.setflags(write=False)
     kind = (0 if f1 >= f2 else 1) if combine == "high" else 2
-    return 0.0, n1, n2, _pair_table(n1, n2)[0], offsets, r1 / TWO_PI, r2 / TWO_PI, kind, f1**2, f2**2
+    c_min = _pair_table(n1, n2)[0]
+    return 0.0, n1, n2, c_min, offsets, r1 / TWO_PI, r2 / TWO_PI, kind, f1**2, f2**2
 
 
 def _find_candidates(

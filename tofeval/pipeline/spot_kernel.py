@@ -50,9 +50,10 @@ from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
-from numba import njit, types
+from numba import njit
 from numba.cpython.unsafe.numbers import trailing_zeros
-from numba.extending import intrinsic
+
+from tofeval.pipeline.kernel_math import fma
 
 #: raw dtypes whose amplitude the kernel computes exactly as ``amplitude_image`` does (every
 #: sample converts exactly to float32)
@@ -62,18 +63,6 @@ EXACT_DTYPES = frozenset(np.dtype(t) for t in (np.float32, np.uint8, np.int8, np
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 
 
-@intrinsic
-def _fma32(typingctx, x, y, z):
-    """``x * y + z`` rounded once (float32): LLVM's ``llvm.fma.f32``."""
-    sig = types.float32(types.float32, types.float32, types.float32)
-
-    def codegen(context, builder, signature, args):
-        return builder.fma(*args)
-
-    return sig, codegen
-
-
-@functools.lru_cache(maxsize=16)
 def blur_kernel(sigma_px: float) -> np.ndarray | None:
     """The float32 taps of ``cv2.GaussianBlur(a, (0, 0), sigma_px)`` on a float32 image.
 
@@ -139,14 +128,14 @@ def _row_filter(padded, taps, out):
         x3 = padded[j + 2 : j + 2 + w]
         x4 = padded[j + 3 : j + 3 + w]
         for c in range(w):
-            s = _fma32(x2[c], k2, _fma32(x1[c], k1, out[c]))
-            out[c] = _fma32(x4[c], k4, _fma32(x3[c], k3, s))
+            s = fma(x2[c], k2, fma(x1[c], k1, out[c]))
+            out[c] = fma(x4[c], k4, fma(x3[c], k3, s))
         j += 4
     while j < n_taps:
         kj = taps[j]
         x = padded[j : j + w]
         for c in range(w):
-            out[c] = _fma32(x[c], kj, out[c])
+            out[c] = fma(x[c], kj, out[c])
         j += 1
 
 
@@ -170,14 +159,14 @@ def _column_filter(ring, ring_row, taps, out):
         k1 = taps[kh + j]
         k2 = taps[kh + j + 1]
         for c in range(w):
-            out[c] = _fma32(lo2[c] + hi2[c], k2, _fma32(lo1[c] + hi1[c], k1, out[c]))
+            out[c] = fma(lo2[c] + hi2[c], k2, fma(lo1[c] + hi1[c], k1, out[c]))
         j += 2
     if j == kh:
         lo = ring[ring_row[0]]
         hi = ring[ring_row[2 * kh]]
         kj = taps[2 * kh]
         for c in range(w):
-            out[c] = _fma32(lo[c] + hi[c], kj, out[c])
+            out[c] = fma(lo[c] + hi[c], kj, out[c])
 
 
 @njit(cache=True, inline="always")

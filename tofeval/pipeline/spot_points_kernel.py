@@ -17,7 +17,7 @@ The floating-point operations are those of the numpy path of
 and ``TemperatureModel._phase_offset_flat``, ``process._distances`` / ``unwrap._unwrap_wrapped``,
 ``process._rays``, ``process._bistatic_range_inplace``, ``process._validity``), in their order,
 so that the results are the same to the last bit except ``atan2``: the kernel's is
-:func:`tofeval.pipeline.flood_kernel._atan2` (within 1e-15 rad of ``numpy.arctan2``, 2e-16 m at
+:func:`tofeval.pipeline.kernel_math.atan2` (within 1e-15 rad of ``numpy.arctan2``, 2e-16 m at
 100 MHz). The logs of the log-parabola are numpy's (taken between the two kernels: libm's
 differ from numpy's SIMD log by one unit in the last place in about 1e-4 of the values). The
 per-pixel table's cubic (or line) is evaluated in float32, as ``WobbleTable._error_flat`` does,
@@ -25,8 +25,8 @@ the global table's in float64, as ``GlobalWobbleTable._error_flat`` does. No fas
 tests and the rounding of every operation must stay as written).
 
 Blocks: a loop over the spots doing every step for one spot is latency-bound (the phase, the
-table read, the unwrapping and the range depend on each other: 2.4x slower, measured at 640 x 480); one
-short loop per step over a block pipelines, the arithmetic loops vectorise and the table
+table read, the unwrapping and the range depend on each other: 2.4x slower, measured at
+640 x 480); one short loop per step over a block pipelines, the arithmetic loops vectorise and the table
 reads of a block overlap.
 
 The kernels do not depend on the raw dtype (the gathered phasors are float64) and every table
@@ -50,24 +50,13 @@ import numpy as np
 from numba import njit
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.pipeline.flood_kernel import _atan2
+from tofeval.pipeline.kernel_math import atan2, wrap
 
 TWO_PI = 2.0 * math.pi
 
 #: sub-pixel modes of :func:`_spot_points`: none (pixel centre), the 3-point log-parabola
 #: (``subpixel='gaussian'``), or positions given by the caller (``u_in``, ``v_in``)
 SUBPIXEL_NONE, SUBPIXEL_GAUSSIAN, SUBPIXEL_GIVEN = 0, 1, 2
-
-
-@njit(cache=True, error_model="numpy", nogil=True, inline="always")
-def _wrap(x: float) -> float:
-    """:func:`tofeval.pipeline.phasor.wrap_phase` of one value (the same operations)."""
-    p = x - TWO_PI * np.floor(x * (1.0 / TWO_PI))
-    if p < 0.0:
-        p += TWO_PI
-    if p >= TWO_PI:
-        p = 0.0
-    return p
 
 
 #: spots per block: each step is one short loop over the block (its temporaries in L1), so that
@@ -78,8 +67,8 @@ BLOCK_SPOTS = 256
 @njit(cache=True, error_model="numpy", nogil=True)
 def _spot_positions(amp, pixels, border, gaussian, rows, cols, kept, index, vals):
     """The spots inside the border, in order: ``rows[:n]``, ``cols[:n]``, their raster index
-    ``kept[:n]`` and their entry in ``pixels`` ``index[:n]``; with ``gaussian``, ``vals[:, :n]`` the amplitudes (float64) of the peak and its
-    left, upper, right and lower neighbours, clipped at the image edge (the gather of
+    ``kept[:n]`` and their entry in ``pixels`` ``index[:n]``; with ``gaussian``, ``vals[:, :n]``
+    the amplitudes (float64) of the peak and its left, upper, right and lower neighbours, clipped at the image edge (the gather of
     ``spots._log_parabola``). Returns ``n``."""
     h, w = amp.shape
     n = 0
@@ -184,7 +173,7 @@ def _spot_points(
                 amplitude[k, lo + j] = a
                 ok[j] &= a >= threshold
             for j in range(m):
-                p = _atan2(lq[k, j], li[k, j])
+                p = atan2(lq[k, j], li[k, j])
                 p += TWO_PI if p < 0.0 else 0.0
                 phase[k, lo + j] = 0.0 if p >= TWO_PI else p
             # wobble at the measured phase: cells, node gather (a loop of loads only), read
@@ -257,7 +246,7 @@ def _spot_points(
                     phase[k, lo + j] -= four_pi_f[k] * (extra[j] * temp_dt) / SPEED_OF_LIGHT
             if correct:
                 for j in range(m):
-                    phase[k, lo + j] = _wrap(phase[k, lo + j])
+                    phase[k, lo + j] = wrap(phase[k, lo + j])
         # distance (half path) and unwrap residual (process._distances)
         if n_freq == 1:
             for j in range(m):
