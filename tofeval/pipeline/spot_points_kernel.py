@@ -68,8 +68,8 @@ BLOCK_SPOTS = 256
 def _spot_positions(amp, pixels, border, gaussian, rows, cols, kept, index, vals):
     """The spots inside the border, in order: ``rows[:n]``, ``cols[:n]``, their raster index
     ``kept[:n]`` and their entry in ``pixels`` ``index[:n]``; with ``gaussian``, ``vals[:, :n]``
-    the amplitudes (float64) of the peak and its left, upper, right and lower neighbours, clipped at the image edge (the gather of
-    ``spots._log_parabola``). Returns ``n``."""
+    the amplitudes (float64) of the peak and its left, upper, right and lower neighbours,
+    clipped at the image edge (the gather of ``spots._log_parabola``). Returns ``n``."""
     h, w = amp.shape
     n = 0
     for j in range(pixels.shape[0]):
