@@ -26,8 +26,8 @@ tests and the rounding of every operation must stay as written).
 
 Blocks: a loop over the spots doing every step for one spot is latency-bound (the phase, the
 table read, the unwrapping and the range depend on each other: 2.4x slower, measured at
-640 x 480); one short loop per step over a block pipelines, the arithmetic loops vectorise and the table
-reads of a block overlap.
+640 x 480); one short loop per step over a block pipelines, the arithmetic loops vectorise and
+the table reads of a block overlap.
 
 The kernels do not depend on the raw dtype (the gathered phasors are float64) and every table
 argument is passed read-only: each compiles once, about 6 s of CPU for both (measured in a
