@@ -88,7 +88,9 @@ def stage_times(inp, repeats: int) -> dict[str, float]:
 
     def positions_and_logs():
         kernels["_spot_positions"](*positions)
-        with np.errstate(divide="ignore"):
+        # as process_spots takes them: the columns past the spots inside the border are
+        # unwritten memory (any value)
+        with np.errstate(divide="ignore", invalid="ignore"):
             return np.log(positions[-1])
 
     a_cv = amplitude_image(raw[hi])
