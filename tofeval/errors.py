@@ -7,7 +7,8 @@ class InputError(ValueError):
     """Bad user input: a malformed config or file, a wrong shape, NaN, a missing or unknown field.
 
     ``source`` names the file (or the argument) and ``field`` the key, column or array at fault, so
-    that the message alone tells the user what to fix.
+    that the message alone tells the user what to fix. The message is one line whatever the
+    input: control characters (a newline in a TOML key, say) are shown escaped.
     """
 
     def __init__(self, source: object, field: str | None, message: str) -> None:
@@ -15,4 +16,11 @@ class InputError(ValueError):
         self.field = field
         self.message = message
         where = self.source if field is None else f"{self.source}: {field}"
-        super().__init__(f"{where}: {message}")
+        super().__init__(_one_line(f"{where}: {message}"))
+
+
+def _one_line(text: str) -> str:
+    """``text`` with every non-printable character as its Python escape (``\\n``, ``\\x1b``)."""
+    if text.isprintable():
+        return text
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -181,6 +181,7 @@ def toml_documents(draw) -> bytes:
 
 @FUZZ
 @given(text=toml_documents())
+@example(text=b'[camera]\n"\\n" = false\n')  # a key that is a newline (found by this test)
 def test_load_config_survives_any_values(text):
     check_load_config(text)
 
