@@ -74,6 +74,7 @@ if TYPE_CHECKING:  # static checkers and IDEs see the eager imports
         fit_wobble_table,
         wrap_signed,
     )
+    from tofeval.pipeline.flood import FloodDepth, process_flood
     from tofeval.pipeline.options import PipelineConfig
     from tofeval.pipeline.phasor import (
         Demodulated,
@@ -86,7 +87,6 @@ if TYPE_CHECKING:  # static checkers and IDEs see the eager imports
         saturated_mask,
         wrap_phase,
     )
-    from tofeval.pipeline.flood import FloodDepth, process_flood
     from tofeval.pipeline.process import SpotCloud, process_spots
     from tofeval.pipeline.spots import Spots, select_spots, spot_phasor, spot_saturated
     from tofeval.pipeline.unwrap import (

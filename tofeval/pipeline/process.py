@@ -152,8 +152,8 @@ def _check(
     temperature_c: float | None,
 ) -> tuple[np.ndarray, tuple[float, ...], NDArray[np.float64]]:
     # (plain Python where the input allows: a numpy call costs microseconds per frame)
-    if isinstance(frequencies_hz, (tuple, list)) and all(  # noqa: UP038 (tuples: faster)
-        isinstance(f, (int, float)) for f in frequencies_hz  # noqa: UP038
+    if isinstance(frequencies_hz, (tuple, list)) and all(
+        isinstance(f, (int, float)) for f in frequencies_hz
     ):
         freqs = tuple(float(f) for f in frequencies_hz)
     else:
