@@ -60,7 +60,9 @@ def test_flood_recovers_plane_range_exactly(emitter):
         assert out.valid.all()
         np.testing.assert_allclose(out.radial_m, t, atol=1e-6, rtol=0)
         np.testing.assert_allclose(out.xyz, t[..., None] * k.pixel_rays, atol=1e-6, rtol=0)
-        np.testing.assert_allclose(out.z_m, out.xyz[..., 2])
+        # the points are formed from the range when read: the same bits as t * ray
+        np.testing.assert_array_equal(out.xyz, out.radial_m[..., None] * k.pixel_rays)
+        np.testing.assert_array_equal(out.z_m, out.xyz[..., 2])
         assert np.max(np.abs(out.unwrap_residual_m)) < 1e-8
     assert len(np.asarray(out.to_open3d().points)) == 64 * 48
 
