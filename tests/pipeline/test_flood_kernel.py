@@ -95,3 +95,29 @@ def test_other_sample_dtypes_go_through_float64(dtype):
     out = process_flood(raw, intrinsics=k, frequencies_hz=(100e6,))
     np.testing.assert_array_equal(out.amplitude_dn, 0.5)
     np.testing.assert_array_equal(out.phase_rad, 0.0)
+
+
+@pytest.mark.parametrize("shape", [(3, 5), (4, 8), (7, 9)])  # 15, 32, 63 pixels: partial tiles
+def test_tiled_tables_hold_the_padded_rows_node_by_node(shape):
+    """Entry ``k`` of pixel ``p`` sits at ``((p // T) * (n + 4) + k) * T + p % T`` of the tiled
+    copy, bit for bit the pixel-major padded row; the last tile's missing pixels are NaN."""
+    from tofeval.pipeline.corrections import WobbleTable
+    from tofeval.pipeline.flood import _tiled_tables
+    from tofeval.pipeline.flood_kernel import TILE_PX
+
+    rng = np.random.default_rng(3)
+    n = 6
+    err = rng.normal(0.0, 0.01, (2, n, *shape)).astype(np.float32)
+    wob = WobbleTable((1e8, 8e7), err)
+    tiles = _tiled_tables(wob)
+    assert _tiled_tables(wob) is tiles  # built once per table
+    stride = n + 4
+    n_px = shape[0] * shape[1]
+    rows = wob._padded.reshape(2, n_px, stride)
+    p = np.arange(n_px)[:, None]
+    k = np.arange(stride)[None, :]
+    index = ((p // TILE_PX) * stride + k) * TILE_PX + p % TILE_PX
+    np.testing.assert_array_equal(tiles[:, index], rows)
+    n_tiles = -(-n_px // TILE_PX)
+    assert tiles.shape == (2, n_tiles * stride * TILE_PX)
+    assert np.isnan(tiles).sum() == 2 * (n_tiles * TILE_PX - n_px) * stride

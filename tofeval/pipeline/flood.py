@@ -3,10 +3,11 @@ for the order of the steps and the validity rules, shared with the spot mode).
 
 Speed (issue 8): one fused numba kernel (:mod:`tofeval.pipeline.flood_kernel`) does every step
 block by block: the raw samples are read once and every result written once, nothing else goes
-through memory except the wobble table. With a per-pixel :class:`WobbleTable` each
-pixel reads one or two cache lines of its own table per frequency (246 MB at 640 x 480 x 2: far
-beyond any cache); a :class:`GlobalWobbleTable` reads one small table (in L1) and one offset per
-pixel and frequency (its cells' cubic coefficients are computed once per table). The bistatic
+through memory except the wobble table. A per-pixel :class:`WobbleTable` (246 MB at
+640 x 480 x 2: far beyond any cache) is read from a copy in tiles of 16 pixels stored node by
+node (:func:`_tiled_tables`): pixels of similar phase share cache lines, about 24 bytes per
+pixel and frequency on a smooth scene; a :class:`GlobalWobbleTable` reads one small table (in
+L1) and one offset per pixel and frequency (its cells' cubic coefficients are computed once per table). The bistatic
 range reads ``r . e`` per pixel, computed once per camera and emitter. Outputs: the range in
 float64, the validity, and the amplitude, corrected phase and unwrap residual images in float32;
 the points ``xyz`` are formed from the range when asked for (:class:`FloodDepth`).
@@ -15,6 +16,7 @@ the points ``xyz`` are formed from the range when asked for (:class:`FloodDepth`
 from __future__ import annotations
 
 import functools
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -23,7 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tofeval.camera import Intrinsics
-from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable
+from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable, WobbleTable
 from tofeval.pipeline.options import PipelineConfig
 from tofeval.pipeline.phasor import SPEED_OF_LIGHT_M_PER_S, TWO_PI
 from tofeval.pipeline.process import _DEFAULT_CONFIG, _check
@@ -156,7 +158,43 @@ def _wobble_args(calibration: Calibration | None, n_freq: int) -> tuple:
     linear = wob.interpolation == "linear"
     if isinstance(wob, GlobalWobbleTable):
         return 2, _cell_coefficients(wob), 0, wob.n_nodes, linear, wob._offset_flat
-    return 1, wob._padded, wob.n_nodes + 4, wob.n_nodes, linear, _NO_F32
+    return 1, _tiled_tables(wob), wob.n_nodes + 4, wob.n_nodes, linear, _NO_F32
+
+
+#: the tiled copies of per-pixel tables, kept while their table lives
+_TILES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _tiled_tables(wob: WobbleTable) -> NDArray[np.float32]:
+    """``(F, n_tiles * (n + 4) * TILE_PX)``: the padded per-pixel tables of ``wob`` in tiles of
+    ``TILE_PX`` consecutive (raster) pixels, each tile node by node: entry ``k`` of pixel ``p``
+    is at ``((p // TILE_PX) * (n + 4) + k) * TILE_PX + p % TILE_PX`` (the last tile padded with
+    NaN). The same float32 nodes as the pixel-major ``wob._padded`` (bit for bit), laid out so
+    that pixels of similar phase read the same cache lines; built once per table (a transpose:
+    0.4 s and one more copy of the tables at 640 x 480 x 2) and kept as long as the table."""
+    tiles = _TILES.get(wob)
+    if tiles is None:
+        from tofeval.pipeline.flood_kernel import TILE_PX
+
+        n_freq = len(wob.frequencies_hz)
+        stride = wob.n_nodes + 4
+        rows = wob._padded.reshape(n_freq, -1, stride)  # (F, H * W, n + 4)
+        n_px = rows.shape[1]
+        full = n_px // TILE_PX
+        tiles = np.empty((n_freq, -(-n_px // TILE_PX), stride, TILE_PX), dtype=np.float32)
+        step = 4096  # tiles per chunk: no second full-size temporary
+        for k in range(n_freq):
+            for t in range(0, full, step):
+                stop = min(t + step, full)
+                part = rows[k, t * TILE_PX : stop * TILE_PX]
+                tiles[k, t:stop] = part.reshape(-1, TILE_PX, stride).transpose(0, 2, 1)
+            if full < tiles.shape[1]:  # the last, partial tile
+                tiles[k, full] = np.nan
+                tiles[k, full, :, : n_px - full * TILE_PX] = rows[k, full * TILE_PX :].T
+        tiles = tiles.reshape(n_freq, -1)
+        tiles.setflags(write=False)
+        _TILES[wob] = tiles
+    return tiles
 
 
 @functools.lru_cache(maxsize=8)

@@ -6,8 +6,9 @@ result is written once. A loop touches few arrays: LLVM vectorises it (AVX2 here
 run-time alias checks between them stay within a limit (the validity test and the stores in one
 loop took 4.7x the time of the split). The table reads (gathers: wobble nodes or coefficients,
 unwrapping distances) are scalar loops of their own, because numba cannot tell LLVM that the
-tables do not alias the outputs; per-pixel wobble tables (hundreds of MB) are prefetched a few
-pixels ahead.
+tables do not alias the outputs; per-pixel wobble tables (hundreds of MB) are read in tiles of
+``TILE_PX`` pixels stored node by node (neighbours share cache lines) and prefetched a few tiles
+ahead.
 
 Per pixel and frequency: ``I = S1 - S3``, ``Q = S2 - S4``, ``A = sqrt(I^2 + Q^2) / 2``,
 ``phi = atan2(Q, I)`` wrapped to ``[0, 2 pi)``, the wobble correction at the measured phase (the
@@ -63,8 +64,10 @@ TWO_PI = 2.0 * math.pi
 CHUNK_PX = 4096
 #: pixels per block of the serial loop: the block's temporaries stay in L1/L2
 BLOCK_PX = 2048
-#: how far ahead (pixels) the per-pixel wobble tables are prefetched (16-32 best, measured)
-PREFETCH_PX = 16
+#: pixels per tile of the per-pixel wobble tables (one cache line of float32 nodes)
+TILE_PX = 16
+#: how far ahead (pixels) the per-pixel wobble tables are prefetched (48-128 best, measured)
+PREFETCH_PX = 64
 
 
 # Every loop below is one short pass over the block with few arrays (1-D views), so that LLVM
@@ -134,21 +137,29 @@ def _cells(phase, m, n_nodes, cell, frac):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _gather(table, base, stride, cell, m, nodes):
-    """``nodes[:, j]``: the four padded-table entries of cell ``cell[j]`` of row ``base + j`` of
-    per-pixel tables ``table`` (1-D, ``stride`` entries per row) (a scalar loop: a gather).
+    """``nodes[:, j]``: the four padded-table entries of cell ``cell[j]`` of pixel ``base + j``
+    of per-pixel tables in tiles (``table``: 1-D, see
+    :func:`tofeval.pipeline.flood._tiled_tables`; ``stride`` nodes per pixel) (a scalar loop:
+    a gather).
 
-    The rows are far apart in a table of hundreds of MB: the row ``PREFETCH_PX`` pixels ahead
-    is prefetched (at its own cell), which halved the loop's time (4.1 -> 1.9 ms per frequency
-    at 640 x 480, tables of 100 nodes)."""
+    A tile holds ``TILE_PX`` consecutive pixels node by node, so node ``i`` of the tile's
+    pixels is one cache line: neighbours of similar phase share the lines of their cells (about
+    24 bytes per pixel on a smooth scene instead of the 64-76 of the pixel's own row). The lines
+    ``PREFETCH_PX`` pixels ahead (at that pixel's cell: its first and last node) are prefetched:
+    the table (hundreds of MB) is far beyond any cache."""
     last = m - 1
     for j in range(m):
-        ahead = min(j + PREFETCH_PX, last)
-        prefetch(table, (base + ahead) * stride + cell[ahead])
-        i = (base + j) * stride + cell[j]
+        a = min(j + PREFETCH_PX, last)
+        ahead = base + a
+        first = ((ahead // TILE_PX) * stride + cell[a]) * TILE_PX + ahead % TILE_PX
+        prefetch(table, first)
+        prefetch(table, first + 3 * TILE_PX)
+        p = base + j
+        i = ((p // TILE_PX) * stride + cell[j]) * TILE_PX + p % TILE_PX
         nodes[0, j] = table[i]
-        nodes[1, j] = table[i + 1]
-        nodes[2, j] = table[i + 2]
-        nodes[3, j] = table[i + 3]
+        nodes[1, j] = table[i + TILE_PX]
+        nodes[2, j] = table[i + 2 * TILE_PX]
+        nodes[3, j] = table[i + 3 * TILE_PX]
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -402,4 +413,4 @@ def _pool(n: int) -> ThreadPoolExecutor:
     return ThreadPoolExecutor(max_workers=n, thread_name_prefix="tofeval-flood")
 
 
-__all__ = ["BLOCK_PX", "CHUNK_PX", "flood_kernel"]
+__all__ = ["BLOCK_PX", "CHUNK_PX", "TILE_PX", "flood_kernel"]
