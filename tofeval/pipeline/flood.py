@@ -7,10 +7,11 @@ through memory except the wobble table. A per-pixel :class:`WobbleTable` (246 MB
 640 x 480 x 2: far beyond any cache) is read from a copy in tiles of 16 pixels stored node by
 node (:func:`_tiled_tables`): pixels of similar phase share cache lines, about 24 bytes per
 pixel and frequency on a smooth scene; a :class:`GlobalWobbleTable` reads one small table (in
-L1) and one offset per pixel and frequency (its cells' cubic coefficients are computed once per table). The bistatic
-range reads ``r . e`` per pixel, computed once per camera and emitter. Outputs: the range in
-float64, the validity, and the amplitude, corrected phase and unwrap residual images in float32;
-the points ``xyz`` are formed from the range when asked for (:class:`FloodDepth`).
+L1) and one offset per pixel and frequency (its cells' cubic coefficients are computed once per
+table). The bistatic range reads ``r . e`` per pixel, computed once per camera and emitter.
+Outputs: the range in float64, the validity, and the amplitude, corrected phase and unwrap
+residual images in float32; the points ``xyz`` are formed from the range when asked for
+(:class:`FloodDepth`).
 """
 
 from __future__ import annotations
