@@ -2,8 +2,10 @@
 
 Options: ``--only spot_pipeline,simulator`` runs a subset; ``--smoke`` runs the tiny
 configurations of the smoke test (oracle checks only; the timings mean nothing); ``--out PATH``
-(default ``benchmarks/results.json``, written atomically). Exit status 1 if an oracle check
-fails or a benchmark raises.
+(written atomically; default ``benchmarks/results.json`` for a full run of every benchmark,
+``benchmarks/results.partial.json`` with ``--only`` or ``--smoke``, so that a partial run never
+replaces the record of a full one unless asked). Exit status 1 if an oracle check fails or a
+benchmark raises.
 """
 
 from __future__ import annotations
@@ -67,14 +69,24 @@ def run(names, *, smoke: bool) -> list[Result]:
     return results
 
 
+def default_out(names, *, smoke: bool) -> Path:
+    """``benchmarks/results.json`` for a full run of every benchmark, else
+    ``benchmarks/results.partial.json`` (a partial run keeps the full run's record)."""
+    full = not smoke and set(names) == set(MODULES)
+    return Path(__file__).with_name("results.json" if full else "results.partial.json")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
     ap.add_argument("--only", default="", help="comma list of benchmarks (default: all)")
     ap.add_argument("--smoke", action="store_true", help="tiny configurations (checks only)")
-    ap.add_argument("--out", default=str(Path(__file__).with_name("results.json")),
-                    help="results file (JSON, written atomically)")
+    ap.add_argument("--out", default=None,
+                    help="results file (JSON, written atomically; default results.json for a "
+                         "full run, results.partial.json with --only or --smoke)")  # fmt: skip
     args = ap.parse_args(argv)
     names = [n.strip() for n in args.only.split(",") if n.strip()] or list(MODULES)
+    if args.out is None:
+        args.out = str(default_out(names, smoke=args.smoke))
     unknown = sorted(set(names) - set(MODULES))
     if unknown:
         ap.error(f"unknown benchmark(s) {unknown}; known: {', '.join(MODULES)}")

@@ -97,6 +97,37 @@ def stage_times(inp, kw_global, repeats: int) -> dict[str, float]:
     return out
 
 
+def table_traffic(inp) -> dict[str, float]:
+    """Bytes of per-pixel wobble table a frame reads (distinct 64-byte cache lines), in the
+    tiled layout the kernel reads (:func:`tofeval.pipeline.flood._tiled_tables`) and in the
+    pixel-major one (each pixel's own row), from the frame's measured phases (numpy)."""
+    from tofeval.pipeline.flood_kernel import TILE_PX
+
+    wob = inp.calibration.wobble
+    n, stride = wob.n_nodes, wob.n_nodes + 4
+    raw = inp.raw.astype(np.float64)
+    phase = np.mod(np.arctan2(raw[:, 1] - raw[:, 3], raw[:, 0] - raw[:, 2]), 2 * np.pi)
+    cell = np.floor(np.nan_to_num(phase).reshape(len(phase), -1) * (n / (2 * np.pi)))
+    cell = cell.astype(np.int64)  # (F, H * W)
+    n_px = cell.shape[1]
+    line = 64 // 4  # float32 entries per cache line
+    # tiled: a tile's node k of its pixels is one line; a pixel reads nodes cell .. cell + 3
+    tiles = cell[:, : n_px - n_px % TILE_PX].reshape(len(cell), -1, TILE_PX)
+    reads = tiles[..., None] + np.arange(4)  # (F, tiles, TILE_PX, 4) node indices
+    lines_tiled = sum(len(np.unique(r + stride * np.arange(len(r))[:, None, None]))
+                      for r in reads)  # fmt: skip
+    # pixel-major: entries p * stride + cell .. + 3 of the whole table
+    first = np.arange(n_px) * stride + cell
+    lines_pixel = int(np.sum(first // line != (first + 3) // line)) + cell.size
+    lines_tiled *= n_px / tiles.shape[1] / TILE_PX  # the partial tile, if any, pro rata
+    per_px = 64.0 / (n_px * len(cell))
+    return {"table_mb_per_frame_tiled": 64e-6 * lines_tiled,
+            "table_mb_per_frame_pixel_major": 64e-6 * lines_pixel,
+            "table_bytes_per_pixel_and_frequency_tiled": per_px * lines_tiled,
+            "table_bytes_per_pixel_and_frequency_pixel_major": per_px * lines_pixel,
+            "raw_mb_per_frame": 1e-6 * inp.raw.nbytes}
+
+
 def compile_seconds() -> float:
     """Seconds to compile (or load from numba's cache) the kernel for a new frame dtype in a
     fresh process with an empty cache directory (uint16 frames, 1 thread)."""
@@ -180,6 +211,7 @@ def run(*, smoke: bool = False) -> Result:
     res.metrics["reference_ms"] = t.ms("reference")
     res.metrics["speedup_vs_reference"] = t.ratios["reference"]
     res.metrics.update(stage_times(inp, kw_global, max(3, repeats // 2)))
+    res.metrics.update(table_traffic(inp))
     if not smoke:
         t0 = time.perf_counter()
         res.metrics["kernel_compile_s"] = compile_seconds()

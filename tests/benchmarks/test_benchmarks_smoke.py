@@ -84,3 +84,11 @@ def test_fused_readout_equals_effect_hooks_bit_for_bit(kind):
         two.readout_threads = 2
         assert np.array_equal(two.frame(cond, seed=seed).raw, fused)
         assert np.array_equal(Simulator(cfg).frame(cond, seed=seed).raw, fused)
+
+
+def test_only_a_full_run_replaces_the_committed_results_by_default():
+    from benchmarks.__main__ import MODULES, default_out
+
+    assert default_out(list(MODULES), smoke=False).name == "results.json"
+    assert default_out(list(MODULES), smoke=True).name == "results.partial.json"
+    assert default_out(["scaling"], smoke=False).name == "results.partial.json"
