@@ -39,7 +39,7 @@ def run(*, smoke: bool = False) -> Result:
                 inp = pipeline_input(w, h, kind)
                 kw = inp.kwargs()
                 t = interleaved({"copy": lambda inp=inp: np.copy(inp.raw),
-                                 "fast": lambda inp=inp, kw=kw: fn(inp.raw, **kw)},
+                                 "fast": lambda inp=inp, kw=kw, fn=fn: fn(inp.raw, **kw)},
                                 base="copy", repeats=repeats)
                 times.append(t.seconds["fast"])
                 copies.append(t.seconds["copy"])
