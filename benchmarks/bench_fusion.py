@@ -158,18 +158,22 @@ def run(*, smoke: bool = False) -> Result:
             "stage-constrained / Open3D baseline: max angle error",
             res.metrics["stage_max_angle_error_deg"]
             / max(res.metrics["open3d_max_angle_error_deg"], 1e-12), 1.0))
-    times = []
+    times, per_iteration = [], []
     for n in counts:
         d, r = (data, st) if n == n_main else (None, None)
         if r is None:
             d = PanSet(n, spots=spots)
             r = _register(F.StageConstrained(), d)
         times.append(r.cpu_time_s)
+        per_iteration.append(r.cpu_time_s / max(r.iterations, 1))
         res.metrics[f"stage_{n}_captures_cpu_s"] = r.cpu_time_s
+        res.metrics[f"stage_{n}_captures_iterations"] = float(r.iterations)
         res.metrics[f"stage_{n}_captures_wall_s"] = r.time_s
         res.metrics[f"stage_{n}_captures_max_angle_error_deg"] = float(
             np.abs(r.angles_deg - r.angles_deg[0] - d.true_rel_deg).max())
     res.metrics["captures_slope"] = loglog_slope(counts, times)
+    # the cost of one outer iteration (correspondences + solve), apart from how many it takes
+    res.metrics["captures_slope_per_iteration"] = loglog_slope(counts, per_iteration)
     res.notes.append(f"{n_main} captures of ~{int(np.mean([len(c) for c in data.clouds]))} spots; "
                      f"scaling over {', '.join(map(str, counts))} captures (CPU time); "
                      "one run each (a registration takes seconds)")

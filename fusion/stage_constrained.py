@@ -70,8 +70,11 @@ from .stage import (
 
 __all__ = ["StageConstrained", "capture_normals"]
 
-#: largest dense Jacobian (entries, 8 bytes each: 40 MB) before the sparse form is used
-_DENSE_JACOBIAN_MAX = 5_000_000
+#: largest dense Jacobian (entries, 8 bytes each) before the sparse form is used: the dense
+#: normal equations cost rows x parameters^2, the sparse ones rows x (entries per row)^2, and in
+#: the fusion benchmark's pans they took the same time at 1e6 entries (18 captures), the sparse
+#: ones 9 % less at 2e6 (27 captures) and 17 % less at 3.5e6 (36 captures; measured 2026-12-23)
+_DENSE_JACOBIAN_MAX = 1_000_000
 
 
 def capture_normals(
@@ -361,8 +364,8 @@ class _PairProblem:
         """Jacobian: per residual the axis parameters and the angles of its captures.
 
         Dense (``n_rows x n_par``) up to ``_DENSE_JACOBIAN_MAX`` entries (the normal equations
-        are then one product, several times faster than sparse products for tens of
-        parameters), sparse above it.
+        are then one product, as fast as the sparse products for up to about 20 parameters),
+        sparse above it (their cost grows with the entries per row, not with the parameters).
         """
         model = self.model
         a, p, _ = model.unpack(x)
