@@ -27,7 +27,9 @@ tests and the rounding of every operation must stay as written).
 Blocks: a loop over the spots doing every step for one spot is latency-bound (the phase, the
 table read, the unwrapping and the range depend on each other: 2.4x slower, measured at
 640 x 480); one short loop per step over a block pipelines, the arithmetic loops vectorise and
-the table reads of a block overlap.
+the table reads of a block overlap. The loops read and write 1-D views of the block's rows
+(``phase[k, lo:lo + m]`` once, then ``ph[j]``), not ``phase[k, lo + j]``: the same operations,
+and the kernel took 0.71x the time (136 -> 97 us at 640 x 480, idle machine).
 
 The kernels do not depend on the raw dtype (the gathered phasors are float64) and every table
 argument is passed read-only: each compiles once, about 6 s of CPU for both (measured in a
@@ -36,10 +38,11 @@ Rays are computed per spot without distortion (the formula of ``Intrinsics.rays_
 read.
 
 Speed at 640 x 480 (2405 spots, two frequencies, per-pixel wobble tables of 100 entries,
-temperature, emitter offset; load about 1): :func:`_spot_points` 0.22-0.25 ms, of it the
-wobble read (cells, node gather from the 246 MB tables, cubic) about a quarter, the rays,
-range and validity a fifth, the sub-pixel step a sixth; :func:`_spot_positions` and numpy's
-logs about 0.1 ms; the numpy path they replace took 1.2 ms in the same runs.
+temperature, emitter offset; minima of 300 calls on an idle machine, 2026-12-23):
+:func:`_spot_points` 96-99 us, of it the wobble read about 40 us (half of it the cache misses
+of the node gather from the 246 MB tables: 79 us when every spot reads one cached row), the
+sub-pixel step 3 us; :func:`_spot_positions` 33 us and numpy's logs 57 us (libm's, scalar,
+without AVX-512); the numpy path they replace took 1.0 ms.
 """
 
 from __future__ import annotations
@@ -137,22 +140,29 @@ def _spot_points(
                 u[lo + j] = u_in[lo + j]
                 v[lo + j] = v_in[lo + j]
         elif subpixel == SUBPIXEL_GAUSSIAN:
+            l0s, l1s, l2s, l3s, l4s = (logs[0, lo : lo + m], logs[1, lo : lo + m],
+                                       logs[2, lo : lo + m], logs[3, lo : lo + m],
+                                       logs[4, lo : lo + m])  # fmt: skip
+            v0s, v1s, v2s, v3s, v4s = (vals[0, lo : lo + m], vals[1, lo : lo + m],
+                                       vals[2, lo : lo + m], vals[3, lo : lo + m],
+                                       vals[4, lo : lo + m])  # fmt: skip
+            rb, cb = rows[lo : lo + m], cols[lo : lo + m]
+            ub, vb = u[lo : lo + m], v[lo : lo + m]
             for j in range(m):
-                s = lo + j
-                r = rows[s]
-                c = cols[s]
-                l0 = logs[0, s]
-                mid_ok = vals[0, s] > 0.0
-                curv = logs[1, s] - 2.0 * l0 + logs[3, s]
-                off = min(max(0.5 * (logs[1, s] - logs[3, s]) / curv, -1.0), 1.0)
-                good = (c >= 1) & (c <= w - 2) & mid_ok & (vals[1, s] > 0.0)
-                good &= (vals[3, s] > 0.0) & (curv < 0.0)
-                u[s] = c + (off if good else 0.0)
-                curv = logs[2, s] - 2.0 * l0 + logs[4, s]
-                off = min(max(0.5 * (logs[2, s] - logs[4, s]) / curv, -1.0), 1.0)
-                good = (r >= 1) & (r <= h - 2) & mid_ok & (vals[2, s] > 0.0)
-                good &= (vals[4, s] > 0.0) & (curv < 0.0)
-                v[s] = r + (off if good else 0.0)
+                r = rb[j]
+                c = cb[j]
+                l0 = l0s[j]
+                mid_ok = v0s[j] > 0.0
+                curv = l1s[j] - 2.0 * l0 + l3s[j]
+                off = min(max(0.5 * (l1s[j] - l3s[j]) / curv, -1.0), 1.0)
+                good = (c >= 1) & (c <= w - 2) & mid_ok & (v1s[j] > 0.0)
+                good &= (v3s[j] > 0.0) & (curv < 0.0)
+                ub[j] = c + (off if good else 0.0)
+                curv = l2s[j] - 2.0 * l0 + l4s[j]
+                off = min(max(0.5 * (l2s[j] - l4s[j]) / curv, -1.0), 1.0)
+                good = (r >= 1) & (r <= h - 2) & mid_ok & (v2s[j] > 0.0)
+                good &= (v4s[j] > 0.0) & (curv < 0.0)
+                vb[j] = r + (off if good else 0.0)
         else:
             for j in range(m):
                 u[lo + j] = cols[lo + j] + 0.0
@@ -167,155 +177,174 @@ def _spot_points(
         for j in range(m):
             ok[j] = True
         for k in range(n_freq):
+            # 1-D views of the block's row of every array (the loops vectorise on them)
+            ph = phase[k, lo : lo + m]
+            amp_k = amplitude[k, lo : lo + m]
+            lik, lqk, lak = li[k], lq[k], la[k]
+            tab = wob_table[k]
+            pix = pixels[lo : lo + m]
+            n0, n1_, n2_, n3 = nodes[0], nodes[1], nodes[2], nodes[3]
             # wrapped phase (process: _wrap_atan2(arctan2(q, i)))
             for j in range(m):
-                a = la[k, j]
-                amplitude[k, lo + j] = a
+                a = lak[j]
+                amp_k[j] = a
                 ok[j] &= a >= threshold
             for j in range(m):
-                p = atan2(lq[k, j], li[k, j])
+                p = atan2(lqk[j], lik[j])
                 p += TWO_PI if p < 0.0 else 0.0
-                phase[k, lo + j] = 0.0 if p >= TWO_PI else p
+                ph[j] = 0.0 if p >= TWO_PI else p
             # wobble at the measured phase: cells, node gather (a loop of loads only), read
             if wob_kind != 0:
                 scale = wob_nodes / TWO_PI
                 for j in range(m):
-                    p = phase[k, lo + j]
+                    p = ph[j]
                     x = (p if p == p else 0.0) * scale
                     c = np.floor(x)
                     pos[j] = x - c
                     cell[j] = int(c)
                 if wob_kind == 1:
                     for j in range(m):
-                        i = cell[j] + pixels[lo + j] * wob_stride
-                        nodes[0, j] = wob_table[k, i]
-                        nodes[1, j] = wob_table[k, i + 1]
-                        nodes[2, j] = wob_table[k, i + 2]
-                        nodes[3, j] = wob_table[k, i + 3]
+                        i = cell[j] + pix[j] * wob_stride
+                        n0[j] = tab[i]
+                        n1_[j] = tab[i + 1]
+                        n2_[j] = tab[i + 2]
+                        n3[j] = tab[i + 3]
                 else:
+                    off_k = wob_offset[k]
                     for j in range(m):
                         i = cell[j]
-                        nodes[0, j] = wob_table[k, i]
-                        nodes[1, j] = wob_table[k, i + 1]
-                        nodes[2, j] = wob_table[k, i + 2]
-                        nodes[3, j] = wob_table[k, i + 3]
-                        extra[j] = wob_offset[k, pixels[lo + j]]
+                        n0[j] = tab[i]
+                        n1_[j] = tab[i + 1]
+                        n2_[j] = tab[i + 2]
+                        n3[j] = tab[i + 3]
+                        extra[j] = off_k[pix[j]]
                 if wob_kind == 1 and wob_linear:  # WobbleTable._error_flat: float32
                     for j in range(m):
                         frac = np.float32(pos[j])
-                        n0 = nodes[1, j]
-                        err = (nodes[2, j] - n0) * frac + n0
-                        phase[k, lo + j] -= np.float64(err)
+                        q1 = n1_[j]
+                        err = (n2_[j] - q1) * frac + q1
+                        ph[j] -= np.float64(err)
                 elif wob_kind == 1:  # corrections._catmull_rom: float32
                     for j in range(m):
                         frac = np.float32(pos[j])
-                        p0 = nodes[0, j]
-                        p1 = nodes[1, j]
-                        p2 = nodes[2, j]
-                        p3 = nodes[3, j]
+                        p0 = n0[j]
+                        p1 = n1_[j]
+                        p2 = n2_[j]
+                        p3 = n3[j]
                         c1 = (p2 - p0) * np.float32(0.5)
                         c3 = (p3 - p0) * np.float32(0.5) + (p1 - p2) * np.float32(1.5)
                         c2 = p0 - p1 + c1 - c3
                         err = ((c3 * frac + c2) * frac + c1) * frac + p1
-                        phase[k, lo + j] -= np.float64(err)
+                        ph[j] -= np.float64(err)
                 elif wob_linear:  # GlobalWobbleTable._error_flat: float64
                     for j in range(m):
                         f = pos[j]
-                        q1 = np.float64(nodes[1, j])
-                        g = q1 + f * (np.float64(nodes[2, j]) - q1)
-                        phase[k, lo + j] -= g + np.float64(extra[j])
+                        q1 = np.float64(n1_[j])
+                        g = q1 + f * (np.float64(n2_[j]) - q1)
+                        ph[j] -= g + np.float64(extra[j])
                 else:
                     for j in range(m):
                         f = pos[j]
-                        q0 = np.float64(nodes[0, j])
-                        q1 = np.float64(nodes[1, j])
-                        q2 = np.float64(nodes[2, j])
-                        q3 = np.float64(nodes[3, j])
+                        q0 = np.float64(n0[j])
+                        q1 = np.float64(n1_[j])
+                        q2 = np.float64(n2_[j])
+                        q3 = np.float64(n3[j])
                         c3 = 3.0 * (q1 - q2) + q3 - q0
                         g = q1 + 0.5 * f * (q2 - q0 + f * (2.0 * q0 - 5.0 * q1 + 4.0 * q2 - q3
                                                            + f * c3))  # fmt: skip
-                        phase[k, lo + j] -= g + np.float64(extra[j])
+                        ph[j] -= g + np.float64(extra[j])
             # temperature, then the wrap (process._correct_phases)
             if temp_kind == 1:
+                drift = temp_off[k]
                 for j in range(m):
-                    phase[k, lo + j] -= temp_off[k]
+                    ph[j] -= drift
             elif temp_kind == 2:
                 for j in range(m):
-                    extra[j] = temp_k[pixels[lo + j]]
+                    extra[j] = temp_k[pix[j]]
                 for j in range(m):
-                    phase[k, lo + j] -= four_pi_f[k] * (extra[j] * temp_dt) / SPEED_OF_LIGHT
+                    ph[j] -= four_pi_f[k] * (extra[j] * temp_dt) / SPEED_OF_LIGHT
             if correct:
                 for j in range(m):
-                    phase[k, lo + j] = wrap(phase[k, lo + j])
-        # distance (half path) and unwrap residual (process._distances)
+                    ph[j] = wrap(ph[j])
+        # distance (half path) and unwrap residual (process._distances), on 1-D views
+        ph0 = phase[0, lo : lo + m]
+        ph1 = phase[n_freq - 1, lo : lo + m]
+        res = residual[lo : lo + m]
         if n_freq == 1:
             for j in range(m):
-                dist[j] = phase[0, lo + j] * one_freq_scale
-                residual[lo + j] = math.nan
+                dist[j] = ph0[j] * one_freq_scale
+                res[j] = math.nan
         else:
             for j in range(m):
-                x = phase[1, lo + j] * n1
-                x -= phase[0, lo + j] * n2
+                x = ph1[j] * n1
+                x -= ph0[j] * n2
                 x /= math.pi
                 x = min(max(np.ceil(x) - c_min, 0.0), n_cells - 1.0)
                 cell[j] = int(x) if x == x else 0
+            o1, o2 = offsets[0], offsets[1]
             for j in range(m):
-                pos[j] = offsets[0, cell[j]]
-                extra[j] = offsets[1, cell[j]]
+                pos[j] = o1[cell[j]]
+                extra[j] = o2[cell[j]]
+            la0, la1 = la[0], la[1]
             for j in range(m):
-                s = lo + j
-                d1 = phase[0, s] * r1_2pi + pos[j]
-                d2 = phase[1, s] * r2_2pi + extra[j]
-                residual[s] = d1 - d2
+                d1 = ph0[j] * r1_2pi + pos[j]
+                d2 = ph1[j] * r2_2pi + extra[j]
+                res[j] = d1 - d2
                 if combine == 0:
                     d = d1
                 elif combine == 1:
                     d = d2
                 else:
-                    a1 = la[0, j]
-                    a2 = la[1, j]
+                    a1 = la0[j]
+                    a2 = la1[j]
                     w1 = (a1 * a1) * f1sq
                     w2 = (a2 * a2) * f2sq
                     d = (w1 * d1 + w2 * d2) / (w1 + w2)
                 dist[j] = d
         # ray through (u, v) (process._rays), range along it (process._bistatic_range_inplace),
         # validity (process._validity; invalid points keep their values), xyz: one loop each
+        r0, r1, r2 = ray[0], ray[1], ray[2]
         if rays_kind == 0:
+            ub = u[lo : lo + m]
+            vb = v[lo : lo + m]
             for j in range(m):
-                x = (u[lo + j] - cx) / fx
-                y = (v[lo + j] - cy) / fy
+                x = (ub[j] - cx) / fx
+                y = (vb[j] - cy) / fy
                 q = x * x
                 q += y * y
                 q += 1.0
                 inv = 1.0 / math.sqrt(q)
-                ray[0, j] = x * inv
-                ray[1, j] = y * inv
-                ray[2, j] = inv
+                r0[j] = x * inv
+                r1[j] = y * inv
+                r2[j] = inv
         else:
             for j in range(m):
-                ray[0, j] = rays[lo + j, 0]
-                ray[1, j] = rays[lo + j, 1]
-                ray[2, j] = rays[lo + j, 2]
+                r0[j] = rays[lo + j, 0]
+                r1[j] = rays[lo + j, 1]
+                r2[j] = rays[lo + j, 2]
         if has_e:
             for j in range(m):
-                rde = ray[0, j] * e0
-                rde += ray[1, j] * e1
-                rde += ray[2, j] * e2
+                rde = r0[j] * e0
+                rde += r1[j] * e1
+                rde += r2[j] * e2
                 path = dist[j] * 2.0
                 dist[j] = (path * path - ee) / ((path - rde) * 2.0)
+        valid_b = valid[lo : lo + m]
+        radial_b = radial[lo : lo + m]
         for j in range(m):
             t = dist[j]
             good = ok[j] & (t > 0.0) & (t < math.inf)
             if check_residual:
-                good &= not (abs(residual[lo + j]) > max_residual)
+                good &= not (abs(res[j]) > max_residual)
             if check_saturation:
                 good &= lsat[j] == 0.0
-            valid[lo + j] = good
-            radial[lo + j] = t
+            valid_b[j] = good
+            radial_b[j] = t
+        xyz_b = xyz[lo : lo + m]
         for j in range(m):
             t = dist[j]
-            xyz[lo + j, 0] = t * ray[0, j]
-            xyz[lo + j, 1] = t * ray[1, j]
-            xyz[lo + j, 2] = t * ray[2, j]
+            xyz_b[j, 0] = t * r0[j]
+            xyz_b[j, 1] = t * r1[j]
+            xyz_b[j, 2] = t * r2[j]
 
 __all__ = ["BLOCK_SPOTS", "SUBPIXEL_GAUSSIAN", "SUBPIXEL_GIVEN", "SUBPIXEL_NONE"]
