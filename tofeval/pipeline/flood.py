@@ -5,7 +5,7 @@ Speed (issue 8): one fused numba kernel (:mod:`tofeval.pipeline.flood_kernel`) d
 block by block: the raw samples are read once and every result written once, nothing else goes
 through memory except the wobble table. A per-pixel :class:`WobbleTable` (246 MB at
 640 x 480 x 2: far beyond any cache) is read from a copy in tiles of 16 pixels stored node by
-node (:func:`_tiled_tables`): pixels of similar phase share cache lines, about 24 bytes per
+node (:func:`_tiled_tables`): pixels of similar phase share cache lines, about 25 bytes per
 pixel and frequency on a smooth scene; a :class:`GlobalWobbleTable` reads one small table (in
 L1) and one offset per pixel and frequency (its cells' cubic coefficients are computed once per
 table). The bistatic range reads ``r . e`` per pixel, computed once per camera and emitter.

@@ -144,7 +144,7 @@ def _gather(table, base, stride, cell, m, nodes):
 
     A tile holds ``TILE_PX`` consecutive pixels node by node, so node ``i`` of the tile's
     pixels is one cache line: neighbours of similar phase share the lines of their cells (about
-    24 bytes per pixel on a smooth scene instead of the 64-76 of the pixel's own row). The lines
+    25 bytes per pixel on a smooth scene instead of the 64-76 of the pixel's own row). The lines
     ``PREFETCH_PX`` pixels ahead (at that pixel's cell: its first and last node) are prefetched:
     the table (hundreds of MB) is far beyond any cache."""
     last = m - 1
