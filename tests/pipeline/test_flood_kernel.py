@@ -121,3 +121,29 @@ def test_tiled_tables_hold_the_padded_rows_node_by_node(shape):
     n_tiles = -(-n_px // TILE_PX)
     assert tiles.shape == (2, n_tiles * stride * TILE_PX)
     assert np.isnan(tiles).sum() == 2 * (n_tiles * TILE_PX - n_px) * stride
+
+
+@pytest.mark.parametrize("n_nodes", [80, 96])
+def test_a_phase_just_below_two_pi_reads_the_global_table_periodically(n_nodes):
+    """A measured phase one ulp below 2 pi lands in grid cell ``n_nodes`` for some table sizes
+    (``floor(p * n / 2 pi) == n``, e.g. 80 nodes, not 96): the compact table's kernel must read
+    it as the periodic table does (node 0 onwards), never past the end of its coefficients."""
+    from tofeval.camera import Intrinsics
+    from tofeval.pipeline import process_flood
+    from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable
+
+    p = np.nextafter(2 * np.pi, 0)
+    scale = n_nodes / (2 * np.pi)
+    assert (np.floor(p * scale) == n_nodes) == (n_nodes == 80)
+    rng = np.random.default_rng(5)
+    table = rng.normal(0.0, 0.02, (1, n_nodes))
+    wob = GlobalWobbleTable((100e6,), table, np.zeros((1, 1, 2)))
+    k = Intrinsics(2, 1, 5.0, 5.0, 0.5, 0.0, (0.0,) * 5)
+    raw = np.zeros((1, 4, 1, 2))
+    raw[0, 0] = 1.0  # I = 1
+    raw[0, 3, 0, 0] = 8e-16  # Q = -8e-16: atan2 + 2 pi rounds to one ulp below 2 pi
+    raw[0, 3, 0, 1] = 0.0  # Q = 0: phase 0, the same node
+    out = process_flood(raw, intrinsics=k, frequencies_hz=(100e6,),
+                        calibration=Calibration(wobble=wob))  # fmt: skip
+    ref = wob.correct(np.array([[p, 0.0]]), 0)
+    np.testing.assert_allclose(out.phase_rad[0], ref.astype(np.float32), rtol=0, atol=1e-6)

@@ -200,14 +200,15 @@ def _tiled_tables(wob: WobbleTable) -> NDArray[np.float32]:
 
 @functools.lru_cache(maxsize=8)
 def _cell_coefficients(wob: GlobalWobbleTable) -> NDArray[np.float64]:
-    """``(F, 4 * n_nodes)``: per cell of a global table, the coefficients ``c0..c3`` of its
-    piece ``e = c0 + f (c1 + f (c2 + f c3))`` (``f`` the fraction of the cell), in float64 from
-    the float32 nodes ``p0..p3`` around it: Catmull-Rom ``c0 = p1``, ``c1 = (p2 - p0) / 2``,
+    """``(F, 4 * (n_nodes + 1))``: per cell of a global table, the coefficients ``c0..c3`` of
+    its piece ``e = c0 + f (c1 + f (c2 + f c3))`` (``f`` the fraction of the cell), in float64
+    from the float32 nodes ``p0..p3`` around it: Catmull-Rom ``c0 = p1``, ``c1 = (p2 - p0) / 2``,
     ``c2 = (2 p0 - 5 p1 + 4 p2 - p3) / 2``, ``c3 = (3 (p1 - p2) + p3 - p0) / 2``; linear
     ``c0 = p1``, ``c1 = p2 - p1``. The same function as :meth:`GlobalWobbleTable.error_at`
-    (to float64 rounding)."""
-    n = wob.n_nodes
-    nodes = wob._padded.astype(np.float64)
+    (to float64 rounding). Cell ``n_nodes`` repeats cell 0 (the padded nodes are periodic): a
+    phase one ulp below 2 pi lands there for some ``n_nodes`` (``floor(p n / 2 pi) == n``)."""
+    n = wob.n_nodes + 1
+    nodes = wob._padded.astype(np.float64)  # n_nodes + 4 padded nodes per table
     p0, p1, p2, p3 = (nodes[:, j : j + n] for j in range(4))
     if wob.interpolation == "linear":
         zero = np.zeros_like(p1)
