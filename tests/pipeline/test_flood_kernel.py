@@ -147,3 +147,23 @@ def test_a_phase_just_below_two_pi_reads_the_global_table_periodically(n_nodes):
                         calibration=Calibration(wobble=wob))  # fmt: skip
     ref = wob.correct(np.array([[p, 0.0]]), 0)
     np.testing.assert_allclose(out.phase_rad[0], ref.astype(np.float32), rtol=0, atol=1e-6)
+
+
+def test_vector_copies_move_two_or_four_values_and_convert_between_float_types():
+    from numba import njit
+
+    from tofeval.pipeline.kernel_math import copy2, copy4
+
+    @njit
+    def run(src, dst):
+        copy4(src, 3, dst, 1)
+        copy2(src, 0, dst, 6)
+
+    src = np.arange(10, dtype=np.float64) + 0.1
+    for dst_dtype in (np.float64, np.float32):
+        dst = np.full(9, -1.0, dtype=dst_dtype)
+        run(src, dst)
+        want = np.full(9, -1.0)
+        want[1:5] = src[3:7]
+        want[6:8] = src[0:2]
+        np.testing.assert_array_equal(dst, want.astype(dst_dtype))

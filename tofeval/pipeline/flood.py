@@ -148,7 +148,7 @@ def process_flood(
 _KERNEL_DTYPES = (np.dtype(np.uint16), np.dtype(np.float32), np.dtype(np.float64))
 _NO_F32 = np.zeros((1, 1), dtype=np.float32)
 _NO_F64 = np.zeros(1)
-_NO_OFFSETS = np.zeros((2, 1))
+_NO_OFFSETS = np.zeros(2)
 
 
 def _wobble_args(calibration: Calibration | None, n_freq: int) -> tuple:
@@ -247,7 +247,8 @@ def _unwrap_args(freqs, config: PipelineConfig) -> tuple:
     r1 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f1)
     r2 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f2)
     c_min = _pair_table(n1, n2)[0]
-    offsets = np.stack(_pair_distance_table(n1, n2, r1, r2))
+    # per cell its two distances side by side (the kernel copies both at once)
+    offsets = np.ascontiguousarray(np.stack(_pair_distance_table(n1, n2, r1, r2)).T).ravel()
     if config.unwrap_combine == "high":
         combine = 0 if f1 >= f2 else 1
     else:

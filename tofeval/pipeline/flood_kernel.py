@@ -56,7 +56,7 @@ import numpy as np
 from numba import njit
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.pipeline.kernel_math import atan2, prefetch, wrap
+from tofeval.pipeline.kernel_math import atan2, copy2, copy4, prefetch, wrap
 
 TWO_PI = 2.0 * math.pi
 
@@ -185,34 +185,38 @@ def _wobble(phase, nodes0, nodes1, nodes2, nodes3, frac, offset, m, linear):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _gather_coefficients(coefs, cell, m, c):
-    """``c[:, j]``: the four polynomial coefficients of cell ``cell[j]`` of a global table
-    (``coefs``: 1-D, four per cell) (a scalar loop: a gather)."""
+def _cell_coefficients(phase, m, n_nodes, coefs, frac, coef):
+    """:func:`_cells` of the block's phases for a global table (the fraction into ``frac``),
+    and the four polynomial coefficients of each pixel's cell into ``coef[4 j : 4 j + 4]``
+    (``coefs``: 1-D, four per cell; one 32-byte copy per pixel instead of four scalar loads and
+    stores: a scalar loop all the same, a gather)."""
+    scale = n_nodes / TWO_PI
     for j in range(m):
-        i = 4 * cell[j]
-        c[0, j] = coefs[i]
-        c[1, j] = coefs[i + 1]
-        c[2, j] = coefs[i + 2]
-        c[3, j] = coefs[i + 3]
+        p = phase[j]
+        p = p if p == p else 0.0
+        pos = p * scale
+        c = np.floor(pos)
+        frac[j] = pos - c
+        copy4(coefs, 4 * int(c), coef, 4 * j)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _wobble_global(phase, c0, c1, c2, c3, frac, offset, m, drift, last):
+def _wobble_global(phase, coef, frac, offset, m, drift, last):
     """In place on the block's phases: ``phi - (offset + e(phi))``, ``e`` the cell's cubic
-    ``c0 + f (c1 + f (c2 + f c3))`` (the Catmull-Rom or linear piece of a global table); with
-    ``last``, then :func:`_temperature`'s step in the same pass: ``- drift`` (the temperature's
-    phase offset, 0: none) and the wrap."""
+    ``c0 + f (c1 + f (c2 + f c3))`` (``coef[4 j : 4 j + 4]``: the Catmull-Rom or linear piece
+    of a global table); with ``last``, then :func:`_temperature`'s step in the same pass:
+    ``- drift`` (the temperature's phase offset, 0: none) and the wrap."""
     if last:
         for j in range(m):
             f = frac[j]
-            e = c0[j] + f * (c1[j] + f * (c2[j] + f * c3[j]))
+            e = coef[4 * j] + f * (coef[4 * j + 1] + f * (coef[4 * j + 2] + f * coef[4 * j + 3]))
             p = phase[j] - (np.float64(offset[j]) + e)
             p -= drift
             phase[j] = wrap(p)
     else:
         for j in range(m):
             f = frac[j]
-            e = c0[j] + f * (c1[j] + f * (c2[j] + f * c3[j]))
+            e = coef[4 * j] + f * (coef[4 * j + 1] + f * (coef[4 * j + 2] + f * coef[4 * j + 3]))
             phase[j] -= np.float64(offset[j]) + e
 
 
@@ -244,18 +248,18 @@ def _unwrap_cells(p1, p2, m, n1, n2, c_min, n_cells, cell):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _unwrap_offsets(offsets, cell, m, pair):
-    """``pair[:, j] = offsets[:, cell[j]]``: the distances ``r_i n_i`` of the chosen pair."""
+    """``pair[2 j : 2 j + 2]``: the distances ``r_1 n_1, r_2 n_2`` of the chosen pair
+    (``offsets``: 1-D, two per cell; one 16-byte copy per pixel)."""
     for j in range(m):
-        pair[0, j] = offsets[0, cell[j]]
-        pair[1, j] = offsets[1, cell[j]]
+        copy2(offsets, 2 * cell[j], pair, 2 * j)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _unwrap(p1, p2, o1, o2, m, r1_2pi, r2_2pi, d1_out, residual_out):
+def _unwrap(p1, p2, pair, m, r1_2pi, r2_2pi, d1_out, residual_out):
     """``d1`` (into ``d1_out``) and the residual ``d1 - d2`` of the block (``_unwrap_wrapped``)."""
     for j in range(m):
-        d1 = p1[j] * r1_2pi + o1[j]
-        d2 = p2[j] * r2_2pi + o2[j]
+        d1 = p1[j] * r1_2pi + pair[2 * j]
+        d2 = p2[j] * r2_2pi + pair[2 * j + 1]
         d1_out[j] = d1
         residual_out[j] = d1 - d2
 
@@ -332,8 +336,8 @@ def _flood_range(
     cell = np.zeros(block_px, dtype=np.int64)
     frac = np.zeros(block_px)
     nodes = np.zeros((4, block_px), dtype=np.float32)
-    coef = np.zeros((4, block_px))
-    pair = np.zeros((2, block_px))
+    coef = np.zeros(4 * block_px)  # per pixel its cell's four coefficients (global table)
+    pair = np.zeros(2 * block_px)  # per pixel its pair's two unwrapping distances
     d = np.zeros(block_px)
     res = np.full(block_px, np.nan)
     zeros = np.zeros(block_px, dtype=np.float32)
@@ -353,17 +357,15 @@ def _flood_range(
             if check_saturation:
                 _saturation(s0, s1, s2, s3, m, full_scale, sat)
             temp_now = wob_kind == 1 or temp_kind != 0  # the drift, then the wrap
-            if wob_kind != 0:
+            if wob_kind == 1:
                 _cells(ph, m, wob_nodes, cell, frac)
-                if wob_kind == 1:
-                    _gather(wob_table[k], lo, wob_stride, cell, m, nodes)
-                    _wobble(ph, nodes[0], nodes[1], nodes[2], nodes[3], frac, zeros, m,
-                            wob_linear)  # fmt: skip
-                else:  # a constant drift and the wrap in the same pass
-                    _gather_coefficients(wob_table[k], cell, m, coef)
-                    _wobble_global(ph, coef[0], coef[1], coef[2], coef[3], frac,
-                                   wob_offset[k, lo:hi], m, temp_off[k], temp_kind != 2)
-                    temp_now = temp_kind == 2
+                _gather(wob_table[k], lo, wob_stride, cell, m, nodes)
+                _wobble(ph, nodes[0], nodes[1], nodes[2], nodes[3], frac, zeros, m, wob_linear)
+            elif wob_kind == 2:  # a constant drift and the wrap in the same pass
+                _cell_coefficients(ph, m, wob_nodes, wob_table[k], frac, coef)
+                _wobble_global(ph, coef, frac, wob_offset[k, lo:hi], m, temp_off[k],
+                               temp_kind != 2)  # fmt: skip
+                temp_now = temp_kind == 2
             if temp_now:
                 _temperature(ph, m, temp_kind, temp_off[k],
                              temp_k[lo:hi] if temp_kind == 2 else temp_k, temp_dt,
@@ -373,9 +375,9 @@ def _flood_range(
             for j in range(m):
                 d[j] = phase[0, j] * one_freq_scale
         else:
-            _unwrap_cells(phase[0], phase[1], m, n1, n2, c_min, offsets.shape[1], cell)
+            _unwrap_cells(phase[0], phase[1], m, n1, n2, c_min, offsets.shape[0] // 2, cell)
             _unwrap_offsets(offsets, cell, m, pair)
-            _unwrap(phase[0], phase[1], pair[0], pair[1], m, r1_2pi, r2_2pi, d, res)
+            _unwrap(phase[0], phase[1], pair, m, r1_2pi, r2_2pi, d, res)
             _combine(d, res, power[0], power[1], m, combine, f1sq, f2sq)
         if has_e:
             _bistatic(d, ray_dot_e[lo:hi], m, ee)

@@ -1,5 +1,5 @@
 """Scalar building blocks of the numba kernels (flood, spots): fused multiply-add, prefetch,
-a vectorisable float64 ``atan2`` and the phase wrap.
+short vector copies, a vectorisable float64 ``atan2`` and the phase wrap.
 
 ``atan2`` has no library call, so that a loop calling it vectorises: octant reduction to
 ``t in [0, tan(pi/8)]`` with one division, and ``atan t = t + t^3 P(t^2)``, ``P`` a degree-10
@@ -79,6 +79,49 @@ def prefetch(typingctx, array, index):
     return sig, codegen
 
 
+def _vector_copy(width: int):
+    """An intrinsic ``copy(src, i, dst, j)``: ``dst[j : j + width] = src[i : i + width]`` for
+    1-D float32 or float64 arrays, as one unaligned vector load and store (converted in between
+    when the dtypes differ; no bounds check: the caller's indices must be in range)."""
+
+    @intrinsic
+    def copy(typingctx, src, i, dst, j):
+        ok = all(isinstance(a, types.Array) and a.ndim == 1
+                 and a.dtype in (types.float32, types.float64) for a in (src, dst))  # fmt: skip
+        if not ok:
+            return None
+        sig = types.void(src, types.intp, dst, types.intp)
+
+        def codegen(context, builder, signature, args):
+            ptrs = []
+            for ty, ary, index in ((signature.args[0], args[0], args[1]),
+                                   (signature.args[2], args[2], args[3])):  # fmt: skip
+                a = context.make_array(ty)(context, builder, ary)
+                ptrs.append(cgutils.get_item_pointer(context, builder, ty, a, [index],
+                                                     wraparound=False, boundscheck=False))
+            src_ty = context.get_value_type(signature.args[0].dtype)
+            dst_ty = context.get_value_type(signature.args[2].dtype)
+            src_vec = ir.VectorType(src_ty, width)
+            dst_vec = ir.VectorType(dst_ty, width)
+            value = builder.load(builder.bitcast(ptrs[0], src_vec.as_pointer()), align=1)
+            if src_ty != dst_ty:
+                wider = isinstance(dst_ty, ir.DoubleType)
+                value = (builder.fpext if wider else builder.fptrunc)(value, dst_vec)
+            builder.store(value, builder.bitcast(ptrs[1], dst_vec.as_pointer()), align=1)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    return copy
+
+
+#: ``copy2(src, i, dst, j)`` / ``copy4``: two / four floats from ``src[i:]`` to ``dst[j:]`` in
+#: one vector load and store (a table row into a block's array of structures: a gather of
+#: 2 / 4 scalar loads and stores each becomes one of each)
+copy2 = _vector_copy(2)
+copy4 = _vector_copy(4)
+
+
 @njit(cache=True, error_model="numpy")
 def atan2(y: float, x: float) -> float:
     """``atan2(y, x)`` in ``[-pi, pi]`` without a library call (vectorisable); NaN in, NaN out.
@@ -155,4 +198,4 @@ def _atan2_array(y, x, out):
         out[j] = atan2(y[j], x[j])
 
 
-__all__ = ["atan2", "atan2_array", "fma", "prefetch", "wrap"]
+__all__ = ["atan2", "atan2_array", "copy2", "copy4", "fma", "prefetch", "wrap"]

@@ -308,10 +308,11 @@ def process_spots(
     threads : int, optional
         Threads of the spot-finding kernel (bands of rows run from a small thread pool); the
         default 1 runs in the calling thread, and the per-spot steps always do (about 0.2 ms
-        at 640 x 480: positions, numpy's logs, the per-spot kernel). More pays on an idle machine only: at 640 x 480 two bands took 0.73x
-        the time of one at best, but their median was several times one band's on a machine
-        loaded to 5 runnable processes per 2 cores (a band waits for a descheduled thread),
-        and a runner's worker processes already fill the cores. Results do not depend on it.
+        at 640 x 480: positions, numpy's logs, the per-spot kernel). More pays on an idle
+        machine only: at 640 x 480 two bands took 0.73x the time of one at best, but their
+        median was several times one band's on a machine loaded to 5 runnable processes per 2
+        cores (a band waits for a descheduled thread), and a runner's worker processes already
+        fill the cores. Results do not depend on it.
 
     Returns
     -------
