@@ -167,3 +167,27 @@ def test_vector_copies_move_two_or_four_values_and_convert_between_float_types()
         want[1:5] = src[3:7]
         want[6:8] = src[0:2]
         np.testing.assert_array_equal(dst, want.astype(dst_dtype))
+
+
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32, np.float64])
+@pytest.mark.parametrize("level", [4095.0, 4094.5, 4095.0000001, 1e39, -3.0])
+def test_saturation_is_numpys_comparison_of_the_samples_with_the_level(dtype, level):
+    """The kernel compares in float32 for float32 and 16-bit samples (``ceil(level)`` for
+    integers): the same decisions as numpy's ``raw >= level``, fractional levels, a level
+    beyond float32 and a negative one included."""
+    from tofeval.camera import Intrinsics
+    from tofeval.pipeline import process_flood
+
+    rng = np.random.default_rng(11)
+    h, w = 6, 7
+    k = Intrinsics(w, h, 5.0, 5.0, 3.0, 2.5, (0.0,) * 5)
+    raw = rng.integers(1000, 3000, (2, 4, h, w)).astype(dtype)
+    raw[0, 1, 1, :3] = 4095
+    raw[1, 3, 2, 2] = 4094
+    raw[0, 0, 4, 5] = 4096 if dtype != np.float32 else np.float32(4095.0001)
+    out = process_flood(raw, intrinsics=k, frequencies_hz=(100e6, 80e6), full_scale_dn=level)
+    with np.errstate(over="ignore"):
+        saturated = (raw >= level).any(axis=(0, 1))
+    assert not (out.valid & saturated).any()
+    unsaturated = process_flood(raw, intrinsics=k, frequencies_hz=(100e6, 80e6))
+    np.testing.assert_array_equal(out.valid, unsaturated.valid & ~saturated)

@@ -277,16 +277,20 @@ def _ray_dot_emitter(intrinsics: Intrinsics, e: tuple[float, float, float]) -> N
     return out
 
 
-def _full_scale(full_scale_dn: float | None, config: PipelineConfig, dtype: np.dtype) -> float:
-    """The saturation level as the kernel compares it (NaN: no test). Float samples compare
-    with the level rounded to their dtype, as numpy does with a Python float."""
-    if full_scale_dn is None or not config.reject_saturated:
-        return np.nan
-    if dtype.kind == "f":
-        return float(dtype.type(full_scale_dn))
-    return float(full_scale_dn)
-
-
+def _full_scale(full_scale_dn: float | None, config: PipelineConfig, dtype: np.dtype):
+    """The saturation level as the kernel compares it with the samples (NaN: no test), in the
+    type of that comparison: float32 samples with the level rounded to float32 (as numpy
+    compares them with a Python float); 16-bit integers with ``ceil(level)`` in float32 (an
+    integer sample is ``>= level`` exactly when it is ``>= ceil(level)``, and both are exact in
+    float32 up to 2^24, far above 65535); float64 samples in float64."""
+    on = full_scale_dn is not None and config.reject_saturated
+    level = float(full_scale_dn) if on else np.nan
+    if dtype == np.float64:
+        return level
+    if dtype.kind in "iu":
+        level = np.ceil(level)
+    with np.errstate(over="ignore"):  # a level beyond float32: inf, as numpy compares it
+        return np.float32(level)
 
 
 __all__ = ["FloodDepth", "process_flood"]

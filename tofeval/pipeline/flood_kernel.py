@@ -21,7 +21,10 @@ Everything is computed in float64, in the order of the numpy operations of
 
 - ``atan2`` is :func:`tofeval.pipeline.kernel_math.atan2`: a vectorisable float64 form (a
   polynomial, no library call) within 1e-15 rad of ``numpy.arctan2``, i.e. < 3e-16 m of
-  distance at 100 MHz.
+  distance at 100 MHz (for float32 and 16-bit samples its ``atan2_moderate``, the same values
+  without the halving of arguments above 2^1022).
+- the saturation test compares in float32 for float32 and 16-bit samples (exact: see
+  :func:`tofeval.pipeline.flood._full_scale`).
 - a per-pixel table's cubic is evaluated in float64 from the float32 nodes (the numpy path
   evaluates it in float32): closer to the float64 formula of :meth:`WobbleTable.error_at`; a
   global table's cells are read as float64 polynomial coefficients computed once per table
@@ -56,7 +59,7 @@ import numpy as np
 from numba import njit
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.pipeline.kernel_math import atan2, copy2, copy4, prefetch, wrap
+from tofeval.pipeline.kernel_math import atan2, atan2_moderate, copy2, copy4, prefetch, wrap
 
 TWO_PI = 2.0 * math.pi
 
@@ -90,6 +93,21 @@ def _demodulate(s0, s1, s2, s3, m, power, phase):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
+def _demodulate_moderate(s0, s1, s2, s3, m, power, phase):
+    """:func:`_demodulate` of float32 or 16-bit samples (``I``, ``Q`` far below ``2^1022``:
+    :func:`~tofeval.pipeline.kernel_math.atan2_moderate`, the same values)."""
+    for j in range(m):
+        i = np.float64(s0[j]) - np.float64(s2[j])
+        q = np.float64(s1[j]) - np.float64(s3[j])
+        a = i * i
+        a += q * q
+        power[j] = a
+        p = atan2_moderate(q, i)
+        p += TWO_PI if p < 0.0 else 0.0
+        phase[j] = 0.0 if p >= TWO_PI else p
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
 def _amplitude(power, m, out):
     """``A = sqrt(I^2 + Q^2) / 2`` in float32 (8 lanes per instruction, not 4)."""
     for j in range(m):
@@ -98,12 +116,14 @@ def _amplitude(power, m, out):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _saturation(s0, s1, s2, s3, m, full_scale, sat):
-    """``sat[j] |= any of the pixel's four samples >= full_scale`` (NaN: not saturated)."""
+    """``sat[j] |= any of the pixel's four samples >= full_scale`` (NaN: not saturated), in the
+    type of ``full_scale`` (float32 for float32 and 16-bit samples: 8 lanes, see
+    :func:`tofeval.pipeline.flood._full_scale`)."""
     for j in range(m):
-        hit = np.float64(s0[j]) >= full_scale
-        hit |= np.float64(s1[j]) >= full_scale
-        hit |= np.float64(s2[j]) >= full_scale
-        hit |= np.float64(s3[j]) >= full_scale
+        hit = s0[j] >= full_scale
+        hit |= s1[j] >= full_scale
+        hit |= s2[j] >= full_scale
+        hit |= s3[j] >= full_scale
         sat[j] |= np.uint8(hit)
 
 
@@ -328,6 +348,7 @@ def _flood_range(
     tables (``wob_table``: padded nodes), 2 a global table (``wob_table``: the coefficients of
     its cells, ``wob_offset``: the pixels' offsets)."""
     n_freq = samples.shape[0]
+    moderate = samples.itemsize <= 4  # float32 or 16-bit samples: no argument near 2^1022
     check_saturation = full_scale == full_scale
     power = np.zeros((n_freq, block_px))
     phase = np.zeros((n_freq, block_px))
@@ -352,7 +373,10 @@ def _flood_range(
             s2 = samples[k, 2, lo:hi]
             s3 = samples[k, 3, lo:hi]
             ph = phase[k]
-            _demodulate(s0, s1, s2, s3, m, power[k], ph)
+            if moderate:
+                _demodulate_moderate(s0, s1, s2, s3, m, power[k], ph)
+            else:
+                _demodulate(s0, s1, s2, s3, m, power[k], ph)
             _amplitude(power[k], m, amplitude[k, lo:hi])
             if check_saturation:
                 _saturation(s0, s1, s2, s3, m, full_scale, sat)

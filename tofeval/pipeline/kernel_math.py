@@ -129,12 +129,26 @@ def atan2(y: float, x: float) -> float:
     Signed zeros and infinities as in C99: ``atan2(+-0, -0) = +-pi``, ``atan2(+-inf, +-inf)``
     the odd multiples of pi/4.
     """
+    return _atan2(y, x, True)
+
+
+@njit(cache=True, error_model="numpy")
+def atan2_moderate(y: float, x: float) -> float:
+    """:func:`atan2` for arguments that are infinite, NaN or at most ``2^1022`` in magnitude
+    (differences of float32 or 16-bit samples: at most 2 x 3.4e38), the same value bit for bit
+    without the halving of huge arguments (2 % of the flood kernel)."""
+    return _atan2(y, x, False)
+
+
+@njit(cache=True, error_model="numpy")
+def _atan2(y: float, x: float, huge: bool) -> float:
+    """:func:`atan2`; ``huge`` (a constant at every call): arguments above ``2^1022`` may occur."""
     ax = abs(x)
     ay = abs(y)
     swap = ay > ax
     mx = ay if swap else ax
     mn = ax if swap else ay
-    if mx > _HUGE:  # exact halving: mn + mx stays finite
+    if huge and mx > _HUGE:  # exact halving: mn + mx stays finite
         mx *= 0.5
         mn *= 0.5
     # atan(mn / mx), reduced to t <= tan(pi/8): t = (a - 1) / (a + 1) with a = mn / mx above
@@ -198,4 +212,4 @@ def _atan2_array(y, x, out):
         out[j] = atan2(y[j], x[j])
 
 
-__all__ = ["atan2", "atan2_array", "copy2", "copy4", "fma", "prefetch", "wrap"]
+__all__ = ["atan2", "atan2_array", "atan2_moderate", "copy2", "copy4", "fma", "prefetch", "wrap"]
