@@ -183,25 +183,27 @@ def _gather(table, base, stride, cell, m, nodes):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _wobble(phase, nodes0, nodes1, nodes2, nodes3, frac, offset, m, linear):
-    """In place on the block's phases: ``phi - (offset + e(phi))``, ``e`` the Catmull-Rom (or
-    linear) read of the gathered nodes in float64, ``offset`` the pixel's (a global table; zeros
-    for per-pixel tables). NaN phases stay NaN."""
-    if linear:
-        for j in range(m):
-            p1 = np.float64(nodes1[j])
-            e = p1 + frac[j] * (np.float64(nodes2[j]) - p1)
-            phase[j] -= np.float64(offset[j]) + e
-    else:
-        for j in range(m):
-            f = frac[j]
+def _wobble(phase, nodes0, nodes1, nodes2, nodes3, frac, m, linear, drift, last):
+    """In place on the block's phases: ``phi - e(phi)``, ``e`` the Catmull-Rom (or linear) read
+    of the gathered nodes of per-pixel tables in float64; with ``last``, then
+    :func:`_temperature`'s step in the same pass: ``- drift`` (the temperature's phase offset,
+    0: none) and the wrap. NaN phases stay NaN."""
+    for j in range(m):
+        f = frac[j]
+        p1 = np.float64(nodes1[j])
+        p2 = np.float64(nodes2[j])
+        if linear:
+            e = p1 + f * (p2 - p1)
+        else:
             p0 = np.float64(nodes0[j])
-            p1 = np.float64(nodes1[j])
-            p2 = np.float64(nodes2[j])
             p3 = np.float64(nodes3[j])
             c3 = 3.0 * (p1 - p2) + p3 - p0
             e = p1 + 0.5 * f * (p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * c3))
-            phase[j] -= np.float64(offset[j]) + e
+        p = phase[j] - e
+        if last:
+            p -= drift
+            p = wrap(p)
+        phase[j] = p
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -361,7 +363,6 @@ def _flood_range(
     pair = np.zeros(2 * block_px)  # per pixel its pair's two unwrapping distances
     d = np.zeros(block_px)
     res = np.full(block_px, np.nan)
-    zeros = np.zeros(block_px, dtype=np.float32)
     valid_u8 = valid.view(np.uint8)
     for lo in range(start, stop, block_px):
         m = min(block_px, stop - lo)
@@ -380,12 +381,15 @@ def _flood_range(
             _amplitude(power[k], m, amplitude[k, lo:hi])
             if check_saturation:
                 _saturation(s0, s1, s2, s3, m, full_scale, sat)
-            temp_now = wob_kind == 1 or temp_kind != 0  # the drift, then the wrap
+            # the drift, then the wrap: in the wobble's pass for a constant drift
+            temp_now = temp_kind != 0 or wob_kind != 0
             if wob_kind == 1:
                 _cells(ph, m, wob_nodes, cell, frac)
                 _gather(wob_table[k], lo, wob_stride, cell, m, nodes)
-                _wobble(ph, nodes[0], nodes[1], nodes[2], nodes[3], frac, zeros, m, wob_linear)
-            elif wob_kind == 2:  # a constant drift and the wrap in the same pass
+                _wobble(ph, nodes[0], nodes[1], nodes[2], nodes[3], frac, m, wob_linear,
+                        temp_off[k], temp_kind != 2)  # fmt: skip
+                temp_now = temp_kind == 2
+            elif wob_kind == 2:
                 _cell_coefficients(ph, m, wob_nodes, wob_table[k], frac, coef)
                 _wobble_global(ph, coef, frac, wob_offset[k, lo:hi], m, temp_off[k],
                                temp_kind != 2)  # fmt: skip
