@@ -79,21 +79,24 @@ PREFETCH_PX = 64
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _demodulate(s0, s1, s2, s3, m, power, phase):
-    """``I^2 + Q^2`` and the wrapped ``atan2`` phase of the block (samples: 1-D views)."""
+def _demodulate(s0, s1, s2, s3, m, power, phase, amplitude):
+    """``I^2 + Q^2``, the amplitude ``sqrt(I^2 + Q^2) / 2`` (float32: the square root of the
+    power rounded to float32) and the wrapped ``atan2`` phase of the block (samples: 1-D
+    views)."""
     for j in range(m):
         i = np.float64(s0[j]) - np.float64(s2[j])
         q = np.float64(s1[j]) - np.float64(s3[j])
         a = i * i
         a += q * q
         power[j] = a
+        amplitude[j] = np.sqrt(np.float32(a)) * np.float32(0.5)
         p = atan2(q, i)
         p += TWO_PI if p < 0.0 else 0.0
         phase[j] = 0.0 if p >= TWO_PI else p
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _demodulate_moderate(s0, s1, s2, s3, m, power, phase):
+def _demodulate_moderate(s0, s1, s2, s3, m, power, phase, amplitude):
     """:func:`_demodulate` of float32 or 16-bit samples (``I``, ``Q`` far below ``2^1022``:
     :func:`~tofeval.pipeline.kernel_math.atan2_moderate`, the same values)."""
     for j in range(m):
@@ -102,16 +105,10 @@ def _demodulate_moderate(s0, s1, s2, s3, m, power, phase):
         a = i * i
         a += q * q
         power[j] = a
+        amplitude[j] = np.sqrt(np.float32(a)) * np.float32(0.5)
         p = atan2_moderate(q, i)
         p += TWO_PI if p < 0.0 else 0.0
         phase[j] = 0.0 if p >= TWO_PI else p
-
-
-@njit(cache=True, error_model="numpy", nogil=True)
-def _amplitude(power, m, out):
-    """``A = sqrt(I^2 + Q^2) / 2`` in float32 (8 lanes per instruction, not 4)."""
-    for j in range(m):
-        out[j] = np.sqrt(np.float32(power[j])) * np.float32(0.5)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -374,11 +371,11 @@ def _flood_range(
             s2 = samples[k, 2, lo:hi]
             s3 = samples[k, 3, lo:hi]
             ph = phase[k]
+            amp = amplitude[k, lo:hi]
             if moderate:
-                _demodulate_moderate(s0, s1, s2, s3, m, power[k], ph)
+                _demodulate_moderate(s0, s1, s2, s3, m, power[k], ph, amp)
             else:
-                _demodulate(s0, s1, s2, s3, m, power[k], ph)
-            _amplitude(power[k], m, amplitude[k, lo:hi])
+                _demodulate(s0, s1, s2, s3, m, power[k], ph, amp)
             if check_saturation:
                 _saturation(s0, s1, s2, s3, m, full_scale, sat)
             # the drift, then the wrap: in the wobble's pass for a constant drift
