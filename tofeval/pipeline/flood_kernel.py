@@ -130,13 +130,19 @@ def _to_float32(src, m, dst):
         dst[j] = np.float32(src[j])
 
 
+@njit(cache=True, error_model="numpy")
+def _phase32(p):
+    """A phase in ``[0, 2 pi)`` as float32, still in ``[0, 2 pi)``: a phase that rounds up to
+    2 pi (within 2.4e-7 rad below it) is stored as 0, the same angle (NaN stays NaN)."""
+    x = np.float32(p)
+    return np.float32(0.0) if np.float64(x) >= TWO_PI else x
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def _phase_to_float32(src, m, dst):
-    """Phases in ``[0, 2 pi)`` to float32, still in ``[0, 2 pi)``: a phase that rounds up to
-    2 pi (within 2.4e-7 rad below it) is stored as 0, the same angle."""
+    """:func:`_phase32` of the block's phases (when no correction pass stored them)."""
     for j in range(m):
-        x = np.float32(src[j])
-        dst[j] = np.float32(0.0) if np.float64(x) >= TWO_PI else x  # NaN stays NaN
+        dst[j] = _phase32(src[j])
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -180,11 +186,11 @@ def _gather(table, base, stride, cell, m, nodes):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _wobble(phase, nodes0, nodes1, nodes2, nodes3, frac, m, linear, drift, last):
+def _wobble(phase, nodes0, nodes1, nodes2, nodes3, frac, m, linear, drift, last, out):
     """In place on the block's phases: ``phi - e(phi)``, ``e`` the Catmull-Rom (or linear) read
     of the gathered nodes of per-pixel tables in float64; with ``last``, then
     :func:`_temperature`'s step in the same pass: ``- drift`` (the temperature's phase offset,
-    0: none) and the wrap. NaN phases stay NaN."""
+    0: none), the wrap, and the phase in float32 into ``out``. NaN phases stay NaN."""
     for j in range(m):
         f = frac[j]
         p1 = np.float64(nodes1[j])
@@ -200,6 +206,7 @@ def _wobble(phase, nodes0, nodes1, nodes2, nodes3, frac, m, linear, drift, last)
         if last:
             p -= drift
             p = wrap(p)
+            out[j] = _phase32(p)
         phase[j] = p
 
 
@@ -220,18 +227,21 @@ def _cell_coefficients(phase, m, n_nodes, coefs, frac, coef):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _wobble_global(phase, coef, frac, offset, m, drift, last):
+def _wobble_global(phase, coef, frac, offset, m, drift, last, out):
     """In place on the block's phases: ``phi - (offset + e(phi))``, ``e`` the cell's cubic
     ``c0 + f (c1 + f (c2 + f c3))`` (``coef[4 j : 4 j + 4]``: the Catmull-Rom or linear piece
     of a global table); with ``last``, then :func:`_temperature`'s step in the same pass:
-    ``- drift`` (the temperature's phase offset, 0: none) and the wrap."""
+    ``- drift`` (the temperature's phase offset, 0: none), the wrap, and the phase in float32
+    into ``out``."""
     if last:
         for j in range(m):
             f = frac[j]
             e = coef[4 * j] + f * (coef[4 * j + 1] + f * (coef[4 * j + 2] + f * coef[4 * j + 3]))
             p = phase[j] - (np.float64(offset[j]) + e)
             p -= drift
-            phase[j] = wrap(p)
+            p = wrap(p)
+            phase[j] = p
+            out[j] = _phase32(p)
     else:
         for j in range(m):
             f = frac[j]
@@ -240,16 +250,19 @@ def _wobble_global(phase, coef, frac, offset, m, drift, last):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _temperature(phase, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f):
+def _temperature(phase, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f, out):
     """In place on the block's phases: ``wrap(phi - drift)``: after the wobble (the order of
-    :func:`tofeval.pipeline.process._correct_phases`), or alone."""
+    :func:`tofeval.pipeline.process._correct_phases`), or alone; and the phase in float32 into
+    ``out``."""
     for j in range(m):
         p = phase[j]
         if temp_kind == 1:
             p -= temp_off
         elif temp_kind == 2:
             p -= four_pi_f * (temp_k[j] * temp_dt) / SPEED_OF_LIGHT
-        phase[j] = wrap(p)
+        p = wrap(p)
+        phase[j] = p
+        out[j] = _phase32(p)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -378,24 +391,27 @@ def _flood_range(
                 _demodulate(s0, s1, s2, s3, m, power[k], ph, amp)
             if check_saturation:
                 _saturation(s0, s1, s2, s3, m, full_scale, sat)
-            # the drift, then the wrap: in the wobble's pass for a constant drift
+            # the drift, then the wrap: in the wobble's pass for a constant drift; the last
+            # pass also stores the phase image
+            out = phase_out[k, lo:hi]
             temp_now = temp_kind != 0 or wob_kind != 0
             if wob_kind == 1:
                 _cells(ph, m, wob_nodes, cell, frac)
                 _gather(wob_table[k], lo, wob_stride, cell, m, nodes)
                 _wobble(ph, nodes[0], nodes[1], nodes[2], nodes[3], frac, m, wob_linear,
-                        temp_off[k], temp_kind != 2)  # fmt: skip
+                        temp_off[k], temp_kind != 2, out)  # fmt: skip
                 temp_now = temp_kind == 2
             elif wob_kind == 2:
                 _cell_coefficients(ph, m, wob_nodes, wob_table[k], frac, coef)
                 _wobble_global(ph, coef, frac, wob_offset[k, lo:hi], m, temp_off[k],
-                               temp_kind != 2)  # fmt: skip
+                               temp_kind != 2, out)  # fmt: skip
                 temp_now = temp_kind == 2
             if temp_now:
                 _temperature(ph, m, temp_kind, temp_off[k],
                              temp_k[lo:hi] if temp_kind == 2 else temp_k, temp_dt,
-                             four_pi_f[k])  # fmt: skip
-            _phase_to_float32(ph, m, phase_out[k, lo:hi])
+                             four_pi_f[k], out)  # fmt: skip
+            elif wob_kind == 0:  # no correction pass
+                _phase_to_float32(ph, m, out)
         if n_freq == 1:
             for j in range(m):
                 d[j] = phase[0, j] * one_freq_scale
