@@ -96,9 +96,10 @@ def _demodulate(s0, s1, s2, s3, m, power, phase, amplitude):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _demodulate_moderate(s0, s1, s2, s3, m, power, phase, amplitude):
+def _demodulate_moderate(s0, s1, s2, s3, m, power, phase, amplitude, full_scale, sat):
     """:func:`_demodulate` of float32 or 16-bit samples (``I``, ``Q`` far below ``2^1022``:
-    :func:`~tofeval.pipeline.kernel_math.atan2_moderate`, the same values)."""
+    :func:`~tofeval.pipeline.kernel_math.atan2_moderate`, the same values), with
+    :func:`_saturation`'s test in the same pass (``full_scale`` NaN: no sample saturates)."""
     for j in range(m):
         i = np.float64(s0[j]) - np.float64(s2[j])
         q = np.float64(s1[j]) - np.float64(s3[j])
@@ -106,6 +107,11 @@ def _demodulate_moderate(s0, s1, s2, s3, m, power, phase, amplitude):
         a += q * q
         power[j] = a
         amplitude[j] = np.sqrt(np.float32(a)) * np.float32(0.5)
+        hit = s0[j] >= full_scale
+        hit |= s1[j] >= full_scale
+        hit |= s2[j] >= full_scale
+        hit |= s3[j] >= full_scale
+        sat[j] |= np.uint8(hit)
         p = atan2_moderate(q, i)
         p += TWO_PI if p < 0.0 else 0.0
         phase[j] = 0.0 if p >= TWO_PI else p
@@ -386,11 +392,11 @@ def _flood_range(
             ph = phase[k]
             amp = amplitude[k, lo:hi]
             if moderate:
-                _demodulate_moderate(s0, s1, s2, s3, m, power[k], ph, amp)
+                _demodulate_moderate(s0, s1, s2, s3, m, power[k], ph, amp, full_scale, sat)
             else:
                 _demodulate(s0, s1, s2, s3, m, power[k], ph, amp)
-            if check_saturation:
-                _saturation(s0, s1, s2, s3, m, full_scale, sat)
+                if check_saturation:
+                    _saturation(s0, s1, s2, s3, m, full_scale, sat)
             # the drift, then the wrap: in the wobble's pass for a constant drift; the last
             # pass also stores the phase image
             out = phase_out[k, lo:hi]
