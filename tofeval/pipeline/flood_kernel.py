@@ -293,13 +293,16 @@ def _unwrap_offsets(offsets, cell, m, pair):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _unwrap(p1, p2, pair, m, r1_2pi, r2_2pi, d1_out, residual_out):
-    """``d1`` (into ``d1_out``) and the residual ``d1 - d2`` of the block (``_unwrap_wrapped``)."""
+def _unwrap(p1, p2, pair, m, r1_2pi, r2_2pi, d1_out, residual_out, residual32):
+    """``d1`` (into ``d1_out``) and the residual ``d1 - d2`` of the block (``_unwrap_wrapped``),
+    also in float32 into ``residual32`` (the image)."""
     for j in range(m):
         d1 = p1[j] * r1_2pi + pair[2 * j]
         d2 = p2[j] * r2_2pi + pair[2 * j + 1]
         d1_out[j] = d1
-        residual_out[j] = d1 - d2
+        r = d1 - d2
+        residual_out[j] = r
+        residual32[j] = np.float32(r)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -424,14 +427,15 @@ def _flood_range(
         else:
             _unwrap_cells(phase[0], phase[1], m, n1, n2, c_min, offsets.shape[0] // 2, cell)
             _unwrap_offsets(offsets, cell, m, pair)
-            _unwrap(phase[0], phase[1], pair, m, r1_2pi, r2_2pi, d, res)
+            _unwrap(phase[0], phase[1], pair, m, r1_2pi, r2_2pi, d, res, residual[lo:hi])
             _combine(d, res, power[0], power[1], m, combine, f1sq, f2sq)
         if has_e:
             _bistatic(d, ray_dot_e[lo:hi], m, ee)
         _validity(d, res, sat, power[0], power[n_freq - 1], m, power_threshold, max_residual,
                   ok)  # fmt: skip
         _store_range(d, ok, m, radial[lo:hi], valid_u8[lo:hi])
-        _to_float32(res, m, residual[lo:hi])
+        if n_freq == 1:
+            _to_float32(res, m, residual[lo:hi])  # NaN
 
 
 def flood_kernel(*args, threads: int = 1) -> None:
