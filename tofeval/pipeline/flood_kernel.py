@@ -3,8 +3,10 @@
 The pixels run in blocks of ``BLOCK_PX`` (raster order); each step is one short loop over the
 block, whose float64 temporaries stay in L1/L2, so the raw samples are read once and every
 result is written once. A loop touches few arrays: LLVM vectorises it (AVX2 here) only when its
-run-time alias checks between them stay within a limit (the validity test and the stores in one
-loop took 4.7x the time of the split). The table reads (gathers: wobble nodes or coefficients,
+run-time alias checks between them stay within a limit (the validity test and every store in
+one loop, xyz included, took 4.7x the time of thinner loops); within that limit, fewer passes
+are faster (the amplitude, the saturation test and the float32 images each in the pass that
+computes them saved 2-6 % of the kernel each, measured). The table reads (gathers: wobble nodes or coefficients,
 unwrapping distances) are scalar loops of their own, because numba cannot tell LLVM that the
 tables do not alias the outputs; per-pixel wobble tables (hundreds of MB) are read in tiles of
 ``TILE_PX`` pixels stored node by node (neighbours share cache lines) and prefetched a few tiles
@@ -73,9 +75,9 @@ TILE_PX = 16
 PREFETCH_PX = 64
 
 
-# Every loop below is one short pass over the block with few arrays (1-D views), so that LLVM
-# vectorises it: with many arrays in one loop its run-time alias checks exceed their limit and
-# the loop stays scalar (the validity and stores in one loop took 4.7x the time of the split).
+# Every loop below is one short pass over the block with few arrays (1-D views, at most about
+# 8), so that LLVM vectorises it: with many arrays in one loop its run-time alias checks exceed
+# their limit and the loop stays scalar.
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -334,9 +336,11 @@ def _bistatic(d, ray_dot_e, m, ee):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _validity(d, residual, sat, power1, power2, m, power_threshold, max_residual, ok):
+def _validity(d, residual, sat, power1, power2, m, power_threshold, max_residual, radial,
+              valid):  # fmt: skip
     """The rules of :func:`tofeval.pipeline.process._validity`, the amplitude test as
-    ``I^2 + Q^2 >= (2 A_min)^2`` (``power2 is power1`` with one frequency)."""
+    ``I^2 + Q^2 >= (2 A_min)^2`` (``power2 is power1`` with one frequency), into ``valid`` (a
+    uint8 view), and the range (NaN where invalid) into ``radial``."""
     check_residual = max_residual == max_residual  # NaN: no limit
     for j in range(m):
         t = d[j]
@@ -344,16 +348,8 @@ def _validity(d, residual, sat, power1, power2, m, power_threshold, max_residual
         good &= power2[j] >= power_threshold
         if check_residual:
             good &= not (abs(residual[j]) > max_residual)
-        ok[j] = good
-
-
-@njit(cache=True, error_model="numpy", nogil=True)
-def _store_range(d, ok, m, radial, valid):
-    """The range (NaN where invalid) and the validity (``valid``: a uint8 view)."""
-    for j in range(m):
-        radial[j] = d[j] if ok[j] else math.nan
-    for j in range(m):
-        valid[j] = ok[j]
+        valid[j] = good
+        radial[j] = t if good else math.nan
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -374,7 +370,6 @@ def _flood_range(
     power = np.zeros((n_freq, block_px))
     phase = np.zeros((n_freq, block_px))
     sat = np.zeros(block_px, dtype=np.uint8)
-    ok = np.zeros(block_px, dtype=np.uint8)
     cell = np.zeros(block_px, dtype=np.int64)
     frac = np.zeros(block_px)
     nodes = np.zeros((4, block_px), dtype=np.float32)
@@ -432,8 +427,7 @@ def _flood_range(
         if has_e:
             _bistatic(d, ray_dot_e[lo:hi], m, ee)
         _validity(d, res, sat, power[0], power[n_freq - 1], m, power_threshold, max_residual,
-                  ok)  # fmt: skip
-        _store_range(d, ok, m, radial[lo:hi], valid_u8[lo:hi])
+                  radial[lo:hi], valid_u8[lo:hi])  # fmt: skip
         if n_freq == 1:
             _to_float32(res, m, residual[lo:hi])  # NaN
 
