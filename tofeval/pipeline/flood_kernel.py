@@ -326,24 +326,21 @@ def _combine(d, residual, power1, power2, m, combine, f1sq, f2sq):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _bistatic(d, ray_dot_e, m, ee):
-    """In place: the half path to the range ``t`` along the pixel's unit ray ``r`` from the
-    exact bistatic geometry ``|t r - e| + t = L``: ``t = (L^2 - e.e) / (2 (L - r.e))``."""
-    for j in range(m):
-        path = d[j] * 2.0
-        den = (path - ray_dot_e[j]) * 2.0
-        d[j] = (path * path - ee) / den
-
-
-@njit(cache=True, error_model="numpy", nogil=True)
 def _validity(d, residual, sat, power1, power2, m, power_threshold, max_residual, radial,
-              valid):  # fmt: skip
-    """The rules of :func:`tofeval.pipeline.process._validity`, the amplitude test as
+              valid, has_e, ray_dot_e, ee):  # fmt: skip
+    """With ``has_e``, first the range ``t`` along the pixel's unit ray ``r`` from the half
+    path ``d`` by the exact bistatic geometry ``|t r - e| + t = 2 d``:
+    ``t = ((2 d)^2 - e.e) / (2 (2 d - r.e))``; then the rules
+    of :func:`tofeval.pipeline.process._validity`, the amplitude test as
     ``I^2 + Q^2 >= (2 A_min)^2`` (``power2 is power1`` with one frequency), into ``valid`` (a
     uint8 view), and the range (NaN where invalid) into ``radial``."""
     check_residual = max_residual == max_residual  # NaN: no limit
     for j in range(m):
         t = d[j]
+        if has_e:
+            path = t * 2.0
+            den = (path - ray_dot_e[j]) * 2.0
+            t = (path * path - ee) / den
         good = (t > 0.0) & (t < math.inf) & (sat[j] == 0) & (power1[j] >= power_threshold)
         good &= power2[j] >= power_threshold
         if check_residual:
@@ -424,10 +421,9 @@ def _flood_range(
             _unwrap_offsets(offsets, cell, m, pair)
             _unwrap(phase[0], phase[1], pair, m, r1_2pi, r2_2pi, d, res, residual[lo:hi])
             _combine(d, res, power[0], power[1], m, combine, f1sq, f2sq)
-        if has_e:
-            _bistatic(d, ray_dot_e[lo:hi], m, ee)
         _validity(d, res, sat, power[0], power[n_freq - 1], m, power_threshold, max_residual,
-                  radial[lo:hi], valid_u8[lo:hi])  # fmt: skip
+                  radial[lo:hi], valid_u8[lo:hi], has_e, ray_dot_e[lo:hi] if has_e else ray_dot_e,
+                  ee)  # fmt: skip
         if n_freq == 1:
             _to_float32(res, m, residual[lo:hi])  # NaN
 
