@@ -6,11 +6,11 @@ result is written once. A loop touches few arrays: LLVM vectorises it (AVX2 here
 run-time alias checks between them stay within a limit (the validity test and every store in
 one loop, xyz included, took 4.7x the time of thinner loops); within that limit, fewer passes
 are faster (the amplitude, the saturation test and the float32 images each in the pass that
-computes them saved 2-6 % of the kernel each, measured). The table reads (gathers: wobble nodes or coefficients,
-unwrapping distances) are scalar loops of their own, because numba cannot tell LLVM that the
-tables do not alias the outputs; per-pixel wobble tables (hundreds of MB) are read in tiles of
-``TILE_PX`` pixels stored node by node (neighbours share cache lines) and prefetched a few tiles
-ahead.
+computes them saved 2-6 % of the kernel each, measured). The table reads (gathers: wobble
+nodes or coefficients, unwrapping distances) are scalar loops of their own, because numba
+cannot tell LLVM that the tables do not alias the outputs; per-pixel wobble tables (hundreds of
+MB) are read in tiles of ``TILE_PX`` pixels stored node by node (neighbours share cache lines)
+and prefetched a few tiles ahead.
 
 Per pixel and frequency: ``I = S1 - S3``, ``Q = S2 - S4``, ``A = sqrt(I^2 + Q^2) / 2``,
 ``phi = atan2(Q, I)`` wrapped to ``[0, 2 pi)``, the wobble correction at the measured phase (the
