@@ -274,24 +274,20 @@ def _temperature(phase, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f, out)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _unwrap_cells(p1, p2, m, n1, n2, c_min, n_cells, cell):
-    """Cell of :func:`tofeval.pipeline.unwrap._pair_table` of the block's phase pairs (the
-    operations of ``_wrap_cells``, clipped like ``take(mode="clip")``; NaN: entry 0)."""
+def _unwrap_offsets(p1, p2, m, n1, n2, c_min, offsets, pair):
+    """The cell of :func:`tofeval.pipeline.unwrap._pair_table` of each of the block's phase
+    pairs (the operations of ``_wrap_cells``, clipped like ``take(mode="clip")``; NaN: entry 0)
+    and the distances ``r_1 n_1, r_2 n_2`` of its pair into ``pair[2 j : 2 j + 2]``
+    (``offsets``: 1-D, two per cell; one 16-byte copy per pixel: a scalar loop, a gather)."""
+    n_cells = offsets.shape[0] // 2
     for j in range(m):
         u = p2[j] * n1
         u -= p1[j] * n2
         u /= math.pi
         u = np.ceil(u) - c_min
         u = min(max(u, 0.0), n_cells - 1.0)
-        cell[j] = int(u) if u == u else 0
-
-
-@njit(cache=True, error_model="numpy", nogil=True)
-def _unwrap_offsets(offsets, cell, m, pair):
-    """``pair[2 j : 2 j + 2]``: the distances ``r_1 n_1, r_2 n_2`` of the chosen pair
-    (``offsets``: 1-D, two per cell; one 16-byte copy per pixel)."""
-    for j in range(m):
-        copy2(offsets, 2 * cell[j], pair, 2 * j)
+        c = int(u) if u == u else 0
+        copy2(offsets, 2 * c, pair, 2 * j)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -417,8 +413,7 @@ def _flood_range(
             for j in range(m):
                 d[j] = phase[0, j] * one_freq_scale
         else:
-            _unwrap_cells(phase[0], phase[1], m, n1, n2, c_min, offsets.shape[0] // 2, cell)
-            _unwrap_offsets(offsets, cell, m, pair)
+            _unwrap_offsets(phase[0], phase[1], m, n1, n2, c_min, offsets, pair)
             _unwrap(phase[0], phase[1], pair, m, r1_2pi, r2_2pi, d, res, residual[lo:hi])
             _combine(d, res, power[0], power[1], m, combine, f1sq, f2sq)
         _validity(d, res, sat, power[0], power[n_freq - 1], m, power_threshold, max_residual,
