@@ -355,8 +355,9 @@ def _flood_range(
 ):  # fmt: skip
     """Pixels ``start:stop`` (raster order), in blocks of ``block_px`` whose temporaries stay
     in L1/L2; each step is one short loop over the block. ``wob_kind``: 0 none, 1 per-pixel
-    tables (``wob_table``: padded nodes), 2 a global table (``wob_table``: the coefficients of
-    its cells, ``wob_offset``: the pixels' offsets)."""
+    tables (``wob_table``: their padded nodes in tiles, :func:`tofeval.pipeline.flood.
+    _tiled_tables`), 2 a global table (``wob_table``: the coefficients of its cells,
+    ``wob_offset``: the pixels' offsets)."""
     n_freq = samples.shape[0]
     moderate = samples.itemsize <= 4  # float32 or 16-bit samples: no argument near 2^1022
     check_saturation = full_scale == full_scale
