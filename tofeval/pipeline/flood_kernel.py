@@ -97,6 +97,8 @@ def _demodulate(s0, s1, s2, s3, m, power, phase, amplitude):
         phase[j] = 0.0 if p >= TWO_PI else p
 
 
+# A near-copy of _demodulate on purpose: with the atan2 passed as an argument numba cannot cache
+# the kernel ("dynamic globals"), and a run-time flag would keep the halving in the loop.
 @njit(cache=True, error_model="numpy", nogil=True)
 def _demodulate_moderate(s0, s1, s2, s3, m, power, phase, amplitude, full_scale, sat):
     """:func:`_demodulate` of float32 or 16-bit samples (``I``, ``Q`` far below ``2^1022``:
