@@ -80,58 +80,68 @@ PREFETCH_PX = 64
 # their limit and the loop stays scalar.
 
 
+@njit(cache=True, error_model="numpy")
+def _phasor(s0, s1, s2, s3):
+    """``I = S1 - S3``, ``Q = S2 - S4`` and ``I^2 + Q^2`` of one pixel, in float64."""
+    i = np.float64(s0) - np.float64(s2)
+    q = np.float64(s1) - np.float64(s3)
+    a = i * i
+    a += q * q
+    return i, q, a
+
+
+@njit(cache=True, error_model="numpy")
+def _zero_to_two_pi(p):
+    """An ``atan2`` result in ``[-pi, pi]`` as a phase in ``[0, 2 pi)`` (``_wrap_atan2``)."""
+    p += TWO_PI if p < 0.0 else 0.0
+    return 0.0 if p >= TWO_PI else p
+
+
+@njit(cache=True, error_model="numpy")
+def _any_saturated(s0, s1, s2, s3, full_scale):
+    """Whether one of a pixel's four samples is ``>= full_scale``, compared in the type of
+    ``full_scale`` (float32 for float32 and 16-bit samples: see
+    :func:`tofeval.pipeline.flood._full_scale`; NaN: none is)."""
+    hit = s0 >= full_scale
+    hit |= s1 >= full_scale
+    hit |= s2 >= full_scale
+    hit |= s3 >= full_scale
+    return hit
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def _demodulate(s0, s1, s2, s3, m, power, phase, amplitude):
     """``I^2 + Q^2``, the amplitude ``sqrt(I^2 + Q^2) / 2`` (float32: the square root of the
     power rounded to float32) and the wrapped ``atan2`` phase of the block (samples: 1-D
     views)."""
     for j in range(m):
-        i = np.float64(s0[j]) - np.float64(s2[j])
-        q = np.float64(s1[j]) - np.float64(s3[j])
-        a = i * i
-        a += q * q
+        i, q, a = _phasor(s0[j], s1[j], s2[j], s3[j])
         power[j] = a
         amplitude[j] = np.sqrt(np.float32(a)) * np.float32(0.5)
-        p = atan2(q, i)
-        p += TWO_PI if p < 0.0 else 0.0
-        phase[j] = 0.0 if p >= TWO_PI else p
+        phase[j] = _zero_to_two_pi(atan2(q, i))
 
 
-# A near-copy of _demodulate on purpose: with the atan2 passed as an argument numba cannot cache
-# the kernel ("dynamic globals"), and a run-time flag would keep the halving in the loop.
 @njit(cache=True, error_model="numpy", nogil=True)
 def _demodulate_moderate(s0, s1, s2, s3, m, power, phase, amplitude, full_scale, sat):
     """:func:`_demodulate` of float32 or 16-bit samples (``I``, ``Q`` far below ``2^1022``:
     :func:`~tofeval.pipeline.kernel_math.atan2_moderate`, the same values), with
-    :func:`_saturation`'s test in the same pass (``full_scale`` NaN: no sample saturates)."""
+    :func:`_saturation`'s test in the same pass (``full_scale`` NaN: no sample saturates).
+    (With the ``atan2`` passed as an argument numba does not cache the kernel: "dynamic
+    globals".)"""
     for j in range(m):
-        i = np.float64(s0[j]) - np.float64(s2[j])
-        q = np.float64(s1[j]) - np.float64(s3[j])
-        a = i * i
-        a += q * q
+        i, q, a = _phasor(s0[j], s1[j], s2[j], s3[j])
         power[j] = a
         amplitude[j] = np.sqrt(np.float32(a)) * np.float32(0.5)
-        hit = s0[j] >= full_scale
-        hit |= s1[j] >= full_scale
-        hit |= s2[j] >= full_scale
-        hit |= s3[j] >= full_scale
-        sat[j] |= np.uint8(hit)
-        p = atan2_moderate(q, i)
-        p += TWO_PI if p < 0.0 else 0.0
-        phase[j] = 0.0 if p >= TWO_PI else p
+        sat[j] |= np.uint8(_any_saturated(s0[j], s1[j], s2[j], s3[j], full_scale))
+        phase[j] = _zero_to_two_pi(atan2_moderate(q, i))
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _saturation(s0, s1, s2, s3, m, full_scale, sat):
-    """``sat[j] |= any of the pixel's four samples >= full_scale`` (NaN: not saturated), in the
-    type of ``full_scale`` (float32 for float32 and 16-bit samples: 8 lanes, see
-    :func:`tofeval.pipeline.flood._full_scale`)."""
+    """``sat[j] |= any of the pixel's four samples >= full_scale`` (:func:`_any_saturated`;
+    float64 samples, whose demodulation pass does not test it)."""
     for j in range(m):
-        hit = s0[j] >= full_scale
-        hit |= s1[j] >= full_scale
-        hit |= s2[j] >= full_scale
-        hit |= s3[j] >= full_scale
-        sat[j] |= np.uint8(hit)
+        sat[j] |= np.uint8(_any_saturated(s0[j], s1[j], s2[j], s3[j], full_scale))
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
