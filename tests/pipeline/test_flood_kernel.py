@@ -169,6 +169,25 @@ def test_vector_copies_move_two_or_four_values_and_convert_between_float_types()
         np.testing.assert_array_equal(dst, want.astype(dst_dtype))
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int64, np.uint8])
+def test_unchecked_load_reads_the_element_of_any_in_range_index(dtype):
+    from numba import njit
+
+    from tofeval.pipeline.kernel_math import load
+
+    @njit
+    def read_all(a, idx, out):
+        for j in range(len(idx)):
+            out[j] = load(a, idx[j])
+
+    a = (np.arange(37) * 3 + 1).astype(dtype)[::-1].copy()
+    idx = np.array([0, 36, 5, 17, 5], dtype=np.int64)
+    out = np.zeros(len(idx), dtype=dtype)
+    read_all(a, idx, out)
+    np.testing.assert_array_equal(out, a[idx])
+    assert out.dtype == a.dtype
+
+
 @pytest.mark.parametrize("dtype", [np.uint16, np.float32, np.float64])
 @pytest.mark.parametrize("level", [4095.0, 4094.5, 4095.0000001, 1e39, -3.0])
 def test_saturation_is_numpys_comparison_of_the_samples_with_the_level(dtype, level):

@@ -239,6 +239,13 @@ def _temperature_args(calibration, freqs, temperature_c, n_px: int) -> tuple:
 
 def _unwrap_args(freqs, config: PipelineConfig) -> tuple:
     """``one_freq_scale, n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq``."""
+    return _unwrap_args_of(tuple(freqs), config.unwrap_combine)
+
+
+@functools.lru_cache(maxsize=16)
+def _unwrap_args_of(freqs: tuple[float, ...], unwrap_combine: str) -> tuple:
+    """:func:`_unwrap_args` of a frequency pair and combine rule, kept between frames (its
+    look-up table cost 0.04 ms per call, 1 % of a 640 x 480 frame)."""
     if len(freqs) == 1:
         return (SPEED_OF_LIGHT_M_PER_S / (4.0 * np.pi * freqs[0]), 1, 1, 0, _NO_OFFSETS,
                 0.0, 0.0, 0, 0.0, 0.0)  # fmt: skip
@@ -249,7 +256,7 @@ def _unwrap_args(freqs, config: PipelineConfig) -> tuple:
     c_min = _pair_table(n1, n2)[0]
     # per cell its two distances side by side (the kernel copies both at once)
     offsets = np.ascontiguousarray(np.stack(_pair_distance_table(n1, n2, r1, r2)).T).ravel()
-    if config.unwrap_combine == "high":
+    if unwrap_combine == "high":
         combine = 0 if f1 >= f2 else 1
     else:
         combine = 2

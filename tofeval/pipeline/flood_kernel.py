@@ -61,7 +61,7 @@ import numpy as np
 from numba import njit
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.pipeline.kernel_math import atan2, atan2_moderate, copy2, copy4, prefetch, wrap
+from tofeval.pipeline.kernel_math import atan2, atan2_moderate, copy2, copy4, load, prefetch, wrap
 
 TWO_PI = 2.0 * math.pi
 
@@ -187,22 +187,26 @@ def _gather(table, base, stride, cell, m, nodes):
 
     A tile holds ``TILE_PX`` consecutive pixels node by node, so node ``i`` of the tile's
     pixels is one cache line: neighbours of similar phase share the lines of their cells (about
-    25 bytes per pixel on a smooth scene instead of the 64-76 of the pixel's own row). The lines
-    ``PREFETCH_PX`` pixels ahead (at that pixel's cell: its first and last node) are prefetched:
-    the table (hundreds of MB) is far beyond any cache."""
+    25 bytes per pixel on a smooth scene instead of the 64-76 of the pixel's own row). The four
+    lines of the cell of the pixel ``PREFETCH_PX`` ahead are prefetched (the table, hundreds of
+    MB, is far beyond any cache; all four rather than the first and last: 0.96x). The reads
+    skip numba's negative-index handling (``kernel_math.load``: 0.95x): a cell is in
+    ``[0, n_nodes]`` and its four nodes within the padded ``n_nodes + 4``."""
     last = m - 1
     for j in range(m):
         a = min(j + PREFETCH_PX, last)
         ahead = base + a
         first = ((ahead // TILE_PX) * stride + cell[a]) * TILE_PX + ahead % TILE_PX
         prefetch(table, first)
+        prefetch(table, first + TILE_PX)
+        prefetch(table, first + 2 * TILE_PX)
         prefetch(table, first + 3 * TILE_PX)
         p = base + j
         i = ((p // TILE_PX) * stride + cell[j]) * TILE_PX + p % TILE_PX
-        nodes[0, j] = table[i]
-        nodes[1, j] = table[i + TILE_PX]
-        nodes[2, j] = table[i + 2 * TILE_PX]
-        nodes[3, j] = table[i + 3 * TILE_PX]
+        nodes[0, j] = load(table, i)
+        nodes[1, j] = load(table, i + TILE_PX)
+        nodes[2, j] = load(table, i + 2 * TILE_PX)
+        nodes[3, j] = load(table, i + 3 * TILE_PX)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

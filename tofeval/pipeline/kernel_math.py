@@ -79,6 +79,26 @@ def prefetch(typingctx, array, index):
     return sig, codegen
 
 
+@intrinsic
+def load(typingctx, array, index):
+    """``array[index]`` of a 1-D array without numba's handling of negative indices (a signed
+    index costs a compare and a select per read; in a gather loop of four reads per pixel that
+    was a third of its instructions). No bounds check: the index must be in range."""
+    if not (isinstance(array, types.Array) and array.ndim == 1
+            and isinstance(index, types.Integer)):  # fmt: skip
+        return None
+    sig = array.dtype(array, types.intp)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]],
+                                       wraparound=False, boundscheck=False)  # fmt: skip
+        return context.unpack_value(builder, aryty.dtype, ptr)
+
+    return sig, codegen
+
+
 def _vector_copy(width: int):
     """An intrinsic ``copy(src, i, dst, j)``: ``dst[j : j + width] = src[i : i + width]`` for
     1-D float32 or float64 arrays, as one unaligned vector load and store (converted in between
@@ -212,4 +232,6 @@ def _atan2_array(y, x, out):
         out[j] = atan2(y[j], x[j])
 
 
-__all__ = ["atan2", "atan2_array", "atan2_moderate", "copy2", "copy4", "fma", "prefetch", "wrap"]
+__all__ = [
+    "atan2", "atan2_array", "atan2_moderate", "copy2", "copy4", "fma", "load", "prefetch", "wrap",
+]
