@@ -26,8 +26,12 @@ MODULES = ("spot_pipeline", "flood_pipeline", "simulator", "scaling", "fusion", 
 #: the figure each row of the table shows: (metric, format, target key)
 HEADLINE = {
     "spot_pipeline": [("ms_per_frame_1t", "{:.1f} ms"), ("ratio_to_copy", "{:.2f}x copy"),
+                      ("ratio_to_copy_streaming", "streaming {:.2f}x"),
                       ("speedup_vs_reference", "{:.0f}x faster than reference")],
     "flood_pipeline": [("ms_per_frame_1t", "{:.1f} ms"), ("ratio_to_copy", "{:.2f}x copy"),
+                       ("ratio_to_copy_streaming", "streaming {:.2f}x"),
+                       ("ratio_to_copy_global", "global table {:.2f}x"),
+                       ("ratio_to_copy_streaming_global", "streaming {:.2f}x"),
                        ("speedup_vs_reference", "{:.1f}x faster than reference")],
     "simulator": [("flood_floor_ms", "floor {:.1f} ms"), ("repeated_ratio", "repeated {:.2f}x"),
                   ("sweep_ratio", "sweep {:.2f}x")],

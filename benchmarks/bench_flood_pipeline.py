@@ -22,7 +22,14 @@ import time
 import numpy as np
 
 from benchmarks import reference_pipeline
-from benchmarks.common import Check, Result, interleaved
+from benchmarks.common import (
+    SMOKE_STREAM_BYTES,
+    STREAM_BYTES,
+    Check,
+    FrameStream,
+    Result,
+    interleaved,
+)
 from benchmarks.inputs import pipeline_input
 
 NAME = "flood_pipeline"
@@ -157,7 +164,9 @@ def run(*, smoke: bool = False) -> Result:
     inp = pipeline_input(width, height, "flood")
     kw = inp.kwargs()
     kw_global = dict(kw, calibration=global_calibration(inp))
-    res = Result(NAME, targets={"ratio_to_copy": "<= 4", "ratio_to_copy_global": "<= 4"})
+    res = Result(NAME, targets={"ratio_to_copy": "<= 4", "ratio_to_copy_global": "<= 4",
+                                "ratio_to_copy_streaming": "<= 4",
+                                "ratio_to_copy_streaming_global": "<= 4"})
     res.metrics["width_px"], res.metrics["height_px"] = float(width), float(height)
     n_px = width * height
     outputs = {}
@@ -188,23 +197,27 @@ def run(*, smoke: bool = False) -> Result:
     if a.valid.any():
         res.metrics["radial_error_median_m"] = float(np.nanmedian(err))
         res.metrics["radial_error_abs_p95_m"] = float(np.nanpercentile(np.abs(err), 95))
-    # timings: each kind and thread count interleaved with the copy
+    # timings: each kind and thread count interleaved with the copy, on the same array again
+    # and again ("") and on a stream of distinct copies of it (no input in any cache)
+    stream = FrameStream(inp.raw, SMOKE_STREAM_BYTES if smoke else STREAM_BYTES)
+    m = res.metrics
     for kind, kwk in (("per_pixel", kw), ("global", kw_global)):
         for threads in (1, 2):
-            t = interleaved({"copy": lambda: np.copy(inp.raw),
-                             "fast": lambda kwk=kwk, n=threads: process_flood(inp.raw, **kwk,
-                                                                              threads=n)},
-                            base="copy", repeats=repeats)  # fmt: skip
-            res.metrics[f"copy_ms_{kind}_{threads}t"] = t.ms("copy")
-            res.metrics[f"ms_per_frame_{kind}_{threads}t"] = t.ms("fast")
-            res.metrics[f"ratio_to_copy_{kind}_{threads}t"] = t.ratios["fast"]
-    for n in (1, 2):  # the headline names: the per-pixel table (the default calibration)
-        res.metrics[f"ms_per_frame_{n}t"] = res.metrics[f"ms_per_frame_per_pixel_{n}t"]
-        res.metrics[f"ratio_to_copy_{n}t"] = res.metrics[f"ratio_to_copy_per_pixel_{n}t"]
-    res.metrics["ratio_to_copy"] = min(res.metrics["ratio_to_copy_1t"],
-                                       res.metrics["ratio_to_copy_2t"])
-    res.metrics["ratio_to_copy_global"] = min(res.metrics["ratio_to_copy_global_1t"],
-                                              res.metrics["ratio_to_copy_global_2t"])
+            for s, frame in (("", lambda: inp.raw), ("_streaming", stream)):
+                t = interleaved({"copy": lambda f=frame: np.copy(f()),
+                                 "fast": lambda f=frame, kwk=kwk, n=threads:
+                                     process_flood(f(), **kwk, threads=n)},
+                                base="copy", repeats=repeats)  # fmt: skip
+                m[f"copy_ms{s}_{kind}_{threads}t"] = t.ms("copy")
+                m[f"ms_per_frame{s}_{kind}_{threads}t"] = t.ms("fast")
+                m[f"ratio_to_copy{s}_{kind}_{threads}t"] = t.ratios["fast"]
+    for s in ("", "_streaming"):
+        for n in (1, 2):  # the headline names: the per-pixel table (the default calibration)
+            m[f"ms_per_frame{s}_{n}t"] = m[f"ms_per_frame{s}_per_pixel_{n}t"]
+            m[f"ratio_to_copy{s}_{n}t"] = m[f"ratio_to_copy{s}_per_pixel_{n}t"]
+        m[f"ratio_to_copy{s}"] = min(m[f"ratio_to_copy{s}_1t"], m[f"ratio_to_copy{s}_2t"])
+        m[f"ratio_to_copy{s}_global"] = min(m[f"ratio_to_copy{s}_global_1t"],
+                                            m[f"ratio_to_copy{s}_global_2t"])
     t = interleaved({"fast": lambda: process_flood(inp.raw, **kw, threads=1),
                      "reference": lambda: reference_pipeline.process_flood(inp.raw, **kw)},
                     base="fast", repeats=ref_repeats, warmup=0)

@@ -12,7 +12,14 @@ from __future__ import annotations
 import numpy as np
 
 from benchmarks import reference_pipeline
-from benchmarks.common import Check, Result, interleaved, pipeline_timings
+from benchmarks.common import (
+    SMOKE_STREAM_BYTES,
+    STREAM_BYTES,
+    Check,
+    Result,
+    interleaved,
+    pipeline_timings,
+)
 from benchmarks.inputs import pipeline_input
 
 NAME = "spot_pipeline"
@@ -119,7 +126,8 @@ def run(*, smoke: bool = False) -> Result:
     repeats, ref_repeats = (2, 1) if smoke else (25, 3)
     inp = pipeline_input(width, height, "spots")
     kw = inp.kwargs()
-    res = Result(NAME, targets={"ratio_to_copy": "<= 2", "speedup_vs_reference": ">= 10"})
+    res = Result(NAME, targets={"ratio_to_copy": "<= 2", "ratio_to_copy_streaming": "<= 2",
+                                "speedup_vs_reference": ">= 10"})
     res.metrics["width_px"], res.metrics["height_px"] = float(width), float(height)
 
     fast_out = process_spots(inp.raw, **kw)
@@ -142,13 +150,14 @@ def run(*, smoke: bool = False) -> Result:
         res.metrics["radial_error_abs_p95_m"] = float(
             np.percentile(np.abs(err[fast_out.valid]), 95))
 
-    def fast():  # the spot kernel's threads follow the timing loop's (OpenCV) thread count
-        return process_spots(inp.raw, **kw, threads=cv2.getNumThreads())
+    def fast(raw):  # the spot kernel's threads follow the timing loop's (OpenCV) thread count
+        return process_spots(raw, **kw, threads=cv2.getNumThreads())
 
     res.metrics.update(pipeline_timings(
         inp.raw, fast,
         lambda: reference_pipeline.process_spots(inp.raw, **kw),
-        repeats=repeats, ref_repeats=ref_repeats, stages=lambda: stage_times(inp, repeats)))
+        repeats=repeats, ref_repeats=ref_repeats, stages=lambda: stage_times(inp, repeats),
+        stream_bytes=SMOKE_STREAM_BYTES if smoke else STREAM_BYTES))
     res.notes.append(f"raw input {inp.raw.dtype} {inp.raw.shape}, {inp.raw.nbytes / 1e6:.1f} MB; "
                      "threads 1 and 2: OpenCV's and the spot kernel's bands (numpy is "
                      "single-threaded)")

@@ -57,6 +57,34 @@ def interleaved(functions: dict[str, Callable[[], Any]], *, base: str, repeats: 
     return Timing(med, ratios, repeats, base)
 
 
+#: bytes of distinct frames a :class:`FrameStream` cycles through: four times a 32 MB L3 cache
+STREAM_BYTES = 128 << 20
+#: the same for the smoke configuration (tiny frames: the timings mean nothing there)
+SMOKE_STREAM_BYTES = 4 << 20
+
+
+class FrameStream:
+    """Distinct copies of one frame, handed out in turn (call it for the next one).
+
+    A camera delivers every frame into fresh memory, so the pipeline's (and the copy's) input
+    is in no cache. Timing the same array again and again instead leaves it in the L3 cache
+    whenever the work in between is smaller than the cache: a 9.8 MB frame copied from L3
+    takes 0.4-0.8 ms here, from memory about 1 ms. Cycling through ``STREAM_BYTES`` of copies
+    (identical content, so identical results) makes every call read a frame last touched
+    ``len(frames) - 1`` calls ago: the memory-bandwidth floor the targets mean.
+    """
+
+    def __init__(self, frame: np.ndarray, min_bytes: int = STREAM_BYTES) -> None:
+        n = max(3, -(-int(min_bytes) // max(frame.nbytes, 1)))
+        self.frames = [frame.copy() for _ in range(n)]
+        self._next = 0
+
+    def __call__(self) -> np.ndarray:
+        frame = self.frames[self._next]
+        self._next = (self._next + 1) % len(self.frames)
+        return frame
+
+
 def loglog_slope(x, y) -> float:
     """Least-squares slope of log(y) against log(x)."""
     lx = np.log(np.asarray(x, dtype=np.float64))
@@ -145,27 +173,33 @@ def camera_config(width: int = 640, height: int = 480, *, kind: str = "spots",
     return cfg.model_copy(update=update).with_light(kind)
 
 
-def pipeline_timings(raw, fast: Callable[[], Any], reference: Callable[[], Any], *, repeats: int,
-                     ref_repeats: int, stages: Callable[[], dict[str, float]] | None = None,
-                     ) -> dict[str, float]:
-    """Time a pipeline against the copy of its raw input (OpenCV 1 and 2 threads) and against
-    its reference (1 thread). Returns ``ms_per_frame_{n}t``, ``copy_ms_{n}t``,
-    ``ratio_to_copy_{n}t``, ``ratio_to_copy`` (the better), ``reference_ms``,
-    ``speedup_vs_reference`` and, with ``stages``, its per-stage figures (1 thread)."""
+def pipeline_timings(raw, fast: Callable[[np.ndarray], Any], reference: Callable[[], Any], *,
+                     repeats: int, ref_repeats: int,
+                     stages: Callable[[], dict[str, float]] | None = None,
+                     stream_bytes: int = STREAM_BYTES) -> dict[str, float]:
+    """Time a pipeline (``fast(frame)``) against the copy of its raw input (OpenCV 1 and 2
+    threads) and against its reference (1 thread). Returns ``ms_per_frame_{n}t``,
+    ``copy_ms_{n}t``, ``ratio_to_copy_{n}t``, ``ratio_to_copy`` (the better), the same with
+    ``_streaming`` (copy and pipeline each on the next frame of a :class:`FrameStream`: no
+    input in any cache), ``reference_ms``, ``speedup_vs_reference`` and, with ``stages``, its
+    per-stage figures (1 thread)."""
     import cv2
 
     out: dict[str, float] = {}
     threads_before = cv2.getNumThreads()
+    stream = FrameStream(raw, stream_bytes)
     try:
         for threads in (1, 2):
             cv2.setNumThreads(threads)
-            t = interleaved({"copy": lambda: np.copy(raw), "fast": fast}, base="copy",
-                            repeats=repeats)
-            out[f"copy_ms_{threads}t"] = t.ms("copy")
-            out[f"ms_per_frame_{threads}t"] = t.ms("fast")
-            out[f"ratio_to_copy_{threads}t"] = t.ratios["fast"]
+            for suffix, frame in (("", lambda: raw), ("_streaming", stream)):
+                t = interleaved({"copy": lambda f=frame: np.copy(f()),
+                                 "fast": lambda f=frame: fast(f())},
+                                base="copy", repeats=repeats)  # fmt: skip
+                out[f"copy_ms{suffix}_{threads}t"] = t.ms("copy")
+                out[f"ms_per_frame{suffix}_{threads}t"] = t.ms("fast")
+                out[f"ratio_to_copy{suffix}_{threads}t"] = t.ratios["fast"]
         cv2.setNumThreads(1)
-        t = interleaved({"fast": fast, "reference": reference}, base="fast",
+        t = interleaved({"fast": lambda: fast(raw), "reference": reference}, base="fast",
                         repeats=ref_repeats, warmup=0)
         out["reference_ms"] = t.ms("reference")
         out["speedup_vs_reference"] = t.ratios["reference"]
@@ -173,5 +207,7 @@ def pipeline_timings(raw, fast: Callable[[], Any], reference: Callable[[], Any],
             out.update(stages())
     finally:
         cv2.setNumThreads(threads_before)
-    out["ratio_to_copy"] = min(out["ratio_to_copy_1t"], out["ratio_to_copy_2t"])
+    for suffix in ("", "_streaming"):
+        out[f"ratio_to_copy{suffix}"] = min(out[f"ratio_to_copy{suffix}_1t"],
+                                            out[f"ratio_to_copy{suffix}_2t"])
     return out
