@@ -75,6 +75,10 @@ __all__ = ["StageConstrained", "capture_normals"]
 #: the fusion benchmark's pans they took the same time at 1e6 entries (18 captures), the sparse
 #: ones 9 % less at 2e6 (27 captures) and 17 % less at 3.5e6 (36 captures; measured 2026-12-23)
 _DENSE_JACOBIAN_MAX = 1_000_000
+#: pairs (and sources) per chunk of the per-pair arithmetic: its (chunk, 3) temporaries stay
+#: in the L2 cache (whole-array temporaries, 9-18 MB each at 36-72 captures, made the time per
+#: point grow with the points)
+_CHUNK = 8192
 
 
 def capture_normals(
@@ -337,28 +341,57 @@ class _PairProblem:
         self.symmetric = symmetric
         self.sigma: NDArray[np.float64] | None = None  # normal sign alignment, fixed per problem
 
-    def _apply(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
-        rot, trans = self.model.rigid(x)
+    def _terms(
+        self, x: NDArray[np.float64], jacobian: bool
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
+        """Per pair its residual ``m . (X_s - X_d)`` and, with ``jacobian``, its five Jacobian
+        terms ``L . a`` and, per axis-perpendicular direction ``u``, ``dq . L`` and ``dq . m``
+        (``L`` the lever, ``dq = q_s - q_d``, ``q = u - R u``: see the class docstring), in
+        chunks of ``_CHUNK`` pairs."""
+        model = self.model
+        rot, trans = model.rigid(x)
         x_all = np.empty_like(self.pts)
         n_all = np.empty_like(self.pts)
         for i in range(rot.shape[0]):
             sl = slice(self.bounds[i], self.bounds[i + 1])
             x_all[sl] = self.pts[sl] @ rot[i].T + trans[i]
             n_all[sl] = self.nl[sl] @ rot[i].T
-        xs, xd, nd = x_all[self.src], x_all[self.dst], n_all[self.dst]
-        if self.symmetric:
-            ns = n_all[self.src]
-            sigma = np.where(_dot(ns, nd) < 0, -1.0, 1.0) if self.sigma is None else self.sigma
-            self.sigma = sigma
-            return rot, xs, xd, 0.5 * (sigma[:, None] * ns + nd), sigma[:, None] * ns
-        return rot, xs, xd, nd, None
+        a, p, _ = model.unpack(x)
+        qs = [u - rot @ u for u in (model.u1, model.u2)]  # per capture
+        n_pairs = self.src.size
+        if self.symmetric and self.sigma is None:  # fixed at the problem's first evaluation
+            self.sigma = np.empty(n_pairs)
+            for lo in range(0, n_pairs, _CHUNK):
+                sl = slice(lo, lo + _CHUNK)
+                dots = _dot(n_all[self.src[sl]], n_all[self.dst[sl]])
+                self.sigma[sl] = np.where(dots < 0, -1.0, 1.0)
+        residual = np.empty(n_pairs)
+        terms = np.empty((n_pairs, 5)) if jacobian else None
+        for lo in range(0, n_pairs, _CHUNK):
+            sl = slice(lo, lo + _CHUNK)
+            xs, xd, m = x_all[self.src[sl]], x_all[self.dst[sl]], n_all[self.dst[sl]]
+            e = xs - xd
+            if self.symmetric:
+                ns = self.sigma[sl, None] * n_all[self.src[sl]]
+                m = 0.5 * (ns + m)
+            residual[sl] = _dot(m, e)
+            if terms is None:
+                continue
+            lever = _cross(xs - p, m)
+            if self.symmetric:
+                lever += 0.5 * _cross(ns, e)
+            terms[sl, 0] = lever @ a
+            for u, q in enumerate(qs):
+                dq = q[self.ls[sl]] - q[self.ld[sl]]
+                terms[sl, 1 + 2 * u] = _dot(dq, lever)
+                terms[sl, 2 + 2 * u] = _dot(dq, m)
+        return residual, terms
 
     def _rows(self, per_pair: NDArray[np.float64]) -> NDArray[np.float64]:
         return np.bincount(self.row, weights=self.w * per_pair, minlength=self.n_rows)
 
     def residuals(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
-        _, xs, xd, m, _ = self._apply(x)
-        return self._rows(_dot(m, xs - xd))
+        return self._rows(self._terms(x, False)[0])
 
     def jacobian(self, x: NDArray[np.float64]) -> NDArray[np.float64] | sparse.csr_array:
         """Jacobian: per residual the axis parameters and the angles of its captures.
@@ -368,22 +401,16 @@ class _PairProblem:
         sparse above it (their cost grows with the entries per row, not with the parameters).
         """
         model = self.model
-        a, p, _ = model.unpack(x)
-        rot, xs, xd, nd, ns = self._apply(x)
-        lever = _cross(xs - p, nd)  # (X_s - p) x m
-        if ns is not None:
-            lever += 0.5 * _cross(ns, xs - xd)
+        _, terms = self._terms(x, True)
         axis_cols = []
-        for u in (model.u1, model.u2):
-            q = u - rot @ u  # per capture
-            dq = q[self.ls] - q[self.ld]
+        for u in range(2):  # u1, u2
             if model.fit_dir:
-                axis_cols.append((0, self._rows(_dot(dq, lever))))
+                axis_cols.append((0, self._rows(terms[:, 1 + 2 * u])))
             if model.fit_point:
-                axis_cols.append((1, self._rows(_dot(dq, nd))))
+                axis_cols.append((1, self._rows(terms[:, 2 + 2 * u])))
         # column order: tilt u1, tilt u2, point u1, point u2 (as in _StageModel.unpack)
         ordered = [c for kind in (0, 1) for k, c in axis_cols if k == kind]
-        v = model.sign * self.w * (lever @ a)
+        v = model.sign * self.w * terms[:, 0]
         if self.n_rows * model.n_par <= _DENSE_JACOBIAN_MAX:
             # dense: one bincount over (row, column) cells, then the normal equations
             flat = np.concatenate([self.row[self.m_src] * model.n_par + self.cs[self.m_src],
@@ -546,7 +573,9 @@ class StageConstrained(Registration):
             raise ValueError(msg)
         self.objective = objective
         self.seed = int(seed)
-        if angle_sigma_deg is not None and not (np.isfinite(angle_sigma_deg) and angle_sigma_deg > 0):
+        finite_positive = angle_sigma_deg is None or (
+            np.isfinite(angle_sigma_deg) and angle_sigma_deg > 0)
+        if not finite_positive:
             msg = f"angle_sigma_deg must be None or finite and > 0, got {angle_sigma_deg!r}"
             raise ValueError(msg)
         self.angle_sigma_deg = None if angle_sigma_deg is None else float(angle_sigma_deg)
@@ -749,30 +778,49 @@ class StageConstrained(Registration):
         picking the 3-D nearest instead prefers anchors towards which the noise happened to push
         the source, and biases the angles (see the module docstring).
         """
-        k_query = min(anchors.size, max(12 if self.selection == "ray" else 8, 3 * self.anchors_per_point))
-        dist, idx = cKDTree(x_all[anchors]).query(
-            x_all[src], k=k_query, distance_upper_bound=max_corr, workers=-1
-        )
-        dist = dist.reshape(src.size, -1)
-        idx = idx.reshape(src.size, -1)
-        valid = np.isfinite(dist)
-        cand = anchors[np.where(valid, idx, 0)]
-        valid &= labels[cand] != labels[src][:, None]
-        cos = np.abs(np.einsum("mj,mkj->mk", n_all[src], n_all[cand]))
-        valid &= cos >= np.cos(np.deg2rad(45.0))
-        if self.selection == "ray":
-            rel = x_all[cand] - centres[labels[src]][:, None, :]
-            along = np.einsum("mkj,mj->mk", rel, rays[src])
-            score = np.einsum("mkj,mkj->mk", rel, rel) - along**2
-        else:
-            score = dist
-        score = np.where(valid, score, np.inf)
-        m = min(self.anchors_per_point, score.shape[1])
-        best = np.argsort(score, axis=1)[:, :m]
-        ok = np.isfinite(np.take_along_axis(score, best, axis=1))
-        has = ok.any(axis=1)
-        ok = ok[has]
-        chosen = np.take_along_axis(cand[has], best[has], axis=1)
-        rows = np.broadcast_to(np.arange(ok.shape[0])[:, None], ok.shape)
-        sources = np.broadcast_to(src[has][:, None], ok.shape)
-        return sources[ok], chosen[ok], rows[ok]
+        k_min = 12 if self.selection == "ray" else 8
+        k_query = min(anchors.size, max(k_min, 3 * self.anchors_per_point))
+        tree = cKDTree(x_all[anchors])
+        # queried in the tree's own (spatial) order, for cache locality (0.76x the time at 72
+        # captures), and put back in the sources' order
+        rank = np.empty(anchors.size, dtype=np.int64)
+        rank[tree.indices] = np.arange(anchors.size)
+        order = np.argsort(rank[np.searchsorted(anchors, src)], kind="stable")
+        dist = np.empty((src.size, k_query))
+        idx = np.empty((src.size, k_query), dtype=np.int64)
+        d_o, i_o = tree.query(x_all[src[order]], k=k_query, distance_upper_bound=max_corr,
+                              workers=-1)  # fmt: skip
+        dist[order] = d_o.reshape(src.size, -1)
+        idx[order] = i_o.reshape(src.size, -1)
+        cos_min = np.cos(np.deg2rad(45.0))
+        m = min(self.anchors_per_point, k_query)
+        parts: list[tuple[NDArray[np.int64], ...]] = []
+        n_rows = 0
+        step = max(1, _CHUNK // k_query)  # sources per chunk: (step, k, 3) temporaries in L2
+        for lo in range(0, src.size, step):
+            s_c, d_c, i_c = src[lo : lo + step], dist[lo : lo + step], idx[lo : lo + step]
+            valid = np.isfinite(d_c)
+            cand = anchors[np.where(valid, i_c, 0)]
+            valid &= labels[cand] != labels[s_c][:, None]
+            cos = np.abs(np.einsum("mj,mkj->mk", n_all[s_c], n_all[cand]))
+            valid &= cos >= cos_min
+            if self.selection == "ray":
+                rel = x_all[cand] - centres[labels[s_c]][:, None, :]
+                along = np.einsum("mkj,mj->mk", rel, rays[s_c])
+                score = np.einsum("mkj,mkj->mk", rel, rel) - along**2
+            else:
+                score = d_c
+            score = np.where(valid, score, np.inf)
+            best = np.argsort(score, axis=1)[:, :m]
+            ok = np.isfinite(np.take_along_axis(score, best, axis=1))
+            has = ok.any(axis=1)
+            ok = ok[has]
+            chosen = np.take_along_axis(cand[has], best[has], axis=1)
+            rows = np.broadcast_to(n_rows + np.arange(ok.shape[0])[:, None], ok.shape)
+            sources = np.broadcast_to(s_c[has][:, None], ok.shape)
+            parts.append((sources[ok], chosen[ok], rows[ok]))
+            n_rows += ok.shape[0]
+        if not parts:
+            empty = np.zeros(0, dtype=np.int64)
+            return empty, empty, empty
+        return tuple(np.concatenate(c) for c in zip(*parts, strict=True))  # type: ignore[return-value]

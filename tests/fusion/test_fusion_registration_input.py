@@ -139,6 +139,52 @@ def test_jacobian_matches_finite_differences(symmetric, mode, monkeypatch):
     np.testing.assert_allclose(jac[:, :4], num[:, :4], rtol=0, atol=0.02 * np.abs(num[:, :4]).max())
 
 
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_pair_terms_do_not_depend_on_the_chunk_size(symmetric, monkeypatch):
+    """The per-pair arithmetic runs in chunks (cache-sized temporaries): any chunk size gives
+    the same residuals and Jacobian, bit for bit (each pair's numbers are computed alone)."""
+    import fusion.stage_constrained as sc
+
+    rng = np.random.default_rng(9)
+    n = 5
+    model = _StageModel(F.RotationStage([0.0, 1.0, 0.1], [0.03, 0.0, -0.05]),
+                        np.arange(n) * 2.0, fit_axis_direction=True, fit_axis_point=True)
+    pts = rng.normal(size=(n * 40, 3)) + np.array([0.0, 0.0, 2.0])
+    nrm = rng.normal(size=pts.shape)
+    nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+    labels = np.repeat(np.arange(n), 40)
+    bounds = np.arange(0, n * 40 + 1, 40)
+    src = np.sort(rng.integers(0, n * 40, 250))
+    dst = (src + 40 * rng.integers(1, n, 250)) % (n * 40)
+    row = np.unique(np.sort(rng.integers(0, 100, 250)), return_inverse=True)[1]
+    col = np.concatenate([[-1], model.n_axis + np.arange(n - 1)])
+    x = rng.normal(0.0, 0.01, model.n_par)
+    out = []
+    for chunk in (10**6, 7, 64):
+        monkeypatch.setattr(sc, "_CHUNK", chunk)
+        problem = _PairProblem(model, pts, nrm, bounds, labels, src, dst, row, col,
+                               symmetric=symmetric)  # fmt: skip
+        out.append((problem.residuals(x), problem.jacobian(x)))
+    for res, jac in out[1:]:
+        np.testing.assert_array_equal(res, out[0][0])
+        np.testing.assert_array_equal(jac, out[0][1])
+
+
+def test_correspondences_do_not_depend_on_the_chunk_size(small_pan, monkeypatch):
+    """Candidate scoring runs over chunks of sources: the same pairs and rows for any chunk."""
+    import fusion.stage_constrained as sc
+
+    clouds, stage, angles = small_pan
+    found = []
+    for chunk in (10**6, 50):
+        monkeypatch.setattr(sc, "_CHUNK", chunk)
+        res = F.StageConstrained().register(clouds, stage=stage, angles_deg=angles)
+        found.append(res)
+    assert found[0].iterations == found[1].iterations
+    np.testing.assert_array_equal(found[0].poses, found[1].poses)
+    assert found[0].details["history"] == found[1].details["history"]
+
+
 def test_open3d_backend_on_exact_prior_stays(small_pan):
     clouds, stage, angles = small_pan
     with warnings.catch_warnings():
