@@ -169,6 +169,36 @@ def test_vector_copies_move_two_or_four_values_and_convert_between_float_types()
         np.testing.assert_array_equal(dst, want.astype(dst_dtype))
 
 
+def test_fetch_add_hands_every_value_to_exactly_one_thread():
+    """The flood kernel's threads take chunks by an atomic increment: four threads racing on
+    one counter must together get every value 0 .. n - 1 once."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from numba import njit
+
+    from tofeval.pipeline.kernel_math import fetch_add
+
+    @njit(nogil=True)
+    def take(counter, n, got):
+        count = 0
+        while True:
+            v = fetch_add(counter, 0, 1)
+            if v >= n:
+                return count
+            got[v] += 1
+            count += 1
+
+    n = 200_000
+    counter = np.zeros(1, dtype=np.int64)
+    got = np.zeros(n, dtype=np.int64)
+    take(np.zeros(1, dtype=np.int64), 0, got)  # compile outside the race
+    with ThreadPoolExecutor(4) as pool:
+        counts = list(pool.map(lambda _: take(counter, n, got), range(4)))
+    assert sum(counts) == n
+    np.testing.assert_array_equal(got, 1)
+    assert counter[0] == n + 4  # each thread's last increment found nothing left
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int64, np.uint8])
 def test_unchecked_load_reads_the_element_of_any_in_range_index(dtype):
     from numba import njit

@@ -45,15 +45,14 @@ No fastmath: the NaN tests (no signal, NaN samples) and the exact rounding of ``
 FMA would change amplitudes at threshold ties) must stay as written; the only FMAs are those of
 the ``atan2`` polynomial, written out.
 
-Threads: :func:`flood_kernel` splits the pixels into runs of whole chunks, one per thread, and
-runs the (GIL-free) kernel on each from a small thread pool; ``threads`` chooses how many
-(results identical for any number).
+Threads: :func:`flood_kernel` runs the (GIL-free) kernel in ``threads`` threads of a small
+pool, which take chunks of ``CHUNK_PX`` pixels from a shared atomic counter until none is left
+(results identical for any number: every pixel is computed alone).
 """
 
 from __future__ import annotations
 
 import functools
-import itertools
 import math
 from concurrent.futures import ThreadPoolExecutor
 
@@ -61,7 +60,16 @@ import numpy as np
 from numba import njit
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.pipeline.kernel_math import atan2, atan2_moderate, copy2, copy4, load, prefetch, wrap
+from tofeval.pipeline.kernel_math import (
+    atan2,
+    atan2_moderate,
+    copy2,
+    copy4,
+    fetch_add,
+    load,
+    prefetch,
+    wrap,
+)
 
 TWO_PI = 2.0 * math.pi
 
@@ -367,13 +375,16 @@ def _flood_range(
     wob_offset, temp_kind, temp_off, temp_k, temp_dt, four_pi_f, one_freq_scale,
     n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq, has_e, ray_dot_e, ee,
     power_threshold, max_residual, full_scale, amplitude, phase_out, residual, radial, valid,
-    block_px,
+    block_px, chunk_px, chunk_counter,
 ):  # fmt: skip
     """Pixels ``start:stop`` (raster order), in blocks of ``block_px`` whose temporaries stay
-    in L1/L2; each step is one short loop over the block. ``wob_kind``: 0 none, 1 per-pixel
-    tables (``wob_table``: their padded nodes in tiles, :func:`tofeval.pipeline.flood.
-    _tiled_tables`), 2 a global table (``wob_table``: the coefficients of its cells,
-    ``wob_offset``: the pixels' offsets)."""
+    in L1/L2; each step is one short loop over the block. With a ``chunk_counter`` (a
+    one-element int64 array shared by the threads; empty: none) the pixels go in chunks of
+    ``chunk_px``, each taken by whichever thread is free (an atomic increment of the counter),
+    so that a thread slowed down by another program on its core does fewer of them.
+    ``wob_kind``: 0 none, 1 per-pixel tables (``wob_table``: their padded nodes in tiles,
+    :func:`tofeval.pipeline.flood._tiled_tables`), 2 a global table (``wob_table``: the
+    coefficients of its cells, ``wob_offset``: the pixels' offsets)."""
     n_freq = samples.shape[0]
     moderate = samples.itemsize <= 4  # float32 or 16-bit samples: no argument near 2^1022
     check_saturation = full_scale == full_scale
@@ -388,79 +399,96 @@ def _flood_range(
     d = np.zeros(block_px)
     res = np.full(block_px, np.nan)
     valid_u8 = valid.view(np.uint8)
-    for lo in range(start, stop, block_px):
-        m = min(block_px, stop - lo)
-        hi = lo + m
-        sat[:m] = 0
-        for k in range(n_freq):
-            s0 = samples[k, 0, lo:hi]
-            s1 = samples[k, 1, lo:hi]
-            s2 = samples[k, 2, lo:hi]
-            s3 = samples[k, 3, lo:hi]
-            ph = phase[k]
-            amp = amplitude[k, lo:hi]
-            if moderate:
-                _demodulate_moderate(s0, s1, s2, s3, m, power[k], ph, amp, full_scale, sat)
-            else:
-                _demodulate(s0, s1, s2, s3, m, power[k], ph, amp)
-                if check_saturation:
-                    _saturation(s0, s1, s2, s3, m, full_scale, sat)
-            # the drift, then the wrap: in the wobble's pass for a constant drift; the last
-            # pass also stores the phase image
-            out = phase_out[k, lo:hi]
-            temp_now = temp_kind != 0 or wob_kind != 0
-            if wob_kind == 1:
-                _cells(ph, m, wob_nodes, cell, frac)
-                _gather(wob_table[k], lo, wob_stride, cell, m, nodes)
-                _wobble(ph, nodes[0], nodes[1], nodes[2], nodes[3], frac, m, wob_linear,
-                        temp_off[k], temp_kind != 2, out)  # fmt: skip
-                temp_now = temp_kind == 2
-            elif wob_kind == 2:
-                _cell_coefficients(ph, m, wob_nodes, wob_table[k], frac, coef)
-                _wobble_global(ph, coef, frac, wob_offset[k, lo:hi], m, temp_off[k],
-                               temp_kind != 2, out)  # fmt: skip
-                temp_now = temp_kind == 2
-            if temp_now:
-                _temperature(ph, m, temp_kind, temp_off[k],
-                             temp_k[lo:hi] if temp_kind == 2 else temp_k, temp_dt,
-                             four_pi_f[k], out)  # fmt: skip
-            elif wob_kind == 0:  # no correction pass
-                _phase_to_float32(ph, m, out)
-        if n_freq == 1:
-            for j in range(m):
-                d[j] = phase[0, j] * one_freq_scale
+    dynamic = chunk_counter.size > 0
+    first = start
+    while first < stop:
+        if dynamic:  # the next chunk no thread has taken yet
+            first = start + fetch_add(chunk_counter, 0, 1) * chunk_px
+            if first >= stop:
+                break
+            last = min(first + chunk_px, stop)
         else:
-            _unwrap_offsets(phase[0], phase[1], m, n1, n2, c_min, offsets, pair)
-            _unwrap(phase[0], phase[1], pair, m, r1_2pi, r2_2pi, d, res, residual[lo:hi])
-            _combine(d, res, power[0], power[1], m, combine, f1sq, f2sq)
-        _validity(d, res, sat, power[0], power[n_freq - 1], m, power_threshold, max_residual,
-                  radial[lo:hi], valid_u8[lo:hi], has_e, ray_dot_e[lo:hi] if has_e else ray_dot_e,
-                  ee)  # fmt: skip
-        if n_freq == 1:
-            _to_float32(res, m, residual[lo:hi])  # NaN
+            last = stop
+        for lo in range(first, last, block_px):
+            m = min(block_px, last - lo)
+            hi = lo + m
+            sat[:m] = 0
+            for k in range(n_freq):
+                s0 = samples[k, 0, lo:hi]
+                s1 = samples[k, 1, lo:hi]
+                s2 = samples[k, 2, lo:hi]
+                s3 = samples[k, 3, lo:hi]
+                ph = phase[k]
+                amp = amplitude[k, lo:hi]
+                if moderate:
+                    _demodulate_moderate(s0, s1, s2, s3, m, power[k], ph, amp, full_scale, sat)
+                else:
+                    _demodulate(s0, s1, s2, s3, m, power[k], ph, amp)
+                    if check_saturation:
+                        _saturation(s0, s1, s2, s3, m, full_scale, sat)
+                # the drift, then the wrap: in the wobble's pass for a constant drift; the last
+                # pass also stores the phase image
+                out = phase_out[k, lo:hi]
+                temp_now = temp_kind != 0 or wob_kind != 0
+                if wob_kind == 1:
+                    _cells(ph, m, wob_nodes, cell, frac)
+                    _gather(wob_table[k], lo, wob_stride, cell, m, nodes)
+                    _wobble(ph, nodes[0], nodes[1], nodes[2], nodes[3], frac, m, wob_linear,
+                            temp_off[k], temp_kind != 2, out)  # fmt: skip
+                    temp_now = temp_kind == 2
+                elif wob_kind == 2:
+                    _cell_coefficients(ph, m, wob_nodes, wob_table[k], frac, coef)
+                    _wobble_global(ph, coef, frac, wob_offset[k, lo:hi], m, temp_off[k],
+                                   temp_kind != 2, out)  # fmt: skip
+                    temp_now = temp_kind == 2
+                if temp_now:
+                    _temperature(ph, m, temp_kind, temp_off[k],
+                                 temp_k[lo:hi] if temp_kind == 2 else temp_k, temp_dt,
+                                 four_pi_f[k], out)  # fmt: skip
+                elif wob_kind == 0:  # no correction pass
+                    _phase_to_float32(ph, m, out)
+            if n_freq == 1:
+                for j in range(m):
+                    d[j] = phase[0, j] * one_freq_scale
+            else:
+                _unwrap_offsets(phase[0], phase[1], m, n1, n2, c_min, offsets, pair)
+                _unwrap(phase[0], phase[1], pair, m, r1_2pi, r2_2pi, d, res, residual[lo:hi])
+                _combine(d, res, power[0], power[1], m, combine, f1sq, f2sq)
+            _validity(d, res, sat, power[0], power[n_freq - 1], m, power_threshold,
+                      max_residual, radial[lo:hi], valid_u8[lo:hi], has_e,
+                      ray_dot_e[lo:hi] if has_e else ray_dot_e, ee)  # fmt: skip
+            if n_freq == 1:
+                _to_float32(res, m, residual[lo:hi])  # NaN
+
+        first = last
 
 
 def flood_kernel(*args, threads: int = 1) -> None:
     """Run the fused kernel on every pixel, writing the output arrays in place.
 
     ``threads``: 1 runs the kernel in the calling thread (no thread pool). The positional
-    arguments are those of :func:`_flood_range` without ``start, stop`` and ``block_px``;
+    arguments are those of :func:`_flood_range` without ``start, stop`` and the last three
+    (``block_px, chunk_px, chunk_counter``);
     :func:`tofeval.pipeline.flood.process_flood` prepares them.
     """
     n = int(threads)
     n_px = args[0].shape[2]
     if n <= 1 or n_px <= CHUNK_PX:
-        _flood_range(0, n_px, *args, BLOCK_PX)
+        _flood_range(0, n_px, *args, BLOCK_PX, CHUNK_PX, _NO_COUNTER)
         return
-    # the kernel releases the GIL: n Python threads share the chunks, each a contiguous run
-    # of whole chunks (no compile of a parallel variant, no second thread pool)
-    chunks = -(-n_px // CHUNK_PX)
-    bounds = [min(n_px, CHUNK_PX * (chunks * i // n)) for i in range(n + 1)]
+    # the kernel releases the GIL: n Python threads take chunks from a shared counter until
+    # none is left (no compile of a parallel variant, no second thread pool; a fixed split in
+    # halves waited for the slower core whenever another program ran on it)
+    counter = np.zeros(1, dtype=np.int64)
     pool = _pool(n)
-    jobs = [pool.submit(_flood_range, lo, hi, *args, BLOCK_PX)
-            for lo, hi in itertools.pairwise(bounds) if hi > lo]  # fmt: skip
+    jobs = [pool.submit(_flood_range, 0, n_px, *args, BLOCK_PX, CHUNK_PX, counter)
+            for _ in range(n)]
     for job in jobs:
         job.result()
+
+
+#: no chunk counter: one pass over the pixels in the calling thread
+_NO_COUNTER = np.zeros(0, dtype=np.int64)
 
 
 @functools.lru_cache(maxsize=4)

@@ -99,6 +99,28 @@ def load(typingctx, array, index):
     return sig, codegen
 
 
+@intrinsic
+def fetch_add(typingctx, array, index, value):
+    """Add ``value`` to ``array[index]`` (1-D integers) atomically and return the value before
+    (LLVM's ``atomicrmw add``, sequentially consistent): threads that share the array each get
+    a different old value. No bounds check."""
+    ok = (isinstance(array, types.Array) and array.ndim == 1
+          and isinstance(array.dtype, types.Integer) and isinstance(index, types.Integer)
+          and isinstance(value, types.Integer))  # fmt: skip
+    if not ok:
+        return None
+    sig = array.dtype(array, types.intp, array.dtype)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]],
+                                       wraparound=False, boundscheck=False)  # fmt: skip
+        return builder.atomic_rmw("add", ptr, args[2], "seq_cst")
+
+    return sig, codegen
+
+
 def _vector_copy(width: int):
     """An intrinsic ``copy(src, i, dst, j)``: ``dst[j : j + width] = src[i : i + width]`` for
     1-D float32 or float64 arrays, as one unaligned vector load and store (converted in between
@@ -233,5 +255,6 @@ def _atan2_array(y, x, out):
 
 
 __all__ = [
-    "atan2", "atan2_array", "atan2_moderate", "copy2", "copy4", "fma", "load", "prefetch", "wrap",
+    "atan2", "atan2_array", "atan2_moderate", "copy2", "copy4", "fetch_add", "fma", "load",
+    "prefetch", "wrap",
 ]
