@@ -169,6 +169,31 @@ def test_vector_copies_move_two_or_four_values_and_convert_between_float_types()
         np.testing.assert_array_equal(dst, want.astype(dst_dtype))
 
 
+def _threads_pool_in_a_forked_child(queue):
+    from tofeval.pipeline.thread_pool import pool
+
+    queue.put(pool(2, "tofeval-test").submit(sum, (1, 2)).result(timeout=20))
+
+
+def test_a_forked_worker_gets_its_own_thread_pool():
+    """A process forked after its parent used a pool inherits the pool without its threads;
+    work submitted to that pool would never run. Each process gets its own."""
+    import multiprocessing
+
+    from tofeval.pipeline.thread_pool import pool
+
+    assert pool(2, "tofeval-test").submit(sum, (1, 2)).result() == 3
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_threads_pool_in_a_forked_child, args=(queue,))
+    child.start()
+    child.join(30)
+    if child.is_alive():
+        child.kill()
+    assert child.exitcode == 0
+    assert queue.get(timeout=1) == 3
+
+
 def test_fetch_add_hands_every_value_to_exactly_one_thread():
     """The flood kernel's threads take chunks by an atomic increment: four threads racing on
     one counter must together get every value 0 .. n - 1 once."""

@@ -52,9 +52,7 @@ pool, which take chunks of ``CHUNK_PX`` pixels from a shared atomic counter unti
 
 from __future__ import annotations
 
-import functools
 import math
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from numba import njit
@@ -70,6 +68,7 @@ from tofeval.pipeline.kernel_math import (
     prefetch,
     wrap,
 )
+from tofeval.pipeline.thread_pool import pool
 
 TWO_PI = 2.0 * math.pi
 
@@ -480,8 +479,8 @@ def flood_kernel(*args, threads: int = 1) -> None:
     # none is left (no compile of a parallel variant, no second thread pool; a fixed split in
     # halves waited for the slower core whenever another program ran on it)
     counter = np.zeros(1, dtype=np.int64)
-    pool = _pool(n)
-    jobs = [pool.submit(_flood_range, 0, n_px, *args, BLOCK_PX, CHUNK_PX, counter)
+    threads_pool = pool(n, "tofeval-flood")
+    jobs = [threads_pool.submit(_flood_range, 0, n_px, *args, BLOCK_PX, CHUNK_PX, counter)
             for _ in range(n)]
     for job in jobs:
         job.result()
@@ -489,11 +488,6 @@ def flood_kernel(*args, threads: int = 1) -> None:
 
 #: no chunk counter: one pass over the pixels in the calling thread
 _NO_COUNTER = np.zeros(0, dtype=np.int64)
-
-
-@functools.lru_cache(maxsize=4)
-def _pool(n: int) -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max_workers=n, thread_name_prefix="tofeval-flood")
 
 
 __all__ = ["BLOCK_PX", "CHUNK_PX", "TILE_PX", "flood_kernel"]

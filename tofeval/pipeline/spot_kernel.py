@@ -45,8 +45,6 @@ load 1); ``cache=True`` keeps the machine code on disk (loaded in about 0.5 s).
 from __future__ import annotations
 
 import functools
-import os
-from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -54,6 +52,7 @@ from numba import njit
 from numba.cpython.unsafe.numbers import trailing_zeros
 
 from tofeval.pipeline.kernel_math import fma
+from tofeval.pipeline.thread_pool import pool
 
 #: raw dtypes whose amplitude the kernel computes exactly as ``amplitude_image`` does (every
 #: sample converts exactly to float32)
@@ -267,18 +266,6 @@ def _append_flags(flag, prev, base, candidates, n, raw, row, gather, full_scale,
     return n, touch
 
 
-_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
-
-
-def _pool(n_threads: int) -> ThreadPoolExecutor:
-    """A lazily created pool of ``n_threads`` threads, kept for the next frames; one per process
-    (a forked worker inherits its parent's pool without its threads)."""
-    key = (os.getpid(), n_threads)
-    if key not in _POOLS:
-        _POOLS[key] = ThreadPoolExecutor(n_threads, thread_name_prefix="tofeval-spots")
-    return _POOLS[key]
-
-
 @njit(cache=True, nogil=True)
 def _candidate_rows(raw, freq_index, taps, threshold, window, gather, full_scale,
                     check_saturation, amplitude, candidates, records, t0, t1):  # fmt: skip
@@ -434,7 +421,7 @@ def spot_candidates(
         return _candidate_rows(*args, candidates[t0 * w :],
                                records[t0 * w :] if gather else records, t0, t1)  # fmt: skip
 
-    others = [_pool(n_bands - 1).submit(band, b) for b in range(1, n_bands)]
+    others = [pool(n_bands - 1, "tofeval-spots").submit(band, b) for b in range(1, n_bands)]
     results = [band(0), *(f.result() for f in others)]
     count = [n for n, _ in results]
     touch = any(t for _, t in results)
