@@ -160,7 +160,7 @@ def run(*, smoke: bool = False) -> Result:
     from tofeval.pipeline.flood import process_flood
 
     width, height = (160, 120) if smoke else (640, 480)
-    repeats, ref_repeats = (2, 1) if smoke else (11, 3)
+    repeats, ref_repeats = (2, 1) if smoke else (21, 3)
     inp = pipeline_input(width, height, "flood")
     kw = inp.kwargs()
     kw_global = dict(kw, calibration=global_calibration(inp))
