@@ -6,7 +6,9 @@ table at every pixel) and the ``GlobalWobbleTable`` holding that table once with
 (the input's camera has no FPPN), which corrects identically (checked). Each with the kernel on
 1 and 2 threads (``process_flood(threads=...)``), interleaved with the copy.
 
-Floor: one ``numpy.copy`` of the raw input. Oracle:
+Floor: one ``numpy.copy`` of the raw input, timed both on the same array again and again and on a
+stream of distinct copies of it (``_streaming``: no input in any cache, see
+:class:`benchmarks.common.FrameStream`). Oracle:
 :func:`benchmarks.reference_pipeline.process_flood` (every wrap pair tried at every pixel, the
 wobble tables read plainly), for both table kinds. Stages: the fused kernel has none to call on
 their own, so they are measured by ablation (same kernel, steps switched off one at a time:

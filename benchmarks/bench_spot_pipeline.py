@@ -1,7 +1,8 @@
 """Spot pipeline: 640 x 480, two frequencies, raw -> 3D spot points with temperature and wobble
 correction and dual-frequency unwrapping (``tofeval.pipeline.process_spots``).
 
-Floor: one ``numpy.copy`` of the raw input (the memory bandwidth needed to read it once).
+Floor: one ``numpy.copy`` of the raw input (the memory bandwidth needed to read it once), on the
+same array and on a stream of distinct copies (``_streaming``: the input in no cache).
 Oracle: :func:`benchmarks.reference_pipeline.process_spots`, the straightforward whole-frame
 ``scipy.ndimage`` implementation, on the same frame. Targets (issue 8): at most 2x the copy,
 at least 10x faster than the reference.
