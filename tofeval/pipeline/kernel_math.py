@@ -57,6 +57,14 @@ def fma(typingctx, a, b, c):
     return sig, codegen
 
 
+def _element_pointer(context, builder, aryty, ary, index):
+    """LLVM pointer to element ``index`` of a 1-D numba array value: no handling of negative
+    indices, no bounds check (the callers' indices are in range)."""
+    a = context.make_array(aryty)(context, builder, ary)
+    return cgutils.get_item_pointer(context, builder, aryty, a, [index],
+                                    wraparound=False, boundscheck=False)  # fmt: skip
+
+
 @intrinsic
 def prefetch(typingctx, array, index):
     """Ask the CPU to bring ``array[index]`` (1-D) into its caches (LLVM's ``llvm.prefetch``: a
@@ -64,10 +72,7 @@ def prefetch(typingctx, array, index):
     sig = types.void(array, types.intp)
 
     def codegen(context, builder, signature, args):
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]],
-                                       wraparound=False, boundscheck=False)  # fmt: skip
+        ptr = _element_pointer(context, builder, signature.args[0], args[0], args[1])
         i8p = ir.IntType(8).as_pointer()
         i32 = ir.IntType(32)
         fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
@@ -90,11 +95,8 @@ def load(typingctx, array, index):
     sig = array.dtype(array, types.intp)
 
     def codegen(context, builder, signature, args):
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]],
-                                       wraparound=False, boundscheck=False)  # fmt: skip
-        return context.unpack_value(builder, aryty.dtype, ptr)
+        ptr = _element_pointer(context, builder, signature.args[0], args[0], args[1])
+        return context.unpack_value(builder, signature.args[0].dtype, ptr)
 
     return sig, codegen
 
@@ -112,10 +114,7 @@ def fetch_add(typingctx, array, index, value):
     sig = array.dtype(array, types.intp, array.dtype)
 
     def codegen(context, builder, signature, args):
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]],
-                                       wraparound=False, boundscheck=False)  # fmt: skip
+        ptr = _element_pointer(context, builder, signature.args[0], args[0], args[1])
         return builder.atomic_rmw("add", ptr, args[2], "seq_cst")
 
     return sig, codegen
@@ -135,12 +134,8 @@ def _vector_copy(width: int):
         sig = types.void(src, types.intp, dst, types.intp)
 
         def codegen(context, builder, signature, args):
-            ptrs = []
-            for ty, ary, index in ((signature.args[0], args[0], args[1]),
-                                   (signature.args[2], args[2], args[3])):  # fmt: skip
-                a = context.make_array(ty)(context, builder, ary)
-                ptrs.append(cgutils.get_item_pointer(context, builder, ty, a, [index],
-                                                     wraparound=False, boundscheck=False))
+            ptrs = [_element_pointer(context, builder, signature.args[0], args[0], args[1]),
+                    _element_pointer(context, builder, signature.args[2], args[2], args[3])]
             src_ty = context.get_value_type(signature.args[0].dtype)
             dst_ty = context.get_value_type(signature.args[2].dtype)
             src_vec = ir.VectorType(src_ty, width)
