@@ -100,7 +100,8 @@ def test_other_sample_dtypes_go_through_float64(dtype):
 @pytest.mark.parametrize("shape", [(3, 5), (4, 8), (7, 9)])  # 15, 32, 63 pixels: partial tiles
 def test_tiled_tables_hold_the_padded_rows_node_by_node(shape):
     """Entry ``k`` of pixel ``p`` sits at ``((p // T) * (n + 4) + k) * T + p % T`` of the tiled
-    copy, bit for bit the pixel-major padded row; the last tile's missing pixels are NaN."""
+    copy, bit for bit the pixel-major padded row; the last tile's missing pixels are NaN; it
+    starts on a cache line."""
     from tofeval.pipeline.corrections import WobbleTable
     from tofeval.pipeline.flood import _tiled_tables
     from tofeval.pipeline.flood_kernel import TILE_PX
@@ -121,6 +122,8 @@ def test_tiled_tables_hold_the_padded_rows_node_by_node(shape):
     n_tiles = -(-n_px // TILE_PX)
     assert tiles.shape == (2, n_tiles * stride * TILE_PX)
     assert np.isnan(tiles).sum() == 2 * (n_tiles * TILE_PX - n_px) * stride
+    # every tile's node line is one 64-byte cache line: the array starts on a line boundary
+    assert tiles.ctypes.data % 64 == 0 and tiles[1].ctypes.data % 64 == 0
 
 
 @pytest.mark.parametrize("n_nodes", [80, 96])
