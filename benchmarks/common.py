@@ -69,7 +69,7 @@ class FrameStream:
     A camera delivers every frame into fresh memory, so the pipeline's (and the copy's) input
     is in no cache. Timing the same array again and again instead leaves it in the L3 cache
     whenever the work in between is smaller than the cache: a 9.8 MB frame copied from L3
-    takes 0.4-0.8 ms here, from memory about 1 ms. Cycling through ``STREAM_BYTES`` of copies
+    takes 0.4-0.8 ms here, from memory 0.7-1.4 ms. Cycling through ``STREAM_BYTES`` of copies
     (identical content, so identical results) makes every call read a frame last touched
     ``len(frames) - 1`` calls ago: the memory-bandwidth floor the targets mean.
     """

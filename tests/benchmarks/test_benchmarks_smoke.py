@@ -92,3 +92,18 @@ def test_only_a_full_run_replaces_the_committed_results_by_default():
     assert default_out(list(MODULES), smoke=False).name == "results.json"
     assert default_out(list(MODULES), smoke=True).name == "results.partial.json"
     assert default_out(["scaling"], smoke=False).name == "results.partial.json"
+
+
+def test_frame_stream_cycles_through_distinct_identical_copies():
+    """The streaming floor's input: every call a different buffer (so none is still cached from
+    its last use), all with the frame's bytes, at least ``min_bytes`` of them, in a cycle."""
+    from benchmarks.common import FrameStream
+
+    frame = np.arange(24, dtype=np.float32).reshape(2, 3, 4)
+    stream = FrameStream(frame, min_bytes=10 * frame.nbytes + 1)
+    n = len(stream.frames)
+    assert n == 11
+    got = [stream() for _ in range(2 * n)]
+    assert len({id(f) for f in got[:n]}) == n
+    assert all(f is g for f, g in zip(got[:n], got[n:], strict=True))
+    assert all(np.array_equal(f, frame) and not np.shares_memory(f, frame) for f in got)
