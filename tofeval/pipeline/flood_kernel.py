@@ -173,8 +173,12 @@ def _phase_to_float32(src, m, dst):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _cells(phase, m, n_nodes, cell, frac):
-    """Grid cell and fraction of the table read at the block's phases (NaN: cell 0, frac 0)."""
+def _tile_cells(phase, m, n_nodes, base, stride, index, frac):
+    """Grid cell and fraction of the table read at the block's phases (NaN: cell 0, frac 0),
+    the cell as the position of its first node for pixel ``base + j`` in per-pixel tables in
+    tiles (``stride`` nodes per pixel): ``index[j] = ((p // TILE_PX) * stride + cell) *
+    TILE_PX + p % TILE_PX`` (in this vectorised pass rather than in the gather's scalar loop:
+    0.97-1.00x the per-pixel kernel over five A/Bs with cold caches, 0.99x warm)."""
     scale = n_nodes / TWO_PI
     for j in range(m):
         p = phase[j]
@@ -182,15 +186,15 @@ def _cells(phase, m, n_nodes, cell, frac):
         pos = p * scale
         c = np.floor(pos)
         frac[j] = pos - c
-        cell[j] = int(c)
+        q = base + j
+        index[j] = ((q // TILE_PX) * stride + int(c)) * TILE_PX + q % TILE_PX
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _gather(table, base, stride, cell, m, nodes):
-    """``nodes[:, j]``: the four padded-table entries of cell ``cell[j]`` of pixel ``base + j``
-    of per-pixel tables in tiles (``table``: 1-D, see
-    :func:`tofeval.pipeline.flood._tiled_tables`; ``stride`` nodes per pixel) (a scalar loop:
-    a gather).
+def _gather(table, index, m, nodes):
+    """``nodes[:, j]``: the four padded-table entries from ``index[j]`` on (see
+    :func:`_tile_cells`) of per-pixel tables in tiles (``table``: 1-D, see
+    :func:`tofeval.pipeline.flood._tiled_tables`) (a scalar loop: a gather).
 
     A tile holds ``TILE_PX`` consecutive pixels node by node, so node ``i`` of the tile's
     pixels is one cache line: neighbours of similar phase share the lines of their cells (about
@@ -201,15 +205,12 @@ def _gather(table, base, stride, cell, m, nodes):
     ``[0, n_nodes]`` and its four nodes within the padded ``n_nodes + 4``."""
     last = m - 1
     for j in range(m):
-        a = min(j + PREFETCH_PX, last)
-        ahead = base + a
-        first = ((ahead // TILE_PX) * stride + cell[a]) * TILE_PX + ahead % TILE_PX
+        first = index[min(j + PREFETCH_PX, last)]
         prefetch(table, first)
         prefetch(table, first + TILE_PX)
         prefetch(table, first + 2 * TILE_PX)
         prefetch(table, first + 3 * TILE_PX)
-        p = base + j
-        i = ((p // TILE_PX) * stride + cell[j]) * TILE_PX + p % TILE_PX
+        i = index[j]
         nodes[0, j] = load(table, i)
         nodes[1, j] = load(table, i + TILE_PX)
         nodes[2, j] = load(table, i + 2 * TILE_PX)
@@ -243,10 +244,10 @@ def _wobble(phase, nodes0, nodes1, nodes2, nodes3, frac, m, linear, drift, last,
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _cell_coefficients(phase, m, n_nodes, coefs, frac, coef):
-    """:func:`_cells` of the block's phases for a global table (the fraction into ``frac``),
-    and the four polynomial coefficients of each pixel's cell into ``coef[4 j : 4 j + 4]``
-    (``coefs``: 1-D, four per cell; one 32-byte copy per pixel instead of four scalar loads and
-    stores: a scalar loop all the same, a gather)."""
+    """The cell of the block's phases in a global table (as :func:`_tile_cells`; the fraction
+    into ``frac``), and the four polynomial coefficients of each pixel's cell into
+    ``coef[4 j : 4 j + 4]`` (``coefs``: 1-D, four per cell; one 32-byte copy per pixel instead
+    of four scalar loads and stores: a scalar loop all the same, a gather)."""
     scale = n_nodes / TWO_PI
     for j in range(m):
         p = phase[j]
@@ -390,7 +391,7 @@ def _flood_range(
     power = np.zeros((n_freq, block_px))
     phase = np.zeros((n_freq, block_px))
     sat = np.zeros(block_px, dtype=np.uint8)
-    cell = np.zeros(block_px, dtype=np.int64)
+    cell = np.zeros(block_px, dtype=np.int64)  # per-pixel tables: the cell's first node
     frac = np.zeros(block_px)
     nodes = np.zeros((4, block_px), dtype=np.float32)
     coef = np.zeros(4 * block_px)  # per pixel its cell's four coefficients (global table)
@@ -430,8 +431,8 @@ def _flood_range(
                 out = phase_out[k, lo:hi]
                 temp_now = temp_kind != 0 or wob_kind != 0
                 if wob_kind == 1:
-                    _cells(ph, m, wob_nodes, cell, frac)
-                    _gather(wob_table[k], lo, wob_stride, cell, m, nodes)
+                    _tile_cells(ph, m, wob_nodes, lo, wob_stride, cell, frac)
+                    _gather(wob_table[k], cell, m, nodes)
                     _wobble(ph, nodes[0], nodes[1], nodes[2], nodes[3], frac, m, wob_linear,
                             temp_off[k], temp_kind != 2, out)  # fmt: skip
                     temp_now = temp_kind == 2
