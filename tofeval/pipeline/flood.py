@@ -267,10 +267,9 @@ def _unwrap_args_of(freqs: tuple[float, ...], unwrap_combine: str) -> tuple:
     c_min = _pair_table(n1, n2)[0]
     # per cell its two distances side by side (the kernel copies both at once)
     offsets = np.ascontiguousarray(np.stack(_pair_distance_table(n1, n2, r1, r2)).T).ravel()
-    if unwrap_combine == "high":
-        combine = 0 if f1 >= f2 else 1
-    else:
-        combine = 2
+    # the kernel's rule: 0 keeps d1, 1 takes d2 (the higher frequency's), 2 the weighted mean
+    higher = 0 if f1 >= f2 else 1
+    combine = higher if unwrap_combine == "high" else 2
     return (0.0, n1, n2, c_min, offsets, r1 / TWO_PI, r2 / TWO_PI, combine, f1**2, f2**2)
 
 

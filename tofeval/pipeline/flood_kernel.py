@@ -9,8 +9,8 @@ are faster (the amplitude, the saturation test and the float32 images each in th
 computes them saved 2-6 % of the kernel each, measured). The table reads (gathers: wobble
 nodes or coefficients, unwrapping distances) are scalar loops of their own, because numba
 cannot tell LLVM that the tables do not alias the outputs; per-pixel wobble tables (hundreds of
-MB) are read in tiles of ``TILE_PX`` pixels stored node by node (neighbours share cache lines)
-and prefetched a few tiles ahead.
+MB) are read in tiles of ``TILE_PX`` pixels stored node by node (neighbours share cache lines),
+prefetched a few tiles ahead, and their cubic evaluated in the gather's pass.
 
 Per pixel and frequency: ``I = S1 - S3``, ``Q = S2 - S4``, ``A = sqrt(I^2 + Q^2) / 2``,
 ``phi = atan2(Q, I)`` wrapped to ``[0, 2 pi)``, the wobble correction at the measured phase (the
@@ -191,10 +191,14 @@ def _tile_cells(phase, m, n_nodes, base, stride, index, frac):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _gather(table, index, m, nodes):
-    """``nodes[:, j]``: the four padded-table entries from ``index[j]`` on (see
-    :func:`_tile_cells`) of per-pixel tables in tiles (``table``: 1-D, see
-    :func:`tofeval.pipeline.flood._tiled_tables`) (a scalar loop: a gather).
+def _table_error(table, index, frac, m, linear, err):
+    """``err[j]``: the wobble error of per-pixel tables in tiles (``table``: 1-D, see
+    :func:`tofeval.pipeline.flood._tiled_tables`) at the block's phases, the Catmull-Rom (or
+    linear) read in float64 of the four float32 nodes from ``index[j]`` on (see
+    :func:`_tile_cells`) at fraction ``frac[j]``. A scalar loop: a gather, with the cubic in
+    the same pass rather than the nodes stored for a vectorised one (the same values and, within
+    this machine's noise, the same time: 0.96-1.01x the per-pixel kernel over six cold A/Bs; one
+    block buffer and one pass fewer).
 
     A tile holds ``TILE_PX`` consecutive pixels node by node, so node ``i`` of the tile's
     pixels is one cache line: neighbours of similar phase share the lines of their cells (about
@@ -211,30 +215,27 @@ def _gather(table, index, m, nodes):
         prefetch(table, first + 2 * TILE_PX)
         prefetch(table, first + 3 * TILE_PX)
         i = index[j]
-        nodes[0, j] = load(table, i)
-        nodes[1, j] = load(table, i + TILE_PX)
-        nodes[2, j] = load(table, i + 2 * TILE_PX)
-        nodes[3, j] = load(table, i + 3 * TILE_PX)
-
-
-@njit(cache=True, error_model="numpy", nogil=True)
-def _wobble(phase, nodes0, nodes1, nodes2, nodes3, frac, m, linear, drift, last, out):
-    """In place on the block's phases: ``phi - e(phi)``, ``e`` the Catmull-Rom (or linear) read
-    of the gathered nodes of per-pixel tables in float64; with ``last``, then
-    :func:`_temperature`'s step in the same pass: ``- drift`` (the temperature's phase offset,
-    0: none), the wrap, and the phase in float32 into ``out``. NaN phases stay NaN."""
-    for j in range(m):
         f = frac[j]
-        p1 = np.float64(nodes1[j])
-        p2 = np.float64(nodes2[j])
+        p1 = np.float64(load(table, i + TILE_PX))
+        p2 = np.float64(load(table, i + 2 * TILE_PX))
         if linear:
             e = p1 + f * (p2 - p1)
         else:
-            p0 = np.float64(nodes0[j])
-            p3 = np.float64(nodes3[j])
+            p0 = np.float64(load(table, i))
+            p3 = np.float64(load(table, i + 3 * TILE_PX))
             c3 = 3.0 * (p1 - p2) + p3 - p0
             e = p1 + 0.5 * f * (p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * c3))
-        p = phase[j] - e
+        err[j] = e
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _wobble(phase, err, m, drift, last, out):
+    """In place on the block's phases: ``phi - e(phi)`` (``err``: :func:`_table_error`); with
+    ``last``, then :func:`_temperature`'s step in the same pass: ``- drift`` (the temperature's
+    phase offset, 0: none), the wrap, and the phase in float32 into ``out``. NaN phases stay
+    NaN."""
+    for j in range(m):
+        p = phase[j] - err[j]
         if last:
             p -= drift
             p = wrap(p)
@@ -393,7 +394,7 @@ def _flood_range(
     sat = np.zeros(block_px, dtype=np.uint8)
     cell = np.zeros(block_px, dtype=np.int64)  # per-pixel tables: the cell's first node
     frac = np.zeros(block_px)
-    nodes = np.zeros((4, block_px), dtype=np.float32)
+    err = np.zeros(block_px)  # per-pixel tables: the wobble error at the phase
     coef = np.zeros(4 * block_px)  # per pixel its cell's four coefficients (global table)
     pair = np.zeros(2 * block_px)  # per pixel its pair's two unwrapping distances
     d = np.zeros(block_px)
@@ -432,9 +433,8 @@ def _flood_range(
                 temp_now = temp_kind != 0 or wob_kind != 0
                 if wob_kind == 1:
                     _tile_cells(ph, m, wob_nodes, lo, wob_stride, cell, frac)
-                    _gather(wob_table[k], cell, m, nodes)
-                    _wobble(ph, nodes[0], nodes[1], nodes[2], nodes[3], frac, m, wob_linear,
-                            temp_off[k], temp_kind != 2, out)  # fmt: skip
+                    _table_error(wob_table[k], cell, frac, m, wob_linear, err)
+                    _wobble(ph, err, m, temp_off[k], temp_kind != 2, out)
                     temp_now = temp_kind == 2
                 elif wob_kind == 2:
                     _cell_coefficients(ph, m, wob_nodes, wob_table[k], frac, coef)
