@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     unknown = sorted(set(names) - set(MODULES))
     if unknown:
         ap.error(f"unknown benchmark(s) {unknown}; known: {', '.join(MODULES)}")
-    started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    started = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     results = run(names, smoke=args.smoke)
     print()
     print("benchmark       state checks   headline figures")

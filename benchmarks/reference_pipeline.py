@@ -143,7 +143,7 @@ def find_spots(amplitude: np.ndarray, config):
     win = config.max_filter_window_px | 1
     local_max = ndimage.maximum_filter(filt, size=win, mode="nearest")
     cand = (filt >= local_max) & (filt >= config.amplitude_threshold_dn)
-    labels, n = ndimage.label(cand, structure=np.ones((3, 3), dtype=bool))
+    labels, _n = ndimage.label(cand, structure=np.ones((3, 3), dtype=bool))
     rows, cols = [], []
     for obj, sl in enumerate(ndimage.find_objects(labels), start=1):
         rr, cc = np.nonzero(labels[sl] == obj)

@@ -165,7 +165,7 @@ def frame(sim, conditions, *, seed=0):
     rng = np.random.default_rng(seed)
     cfg = sim.config
     s = cfg.sensor
-    ctx, phasors, offset, terms = signal(sim, conditions, rng=rng)
+    _ctx, phasors, offset, terms = signal(sim, conditions, rng=rng)
     taps = expected_taps(phasors, offset, terms, s.demodulation_contrast)
     a, b = taps.a, taps.b
     for eff in sim.effects:

@@ -130,7 +130,8 @@ def z_to_radial(z_m: ArrayLike, rays: ArrayLike) -> NDArray[np.float64]:
 def bistatic_range(
     path_m: ArrayLike, rays: ArrayLike, emitter_m: ArrayLike
 ) -> NDArray[np.float64]:
-    """Radial distance t of the point ``x = t * ray`` whose light path ``|x - e| + |x|`` is ``path``.
+    """Radial distance t of the point ``x = t * ray`` whose light path ``|x - e| + |x|`` is
+    ``path``.
 
     Exact inverse of the bistatic geometry: ``t = (L^2 - |e|^2) / (2 (L - ray . e))``. With
     ``e = 0`` it reduces to ``t = L / 2``. NaN path gives NaN.

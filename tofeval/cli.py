@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -24,7 +24,7 @@ app = typer.Typer(
 calibrate_app = typer.Typer(no_args_is_help=True, help="Calibrate temperature drift or wobble.")
 app.add_typer(calibrate_app, name="calibrate")
 
-ConfigOpt = Annotated[Optional[Path], typer.Option(  # noqa: UP007 (typer needs Optional)
+ConfigOpt = Annotated[Path | None, typer.Option(
     "--config", "-c", help="camera-model TOML (defaults: `tofeval dump-config`)")]
 OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="replace existing output files")]
 
@@ -55,7 +55,8 @@ def _err(msg: str) -> None:
 
 @app.command("dump-config")
 def dump_config_cmd(
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="write here instead of stdout")] = None,  # noqa: UP007
+    out: Annotated[Path | None, typer.Option(
+        "--out", "-o", help="write here instead of stdout")] = None,
     config: ConfigOpt = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
@@ -75,17 +76,20 @@ def dump_config_cmd(
 def simulate(
     out: Annotated[Path, typer.Option("--out", "-o", help="raw frame .npz to write")],
     config: ConfigOpt = None,
-    light: Annotated[Optional[str], typer.Option(help="override light.kind: spots | flood")] = None,  # noqa: UP007
+    light: Annotated[str | None, typer.Option(help="override light.kind: spots | flood")] = None,
     distance_m: Annotated[float, typer.Option("--distance", help="plane distance, m")] = 1.0,
     tilt_x_deg: Annotated[float, typer.Option("--tilt-x", help="plane tilt about x, deg")] = 0.0,
     tilt_y_deg: Annotated[float, typer.Option("--tilt-y", help="plane tilt about y, deg")] = 0.0,
-    scene: Annotated[str, typer.Option(help="'plane' or a mesh file (.ply/.obj), metres")] = "plane",
-    temperature_c: Annotated[float, typer.Option("--temperature", help="module temperature, degC")] = 25.0,
+    scene: Annotated[str, typer.Option(
+        help="'plane' or a mesh file (.ply/.obj), metres")] = "plane",
+    temperature_c: Annotated[float, typer.Option(
+        "--temperature", help="module temperature, degC")] = 25.0,
     reflectivity: Annotated[float, typer.Option(help="target albedo (0..1)")] = 0.8,
-    ambient_w_m2: Annotated[float, typer.Option("--ambient", help="ambient irradiance, W/m^2")] = 0.0,
-    integration_time_us: Annotated[Optional[float], typer.Option(  # noqa: UP007
+    ambient_w_m2: Annotated[float, typer.Option(
+        "--ambient", help="ambient irradiance, W/m^2")] = 0.0,
+    integration_time_us: Annotated[float | None, typer.Option(
         "--integration-time-us", help="exposure per raw sample, us (default: automatic)")] = None,
-    seed: Annotated[Optional[int], typer.Option(help="noise seed (default: config seed)")] = None,  # noqa: UP007
+    seed: Annotated[int | None, typer.Option(help="noise seed (default: config seed)")] = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
     """Simulate one raw frame (n_freq, 4, H, W) in DN of a plane or a mesh."""
@@ -140,12 +144,12 @@ def process(
     frame: Annotated[Path, typer.Argument(help="raw frame .npz (n_freq, 4, H, W) in DN")],
     out: Annotated[Path, typer.Option("--out", "-o", help="point cloud to write (.ply or .pcd)")],
     config: ConfigOpt = None,
-    calibration: Annotated[Optional[Path], typer.Option(help="calibration file (.npz)")] = None,  # noqa: UP007
-    temperature_c: Annotated[Optional[float], typer.Option(  # noqa: UP007
+    calibration: Annotated[Path | None, typer.Option(help="calibration file (.npz)")] = None,
+    temperature_c: Annotated[float | None, typer.Option(
         "--temperature", help="module temperature, degC (default: the frame's, else none)")] = None,
-    depth_png: Annotated[Optional[Path], typer.Option(  # noqa: UP007
+    depth_png: Annotated[Path | None, typer.Option(
         help="flood mode: 16-bit z PNG (mm) + Open3D intrinsics JSON beside it")] = None,
-    summary: Annotated[Optional[Path], typer.Option(help="JSON summary to write")] = None,  # noqa: UP007
+    summary: Annotated[Path | None, typer.Option(help="JSON summary to write")] = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
     """Raw frame -> phase, amplitude, spot selection, corrections, unwrapping -> 3D points."""
@@ -208,15 +212,18 @@ def _set_scene_for(ms):
 
 @calibrate_app.command("wobble")
 def calibrate_wobble(
-    set_path: Annotated[Optional[Path], typer.Argument(  # noqa: UP007
-        metavar="[SET]", help="measurement set of a delay sweep; none: the simulated bench")] = None,
-    out: Annotated[Path, typer.Option("--out", "-o", help="calibration file to write (.npz)")] = Path("calibration.npz"),
+    set_path: Annotated[Path | None, typer.Argument(
+        metavar="[SET]",
+        help="measurement set of a delay sweep; none: the simulated bench")] = None,
+    out: Annotated[Path, typer.Option(
+        "--out", "-o", help="calibration file to write (.npz)")] = Path("calibration.npz"),
     config: ConfigOpt = None,
     harmonics: Annotated[int, typer.Option(help="Fourier order of the per-pixel fit")] = 8,
     method: Annotated[str, typer.Option(help="fourier | linear (the paper's eq. 10)")] = "fourier",
     model: Annotated[str, typer.Option(
         help="per_pixel (a table per pixel, the paper) | global_offset (one table per frequency "
-             "+ a phase offset per pixel: averages the sweep's noise over the array)")] = "per_pixel",
+             "+ a phase offset per pixel: averages the sweep's noise over the "
+             "array)")] = "per_pixel",
     overwrite: OverwriteOpt = False,
 ) -> None:
     """Wobble tables from a 24-step internal-delay sweep at 100 cm (paper 3.2)."""
@@ -256,12 +263,15 @@ def calibrate_wobble(
 
 @calibrate_app.command("temperature")
 def calibrate_temperature(
-    set_path: Annotated[Optional[Path], typer.Argument(  # noqa: UP007
-        metavar="[SET]", help="measurement set of an incubator sweep; none: the simulated bench")] = None,
-    out: Annotated[Path, typer.Option("--out", "-o", help="calibration file to write (.npz)")] = Path("calibration.npz"),
+    set_path: Annotated[Path | None, typer.Argument(
+        metavar="[SET]",
+        help="measurement set of an incubator sweep; none: the simulated bench")] = None,
+    out: Annotated[Path, typer.Option(
+        "--out", "-o", help="calibration file to write (.npz)")] = Path("calibration.npz"),
     config: ConfigOpt = None,
-    calibration: Annotated[Optional[Path], typer.Option(  # noqa: UP007
-        help="existing calibration (its wobble tables correct the sweep; kept in the output)")] = None,
+    calibration: Annotated[Path | None, typer.Option(
+        help="existing calibration (its wobble tables correct the sweep; kept in the "
+             "output)")] = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
     """Temperature coefficient k_T from an incubator sweep 10..70 degC (paper 3.2)."""

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -25,11 +25,11 @@ SetArg = Annotated[Path, typer.Argument(help="measurement set folder (camera.jso
 EffectsOpt = Annotated[str, typer.Option(
     "--effects", "-e", help="the model's effects, comma separated: catalog names or "
     "package.module:Class")]
-ModelOpt = Annotated[Optional[Path], typer.Option(  # noqa: UP007 (typer needs Optional)
+ModelOpt = Annotated[Path | None, typer.Option(
     "--model", "-m", help="model TOML: [effects] enabled/params, [pipeline] options")]
-JsonOpt = Annotated[Optional[Path], typer.Option(  # noqa: UP007
+JsonOpt = Annotated[Path | None, typer.Option(
     "--json", help="write the results as JSON")]
-ReportOpt = Annotated[Optional[Path], typer.Option(  # noqa: UP007
+ReportOpt = Annotated[Path | None, typer.Option(
     "--report", help="write a report (.html self-contained, or .md with PNGs beside it)")]
 MaxPointsOpt = Annotated[int, typer.Option(
     "--max-points", help="flood sets: at most this many pixels per frame (a fixed grid); 0: all")]
@@ -86,7 +86,7 @@ def register(app: typer.Typer) -> None:
         set_path: SetArg,
         effects: EffectsOpt = "",
         model: ModelOpt = None,
-        before: Annotated[Optional[str], typer.Option(  # noqa: UP007
+        before: Annotated[str | None, typer.Option(
             "--before", help="a previous model to show side by side: effects (comma separated) "
             "or a compare --json file")] = None,
         json_out: JsonOpt = None,

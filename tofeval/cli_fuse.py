@@ -32,7 +32,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import numpy as np
 import typer
@@ -135,8 +135,7 @@ def load_captures(files: list[Path], *, config: Path | None, calibration: Path |
     clouds = []
     if files[0].suffix.lower() in RAW_SUFFIXES:
         from tofeval.calibration_file import load_calibration
-        from tofeval.processing import load_frame, load_model
-        from tofeval.processing import process_frame
+        from tofeval.processing import load_frame, load_model, process_frame
 
         cfg = load_model(config)
         cal = None if calibration is None else load_calibration(calibration)
@@ -166,28 +165,38 @@ def load_captures(files: list[Path], *, config: Path | None, calibration: Path |
 
 
 def fuse_command(
-    captures: Annotated[Path, typer.Argument(help="folder of captures (.ply/.pcd clouds in m, or raw .npz frames)")],
-    angles: Annotated[Path, typer.Argument(help="stage angles in deg: CSV (angle_deg[, file]) or JSON")],
+    captures: Annotated[Path, typer.Argument(
+        help="folder of captures (.ply/.pcd clouds in m, or raw .npz frames)")],
+    angles: Annotated[Path, typer.Argument(
+        help="stage angles in deg: CSV (angle_deg[, file]) or JSON")],
     out: Annotated[Path, typer.Option("--out", "-o", help="fused point cloud to write (.ply)")],
-    backend: Annotated[str, typer.Option(help="stage (stage-constrained) | open3d (multiway ICP)")] = "stage",
-    mode: Annotated[Optional[str], typer.Option(  # noqa: UP007
-        help="camera_on_stage (pan) | object_on_turntable (default: JSON, else camera_on_stage)")] = None,
-    axis: Annotated[Optional[str], typer.Option(  # noqa: UP007
-        help="nominal axis direction 'x,y,z' in capture 0's camera frame (default 0,1,0: camera y)")] = None,
-    axis_point: Annotated[Optional[str], typer.Option(  # noqa: UP007
+    backend: Annotated[str, typer.Option(
+        help="stage (stage-constrained) | open3d (multiway ICP)")] = "stage",
+    mode: Annotated[str | None, typer.Option(
+        help="camera_on_stage (pan) | object_on_turntable (default: JSON, else "
+             "camera_on_stage)")] = None,
+    axis: Annotated[str | None, typer.Option(
+        help="nominal axis direction 'x,y,z' in capture 0's camera frame (default 0,1,0: "
+             "camera y)")] = None,
+    axis_point: Annotated[str | None, typer.Option(
         "--axis-point", help="a point of the nominal axis 'x,y,z' in m (default 0,0,0)")] = None,
-    voxel_mm: Annotated[float, typer.Option("--voxel-mm", help="voxel edge for averaging duplicates, mm (0: off)")] = 1.0,
+    voxel_mm: Annotated[float, typer.Option(
+        "--voxel-mm", help="voxel edge for averaging duplicates, mm (0: off)")] = 1.0,
     outlier_nb: Annotated[int, typer.Option(help="neighbours of the outlier filter (0: off)")] = 20,
-    config: Annotated[Optional[Path], typer.Option(  # noqa: UP007
+    config: Annotated[Path | None, typer.Option(
         "--config", "-c", help="camera-model TOML for raw frames")] = None,
-    calibration: Annotated[Optional[Path], typer.Option(help="calibration file for raw frames (.npz)")] = None,  # noqa: UP007
-    temperature_c: Annotated[Optional[float], typer.Option(  # noqa: UP007
+    calibration: Annotated[Path | None, typer.Option(
+        help="calibration file for raw frames (.npz)")] = None,
+    temperature_c: Annotated[float | None, typer.Option(
         "--temperature", help="module temperature for raw frames, degC")] = None,
-    report: Annotated[Optional[Path], typer.Option(help="JSON report (default: <out>.json)")] = None,  # noqa: UP007
-    picture: Annotated[Optional[Path], typer.Option(help="PNG: first capture beside the fused cloud")] = None,  # noqa: UP007
+    report: Annotated[Path | None, typer.Option(help="JSON report (default: <out>.json)")] = None,
+    picture: Annotated[Path | None, typer.Option(
+        help="PNG: first capture beside the fused cloud")] = None,
     allow_unconverged: Annotated[bool, typer.Option(
-        "--allow-unconverged", help="write the fused cloud even if registration did not converge")] = False,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="replace existing output files")] = False,
+        "--allow-unconverged",
+        help="write the fused cloud even if registration did not converge")] = False,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="replace existing output files")] = False,
 ) -> None:
     """Register rotation-stage captures from the stage prior and merge them into one cloud."""
     import warnings
@@ -195,7 +204,6 @@ def fuse_command(
     from fusion.merge import merge
     from fusion.registration import FusionWarning
     from fusion.stage import RotationStage
-
     from metrics.cloud import nearest_neighbour_spacing
     from tofeval.io import write_json, write_point_cloud
     from tofeval.studies.fusion_rotation import RegistrationConfig, make_backend

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -33,10 +33,11 @@ def _term_as_interrupt() -> None:
 
 
 def run_command(
-    config: Annotated[Path, typer.Argument(help="experiment TOML (e.g. experiments/paper_fig11.toml)")],
+    config: Annotated[Path, typer.Argument(
+        help="experiment TOML (e.g. experiments/paper_fig11.toml)")],
     out: Annotated[Path, typer.Option("--out", "-o",
                                       help="results root: writes OUT/<experiment>/<timestamp>/")],
-    workers: Annotated[Optional[int], typer.Option(  # noqa: UP007 (typer needs Optional)
+    workers: Annotated[int | None, typer.Option(
         "--workers", "-j", min=1,
         help="worker processes of 'local' or 'dask-local' (local: 1 runs serially; default: "
         "the CPUs this process may use)")] = None,
@@ -47,7 +48,7 @@ def run_command(
     resume: Annotated[bool, typer.Option(
         "--resume", help="finish the newest interrupted run of this config (same seed and "
         "library versions) in OUT, reusing its finished tasks; none: start a new run")] = False,
-    seed: Annotated[Optional[int], typer.Option(  # noqa: UP007 (typer needs Optional)
+    seed: Annotated[int | None, typer.Option(
         help="override [experiment] seed (recorded in the resolved config)")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
 ) -> None:

@@ -65,8 +65,8 @@ __all__ = [
     "nuisance_term",
     "open_set",
     "points_table",
-    "resolve_effects",
     "residual_bins",
+    "resolve_effects",
     "screen",
     "sensor_map",
 ]
@@ -1050,7 +1050,7 @@ def solve_gram(gram: NDArray[np.float64], rhs: NDArray[np.float64], /, *,
     gram = np.asarray(gram, dtype=np.float64)
     rhs = np.asarray(rhs, dtype=np.float64)
     k = gram.shape[0]
-    beta = np.zeros((k,) + rhs.shape[1:])
+    beta = np.zeros((k, *rhs.shape[1:]))
     out = np.zeros((k, k))
     if k == 0:
         return beta, out, 0
@@ -1377,7 +1377,8 @@ def sensor_map(points: pd.DataFrame, residual_m: NDArray[np.float64], /, *,
     """Mean residual (m) over the sensor in square tiles, ``(H / tile, W / tile)`` (NaN: empty)."""
     h, w = points.attrs.get("shape", (int(points["row"].max()) + 1, int(points["col"].max()) + 1))
     if tile_px is None:
-        tile_px = max(1, int(round(max(h, w) / 32)))
+        # h, w may be NumPy integers, and round() of a NumPy float may not give an int (NumPy 1.x)
+        tile_px = max(1, int(round(max(h, w) / 32)))  # noqa: RUF046
     th, tw = -(-h // tile_px), -(-w // tile_px)
     idx = ((points["row"].to_numpy(np.int64) // tile_px) * tw
            + points["col"].to_numpy(np.int64) // tile_px)

@@ -137,7 +137,7 @@ def _fig_maps(models: list[tuple[str, Comparison]]):
     maps = [sensor_map(c.points, c.residual_m) * _MM for _, c in models]
     lim = max(float(np.nanmax(np.abs(m))) if np.isfinite(m).any() else 1e-3 for m in maps)
     fig, axes = plt.subplots(1, len(models), figsize=(5.0 * len(models), 3.6), squeeze=False)
-    for ax, (label, c), m in zip(axes[0], models, maps, strict=True):
+    for ax, (label, _c), m in zip(axes[0], models, maps, strict=True):
         im = ax.imshow(m, cmap="RdBu_r", vmin=-lim, vmax=lim, interpolation="nearest")
         ax.set_title(f"{label}: mean residual over the sensor", fontsize=8)
         ax.set_xlabel("column tile")

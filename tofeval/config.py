@@ -25,7 +25,8 @@ Fraction = Annotated[float, Field(ge=0, le=1)]
 
 
 class Section(BaseModel):
-    """Base of every config section: frozen, unknown keys refused, values validated on assignment."""
+    """Base of every config section: frozen, unknown keys refused, values validated on
+    assignment."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
 
@@ -35,7 +36,8 @@ class CameraConfig(Section):
 
     width_px: int = Field(320, gt=0, description="sensor columns")
     height_px: int = Field(240, gt=0, description="sensor rows")
-    fx_px: Positive = Field(228.7, description="focal length in pixels (measurement-format example)")
+    fx_px: Positive = Field(
+        228.7, description="focal length in pixels (measurement-format example)")
     fy_px: Positive = 228.8
     cx_px: float = 159.5
     cy_px: float = 119.5
@@ -45,7 +47,8 @@ class CameraConfig(Section):
     pixel_pitch_m: Positive = Field(10e-6, description="pixel pitch (10 um: EPC660/IRS class)")
     f_number: Positive = Field(1.2, description="receiver lens f-number (fast ToF lenses 1.0-1.4)")
     lens_transmission: Fraction = Field(0.9, description="lens + band-pass filter transmission")
-    fill_factor: Fraction = Field(1.0, description="fraction of pixel area that collects (microlenses)")
+    fill_factor: Fraction = Field(
+        1.0, description="fraction of pixel area that collects (microlenses)")
     psf_sigma_px: NonNegative = Field(0.5, description="Gaussian lens blur sigma in pixels")
 
     @property
@@ -140,10 +143,12 @@ class ExposureConfig(Section):
     auto: bool = True
     target_amplitude_dn: Positive = Field(400.0, description="amplitude the AE aims for")
     percentile: Annotated[float, Field(gt=0, le=100)] = Field(
-        90.0, description="statistic: this percentile of spot peaks (spots) / pixel amplitudes (flood)"
+        90.0,
+        description="statistic: this percentile of spot peaks (spots) / pixel amplitudes (flood)",
     )
     integration_time_min_s: Positive = 20e-6
-    integration_time_max_s: Positive = Field(1e-3, description="per raw sample (eye-safety/frame rate)")
+    integration_time_max_s: Positive = Field(
+        1e-3, description="per raw sample (eye-safety/frame rate)")
     frame_rate_hz: Positive = Field(30.0, description="depth frames per second, for average power")
 
     @model_validator(mode="after")

@@ -39,6 +39,7 @@ Verdicts (the thresholds are calibrated per set):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from collections.abc import Iterable, Sequence
@@ -160,10 +161,8 @@ def catalog_candidates(model_effects: Sequence[str], extra: Iterable[Any] = (), 
     """Every catalog effect not in the model, then the extra ones (names or Effect objects)."""
     # multipath and lens_scatter register themselves when imported
     for mod in ("tofeval.effects.multipath", "tofeval.effects.lens_scatter"):
-        try:
+        with contextlib.suppress(ImportError):
             __import__(mod)
-        except ImportError:
-            pass
     have = set(model_effects)
     out: list[Effect] = [cls() for name, cls in REGISTRY.items() if name not in have]
     for e in extra:

@@ -7,8 +7,8 @@ typo anywhere is a one-line error naming the dotted key)::
     [model]        a camera model (a ``TofConfig`` table: camera, light, sensor, exposure,
                    effects, pipeline); ``base = "file.toml"`` inside it starts from that file
                    (relative to the experiment file) and the rest of the table overrides it.
-                   ``model = "file.toml"`` (a string) uses the file as it is. The file may also be another
-                   experiment file: its ``[model]`` is taken.
+                   ``model = "file.toml"`` (a string) uses the file as it is. The file may also
+                   be another experiment file: its ``[model]`` is taken.
     [sweep]        the wall distances, frames averaged per distance, the module temperature
     [calibration]  the paper's Section 3.2 steps run before the sweep: wobble, temperature
     [analysis]     accuracy threshold, validity rule, gross-error size
@@ -234,7 +234,8 @@ class ExperimentConfig(Section):
             msg = "kind 'mechanism' needs a [mechanism] table"
             raise ValueError(msg)
         if self.experiment.kind != "mechanism" and self.mechanism is not None:
-            msg = f"a [mechanism] table is only read by kind 'mechanism', not {self.experiment.kind!r}"
+            msg = ("a [mechanism] table is only read by kind 'mechanism', not "
+                   f"{self.experiment.kind!r}")
             raise ValueError(msg)
         return self
 
@@ -316,7 +317,8 @@ def load_experiment(path: str | Path):
 
     p = Path(path)
     raw = read_toml(p)
-    kind = raw.get("experiment", {}).get("kind") if isinstance(raw.get("experiment"), dict) else None
+    kind = (raw.get("experiment", {}).get("kind") if isinstance(raw.get("experiment"), dict)
+            else None)
     if kind in _STUDY_LOADERS:
         mod, fn = _STUDY_LOADERS[kind]
         return getattr(importlib.import_module(mod), fn)(p)

@@ -3,8 +3,10 @@
 Data flow of one frame (``simulate.py`` drives it)::
 
     scene + light  ->  Returns     light paths: (pixel, signal electrons, path length, delay)
-                   ->  Phasors     per pixel and frequency, one complex image per correlation harmonic
-                   ->  taps        expected electrons in tap A and tap B for each of the 4 phase offsets
+                   ->  Phasors     per pixel and frequency, one complex image per correlation
+                                   harmonic
+                   ->  taps        expected electrons in tap A and tap B for each of the 4 phase
+                                   offsets
                    ->  raw         (n_freq, 4, H, W) in DN
 
 Effects (``tofeval.effects``) hook into each arrow. Electrons are per raw sample (one phase
@@ -71,7 +73,8 @@ class Returns:
 class Phasors:
     """Per-pixel signal, ``(n_freq, H, W)`` complex per harmonic order.
 
-    ``harmonic[h][f] = sum over paths of electrons * exp(i h phi_f)``, phi_f = 2 pi f (path + delay)/c.
+    ``harmonic[h][f] = sum over paths of electrons * exp(i h phi_f)``,
+    phi_f = 2 pi f (path + delay)/c.
     ``electrons``: (H, W) total signal electrons (the unmodulated part every path also brings).
     """
 
@@ -79,7 +82,8 @@ class Phasors:
     electrons: NDArray[np.float64]
 
     def rotate(self, phase_rad: NDArray[np.float64]) -> None:
-        """Delay every harmonic by ``phase_rad`` of the fundamental, shape broadcastable to (F, H, W)."""
+        """Delay every harmonic by ``phase_rad`` of the fundamental, shape broadcastable to
+        (F, H, W)."""
         for h, z in self.harmonic.items():
             self.harmonic[h] = z * np.exp(1j * h * phase_rad)
 

@@ -1,4 +1,5 @@
-"""Files at the edge: raw frames (.npz), point clouds (PLY, PCD), 16-bit depth PNG + intrinsics JSON.
+"""Files at the edge: raw frames (.npz), point clouds (PLY, PCD), 16-bit depth PNG + intrinsics
+JSON.
 
 Every writer is atomic (a temporary file in the same folder, then ``os.replace``) and refuses to
 replace an existing file unless ``overwrite=True``. Readers turn every parsing failure into an
@@ -23,7 +24,8 @@ from tofeval.errors import InputError
 RAW_FORMAT = "tofeval.raw/1"
 
 
-def atomic_write(path: str | Path, write: Callable[[Path], None], *, overwrite: bool = False) -> Path:
+def atomic_write(path: str | Path, write: Callable[[Path], None], *,
+                 overwrite: bool = False) -> Path:
     """Call ``write(tmp_path)`` then move the result onto ``path`` in one step."""
     p = Path(path)
     if p.exists() and not overwrite:
@@ -97,7 +99,8 @@ def load_raw(path: str | Path) -> tuple[np.ndarray, dict]:
         raise InputError(p, "raw", f"dtype {raw.dtype} is not numeric")
     freqs = meta.get("frequencies_hz")
     if freqs is not None and (raw.ndim != 4 or raw.shape[:2] != (len(freqs), 4)):
-        raise InputError(p, "raw", f"shape {raw.shape} is not (len(frequencies_hz)={len(freqs)}, 4, H, W)")
+        raise InputError(p, "raw", f"shape {raw.shape} is not "
+                         f"(len(frequencies_hz)={len(freqs)}, 4, H, W)")
     if raw.ndim != 4 or raw.shape[1] != 4:
         raise InputError(p, "raw", f"shape {raw.shape} is not (n_freq, 4, H, W)")
     raw = raw.astype(np.float64)

@@ -29,7 +29,8 @@ from tofeval.camera import Intrinsics
 from tofeval.forward import Returns
 
 
-def electrons_per_watt(integration_time_s: float, quantum_efficiency: float, wavelength_m: float) -> float:
+def electrons_per_watt(integration_time_s: float, quantum_efficiency: float,
+                       wavelength_m: float) -> float:
     """Photo-electrons per W of light on a pixel over one integration time."""
     return integration_time_s * quantum_efficiency * wavelength_m / (PLANCK * SPEED_OF_LIGHT)
 

@@ -48,8 +48,8 @@ def process_frame(raw: np.ndarray, device: Device, /, *, calibration=None,
     Returns ``SpotCloud`` (``tofeval.pipeline.process``) or ``FloodDepth``
     (``tofeval.pipeline.flood``).
     """
-    from tofeval.pipeline.options import PipelineConfig
     from tofeval.pipeline import process_flood, process_spots
+    from tofeval.pipeline.options import PipelineConfig
 
     fn = process_spots if device.illumination == "spots" else process_flood
     return fn(raw, intrinsics=device.intrinsics, frequencies_hz=device.frequencies_hz,

@@ -80,8 +80,9 @@ def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike, /) -> NDArray[np.f
     return out
 
 
-def project_view(points: ArrayLike, view: ArrayLike, /, *, width_px: int, height_px: int,
-                 fov_deg: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+def project_view(
+    points: ArrayLike, view: ArrayLike, /, *, width_px: int, height_px: int, fov_deg: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Pinhole projection of world points into a picture: ``(u, v, depth_m)``.
 
     Parameters
@@ -123,7 +124,8 @@ def _open3d_image(points, view, *, width_px, height_px, fov_deg, point_size_px):
     import matplotlib
 
     cmap = matplotlib.colormaps["viridis_r"]
-    cloud.colors = o3d.utility.Vector3dVector(cmap(np.clip((depth - lo) / max(hi - lo, 1e-9), 0, 1))[:, :3])
+    cloud.colors = o3d.utility.Vector3dVector(
+        cmap(np.clip((depth - lo) / max(hi - lo, 1e-9), 0, 1))[:, :3])
     mat = o3d.visualization.rendering.MaterialRecord()
     mat.shader = "defaultUnlit"
     mat.point_size = float(point_size_px)
@@ -172,7 +174,8 @@ def render_clouds(clouds: Sequence[ArrayLike], titles: Sequence[str], /, *,
         msg = f"backend={backend!r} must be 'auto', 'open3d' or 'matplotlib'"
         raise ValueError(msg)
     if len(clouds) != len(titles) or len(clouds) == 0:
-        msg = f"give one title per cloud and at least one cloud (got {len(clouds)} clouds, {len(titles)} titles)"
+        msg = (f"give one title per cloud and at least one cloud (got {len(clouds)} clouds, "
+               f"{len(titles)} titles)")
         raise ValueError(msg)
     t = np.asarray(view, dtype=np.float64)
     pts = []
@@ -187,7 +190,8 @@ def render_clouds(clouds: Sequence[ArrayLike], titles: Sequence[str], /, *,
         use = "open3d" if open3d_offscreen_works() else "matplotlib"
     all_depth = np.concatenate([(p @ t[:3, :3].T + t[:3, 3])[:, 2] for p in pts])
     if depth_range_m is None:
-        depth_range_m = tuple(np.quantile(all_depth, [0.02, 0.98])) if all_depth.size else (0.0, 1.0)
+        depth_range_m = (tuple(np.quantile(all_depth, [0.02, 0.98])) if all_depth.size
+                         else (0.0, 1.0))
     fig = Figure(figsize=(4.2 * len(pts), 3.4), layout="constrained")
     axes = fig.subplots(1, len(pts), squeeze=False)[0]
     for ax, p, title in zip(axes, pts, titles, strict=True):

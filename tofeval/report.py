@@ -163,7 +163,7 @@ def markdown_to_html(text: str) -> str:
         lines = [ln.rstrip() for ln in block.splitlines() if ln.strip()]
         if not lines:
             continue
-        if all(ln.lstrip().startswith("- ") or not ln.startswith("- ") and ln.startswith("  ")
+        if all(ln.lstrip().startswith("- ") or (not ln.startswith("- ") and ln.startswith("  "))
                for ln in lines) and lines[0].lstrip().startswith("- "):
             items: list[str] = []
             for ln in lines:

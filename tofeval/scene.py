@@ -59,8 +59,12 @@ class Plane(Scene):
     def normal(self) -> NDArray[np.float64]:
         """Unit normal pointing away from the camera (+z for no tilt)."""
         ax, ay = math.radians(self.tilt_x_deg), math.radians(self.tilt_y_deg)
-        rx = np.array([[1, 0, 0], [0, math.cos(ax), -math.sin(ax)], [0, math.sin(ax), math.cos(ax)]])
-        ry = np.array([[math.cos(ay), 0, math.sin(ay)], [0, 1, 0], [-math.sin(ay), 0, math.cos(ay)]])
+        rx = np.array([[1, 0, 0],
+                       [0, math.cos(ax), -math.sin(ax)],
+                       [0, math.sin(ax), math.cos(ax)]])
+        ry = np.array([[math.cos(ay), 0, math.sin(ay)],
+                       [0, 1, 0],
+                       [-math.sin(ay), 0, math.cos(ay)]])
         return ry @ rx @ np.array([0.0, 0.0, 1.0])
 
     def cast(self, origins: ArrayLike, directions: ArrayLike) -> Hits:
@@ -121,7 +125,8 @@ class Mesh(Scene):
 
 @dataclass(frozen=True)
 class GroundTruth:
-    """Per-pixel truth: ``radial_m`` (H, W) (NaN: nothing seen), ``points`` and ``normals`` (H, W, 3)."""
+    """Per-pixel truth: ``radial_m`` (H, W) (NaN: nothing seen), ``points`` and ``normals``
+    (H, W, 3)."""
 
     radial_m: NDArray[np.float64]
     points: NDArray[np.float64]
@@ -147,7 +152,8 @@ def scene_from_spec(spec: str, *, distance_m: float | None, tilt_x_deg: float = 
     """``"plane"`` with a distance, or a path to a mesh (relative to ``base``)."""
     if spec == "plane":
         if distance_m is None or not math.isfinite(distance_m) or distance_m <= 0:
-            raise InputError(source, "distance_m", f"{distance_m!r}: a plane needs a positive distance")
+            raise InputError(source, "distance_m",
+                             f"{distance_m!r}: a plane needs a positive distance")
         return Plane(float(distance_m), float(tilt_x_deg), float(tilt_y_deg))
     path = Path(spec) if base is None else base / spec
     return Mesh.from_file(path)

@@ -43,7 +43,8 @@ def _positive(**values: float) -> None:
 
 
 def _box(size_m: ArrayLike, centre_m: ArrayLike, yaw_deg: float = 0.0):
-    """An Open3D box of ``size_m`` (x, y, z) centred on ``centre_m``, turned by ``yaw_deg`` about y."""
+    """An Open3D box of ``size_m`` (x, y, z) centred on ``centre_m``, turned by ``yaw_deg``
+    about y."""
     import open3d as o3d
 
     w, h, d = (float(s) for s in size_m)

@@ -5,11 +5,13 @@ theta_k, with ``N`` the signal electrons of a pixel (sum over its light paths) a
 unmodulated background (ambient, dark), the expected electrons are
 
     tap A = (N + N_bg) / 2 + m_k,   tap B = (N + N_bg) / 2 - m_k,
-    m_k   = (C_d / 2) * sum_h a_h Re(Z_h exp(-i h theta_k + i psi_h)),   Z_h = sum_paths N_p e^{i h phi_p}
+    m_k   = (C_d / 2) * sum_h a_h Re(Z_h exp(-i h theta_k + i psi_h)),
+    Z_h   = sum_paths N_p e^{i h phi_p}
 
 where ``a_h cos(h psi + psi_h)`` are the correlation's terms (a_1 = 1; wobble adds h = 3, 5, ...)
 and C_d the demodulation contrast. Output ``single_tap`` is tap A / gain (so S_k = B + A cos(phi -
-theta_k) with B = (N + N_bg) / 2 / gain and A = C_d N / 2 / gain); ``differential`` is (A - B) / gain.
+theta_k) with B = (N + N_bg) / 2 / gain and A = C_d N / 2 / gain); ``differential`` is
+(A - B) / gain.
 
 Fast evaluation (same numbers to floating-point rounding; ``benchmarks/reference_sim.py`` keeps
 the plain per-harmonic implementation and ``benchmarks/bench_simulator.py`` checks against it):

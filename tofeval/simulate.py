@@ -114,7 +114,8 @@ class Simulator:
                                tilt_x_deg=conditions.tilt_x_deg, tilt_y_deg=conditions.tilt_y_deg)
 
     def _truth(self, scene: Scene, conditions: Conditions) -> GroundTruth:
-        key = (conditions.scene, conditions.distance_m, conditions.tilt_x_deg, conditions.tilt_y_deg)
+        key = (conditions.scene, conditions.distance_m, conditions.tilt_x_deg,
+               conditions.tilt_y_deg)
         if key not in self._truths:
             if len(self._truths) > 64:
                 self._truths.clear()
@@ -163,7 +164,8 @@ class Simulator:
 
     def signal(self, conditions: Conditions, *, rng: np.random.Generator | None = None,
                scene: Scene | None = None):
-        """Noise-free per-pixel phasors and background: (ctx, phasors, offset_e, harmonics, spots)."""
+        """Noise-free per-pixel phasors and background: (ctx, phasors, offset_e, harmonics,
+        spots)."""
         rng = np.random.default_rng(0) if rng is None else rng
         ctx, phasors, offset, terms, spots = self._signal(conditions, rng, scene)
         if isinstance(phasors, PathPhasors) and self._signal_cache is not None \

@@ -47,7 +47,8 @@ def _calibrations(device) -> list:
 
 
 def warm_up() -> dict[str, float]:
-    """Run every kernel path once; returns seconds per step (compile time when the cache is cold)."""
+    """Run every kernel path once; returns seconds per step (compile time when the cache is
+    cold)."""
     from tofeval.conditions import Conditions
     from tofeval.device import Device
     from tofeval.processing import process_frame

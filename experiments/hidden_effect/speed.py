@@ -36,9 +36,9 @@ def main(kind: str = "spots", out: str | None = None) -> dict:
     from tofeval.compare import noise_floor, points_table, screen
     from tofeval.diagnose import diagnose
 
-    w1, c1 = time.perf_counter(), time.process_time()
+    w1, _c1 = time.perf_counter(), time.process_time()
     pts = points_table(out_path)
-    w2, c2 = time.perf_counter(), time.process_time()
+    w2, _c2 = time.perf_counter(), time.process_time()
     pts, nf = screen(pts, noise_floor(pts))
     d = diagnose(None, effects="noise", points=pts, noise=nf)
     w3, c3 = time.perf_counter(), time.process_time()

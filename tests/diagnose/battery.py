@@ -127,7 +127,7 @@ def make_set(out, hidden: dict[str, float] | None = None, *, kind: str = "flood"
     return simulate_set(cfg, out, overwrite=True, base=base)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def noise_sigma_m(kind: str = "flood", design_seed: int = 0, scene_of: str = "") -> float:
     """The noise floor of the design (of effect ``scene_of``'s scenes) without hidden effects."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -137,7 +137,7 @@ def noise_sigma_m(kind: str = "flood", design_seed: int = 0, scene_of: str = "")
         return noise_floor(pts).rms_m
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def unit_rms_m(name: str, kind: str = "flood", design_seed: int = 0) -> float:
     """RMS bias (m) of an effect at unit amplitude, beyond what the nuisance terms absorb."""
     amp = 1e-3  # small: first-order regime for wobble; linear for the others

@@ -147,7 +147,8 @@ def test_effects_the_design_confounds_are_ambiguous_and_the_separating_capture_i
     # module temperature rises with the exposure in every capture: temperature drift and an
     # integration-time offset predict the same thing
     caps = [dict(distance_m=d, temperature_c=t, integration_time_us=e, reflectivity=r)
-            for (t, e), d, r in itertools.product(zip((10.0, 30.0, 50.0), (500.0, 1000.0, 2000.0)),
+            for (t, e), d, r in itertools.product(zip((10.0, 30.0, 50.0), (500.0, 1000.0, 2000.0),
+                                                      strict=True),
                                                   (0.6, 0.9, 1.2), (0.5, 0.9))]
     k = amplitude_for("temperature_drift", 10)
     cfg = SetConfig(model=model("flood", ["noise", "temperature_drift"],

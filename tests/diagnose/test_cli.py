@@ -116,7 +116,7 @@ def test_a_broken_set_is_one_line_naming_file_and_field_exit_2(monkeypatch, caps
     shutil.copytree(small_set.path, broken)
     breakage(broken)
     for command in ("compare", "diagnose"):
-        code, out, err = run(monkeypatch, capsys, command, broken, "--effects", "noise")
+        code, _out, err = run(monkeypatch, capsys, command, broken, "--effects", "noise")
         assert code == 2
         lines = err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("tofeval: error:")

@@ -24,7 +24,8 @@ def wobble_calibration():
 
 def test_wobble_calibration_removes_90_percent_of_peak_to_peak(wobble_calibration):
     cfg, cal, report = wobble_calibration
-    for before, after in zip(report.peak_to_peak_before_m, report.peak_to_peak_after_m, strict=True):
+    for before, after in zip(report.peak_to_peak_before_m, report.peak_to_peak_after_m,
+                             strict=True):
         assert before > 0.02  # square-wave wobble: several centimetres at 80-100 MHz
         assert after < 0.1 * before
     # held out: distances the sweep never saw, corrected by the tables

@@ -45,7 +45,7 @@ def test_tilted_plane_stays_flat_and_radial_is_not_z():
     cfg = _ideal("flood")
     sim = Simulator(cfg)
     dev = Device.from_config(cfg)
-    frame, cond = _frame(sim, Conditions(distance_m=1.4, tilt_x_deg=25.0, tilt_y_deg=-35.0))
+    frame, _cond = _frame(sim, Conditions(distance_m=1.4, tilt_x_deg=25.0, tilt_y_deg=-35.0))
     res = process_frame(frame.raw, dev, config=cfg.pipeline)
     pts = res.xyz[res.valid]
     _, _, resid = fit_plane(pts)
@@ -58,8 +58,9 @@ def test_tilted_plane_stays_flat_and_radial_is_not_z():
 
 
 # The default lattice (pitch 4.6 px, spot sigma ~1.1 px) puts 1e-4 of each neighbour's light on a
-# spot's peak pixel: a real crosstalk of up to ~20 um at 4 m (neighbours differ in path). The exactness check uses a lattice whose
-# neighbours are 9 px apart (crosstalk below 1e-12); spot finding is checked on both.
+# spot's peak pixel: a real crosstalk of up to ~20 um at 4 m (neighbours differ in path). The
+# exactness check uses a lattice whose neighbours are 9 px apart (crosstalk below 1e-12); spot
+# finding is checked on both.
 SPARSE = {"rows": 24, "cols": 32, "pitch_x_deg": 2.2, "pitch_y_deg": 2.2}
 
 
@@ -72,7 +73,7 @@ def test_every_spot_found_exactly_once_and_ranged_exactly(distance_m, lattice):
         cfg = cfg.model_copy(update={"light": light})
     sim = Simulator(cfg)
     dev = Device.from_config(cfg)
-    frame, cond = _frame(sim, Conditions(distance_m=distance_m))
+    frame, _cond = _frame(sim, Conditions(distance_m=distance_m))
     res = process_frame(frame.raw, dev, config=cfg.pipeline)
     truth = frame.spots
     inside = truth.in_image(dev.intrinsics, margin_px=1.5)

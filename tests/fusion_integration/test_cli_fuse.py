@@ -91,7 +91,8 @@ def test_unconverged_registration_writes_nothing(tmp_path):
     folder = tmp_path / "caps"
     folder.mkdir()
     for i in range(3):
-        _write_ply(folder / f"c{i}.ply", rng.uniform(-5, 5, (30, 3)) + [0, 0, 10])
+        # NumPy broadcast add, not a list concatenation
+        _write_ply(folder / f"c{i}.ply", rng.uniform(-5, 5, (30, 3)) + [0, 0, 10])  # noqa: RUF005
     angles = tmp_path / "angles.csv"
     angles.write_text("file,angle_deg\nc2.ply,2\nc0.ply,0\nc1.ply,1\n", encoding="utf-8")
     out = tmp_path / "f.ply"
@@ -133,7 +134,8 @@ def test_successful_fuse_writes_cloud_report_and_picture(tmp_path, pan):
     err = np.asarray(report["fitted_angles_deg"]) - report["fitted_angles_deg"][0] \
         - setup.true_rel_deg[:k]
     prior = np.abs(setup.nominal_deg[:k] - setup.true_rel_deg[:k]).max()
-    assert prior > 0.2 and np.abs(err).max() < 0.05, (prior, err)  # CRB ~0.01 deg here; measured 0.01
+    # CRB ~0.01 deg here; measured 0.01
+    assert prior > 0.2 and np.abs(err).max() < 0.05, (prior, err)
     assert report["fitted_axis"]["tilt_from_nominal_deg"] > 0.1  # the 0.5 deg misalignment
     # the fused cloud lies where capture 0 sees it: its points, in capture 0's frame
     np.testing.assert_allclose(np.median(fused, axis=0), np.median(clouds[0], axis=0), atol=0.3)

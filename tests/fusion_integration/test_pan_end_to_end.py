@@ -1,4 +1,5 @@
-"""The issue's main case on pipeline captures: 36 sparse captures, 0.2 deg angle noise, misaligned axis.
+"""The issue's main case on pipeline captures: 36 sparse captures, 0.2 deg angle noise,
+misaligned axis.
 
 Tolerances and where they come from:
 

@@ -72,7 +72,7 @@ def test_render_draws_the_points_where_the_view_projects_them():
     wall = np.column_stack([rng.uniform(-1, 1, 3000), rng.uniform(-0.5, 0.5, 3000),
                             np.full(3000, 3.0)])
     view = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 3.0], [0.0, -1.0, 0.0])
-    u, v, depth = project_view(wall, view, width_px=200, height_px=150, fov_deg=60.0)
+    u, _v, depth = project_view(wall, view, width_px=200, height_px=150, fov_deg=60.0)
     # pinhole: f = 100 / tan(30 deg) = 173.2 px; x = 1 m at 3 m -> 57.7 px right of the centre
     assert np.nanmax(u) == pytest.approx(99.5 + 173.205 / 3.0, abs=0.5)
     np.testing.assert_allclose(depth, 3.0, atol=1e-12)

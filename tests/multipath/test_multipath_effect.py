@@ -98,7 +98,7 @@ def test_single_spot_radiometry_by_hand(floor_scene):
     # One spot on the wall lights the floor; every pixel on the floor gets
     # rho^2/pi * etendue * e_per_w * (Phi/pi) cos_y cos_x / (r^2 + a/pi), path |y-e| + |x-y| + |x|.
     cfg = small_config("spots")
-    sim, ctx = context_for(cfg, floor_scene)
+    _sim, ctx = context_for(cfg, floor_scene)
     e = ctx.emitter_m
     src = spot_sources(floor_scene, light_cfg=cfg.light, emitter_m=e,
                        directions=np.array([[0.0, 0.0, 1.0]]))

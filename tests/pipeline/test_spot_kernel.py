@@ -129,7 +129,7 @@ def test_bands_of_rows_give_the_same_candidates(threads):
         np.testing.assert_array_equal(many[0], one[0])
         np.testing.assert_array_equal(many[1], one[1])
         assert many[2] == one[2]
-        want_a, want_mask = opencv_candidates(raw, (0, 1), **opts)
+        _want_a, want_mask = opencv_candidates(raw, (0, 1), **opts)
         np.testing.assert_array_equal(many[1], np.flatnonzero(want_mask))
         if sigma == 0.0:
             assert many[2] and all(want_mask[t - 1 : t + 1, 10:12].all() for t in edges)
@@ -194,8 +194,8 @@ def test_candidate_records_equal_the_numpy_gather(dtype, threads):
         r, c = divmod(int(flat[3]), w)
         raw[0, 2, r, c] = np.float32(700.3)
     for level in (full_scale, None):
-        a, flat2, touch, rec = spot_candidates(raw, (1,), **opts, gather=True,
-                                               full_scale_dn=level)  # fmt: skip
+        _a, flat2, _touch, rec = spot_candidates(raw, (1,), **opts, gather=True,
+                                                 full_scale_dn=level)  # fmt: skip
         np.testing.assert_array_equal(flat2, flat)
         rows, cols = np.divmod(flat, w)
         s = raw[:, :, rows, cols]

@@ -7,6 +7,7 @@ needs no extra package (no websocket client) and opens no port.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
@@ -188,20 +189,16 @@ class Browser:
 
     def close(self) -> str:
         """Close the browser; returns its stderr."""
-        try:
+        with contextlib.suppress(CDPError, OSError):
             self.call("Browser.close", page=False, timeout_s=10)
-        except (CDPError, OSError):
-            pass
         try:
             _, err = self.proc.communicate(timeout=30)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             _, err = self.proc.communicate()
         for fd in (self._w, self._r):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
         return err.decode("utf-8", "replace") if isinstance(err, bytes) else (err or "")
 
     def __enter__(self) -> Browser:

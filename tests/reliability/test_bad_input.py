@@ -223,7 +223,7 @@ def test_fusion_refuses_empty_and_all_nan_clouds_and_flags_one_point():
     from fusion import FusionWarning, merge, register_pair, voxel_average
 
     rng = np.random.default_rng(0)
-    cloud = rng.normal(size=(200, 3)) + [0.0, 0.0, 2.0]
+    cloud = rng.normal(size=(200, 3)) + [0.0, 0.0, 2.0]  # noqa: RUF005 (NumPy broadcast add)
     eye = np.eye(4)
     for bad in (np.zeros((0, 3)), np.full((5, 3), np.nan)):
         with pytest.raises(ValueError, match=r"source has no finite point"):

@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -93,10 +94,9 @@ def _start_and_interrupt(work: Path, out: str, args: list[str], *, min_tasks: in
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-        try:  # workers orphaned by kill -9: end them (they are ours, in the run's group)
+        # workers orphaned by kill -9: end them (they are ours, in the run's group)
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
     assert "Traceback" not in err.decode(), err.decode()
     parts = _partials(parent)
     assert len(parts) == 1, sorted(os.listdir(parent))

@@ -122,12 +122,12 @@ def test_load_raw_survives_any_arrays_and_meta(raw, meta, raw_key):
 def test_load_raw_refuses_pickles_and_non_archives(tmp_path):
     p = tmp_path / "obj.npz"
     np.savez(p, raw=np.array([{"a": 1}], dtype=object))
-    with pytest.raises(InputError, match="obj.npz"):
+    with pytest.raises(InputError, match=r"obj\.npz"):
         load_raw(p)
     q = tmp_path / "single.npz"
     np.save(q.with_suffix(".npy"), np.zeros((1, 4, 2, 2)))
     q.with_suffix(".npy").rename(q)
-    with pytest.raises(InputError, match="single.npz"):
+    with pytest.raises(InputError, match=r"single\.npz"):
         load_raw(q)
 
 

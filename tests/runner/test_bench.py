@@ -1,4 +1,5 @@
-"""The simulated bench: shared-signal frames, spot matching, sub-sampled intrinsics, pooled tables."""
+"""The simulated bench: shared-signal frames, spot matching, sub-sampled intrinsics, pooled
+tables."""
 
 from __future__ import annotations
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
+import tomllib
 
 import pytest
-import tomllib
 
 from tofeval.errors import InputError
 from tofeval.experiment import dump_experiment, load_experiment, parse_experiment
@@ -38,9 +38,9 @@ def test_every_model_parameter_in_the_paper_config_is_commented():
             section = head.group(1)
             continue
         key = re.match(r"^([a-z_0-9]+)\s*=", line)
-        if key and section and (section.startswith("model") or section == "sweep"):
-            if "#" not in line:
-                missing.append(f"[{section}] {key.group(1)}")
+        if (key and section and (section.startswith("model") or section == "sweep")
+                and "#" not in line):
+            missing.append(f"[{section}] {key.group(1)}")
     assert missing == []
 
 

@@ -46,7 +46,8 @@ def test_flood_falls_as_inverse_square_and_cos7_on_a_wall():
     ratio = a1[0] / a1[0, 18, 24]
     inside = np.isfinite(ratio) & (ratio > 0)
     # pixel solid angle by finite differences: second-order accurate, ~1e-4 at the edge
-    assert np.allclose(ratio[inside], cos[inside] ** 7, rtol=2e-3)  # cos^7 holds for the pixel centre; the square spans a range
+    # cos^7 holds for the pixel centre; the square spans a range
+    assert np.allclose(ratio[inside], cos[inside] ** 7, rtol=2e-3)
 
 
 def test_equal_optical_power_and_spot_energy_conservation():
@@ -67,7 +68,8 @@ def test_equal_optical_power_and_spot_energy_conservation():
         per_spot[j] = returns.electrons[near].sum()
     expected = spots.power_w[inside] * ctx.electrons_per_w
     assert np.allclose(per_spot[inside], expected, rtol=1e-6)
-    # the spot's returned power: rho P_j cos(out) / pi * A_ap cos(field) / r^2 (all of the beam lands)
+    # the spot's returned power: rho P_j cos(out) / pi * A_ap cos(field) / r^2 (all of the beam
+    # lands)
     centre = np.argmin(np.hypot(spots.u - 79.5, spots.v - 59.5) + np.where(inside, 0, 1e9))
     lc, cam = cfg.light, cfg.camera
     x = spots.points[centre]

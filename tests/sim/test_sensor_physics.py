@@ -6,8 +6,8 @@ from scipy.constants import c
 
 from tests.sim.conftest import demodulate, small_config
 from tofeval.conditions import Conditions
-from tofeval.simulate import Simulator
 from tofeval.config import EffectsConfig
+from tofeval.simulate import Simulator
 
 
 def _distance(raw, freqs):
@@ -27,7 +27,7 @@ def test_depth_noise_matches_shot_noise_formula(integration_time_s):
     d = np.empty((n, 2, 30, 40))
     rng = np.random.default_rng(1)
     for k in range(n):
-        d[k], amp, _ = _distance(sim.frame(cond, seed=rng).raw, freqs)
+        d[k], _amp, _ = _distance(sim.frame(cond, seed=rng).raw, freqs)
     sigma_mc = d.std(axis=0, ddof=1)
     # prediction from the noise-free expectation of the same frame
     _, phasors, offset, _, _ = sim.signal(cond)
@@ -48,7 +48,8 @@ def test_wobble_is_periodic_with_quarter_ambiguity_range_and_matches_square_wave
     # physics.md 7: ideal square x square correlation at 50 MHz gives about 68 mm peak-to-peak.
     cfg = small_config("flood", effects=("wobble",), width=8, height=6,
                        ).model_copy(update={})
-    cfg = cfg.model_copy(update={"sensor": cfg.sensor.model_copy(update={"frequencies_hz": (50e6,)})})
+    cfg = cfg.model_copy(
+        update={"sensor": cfg.sensor.model_copy(update={"frequencies_hz": (50e6,)})})
     sim = Simulator(cfg)
     d_amb = c / (2 * 50e6)
     z = 1.0 + np.linspace(0, d_amb, 97)[:-1]

@@ -46,7 +46,8 @@ def effect_class(name: str, *, source: object = "effects.enabled") -> type[Effec
         return REGISTRY[name]
     if ":" not in name:
         known = ", ".join(sorted(REGISTRY))
-        raise InputError(source, name, f"unknown effect (built-in: {known}; or package.module:Class)")
+        raise InputError(source, name,
+                         f"unknown effect (built-in: {known}; or package.module:Class)")
     mod_name, _, cls_name = name.partition(":")
     try:
         mod = importlib.import_module(mod_name)
@@ -67,7 +68,8 @@ def build_effects(
     names = list(names)
     unused = sorted(set(params) - set(names))
     if unused:
-        raise InputError(source, f"params.{unused[0]}", "parameters given for an effect not enabled")
+        raise InputError(source, f"params.{unused[0]}",
+                         "parameters given for an effect not enabled")
     out = []
     for name in names:
         cls = effect_class(name, source=f"{source}.enabled")

@@ -1,4 +1,5 @@
-"""``ambient_light``: background irradiance on the target adds unmodulated electrons (noise, no bias)."""
+"""``ambient_light``: background irradiance on the target adds unmodulated electrons (noise, no
+bias)."""
 
 from __future__ import annotations
 

@@ -580,7 +580,7 @@ class _Binner:
         self.occluder = occluder
         self.origin = float(sources.path_m.min())
         self.bin_m = float(bin_m)
-        self.k = int(math.ceil((float(sources.path_m.max()) + r_max - self.origin) / bin_m)) + 2
+        self.k = math.ceil((float(sources.path_m.max()) + r_max - self.origin) / bin_m) + 2
         self.row_of = np.full(n_pixels, -1, dtype=np.intp)  # pixel -> row in the store
         self.e = np.zeros((0, self.k))
         self.el = np.zeros((0, self.k))

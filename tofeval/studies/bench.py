@@ -114,9 +114,10 @@ def calibration_frame(shared: dict[str, Any], params: dict[str, Any],
     """One frame of a calibration bench (delay step or incubator temperature), float32 DN.
 
     ``params["stride_px"]`` (default 1) keeps every stride-th pixel in both directions (a
-    pooled table). ``shared["models"][params["model"]]`` is the module as calibrated (the diffused spot module
-    for the wobble sweep); the integration time is the model's automatic exposure for the
-    target, the same for every step of the sweep (as ``tofeval.calibration.simulate_bench``).
+    pooled table). ``shared["models"][params["model"]]`` is the module as calibrated (the
+    diffused spot module for the wobble sweep); the integration time is the model's automatic
+    exposure for the target, the same for every step of the sweep (as
+    ``tofeval.calibration.simulate_bench``).
     """
     config = shared["models"][params["model"]]
     cond = Conditions(**params["conditions"])
@@ -282,7 +283,8 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
 
     ``params``: ``system`` (the key of the camera model in ``shared.models``; its light kind
     decides flood or spot processing), ``distance_m``, ``frames``, ``temperature_c``,
-    ``reflectivity``, ``ambient_w_m2``. Every frame is processed with the calibration at the module temperature.
+    ``reflectivity``, ``ambient_w_m2``. Every frame is processed with the calibration at the
+    module temperature.
     A point's error is its measured minus true radial distance along its own ray (the truth is
     the wall's hit along that ray); a point enters the average when valid in at least
     ``analysis.min_valid_fraction`` of the frames, and its error is averaged over its valid
@@ -291,7 +293,6 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
     Returns a row of figures (SI units, integration time in us): see the keys below.
     """
     from metrics.accuracy import mean_absolute_error, precision, rmse, trueness
-
     from tofeval.processing import process_frame, radial_errors
 
     config = shared.models[params["system"]]

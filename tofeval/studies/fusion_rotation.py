@@ -80,7 +80,8 @@ class PanCase(Section):
     errors: StageErrors = StageErrors()
     counts: tuple[int, ...] = Field((1, 4, 9, 16, 25, 36), min_length=1,
                                     description="fuse the first k captures for each k")
-    region_margin_px: NonNegative = Field(12.0, description="common region: inside the image by this")
+    region_margin_px: NonNegative = Field(
+        12.0, description="common region: inside the image by this")
     anchors_per_point: int | None = Field(
         None, ge=1, le=24, description="stage back-end anchors per residual for this case "
         "(None: registration.stage.anchors_per_point)")
@@ -195,7 +196,8 @@ class FusionExperimentConfig(Section):
 
 
 def load_fusion_experiment(path: str | Path) -> FusionExperimentConfig:
-    """Load ``experiments/fusion_rotation.toml``-like files (``[model] base = "file"`` supported)."""
+    """Load ``experiments/fusion_rotation.toml``-like files (``[model] base = "file"``
+    supported)."""
     return load_study_config(FusionExperimentConfig, path)
 
 
@@ -224,7 +226,6 @@ def case_setup(study: FusionStudyConfig, model: TofConfig, name: str, seed: int)
     if key in _SETUPS:
         return _SETUPS[key]
     from fusion.stage import RotationStage
-
     from tofeval import scenes_fusion as sf
 
     ss = np.random.SeedSequence(seed, spawn_key=(0xF05, CASES.index(name)))
@@ -449,7 +450,6 @@ def fused_figures(truth: _Truth, clouds: list[np.ndarray], poses: np.ndarray,
                   study: FusionStudyConfig) -> dict[str, float]:
     """Merge with the given poses and measure the fused cloud (see the module docstring)."""
     from fusion.merge import merge, transform
-
     from metrics.cloud import coverage, nearest_neighbour_spacing, rms
 
     m = study.merge
@@ -490,7 +490,6 @@ def _angle_errors(result, setup: CaseSetup, k: int) -> tuple[np.ndarray, Any]:
 
 def _register_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSequence):
     from fusion.registration import FusionWarning
-
     from metrics.cloud import rotation_error_deg, translation_error_mm
 
     name, backend, k = params["case"], params["backend"], int(params["k"])
@@ -558,7 +557,7 @@ def _tasks(study: FusionStudyConfig, cases: list[str]) -> list[dict[str, Any]]:
 
 def run_fusion_study(config: FusionExperimentConfig, ctx=None):
     """Run the study; returns ``(tables, figures, results, report)`` pieces as a StudyOutput."""
-    from tofeval.runner import RunContext, StudyOutput
+    from tofeval.runner import RunContext
 
     ctx = ctx or RunContext(seed=config.experiment.seed)
     study, model, seed = config.fusion, config.model, config.experiment.seed
@@ -587,7 +586,7 @@ def run(config, ctx):
 
 def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
             clouds: dict[str, list[np.ndarray]], t_int: dict[str, float], capture_s: float):
-    from tofeval.report import Column, FigureRef, Report, ReportSection, TableRef, Text
+    from tofeval.report import Column, Report, ReportSection, TableRef
     from tofeval.runner import StudyOutput
 
     study = config.fusion
@@ -622,7 +621,8 @@ def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
             "true_pose_density_gain": float(ref["density_gain"]),
             "prior_angle_error_max_deg": float(np.abs(
                 case_setup(study, config.model, name, config.experiment.seed).nominal_deg
-                - case_setup(study, config.model, name, config.experiment.seed).true_rel_deg).max()),
+                - case_setup(study, config.model, name, config.experiment.seed).true_rel_deg
+            ).max()),
         }
         for b, r in by_backend.items():
             if b == "true_poses":
@@ -645,7 +645,8 @@ def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
     report = Report(
         title="Rotation-stage fusion of sparse spot captures",
         intro=(f"Simulated spot captures (the foundation simulator's raw frames through the spot "
-               f"pipeline), exposure locked at {', '.join(f'{k} {v * 1e6:.0f} us' for k, v in t_int.items())}. "
+               "pipeline), exposure locked at "
+               f"{', '.join(f'{k} {v * 1e6:.0f} us' for k, v in t_int.items())}. "
                "Registration starts from the nominal stage (misaligned axis, noisy encoder "
                "angles); 'true_poses' merges the same captures at their true poses."),
         sections=sections)
@@ -654,7 +655,7 @@ def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
 
 
 def _section(name: str, case, summary: dict[str, Any], sub: pd.DataFrame):
-    from tofeval.report import Column, FigureRef, ReportSection, TableRef, Text
+    from tofeval.report import FigureRef, ReportSection, Text
 
     lines = [f"- {case.n_captures} captures; one capture's depth noise (RMS point-to-mesh "
              f"distance at its true pose, median over captures): "
@@ -670,14 +671,15 @@ def _section(name: str, case, summary: dict[str, Any], sub: pd.DataFrame):
             f"{s['angle_error_max_deg']:.4f} deg, fused RMS {s['fused_rms_m'] * 1e3:.2f} mm, "
             + (f"density gain {s['density_gain']:.1f}, " if s.get("density_gain") is not None
                and name == "pan" else "")
-            + f"coverage {s['coverage']:.3f}, CPU {s['cpu_time_s']:.1f} s (wall {s['time_s']:.1f} s).")
+            + f"coverage {s['coverage']:.3f}, CPU {s['cpu_time_s']:.1f} s "
+            f"(wall {s['time_s']:.1f} s).")
     blocks = [Text("\n".join(lines)),
               FigureRef(f"{name}_vs_captures", "density, coverage and accuracy against the number "
                         "of captures fused (stage-constrained back-end)"),
               FigureRef(f"{name}_angle_errors", "angle error of every capture, both back-ends"),
               FigureRef(f"{name}_pictures", "one capture beside the fused cloud (same view)")]
-    return ReportSection(f"{name}: {'camera panning in a room corner' if name == 'pan' else 'object on a turntable'}",
-                         blocks)
+    where = "camera panning in a room corner" if name == "pan" else "object on a turntable"
+    return ReportSection(f"{name}: {where}", blocks)
 
 
 def _figures(config: FusionExperimentConfig, table: pd.DataFrame, angles: pd.DataFrame,
@@ -742,7 +744,8 @@ def _figures(config: FusionExperimentConfig, table: pd.DataFrame, angles: pd.Dat
         else:
             eye = centre + np.array([0.0, -0.35, -0.55])
         view = look_at(eye, centre, [0.0, -1.0, 0.0])
-        fig = render_clouds([single, fused], ["one capture", f"{len(clouds[name])} captures fused ({how})"],
+        fig = render_clouds([single, fused],
+                            ["one capture", f"{len(clouds[name])} captures fused ({how})"],
                             view=view, fov_deg=70.0 if name == "pan" else 45.0)
         figs[f"{name}_pictures"] = fig
     return figs

@@ -75,7 +75,6 @@ def _bisection_points(d: np.ndarray, err: np.ndarray, threshold: float) -> list[
 
 def run(config: ExperimentConfig, ctx: RunContext) -> StudyOutput:
     from metrics.range import first_reaching, power_ratio_at_equal_distance, range_at_accuracy
-
     from tofeval.pipeline.unwrap import unambiguous_range_m
 
     cal, cal_info = calibrate(config, ctx)

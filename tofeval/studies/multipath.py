@@ -338,7 +338,7 @@ def scene_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSeque
                       scene=f"{spec.name}@{params['distance_m']:g}")
     ex, cond = auto_exposure(clean, cond, scene=scene)
     rngs = [np.random.default_rng(s) for s in seed.spawn(study.frames)]
-    (raw_mp,), ctx, ph_mp = _frames(clean, cond, scene, [rngs[0]])
+    (raw_mp,), _ctx, ph_mp = _frames(clean, cond, scene, [rngs[0]])
     (raw_dir,), _, ph_dir = _frames(direct, cond, scene, [rngs[0]])
     noisy_raw, _, _ = _frames(noisy, cond, scene, rngs)
     freqs = np.asarray(device.frequencies_hz)
@@ -455,7 +455,7 @@ def parallax_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSe
     s_dual, _, _ = _simulators(dual)
     s_single, _, _ = _simulators(single)
     cond = Conditions(distance_m=d, reflectivity=study.reflectivity)
-    ex, cond = auto_exposure(s_dual, cond)
+    _ex, cond = auto_exposure(s_dual, cond)
     cond1 = cond.replace(integration_time_s=2.0 * cond.integration_time_s)
     seeds = seed.spawn(2 * px.frames)
     dev2, dev1 = _device(dual), _device(single)

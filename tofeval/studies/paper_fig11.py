@@ -114,8 +114,10 @@ def summarize(df: pd.DataFrame, config: ExperimentConfig) -> dict[str, Any]:
                 sc["energy_per_frame_j"].to_numpy(float), where=free)
             out["power_ratio_distances"] = int(free.sum())
             # concentration gain: AE statistic per unit integration time, spots over flood
-            gain = (sc["ae_statistic_dn"].to_numpy(float) / sc["integration_time_us"].to_numpy(float)) \
-                / (fc["ae_statistic_dn"].to_numpy(float) / fc["integration_time_us"].to_numpy(float))
+            gain = ((sc["ae_statistic_dn"].to_numpy(float)
+                     / sc["integration_time_us"].to_numpy(float))
+                    / (fc["ae_statistic_dn"].to_numpy(float)
+                       / fc["integration_time_us"].to_numpy(float)))
             g = float(np.median(gain[np.isfinite(gain)])) if np.isfinite(gain).any() else math.nan
             out["concentration_gain"] = g
             out["predicted"] = {"power_ratio": g, "range_ratio": math.sqrt(g)
@@ -156,7 +158,8 @@ def run(config: ExperimentConfig, ctx: RunContext) -> StudyOutput:
     summary["extended_systems"] = extended
     paper_range = df[df.distance_m <= config.sweep.distance_stop_m + 1e-9]
     summary["gross_errors"] = {
-        s: {"count": int(g["gross_errors"].sum()), "positive": int(g["gross_errors_positive"].sum())}
+        s: {"count": int(g["gross_errors"].sum()),
+            "positive": int(g["gross_errors_positive"].sum())}
         for s, g in paper_range.groupby("system", sort=True)}
     results = {
         "experiment": config.experiment.name,
@@ -370,7 +373,7 @@ def build_report(config: ExperimentConfig, summary: dict[str, Any], cal: dict[st
         Column("valid_fraction", "valid", "{:.3f}"),
         Column("gross_error_fraction", "gross", "{:.1e}"),
         Column("points_per_frame", "points/frame", "{:.0f}")],
-        caption="every distance of every system")])) 
+        caption="every distance of every system")]))
     return Report(title=f"{config.experiment.name}: flood versus multi-point projection",
                   intro=intro, sections=sections)
 
