@@ -173,12 +173,18 @@ def _phase_to_float32(src, m, dst):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _tile_cells(phase, m, n_nodes, base, stride, index, frac):
-    """Grid cell and fraction of the table read at the block's phases (NaN: cell 0, frac 0),
-    the cell as the position of its first node for pixel ``base + j`` in per-pixel tables in
-    tiles (``stride`` nodes per pixel): ``index[j] = ((p // TILE_PX) * stride + cell) *
-    TILE_PX + p % TILE_PX`` (in this vectorised pass rather than in the gather's scalar loop:
-    0.97-1.00x the per-pixel kernel over five A/Bs with cold caches, 0.99x warm)."""
+def _cells(phase, m, n_nodes, base, step, index, frac):
+    """Grid cell ``c`` and fraction of the table read at the block's phases (NaN: cell 0,
+    fraction 0) into ``frac``, and ``index[j] = base[j] + c * step``: for per-pixel tables in
+    tiles (``step = TILE_PX``) the position of the cell's first node relative to the block's
+    first tile (``base``: that of node 0 of the block's pixel ``j``, see :func:`_flood_range`);
+    for a global table (``step = 4``, ``base`` zero) that of the cell's coefficients.
+
+    A vectorised pass of its own, so that the gathers' scalar loops only read the index (for
+    the tiles 0.97-1.00x the per-pixel kernel), and in int32: AVX2 has no vector conversion
+    from float64 to int64 and no int64 product, and an int64 index was converted lane by lane
+    (int32: 0.91-0.95x the per-pixel kernel over four A/Bs, 0.97x with 2 threads; 0.91-0.97x
+    the global-table kernel, whose cells were computed in its gather's loop)."""
     scale = n_nodes / TWO_PI
     for j in range(m):
         p = phase[j]
@@ -186,16 +192,15 @@ def _tile_cells(phase, m, n_nodes, base, stride, index, frac):
         pos = p * scale
         c = np.floor(pos)
         frac[j] = pos - c
-        q = base + j
-        index[j] = ((q // TILE_PX) * stride + int(c)) * TILE_PX + q % TILE_PX
+        index[j] = np.int32(base[j] + np.int32(c) * step)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _table_error(table, index, frac, m, linear, err):
+def _table_error(table, origin, index, frac, m, linear, err):
     """``err[j]``: the wobble error of per-pixel tables in tiles (``table``: 1-D, see
     :func:`tofeval.pipeline.flood._tiled_tables`) at the block's phases, the Catmull-Rom (or
-    linear) read in float64 of the four float32 nodes from ``index[j]`` on (see
-    :func:`_tile_cells`) at fraction ``frac[j]``. A scalar loop: a gather, with the cubic in
+    linear) read in float64 of the four float32 nodes from ``origin + index[j]`` on (see
+    :func:`_cells`) at fraction ``frac[j]``. A scalar loop: a gather, with the cubic in
     the same pass rather than the nodes stored for a vectorised one (the same values and, within
     this machine's noise, the same time: 0.96-1.01x the per-pixel kernel over six cold A/Bs; one
     block buffer and one pass fewer).
@@ -209,12 +214,12 @@ def _table_error(table, index, frac, m, linear, err):
     ``[0, n_nodes]`` and its four nodes within the padded ``n_nodes + 4``."""
     last = m - 1
     for j in range(m):
-        first = index[min(j + PREFETCH_PX, last)]
+        first = origin + index[min(j + PREFETCH_PX, last)]
         prefetch(table, first)
         prefetch(table, first + TILE_PX)
         prefetch(table, first + 2 * TILE_PX)
         prefetch(table, first + 3 * TILE_PX)
-        i = index[j]
+        i = origin + index[j]
         f = frac[j]
         p1 = np.float64(load(table, i + TILE_PX))
         p2 = np.float64(load(table, i + 2 * TILE_PX))
@@ -244,19 +249,13 @@ def _wobble(phase, err, m, drift, last, out):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _cell_coefficients(phase, m, n_nodes, coefs, frac, coef):
-    """The cell of the block's phases in a global table (as :func:`_tile_cells`; the fraction
-    into ``frac``), and the four polynomial coefficients of each pixel's cell into
-    ``coef[4 j : 4 j + 4]`` (``coefs``: 1-D, four per cell; one 32-byte copy per pixel instead
-    of four scalar loads and stores: a scalar loop all the same, a gather)."""
-    scale = n_nodes / TWO_PI
+def _cell_coefficients(coefs, index, m, coef):
+    """The four polynomial coefficients of each pixel's cell in a global table (from
+    ``index[j]`` on, :func:`_cells`) into ``coef[4 j : 4 j + 4]`` (``coefs``: 1-D, four per
+    cell; one 32-byte copy per pixel instead of four scalar loads and stores: a scalar loop all
+    the same, a gather)."""
     for j in range(m):
-        p = phase[j]
-        p = p if p == p else 0.0
-        pos = p * scale
-        c = np.floor(pos)
-        frac[j] = pos - c
-        copy4(coefs, 4 * int(c), coef, 4 * j)
+        copy4(coefs, index[j], coef, 4 * j)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -299,20 +298,28 @@ def _temperature(phase, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f, out)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _unwrap_offsets(p1, p2, m, n1, n2, c_min, offsets, pair):
+def _unwrap_cells(p1, p2, m, n1, n2, c_min, n_cells, cell):
     """The cell of :func:`tofeval.pipeline.unwrap._pair_table` of each of the block's phase
-    pairs (the operations of ``_wrap_cells``, clipped like ``take(mode="clip")``; NaN: entry 0)
-    and the distances ``r_1 n_1, r_2 n_2`` of its pair into ``pair[2 j : 2 j + 2]``
-    (``offsets``: 1-D, two per cell; one 16-byte copy per pixel: a scalar loop, a gather)."""
-    n_cells = offsets.shape[0] // 2
+    pairs (the operations of ``_wrap_cells``, clipped like ``take(mode="clip")``; NaN: entry
+    0), in int32: a vectorised pass, split from the scalar loop of :func:`_unwrap_offsets`'s
+    gather, which did a scalar division and conversion per pixel (split: 0.93-0.97x the
+    per-pixel kernel, 0.90-0.96x the global-table kernel, two A/Bs each)."""
     for j in range(m):
         u = p2[j] * n1
         u -= p1[j] * n2
         u /= math.pi
         u = np.ceil(u) - c_min
         u = min(max(u, 0.0), n_cells - 1.0)
-        c = int(u) if u == u else 0
-        copy2(offsets, 2 * c, pair, 2 * j)
+        cell[j] = np.int32(u) if u == u else np.int32(0)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _unwrap_offsets(cell, m, offsets, pair):
+    """The distances ``r_1 n_1, r_2 n_2`` of each pixel's pair (``cell``: :func:`_unwrap_cells`)
+    into ``pair[2 j : 2 j + 2]`` (``offsets``: 1-D, two per cell; one 16-byte copy per pixel: a
+    scalar loop, a gather)."""
+    for j in range(m):
+        copy2(offsets, 2 * cell[j], pair, 2 * j)
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -392,7 +399,15 @@ def _flood_range(
     power = np.zeros((n_freq, block_px))
     phase = np.zeros((n_freq, block_px))
     sat = np.zeros(block_px, dtype=np.uint8)
-    cell = np.zeros(block_px, dtype=np.int64)  # per-pixel tables: the cell's first node
+    # the position of a pixel's wobble cell (per-pixel tables: relative to its block's first
+    # tile; global table: of its coefficients), then of its unwrapping cell
+    cell = np.zeros(block_px, dtype=np.int32)
+    # per-pixel tables: the position of node 0 of the block's pixel j, from the block's first
+    # tile on (a block may start inside a tile); global table: zero
+    tile_base = np.zeros(block_px + TILE_PX if wob_kind == 1 else 0, dtype=np.int32)
+    zero_base = np.zeros(block_px if wob_kind == 2 else 0, dtype=np.int32)
+    for j in range(tile_base.size):
+        tile_base[j] = (j // TILE_PX) * wob_stride * TILE_PX + j % TILE_PX
     frac = np.zeros(block_px)
     err = np.zeros(block_px)  # per-pixel tables: the wobble error at the phase
     coef = np.zeros(4 * block_px)  # per pixel its cell's four coefficients (global table)
@@ -401,6 +416,7 @@ def _flood_range(
     res = np.full(block_px, np.nan)
     valid_u8 = valid.view(np.uint8)
     dynamic = chunk_counter.size > 0
+    n_cells = offsets.shape[0] // 2  # of the unwrapping table
     first = start
     while first < stop:
         if dynamic:  # the next chunk no thread has taken yet
@@ -432,12 +448,15 @@ def _flood_range(
                 out = phase_out[k, lo:hi]
                 temp_now = temp_kind != 0 or wob_kind != 0
                 if wob_kind == 1:
-                    _tile_cells(ph, m, wob_nodes, lo, wob_stride, cell, frac)
-                    _table_error(wob_table[k], cell, frac, m, wob_linear, err)
+                    r = lo % TILE_PX  # the block's first tile starts at pixel lo - r
+                    origin = (lo - r) * wob_stride
+                    _cells(ph, m, wob_nodes, tile_base[r : r + m], TILE_PX, cell, frac)
+                    _table_error(wob_table[k], origin, cell, frac, m, wob_linear, err)
                     _wobble(ph, err, m, temp_off[k], temp_kind != 2, out)
                     temp_now = temp_kind == 2
                 elif wob_kind == 2:
-                    _cell_coefficients(ph, m, wob_nodes, wob_table[k], frac, coef)
+                    _cells(ph, m, wob_nodes, zero_base, 4, cell, frac)
+                    _cell_coefficients(wob_table[k], cell, m, coef)
                     _wobble_global(ph, coef, frac, wob_offset[k, lo:hi], m, temp_off[k],
                                    temp_kind != 2, out)  # fmt: skip
                     temp_now = temp_kind == 2
@@ -451,7 +470,8 @@ def _flood_range(
                 for j in range(m):
                     d[j] = phase[0, j] * one_freq_scale
             else:
-                _unwrap_offsets(phase[0], phase[1], m, n1, n2, c_min, offsets, pair)
+                _unwrap_cells(phase[0], phase[1], m, n1, n2, c_min, n_cells, cell)
+                _unwrap_offsets(cell, m, offsets, pair)
                 _unwrap(phase[0], phase[1], pair, m, r1_2pi, r2_2pi, d, res, residual[lo:hi])
                 _combine(d, res, power[0], power[1], m, combine, f1sq, f2sq)
             _validity(d, res, sat, power[0], power[n_freq - 1], m, power_threshold,
