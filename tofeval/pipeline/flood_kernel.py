@@ -45,9 +45,10 @@ No fastmath: the NaN tests (no signal, NaN samples) and the exact rounding of ``
 FMA would change amplitudes at threshold ties) must stay as written; the only FMAs are those of
 the ``atan2`` polynomial, written out.
 
-Threads: :func:`flood_kernel` runs the (GIL-free) kernel in ``threads`` threads of a small
-pool, which take chunks of ``CHUNK_PX`` pixels from a shared atomic counter until none is left
-(results identical for any number: every pixel is computed alone).
+Threads: :func:`flood_kernel` runs the (GIL-free) kernel in the calling thread and
+``threads - 1`` threads of a small pool, which take chunks of ``CHUNK_PX`` pixels from a shared
+atomic counter until none is left (results identical for any number: every pixel is computed
+alone).
 """
 
 from __future__ import annotations
@@ -496,15 +497,20 @@ def flood_kernel(*args, threads: int = 1) -> None:
     if n <= 1 or n_px <= CHUNK_PX:
         _flood_range(0, n_px, *args, BLOCK_PX, CHUNK_PX, _NO_COUNTER)
         return
-    # the kernel releases the GIL: n Python threads take chunks from a shared counter until
-    # none is left (no compile of a parallel variant, no second thread pool; a fixed split in
-    # halves waited for the slower core whenever another program ran on it)
+    # the kernel releases the GIL: the calling thread and n - 1 pool threads take chunks from a
+    # shared counter until none is left (no compile of a parallel variant, no second thread
+    # pool; a fixed split in halves waited for the slower core whenever another program ran on
+    # it). The caller works rather than waits: one thread fewer to wake per frame, 0.82-0.90x
+    # the 2-thread time (two A/Bs), as the spot kernel does.
     counter = np.zeros(1, dtype=np.int64)
-    threads_pool = pool(n, "tofeval-flood")
+    threads_pool = pool(n - 1, "tofeval-flood")
     jobs = [threads_pool.submit(_flood_range, 0, n_px, *args, BLOCK_PX, CHUNK_PX, counter)
-            for _ in range(n)]
-    for job in jobs:
-        job.result()
+            for _ in range(n - 1)]
+    try:
+        _flood_range(0, n_px, *args, BLOCK_PX, CHUNK_PX, counter)
+    finally:  # never return while a pool thread still writes the outputs
+        for job in jobs:
+            job.result()
 
 
 #: no chunk counter: one pass over the pixels in the calling thread
