@@ -487,8 +487,9 @@ def test_process_flood_matches_the_plain_pipeline(case, monkeypatch):
     assert np.max(np.abs(wrap_signed(out.phase_rad - phase)[both])) <= phase_tol + f32_phase
     np.testing.assert_allclose(out.amplitude_dn, amplitude, rtol=f32_eps, atol=0)
     np.testing.assert_allclose(out.unwrap_residual_m, residual, atol=2 * tol, rtol=f32_eps)
-    # neither the block size nor the threads change anything
-    for block, threads in ((1 << 15, 1), (256, 2), (256, 3)):
+    # neither the block size nor the threads change anything (blocks of 100 pixels start inside
+    # a 16-pixel tile of the per-pixel tables)
+    for block, threads in ((1 << 15, 1), (256, 2), (256, 3), (100, 2)):
         monkeypatch.setattr(flood_kernel_module, "BLOCK_PX", block)
         again = process_flood(raw, **kw, threads=threads)
         for name in ("radial_m", "xyz", "phase_rad", "amplitude_dn", "unwrap_residual_m", "valid"):
