@@ -500,8 +500,8 @@ def flood_kernel(*args, threads: int = 1) -> None:
     # the kernel releases the GIL: the calling thread and n - 1 pool threads take chunks from a
     # shared counter until none is left (no compile of a parallel variant, no second thread
     # pool; a fixed split in halves waited for the slower core whenever another program ran on
-    # it). The caller works rather than waits: one thread fewer to wake per frame, 0.82-0.90x
-    # the 2-thread time (two A/Bs), as the spot kernel does.
+    # it). The caller works rather than waits, as the spot kernel does: one thread fewer to
+    # wake per frame, 0.65-0.92x the 2-thread time (five interleaved A/Bs).
     counter = np.zeros(1, dtype=np.int64)
     threads_pool = pool(n - 1, "tofeval-flood")
     jobs = [threads_pool.submit(_flood_range, 0, n_px, *args, BLOCK_PX, CHUNK_PX, counter)
