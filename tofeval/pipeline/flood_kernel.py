@@ -73,10 +73,13 @@ from tofeval.pipeline.thread_pool import pool
 
 TWO_PI = 2.0 * math.pi
 
-#: pixels per chunk of the threads' split
-CHUNK_PX = 4096
-#: pixels per block of the serial loop: the block's temporaries stay in L1/L2
-BLOCK_PX = 2048
+#: pixels per chunk of the threads' split (37.5 chunks per 640 x 480 frame)
+CHUNK_PX = 8192
+#: pixels per block of the serial loop: the block's temporaries (360-450 kB) stay in L2. With
+#: per-pixel tables a block's first ``PREFETCH_PX`` pixels read their table lines unprefetched,
+#: so fewer, longer blocks pay: 4096 (chunks of 8192) took 0.93-0.98x the per-pixel kernel's
+#: time of 2048 (chunks of 4096) over five interleaved A/Bs, 0.95-1.01x the compact table's.
+BLOCK_PX = 4096
 #: pixels per tile of the per-pixel wobble tables (one cache line of float32 nodes)
 TILE_PX = 16
 #: how far ahead (pixels) the per-pixel wobble tables are prefetched (48-128 best, measured)
