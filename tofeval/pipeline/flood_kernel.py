@@ -77,8 +77,9 @@ TWO_PI = 2.0 * math.pi
 CHUNK_PX = 8192
 #: pixels per block of the serial loop: the block's temporaries (360-450 kB) stay in L2. With
 #: per-pixel tables a block's first ``PREFETCH_PX`` pixels read their table lines unprefetched,
-#: so fewer, longer blocks pay: 4096 (chunks of 8192) took 0.93-0.98x the per-pixel kernel's
-#: time of 2048 (chunks of 4096) over five interleaved A/Bs, 0.95-1.01x the compact table's.
+#: so fewer, longer blocks pay: 4096 (chunks of 8192) took 0.96x (1 thread) and 0.98x
+#: (2 threads) the per-pixel kernel's time of 2048 (chunks of 4096), 1.00x the compact table's
+#: (``python -m benchmarks.ab_flood``).
 BLOCK_PX = 4096
 #: pixels per tile of the per-pixel wobble tables (one cache line of float32 nodes)
 TILE_PX = 16
@@ -206,8 +207,8 @@ def _table_error(table, origin, index, frac, m, linear, err):
     linear) read in float64 of the four float32 nodes from ``origin + index[j]`` on (see
     :func:`_cells`) at fraction ``frac[j]``. A scalar loop: a gather, with the cubic in
     the same pass rather than the nodes stored for a vectorised one (the same values and, within
-    this machine's noise, the same time: 0.96-1.01x the per-pixel kernel over six cold A/Bs; one
-    block buffer and one pass fewer).
+    this machine's noise, the same time: 0.99-1.01x the per-pixel kernel over two A/Bs of
+    ``benchmarks.ab_flood``; one block buffer and one pass fewer).
 
     A tile holds ``TILE_PX`` consecutive pixels node by node, so node ``i`` of the tile's
     pixels is one cache line: neighbours of similar phase share the lines of their cells (about
@@ -504,7 +505,7 @@ def flood_kernel(*args, threads: int = 1) -> None:
     # shared counter until none is left (no compile of a parallel variant, no second thread
     # pool; a fixed split in halves waited for the slower core whenever another program ran on
     # it). The caller works rather than waits, as the spot kernel does: one thread fewer to
-    # wake per frame, 0.65-0.92x the 2-thread time (five interleaved A/Bs).
+    # wake per frame, 0.97-0.99x the 2-thread time (two A/Bs of benchmarks.ab_flood).
     counter = np.zeros(1, dtype=np.int64)
     threads_pool = pool(n - 1, "tofeval-flood")
     jobs = [threads_pool.submit(_flood_range, 0, n_px, *args, BLOCK_PX, CHUNK_PX, counter)

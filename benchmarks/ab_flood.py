@@ -1,0 +1,192 @@
+"""``python -m benchmarks.ab_flood OLD [--new NEW]``: another version of the flood kernel against
+the working tree's (or ``NEW``), in one process, on the same arguments.
+
+``OLD`` and ``NEW`` are git revisions (their ``tofeval/pipeline/flood_kernel.py``) or paths of
+kernel files. On this shared machine the same kernel's time moves by up to 1.8x between runs,
+so two versions are only comparable timed alternately, in one process, on the same input.
+
+What it does:
+
+- ``process_flood`` prepares the kernel's arguments for the benchmark's frame
+  (``benchmarks.inputs.pipeline_input``, 640 x 480, flood), once per wobble-table kind:
+  per-pixel tables and the compact (global) table.
+- Both kernels run on those arguments, each writing its own outputs. Every call reads the next
+  of a stream of distinct copies of the frame (``common.FrameStream``, a frame in no cache, as a
+  camera delivers it). Calls alternate between old and new (``common.interleaved``), with 1 and
+  2 threads.
+- The report gives the median time per call of each kernel and the median per-repeat ratio
+  new / old. The outputs (amplitude, phase, residual, range, validity) are compared bit for
+  bit: a speed change must not change results.
+
+The two versions must share the argument layout of ``flood_kernel(*args, threads=...)`` (the
+one :func:`tofeval.pipeline.flood.process_flood` builds). An older kernel whose arguments
+differ is reported and exits 2. Exit status 1 when the outputs differ, 0 otherwise.
+
+Options: ``--kinds per_pixel,global``, ``--threads 1,2``, ``--repeats 31``, ``--size 640x480``,
+``--smoke`` (160 x 120, 3 repeats: the check only, for the tests). The old kernel
+and the working tree's are both compiled afresh from copies in a temporary directory (about 10 s
+each): the kernel loaded from numba's disk cache ran 4-8 % slower than the same code compiled in
+the process, so a cached kernel against a compiled one would measure the cache, not the code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+KERNEL = "tofeval/pipeline/flood_kernel.py"
+#: the output arrays: the last five arguments of ``flood_kernel``
+N_OUTPUTS = 5
+OUTPUT_NAMES = ("amplitude", "phase", "residual", "radial", "valid")
+
+
+class ABError(Exception):
+    """A one-line reason the comparison cannot run (exit 2)."""
+
+
+def kernel_source(old: str) -> str:
+    """The kernel file ``old`` (a path), or ``flood_kernel.py`` at git revision ``old``."""
+    path = Path(old)
+    if path.suffix == ".py":
+        if not path.is_file():
+            raise ABError(f"{old}: no such kernel file")
+        return path.read_text()
+    done = subprocess.run(["git", "show", f"{old}:{KERNEL}"], cwd=ROOT, capture_output=True,
+                          text=True)  # fmt: skip
+    if done.returncode != 0:
+        raise ABError(f"{old}: not a revision with {KERNEL} ({done.stderr.strip()})")
+    return done.stdout
+
+
+def load_kernel(source: str, directory: Path, name: str) -> ModuleType:
+    """Import ``source`` as a module of its own, from a new file in ``directory``, so that numba
+    compiles it afresh (nothing in its disk cache has that file's path)."""
+    path = directory / f"{name}.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def kernel_arguments(kind: str, width: int, height: int) -> tuple:
+    """The arguments ``process_flood`` passes to the kernel for the benchmark's frame."""
+    import tofeval.pipeline.flood_kernel as current
+    from benchmarks.bench_flood_pipeline import global_calibration
+    from benchmarks.inputs import pipeline_input
+    from tofeval.pipeline.flood import process_flood
+
+    inp = pipeline_input(width, height, "flood")
+    kwargs = inp.kwargs()
+    if kind == "global":
+        kwargs = dict(kwargs, calibration=global_calibration(inp))
+    captured = {}
+    run = current.flood_kernel
+
+    def capture(*args, threads=1):
+        captured["args"] = args
+        run(*args, threads=threads)
+
+    current.flood_kernel = capture
+    try:
+        process_flood(inp.raw, **kwargs)
+    finally:
+        current.flood_kernel = run
+    return captured["args"]
+
+
+def compare(old: ModuleType, new: ModuleType, args: tuple, *, threads: tuple[int, ...],
+            repeats: int, stream_bytes: int) -> list[dict]:  # fmt: skip
+    """Per thread count: median ms of old and new, median ratio new / old, outputs identical."""
+    from benchmarks.common import FrameStream, interleaved
+
+    frames = FrameStream(args[0], stream_bytes)
+    inputs = args[1:-N_OUTPUTS]
+    outputs = {name: [np.empty_like(a) for a in args[-N_OUTPUTS:]] for name in ("old", "new")}
+    kernels = {"old": old.flood_kernel, "new": new.flood_kernel}
+    rows = []
+    for n in threads:
+        def call(name, out, n=n):
+            kernels[name](frames(), *inputs, *outputs[out], threads=n)
+
+        try:
+            call("old", "old")
+        except Exception as e:  # numba's typing error for another argument layout
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ABError(f"the old kernel does not take today's arguments: {first}") from None
+        call("new", "new")
+        differ = [name for name, a, b in zip(OUTPUT_NAMES, outputs["old"], outputs["new"],
+                                             strict=True)
+                  if not np.array_equal(a, b, equal_nan=True)]  # fmt: skip
+        # timed writing the same outputs: their alignment alone moved the kernel by 4-8 %
+        t = interleaved({"old": lambda: call("old", "new"), "new": lambda: call("new", "new")},
+                        base="old", repeats=repeats)  # fmt: skip
+        rows.append({"threads": n, "old_ms": t.ms("old"), "new_ms": t.ms("new"),
+                     "ratio": t.ratios["new"], "identical": not differ, "differ": differ})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.ab_flood",
+                                     description=__doc__.splitlines()[0])  # fmt: skip
+    parser.add_argument("old", help="git revision, or path of a flood_kernel.py")
+    parser.add_argument("--new", default=None,
+                        help="the same for the new kernel (default: the working tree's)")
+    parser.add_argument("--kinds", default="per_pixel,global")
+    parser.add_argument("--threads", default="1,2")
+    parser.add_argument("--repeats", type=int, default=31)
+    parser.add_argument("--size", default="640x480")
+    parser.add_argument("--smoke", action="store_true")
+    opts = parser.parse_args(argv)
+    from benchmarks.common import SMOKE_STREAM_BYTES, STREAM_BYTES
+
+    try:
+        kinds = [k for k in opts.kinds.split(",") if k]
+        unknown = sorted(set(kinds) - {"per_pixel", "global"})
+        if unknown:
+            raise ABError(f"--kinds: {', '.join(unknown)} is not per_pixel | global")
+        try:
+            threads = tuple(int(n) for n in opts.threads.split(","))
+            width, height = (160, 120) if opts.smoke else map(int, opts.size.lower().split("x"))
+        except ValueError:
+            raise ABError("--threads takes integers (1,2), --size WIDTHxHEIGHT") from None
+        if min(threads) < 1 or opts.repeats < 1 or width < 1 or height < 1:
+            raise ABError("--threads, --repeats and --size take positive numbers")
+        repeats = 3 if opts.smoke else opts.repeats
+        stream = SMOKE_STREAM_BYTES if opts.smoke else STREAM_BYTES
+        source = kernel_source(opts.old)
+        identical = True
+        with tempfile.TemporaryDirectory(prefix="ab_flood_") as tmp:
+            # both compiled afresh: the kernel loaded from numba's disk cache ran 4-8 % slower
+            # than the same code just compiled (same process, interleaved), which would bias
+            # a comparison of a cached "new" against a compiled "old"
+            old = load_kernel(source, Path(tmp), "flood_kernel_ab_old")
+            new_source = ((ROOT / KERNEL).read_text() if opts.new is None
+                          else kernel_source(opts.new))  # fmt: skip
+            new = load_kernel(new_source, Path(tmp), "flood_kernel_ab_new")
+            for kind in kinds:
+                args = kernel_arguments(kind, width, height)
+                for row in compare(old, new, args, threads=threads, repeats=repeats,
+                                   stream_bytes=stream):  # fmt: skip
+                    identical &= row["identical"]
+                    same = ("identical" if row["identical"]
+                            else "DIFFER: " + ", ".join(row["differ"]))  # fmt: skip
+                    print(f"{kind:<9} {row['threads']} thread(s): old {row['old_ms']:.2f} ms, "
+                          f"new {row['new_ms']:.2f} ms, new/old {row['ratio']:.3f} "
+                          f"(median of {repeats} interleaved repeats); outputs {same}")  # fmt: skip
+    except ABError as e:
+        print(f"ab_flood: {e}", file=sys.stderr)
+        return 2
+    return 0 if identical else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
