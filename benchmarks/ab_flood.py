@@ -117,16 +117,17 @@ def compare(old: ModuleType, new: ModuleType, args: tuple, *, threads: tuple[int
         def call(name, out, n=n):
             kernels[name](frames(), *inputs, *outputs[out], threads=n)
 
-        try:
-            call("old", "old")
-        except Exception as e:  # numba's typing error for another argument layout
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise ABError(f"the old kernel does not take today's arguments: {first}") from None
-        call("new", "new")
+        for name in ("old", "new"):
+            try:
+                call(name, name)
+            except Exception as e:  # numba's typing error for another argument layout
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                raise ABError(f"the {name} kernel does not take the arguments of the working "
+                              f"tree's process_flood: {first}") from None  # fmt: skip
         differ = [name for name, a, b in zip(OUTPUT_NAMES, outputs["old"], outputs["new"],
                                              strict=True)
                   if not np.array_equal(a, b, equal_nan=True)]  # fmt: skip
-        # timed writing the same outputs: their alignment alone moved the kernel by 4-8 %
+        # timed writing the same outputs, so that only the kernels differ
         t = interleaved({"old": lambda: call("old", "new"), "new": lambda: call("new", "new")},
                         base="old", repeats=repeats)  # fmt: skip
         rows.append({"threads": n, "old_ms": t.ms("old"), "new_ms": t.ms("new"),
