@@ -25,7 +25,7 @@ differ is reported and exits 2. Exit status 1 when the outputs differ, 0 otherwi
 Options: ``--kinds per_pixel,global``, ``--threads 1,2``, ``--repeats 31``, ``--size 640x480``,
 ``--smoke`` (160 x 120, 3 repeats: the check only, for the tests). The old kernel
 and the working tree's are both compiled afresh from copies in a temporary directory (about 10 s
-each): the kernel loaded from numba's disk cache ran 4-8 % slower than the same code compiled in
+each): the kernel loaded from numba's disk cache ran 3-8 % slower than the same code compiled in
 the process, so a cached kernel against a compiled one would measure the cache, not the code.
 """
 
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         source = kernel_source(opts.old)
         identical = True
         with tempfile.TemporaryDirectory(prefix="ab_flood_") as tmp:
-            # both compiled afresh: the kernel loaded from numba's disk cache ran 4-8 % slower
+            # both compiled afresh: the kernel loaded from numba's disk cache ran 3-8 % slower
             # than the same code just compiled (same process, interleaved), which would bias
             # a comparison of a cached "new" against a compiled "old"
             old = load_kernel(source, Path(tmp), "flood_kernel_ab_old")
