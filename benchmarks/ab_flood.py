@@ -23,10 +23,18 @@ one :func:`tofeval.pipeline.flood.process_flood` builds). An older kernel whose 
 differ is reported and exits 2. Exit status 1 when the outputs differ, 0 otherwise.
 
 Options: ``--kinds per_pixel,global``, ``--threads 1,2``, ``--repeats 31``, ``--size 640x480``,
-``--smoke`` (160 x 120, 3 repeats: the check only, for the tests). The old kernel
-and the working tree's are both compiled afresh from copies in a temporary directory (about 10 s
-each): the kernel loaded from numba's disk cache ran 3-8 % slower than the same code compiled in
-the process, so a cached kernel against a compiled one would measure the cache, not the code.
+``--smoke`` (160 x 120, 3 repeats: the check only, for the tests), ``--mode cached|compiled``.
+
+Both kernels are copied into a temporary directory. ``--mode cached`` (the default) runs them
+as every process of the product runs its kernel: compiled in a child process into numba's disk
+cache (about 10 s each), then loaded from it. ``--mode compiled`` compiles them in the measuring
+process instead. The two are not the same code: a kernel compiled in the process calls the
+separately compiled libraries of its helper functions (``_demodulate`` etc.: their symbols are
+defined first, and the kernel's own copies are weak), while a kernel loaded from the cache calls
+its own copies, which LLVM optimised a second time inside the kernel's module. With the
+saturation test in the demodulation pass that second pass had kept the raw samples in
+registers (more spills), and the kernel loaded from the cache took 1.04-1.09x the time of the
+same kernel compiled in the process; ``compiled`` A/Bs measured code the product never ran.
 """
 
 from __future__ import annotations
@@ -77,6 +85,50 @@ def load_kernel(source: str, directory: Path, name: str) -> ModuleType:
     return module
 
 
+#: the size of the frame the child process compiles the kernels on (the types are those of
+#: any size)
+_CACHE_FILL_SIZE = (32, 24)
+
+
+def fill_cache(directory: str, names: list[str]) -> None:
+    """Compile the kernel modules ``names`` (files in ``directory``) for the arguments of both
+    wobble-table kinds into numba's disk cache (run in a child process by
+    :func:`cached_kernels`)."""
+    sys.path.insert(0, directory)
+    for name in names:
+        module = importlib.import_module(name)
+        for kind in ("per_pixel", "global"):
+            module.flood_kernel(*kernel_arguments(kind, *_CACHE_FILL_SIZE), threads=1)
+
+
+def cached_kernels(sources: dict[str, str], directory: Path) -> dict[str, ModuleType]:
+    """The kernel modules of ``sources`` (name: source), compiled by a child process into
+    numba's disk cache and imported here: their kernels are loaded from the cache on the first
+    call, as in every process of the product (:func:`check_loaded_from_cache` tells)."""
+    for name, source in sources.items():
+        (directory / f"{name}.py").write_text(source)
+    code = (f"import benchmarks.ab_flood as ab; "
+            f"ab.fill_cache({str(directory)!r}, {list(sources)!r})")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    if done.returncode != 0:
+        lines = done.stderr.strip().splitlines() or ["no message"]
+        raise ABError(f"compiling the kernels into the cache failed: {lines[-1]}")
+    sys.path.insert(0, str(directory))
+    try:
+        return {name: importlib.import_module(name) for name in sources}
+    finally:
+        sys.path.remove(str(directory))
+
+
+def check_loaded_from_cache(module: ModuleType, name: str) -> None:
+    """Raise :class:`ABError` if ``module``'s kernel was compiled in this process (a cache
+    miss) rather than loaded from numba's disk cache."""
+    stats = module._flood_range.stats
+    if stats.cache_misses or not stats.cache_hits:
+        raise ABError(f"the {name} kernel was compiled in this process, not loaded from numba's "
+                      f"disk cache (is its cache directory writable?)")  # fmt: skip
+
+
 def kernel_arguments(kind: str, width: int, height: int) -> tuple:
     """The arguments ``process_flood`` passes to the kernel for the benchmark's frame."""
     import tofeval.pipeline.flood_kernel as current
@@ -104,8 +156,10 @@ def kernel_arguments(kind: str, width: int, height: int) -> tuple:
 
 
 def compare(old: ModuleType, new: ModuleType, args: tuple, *, threads: tuple[int, ...],
-            repeats: int, stream_bytes: int) -> list[dict]:  # fmt: skip
-    """Per thread count: median ms of old and new, median ratio new / old, outputs identical."""
+            repeats: int, stream_bytes: int, cached: bool = False) -> list[dict]:  # fmt: skip
+    """Per thread count: median ms of old and new, median ratio new / old, outputs identical.
+    ``cached``: both kernels must have been loaded from numba's disk cache (checked after their
+    first call)."""
     from benchmarks.common import FrameStream, interleaved
 
     frames = FrameStream(args[0], stream_bytes)
@@ -124,6 +178,8 @@ def compare(old: ModuleType, new: ModuleType, args: tuple, *, threads: tuple[int
                 first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
                 raise ABError(f"the {name} kernel does not take the arguments of the working "
                               f"tree's process_flood: {first}") from None  # fmt: skip
+            if cached:
+                check_loaded_from_cache({"old": old, "new": new}[name], name)
         differ = [name for name, a, b in zip(OUTPUT_NAMES, outputs["old"], outputs["new"],
                                              strict=True)
                   if not np.array_equal(a, b, equal_nan=True)]  # fmt: skip
@@ -146,6 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=31)
     parser.add_argument("--size", default="640x480")
     parser.add_argument("--smoke", action="store_true")
+    parser.add_argument("--mode", default="cached",
+                        help="cached (as the product runs: loaded from numba's disk cache) | "
+                             "compiled (compiled in this process)")  # fmt: skip
     opts = parser.parse_args(argv)
     from benchmarks.common import SMOKE_STREAM_BYTES, STREAM_BYTES
 
@@ -154,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
         unknown = sorted(set(kinds) - {"per_pixel", "global"})
         if unknown:
             raise ABError(f"--kinds: {', '.join(unknown)} is not per_pixel | global")
+        if opts.mode not in ("cached", "compiled"):
+            raise ABError(f"--mode: {opts.mode} is not cached | compiled")
         try:
             threads = tuple(int(n) for n in opts.threads.split(","))
             width, height = (160, 120) if opts.smoke else map(int, opts.size.lower().split("x"))
@@ -165,18 +226,25 @@ def main(argv: list[str] | None = None) -> int:
         stream = SMOKE_STREAM_BYTES if opts.smoke else STREAM_BYTES
         source = kernel_source(opts.old)
         identical = True
+        new_source = ((ROOT / KERNEL).read_text() if opts.new is None
+                      else kernel_source(opts.new))  # fmt: skip
+        cached = opts.mode == "cached"
         with tempfile.TemporaryDirectory(prefix="ab_flood_") as tmp:
-            # both compiled afresh: the kernel loaded from numba's disk cache ran 3-8 % slower
-            # than the same code just compiled (same process, interleaved), which would bias
-            # a comparison of a cached "new" against a compiled "old"
-            old = load_kernel(source, Path(tmp), "flood_kernel_ab_old")
-            new_source = ((ROOT / KERNEL).read_text() if opts.new is None
-                          else kernel_source(opts.new))  # fmt: skip
-            new = load_kernel(new_source, Path(tmp), "flood_kernel_ab_new")
+            # both the same way: a kernel loaded from the cache and one compiled here run
+            # different code (the module docstring), which would bias the comparison
+            names = {"old": f"flood_kernel_ab_old_{Path(tmp).name}",
+                     "new": f"flood_kernel_ab_new_{Path(tmp).name}"}  # fmt: skip
+            if cached:
+                modules = cached_kernels({names["old"]: source, names["new"]: new_source},
+                                         Path(tmp))  # fmt: skip
+                old, new = modules[names["old"]], modules[names["new"]]
+            else:
+                old = load_kernel(source, Path(tmp), names["old"])
+                new = load_kernel(new_source, Path(tmp), names["new"])
             for kind in kinds:
                 args = kernel_arguments(kind, width, height)
                 for row in compare(old, new, args, threads=threads, repeats=repeats,
-                                   stream_bytes=stream):  # fmt: skip
+                                   stream_bytes=stream, cached=cached):  # fmt: skip
                     identical &= row["identical"]
                     same = ("identical" if row["identical"]
                             else "DIFFER: " + ", ".join(row["differ"]))  # fmt: skip

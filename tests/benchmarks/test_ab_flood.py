@@ -1,8 +1,9 @@
 """``python -m benchmarks.ab_flood``: two versions of the flood kernel in one process.
 
 The tool must find identical outputs for the same kernel, report a kernel whose outputs differ
-(exit 1), and refuse what it cannot compare with one line (exit 2). Timings are not checked
-(tiny frames).
+(exit 1), and refuse what it cannot compare with one line (exit 2), in both modes: kernels
+loaded from numba's disk cache (the default, as the product runs them; the tool checks that
+they were) and kernels compiled in the process. Timings are not checked (tiny frames).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ def _ab_flood():
     return importlib.import_module("benchmarks.ab_flood")
 
 
-def test_the_same_kernel_gives_identical_outputs(capsys):
+def test_the_same_kernel_loaded_from_the_cache_gives_identical_outputs(capsys):
     ab = _ab_flood()
     assert ab.main([str(KERNEL), "--smoke", "--kinds", "per_pixel", "--threads", "1,2"]) == 0
     out = capsys.readouterr().out.splitlines()
@@ -37,7 +38,8 @@ def test_a_kernel_with_other_outputs_is_reported(tmp_path, capsys):
     assert old in source
     changed = tmp_path / "flood_kernel_changed.py"
     changed.write_text(source.replace(old, old + "        d1 += 1.0\n"))
-    assert ab.main([str(changed), "--smoke", "--kinds", "per_pixel", "--threads", "1"]) == 1
+    argv = [str(changed), "--smoke", "--kinds", "per_pixel", "--threads", "1", "--mode", "compiled"]
+    assert ab.main(argv) == 1
     out = capsys.readouterr().out
     assert "DIFFER" in out and "radial" in out
 
@@ -47,6 +49,8 @@ def test_what_cannot_be_compared_is_one_line_and_exit_2(tmp_path, capsys):
     assert ab.main(["no-such-revision-x", "--smoke"]) == 2
     assert ab.main([str(tmp_path / "missing.py"), "--smoke"]) == 2
     assert ab.main([str(KERNEL), "--smoke", "--kinds", "spots"]) == 2
+    assert ab.main([str(KERNEL), "--smoke", "--mode", "jit"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 3 and all(line.startswith("ab_flood: ") for line in err)
+    assert len(err) == 4 and all(line.startswith("ab_flood: ") for line in err)
     assert "no-such-revision-x" in err[0] and "missing.py" in err[1] and "spots" in err[2]
+    assert "--mode" in err[3]

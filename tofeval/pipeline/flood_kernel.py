@@ -5,8 +5,9 @@ block, whose float64 temporaries stay in L1/L2, so the raw samples are read once
 result is written once. A loop touches few arrays: LLVM vectorises it (AVX2 here) only when its
 run-time alias checks between them stay within a limit (the validity test and every store in
 one loop, xyz included, took 4.7x the time of thinner loops); within that limit, fewer passes
-are faster (the amplitude, the saturation test and the float32 images each in the pass that
-computes them saved 2-6 % of the kernel each, measured). The table reads (gathers: wobble
+are faster (the amplitude and the float32 images each in the pass that computes them saved
+2-6 % of the kernel each, measured; the saturation test has a pass of its own: see
+:func:`_saturation`). The table reads (gathers: wobble
 nodes or coefficients, unwrapping distances) are scalar loops of their own, because numba
 cannot tell LLVM that the tables do not alias the outputs; per-pixel wobble tables (hundreds of
 MB) are read in tiles of ``TILE_PX`` pixels stored node by node (neighbours share cache lines),
@@ -134,24 +135,29 @@ def _demodulate(s0, s1, s2, s3, m, power, phase, amplitude):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _demodulate_moderate(s0, s1, s2, s3, m, power, phase, amplitude, full_scale, sat):
+def _demodulate_moderate(s0, s1, s2, s3, m, power, phase, amplitude):
     """:func:`_demodulate` of float32 or 16-bit samples (``I``, ``Q`` far below ``2^1022``:
-    :func:`~tofeval.pipeline.kernel_math.atan2_moderate`, the same values), with
-    :func:`_saturation`'s test in the same pass (``full_scale`` NaN: no sample saturates).
-    (With the ``atan2`` passed as an argument numba does not cache the kernel: "dynamic
-    globals".)"""
+    :func:`~tofeval.pipeline.kernel_math.atan2_moderate`, the same values). (With the ``atan2``
+    passed as an argument numba does not cache the kernel: "dynamic globals".)"""
     for j in range(m):
         i, q, a = _phasor(s0[j], s1[j], s2[j], s3[j])
         power[j] = a
         amplitude[j] = np.sqrt(np.float32(a)) * np.float32(0.5)
-        sat[j] |= np.uint8(_any_saturated(s0[j], s1[j], s2[j], s3[j], full_scale))
         phase[j] = _zero_to_two_pi(atan2_moderate(q, i))
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _saturation(s0, s1, s2, s3, m, full_scale, sat):
-    """``sat[j] |= any of the pixel's four samples >= full_scale`` (:func:`_any_saturated`;
-    float64 samples, whose demodulation pass does not test it)."""
+    """``sat[j] |= any of the pixel's four samples >= full_scale`` (:func:`_any_saturated`).
+
+    A pass of its own, not in the demodulation's: there the samples are loaded for ``I, Q``
+    already, and the test read them again from L1 where the helper was compiled alone. But
+    the kernel loaded from numba's disk cache runs its own copies of the helpers, which LLVM
+    optimised a second time inside the kernel's module: that second pass kept the four sample
+    vectors in registers through the ``atan2`` (more spills), and the kernel took 1.04-1.09x
+    the time of the same code compiled in the process. Apart, both copies are the same code:
+    0.98-0.99x the time of the fused pass on one thread, 0.99-1.00x on two, as the product
+    runs it (``python -m benchmarks.ab_flood``, loaded from the cache)."""
     for j in range(m):
         sat[j] |= np.uint8(_any_saturated(s0[j], s1[j], s2[j], s3[j], full_scale))
 
@@ -442,12 +448,12 @@ def _flood_range(
                 s3 = samples[k, 3, lo:hi]
                 ph = phase[k]
                 amp = amplitude[k, lo:hi]
+                if check_saturation:
+                    _saturation(s0, s1, s2, s3, m, full_scale, sat)
                 if moderate:
-                    _demodulate_moderate(s0, s1, s2, s3, m, power[k], ph, amp, full_scale, sat)
+                    _demodulate_moderate(s0, s1, s2, s3, m, power[k], ph, amp)
                 else:
                     _demodulate(s0, s1, s2, s3, m, power[k], ph, amp)
-                    if check_saturation:
-                        _saturation(s0, s1, s2, s3, m, full_scale, sat)
                 # the drift, then the wrap: in the wobble's pass for a constant drift; the last
                 # pass also stores the phase image
                 out = phase_out[k, lo:hi]
