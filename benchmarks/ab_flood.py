@@ -33,7 +33,7 @@ separately compiled libraries of its helper functions (``_demodulate`` etc.: the
 defined first, and the kernel's own copies are weak), while a kernel loaded from the cache calls
 its own copies, which LLVM optimised a second time inside the kernel's module. With the
 saturation test in the demodulation pass that second pass had kept the raw samples in
-registers (more spills), and the kernel loaded from the cache took 1.04-1.09x the time of the
+registers (more spills), and the kernel loaded from the cache took 1.03-1.10x the time of the
 same kernel compiled in the process; ``compiled`` A/Bs measured code the product never ran.
 """
 

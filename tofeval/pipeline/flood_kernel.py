@@ -154,9 +154,9 @@ def _saturation(s0, s1, s2, s3, m, full_scale, sat):
     already, and the test read them again from L1 where the helper was compiled alone. But
     the kernel loaded from numba's disk cache runs its own copies of the helpers, which LLVM
     optimised a second time inside the kernel's module: that second pass kept the four sample
-    vectors in registers through the ``atan2`` (more spills), and the kernel took 1.04-1.09x
+    vectors in registers through the ``atan2`` (more spills), and the kernel took 1.03-1.10x
     the time of the same code compiled in the process. Apart, both copies are the same code:
-    0.98-0.99x the time of the fused pass on one thread, 0.99-1.00x on two, as the product
+    0.98-0.99x the time of the fused pass on one thread, 0.98-1.00x on two, as the product
     runs it (``python -m benchmarks.ab_flood``, loaded from the cache)."""
     for j in range(m):
         sat[j] |= np.uint8(_any_saturated(s0[j], s1[j], s2[j], s3[j], full_scale))
