@@ -32,9 +32,14 @@ assignments (``a[:] = b``) are several times slower than the explicit
 loops used here. The default 3 x 3 window is tested in two passes over the row (its vertical,
 then its horizontal maximum and the comparisons) and the flags are read a set bit at a time
 (trailing zeros of each 8-byte word): together 5-8 % of the kernel, measured. The candidates'
-phasor records (``gather``) are read when their row is found: the spot-finding frequency's
-samples are then in cache (prefetching the other frequencies' samples two rows ahead did not
-pay, measured). At 640 x 480 (float32, sigma 1 px, window 3; two cores shared with other jobs,
+phasor records (``gather``) are read in one loop over the band's candidates after its last
+row (:func:`_gather_records`): their samples are then mostly out of cache again, but a loop of
+nothing but independent reads keeps many of them in flight. Against reading each record when
+its row was found (the spot-finding frequency's samples still in cache, between the filters'
+loops): 0.86-0.92x the kernel's time on one thread, 0.89-0.96x on two (four in-process A/Bs on
+streaming frames, records identical). Gathering each row's records after the next row took
+0.90-0.91x and 0.92-1.00x; prefetching the samples of the candidates 4-16 ahead cost 1.05-1.15x
+more. At 640 x 480 (float32, sigma 1 px, window 3; two cores shared with other jobs,
 load average about 3) the kernel takes about 1.2 ms where the OpenCV path took 2.2 ms: reading
 the four sample planes about 0.3 ms (the memory floor), the row and column filters 0.3 ms, the
 window test 0.4 ms. Compiling takes about 6-7 s of CPU for each raw dtype (with the record
@@ -243,14 +248,21 @@ def _gather_record(raw, r, c, full_scale, check_saturation, record):
 
 
 @njit(cache=True, inline="always")
-def _append_flags(flag, prev, base, candidates, n, raw, row, gather, full_scale,
-                  check_saturation, records):  # fmt: skip
+def _gather_records(raw, candidates, n, full_scale, check_saturation, records):
+    """The phasor records (:func:`_gather_record`) of ``candidates[:n]`` (raster indices) into
+    ``records[:n]``."""
+    w = raw.shape[3]
+    for i in range(n):
+        r = candidates[i] // w
+        _gather_record(raw, r, candidates[i] - r * w, full_scale, check_saturation, records[i])
+
+
+@njit(cache=True, inline="always")
+def _append_flags(flag, prev, base, candidates, n):
     """Append the raster indices ``base + c`` of the set flags (``flag[c + 1]``) to
     ``candidates[n:]``; also whether one touches another: its left neighbour, or one of the
     three above it in the previous row's ``prev`` (same layout). ``flag`` is zero outside
-    ``1 .. w`` and a whole number of 8-byte words long: it is scanned a word at a time. With
-    ``gather``, the candidate's phasor record (:func:`_gather_record`) of raw row ``row`` goes
-    to ``records[n]`` (the spot-finding frequency's samples are still in cache)."""
+    ``1 .. w`` and a whole number of 8-byte words long: it is scanned a word at a time."""
     touch = False
     words = flag.view(np.uint64)
     for i in range(words.shape[0]):
@@ -259,8 +271,6 @@ def _append_flags(flag, prev, base, candidates, n, raw, row, gather, full_scale,
             b = 8 * i + (trailing_zeros(word) >> 3)
             word &= word - np.uint64(1)
             candidates[n] = base + b - 1
-            if gather:
-                _gather_record(raw, row, b - 1, full_scale, check_saturation, records[n])
             n += 1
             touch |= (flag[b - 1] | prev[b - 1] | prev[b] | prev[b + 1]) != 0
     return n, touch
@@ -349,9 +359,10 @@ def _candidate_rows(raw, freq_index, taps, threshold, window, gather, full_scale
         flag, prev = flags[t % 2], flags[(t + 1) % 2]
         _window_flags(filt, filt_row, n_rows, padded_max, window_max, threshold, flag)
         if t >= t0:  # (counting the flags first costs more than the word scan)
-            n, touch_row = _append_flags(flag, prev, t * w, candidates, n, raw, t, gather,
-                                         full_scale, check_saturation, records)  # fmt: skip
+            n, touch_row = _append_flags(flag, prev, t * w, candidates, n)
             touch |= touch_row
+    if gather:
+        _gather_records(raw, candidates, n, full_scale, check_saturation, records)
     return n, touch
 
 
@@ -376,7 +387,8 @@ def spot_candidates(
         Bands of rows run in parallel (at most one per 32 rows): the calling thread and
         ``threads - 1`` pool threads.
     gather : bool, optional
-        Also read each candidate's phasor at every frequency, while its row is in cache.
+        Also read each candidate's phasor at every frequency (in the same pass, after each
+        band's rows).
     full_scale_dn : float, optional
         With ``gather``: the saturation level (a sample ``>=`` it, compared in numpy's
         promoted dtype); None: no test.
