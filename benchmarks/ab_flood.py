@@ -16,7 +16,8 @@ What it does:
   2 threads.
 - The report gives the median time per call of each kernel and the median per-repeat ratio
   new / old. The outputs (amplitude, phase, residual, range, validity) are compared bit for
-  bit: a speed change must not change results.
+  bit. Where they differ, the report names each output with its largest difference and the
+  pixels whose validity (or NaN-ness) differs: a change of rounding must stay at rounding.
 
 The two versions must share the argument layout of ``flood_kernel(*args, threads=...)`` (the
 one :func:`tofeval.pipeline.flood.process_flood` builds). An older kernel whose arguments
@@ -180,8 +181,8 @@ def compare(old: ModuleType, new: ModuleType, args: tuple, *, threads: tuple[int
                               f"tree's process_flood: {first}") from None  # fmt: skip
             if cached:
                 check_loaded_from_cache({"old": old, "new": new}[name], name)
-        differ = [name for name, a, b in zip(OUTPUT_NAMES, outputs["old"], outputs["new"],
-                                             strict=True)
+        differ = [difference(name, a, b) for name, a, b in
+                  zip(OUTPUT_NAMES, outputs["old"], outputs["new"], strict=True)
                   if not np.array_equal(a, b, equal_nan=True)]  # fmt: skip
         # timed writing the same outputs, so that only the kernels differ
         t = interleaved({"old": lambda: call("old", "new"), "new": lambda: call("new", "new")},
@@ -189,6 +190,20 @@ def compare(old: ModuleType, new: ModuleType, args: tuple, *, threads: tuple[int
         rows.append({"threads": n, "old_ms": t.ms("old"), "new_ms": t.ms("new"),
                      "ratio": t.ratios["new"], "identical": not differ, "differ": differ})
     return rows
+
+
+def difference(name: str, a: np.ndarray, b: np.ndarray) -> str:
+    """How two versions of one output differ: the pixels whose NaN-ness or validity differs,
+    and the largest difference of the values both have (a rounding change, or a real one)."""
+    if a.dtype == bool:
+        return f"{name} ({int(np.count_nonzero(a != b))} pixels)"
+    a64, b64 = a.astype(np.float64), b.astype(np.float64)
+    nan_a, nan_b = np.isnan(a64), np.isnan(b64)
+    both = ~(nan_a | nan_b)
+    largest = float(np.abs(a64[both] - b64[both]).max()) if both.any() else 0.0
+    text = f"{name} (max |new - old| {largest:.3g}"
+    n_nan = int(np.count_nonzero(nan_a != nan_b))
+    return text + (f", NaN in one only at {n_nan} pixels)" if n_nan else ")")
 
 
 def main(argv: list[str] | None = None) -> int:

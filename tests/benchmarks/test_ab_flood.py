@@ -9,6 +9,7 @@ they were) and kernels compiled in the process. Timings are not checked (tiny fr
 from __future__ import annotations
 
 import importlib
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -42,6 +43,10 @@ def test_a_kernel_with_other_outputs_is_reported(tmp_path, capsys):
     assert ab.main(argv) == 1
     out = capsys.readouterr().out
     assert "DIFFER" in out and "radial" in out
+    # the report gives the size of the change: the residual d1 - d2 moved by the metre
+    # (float32 image: within its rounding at a few metres)
+    moved = re.search(r"residual \(max \|new - old\| ([0-9.e+-]+)", out)
+    assert moved and abs(float(moved.group(1)) - 1.0) < 1e-3, out
 
 
 def test_what_cannot_be_compared_is_one_line_and_exit_2(tmp_path, capsys):

@@ -44,7 +44,7 @@ when asked (24 bytes per pixel more).
 
 No fastmath: the NaN tests (no signal, NaN samples) and the exact rounding of ``I^2 + Q^2`` (an
 FMA would change amplitudes at threshold ties) must stay as written; the only FMAs are those of
-the ``atan2`` polynomial, written out.
+the ``atan2`` polynomial and of a per-pixel table's cubic, written out.
 
 Threads: :func:`flood_kernel` runs the (GIL-free) kernel in the calling thread and
 ``threads - 1`` threads of a small pool, which take chunks of ``CHUNK_PX`` pixels from a shared
@@ -66,6 +66,7 @@ from tofeval.pipeline.kernel_math import (
     copy2,
     copy4,
     fetch_add,
+    fma,
     load,
     prefetch,
     wrap,
@@ -216,6 +217,13 @@ def _table_error(table, origin, index, frac, m, linear, err):
     this machine's noise, the same time: 0.99-1.01x the per-pixel kernel over two A/Bs of
     ``benchmarks.ab_flood``; one block buffer and one pass fewer).
 
+    The cubic is written with fused multiply-adds: as plain products and sums, its 11 additions
+    and the 4 float32 conversions all ran on Zen 3's two floating-point add pipes (the
+    multiplies have two others), about 7.5 cycles per pixel; with FMAs on the multiply pipes,
+    0.70x this loop's time on a table in L2 and 0.94x the per-pixel kernel's on 1 and 2 threads
+    (``ab_flood``, streaming frames). The same function to float64 rounding: ranges within
+    7e-16 m of the unfused form's.
+
     A tile holds ``TILE_PX`` consecutive pixels node by node, so node ``i`` of the tile's
     pixels is one cache line: neighbours of similar phase share the lines of their cells (about
     25 bytes per pixel on a smooth scene instead of the 64-76 of the pixel's own row). The four
@@ -235,12 +243,13 @@ def _table_error(table, origin, index, frac, m, linear, err):
         p1 = np.float64(load(table, i + TILE_PX))
         p2 = np.float64(load(table, i + 2 * TILE_PX))
         if linear:
-            e = p1 + f * (p2 - p1)
+            e = fma(f, p2 - p1, p1)
         else:
             p0 = np.float64(load(table, i))
             p3 = np.float64(load(table, i + 3 * TILE_PX))
-            c3 = 3.0 * (p1 - p2) + p3 - p0
-            e = p1 + 0.5 * f * (p2 - p0 + f * (2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3 + f * c3))
+            c3 = fma(3.0, p1 - p2, p3 - p0)
+            c2 = fma(2.0, p0, fma(-5.0, p1, fma(4.0, p2, -p3)))
+            e = fma(0.5 * f, fma(f, fma(f, c3, c2), p2 - p0), p1)
         err[j] = e
 
 
