@@ -44,7 +44,7 @@ when asked (24 bytes per pixel more).
 
 No fastmath: the NaN tests (no signal, NaN samples) and the exact rounding of ``I^2 + Q^2`` (an
 FMA would change amplitudes at threshold ties) must stay as written; the only FMAs are those of
-the ``atan2`` polynomial and of a per-pixel table's cubic, written out.
+the ``atan2`` polynomial and of the wobble tables' cubics, written out.
 
 Threads: :func:`flood_kernel` runs the (GIL-free) kernel in the calling thread and
 ``threads - 1`` threads of a small pool, which take chunks of ``CHUNK_PX`` pixels from a shared
@@ -217,10 +217,10 @@ def _table_error(table, origin, index, frac, m, linear, err):
     this machine's noise, the same time: 0.99-1.01x the per-pixel kernel over two A/Bs of
     ``benchmarks.ab_flood``; one block buffer and one pass fewer).
 
-    The cubic is written with fused multiply-adds: as plain products and sums, its 11 additions
-    and the 4 float32 conversions all ran on Zen 3's two floating-point add pipes (the
-    multiplies have two others), about 7.5 cycles per pixel; with FMAs on the multiply pipes,
-    0.70x this loop's time on a table in L2 and 0.94x the per-pixel kernel's on 1 and 2 threads
+    The cubic is written with fused multiply-adds. As plain products and sums its 11 additions
+    (and, probably, the 4 float32 conversions) queue for Zen 3's two floating-point add pipes,
+    about 7.5 cycles per pixel, while the two multiply pipes idle; FMAs run on the latter:
+    0.70x this loop's time on a table in L2, 0.94x the per-pixel kernel's on 1 and 2 threads
     (``ab_flood``, streaming frames). The same function to float64 rounding: ranges within
     7e-16 m of the unfused form's.
 
@@ -284,11 +284,13 @@ def _wobble_global(phase, coef, frac, offset, m, drift, last, out):
     ``c0 + f (c1 + f (c2 + f c3))`` (``coef[4 j : 4 j + 4]``: the Catmull-Rom or linear piece
     of a global table); with ``last``, then :func:`_temperature`'s step in the same pass:
     ``- drift`` (the temperature's phase offset, 0: none), the wrap, and the phase in float32
-    into ``out``."""
+    into ``out``. Horner's scheme with fused multiply-adds (0.97x the compact table's kernel
+    on 1 and 2 threads against plain products and sums; ranges within 7e-16 m)."""
     if last:
         for j in range(m):
             f = frac[j]
-            e = coef[4 * j] + f * (coef[4 * j + 1] + f * (coef[4 * j + 2] + f * coef[4 * j + 3]))
+            c = 4 * j
+            e = fma(f, fma(f, fma(f, coef[c + 3], coef[c + 2]), coef[c + 1]), coef[c])
             p = phase[j] - (np.float64(offset[j]) + e)
             p -= drift
             p = wrap(p)
@@ -297,7 +299,8 @@ def _wobble_global(phase, coef, frac, offset, m, drift, last, out):
     else:
         for j in range(m):
             f = frac[j]
-            e = coef[4 * j] + f * (coef[4 * j + 1] + f * (coef[4 * j + 2] + f * coef[4 * j + 3]))
+            c = 4 * j
+            e = fma(f, fma(f, fma(f, coef[c + 3], coef[c + 2]), coef[c + 1]), coef[c])
             phase[j] -= np.float64(offset[j]) + e
 
 
@@ -419,7 +422,8 @@ def _flood_range(
     power = np.zeros((n_freq, block_px))
     phase = np.zeros((n_freq, block_px))
     # int64, not uint8: the validity test's other conditions are float64 lanes, and a byte
-    # flag made LLVM narrow every mask to 32 bits (shuffles; 0.76x that pass's time, 0.99x the kernel's)
+    # flag made LLVM narrow every mask to 32 bits (shuffles; 0.76x that pass's time, 0.99x
+    # the kernel's)
     sat = np.zeros(block_px, dtype=np.int64)
     # the position of a pixel's wobble cell (per-pixel tables: relative to its block's first
     # tile; global table: of its coefficients), then of its unwrapping cell
