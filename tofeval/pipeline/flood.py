@@ -17,6 +17,7 @@ residual images in float32; the points ``xyz`` are formed from the range when as
 from __future__ import annotations
 
 import functools
+import math
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -103,9 +104,9 @@ def process_flood(
     -------
     FloodDepth
     """
-    raw, freqs, e = _check(
-        raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c
-    )
+    raw = np.asarray(raw)
+    plan = _plan(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c,
+                 config, full_scale_dn)  # fmt: skip
     n_freq, _, h, w = raw.shape
     n_px = h * w
     samples = np.ascontiguousarray(raw).reshape(n_freq, 4, n_px)
@@ -116,22 +117,8 @@ def process_flood(
     residual = np.empty(n_px, dtype=np.float32)
     radial = np.empty(n_px)
     valid = np.empty(n_px, dtype=bool)
-    threshold = float(config.amplitude_threshold_dn)
-    args = (
-        samples,
-        *_wobble_args(calibration, n_freq),
-        *_temperature_args(calibration, freqs, temperature_c, n_px),
-        *_unwrap_args(freqs, config),
-        *_geometry_args(intrinsics, e),
-        (2.0 * threshold) ** 2 if threshold > 0 else threshold,  # I^2 + Q^2 >= (2 A_min)^2
-        np.nan if config.max_unwrap_residual_m is None else float(config.max_unwrap_residual_m),
-        _full_scale(full_scale_dn, config, samples.dtype),
-        amplitude,
-        phase,
-        residual,
-        radial,
-        valid,
-    )
+    args = (samples, *plan.wobble, *plan.temperature_args(temperature_c), *plan.rest,
+            amplitude, phase, residual, radial, valid)  # fmt: skip
     from tofeval.pipeline.flood_kernel import flood_kernel  # numba: imported when first used
 
     flood_kernel(*args, threads=threads)
@@ -143,6 +130,142 @@ def process_flood(
         valid=valid.reshape(h, w),
         pixel_rays=intrinsics.pixel_rays,
     )
+
+
+@dataclass(frozen=True, eq=False)
+class _FloodPlan:
+    """The kernel's arguments that stay the same from frame to frame of one camera: prepared,
+    and its inputs checked, once (:func:`_plan`). A frame then costs a look-up, its own checks
+    and its temperature's offsets: on a stream, the preparation's Python (0.19 ms per frame
+    with caches the kernel had just flushed, 5 % of a 640 x 480 frame on two threads) fell to
+    about a third."""
+
+    intrinsics: Intrinsics  # held, so that the identities in the key stay theirs
+    config: PipelineConfig
+    raw_shape: tuple[int, int, int, int]
+    freqs: tuple[float, ...]
+    temperature_model: object  # TemperatureModel | None
+    #: ``wob_kind, wob_table, wob_stride, wob_nodes, wob_linear, wob_offset``
+    wobble: tuple
+    #: ``temp_kind`` and, for a per-pixel coefficient, ``temp_k``; ``four_pi_f``
+    temp_kind: int
+    temp_k: NDArray[np.float64]
+    four_pi_f: NDArray[np.float64]
+    #: the unwrapping, geometry, threshold and saturation arguments (after the temperature's)
+    rest: tuple
+
+    def temperature_args(self, temperature_c) -> tuple:
+        """``temp_kind, temp_off, temp_k, temp_dt, four_pi_f`` of one frame (the operations of
+        :meth:`TemperatureModel._phase_offset_flat`)."""
+        model = self.temperature_model
+        if model is None:
+            return 0, np.zeros(len(self.freqs)), _NO_F64, 0.0, self.four_pi_f
+        dt = float(temperature_c) - model.t_ref_c
+        if self.temp_kind == 2:
+            return 2, np.zeros(len(self.freqs)), self.temp_k, dt, self.four_pi_f
+        off = np.array([model._phase_offset_flat(f, temperature_c, slice(None))
+                        for f in self.freqs])  # fmt: skip
+        return 1, off, _NO_F64, dt, self.four_pi_f
+
+    def fits(self, raw: np.ndarray, temperature_c) -> bool:
+        """Whether a frame passes the checks of :func:`tofeval.pipeline.process._check` that
+        depend on the frame (its shape, the temperature when the calibration has a model)."""
+        if raw.shape != self.raw_shape:
+            return False
+        if self.temperature_model is None:
+            return True
+        if isinstance(temperature_c, float | int):
+            return math.isfinite(temperature_c)
+        return temperature_c is not None and bool(np.isfinite(temperature_c))
+
+
+#: per calibration (weakly: its plans go with it; ``_NO_CALIBRATION`` for none), the plans of
+#: the cameras, frequencies and options it was used with, at most ``_PLANS_PER_CALIBRATION``
+_PLANS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_NO_CALIBRATION = type("_NoCalibration", (), {"__slots__": ("__weakref__",)})()
+_PLANS_PER_CALIBRATION = 8
+
+
+def _plan(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c,
+          config, full_scale_dn) -> _FloodPlan:  # fmt: skip
+    """The :class:`_FloodPlan` of a frame's camera, calibration, frequencies and options: the
+    kept one, or one made after every check of :func:`tofeval.pipeline.process._check` (which
+    raises the one-line error of a bad input). The key holds the identities of the frozen
+    camera and options (the plan holds them, so that no other object takes their ids) and the
+    values of the rest."""
+    key = (id(intrinsics), id(config), _frequency_key(frequencies_hz),
+           _emitter_key(emitter_offset_m), _level_key(full_scale_dn), raw.dtype)  # fmt: skip
+    plans = _PLANS.get(_NO_CALIBRATION if calibration is None else calibration)
+    plan = None if plans is None else plans.get(key)
+    if plan is not None and plan.fits(raw, temperature_c):
+        return plan
+    checked, freqs, e = _check(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration,
+                               temperature_c)  # fmt: skip
+    n_freq, _, h, w = checked.shape
+    if plan is not None:  # a kept plan, and this frame passed the checks after all
+        return plan
+    temp_kind, _, temp_k, _, four_pi_f = _temperature_args(calibration, freqs, temperature_c,
+                                                           h * w)  # fmt: skip
+    threshold = float(config.amplitude_threshold_dn)
+    kernel_dtype = raw.dtype if raw.dtype in _KERNEL_DTYPES else np.dtype(np.float64)
+    rest = (
+        *_unwrap_args(freqs, config),
+        *_geometry_args(intrinsics, e),
+        (2.0 * threshold) ** 2 if threshold > 0 else threshold,  # I^2 + Q^2 >= (2 A_min)^2
+        np.nan if config.max_unwrap_residual_m is None else float(config.max_unwrap_residual_m),
+        _full_scale(full_scale_dn, config, kernel_dtype),
+    )
+    plan = _FloodPlan(
+        intrinsics=intrinsics, config=config, raw_shape=checked.shape, freqs=freqs,
+        temperature_model=None if calibration is None else calibration.temperature,
+        wobble=_wobble_args(calibration, n_freq), temp_kind=temp_kind, temp_k=temp_k,
+        four_pi_f=four_pi_f, rest=rest,
+    )  # fmt: skip
+    keyed = key[2] is not None and key[3] is not None
+    if keyed and (full_scale_dn is None or key[4] is not None):
+        owner = _NO_CALIBRATION if calibration is None else calibration
+        plans = _PLANS.setdefault(owner, {})
+        while len(plans) >= _PLANS_PER_CALIBRATION:  # drop the oldest
+            try:
+                plans.pop(next(iter(plans)), None)
+            except (StopIteration, RuntimeError):  # another thread changed the dict meanwhile
+                break
+        plans[key] = plan
+    return plan
+
+
+def _frequency_key(frequencies_hz):
+    """The frequencies as a tuple of floats for a plan's key (``None``: not a plain sequence
+    of numbers; the plan is then made for the frame alone)."""
+    if isinstance(frequencies_hz, tuple | list) and all(
+        type(f) is float or type(f) is int for f in frequencies_hz
+    ):
+        return tuple(float(f) for f in frequencies_hz)
+    try:
+        return tuple(float(f) for f in np.atleast_1d(np.asarray(frequencies_hz, np.float64)))
+    except (TypeError, ValueError):
+        return None
+
+
+def _level_key(full_scale_dn):
+    """The saturation level as a float for a plan's key (``None``: none, or not a number; a
+    level that is not a number is then refused by :func:`_full_scale` as before)."""
+    if full_scale_dn is None:
+        return None
+    try:
+        return float(full_scale_dn)
+    except (TypeError, ValueError):
+        return None
+
+
+def _emitter_key(emitter_offset_m):
+    """The emitter offset as a tuple of floats for a plan's key (``None``: not convertible)."""
+    if isinstance(emitter_offset_m, tuple) and all(type(x) is float for x in emitter_offset_m):
+        return emitter_offset_m
+    try:
+        return tuple(np.asarray(emitter_offset_m, dtype=np.float64).ravel().tolist())
+    except (TypeError, ValueError):
+        return None
 
 
 _KERNEL_DTYPES = (np.dtype(np.uint16), np.dtype(np.float32), np.dtype(np.float64))
