@@ -136,9 +136,9 @@ def process_flood(
 class _FloodPlan:
     """The kernel's arguments that stay the same from frame to frame of one camera: prepared,
     and its inputs checked, once (:func:`_plan`). A frame then costs a look-up, its own checks
-    and its temperature's offsets: on a stream, the preparation's Python (0.19 ms per frame
-    with caches the kernel had just flushed, 5 % of a 640 x 480 frame on two threads) fell to
-    about a third."""
+    and its temperature's offsets. On a stream of 640 x 480 frames, with the caches the
+    kernel had just flushed, the call's Python took 0.16 ms per frame before (4-5 % of the
+    frame on two threads) and 0.08 ms with the plan."""
 
     intrinsics: Intrinsics  # held, so that the identities in the key stay theirs
     config: PipelineConfig
