@@ -228,12 +228,13 @@ def _table_error(table, origin, index, frac, m, linear, err):
     pixels is one cache line: neighbours of similar phase share the lines of their cells (about
     25 bytes per pixel on a smooth scene instead of the 64-76 of the pixel's own row). The four
     lines of the cell of the pixel ``PREFETCH_PX`` ahead are prefetched (the table, hundreds of
-    MB, is far beyond any cache; all four rather than the first and last: 0.96x). The reads
+    MB, is far beyond any cache; all four rather than the first and last: 0.96x); ``index``
+    holds ``PREFETCH_PX`` more entries, the block's last cell repeated, so that no read ahead
+    needs a bound (0.99x the per-pixel kernel against a ``min`` per pixel). The reads
     skip numba's negative-index handling (``kernel_math.load``: 0.95x): a cell is in
     ``[0, n_nodes]`` and its four nodes within the padded ``n_nodes + 4``."""
-    last = m - 1
     for j in range(m):
-        first = origin + index[min(j + PREFETCH_PX, last)]
+        first = origin + index[j + PREFETCH_PX]
         prefetch(table, first)
         prefetch(table, first + TILE_PX)
         prefetch(table, first + 2 * TILE_PX)
@@ -427,7 +428,8 @@ def _flood_range(
     sat = np.zeros(block_px, dtype=np.int64)
     # the position of a pixel's wobble cell (per-pixel tables: relative to its block's first
     # tile; global table: of its coefficients), then of its unwrapping cell
-    cell = np.zeros(block_px, dtype=np.int32)
+    # (PREFETCH_PX more: the per-pixel tables' read ahead past the block, see _table_error)
+    cell = np.zeros(block_px + PREFETCH_PX, dtype=np.int32)
     # per-pixel tables: the position of node 0 of the block's pixel j, from the block's first
     # tile on (a block may start inside a tile); global table: zero
     tile_base = np.zeros(block_px + TILE_PX if wob_kind == 1 else 0, dtype=np.int32)
@@ -477,6 +479,7 @@ def _flood_range(
                     r = lo % TILE_PX  # the block's first tile starts at pixel lo - r
                     origin = (lo - r) * wob_stride
                     _cells(ph, m, wob_nodes, tile_base[r : r + m], TILE_PX, cell, frac)
+                    cell[m : m + PREFETCH_PX] = cell[m - 1]
                     _table_error(wob_table[k], origin, cell, frac, m, wob_linear, err)
                     _wobble(ph, err, m, temp_off[k], temp_kind != 2, out)
                     temp_now = temp_kind == 2
