@@ -147,21 +147,21 @@ class _FloodPlan:
     temperature_model: object  # TemperatureModel | None
     #: ``wob_kind, wob_table, wob_stride, wob_nodes, wob_linear, wob_offset``
     wobble: tuple
-    #: ``temp_kind`` and, for a per-pixel coefficient, ``temp_k``; ``four_pi_f``
-    temp_kind: int
+    #: a per-pixel temperature coefficient in raster order (else unused); ``4 pi f``
     temp_k: NDArray[np.float64]
     four_pi_f: NDArray[np.float64]
     #: the unwrapping, geometry, threshold and saturation arguments (after the temperature's)
     rest: tuple
 
     def temperature_args(self, temperature_c) -> tuple:
-        """``temp_kind, temp_off, temp_k, temp_dt, four_pi_f`` of one frame (the operations of
-        :meth:`TemperatureModel._phase_offset_flat`)."""
+        """``temp_kind, temp_off, temp_k, temp_dt, four_pi_f`` of one frame: kind 0 no model,
+        1 one coefficient (the phase offsets of :meth:`TemperatureModel._phase_offset_flat`),
+        2 a coefficient per pixel (the kernel computes the offsets)."""
         model = self.temperature_model
         if model is None:
             return 0, np.zeros(len(self.freqs)), _NO_F64, 0.0, self.four_pi_f
         dt = float(temperature_c) - model.t_ref_c
-        if self.temp_kind == 2:
+        if self.temp_k is not _NO_F64:
             return 2, np.zeros(len(self.freqs)), self.temp_k, dt, self.four_pi_f
         off = np.array([model._phase_offset_flat(f, temperature_c, slice(None))
                         for f in self.freqs])  # fmt: skip
@@ -176,7 +176,10 @@ class _FloodPlan:
             return True
         if isinstance(temperature_c, float | int):
             return math.isfinite(temperature_c)
-        return temperature_c is not None and bool(np.isfinite(temperature_c))
+        try:
+            return temperature_c is not None and bool(np.isfinite(temperature_c))
+        except TypeError:  # not a number: the full check says so
+            return False
 
 
 #: per calibration (weakly: its plans go with it; ``_NO_CALIBRATION`` for none), the plans of
@@ -204,8 +207,8 @@ def _plan(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temper
     n_freq, _, h, w = checked.shape
     if plan is not None:  # a kept plan, and this frame passed the checks after all
         return plan
-    temp_kind, _, temp_k, _, four_pi_f = _temperature_args(calibration, freqs, temperature_c,
-                                                           h * w)  # fmt: skip
+    model = None if calibration is None else calibration.temperature
+    per_pixel = model is not None and np.ndim(model.k_t_m_per_c) == 2
     threshold = float(config.amplitude_threshold_dn)
     kernel_dtype = raw.dtype if raw.dtype in _KERNEL_DTYPES else np.dtype(np.float64)
     rest = (
@@ -217,9 +220,10 @@ def _plan(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temper
     )
     plan = _FloodPlan(
         intrinsics=intrinsics, config=config, raw_shape=checked.shape, freqs=freqs,
-        temperature_model=None if calibration is None else calibration.temperature,
-        wobble=_wobble_args(calibration, n_freq), temp_kind=temp_kind, temp_k=temp_k,
-        four_pi_f=four_pi_f, rest=rest,
+        temperature_model=model, wobble=_wobble_args(calibration, n_freq),
+        temp_k=(np.ascontiguousarray(model.k_t_m_per_c, dtype=np.float64).reshape(h * w)
+                if per_pixel else _NO_F64),
+        four_pi_f=np.array([4.0 * np.pi * f for f in freqs]), rest=rest,
     )  # fmt: skip
     keyed = key[2] is not None and key[3] is not None
     if keyed and (full_scale_dn is None or key[4] is not None):
@@ -353,22 +357,6 @@ def _cell_coefficients(wob: GlobalWobbleTable) -> NDArray[np.float64]:
     out = np.stack(c, axis=-1).reshape(len(nodes), 4 * n)
     out.setflags(write=False)
     return out
-
-
-def _temperature_args(calibration, freqs, temperature_c, n_px: int) -> tuple:
-    """``temp_kind, temp_off, temp_k, temp_dt, four_pi_f`` of the kernel (the operations of
-    :meth:`TemperatureModel._phase_offset_flat`)."""
-    four_pi_f = np.array([4.0 * np.pi * f for f in freqs])
-    model = None if calibration is None else calibration.temperature
-    if model is None:
-        return 0, np.zeros(len(freqs)), _NO_F64, 0.0, four_pi_f
-    k = model.k_t_m_per_c
-    dt = float(temperature_c) - model.t_ref_c
-    if np.ndim(k) == 2:
-        per_pixel = np.ascontiguousarray(k, dtype=np.float64).reshape(n_px)
-        return 2, np.zeros(len(freqs)), per_pixel, dt, four_pi_f
-    off = np.array([model._phase_offset_flat(f, temperature_c, slice(None)) for f in freqs])
-    return 1, off, _NO_F64, dt, four_pi_f
 
 
 def _unwrap_args(freqs, config: PipelineConfig) -> tuple:
