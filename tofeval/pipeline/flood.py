@@ -100,6 +100,10 @@ def process_flood(
     thread waits for a core; on an idle one 2 threads take about 0.55x the time of one,
     benchmarks/bench_flood_pipeline.py measures both). The results do not depend on it.
 
+    Frames of a stream (the same camera, calibration, frequencies, emitter, level and options
+    objects) share one preparation of the kernel's arguments, checked when it is made and kept
+    as long as the calibration lives; each frame checks its own shape and temperature.
+
     Returns
     -------
     FloodDepth
