@@ -52,14 +52,12 @@ import contextlib
 import json
 import os
 import tempfile
-import zipfile
-import zlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from tofeval.errors import InputError
+from tofeval.errors import UNREADABLE_ARCHIVE_ERRORS, InputError
 from tofeval.pipeline.corrections import (
     Calibration,
     GlobalWobbleTable,
@@ -202,10 +200,7 @@ def _read_all(path: Path) -> dict[str, np.ndarray]:
                 return {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise InputError(path, None, "no such file") from None
-    # a corrupt archive: an unknown zip version or compression method is a NotImplementedError,
-    # an "encrypted" member a RuntimeError, a corrupt deflate stream a zlib.error
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError, zlib.error,
-            NotImplementedError, RuntimeError, OverflowError, MemoryError) as e:
+    except UNREADABLE_ARCHIVE_ERRORS as e:  # a corrupt archive
         msg = " ".join(str(e).split())[:200]
         raise InputError(path, None, f"not a readable .npz calibration file ({msg})") from None
 

@@ -1,6 +1,21 @@
-"""The one error type that the command line turns into a one-line message and exit code 2."""
+"""The one error type that the command line turns into a one-line message and exit code 2, and
+the exceptions that mean "this file is not a readable archive"."""
 
 from __future__ import annotations
+
+import zipfile
+import zlib
+
+#: what reading a corrupt or foreign ``.npz`` archive with ``numpy.load`` can raise: zipfile's
+#: own errors, an unknown zip version or compression method (``NotImplementedError``), an
+#: "encrypted" member (``RuntimeError``), a corrupt deflate stream (``zlib.error``), a truncated
+#: file (``EOFError``), a bad ``.npy`` header (``ValueError``, ``OverflowError``,
+#: ``MemoryError``), a missing member (``KeyError``); the readers turn them into an
+#: :class:`InputError` that names the file
+UNREADABLE_ARCHIVE_ERRORS = (
+    OSError, ValueError, EOFError, KeyError, OverflowError, MemoryError, RuntimeError,
+    NotImplementedError, zipfile.BadZipFile, zlib.error,
+)  # fmt: skip
 
 
 class InputError(ValueError):

@@ -11,15 +11,13 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-import zipfile
-import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from tofeval.errors import InputError
+from tofeval.errors import UNREADABLE_ARCHIVE_ERRORS, InputError
 
 RAW_FORMAT = "tofeval.raw/1"
 
@@ -87,10 +85,7 @@ def load_raw(path: str | Path) -> tuple[np.ndarray, dict]:
                 meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
     except InputError:
         raise
-    # a corrupt archive: zipfile and zlib raise these (an unknown compression method is a
-    # NotImplementedError, an "encrypted" member a RuntimeError), np.lib.format ValueError
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error, NotImplementedError,
-            RuntimeError, KeyError, OverflowError, MemoryError) as e:
+    except UNREADABLE_ARCHIVE_ERRORS as e:  # a corrupt archive
         msg = " ".join(f"{type(e).__name__}: {e}".split())[:200]
         raise InputError(p, None, f"not a readable .npz frame ({msg})") from None
     if not isinstance(meta, dict):
