@@ -22,7 +22,10 @@ Steps, each a pure function:
    differenced instead (documented fallback: any bias that changes from one point to the next,
    such as a per-pixel pattern, inflates it).
 3. :func:`fit_model`: weighted least squares with the measured sigmas (fixed effects absorbed by
-   weighted demeaning, dense columns by normal equations on unit-scaled columns).
+   weighted demeaning, dense columns by normal equations on unit-scaled columns). The wobble's
+   basis is a function of the phase the demodulator sees, which the fitted delays (temperature,
+   integration time, FPPN, intensity bias, the nuisance offset and scale) move: the fit is
+   repeated with that phase until it stops moving.
 4. :func:`residual_bins`: the fitted residual binned against every condition the set varies,
    amplitude, frequency, row and column; a bin *fails* when its weighted mean exceeds three
    standard errors (the standard error from the noise floor).
@@ -49,6 +52,7 @@ from numpy.typing import NDArray
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.effects import Effect, build_effects
+from tofeval.effects.base import DEMOD_PHASE_COLUMN
 from tofeval.errors import InputError
 
 __all__ = [
@@ -59,6 +63,8 @@ __all__ = [
     "absorb",
     "compare",
     "compare_points",
+    "delay_bias_m",
+    "demod_phase_column",
     "effect_terms",
     "fit_model",
     "noise_floor",
@@ -69,6 +75,7 @@ __all__ = [
     "resolve_effects",
     "screen",
     "sensor_map",
+    "term_bias_m",
 ]
 
 #: capture conditions a residual is shown against (captures.csv column names)
@@ -991,13 +998,20 @@ def absorb(matrix: NDArray[np.float64], weight: NDArray[np.float64],
     return m[:, 0] if one_d else m
 
 
-def _projector(labels: NDArray[np.int64], weight: NDArray[np.float64]):
-    """The weighted projection on the fixed offsets of ``labels`` (see :func:`absorb`)."""
+def _label_codes(labels: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Each row's fixed offset: labels numbered 0, 1, ... in order of appearance (-1: none)."""
     labels = np.asarray(labels, dtype=np.int64)
     ok = labels >= 0
     codes = np.full(labels.shape, -1, np.int64)
     if ok.any():
         codes[ok] = pd.factorize(labels[ok])[0]
+    return codes
+
+
+def _projector(labels: NDArray[np.int64], weight: NDArray[np.float64]):
+    """The weighted projection on the fixed offsets of ``labels`` (see :func:`absorb`)."""
+    codes = _label_codes(labels)
+    ok = codes >= 0
     g = int(codes.max()) + 1 if ok.any() else 0
     rows = np.flatnonzero(ok)
     c_ok = codes[rows]
@@ -1106,6 +1120,9 @@ class Fit:
     rank: int
     slices: dict[str, slice] = field(default_factory=dict)
     target_m: NDArray[np.float64] | None = None  # what the (linearised) terms fit
+    #: the fitted bias (m) of the terms that delay the light (the nuisance terms and every
+    #: ``Effect.delays_light``), per row: what moves the phase the demodulator sees
+    delay_m: NDArray[np.float64] | None = None
 
     @property
     def chi2_per_dof(self) -> float:
@@ -1182,6 +1199,85 @@ def fit_model(points: pd.DataFrame, sigma_m: NDArray[np.float64], terms: Sequenc
     r = points[residual].to_numpy(np.float64)
     w = 1.0 / np.asarray(sigma_m, dtype=np.float64)
     terms = list(terms)
+    fit = _fit_nonlinear(points, r, w, terms, max_iter)
+    fit.delay_m = delay_bias_m(fit)
+    demod = [i for i, t in enumerate(terms) if t.effect is not None and t.effect.reads_demod_phase]
+    if not demod or "model_phase_rad" not in points:
+        return fit
+    # The wobble acts on the phase the demodulator receives, which the fitted delays move:
+    # evaluate its basis there and fit again, until that phase stops moving. A fixed point of
+    # contraction |dw/dphi| (a few %), so a few passes.
+    to_rad = 4.0 * np.pi * points["frequency_hz"].to_numpy(np.float64) / SPEED_OF_LIGHT
+    moved = np.zeros(len(r))
+    for _ in range(DEMOD_MAX_PASSES):
+        if float(np.max(np.abs((fit.delay_m - moved) * to_rad), initial=0.0)) <= DEMOD_TOL_RAD:
+            break
+        moved = fit.delay_m
+        with demod_phase_column(points, moved):
+            for i in demod:
+                terms[i] = _rebuilt(points, terms[i])
+        fit = _fit_nonlinear(points, r, w, terms, max_iter)
+        fit.delay_m = delay_bias_m(fit)
+    return fit
+
+
+#: the phase the demodulator sees has converged when a pass moves it by less than this
+DEMOD_TOL_RAD = 1e-7
+#: at most this many fits of the demodulator's phase (|dw/dphi| of a few % converges in ~5)
+DEMOD_MAX_PASSES = 20
+
+
+@contextlib.contextmanager
+def demod_phase_column(points: pd.DataFrame, delay_m: NDArray[np.float64] | None, /):
+    """``points[DEMOD_PHASE_COLUMN]`` while the block runs: the ideal phase ``model_phase_rad``
+    plus the phase of ``delay_m`` (m of distance per row; None: no delay), wrapped to
+    ``[0, 2 pi)``; any earlier column of that name is restored afterwards."""
+    before = points[DEMOD_PHASE_COLUMN].copy() if DEMOD_PHASE_COLUMN in points else None
+    phase = points["model_phase_rad"].to_numpy(np.float64)
+    if delay_m is not None:
+        f = points["frequency_hz"].to_numpy(np.float64)
+        phase = phase + 4.0 * np.pi * f * np.asarray(delay_m, dtype=np.float64) / SPEED_OF_LIGHT
+    points[DEMOD_PHASE_COLUMN] = np.mod(phase, 2.0 * np.pi)
+    try:
+        yield points
+    finally:
+        if before is None:
+            del points[DEMOD_PHASE_COLUMN]
+        else:
+            points[DEMOD_PHASE_COLUMN] = before
+
+
+def _rebuilt(points: pd.DataFrame, term: Term) -> Term:
+    """``term`` with its effect's signature evaluated again on ``points``."""
+    new = effect_terms(points, [term.effect])
+    return new[0] if new else Term(term.name, np.zeros((len(points), 0)), None, term.effect)
+
+
+def term_bias_m(fit: Fit, term: Term) -> NDArray[np.float64]:
+    """The fitted bias (m) of one term at every row: its columns times its coefficients plus its
+    fixed offsets."""
+    n = len(fit.residual_m)
+    bias = term.columns @ fit.coef[term.name] if term.k else np.zeros(n)
+    if term.labels is not None and term.name in fit.offsets:
+        codes = _label_codes(term.labels)
+        off = fit.offsets[term.name]
+        bias = bias + np.where(codes >= 0, off[np.maximum(codes, 0)], 0.0)
+    return bias
+
+
+def delay_bias_m(fit: Fit) -> NDArray[np.float64]:
+    """The summed fitted bias (m) of the terms that delay the light: the nuisance terms (the
+    camera's fixed delay, its clock's scale) and every ``Effect.delays_light``."""
+    total = np.zeros(len(fit.residual_m))
+    for term in fit.terms:
+        if term.effect is None or term.effect.delays_light:
+            total += term_bias_m(fit, term)
+    return total
+
+
+def _fit_nonlinear(points: pd.DataFrame, r: NDArray[np.float64], w: NDArray[np.float64],
+                   terms: list[Term], max_iter: int) -> Fit:
+    """The linear fit, then Gauss-Newton for the nonlinear effects (``Effect.nonlinear``)."""
     fit = _fit_linear(r, w, terms)
     nl = [i for i, t in enumerate(terms) if t.effect is not None and t.effect.nonlinear and t.k]
     if not nl:

@@ -60,6 +60,7 @@ from tofeval.compare import (
     bin_codes,
     blas_threads,
     compare_points,
+    demod_phase_column,
     drop_absorbed,
     effect_terms,
     noise_floor,
@@ -415,7 +416,12 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
         except (KeyError, ValueError, TypeError):
             sc.identifiable = False
         scores[eff.name] = sc
-        terms = effect_terms(points, [eff])
+        if getattr(eff, "reads_demod_phase", False) and "model_phase_rad" in points:
+            # at the phase the demodulator sees: the ideal one moved by the model's delays
+            with demod_phase_column(points, base.fit.delay_m):
+                terms = effect_terms(points, [eff])
+        else:
+            terms = effect_terms(points, [eff])
         if not terms:
             sc.rankable = False
             continue

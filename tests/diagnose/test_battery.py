@@ -120,6 +120,24 @@ def test_two_hidden_effects_are_found_in_turn(tmp_path):
         assert final.residual_rms_m < 1.05 * final.noise_floor_m
 
 
+def test_a_missing_effect_is_found_next_to_wobble_and_temperature_drift(tmp_path):
+    # the test engineer's day (user story 3): the camera has wobble and temperature drift (the
+    # defaults: square-wave wobble, 5 mm/degC), and an intensity bias the model lacks. Both
+    # known effects move the phase the demodulator sees; with the wobble fitted at the ideal
+    # phase the verdict was "unexplained" and adding the bias left 1.2x the floor.
+    hidden = {"intensity_bias": amplitude_for("intensity_bias", 10)}
+    mset = make_set(tmp_path / "s", hidden, extra_effects=("wobble", "temperature_drift"),
+                    seed=3, design_seed=3)
+    known = ["noise", "wobble", "temperature_drift"]
+    d = diagnose(mset, effects=known, seed=3)
+    assert d.verdict == "missing_effect", d.message
+    assert d.ranking[0].effect == "intensity_bias"
+    after = compare(mset, effects=[*known, "intensity_bias"], points=d.comparison.points,
+                    noise=d.comparison.noise)
+    assert after.residual_rms_m < 1.05 * after.noise_floor_m
+    assert abs(after.chi2_per_dof - 1) < 0.05
+
+
 def test_an_effect_outside_the_catalog_is_unexplained_with_its_variable_first(tmp_path):
     sys.path.insert(0, str(HIDDEN_EFFECT_DIR))
     try:

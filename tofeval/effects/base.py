@@ -54,6 +54,13 @@ an effect that defines only ``basis`` keeps working):
   column in ``covariates`` takes more than one value); effects override it where "varies" needs
   a condition held fixed (``intensity_bias``: amplitude at a fixed distance);
 - ``separating_hint``: one line telling which capture separates this effect from look-alikes;
+- ``delays_light`` and ``reads_demod_phase``: the demodulator's nonlinearity (the wobble) acts
+  on the phase of the light it receives, which every electronic or per-pixel delay has already
+  moved (temperature drift, integration-time offset, FPPN; the nuisance offset and scale too).
+  A basis that depends on that phase (``reads_demod_phase``) reads the column
+  ``DEMOD_PHASE_COLUMN`` (``demod_phase_rad``): during a fit it is ``model_phase_rad`` plus the
+  phase of the bias the model's ``delays_light`` terms fitted, and the fit is repeated until
+  that phase stops moving (:func:`tofeval.compare.fit_model`);
 - ``nonlinear`` with ``basis_at(points, coef)`` and ``predict(points, coef)``: an effect whose
   bias is not linear in its parameters (``parallax``: the emitter position; ``flying_pixels``,
   ``lens_scatter``: mixing fractions) is refined by
@@ -70,6 +77,10 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 
 from tofeval.forward import Context, Harmonic, Phasors, Returns, Taps
+
+#: the point-table column of the phase the demodulator sees (``reads_demod_phase``): present
+#: while a fit evaluates such a basis, else the basis falls back to ``model_phase_rad``
+DEMOD_PHASE_COLUMN = "demod_phase_rad"
 
 
 class NoParams(BaseModel):
@@ -134,6 +145,12 @@ class Effect:
     #: True when ``basis`` is only a linearisation about zero: the fit then refines the
     #: parameters by Gauss-Newton with ``basis_at`` and ``predict``
     nonlinear: ClassVar[bool] = False
+    #: True when the bias is a delay of the light before the demodulator (an electronic or a
+    #: pixel's delay): the phase it sees moves with it
+    delays_light: ClassVar[bool] = False
+    #: True when ``basis`` is a function of the phase the demodulator sees
+    #: (``DEMOD_PHASE_COLUMN``), not of the ideal phase alone
+    reads_demod_phase: ClassVar[bool] = False
 
     def basis_at(self, points: Any, coef: NDArray[np.float64]) -> NDArray[np.float64]:
         """Jacobian ``(n, k')`` of the bias at the parameters ``coef[:k']`` (nonlinear effects)."""

@@ -39,6 +39,7 @@ class Fppn(Effect):
     Params = FppnParams
     covariates = ("row", "col")
     signature = "fixed spatial pattern, stable over distance and time"
+    delays_light = True
     separating_hint = ("the same pixels seen at several distances or temperatures (a per-pixel "
                        "pattern stays, scene- or condition-dependent errors move)")
 

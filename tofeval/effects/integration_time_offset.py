@@ -32,6 +32,7 @@ class IntegrationTimeOffset(Effect):
     Params = IntegrationTimeOffsetParams
     covariates = ("integration_time_us",)
     signature = "offset vs t_int at constant amplitude"
+    delays_light = True
     separating_hint = ("captures with different integration times whose amplitude is kept "
                        "equal (reflectivity or distance changed inversely)")
     #: degree of the polynomial in log integration time (per frequency)

@@ -46,6 +46,7 @@ class IntensityBias(Effect):
     Params = IntensityBiasParams
     covariates = ("amplitude_dn",)
     signature = "offset vs amplitude at FIXED distance (vary albedo or t_int)"
+    delays_light = True
     separating_hint = ("captures at one distance and one integration time with targets of "
                        "different reflectivity (amplitude changes, nothing else does)")
     #: degree of the polynomial in log amplitude (per frequency)

@@ -26,6 +26,7 @@ class TemperatureDrift(Effect):
     Params = TemperatureParams
     covariates = ("temperature_c",)
     signature = "offset linear (or smooth) in temperature, global"
+    delays_light = True
 
     def delay(self, delay_m, ctx):
         dt = ctx.conditions.temperature_c - self.params.t_ref_c

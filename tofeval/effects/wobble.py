@@ -14,7 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.effects.base import Effect, frequency_index, per_frequency
+from tofeval.effects.base import DEMOD_PHASE_COLUMN, Effect, frequency_index, per_frequency
 from tofeval.forward import Harmonic
 
 
@@ -39,6 +39,8 @@ class Wobble(Effect):
     orders = (2, *range(4, 44, 4))
     separating_hint = ("a distance sweep over at least a quarter of the unambiguous range "
                        "(or a delay sweep): wobble is periodic in distance, nothing else is")
+    #: the demodulator's error is a function of the phase it receives, delays included
+    reads_demod_phase = True
 
     def correlation(self, harmonics, ctx):
         p = self.params
@@ -49,7 +51,9 @@ class Wobble(Effect):
         return [*harmonics, *extra]
 
     def basis(self, points):
-        """A Fourier series of the IDEAL phase, orders 2, 4, 8, ..., 40, per frequency.
+        """A Fourier series of the phase the demodulator sees, orders 2, 4, 8, ..., 40, per
+        frequency: the ideal phase plus the model's fitted delays (``DEMOD_PHASE_COLUMN``, during
+        a fit), else the ideal phase.
 
         Coefficients are phase errors in rad (columns are scaled by c / (4 pi f) to metres). The
         four-sample aliasing puts every odd harmonic of any waveform on multiples of 4 phi; the
@@ -57,7 +61,8 @@ class Wobble(Effect):
         still converges to < 1 % by order 40. Order 2 is the error of phase steps that are not
         exactly 90 degrees.
         """
-        key = "model_phase_rad" if "model_phase_rad" in points else "phase_rad"
+        key = next(k for k in (DEMOD_PHASE_COLUMN, "model_phase_rad", "phase_rad")
+                   if k in points or k == "phase_rad")
         phase = np.asarray(points[key], dtype=np.float64)
         scale = SPEED_OF_LIGHT / (4 * np.pi * np.asarray(points["frequency_hz"], dtype=np.float64))
         cols = np.empty((len(phase), 2 * len(self.orders)))
