@@ -76,6 +76,7 @@ __all__ = [
     "screen",
     "sensor_map",
     "term_bias_m",
+    "user_call",
 ]
 
 #: capture conditions a residual is shown against (captures.csv column names)
@@ -939,13 +940,29 @@ def nuisance_term(points: pd.DataFrame, /) -> Term:
     return Term("nuisance", np.column_stack(cols), None, None, tuple(names))
 
 
+def user_call(effect: Effect, method: str, /, *args: Any) -> Any:
+    """``effect.method(*args)``. An effect of the user's own (a class outside tofeval) that
+    raises is bad input, not a bug of tofeval: its error becomes an :class:`InputError` that
+    names the class and the method (one line, exit code 2 on the command line)."""
+    try:
+        return getattr(effect, method)(*args)
+    except InputError:
+        raise
+    except Exception as exc:
+        cls = type(effect)
+        if cls.__module__.partition(".")[0] == "tofeval":
+            raise
+        raise InputError(f"{cls.__module__}:{cls.__qualname__}", method,
+                         f"raised {type(exc).__name__}: {exc}") from exc
+
+
 def effect_terms(points: pd.DataFrame, effects: Sequence[Effect], /) -> list[Term]:
     """The signature of every effect as a Term (effects without a signature are skipped)."""
     out = []
     n = len(points)
     for eff in effects:
-        cols = eff.basis(points)
-        labels = eff.groups(points)
+        cols = user_call(eff, "basis", points)
+        labels = user_call(eff, "groups", points)
         if cols is None and labels is None:
             continue
         cols = np.zeros((n, 0)) if cols is None else np.asarray(cols, dtype=np.float64)
@@ -1145,10 +1162,10 @@ class Fit:
             p: dict[str, float] = {}
             s: dict[str, float] = {}
             if term.k:
-                p = dict(term.effect.parameters_from_fit(beta))
+                p = dict(user_call(term.effect, "parameters_from_fit", beta))
                 s = _propagate(term.effect, beta, cov, p)
             if term.labels is not None and term.name in self.offsets:
-                p.update(term.effect.group_parameters(self.offsets[term.name]))
+                p.update(user_call(term.effect, "group_parameters", self.offsets[term.name]))
             params[term.name] = p
             sigmas[term.name] = s
         return params, sigmas
@@ -1165,7 +1182,7 @@ def _propagate(effect: Effect, beta, cov, p0: dict[str, float]) -> dict[str, flo
     for i in range(k):
         b = beta.copy()
         b[i] += step[i]
-        p = effect.parameters_from_fit(b)
+        p = user_call(effect, "parameters_from_fit", b)
         jac[:, i] = (np.array([p.get(n, np.nan) for n in names]) - base) / step[i]
     var = np.einsum("ij,jk,ik->i", jac, cov, jac)
     return {n: float(np.sqrt(v)) if np.isfinite(v) and v >= 0 else float("nan")
@@ -1288,9 +1305,9 @@ def _fit_nonlinear(points: pd.DataFrame, r: NDArray[np.float64], w: NDArray[np.f
         new_terms = list(terms)
         for i in nl:
             t = terms[i]
-            jac = np.asarray(t.effect.basis_at(points, theta[i]), dtype=np.float64)
+            jac = np.asarray(user_call(t.effect, "basis_at", points, theta[i]), dtype=np.float64)
             th = np.asarray(theta[i], dtype=np.float64)[:jac.shape[1]]
-            target -= t.effect.predict(points, th) - jac @ th
+            target -= user_call(t.effect, "predict", points, th) - jac @ th
             new_terms[i] = Term(t.name, jac, t.labels, t.effect, t.column_names)
         fit = _fit_linear(target, w, new_terms)
         step = max(float(np.max(np.abs(fit.coef[terms[i].name] - theta[i][:new_terms[i].k])))
@@ -1513,7 +1530,17 @@ def resolve_effects(effects: Iterable[Any] | str | None, params: dict | None = N
         if e.name in seen:
             raise InputError(source, e.name, "effect listed twice")
         seen.add(e.name)
+        cls = type(e)
+        if not any(getattr(cls, m) is not getattr(Effect, m) for m in _EFFECT_METHODS):
+            raise InputError(source, f"{cls.__module__}:{cls.__qualname__}",
+                             "defines no basis, groups or forward hook: it would add nothing "
+                             "to the model")
     return out
+
+
+#: what an effect may define (tofeval.effects.base): one of them at least, or it does nothing
+_EFFECT_METHODS = ("basis", "groups", "emitter", "correlation", "returns", "delay", "phasors",
+                   "background", "taps", "raw")
 
 
 @dataclass(eq=False)

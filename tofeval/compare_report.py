@@ -219,7 +219,7 @@ def compare_report(after: Comparison, /, *, before: Comparison | None = None,
         fail.blocks.append(Text(text))
         if n_fail:
             fail.blocks.append(TableRef(f"failing_{label}", _FAIL_COLS))
-    sections += [par, fail]
+    sections += [fail, par]  # the failing bins first: where the model does not hold
     figures: dict[str, bytes] = {}
     plots = ReportSection("Residual against the conditions, amplitude and the sensor", [])
     for var in varying_variables(after.points)[:max_variables]:

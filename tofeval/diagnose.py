@@ -68,6 +68,7 @@ from tofeval.compare import (
     resolve_effects,
     screen,
     solve_gram,
+    user_call,
 )
 from tofeval.effects import REGISTRY, Effect, effect_class
 
@@ -412,7 +413,7 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
         sc = CandidateScore(eff.name, hint=getattr(eff, "separating_hint", ""),
                             covariates=tuple(getattr(eff, "covariates", ())))
         try:
-            sc.identifiable = bool(eff.identifiable(points))
+            sc.identifiable = bool(user_call(eff, "identifiable", points))
         except (KeyError, ValueError, TypeError):
             sc.identifiable = False
         scores[eff.name] = sc
@@ -474,8 +475,8 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
         cv_c = design.cv_ss([name]) if n_folds > 1 else chi2_c
         sc.explained_fraction = _explained(cv_base, cv_c, excess_cv)
         sl = design.slices[name]
-        sc.parameters = dict(cand_terms[name].effect.parameters_from_fit(
-            beta[-(sl.stop - sl.start):]))
+        sc.parameters = dict(user_call(cand_terms[name].effect, "parameters_from_fit",
+                                       beta[-(sl.stop - sl.start):]))
     for name, term in fe_terms.items():
         sc = scores[name]
         res = _fe_candidate(y, xb, w, term, base_labels, fold_of_row, n_folds,
@@ -486,7 +487,7 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
         sc.p_value = _f_p(sc.delta_chi2, sc.k, within, df_within)
         sc.explained_fraction = _explained(cv_base, res["cv"], excess_cv) if n_folds > 1 else \
             _explained(chi2_b, res["chi2"], excess_cv)
-        sc.parameters = dict(term.effect.group_parameters(res["offsets"]))
+        sc.parameters = dict(user_call(term.effect, "group_parameters", res["offsets"]))
 
     # the global test and the calibrated level
     tested = [s for s in scores.values() if s.rankable and s.identifiable and s.k > 0]
@@ -734,7 +735,7 @@ def _verdict(flagged, ranking, alpha, hold_fraction, chain_fraction, ctx: _Ctx, 
     if top.explained_fraction < chain_fraction:
         chain, partner = _best_partner(ctx, top, sig[1:])
         if chain < chain_fraction:
-            with_p = f", with {partner} {chain:.0%}" if partner else ""
+            with_p = f", {chain:.0%} together with {partner}" if partner else ""
             return ("unexplained", f"significant residual that the catalog does not explain: "
                     f"the best candidate, {top.effect}, explains {top.explained_fraction:.0%} on "
                     f"held-out conditions{with_p}; the residual depends most on: {top_vars}",
@@ -743,7 +744,7 @@ def _verdict(flagged, ranking, alpha, hold_fraction, chain_fraction, ctx: _Ctx, 
     if runner is None:
         return ("missing_effect", f"{top.effect} explains {top.explained_fraction:.0%} of the "
                 f"excess residual on held-out conditions (p = {top.p_value:.2g}, delta BIC = "
-                f"{top.delta_bic:.4g}); no other candidate holds", None)
+                f"{top.delta_bic:.4g}); no other candidate holds{_confirm(top)}", None)
     p_ab, p_ba = _pair_test(ctx, top, runner)
     pair = (top.effect, runner.effect, p_ab, p_ba)
     ratio = max(top.k, runner.k) / max(min(top.k, runner.k), 1)
@@ -755,4 +756,9 @@ def _verdict(flagged, ranking, alpha, hold_fraction, chain_fraction, ctx: _Ctx, 
            else f"{runner.effect} explains no more with {runner.k} parameters against {top.k}")
     return ("missing_effect", f"{top.effect} explains {top.explained_fraction:.0%} of the excess "
             f"residual on held-out conditions (p = {top.p_value:.2g}, delta BIC = "
-            f"{top.delta_bic:.4g}) and beats {runner.effect}: {why}", pair)
+            f"{top.delta_bic:.4g}) and beats {runner.effect}: {why}{_confirm(top)}", pair)
+
+
+def _confirm(top: CandidateScore) -> str:
+    """The capture that would confirm a missing effect (its ``separating_hint``), if it has one."""
+    return f"; a capture that would confirm it: {top.hint}" if top.hint else ""

@@ -132,6 +132,9 @@ def test_a_missing_effect_is_found_next_to_wobble_and_temperature_drift(tmp_path
     d = diagnose(mset, effects=known, seed=3)
     assert d.verdict == "missing_effect", d.message
     assert d.ranking[0].effect == "intensity_bias"
+    # with the capture that would confirm it
+    from tofeval.effects.intensity_bias import IntensityBias
+    assert f"a capture that would confirm it: {IntensityBias.separating_hint}" in d.message
     after = compare(mset, effects=[*known, "intensity_bias"], points=d.comparison.points,
                     noise=d.comparison.noise)
     assert after.residual_rms_m < 1.05 * after.noise_floor_m

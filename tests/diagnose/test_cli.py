@@ -85,9 +85,10 @@ def test_simulate_set_compare_diagnose(monkeypatch, capsys, tmp_path, small_set)
     after = json.loads((tmp_path / "c2.json").read_text())
     assert after["residual_rms_m"] < 1.1 * after["noise_floor_m"]
     text = (tmp_path / "r.md").read_text()
-    # numbers first (summary, parameters, failing bins), plots after
-    assert text.index("## Summary") < text.index("## Fitted parameters") \
-        < text.index("## Failing bins") < text.index(".png")
+    # numbers first (summary, then the failing bins, as the README says, then parameters),
+    # plots after
+    assert text.index("## Summary") < text.index("## Failing bins") \
+        < text.index("## Fitted parameters") < text.index(".png")
     assert (tmp_path / "r_residual_vs_temperature_c.png").is_file()
 
 
@@ -162,3 +163,50 @@ def test_walkthrough_ends_at_the_noise_floor(tmp_path):
     assert final["failing_bins"] == [] or len(final["failing_bins"]) < 5
     assert docs["6_diagnose"]["verdict"] == "consistent"
     assert abs(final["parameters"]["flare"]["k_m_per_w_m2"] - 0.0006) < 3e-5
+
+
+USER_EFFECTS = '''
+import numpy as np
+from tofeval.effects.base import Effect
+
+
+class WrongSignature(Effect):
+    name = "wrong_signature"
+
+    def basis(self):
+        return np.zeros((1, 1))
+
+
+class ReadsAMissingColumn(Effect):
+    name = "reads_a_missing_column"
+
+    def basis(self, points):
+        return points["no_such_column"].to_numpy()[:, None]
+
+
+class DoesNothing(Effect):
+    name = "does_nothing"
+'''
+
+
+@pytest.mark.parametrize("cls, method, why", [
+    ("WrongSignature", "basis", "TypeError"),
+    ("ReadsAMissingColumn", "basis", "KeyError"),
+    ("DoesNothing", None, "defines no basis, groups or forward hook"),
+])
+def test_a_broken_user_effect_is_one_line_naming_its_class(monkeypatch, capsys, tmp_path,
+                                                            small_set, cls, method, why):
+    pkg = tmp_path / "mylab_broken"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("", encoding="utf-8")
+    (pkg / "effects.py").write_text(USER_EFFECTS, encoding="utf-8")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for command in ("compare", "diagnose"):
+        code, _out, err = run(monkeypatch, capsys, command, small_set.path, "--effects",
+                             f"noise,mylab_broken.effects:{cls}", "--json", tmp_path / "o.json")
+        assert code == 2, err
+        lines = err.strip().splitlines()
+        assert len(lines) == 1 and "Traceback" not in err
+        where = f"mylab_broken.effects:{cls}" + (f": {method}" if method else "")
+        assert where in lines[0] and why in lines[0], lines[0]
+        assert not (tmp_path / "o.json").exists()
