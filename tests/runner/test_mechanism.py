@@ -59,3 +59,26 @@ def test_gain_scales_with_doe_efficiency_and_sets_the_power_ratio(mechanism_run)
     assert var["5x6 eta 0.80"]["points_per_frame"] < var["9x12 eta 0.80"]["points_per_frame"]
     for f in ("ratios.png", "resolution.png", "variants.csv", "report.html"):
         assert (folder / f).is_file()
+
+
+def test_each_lattice_has_its_own_range_cap(mechanism_run):
+    # the cap is the wall distance at which a lattice's farthest spot seen reaches the
+    # unambiguous range: d_amb over that lattice's largest half path / wall distance
+    import numpy as np
+    import pandas as pd
+
+    _, folder, res = mechanism_run
+    sweep = pd.read_csv(folder / "sweep.csv")
+    d_amb = res["summary"]["unambiguous_range_m"]
+    cols = res["variants"]
+    caps = []
+    for i, name in enumerate(cols["variant"]):
+        s = sweep[sweep.system == name]
+        expected = d_amb / float(np.nanmax(s["max_half_path_m"] / s["distance_m"]))
+        assert cols["range_cap_m"][i] == pytest.approx(expected, rel=1e-12)
+        assert cols["range_ratio_cap"][i] == pytest.approx(
+            expected / res["flood"]["range_at_accuracy_m"], rel=1e-12)
+        caps.append(expected)
+    assert res["summary"]["range_cap_m"] == pytest.approx(min(caps), rel=1e-12)
+    assert res["summary"]["range_cap_m_max"] == pytest.approx(max(caps), rel=1e-12)
+    assert "range cap (m)" in (folder / "report.md").read_text(encoding="utf-8")

@@ -134,16 +134,20 @@ def run(config: ExperimentConfig, ctx: RunContext) -> StudyOutput:
             "t_int_max_distance_m": r["t_int_max_distance_m"],
             "points_per_frame": r["points_per_frame"],
         })
+    d_amb = unambiguous_range_m(config.model.sensor.frequencies_hz)
+    # each lattice's range cap: the wall distance at which its farthest spot seen reaches the
+    # unambiguous range (its half path d_amb); the field's corners are farther than the wall by
+    # 1 / cos(field angle), and a lattice that spans less of the field reaches farther
+    for row in table:
+        s = df[df.system == row["variant"]]
+        row["range_cap_m"] = d_amb / float(np.nanmax(s["max_half_path_m"] / s["distance_m"]))
+        row["range_ratio_cap"] = row["range_cap_m"] / flood["range_at_accuracy_m"]
     var = pd.DataFrame(table).sort_values("concentration_gain", kind="stable").reset_index(
         drop=True)
-    d_amb = unambiguous_range_m(config.model.sensor.frequencies_hz)
-    # the wall distance at which the farthest spot seen reaches the unambiguous range (its
-    # half path d_amb): the field's corners are farther than the wall by 1 / cos(field angle)
-    spots_rows = df[df.light == "spots"]
-    path_factor = float(np.nanmax(spots_rows["max_half_path_m"] / spots_rows["distance_m"]))
-    cap_m = d_amb / path_factor
+    caps_m = var["range_cap_m"].to_numpy(float)
+    cap_m = float(np.nanmin(caps_m))  # the widest lattice's: no variant passes it
     cap = cap_m / flood["range_at_accuracy_m"]
-    fits = _slopes(var, cap_m)
+    fits = _slopes(var)
     results = {
         "experiment": config.experiment.name, "kind": config.experiment.kind,
         "seed": config.experiment.seed,
@@ -152,18 +156,20 @@ def run(config: ExperimentConfig, ctx: RunContext) -> StudyOutput:
         "variants": var.to_dict(orient="list"),
         "summary": {"accuracy_threshold_m": a.accuracy_threshold_m, "accuracy_metric": column,
                     "unambiguous_range_m": d_amb, "range_cap_m": cap_m,
-                    "range_ratio_cap": cap, **fits},
+                    "range_ratio_cap": cap, "range_cap_m_max": float(np.nanmax(caps_m)),
+                    "range_ratio_cap_max": float(np.nanmax(caps_m)) / flood["range_at_accuracy_m"],
+                    **fits},
         "calibration": cal_info,
     }
-    figures = _figures(var, cap, flood)
-    report = _report(config, var, flood, fits, cap, cap_m, d_amb, column)
+    figures = _figures(var, flood)
+    report = _report(config, var, flood, fits, d_amb, column)
     return StudyOutput(results, {"variants": var, "sweep": df}, figures, report)
 
 
-def _slopes(var: pd.DataFrame, cap_m: float) -> dict[str, float]:
+def _slopes(var: pd.DataFrame) -> dict[str, float]:
     """Log-log slopes against G: power ratio (expect 1), range ratio where uncapped (1/2).
 
-    Uncapped: the range is measured (not censored) and below 90 % of the cap distance.
+    Uncapped: the range is measured (not censored) and below 90 % of the variant's cap distance.
     """
     g = var["concentration_gain"].to_numpy(float)
     out = {}
@@ -171,7 +177,8 @@ def _slopes(var: pd.DataFrame, cap_m: float) -> dict[str, float]:
         ("power_ratio", "power_ratio_slope", np.ones(len(var), bool)),
         ("range_ratio", "range_ratio_slope",
          (~var["range_censored"].to_numpy(bool))
-         & (var["range_at_accuracy_m"].to_numpy(float) < 0.9 * cap_m)),
+         & (var["range_at_accuracy_m"].to_numpy(float)
+            < 0.9 * var["range_cap_m"].to_numpy(float))),
     ):
         y = var[col].to_numpy(float)
         ok = mask & np.isfinite(y) & np.isfinite(g) & (y > 0) & (g > 0)
@@ -181,7 +188,7 @@ def _slopes(var: pd.DataFrame, cap_m: float) -> dict[str, float]:
     return out
 
 
-def _figures(var: pd.DataFrame, cap: float, flood: dict[str, Any]) -> dict[str, Any]:
+def _figures(var: pd.DataFrame, flood: dict[str, Any]) -> dict[str, Any]:
     from metrics.plots import xy_figure
 
     g = var["concentration_gain"].to_numpy(float)
@@ -190,7 +197,8 @@ def _figures(var: pd.DataFrame, cap: float, flood: dict[str, Any]) -> dict[str, 
         "power ratio = G (prediction)": g,
         "range ratio, measured": var["range_ratio"].to_numpy(float),
         "range ratio ~ sqrt(G) (prediction)": np.sqrt(g),
-        "range cap: unambiguous range / flood range": np.full(g.shape, cap),
+        "range cap: each lattice's alias distance / flood range": var["range_ratio_cap"]
+        .to_numpy(float),
     }, xlabel="concentration gain G (spots / flood, per unit t_int)", ylabel="ratio",
         logx=True, logy=True, title="range and power ratios against the concentration gain")}
     figs["resolution"] = xy_figure(g, {
@@ -201,8 +209,17 @@ def _figures(var: pd.DataFrame, cap: float, flood: dict[str, Any]) -> dict[str, 
     return figs
 
 
-def _report(config, var, flood, fits, cap, cap_m, d_amb, column) -> Report:
+def _span(x: np.ndarray) -> str:
+    """``lo-hi`` of the finite values (two decimals), or one number when they agree."""
+    lo, hi = float(np.nanmin(x)), float(np.nanmax(x))
+    return f"{lo:.2f}" if f"{lo:.2f}" == f"{hi:.2f}" else f"{lo:.2f}-{hi:.2f}"
+
+
+def _report(config, var, flood, fits, d_amb, column) -> Report:
     a = config.analysis
+    caps_m = var["range_cap_m"].to_numpy(float)
+    ratio_caps = var["range_ratio_cap"].to_numpy(float)
+
     txt = (
         f"Flood: range {flood['range_at_accuracy_m']:.2f} m at {a.accuracy_threshold_m * 100:g} "
         f"cm ({column}), t_int reaches its maximum at {flood['t_int_max_distance_m']:.2f} m, "
@@ -212,11 +229,13 @@ def _report(config, var, flood, fits, cap, cap_m, d_amb, column) -> Report:
         f"- range ratio against G: log-log slope {fits['range_ratio_slope']:.3f} over the "
         f"{fits['range_ratio_points']} variants whose range is below the cap (prediction 1/2, "
         "range ratio ~ sqrt(G))\n"
-        f"- where the spots stop winning: no range passes the wall distance {cap_m:.2f} m at "
-        f"which the farthest spots seen (the field's corners) reach the combined unambiguous range "
-        f"{d_amb:.2f} m of the two frequencies and alias by one whole range (range ratio at "
-        f"most {cap:.2f} here, whatever G); every gain in G is paid in points per frame (N "
-        "spots instead of the sensor's pixels); at G < 1 the spots lose on both counts.")
+        f"- where the spots stop winning: no lattice's range passes the wall distance at which "
+        f"its farthest spots seen reach the combined unambiguous range {d_amb:.2f} m of the two "
+        f"frequencies and alias by one whole range: {_span(caps_m)} m here, depending on "
+        f"how much of the field the lattice spans (range ratio at most "
+        f"{_span(ratio_caps)}, whatever G; column 'range cap'); every gain in G is paid "
+        "in points per frame (N spots instead of the sensor's pixels); at G < 1 the spots lose "
+        "on both counts.")
     cols = [Column("variant"), Column("spots", fmt="{:.0f}"),
             Column("doe_efficiency", "eta_doe", "{:.2f}"),
             Column("concentration_gain", "G", "{:.2f}"),
@@ -225,6 +244,7 @@ def _report(config, var, flood, fits, cap, cap_m, d_amb, column) -> Report:
             Column("range_censored", "at least"),
             Column("range_ratio", "range ratio", "{:.2f}"),
             Column("range_ratio_predicted", "sqrt(G)", "{:.2f}"),
+            Column("range_cap_m", "range cap (m)", "{:.2f}"),
             Column("t_int_max_distance_m", "t_int max at (m)", "{:.2f}"),
             Column("points_per_frame", "points/frame", "{:.0f}")]
     sw = config.sweep
