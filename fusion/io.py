@@ -16,6 +16,20 @@ from .merge import to_open3d
 __all__ = ["read_points", "write_ply"]
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it where the OS allows."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_ply(
     path: str | os.PathLike[str],
     points: ArrayLike,
@@ -28,7 +42,7 @@ def write_ply(
 
     The cloud is written to a temporary file in the destination directory and moved onto
     ``path`` with ``os.replace``, so a reader never sees a half-written file and an existing file
-    is only replaced by a complete one.
+    is only replaced by a complete one. The file gets the mode ``0o666 & ~umask``.
 
     Parameters
     ----------
@@ -61,6 +75,7 @@ def write_ply(
         if not ok:
             msg = f"Open3D could not write {tmp!r}"
             raise OSError(msg)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600: the mode of any new file
         os.replace(tmp, dest)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -18,6 +18,7 @@ The fits are pure; the benches (simulated or read from a set) feed them ``(Condi
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -31,6 +32,7 @@ from tofeval.device import Device
 from tofeval.errors import InputError
 from tofeval.pipeline.corrections import (
     Calibration,
+    GlobalWobbleTable,
     TemperatureModel,
     fit_global_wobble_table,
     fit_temperature,
@@ -104,16 +106,37 @@ class WobbleReport:
     peak_to_peak_after_m: tuple[float, ...]
     rms_before_m: tuple[float, ...]
     rms_after_m: tuple[float, ...]
-    thin_pixels: int  # pixels whose table misses nodes (no signal at some steps)
+    thin_pixels: int  # pixels whose table misses nodes (the sweep covers part of their period)
     empty_pixels: int  # pixels with no table at all
     per_pixel_rms_after_m: NDArray[np.float64]  # (n_freq, H, W)
+    #: per frequency: median over the lit pixels of the fraction of table nodes with data
+    coverage_fraction: tuple[float, ...] = ()
+    #: where the thin pixels are: ``[first, last]`` row and column (None if none), and their
+    #: count in each cell of a 3 x 3 split of the image (rows top to bottom)
+    thin_rows: tuple[int, int] | None = None
+    thin_cols: tuple[int, int] | None = None
+    thin_by_region: tuple[tuple[int, ...], ...] = ()
+    #: per frequency: RMS (m) of the corrected error on frames the table was NOT fitted on
+    #: (``held_out_split`` says which); None if not computed
+    held_out_rms_m: tuple[float, ...] | None = None
+    held_out_split: str | None = None
+    #: per frequency: single-frame phase noise (m) from repeated frames; None without repeats
+    noise_floor_m: tuple[float, ...] | None = None
 
     def as_dict(self) -> dict:
         d = {k: v for k, v in self.__dict__.items() if k != "per_pixel_rms_after_m"}
-        d["frequencies_hz"] = list(self.frequencies_hz)
-        for k in ("peak_to_peak_before_m", "peak_to_peak_after_m", "rms_before_m", "rms_after_m"):
-            d[k] = list(d[k])
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = [list(x) if isinstance(x, tuple) else x for x in v]
         return d
+
+    def where_thin(self) -> str:
+        """One phrase locating the thin pixels (rows, columns, counts per 3 x 3 region)."""
+        if not self.thin_pixels:
+            return "none"
+        regions = " / ".join(" ".join(f"{n}" for n in row) for row in self.thin_by_region)
+        return (f"rows {self.thin_rows[0]}-{self.thin_rows[1]}, cols {self.thin_cols[0]}-"
+                f"{self.thin_cols[1]}; per 3x3 region, top to bottom: {regions}")
 
 
 def _true_path_m(scene: Scene, device: Device) -> NDArray[np.float64]:
@@ -151,9 +174,15 @@ def sweep_phases(frames: Frames, device: Device, *, scene_for: Callable[[Conditi
 WOBBLE_MODELS = ("per_pixel", "global_offset")
 
 
+#: a sweep is refused when the median lit pixel has data at fewer than this fraction of its
+#: table's nodes (at any frequency): most of its period would be uncorrectable
+MIN_COVERAGE_FRACTION = 0.5
+
+
 def fit_wobble(frames: Frames, device: Device, *, scene_for: Callable[[Conditions], Scene],
                amplitude_threshold_dn: float, harmonics: int = 8, n_nodes: int = 96,
-               method: str = "fourier", steps: int | None = None, model: str = "per_pixel"):
+               method: str = "fourier", steps: int | None = None, model: str = "per_pixel",
+               source: str = "wobble sweep", held_out: bool = False):
     """Wobble tables from delay-sweep frames of a known plane (any order, any delays).
 
     Every frame contributes a node to every frequency's table; the frames of a paper-style sweep
@@ -162,24 +191,127 @@ def fit_wobble(frames: Frames, device: Device, *, scene_for: Callable[[Condition
     ``fit_wobble_table`` with ``method`` and ``harmonics``) or 'global_offset' (one table per
     frequency plus a phase offset per pixel, ``fit_global_wobble_table``; ``method`` and
     ``harmonics`` are not used). Returns ``(table, WobbleReport)``.
+
+    Coverage: a table node without sweep data near it is NaN (per_pixel; the pipeline makes such
+    points invalid). A sweep whose median lit pixel has data at fewer than
+    ``MIN_COVERAGE_FRACTION`` of its nodes at some frequency, or (global_offset, whose stored
+    table must be whole) one that leaves any node of the shared table without data, is refused
+    with an :class:`InputError` naming ``source`` and the field ``delay_ns``. ``held_out``: also
+    fit on part of the frames (the first of each set of repeats, else alternate delay steps) and
+    score the rest (``WobbleReport.held_out_rms_m``); repeats give the noise floor.
     """
     if model not in WOBBLE_MODELS:
         raise InputError("fit_wobble", "model", f"{model!r} is not {' | '.join(WOBBLE_MODELS)}")
     freqs = np.asarray(device.frequencies_hz, dtype=np.float64)
-    pm, pt = sweep_phases(frames, device, scene_for=scene_for,
+    conds: list[Conditions] = []
+
+    def _tap(it):
+        for cond, raw in it:
+            conds.append(cond)
+            yield cond, raw
+
+    pm, pt = sweep_phases(_tap(frames), device, scene_for=scene_for,
                           amplitude_threshold_dn=amplitude_threshold_dn)
-    if model == "global_offset":
-        table = fit_global_wobble_table(pm, pt, frequencies_hz=freqs, n_nodes=n_nodes)
-    else:
-        if pm.shape[1] < 2 * harmonics + 1:
-            raise InputError("wobble sweep", "frames",
-                             f"{pm.shape[1]} frames; a Fourier fit of order {harmonics} needs "
-                             f"{2 * harmonics + 1} or more")
-        table = fit_wobble_table(pm, pt, frequencies_hz=freqs, harmonics=harmonics,
-                                 n_nodes=n_nodes, method=method)
+    table = _fit_table(pm, pt, freqs, model=model, harmonics=harmonics, n_nodes=n_nodes,
+                       method=method, source=source)
+    _check_coverage(table, pm, freqs, model, source)
     n_steps = pm.shape[1] if steps is None else steps
     report = _wobble_report(table, pm, pt, freqs, n_steps)
+    extra = {}
+    if held_out:
+        extra = _held_out(pm, pt, freqs, conds, model=model, harmonics=harmonics,
+                          n_nodes=n_nodes, method=method)
+    if extra:
+        report = dataclasses.replace(report, **extra)
     return table, report
+
+
+def _fit_table(pm, pt, freqs, *, model, harmonics, n_nodes, method, source):
+    if model == "global_offset":
+        return fit_global_wobble_table(pm, pt, frequencies_hz=freqs, n_nodes=n_nodes)
+    if pm.shape[1] < 2 * harmonics + 1:
+        raise InputError(source, "frames",
+                         f"{pm.shape[1]} frames; a Fourier fit of order {harmonics} needs "
+                         f"{2 * harmonics + 1} or more")
+    return fit_wobble_table(pm, pt, frequencies_hz=freqs, harmonics=harmonics,
+                            n_nodes=n_nodes, method=method)
+
+
+def _node_counts(table) -> NDArray[np.int64]:
+    """Table nodes with data, per frequency and pixel ``(n_freq, H, W)``."""
+    if isinstance(table, GlobalWobbleTable):
+        return np.broadcast_to(table.coverage, (len(table.frequencies_hz), *table.shape))
+    return np.isfinite(table.error_rad).sum(axis=1)
+
+
+def _check_coverage(table, pm, freqs, model, source) -> None:
+    """Refuse a sweep that leaves most of the lit pixels' phase period without data."""
+    lit = np.isfinite(pm).any(axis=1).all(axis=0)  # (H, W)
+    if not lit.any():
+        raise InputError(source, "frames", "no pixel is above the amplitude threshold in any "
+                         "frame: no wobble table can be fitted")
+    frac = _node_counts(table)[:, lit] / table.n_nodes  # (n_freq, n_lit)
+    med = np.median(frac, axis=1)
+    per_f = ", ".join(f"{f / 1e6:.1f} MHz {m:.0%}" for f, m in zip(freqs, med, strict=True))
+    need = ("a wobble sweep needs internal delays spanning one full modulation period of each "
+            "frequency (0 .. 1/f in equal steps, 24 in the paper)")
+    if med.min() < MIN_COVERAGE_FRACTION:
+        raise InputError(source, "delay_ns", f"the delay sweep gives data at {per_f} of the "
+                         f"table's phase nodes (median lit pixel); {need}")
+    if model == "global_offset" and med.min() < 1.0:
+        raise InputError(source, "delay_ns", f"the delay sweep leaves part of the shared "
+                         f"global_offset table without data ({per_f} of its nodes); {need}, "
+                         "or use --model per_pixel (gaps become invalid points)")
+
+
+def _repeat_index(conds: list[Conditions]) -> NDArray[np.int64]:
+    """0 for the first frame of each distinct condition, 1 for its first repeat, ..."""
+    seen: dict = {}
+    out = []
+    for c in conds:
+        key = repr(c)
+        out.append(seen.get(key, 0))
+        seen[key] = out[-1] + 1
+    return np.asarray(out)
+
+
+def _held_out(pm, pt, freqs, conds, **fit) -> dict:
+    """Held-out RMS (fit on part of the frames, score the others) and the repeats' noise."""
+    rep_idx = _repeat_index(conds)
+    scale = SPEED_OF_LIGHT / (4 * np.pi * freqs)
+    out: dict = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        if (rep_idx > 0).any():
+            train = rep_idx == 0
+            out["held_out_split"] = "fit on the first capture of each delay, scored on repeats"
+            first = {repr(c): k for k, c in zip(range(len(conds)), conds, strict=True)
+                     if rep_idx[k] == 0}
+            pairs = [(first[repr(c)], k) for k, c in enumerate(conds) if rep_idx[k] == 1]
+            a, b = (np.array(x) for x in zip(*pairs, strict=True))
+            d = wrap_signed(pm[:, a].astype(np.float64) - pm[:, b])
+            out["noise_floor_m"] = tuple(
+                float(np.sqrt(np.nanmean(d[i] ** 2) / 2) * scale[i]) for i in range(len(freqs)))
+        else:
+            delays = np.array([c.delay_s for c in conds])
+            ranks = np.searchsorted(np.unique(delays), delays)
+            train = ranks % 2 == 0
+            out["held_out_split"] = "fit on alternate delay steps, scored on the others"
+        test = ~train
+        if not train.any() or not test.any():
+            return {}
+        try:
+            table = _fit_table(pm[:, train], pt[:, train], freqs, source="held-out fit", **fit)
+        except InputError:
+            return {"held_out_split": out["held_out_split"] + ": too few frames to fit"}
+        rms = []
+        for i in range(len(freqs)):
+            corr = np.stack([table.correct(pm[i, k].astype(np.float64), i)
+                             for k in np.flatnonzero(test)])
+            err = wrap_signed(corr - pt[i, test])
+            rms.append(float(np.sqrt(np.nanmean(err**2)) * scale[i]))
+        out["held_out_rms_m"] = tuple(rms)
+    return out
 
 
 def _wobble_report(table, pm, pt, freqs, n_steps) -> WobbleReport:
@@ -204,10 +336,24 @@ def _wobble_report_body(table, pm, pt, freqs, n_steps) -> WobbleReport:
         rms_b.append(float(np.sqrt(np.nanmean(eb**2)) * scale[i]))
         rms_a.append(float(np.sqrt(np.nanmean(err_a**2)) * scale[i]))
         per_pix.append(np.sqrt(np.nanmean(err_a**2, axis=0)) * scale[i])
-    finite = np.isfinite(pm).sum(axis=1).min(axis=0)
+    counts = _node_counts(table)  # (n_freq, H, W) table nodes with data
+    lit = np.isfinite(pm).any(axis=1).all(axis=0)
+    frac = tuple(float(np.median(counts[i][lit]) / table.n_nodes) if lit.any() else 0.0
+                 for i in range(len(freqs)))
+    least = counts.min(axis=0)
+    thin = (least > 0) & (least < table.n_nodes)
+    h, w = thin.shape
+    rows, cols = np.nonzero(thin)
+    edges_r = np.linspace(0, h, 4).astype(int)
+    edges_c = np.linspace(0, w, 4).astype(int)
+    regions = tuple(tuple(int(thin[edges_r[a]:edges_r[a + 1], edges_c[b]:edges_c[b + 1]].sum())
+                          for b in range(3)) for a in range(3))
     return WobbleReport(pm.shape[1], tuple(map(float, freqs)), tuple(pp_b), tuple(pp_a),
-                        tuple(rms_b), tuple(rms_a), int(((finite > 0) & (finite < n_steps)).sum()),
-                        int((finite == 0).sum()), np.stack(per_pix))
+                        tuple(rms_b), tuple(rms_a), int(thin.sum()), int((least == 0).sum()),
+                        np.stack(per_pix), coverage_fraction=frac,
+                        thin_rows=(int(rows.min()), int(rows.max())) if thin.any() else None,
+                        thin_cols=(int(cols.min()), int(cols.max())) if thin.any() else None,
+                        thin_by_region=regions)
 
 
 # ---- temperature -----------------------------------------------------------------------------
@@ -222,6 +368,16 @@ class TemperatureReport:
     mean_error_before_m: list[float]  # per capture, wobble-corrected, before temperature correction
     mean_error_after_m: list[float]
     residual_rms_m: float
+    #: RMS over the sweep of the mean error about its mean, before the temperature correction:
+    #: the drift that k_T removes (``residual_rms_m`` is what is left of it)
+    drift_rms_before_m: float = float("nan")
+    #: the fitted line's error at ``t_ref_c`` (m): an offset the temperature model leaves alone
+    #: unless ``t_ref_c`` was moved to absorb it (``offset_absorbed``)
+    offset_at_t_ref_m: float = float("nan")
+    offset_absorbed: bool = False
+    #: the fitted line's error at the sweep's mean temperature (m)
+    offset_at_mean_m: float = float("nan")
+    mean_temperature_c: float = float("nan")
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -230,13 +386,17 @@ class TemperatureReport:
 def fit_temperature_from_frames(frames: Frames, device: Device, *,
                                 scene_for: Callable[[Conditions], Scene],
                                 calibration: Calibration | None, pipeline_config,
-                                t_ref_c: float | None = None):
+                                t_ref_c: float | None = None, absorb_offset: bool = False):
     """Global temperature coefficient from incubator frames of a known target.
 
     The distance error of each frame (mean over its valid points of measured minus true radial,
     after the wobble correction already in ``calibration``) is fitted by a line in temperature.
     ``t_ref_c``: the temperature where the correction is zero; default the wobble calibration's
     temperature (its tables absorb the offset there), else the sweep's mean temperature.
+    ``absorb_offset`` (without a wobble table and ``t_ref_c``): put ``t_ref_c`` where the fitted
+    line crosses zero, ``T_mean - intercept / k_T``, so that the model also removes the sweep's
+    constant offset (``k_T (T - T_ref)`` IS the fitted line); kept at the mean if ``k_T`` is too
+    small for that (the reference would leave -100..200 degC), ``offset_absorbed`` says which.
     """
     base = calibration or Calibration()
     no_temp = Calibration(temperature=None, wobble=base.wobble, meta=base.meta)
@@ -252,14 +412,27 @@ def fit_temperature_from_frames(frames: Frames, device: Device, *,
     if np.isfinite(errs_a).sum() < 3 or np.ptp(temps_a[np.isfinite(errs_a)]) <= 0:
         raise InputError("temperature sweep", "temperature_c",
                          "needs valid points at three or more distinct temperatures")
+    ok = np.isfinite(errs_a)
+    t_mean = float(np.mean(temps_a[ok]))
+    absorbed = False
     if t_ref_c is None:
         t_ref_c = float(base.meta.get("wobble_temperature_c", np.mean(temps_a)))
+        if absorb_offset and base.wobble is None:
+            at_mean = fit_temperature(temps_a, errs_a, t_ref_c=t_mean)
+            k, c0 = float(at_mean.k_t_m_per_c), float(at_mean.intercept_m)
+            crossing = t_mean - c0 / k if k != 0 else np.inf
+            absorbed = bool(-100.0 <= crossing <= 200.0)
+            t_ref_c = float(crossing) if absorbed else t_mean
     fit = fit_temperature(temps_a, errs_a, t_ref_c=t_ref_c)
     model = TemperatureModel(float(fit.k_t_m_per_c), t_ref_c)
     after = errs_a - model.drift_m(0.0) - float(fit.k_t_m_per_c) * temps_a
+    drift_before = float(np.sqrt(np.mean((errs_a[ok] - errs_a[ok].mean()) ** 2)))
+    offset_mean = float(fit.intercept_m) + float(fit.k_t_m_per_c) * (t_mean - t_ref_c)
     report = TemperatureReport(float(fit.k_t_m_per_c), float(fit.k_stderr), t_ref_c,
                                temps_a.tolist(), errs_a.tolist(), after.tolist(),
-                               float(fit.residual_rms_m))
+                               float(fit.residual_rms_m), drift_rms_before_m=drift_before,
+                               offset_at_t_ref_m=float(fit.intercept_m), offset_absorbed=absorbed,
+                               offset_at_mean_m=offset_mean, mean_temperature_c=t_mean)
     return model, report
 
 
@@ -274,7 +447,7 @@ def _diffused(config):
 def calibrate_wobble_simulated(config, *, steps: int = 24, distance_m: float = 1.0,
                                temperature_c: float | None = None, seed: int = 0,
                                harmonics: int = 8, n_nodes: int = 96, method: str = "fourier",
-                               model: str = "per_pixel"):
+                               model: str = "per_pixel", held_out: bool = False):
     """Paper 3.2 step 2 on the simulated bench: returns ``(Calibration, WobbleReport)``.
 
     ``model``: 'per_pixel' (the paper's per-pixel tables) or 'global_offset' (one table per
@@ -291,7 +464,8 @@ def calibrate_wobble_simulated(config, *, steps: int = 24, distance_m: float = 1
         simulate_bench(cfg, conds, seed=seed), device,
         scene_for=lambda c: Plane(c.distance_m, c.tilt_x_deg, c.tilt_y_deg),
         amplitude_threshold_dn=config.pipeline.amplitude_threshold_dn, harmonics=harmonics,
-        n_nodes=n_nodes, method=method, steps=len(conds), model=model)
+        n_nodes=n_nodes, method=method, steps=len(conds), model=model,
+        source="simulated wobble bench", held_out=held_out)
     meta = {"wobble_temperature_c": t_ref, "wobble_distance_m": distance_m,
             "wobble_steps": steps, "wobble_method": method, "wobble_model": model,
             "source": "simulated bench"}
@@ -300,7 +474,7 @@ def calibrate_wobble_simulated(config, *, steps: int = 24, distance_m: float = 1
 
 def calibrate_temperature_simulated(config, *, calibration: Calibration | None = None,
                                     temperatures_c=tuple(range(10, 71, 5)), distance_m: float = 1.0,
-                                    frames: int = 1, seed: int = 1):
+                                    frames: int = 1, seed: int = 1, absorb_offset: bool = False):
     """Paper 3.2 step 1 on the simulated incubator (module's own light, wobble-corrected).
 
     Returns ``(Calibration with both corrections, TemperatureReport)``.
@@ -313,7 +487,7 @@ def calibrate_temperature_simulated(config, *, calibration: Calibration | None =
     model, report = fit_temperature_from_frames(
         simulate_bench(config, conds, seed=seed), device,
         scene_for=lambda c: Plane(c.distance_m, c.tilt_x_deg, c.tilt_y_deg),
-        calibration=calibration, pipeline_config=config.pipeline)
+        calibration=calibration, pipeline_config=config.pipeline, absorb_offset=absorb_offset)
     base = calibration or Calibration()
     meta = {**base.meta, "temperature_t_ref_c": model.t_ref_c,
             "temperature_k_stderr_m_per_c": report.k_stderr_m_per_c}

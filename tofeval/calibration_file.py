@@ -29,7 +29,9 @@ Keys
     offsets where a pixel has no calibration. Files without ``kind`` (written before it existed)
     are per_pixel.
 ``wobble_coverage`` (optional, with the wobble)
-    int32, shape ``(H, W)``: finite calibration nodes per pixel (least over frequencies).
+    int32, shape ``(H, W)``: table nodes per pixel that the calibration sweep supports (least
+    over frequencies); ``meta.wobble.n_steps`` is the count of a fully covered pixel (the node
+    count; files written before 2026-12-24 counted the sweep's steps).
 ``temperature_k_t_m_per_c`` (present iff ``meta.temperature.per_pixel``)
     float64, shape ``(H, W)``: per-pixel temperature coefficient (m/degC).
 
@@ -58,6 +60,7 @@ from typing import Any
 import numpy as np
 
 from tofeval.errors import UNREADABLE_ARCHIVE_ERRORS, InputError
+from tofeval.io import archive_error_text, file_mode, not_an_npz
 from tofeval.pipeline.corrections import (
     Calibration,
     GlobalWobbleTable,
@@ -66,6 +69,9 @@ from tofeval.pipeline.corrections import (
 )
 
 FORMAT = "tofeval.calibration/1"
+
+#: refusal to replace a file, right for the library and for the command line
+_EXISTS = "already exists; pass overwrite=True (--overwrite on the command line) to replace it"
 
 CONVENTIONS = {
     "distance": "half the light path in m (radial distance for a co-located emitter)",
@@ -154,7 +160,7 @@ def save_calibration(
     if not path.parent.is_dir():
         raise InputError(path, None, "the directory does not exist")
     if path.exists() and not overwrite:
-        raise InputError(path, None, "exists; pass overwrite=True to replace it")
+        raise InputError(path, None, _EXISTS)
     meta, arrays = _meta_and_arrays(cal, path)
     try:
         meta_json = json.dumps(meta, allow_nan=True)
@@ -166,18 +172,17 @@ def save_calibration(
             np.savez(fh, format=np.array(FORMAT), meta=np.array(meta_json), **arrays)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, file_mode())  # mkstemp makes 0600: give the umask's ordinary mode
         if overwrite:
             os.replace(tmp, path)
         else:
             try:
                 os.link(tmp, path)  # atomic and refuses an existing target
             except FileExistsError:
-                raise InputError(path, None, "exists; pass overwrite=True to replace it") from None
+                raise InputError(path, None, _EXISTS) from None
             except OSError:  # file system without hard links
                 if path.exists():
-                    raise InputError(
-                        path, None, "exists; pass overwrite=True to replace it"
-                    ) from None
+                    raise InputError(path, None, _EXISTS) from None
                 os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
@@ -193,15 +198,22 @@ def _require(cond: bool, path: Path, key: str, message: str) -> None:
 def _read_all(path: Path) -> dict[str, np.ndarray]:
     try:  # our own handle: np.load(path) leaks its file when the archive is corrupt
         with open(path, "rb") as fh:
+            not_npz = not_an_npz(fh)
+            if not_npz is not None:
+                raise InputError(path, None, f"not a calibration file: {not_npz}")
             z = np.load(fh, allow_pickle=False)
             if not isinstance(z, np.lib.npyio.NpzFile):
                 raise ValueError("a single .npy array, not an .npz archive")
             with z:
                 return {k: z[k] for k in z.files}
+    except InputError:
+        raise
     except FileNotFoundError:
         raise InputError(path, None, "no such file") from None
+    except IsADirectoryError:
+        raise InputError(path, None, "is a folder, not a calibration file") from None
     except UNREADABLE_ARCHIVE_ERRORS as e:  # a corrupt archive
-        msg = " ".join(str(e).split())[:200]
+        msg = archive_error_text(e)
         raise InputError(path, None, f"not a readable .npz calibration file ({msg})") from None
 
 

@@ -157,18 +157,30 @@ def process(
 
     from tofeval.calibration_file import load_calibration
     from tofeval.io import intrinsics_json, write_depth_png, write_json, write_point_cloud
-    from tofeval.processing import process_frame
+    from tofeval.processing import process_frame, table_gap_points
 
     cfg = _load(config)
     raw, meta, dev = _load_frame(frame, cfg)
     for p in (out, depth_png, summary):
         if p is not None and p.exists() and not overwrite:
             raise InputError(p, None, "exists already (pass --overwrite to replace it)")
+    if temperature_c is not None and not math.isfinite(temperature_c):
+        raise InputError("--temperature", None, f"{temperature_c!r} is not a finite number")
     cal = None if calibration is None else load_calibration(calibration)
     if temperature_c is None:
         temperature_c = meta.get("conditions", {}).get("temperature_c")
+        if temperature_c is not None and not (
+            isinstance(temperature_c, int | float) and math.isfinite(temperature_c)
+        ):
+            raise InputError(frame, "conditions.temperature_c",
+                             f"{temperature_c!r} is not a finite number (give --temperature)")
+    if cal is not None and cal.temperature is not None and temperature_c is None:
+        raise InputError(calibration, "--temperature",
+                         f"has a temperature model, and {frame} records no module temperature: "
+                         "give it with --temperature DEGC")
     res = process_frame(raw, dev, calibration=cal, temperature_c=temperature_c,
                         config=cfg.pipeline)
+    n_gap = table_gap_points(raw, dev, res, cal, cfg.pipeline)
     xyz = res.xyz[res.valid]
     write_point_cloud(out, xyz, overwrite=overwrite)
     if depth_png is not None:
@@ -181,11 +193,17 @@ def process(
             "n_points": int(np.size(res.valid)), "n_valid": int(np.count_nonzero(res.valid)),
             "median_radial_m": float(np.nanmedian(np.where(res.valid, res.radial_m, np.nan)))
             if np.any(res.valid) else None,
+            "n_invalid_no_wobble_data": n_gap,
             "calibration": None if calibration is None else str(calibration),
             "temperature_c": temperature_c}
     if summary is not None:
         write_json(summary, info, overwrite=overwrite)
-    _err(f"wrote {out}: {info['n_valid']} valid points ({dev.illumination})")
+    line = f"wrote {out}: {info['n_valid']} valid points of {info['n_points']} ({dev.illumination})"
+    if cal is not None and cal.wobble is not None:
+        line += (f"; {n_gap} dropped where the wobble table has no data (thin or empty: "
+                 "recalibrate with a sweep covering the period)" if n_gap else
+                 "; none dropped for missing wobble data")
+    _err(line)
 
 
 def _set_frames(ms):
@@ -241,7 +259,7 @@ def calibrate_wobble(
     cfg = _load(config)
     if set_path is None:
         cal, rep = calibrate_wobble_simulated(cfg, harmonics=harmonics, method=method,
-                                              model=model)
+                                              model=model, held_out=True)
     else:
         from tofeval.measurements import read_set
 
@@ -250,14 +268,28 @@ def calibrate_wobble(
         temps = sorted(set(ms.captures["temperature_c"]))
         table, rep = fit_wobble(_set_frames(ms), dev, scene_for=_set_scene_for(ms),
                                 amplitude_threshold_dn=cfg.pipeline.amplitude_threshold_dn,
-                                harmonics=harmonics, method=method, model=model)
+                                harmonics=harmonics, method=method, model=model,
+                                source=str(set_path), held_out=True)
         cal = Calibration(wobble=table, meta={"source": str(set_path), "wobble_method": method,
                                               "wobble_model": model,
                                               "wobble_temperature_c": float(temps[0])})
     save_calibration(out, cal, overwrite=overwrite)
-    for f, b, a in zip(rep.frequencies_hz, rep.peak_to_peak_before_m, rep.peak_to_peak_after_m,
-                       strict=True):
-        _err(f"{f / 1e6:.1f} MHz: wobble peak-to-peak {b * 1e3:.2f} mm -> {a * 1e3:.2f} mm")
+    held = rep.held_out_rms_m or (None,) * len(rep.frequencies_hz)
+    noise = rep.noise_floor_m or (None,) * len(rep.frequencies_hz)
+    for f, b, a, cov, ho, nf in zip(rep.frequencies_hz, rep.peak_to_peak_before_m,
+                                    rep.peak_to_peak_after_m, rep.coverage_fraction, held, noise,
+                                    strict=True):
+        line = (f"{f / 1e6:.1f} MHz: wobble peak-to-peak {b * 1e3:.2f} mm -> {a * 1e3:.2f} mm "
+                f"(in-sample); held-out rms ")
+        line += "n/a" if ho is None else f"{ho * 1e3:.2f} mm"
+        line += "; noise floor " + ("n/a (no repeats)" if nf is None else f"{nf * 1e3:.2f} mm")
+        _err(line + f"; phase period covered {cov:.0%} (median pixel)")
+    if rep.held_out_split:
+        _err(f"held-out: {rep.held_out_split} (compare models by it, not by the in-sample "
+             "peak-to-peak)")
+    if rep.thin_pixels:
+        _err(f"thin tables: {rep.thin_pixels} pixels (part of the period without data: those "
+             f"phases give invalid points), at {rep.where_thin()}")
     _err(f"thin tables: {rep.thin_pixels} pixels, empty: {rep.empty_pixels}; wrote {out}")
 
 
@@ -285,7 +317,7 @@ def calibrate_temperature(
     cfg = _load(config)
     base = None if calibration is None else load_calibration(calibration)
     if set_path is None:
-        cal, rep = calibrate_temperature_simulated(cfg, calibration=base)
+        cal, rep = calibrate_temperature_simulated(cfg, calibration=base, absorb_offset=True)
     else:
         from tofeval.measurements import read_set
 
@@ -293,13 +325,24 @@ def calibrate_temperature(
         dev = Device.from_camera_info(ms.camera)
         model, rep = fit_temperature_from_frames(_set_frames(ms), dev,
                                                  scene_for=_set_scene_for(ms), calibration=base,
-                                                 pipeline_config=cfg.pipeline)
+                                                 pipeline_config=cfg.pipeline, absorb_offset=True)
         b = base or Calibration()
         cal = Calibration(temperature=model, wobble=b.wobble,
                           meta={**b.meta, "temperature_source": str(set_path)})
     save_calibration(out, cal, overwrite=overwrite)
     _err(f"k_T = {rep.k_t_m_per_c * 1e3:.4f} +- {rep.k_stderr_m_per_c * 1e3:.4f} mm/degC "
-         f"(T_ref {rep.t_ref_c:.1f} degC), residual {rep.residual_rms_m * 1e3:.3f} mm; wrote {out}")
+         f"(T_ref {rep.t_ref_c:.1f} degC); drift over the sweep: rms "
+         f"{rep.drift_rms_before_m * 1e3:.3f} mm before, residual {rep.residual_rms_m * 1e3:.3f} "
+         f"mm after; wrote {out}")
+    if cal.wobble is None and rep.offset_absorbed:
+        _err(f"warning: no wobble table (--calibration): T_ref is where the fitted error is zero, "
+             f"so {out} removes the drift and the sweep's constant offset "
+             f"({rep.offset_at_mean_m * 1e3:+.2f} mm at {rep.mean_temperature_c:.1f} degC, "
+             f"measured at the sweep's distance) but not the wobble (periodic in distance)")
+    elif cal.wobble is None:
+        _err(f"warning: no wobble table (--calibration): {out} corrects the drift "
+             f"k_T (T - T_ref) only, not the sweep's offset of "
+             f"{rep.offset_at_t_ref_m * 1e3:+.2f} mm at T_ref nor the wobble")
 
 
 @app.command()

@@ -26,7 +26,7 @@ EffectsOpt = Annotated[str, typer.Option(
     "--effects", "-e", help="the model's effects, comma separated: catalog names or "
     "package.module:Class")]
 ModelOpt = Annotated[Path | None, typer.Option(
-    "--model", "-m", help="model TOML: [effects] enabled/params, [pipeline] options")]
+    "--model", "-m", help="model TOML: \\[effects] enabled/params, \\[pipeline] options")]
 JsonOpt = Annotated[Path | None, typer.Option(
     "--json", help="write the results as JSON")]
 ReportOpt = Annotated[Path | None, typer.Option(
@@ -69,6 +69,34 @@ def _model(effects: str, model: Path | None):
     return names, params, pipeline
 
 
+_REPORT_SUFFIXES = (".html", ".htm", ".md", ".markdown")
+
+
+def _check_outputs(json_out: Path | None, report: Path | None, overwrite: bool) -> None:
+    """Refuse bad output paths before any fit: an existing file without --overwrite, a wrong
+    report suffix, a parent that is not a folder."""
+    from tofeval.io import check_output
+
+    if report is not None and report.suffix.lower() not in _REPORT_SUFFIXES:
+        raise InputError("--report", str(report), "must end in .html or .md")
+    for path in (json_out, report):
+        if path is not None:
+            check_output(path, overwrite=overwrite)
+    if json_out is not None and report is not None and json_out.resolve() == report.resolve():
+        raise InputError("--json", str(json_out), "is the --report file too")
+
+
+def _report_parts(report: Path | None, parts, overwrite: bool):
+    """``parts`` (report, tables, figures) after checking the PNGs a .md report writes beside
+    it, so that nothing is written when one of them exists already."""
+    from tofeval.io import check_output
+
+    if report is not None and report.suffix.lower() in (".md", ".markdown"):
+        for name in parts[2]:
+            check_output(report.parent / f"{report.stem}_{name}.png", overwrite=overwrite)
+    return parts
+
+
 def _write_json(path: Path | None, data, overwrite: bool) -> None:
     if path is None:
         return
@@ -100,14 +128,11 @@ def register(app: typer.Typer) -> None:
 
         from tofeval.compare import compare, noise_floor, points_table, resolve_effects, screen
 
+        _check_outputs(json_out, report, overwrite)  # before any fit
         _importable_cwd()
         names, params, pipeline = _model(effects, model)
         eff = resolve_effects(names, params)  # refuse unknown effects before reading frames
-        points = points_table(set_path, pipeline=pipeline,
-                              max_points_per_frame=max_points or None)
-        points, noise = screen(points, noise_floor(points))
-        after = compare(set_path, effects=eff, points=points, noise=noise)
-        prev = None
+        prev_eff = None
         if before is not None:
             bpath = Path(before)
             if bpath.suffix.lower() == ".json" or bpath.is_file():
@@ -118,8 +143,14 @@ def register(app: typer.Typer) -> None:
                         from None
             else:
                 prev_names = _split(before)
-            prev = compare(set_path, effects=resolve_effects(prev_names, params, source="--before"),
-                           points=points, noise=noise)
+            prev_eff = resolve_effects(prev_names, params, source="--before")
+        points = points_table(set_path, pipeline=pipeline,
+                              max_points_per_frame=max_points or None)
+        points, noise = screen(points, noise_floor(points))
+        after = compare(set_path, effects=eff, points=points, noise=noise)
+        prev = None
+        if prev_eff is not None:
+            prev = compare(set_path, effects=prev_eff, points=points, noise=noise)
         if noise.source != "repeats":
             typer.echo(f"note: {noise.note}", err=True)
         for label, c in ([("before", prev)] if prev is not None else []) + [("model", after)]:
@@ -127,11 +158,14 @@ def register(app: typer.Typer) -> None:
                        f"{c.residual_rms_m * 1e3:.3f} mm, noise floor {c.noise_floor_m * 1e3:.3f} "
                        f"mm, chi2/dof {c.chi2_per_dof:.4f}, failing bins "
                        f"{int(c.bins['failing'].sum())}")
-        _write_json(json_out, after.to_json(), overwrite)
+        parts = None
         if report is not None:
             from tofeval.compare_report import compare_report, write_report
 
-            write_report(report, *compare_report(after, before=prev), overwrite=overwrite)
+            parts = _report_parts(report, compare_report(after, before=prev), overwrite)
+        _write_json(json_out, after.to_json(), overwrite)
+        if parts is not None:
+            write_report(report, *parts, overwrite=overwrite)
             typer.echo(f"wrote {report}", err=True)
 
     @app.command("diagnose")
@@ -153,6 +187,7 @@ def register(app: typer.Typer) -> None:
         unexplained."""
         from tofeval.diagnose import diagnose
 
+        _check_outputs(json_out, report, overwrite)  # before any fit
         _importable_cwd()
         names, params, pipeline = _model(effects, model)
         d = diagnose(set_path, effects=names, candidates=_split(candidates), params=params,
@@ -164,23 +199,30 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"  {c.effect:24s} explained {c.explained_fraction:7.3f}  delta BIC "
                        f"{c.delta_bic:12.1f}  p {c.p_value:.3g}"
                        f"{'' if c.identifiable else '  (not identifiable in this set)'}")
-        _write_json(json_out, d.to_json(), overwrite)
+        parts = None
         if report is not None:
             from tofeval.compare_report import diagnosis_report, write_report
 
-            write_report(report, *diagnosis_report(d), overwrite=overwrite)
+            parts = _report_parts(report, diagnosis_report(d), overwrite)
+        _write_json(json_out, d.to_json(), overwrite)
+        if parts is not None:
+            write_report(report, *parts, overwrite=overwrite)
             typer.echo(f"wrote {report}", err=True)
 
     @app.command("simulate-set")
     def simulate_set_cmd(
-        config: Annotated[Path, typer.Argument(help="simulate-set TOML: [model] (a camera "
-                                               "model) and [design] (the captures)")],
+        config: Annotated[Path, typer.Argument(help="simulate-set TOML: \\[model] (a camera "
+                                               "model) and \\[design] (the captures)")],
         out: Annotated[Path, typer.Option("--out", "-o", help="the set folder to write")],
         overwrite: OverwriteOpt = False,
     ) -> None:
         """Write a measurement set from a camera model and a capture plan, with any effects on."""
+        from tofeval.io import check_parent
         from tofeval.simulate_set import load_set_config, simulate_set
 
+        if (out.exists() or out.is_symlink()) and not overwrite:  # before any simulation
+            raise InputError(out, None, "exists already (pass --overwrite to replace it)")
+        check_parent(out)
         _importable_cwd()
         here = str(config.resolve().parent)  # a user's effect package beside the config
         if here not in sys.path:

@@ -205,7 +205,7 @@ def fuse_command(
     from fusion.registration import FusionWarning
     from fusion.stage import RotationStage
     from metrics.cloud import nearest_neighbour_spacing
-    from tofeval.io import write_json, write_point_cloud
+    from tofeval.io import check_output, write_json, write_point_cloud
     from tofeval.studies.fusion_rotation import RegistrationConfig, make_backend
 
     if backend not in BACKENDS:
@@ -213,9 +213,9 @@ def fuse_command(
     if out.suffix.lower() != ".ply":
         raise InputError("--out", None, f"{str(out)!r} must end in .ply")
     report = report or out.with_suffix(".json")
-    for p in (out, report, picture):
-        if p is not None and p.exists() and not overwrite:
-            raise InputError(p, None, "exists already (pass --overwrite to replace it)")
+    for p in (out, report, picture):  # existing, a folder, a parent that is a file: refused now
+        if p is not None:
+            check_output(p, overwrite=overwrite)
     if not (np.isfinite(voxel_mm) and voxel_mm >= 0):
         raise InputError("--voxel-mm", None, f"must be >= 0 (got {voxel_mm})")
     if outlier_nb < 0:

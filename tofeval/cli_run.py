@@ -49,7 +49,7 @@ def run_command(
         "--resume", help="finish the newest interrupted run of this config (same seed and "
         "library versions) in OUT, reusing its finished tasks; none: start a new run")] = False,
     seed: Annotated[int | None, typer.Option(
-        help="override [experiment] seed (recorded in the resolved config)")] = None,
+        help="override \\[experiment] seed (recorded in the resolved config)")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress bar")] = False,
 ) -> None:
     """Run an experiment sweep; results never overwrite an earlier run (new timestamp).
@@ -62,17 +62,20 @@ def run_command(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from tofeval import runner
+    from tofeval.errors import InputError
     from tofeval.executors import executor_from_spec
     from tofeval.experiment import load_experiment
+    from tofeval.io import check_parent
 
     exp = load_experiment(config)
     if seed is not None:
         if seed < 0:
-            from tofeval.errors import InputError
-
             raise InputError("--seed", None, f"must be >= 0 (got {seed})")
         exp = exp.model_copy(update={"experiment": exp.experiment.model_copy(
             update={"seed": seed})})
+    if out.exists() and not out.is_dir():  # refused before any task runs
+        raise InputError(out, None, "exists and is not a folder (--out is the results root)")
+    check_parent(out)
     spec = executor_spec.strip()
     if workers is None and spec in ("local", "dask-local"):
         import os

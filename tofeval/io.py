@@ -22,9 +22,59 @@ from tofeval.errors import UNREADABLE_ARCHIVE_ERRORS, InputError
 RAW_FORMAT = "tofeval.raw/1"
 
 
+def current_umask() -> int:
+    """The process's umask (read without changing it where the OS allows, else set and reset)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def file_mode() -> int:
+    """Mode of a newly created file, as ``open()`` gives it: ``0o666 & ~umask``.
+
+    ``tempfile.mkstemp`` creates 0600 (and ``mkdtemp`` 0700) whatever the umask; the atomic
+    writers give their results the ordinary mode before moving them into place."""
+    return 0o666 & ~current_umask()
+
+
+def dir_mode() -> int:
+    """Mode of a newly created folder, as ``mkdir`` gives it: ``0o777 & ~umask``."""
+    return 0o777 & ~current_umask()
+
+
+def check_output(path: str | Path, *, overwrite: bool) -> Path:
+    """Refuse an output file before any work is done: an existing file without ``overwrite``,
+    a folder, or a parent that is not a folder. A missing parent is fine (the writers create
+    it)."""
+    p = Path(path)
+    if p.is_dir():
+        raise InputError(p, None, "is a folder, not a file")
+    if (p.exists() or p.is_symlink()) and not overwrite:
+        raise InputError(p, None, "exists already (pass --overwrite to replace it)")
+    check_parent(p)
+    return p
+
+
+def check_parent(path: str | Path) -> None:
+    """InputError unless the nearest existing ancestor of ``path`` is a folder."""
+    parent = Path(path).absolute().parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(path, None, f"cannot be written: {str(parent)!r} is not a folder")
+
+
 def atomic_write(path: str | Path, write: Callable[[Path], None], *,
                  overwrite: bool = False) -> Path:
-    """Call ``write(tmp_path)`` then move the result onto ``path`` in one step."""
+    """Call ``write(tmp_path)`` then move the result onto ``path`` in one step (mode
+    ``0o666 & ~umask``, like any new file)."""
     p = Path(path)
     if p.exists() and not overwrite:
         raise InputError(p, None, "exists already (pass --overwrite to replace it)")
@@ -34,6 +84,7 @@ def atomic_write(path: str | Path, write: Callable[[Path], None], *,
     tmp_path = Path(tmp)
     try:
         write(tmp_path)
+        os.chmod(tmp_path, file_mode())
         os.replace(tmp_path, p)
     finally:
         if tmp_path.exists():
@@ -67,6 +118,34 @@ def save_raw(path: str | Path, raw: np.ndarray, *, frequencies_hz, meta: dict | 
     return atomic_write(path, write, overwrite=overwrite)
 
 
+_ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")  # a zip member, an empty zip
+
+
+def not_an_npz(fh) -> str | None:
+    """Why the binary file ``fh`` (at its start; left there) is not an ``.npz`` archive, judged
+    by its first bytes, or None if it starts like one (a zip file)."""
+    head = fh.read(6)
+    fh.seek(0)
+    if head.startswith(_ZIP_MAGICS):
+        return None
+    if not head:
+        return "it is empty, not an .npz archive"
+    if head.startswith(b"\x93NUMPY"):
+        return "it is a single .npy array, not an .npz archive"
+    return "it is not an .npz archive (no zip header)"
+
+
+def archive_error_text(exc: BaseException, *, with_type: bool = False) -> str:
+    """A short one-line reason for an error of ``numpy.load`` on an archive: numpy's advice to
+    load pickles "unsafely" is replaced by the plain fact."""
+    text = str(exc)
+    if "allow_pickle" in text or "pickled" in text:
+        return "it holds a pickled (object) array, which is refused"
+    if with_type:
+        text = f"{type(exc).__name__}: {text}"
+    return " ".join(text.split())[:200]
+
+
 def load_raw(path: str | Path) -> tuple[np.ndarray, dict]:
     """Read a raw frame written by ``save_raw`` (or any .npz with ``raw`` and ``frequencies_hz``
     in its meta); returns ``(raw float64, meta)``."""
@@ -75,6 +154,9 @@ def load_raw(path: str | Path) -> tuple[np.ndarray, dict]:
         raise InputError(p, None, "file not found")
     try:  # our own handle: np.load(path) leaks its file when the archive is corrupt
         with p.open("rb") as fh:
+            not_npz = not_an_npz(fh)
+            if not_npz is not None:
+                raise InputError(p, None, f"not a raw frame: {not_npz}")
             z = np.load(fh, allow_pickle=False)
             if not isinstance(z, np.lib.npyio.NpzFile):
                 raise ValueError("a single .npy array, not an .npz archive")
@@ -86,7 +168,7 @@ def load_raw(path: str | Path) -> tuple[np.ndarray, dict]:
     except InputError:
         raise
     except UNREADABLE_ARCHIVE_ERRORS as e:  # a corrupt archive
-        msg = " ".join(f"{type(e).__name__}: {e}".split())[:200]
+        msg = archive_error_text(e, with_type=True)
         raise InputError(p, None, f"not a readable .npz frame ({msg})") from None
     if not isinstance(meta, dict):
         raise InputError(p, "meta", "must be a JSON object")

@@ -55,6 +55,7 @@ from numpy.typing import NDArray
 
 from tofeval.camera import Intrinsics
 from tofeval.errors import InputError
+from tofeval.io import dir_mode
 
 __all__ = [
     "CAMERA_KEYS",
@@ -1056,6 +1057,7 @@ def write_set(
     set_path.parent.mkdir(parents=True, exist_ok=True)
     root = Path(tempfile.mkdtemp(prefix=f".{set_path.name}.tmp-", dir=set_path.parent))
     try:
+        os.chmod(root, dir_mode())  # mkdtemp makes 0700: give the umask's ordinary mode
         (root / "camera.json").write_text(_camera_text(camera), encoding="utf-8")
         _write_csv(root / "captures.csv", table)
         for rel, source_file in copies.items():
@@ -1074,7 +1076,8 @@ def _refuse_existing(set_path: Path, *, overwrite: bool) -> None:
     if not (set_path.exists() or set_path.is_symlink()):
         return
     if not overwrite:
-        raise InputError(str(set_path), None, "already exists; pass overwrite=True to replace it")
+        raise InputError(str(set_path), None, "already exists; pass overwrite=True "
+                         "(--overwrite on the command line) to replace it")
     if not set_path.is_dir():
         raise InputError(str(set_path), None, "exists and is not a folder; refusing to replace it")
     if not (set_path / "camera.json").is_file() and any(set_path.iterdir()):

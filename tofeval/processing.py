@@ -77,3 +77,36 @@ def radial_errors(result, device: Device, scene) -> np.ndarray:
     truth = np.where(hits.hit, hits.t, np.nan).reshape(rays.shape[:-1])
     err = result.radial_m - truth
     return np.where(result.valid, err, np.nan)
+
+
+def table_gap_points(raw: np.ndarray, device: Device, result, calibration, config=None) -> int:
+    """Points of ``result`` made invalid because the wobble table has no data at their phase.
+
+    A table node that the calibration sweep did not support is NaN
+    (:func:`tofeval.pipeline.corrections.fit_wobble_table`), and the pipeline turns a NaN
+    correction into an invalid point. This counts the invalid points whose pixel (flood: every
+    pixel, spots: the representative pixel) is above the amplitude threshold at every frequency
+    and whose table reads NaN at the measured phase of some frequency: the points a better
+    covered sweep would have kept. 0 without a wobble table.
+    """
+    from tofeval.pipeline.options import PipelineConfig
+    from tofeval.pipeline.phasor import demodulate
+
+    wob = None if calibration is None else calibration.wobble
+    if wob is None:
+        return 0
+    config = config or PipelineConfig()
+    dem = demodulate(np.asarray(raw, dtype=np.float64))
+    lit = np.all(dem.amplitude >= float(config.amplitude_threshold_dn), axis=0)
+    if hasattr(result, "row"):  # spots
+        rows, cols = np.asarray(result.row, np.intp), np.asarray(result.col, np.intp)
+        phase = dem.phase_rad[:, rows, cols]
+        gap = np.zeros(len(rows), dtype=bool)
+        for k in range(len(wob.frequencies_hz)):
+            gap |= np.isnan(wob.error_at(phase[k], k, rows, cols)) & np.isfinite(phase[k])
+        return int(np.count_nonzero(gap & lit[rows, cols] & ~np.asarray(result.valid)))
+    gap = np.zeros(lit.shape, dtype=bool)
+    for k in range(len(wob.frequencies_hz)):
+        p = dem.phase_rad[k]
+        gap |= np.isnan(wob.error_at(p, k)) & np.isfinite(p)
+    return int(np.count_nonzero(gap & lit & ~np.asarray(result.valid)))

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import BaseModel, Field, model_validator
 
 from tofeval.config import Section, TofConfig, parse_config, read_toml
 from tofeval.errors import InputError
@@ -82,8 +82,55 @@ class SetConfig(Section):
 
 
 def load_set_config(path: str | Path) -> SetConfig:
-    """Read a simulate-set TOML file (InputError naming the dotted key on any problem)."""
-    return parse_config(SetConfig, read_toml(path), path)
+    """Read a simulate-set TOML file (InputError naming the dotted key on any problem, a NaN or
+    an infinity included)."""
+    config = parse_config(SetConfig, read_toml(path), path)
+    check_finite(config, path)
+    return config
+
+
+_NUMERIC_VARIABLES = tuple(v for v in _VARIABLES if v not in ("scene", "material"))
+
+
+def check_finite(config: SetConfig, source: object, /) -> None:
+    """InputError ``(source, dotted key)`` for any NaN or infinite number of the model, the
+    design, its captures or the declared emitter offset (a mesh capture may leave its
+    ``distance_m`` NaN, as captures.csv does)."""
+    _finite_values(config, [], source)
+    for i, cap in enumerate(config.design.captures):
+        for key in _NUMERIC_VARIABLES:
+            value = cap.get(key)
+            if isinstance(value, bool) or not isinstance(value, int | float | str):
+                continue
+            try:
+                number = float(value)
+            except ValueError:
+                continue  # not a number: refused with the captures' own message later
+            mesh = str(cap.get("scene", config.design.scene[0])) != "plane"
+            if np.isnan(number) and key == "distance_m" and mesh:
+                continue
+            if not np.isfinite(number):
+                raise InputError(source, f"design.captures[{i}].{key}",
+                                 f"{value!r} is not a finite number")
+
+
+def _finite_values(value: Any, where: list[str], source: object) -> None:
+    if isinstance(value, BaseModel):
+        for name in type(value).model_fields:
+            if isinstance(value, DesignConfig) and name == "captures":
+                continue  # checked per capture (a mesh's distance may be NaN)
+            _finite_values(getattr(value, name), [*where, name], source)
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            _finite_values(item, [*where, str(key)], source)
+    elif isinstance(value, tuple | list):
+        for k, item in enumerate(value):
+            if isinstance(item, float) and not np.isfinite(item) and len(value) > 1:
+                raise InputError(source, ".".join(where), f"value {k + 1} of {len(value)} is "
+                                 f"{item!r}; every value must be a finite number")
+            _finite_values(item, where, source)
+    elif isinstance(value, float) and not np.isfinite(value):
+        raise InputError(source, ".".join(where), f"{value!r} is not a finite number")
 
 
 def _levels(design: DesignConfig) -> dict[str, tuple]:
@@ -170,6 +217,7 @@ def simulate_set(config: SetConfig, out: str | Path, /, *, base: str | Path | No
     from tofeval.measurements import write_set
     from tofeval.simulate import Simulator, auto_exposure
 
+    check_finite(config, "config")
     base = Path.cwd() if base is None else Path(base)
     model = config.model
     sim = Simulator(model, scene_base=base)

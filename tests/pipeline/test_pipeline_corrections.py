@@ -158,26 +158,46 @@ def test_pure_fourth_harmonic_linear_interpolation_leaves_13_percent():
 def test_wobble_nan_nodes_coverage_and_empty_pixels():
     shape = (2, 3)
     meas, true, err = _wobble_sweep(shape, np.random.default_rng(34))
-    meas[0, 5:10, 0, 1] = np.nan  # 5 nodes lost: 19 left >= 17 unknowns
+    meas[0, 5:10, 0, 1] = np.nan  # a gap of 5 steps: 19 left >= 17 unknowns
     meas[0, :, 1, 2] = np.nan  # no signal at all
     meas[0, :10, 1, 0] = np.nan  # 14 nodes: too few for order 8 (17 unknowns)
     tab = fit_wobble_table(meas, true, frequencies_hz=[100e6])
-    np.testing.assert_array_equal(tab.coverage, [[24, 19, 24], [14, 24, 0]])
+    n = tab.error_rad.shape[1]
+    # coverage counts the table nodes the sweep supports: every one where no step is missing
+    assert tab.n_steps == n
+    assert tab.coverage[0, 0] == tab.coverage[0, 2] == tab.coverage[1, 1] == n
+    assert 0 < tab.coverage[0, 1] < n  # the gap's nodes are NaN, not the series' guess
+    assert tab.coverage[1, 0] == tab.coverage[1, 2] == 0
     np.testing.assert_array_equal(tab.thin, [[False, True, False], [True, False, True]])
     assert np.all(np.isnan(tab.error_rad[0, :, 1, 2])) and np.all(
         np.isnan(tab.error_rad[0, :, 1, 0])
     )
     assert np.isnan(tab.correct(np.array([1.0]), 0, [1], [2])[0])  # no table: NaN, not a guess
-    # the pixel with 19 of 24 nodes (a gap of 5 steps) is still corrected to < 5 % of the p-p
+    # the pixel with the gap: NaN at every node farther than one sweep step from its data, and
+    # where it has a table it corrects to < 5 % of the peak-to-peak
+    node_phase = TWO_PI * np.arange(n) / n
+    step = TWO_PI / 24
+
+    def distance_to_data(pixel):
+        m = meas[0][:, pixel[0], pixel[1]]
+        m = m[np.isfinite(m)]
+        return np.abs(wrap_signed(node_phase[:, None] - m[None])).min(axis=1)
+
+    far = distance_to_data((0, 1)) > 1.01 * step
+    assert far.any() and np.isnan(tab.error_rad[0, far, 0, 1]).all()
     t = np.linspace(0, TWO_PI, 360, endpoint=False)
     e = err(t[:, None, None])[:, 0, 1]
     resid = wrap_signed(
         tab.correct(wrap_phase(t + e), 0, np.zeros(360, int), np.ones(360, int)) - t
     )
-    assert np.ptp(resid) < 0.05 * np.ptp(e)
-    # the linear method needs only 2 nodes
+    assert np.isfinite(resid).sum() > 0.3 * resid.size
+    assert np.nanmax(resid) - np.nanmin(resid) < 0.05 * np.ptp(e)
+    # the linear method needs only 2 nodes: it keeps every node within half a step of the
+    # pixel's 14 steps and none farther than one step from them
     lin = fit_wobble_table(meas, true, frequencies_hz=[100e6], method="linear")
-    assert np.all(np.isfinite(lin.error_rad[0, :, 1, 0]))
+    kept = np.isfinite(lin.error_rad[0, :, 1, 0])
+    d = distance_to_data((1, 0))
+    assert kept[d < 0.5 * step].all() and not kept[d > 1.01 * step].any()
 
 
 def test_wobble_full_frame_equals_sparse_and_interpolation_is_exact_at_nodes():

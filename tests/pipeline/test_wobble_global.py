@@ -107,7 +107,10 @@ def test_no_signal_pixels_get_nan_offsets_and_bad_tables_are_refused():
     meas[:, :5, 0, 0] = np.nan
     tab = fit_global_wobble_table(meas, true, frequencies_hz=FREQS)
     assert np.isnan(tab.offset_rad[:, 1, 2]).all() and np.isfinite(tab.offset_rad[:, 0, 0]).all()
-    assert tab.coverage[1, 2] == 0 and tab.coverage[0, 0] == 19 and tab.thin[0, 0]
+    # the shared table is covered by the other pixels: a pixel that misses 5 steps still has
+    # a whole table (its offset needs one node), so it is not thin
+    assert tab.coverage[1, 2] == 0 and tab.coverage[0, 0] == tab.n_steps
+    assert not tab.thin[0, 0]
     assert np.isnan(tab.error_at(np.full((4, 5), 1.0), 0)[1, 2])
     with pytest.raises(InputError):
         GlobalWobbleTable(FREQS, np.full((2, 8), np.nan), np.zeros((2, 4, 5)))
@@ -133,7 +136,7 @@ def test_calibration_file_round_trip_and_old_files_still_load(tmp_path):
     np.testing.assert_array_equal(back.wobble.table_rad, tab.table_rad)
     np.testing.assert_array_equal(back.wobble.offset_rad, tab.offset_rad)
     np.testing.assert_array_equal(back.wobble.coverage, tab.coverage)
-    assert back.wobble.n_steps == 24 and back.meta == {"who": "test"}
+    assert back.wobble.n_steps == 32 and back.meta == {"who": "test"}  # the table's nodes
     # a file written before the 'kind' key existed: per-pixel tables
     per = Calibration(wobble=tab.per_pixel())
     path = save_calibration(tmp_path / "p.npz", per)

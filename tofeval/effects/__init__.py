@@ -49,13 +49,20 @@ def effect_class(name: str, *, source: object = "effects.enabled") -> type[Effec
         raise InputError(source, name,
                          f"unknown effect (built-in: {known}; or package.module:Class)")
     mod_name, _, cls_name = name.partition(":")
+    if not (all(part.isidentifier() for part in mod_name.split("."))
+            and cls_name.isidentifier()):
+        raise InputError(source, name, "malformed effect reference: expected a catalog name or "
+                         "package.module:Class (one colon, Python names)")
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as e:
         raise InputError(source, name, f"cannot import module {mod_name!r}: {e}") from None
-    cls = getattr(mod, cls_name, None)
+    if not hasattr(mod, cls_name):
+        raise InputError(source, name, f"module {mod_name!r} has no class {cls_name!r}")
+    cls = getattr(mod, cls_name)
     if not (isinstance(cls, type) and issubclass(cls, Effect)):
-        raise InputError(source, name, f"{cls_name!r} is not a tofeval.effects.Effect subclass")
+        raise InputError(source, name, f"{mod_name}.{cls_name} is not a tofeval.effects.Effect "
+                         "subclass")
     return cls
 
 

@@ -38,6 +38,44 @@ def _at_pixels(value: float | NDArray, rows: ArrayLike | None, cols: ArrayLike |
     return np.asarray(value)[np.asarray(rows, dtype=np.intp), np.asarray(cols, dtype=np.intp)]
 
 
+#: a table node counts as supported by data when a finite sweep node of its pixel lies within
+#: this much measured phase of it: one step of the paper's 24-step sweep (15 deg). A full sweep
+#: leaves every node within half a step (wobble stretches the spacing by ``1 + de/dphi``, well
+#: under 2 for real wobble), so only a gap of about two missing steps or more loses nodes.
+SUPPORT_RADIUS_RAD = 2.0 * np.pi / 24
+#: a series-fitted node counts as supported when its noise gain ``sqrt(x^T (A^T A)^-1 x)`` (the
+#: fitted value's noise in units of one sweep node's noise) is at most this: the table must not
+#: be noisier than a single measurement. A full 24-step sweep with 8 harmonics has
+#: ``sqrt(17 / 24) = 0.84`` at every node; a nearly determined fit (17 nodes for 17 unknowns)
+#: or a gap has gains of several, where the series rings by metres.
+MAX_NOISE_GAIN = 1.0
+
+
+def node_support(
+    phase_meas_rad: ArrayLike, n_nodes: int, radius_rad: float = SUPPORT_RADIUS_RAD
+) -> NDArray[np.bool_]:
+    """Which table nodes ``2 pi k / n_nodes`` have measured data within ``radius_rad``.
+
+    ``phase_meas_rad`` is ``(n_steps, ...)`` (NaN: no data); returns ``(n_nodes, ...)``.
+
+    Examples
+    --------
+    >>> node_support(np.array([[0.1], [0.7]]), 8)[:, 0].tolist()
+    [True, True, False, False, False, False, False, False]
+    """
+    meas = np.asarray(phase_meas_rad, dtype=np.float64)
+    flat = meas.reshape(meas.shape[0], -1)
+    grid = TWO_PI * np.arange(n_nodes) / n_nodes
+    out = np.zeros((n_nodes, flat.shape[1]), dtype=bool)
+    step = max(1, 2_000_000 // max(1, flat.shape[0] * n_nodes))
+    for start in range(0, flat.shape[1], step):
+        part = flat[:, start : start + step]  # (S, m)
+        dist = np.abs(wrap_signed(grid[:, None, None] - part[None]))  # (G, S, m), NaN: no data
+        dist = np.where(np.isfinite(dist), dist, np.inf)
+        out[:, start : start + step] = dist.min(axis=1) <= radius_rad
+    return out.reshape((n_nodes, *meas.shape[1:]))
+
+
 # --------------------------------------------------------------------------------------------
 # Temperature
 
@@ -285,7 +323,7 @@ class _WobbleCorrection:
 
     @property
     def thin(self) -> NDArray[np.bool_] | None:
-        """Pixels with fewer finite calibration nodes than the sweep had (None if unknown)."""
+        """Pixels whose table misses nodes: ``coverage < n_steps`` (None if unknown)."""
         if self.coverage is None or self.n_steps is None:
             return None
         return self.coverage < self.n_steps
@@ -317,9 +355,11 @@ class WobbleTable(_WobbleCorrection):
         read are adjacent and need no wrap-around; a spot reads one or two cache lines). NaN
         where a pixel has no table.
     coverage : ndarray of int of shape (H, W), optional
-        Finite calibration nodes per pixel (the least over frequencies).
+        Table nodes per pixel that the calibration sweep supports (the least over frequencies;
+        :func:`fit_wobble_table` leaves the others NaN).
     n_steps : int, optional
-        Nodes per pixel of the calibration sweep (24 in the paper); ``coverage < n_steps`` is thin.
+        The count of a fully covered pixel (``n_nodes`` from :func:`fit_wobble_table`; files
+        written before counted sweep steps); ``coverage < n_steps`` is thin.
     interpolation : {'cubic', 'linear'}, optional
         How :meth:`error_at` reads the grid between nodes: periodic Catmull-Rom cubic (default;
         exact for quadratics, 4 nodes) or periodic piecewise-linear. For a ``sin 4 phi`` wobble
@@ -483,10 +523,13 @@ def _fourier_design(phase: NDArray, harmonics: int) -> NDArray[np.float64]:
     return np.concatenate([np.ones((*phase.shape, 1)), np.cos(hp), np.sin(hp)], axis=-1)
 
 
-def _fourier_coefficients(x: NDArray, err: NDArray, harmonics: int) -> NDArray[np.float64]:
+def _fourier_coefficients(x: NDArray, err: NDArray, harmonics: int, *,
+                          with_inverse: bool = False):
     """Least-squares series ``err(x)`` per pixel: ``x, err (P, S)`` -> ``(P, 2h + 1)``.
 
     Batched normal equations; NaN rows where a pixel has fewer finite nodes than unknowns.
+    ``with_inverse``: also the inverse normal matrices ``(P, K, K)`` (the coefficients'
+    covariance in units of one node's noise variance), for :func:`_noise_gain`.
     """
     ok = np.isfinite(x) & np.isfinite(err)
     a = _fourier_design(np.where(ok, x, 0.0), harmonics) * ok[..., None]  # (P, S, K)
@@ -502,7 +545,17 @@ def _fourier_coefficients(x: NDArray, err: NDArray, harmonics: int) -> NDArray[n
     ata += (1e-12 * np.trace(ata, axis1=1, axis2=2))[:, None, None] * np.eye(k)
     coef = np.linalg.solve(ata, aty[..., None])[..., 0]
     coef[bad] = np.nan
+    if with_inverse:
+        return coef, np.linalg.inv(ata)
     return coef
+
+
+def _noise_gain(inverse: NDArray, x: NDArray, harmonics: int) -> NDArray[np.float64]:
+    """``sqrt(d(x)^T (A^T A)^-1 d(x))`` per pixel and phase: ``inverse (P, K, K)``, ``x (P, G)``:
+    the noise of the fitted series at ``x`` in units of one node's noise."""
+    d = _fourier_design(np.where(np.isfinite(x), x, 0.0), harmonics)  # (P, G, K)
+    var = np.einsum("pgk,pkl,pgl->pg", d, inverse, d)
+    return np.where(np.isfinite(x), np.sqrt(np.maximum(var, 0.0)), np.inf)
 
 
 def _series(coef: NDArray, x: NDArray) -> tuple[NDArray, NDArray]:
@@ -528,12 +581,12 @@ def _series(coef: NDArray, x: NDArray) -> tuple[NDArray, NDArray]:
     return coef[:, :1] + acc.real, -dacc.imag
 
 
-def _invert_to_measured(coef: NDArray, grid: NDArray) -> NDArray[np.float64]:
+def _invert_to_measured(coef: NDArray, grid: NDArray, *, with_true: bool = False):
     """Error at measured phases ``grid`` from a series in TRUE phase: solve ``x + e(x) = g``.
 
     Newton from ``x = g - e(g)`` (quadratic convergence: 3 steps reach 1e-12 rad for realistic
     wobble); needs ``|de/dphi| < 1`` (measured phase monotonic in the true one). Nodes that do
-    not converge to 1e-9 rad in 8 steps are NaN.
+    not converge to 1e-9 rad in 8 steps are NaN. ``with_true``: also the true phase ``x``.
     """
     g = np.broadcast_to(grid, (coef.shape[0], grid.size))
     x = g - _series(coef, g)[0]
@@ -545,7 +598,8 @@ def _invert_to_measured(coef: NDArray, grid: NDArray) -> NDArray[np.float64]:
         with np.errstate(invalid="ignore", divide="ignore"):
             x = x - resid / (1.0 + deriv)
     with np.errstate(invalid="ignore"):
-        return np.where(np.abs(resid) < 1e-9, value, np.nan)
+        out = np.where(np.abs(resid) < 1e-9, value, np.nan)
+    return (out, x) if with_true else out
 
 
 def _fit_linear_chunk(phase: NDArray, err: NDArray, grid: NDArray) -> NDArray[np.float64]:
@@ -612,7 +666,12 @@ def fit_wobble_table(
     -------
     WobbleTable
         NaN tables where a pixel has fewer finite nodes than unknowns (series: ``2h + 1``,
-        linear: 2); ``coverage`` counts finite nodes (least over frequencies).
+        linear: 2), and NaN at every table node the sweep does not support (no data of the
+        pixel within ``SUPPORT_RADIUS_RAD`` of the node's measured phase, or, for the series
+        methods, a noise gain above ``MAX_NOISE_GAIN``): the pipeline turns a NaN node into an
+        invalid point instead of correcting with an extrapolated value. ``coverage`` counts the
+        finite table nodes of each pixel (least over frequencies) and ``n_steps`` is
+        ``n_nodes``: ``thin`` marks the pixels whose period the sweep covers in part.
 
     Notes
     -----
@@ -652,27 +711,35 @@ def fit_wobble_table(
     grid = TWO_PI * np.arange(n_nodes) / n_nodes
     table = np.empty((n_freq, h * w, n_nodes), dtype=np.float32)  # pixel-major, as stored
     finite = np.isfinite(meas) & np.isfinite(true)
-    coverage = finite.sum(axis=1).min(axis=0).astype(np.int32)
     chunk = max(64, _CHUNK_PX * 24 // max(n_nodes, n_steps))
     for f in range(n_freq):
         pm = wrap_phase(meas[f].reshape(n_steps, -1)).T  # (P, S)
         pt = wrap_phase(true[f].reshape(n_steps, -1)).T
         er = wrap_signed(meas[f] - true[f]).reshape(n_steps, -1).T
+        ok = finite[f].reshape(n_steps, -1).T
         for start in range(0, h * w, chunk):
             sl = slice(start, start + chunk)
             if method == "fourier":
-                part = _invert_to_measured(_fourier_coefficients(pt[sl], er[sl], harmonics), grid)
+                coef, inv = _fourier_coefficients(pt[sl], er[sl], harmonics, with_inverse=True)
+                part, x = _invert_to_measured(coef, grid, with_true=True)
+                gain = _noise_gain(inv, x, harmonics)
             elif method == "fourier_measured":
-                coef = _fourier_coefficients(pm[sl], er[sl], harmonics)
+                coef, inv = _fourier_coefficients(pm[sl], er[sl], harmonics, with_inverse=True)
                 part = coef @ _fourier_design(grid, harmonics).T
+                gain = _noise_gain(inv, np.broadcast_to(grid, part.shape), harmonics)
             else:
                 part = _fit_linear_chunk(pm[sl], er[sl], grid)
-            table[f, sl] = part
+                gain = np.zeros(part.shape)
+            supported = node_support(np.where(ok[sl], pm[sl], np.nan).T, n_nodes).T  # (m, G)
+            with np.errstate(invalid="ignore"):
+                supported &= gain <= MAX_NOISE_GAIN
+            table[f, sl] = np.where(supported, part, np.nan)
+    coverage = np.isfinite(table).sum(axis=2).min(axis=0).reshape(h, w).astype(np.int32)
     return WobbleTable(
         frequencies_hz=freqs,
         error_rad=np.moveaxis(table.reshape(n_freq, h, w, n_nodes), -1, 1),
         coverage=coverage,
-        n_steps=n_steps,
+        n_steps=n_nodes,
         interpolation=interpolation,
     )
 
@@ -880,7 +947,10 @@ def fit_global_wobble_table(
     Returns
     -------
     GlobalWobbleTable
-        Offsets NaN where a pixel has no finite node; ``coverage`` as :func:`fit_wobble_table`.
+        Offsets NaN where a pixel has no finite node. ``coverage``: the nodes of ``g`` that some
+        pixel's data supports (:func:`node_support`) at every pixel with data, 0 elsewhere;
+        ``n_steps`` is ``n_nodes``. ``g`` stays finite (the file format requires it): a node no
+        data supports holds the gauge's ridge value, and ``coverage < n_nodes`` says so.
 
     Notes
     -----
@@ -920,7 +990,13 @@ def fit_global_wobble_table(
     n_freq, n_steps, h, w = meas.shape
     n_px = h * w
     finite = np.isfinite(meas) & np.isfinite(true)
-    coverage = finite.sum(axis=1).min(axis=0).astype(np.int32)
+    has_data = finite.any(axis=1).all(axis=0)  # (H, W)
+    g_support = [
+        int(node_support(np.where(finite[f], meas[f], np.nan).reshape(1, -1), n_nodes).any(
+            axis=1).sum())
+        for f in range(n_freq)
+    ]
+    coverage = np.where(has_data, min(g_support), 0).astype(np.int32)
     tables = np.zeros((n_freq, n_nodes))
     offsets = np.full((n_freq, n_px), np.nan)
     chunk = max(64, _CHUNK_PX * 24 // max(n_steps, 1))
@@ -978,7 +1054,7 @@ def fit_global_wobble_table(
         table_rad=tables,
         offset_rad=wrap_signed(offsets).reshape(n_freq, h, w),
         coverage=coverage,
-        n_steps=n_steps,
+        n_steps=n_nodes,
         interpolation=interpolation,
     )
 
@@ -1004,5 +1080,6 @@ __all__ = [
     "fit_global_wobble_table",
     "fit_temperature",
     "fit_wobble_table",
+    "node_support",
     "wrap_signed",
 ]
