@@ -7,7 +7,9 @@ A leaf package (numpy, scipy, open3d only; it never imports ``tofeval`` or ``met
   pairwise ICP; :mod:`fusion.stage_constrained`: the stage-constrained back-end.
 - :mod:`fusion.axis_calibration`: the rotation axis from sphere or plane captures.
 - :mod:`fusion.merge`: transform, concatenate, voxel-average, remove outliers.
-- :mod:`fusion.io`: PLY writing (atomic) and reading at the edge.
+- :mod:`fusion.io`: PLY writing (atomic) and reading at the edge (a truncated file is refused).
+- :mod:`fusion.quality`: figures without ground truth: angle corrections against the encoder
+  prior, density, accuracy against the other captures' local surface.
 
 Poses are 4x4 rigid transforms that map a capture's own (camera) frame into the reference frame;
 units are SI (m, s), angles in degrees where the name says ``_deg``.
@@ -23,7 +25,7 @@ from .axis_calibration import (
     fit_plane,
     fit_sphere,
 )
-from .io import read_points, write_ply
+from .io import CloudFileError, read_points, write_ply
 from .merge import MergeInfo, merge, to_open3d, transform, voxel_average
 from .registration import (
     FusionWarning,
@@ -45,6 +47,7 @@ from .stage_constrained import StageConstrained
 
 __all__ = [
     "AxisCalibration",
+    "CloudFileError",
     "FusionWarning",
     "MergeInfo",
     "Open3DMultiway",

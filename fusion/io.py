@@ -13,11 +13,180 @@ from numpy.typing import ArrayLike, NDArray
 
 from .merge import to_open3d
 
-__all__ = ["read_points", "write_ply"]
+__all__ = ["CloudFileError", "read_points", "write_ply"]
+
+
+def _o3d_quiet() -> o3d.utility.VerbosityContextManager:
+    """Open3D's messages silenced (errors only) around a read or write: a failure is reported by
+    the caller as one line, not by Open3D's warnings on stderr."""
+    return o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error)
+
+
+class CloudFileError(ValueError):
+    """A point-cloud file that cannot be read completely.
+
+    ``reason`` is the cause alone (the message prefixes the path and ``points``), so that a
+    caller can report ``<file>: points: <reason>`` in its own error type.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], reason: str) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: points: {reason}")
+
+
+# PLY scalar types (both spellings of the specification) -> NumPy type letter and size
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+_PLY_MAX_HEADER = 1 << 20  # a header longer than 1 MiB is not a PLY header
+
+
+def _ply_header(src: Path, data: bytes) -> tuple[str, list[tuple[str, int, list]], int]:
+    """Parse a PLY header: (format, [(element, count, [(name, type, list count type)])],
+    offset of the body). Raises :class:`CloudFileError` on anything malformed."""
+    def bad(why: str) -> CloudFileError:
+        return CloudFileError(src, f"truncated or unreadable PLY ({why})")
+
+    if not data.startswith(b"ply"):
+        raise bad("empty file" if not data else "no 'ply' magic number at the start")
+    end = -1
+    for marker in (b"end_header\n", b"end_header\r\n"):
+        end = data.find(marker, 0, _PLY_MAX_HEADER)
+        if end >= 0:
+            end += len(marker)
+            break
+    if end < 0:
+        raise bad("no 'end_header' line")
+    try:
+        lines = data[:end].decode("ascii").splitlines()
+    except UnicodeDecodeError:
+        raise bad("the header is not ASCII text") from None
+    fmt = None
+    elements: list[tuple[str, int, list]] = []
+    for raw in lines[1:-1]:
+        words = raw.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format" and len(words) == 3:
+            fmt = words[1]
+        elif words[0] == "element" and len(words) == 3:
+            try:
+                count = int(words[2])
+            except ValueError:
+                raise bad(f"element {words[1]!r} has count {words[2]!r}") from None
+            if count < 0:
+                raise bad(f"element {words[1]!r} has count {count}")
+            elements.append((words[1], count, []))
+        elif words[0] == "property" and elements:
+            if len(words) == 5 and words[1] == "list" and \
+                    words[2] in _PLY_TYPES and words[3] in _PLY_TYPES:
+                elements[-1][2].append((words[4], _PLY_TYPES[words[3]], _PLY_TYPES[words[2]]))
+            elif len(words) == 3 and words[1] in _PLY_TYPES:
+                elements[-1][2].append((words[2], _PLY_TYPES[words[1]], None))
+            else:
+                raise bad(f"header line {raw.strip()!r}")
+        else:
+            raise bad(f"header line {raw.strip()!r}")
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise bad(f"format {fmt!r}")
+    return fmt, elements, end
+
+
+def _read_ply(src: Path) -> NDArray[np.float64]:
+    """The vertices' x, y, z of a PLY file whose header and body agree (every vertex present)."""
+    data = src.read_bytes()
+    fmt, elements, offset = _ply_header(src, data)
+    names = [e[0] for e in elements]
+    if "vertex" not in names:
+        raise CloudFileError(src, "truncated or unreadable PLY (no 'vertex' element)")
+    props = elements[names.index("vertex")][2]
+    pnames = [p[0] for p in props]
+    if not {"x", "y", "z"} <= set(pnames):
+        raise CloudFileError(src, f"PLY vertex element lacks x, y or z (has {pnames})")
+
+    def truncated(element: str, read: int, count: int) -> CloudFileError:
+        return CloudFileError(
+            src, f"truncated or unreadable PLY ({read} of the header's {count} {element} "
+            f"rows in its {len(data)} bytes)")
+
+    if fmt == "ascii":
+        body = data[offset:].decode("ascii", errors="replace").splitlines()
+        row = 0
+        for name, count, eprops in elements:
+            rows = body[row:row + count]
+            if name == "vertex":
+                fixed = all(p[2] is None for p in eprops)
+                cols = [pnames.index(c) for c in ("x", "y", "z")]
+                if not fixed:  # a list property in a vertex: not a point cloud of this project
+                    raise CloudFileError(src, "PLY vertex element has a list property")
+                good = [r.split() for r in rows]
+                n_ok = next((i for i, w in enumerate(good) if len(w) != len(eprops)), len(good))
+                if n_ok < count:
+                    raise truncated(name, n_ok, count)
+                try:
+                    table = np.array([[float(w[c]) for c in cols] for w in good], dtype=np.float64)
+                except ValueError as e:
+                    raise CloudFileError(src, f"PLY vertex row is not numbers ({e})") from None
+                return table.reshape(-1, 3)
+            if len(rows) < count:
+                raise truncated(name, len(rows), count)
+            row += count
+    order = "<" if fmt == "binary_little_endian" else ">"
+    pos = offset
+    for name, count, eprops in elements:
+        if all(p[2] is None for p in eprops):
+            dtype = np.dtype([(p[0], order + p[1]) for p in eprops])
+            need = count * dtype.itemsize
+            if pos + need > len(data):
+                raise truncated(name, (len(data) - pos) // max(dtype.itemsize, 1), count)
+            if name == "vertex":
+                table = np.frombuffer(data, dtype=dtype, count=count, offset=pos)
+                return np.column_stack([table[c].astype(np.float64) for c in ("x", "y", "z")]) \
+                    .reshape(-1, 3)
+            pos += need
+            continue
+        if name == "vertex":
+            raise CloudFileError(src, "PLY vertex element has a list property")
+        for i in range(count):  # an element with a list property before the vertices (rare)
+            for _, typ, ctype in eprops:
+                if ctype is None:
+                    pos += np.dtype(typ).itemsize
+                    continue
+                csize = np.dtype(ctype).itemsize
+                if pos + csize > len(data):
+                    raise truncated(name, i, count)
+                n = int(np.frombuffer(data, dtype=order + ctype, count=1, offset=pos)[0])
+                pos += csize + n * np.dtype(typ).itemsize
+            if pos > len(data):
+                raise truncated(name, i, count)
+    raise CloudFileError(src, "truncated or unreadable PLY (no 'vertex' element)")  # unreachable
+
+
+def _pcd_points_declared(src: Path) -> int | None:
+    """The ``POINTS`` count of a PCD header (None when not found)."""
+    try:
+        with src.open("rb") as fh:
+            for _ in range(64):
+                line = fh.readline()
+                if not line:
+                    break
+                words = line.split()
+                if words[:1] == [b"POINTS"] and len(words) == 2:
+                    return int(words[1])
+                if words[:1] == [b"DATA"]:
+                    break
+    except (OSError, ValueError):
+        return None
+    return None
 
 
 def _umask() -> int:
-    """The process's umask, read without changing it where the OS allows."""
+    """The process's umask, read without changing it where the OS allows (the same reading as
+    ``tofeval.io.current_umask``: ``fusion`` imports nothing of tofeval)."""
     try:
         with open("/proc/self/status", encoding="ascii") as fh:
             for line in fh:
@@ -71,7 +240,8 @@ def write_ply(
     fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.stem}.", suffix=".ply")
     os.close(fd)
     try:
-        ok = o3d.io.write_point_cloud(tmp, cloud, write_ascii=not binary)
+        with _o3d_quiet():
+            ok = o3d.io.write_point_cloud(tmp, cloud, write_ascii=not binary)
         if not ok:
             msg = f"Open3D could not write {tmp!r}"
             raise OSError(msg)
@@ -84,21 +254,52 @@ def write_ply(
     return dest
 
 
-def read_points(path: str | os.PathLike[str], /) -> NDArray[np.float64]:
-    """Read the xyz coordinates of a point-cloud file that Open3D reads (PCD, PLY, XYZ, ...).
+def read_points(path: str | os.PathLike[str], /, *, allow_empty: bool = False,
+                ) -> NDArray[np.float64]:
+    """Read the xyz coordinates of a point-cloud file (PLY; PCD, XYZ, ... through Open3D).
+
+    A PLY file is read here, not by Open3D, whose reader returns a truncated file's missing
+    vertices as (0, 0, 0) with only a warning: its header is checked, and every vertex it
+    declares must be in the body (binary: the file size; ASCII: the rows). Other formats are read
+    by Open3D with its messages silenced; a PCD's ``POINTS`` count must match what was read.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+    allow_empty : bool
+        Return an empty (0, 3) array for a complete file that declares no point (default: an
+        error).
 
     Returns
     -------
     ndarray of shape (N, 3)
-        Points as stored (m for the files of this project).
+        Points as stored (m for the files of this project); non-finite rows are kept.
+
+    Raises
+    ------
+    CloudFileError
+        (a ``ValueError``) naming the path and the cause: missing, truncated, malformed, empty.
     """
     src = Path(path)
     if not src.is_file():
         msg = f"path: no such file {str(src)!r}"
         raise ValueError(msg)
-    cloud = o3d.io.read_point_cloud(str(src))
-    pts = np.asarray(cloud.points, dtype=np.float64)
-    if pts.shape[0] == 0:
-        msg = f"path: {str(src)!r} holds no point (unreadable or empty)"
-        raise ValueError(msg)
-    return pts.copy()
+    if src.suffix.lower() == ".ply":
+        try:
+            pts = _read_ply(src)
+        except OSError as e:
+            raise CloudFileError(src, f"unreadable file ({e.strerror or e})") from None
+    else:
+        declared = _pcd_points_declared(src) if src.suffix.lower() == ".pcd" else None
+        with _o3d_quiet():
+            cloud = o3d.io.read_point_cloud(str(src))
+        pts = np.asarray(cloud.points, dtype=np.float64).reshape(-1, 3)
+        if declared is not None and pts.shape[0] != declared:
+            raise CloudFileError(src, f"truncated or unreadable PCD ({pts.shape[0]} of the "
+                                 f"header's {declared} points read)")
+        if pts.shape[0] == 0 and not (allow_empty and declared == 0):
+            raise CloudFileError(src, "holds no point (unreadable or empty)")
+    if pts.shape[0] == 0 and not allow_empty:
+        raise CloudFileError(src, "holds no point (the file declares 0 vertices)")
+    return np.array(pts, dtype=np.float64)

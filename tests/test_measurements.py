@@ -159,7 +159,9 @@ def test_float_cells_round_trip_bit_exactly(tmp_path):
     captures = pd.DataFrame({
         "capture_id": [f"x{i}" for i in range(n)], "scene": "plane",
         "distance_m": [abs(v) or 1.0 for v in hard], "delay_ns": hard, "tilt_x_deg": hard,
-        "temperature_c": np.array(hard, dtype=np.float64),
+        # a module's temperature: the same kind of hard floats within absolute zero .. 200 degC
+        "temperature_c": np.array([0.1 + 0.2, 1.0 / 3.0, 5e-324, 199.99999999999997, -0.0,
+                                   2.0**-1074 * 3, 123.45678912345679, -1e-300, -273.15]),
     })
     ms = write_set(tmp_path / "s", _camera(), captures, (np.zeros(SHAPE, np.uint16) for _ in hard))
     for column in ("distance_m", "delay_ns", "tilt_x_deg", "temperature_c"):
@@ -478,6 +480,8 @@ def test_doc_example_message_exactly(tmp_path):
 @pytest.mark.parametrize(("column", "cell", "fragment"), [
     ("temperature_c", "warm", "is 'warm'; not a number"),
     ("temperature_c", "nan", "must be finite"),
+    ("temperature_c", "-300", "below absolute zero (-273.15 degC)"),
+    ("temperature_c", "298.15", "kelvin given for degC?"),
     ("tilt_x_deg", "inf", "must be finite"),
     ("integration_time_us", "0", "must be positive"),
     ("reflectivity", "-0.1", "must not be negative"),

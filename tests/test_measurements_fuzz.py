@@ -19,10 +19,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from tofeval.config import ABSOLUTE_ZERO_C, MAX_MODULE_TEMPERATURE_C
 from tofeval.errors import InputError
 from tofeval.measurements import CAMERA_KEYS, CAPTURE_COLUMNS, CameraInfo, read_set, write_set
 
@@ -211,6 +212,7 @@ def test_captures_csv_cell_and_structure_mutations(template, data):
                                "delay_ns"]),
        value=st.floats(min_value=0.0, exclude_min=True, allow_infinity=False))
 def test_any_valid_float_cell_reads_back_exactly(template, column, value):
+    assume(column != "temperature_c" or value <= MAX_MODULE_TEMPERATURE_C)  # a module's
     with tempfile.TemporaryDirectory() as work:
         path = _copy(template, work)
         cells = _cells(path)
@@ -294,6 +296,8 @@ def test_raw_of_any_shape_and_dtype_is_read_iff_valid(template, data, dtype, sha
 # ------------------------------------------------------------------------------------------
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
+#: a module's temperature, degC: absolute zero to the hottest a module can be
+temperature = st.floats(ABSOLUTE_ZERO_C, MAX_MODULE_TEMPERATURE_C)
 positive = st.floats(min_value=0.0, exclude_min=True, allow_infinity=False)
 non_negative = st.floats(min_value=0.0, allow_infinity=False)
 texts = st.text(max_size=10)
@@ -321,7 +325,7 @@ def valid_sets(draw):
     for cid in ids:
         row = {"capture_id": cid, "scene": "plane", "distance_m": draw(positive)}
         for name, strat in [("tilt_x_deg", finite), ("tilt_y_deg", finite),
-                            ("temperature_c", finite), ("integration_time_us", positive),
+                            ("temperature_c", temperature), ("integration_time_us", positive),
                             ("reflectivity", non_negative), ("ambient_w_m2", non_negative),
                             ("delay_ns", finite), ("frame", st.integers(0, 2**31 - 1)),
                             ("material", texts), ("x_note", texts)]:

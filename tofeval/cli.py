@@ -94,9 +94,11 @@ def simulate(
 ) -> None:
     """Simulate one raw frame (n_freq, 4, H, W) in DN of a plane or a mesh."""
     from tofeval.conditions import Conditions
-    from tofeval.io import save_raw
+    from tofeval.config import check_temperature
+    from tofeval.io import check_output, save_raw
     from tofeval.simulate import Simulator, auto_exposure
 
+    check_output(out, overwrite=overwrite)  # before any simulation
     cfg = _load(config)
     if light is not None:
         if light not in ("spots", "flood"):
@@ -112,15 +114,18 @@ def simulate(
         raise InputError("--distance", None, f"{distance_m!r} m must be positive")
     if integration_time_us is not None and integration_time_us <= 0:
         raise InputError("--integration-time-us", None, f"{integration_time_us!r} must be positive")
+    check_temperature(temperature_c, "--temperature", None)
+    if seed is not None and seed < 0:
+        raise InputError("--seed", None, f"must be >= 0 (got {seed})")
     try:
         cond = Conditions(distance_m=distance_m, tilt_x_deg=tilt_x_deg, tilt_y_deg=tilt_y_deg,
                           temperature_c=temperature_c, reflectivity=reflectivity,
                           ambient_w_m2=ambient_w_m2, scene=scene,
                           integration_time_s=(integration_time_us or 1000.0) * 1e-6)
-    except ValueError as e:  # name the option, not the Conditions field
-        fields = {"reflectivity": "--reflectivity", "ambient_w_m2": "--ambient"}
-        option = next((o for f, o in fields.items() if str(e).startswith(f)), "command line")
-        raise InputError(option, None, str(e)) from None
+    except InputError as e:  # name the option, not the Conditions field
+        fields = {"reflectivity": "--reflectivity", "ambient_w_m2": "--ambient",
+                  "temperature_c": "--temperature", "integration_time_s": "--integration-time-us"}
+        raise InputError(fields.get(e.field or "", "command line"), None, e.message) from None
     sim = Simulator(cfg, scene_base=Path.cwd())
     if integration_time_us is None:
         _, cond = auto_exposure(sim, cond)
@@ -155,25 +160,30 @@ def process(
     """Raw frame -> phase, amplitude, spot selection, corrections, unwrapping -> 3D points."""
     import numpy as np
 
-    from tofeval.calibration_file import load_calibration
+    from tofeval.config import check_temperature, temperature_problem
     from tofeval.io import intrinsics_json, write_depth_png, write_json, write_point_cloud
     from tofeval.processing import process_frame, table_gap_points
 
+    # every option is checked before anything is computed or written
+    outputs = _process_outputs(out, depth_png, summary, overwrite)
+    if temperature_c is not None:
+        check_temperature(temperature_c, "--temperature", None)
     cfg = _load(config)
     raw, meta, dev = _load_frame(frame, cfg)
-    for p in (out, depth_png, summary):
-        if p is not None and p.exists() and not overwrite:
-            raise InputError(p, None, "exists already (pass --overwrite to replace it)")
-    if temperature_c is not None and not math.isfinite(temperature_c):
-        raise InputError("--temperature", None, f"{temperature_c!r} is not a finite number")
-    cal = None if calibration is None else load_calibration(calibration)
+    if depth_png is not None and dev.illumination != "flood":
+        raise InputError("--depth-png", None, f"a depth image needs a flood frame; {frame} is "
+                         f"{dev.illumination} (a spot frame has no dense depth)")
+    cal = None if calibration is None else _load_calibration(calibration)
     if temperature_c is None:
-        temperature_c = meta.get("conditions", {}).get("temperature_c")
-        if temperature_c is not None and not (
-            isinstance(temperature_c, int | float) and math.isfinite(temperature_c)
-        ):
-            raise InputError(frame, "conditions.temperature_c",
-                             f"{temperature_c!r} is not a finite number (give --temperature)")
+        conditions = meta.get("conditions", {})
+        temperature_c = conditions.get("temperature_c") if isinstance(conditions, dict) else None
+        if temperature_c is not None:
+            problem = (temperature_problem(temperature_c) if isinstance(temperature_c, int | float)
+                       and not isinstance(temperature_c, bool)
+                       else f"{temperature_c!r} is not a number")
+            if problem is not None:
+                raise InputError(frame, "conditions.temperature_c",
+                                 f"{problem} (give --temperature)")
     if cal is not None and cal.temperature is not None and temperature_c is None:
         raise InputError(calibration, "--temperature",
                          f"has a temperature model, and {frame} records no module temperature: "
@@ -182,13 +192,6 @@ def process(
                         config=cfg.pipeline)
     n_gap = table_gap_points(raw, dev, res, cal, cfg.pipeline)
     xyz = res.xyz[res.valid]
-    write_point_cloud(out, xyz, overwrite=overwrite)
-    if depth_png is not None:
-        if dev.illumination != "flood":
-            raise InputError("--depth-png", None, "a depth image needs flood mode")
-        write_depth_png(depth_png, res.z_m, overwrite=overwrite)
-        write_json(depth_png.with_suffix(".json"), intrinsics_json(dev.intrinsics),
-                   overwrite=overwrite)
     info = {"frame": str(frame), "illumination": dev.illumination,
             "n_points": int(np.size(res.valid)), "n_valid": int(np.count_nonzero(res.valid)),
             "median_radial_m": float(np.nanmedian(np.where(res.valid, res.radial_m, np.nan)))
@@ -196,14 +199,84 @@ def process(
             "n_invalid_no_wobble_data": n_gap,
             "calibration": None if calibration is None else str(calibration),
             "temperature_c": temperature_c}
+    writers = [lambda: write_point_cloud(out, xyz, overwrite=overwrite)]
+    if depth_png is not None:
+        writers += [lambda: write_depth_png(depth_png, res.z_m, overwrite=overwrite),
+                    lambda: write_json(depth_png.with_suffix(".json"),
+                                       intrinsics_json(dev.intrinsics), overwrite=overwrite)]
     if summary is not None:
-        write_json(summary, info, overwrite=overwrite)
+        writers.append(lambda: write_json(summary, info, overwrite=overwrite))
+    _write_all(writers, outputs)
     line = f"wrote {out}: {info['n_valid']} valid points of {info['n_points']} ({dev.illumination})"
     if cal is not None and cal.wobble is not None:
         line += (f"; {n_gap} dropped where the wobble table has no data (thin or empty: "
                  "recalibrate with a sweep covering the period)" if n_gap else
                  "; none dropped for missing wobble data")
     _err(line)
+
+
+def _process_outputs(out: Path, depth_png: Path | None, summary: Path | None,
+                     overwrite: bool) -> list[Path]:
+    """The files ``process`` writes, refused before any work: a wrong suffix, an existing file
+    without --overwrite, a folder, a path given twice."""
+    from tofeval.io import check_output
+
+    if out.suffix.lower() not in (".ply", ".pcd"):
+        raise InputError("--out", str(out), "a point cloud is written as .ply or .pcd")
+    named = {"--out": out}
+    if depth_png is not None:
+        if depth_png.suffix.lower() != ".png":
+            raise InputError("--depth-png", str(depth_png), "must end in .png (16-bit depth)")
+        named["--depth-png"] = depth_png
+        named["--depth-png's intrinsics"] = depth_png.with_suffix(".json")
+    if summary is not None:
+        named["--summary"] = summary
+    seen: dict[Path, str] = {}
+    for option, path in named.items():
+        check_output(path, overwrite=overwrite)
+        key = path.resolve()
+        if key in seen:
+            raise InputError(option, str(path), f"is the {seen[key]} file too")
+        seen[key] = option
+    return list(named.values())
+
+
+def _write_all(writers, outputs: list[Path]) -> None:
+    """Run the writers; if one fails, remove the files this call created, so that no partial
+    result is left (a replaced file, with --overwrite, is gone either way)."""
+    existed = {p for p in outputs if p.exists()}
+    try:
+        for write in writers:
+            write()
+    except BaseException:
+        for p in outputs:
+            if p not in existed:
+                p.unlink(missing_ok=True)
+        raise
+
+
+def _load_calibration(path: Path):
+    """``load_calibration``, with a plain message when the file is a raw frame."""
+    import zipfile
+
+    from tofeval.calibration_file import load_calibration
+
+    try:
+        return load_calibration(path)
+    except InputError as e:
+        if e.field != "format":
+            raise
+        try:
+            with zipfile.ZipFile(path) as z:
+                names = set(z.namelist())
+        except (OSError, zipfile.BadZipFile):
+            raise e from None
+        if "raw.npy" in names:
+            raise InputError(path, None, "is a raw frame (n_freq, 4, H, W), not a calibration "
+                             "file: give the frame as the FRAME argument, and as --calibration "
+                             "a file of `tofeval calibrate wobble` or `calibrate "
+                             "temperature`") from None
+        raise
 
 
 def _set_frames(ms):
@@ -228,6 +301,11 @@ def _set_scene_for(ms):
     return scene_for
 
 
+#: delay steps of the simulated wobble bench (``calibrate_wobble_simulated``'s default, the
+#: paper's 24)
+_BENCH_WOBBLE_STEPS = 24
+
+
 @calibrate_app.command("wobble")
 def calibrate_wobble(
     set_path: Annotated[Path | None, typer.Argument(
@@ -248,14 +326,21 @@ def calibrate_wobble(
     from tofeval.calibration import WOBBLE_MODELS, calibrate_wobble_simulated, fit_wobble
     from tofeval.calibration_file import save_calibration
     from tofeval.device import Device
+    from tofeval.io import check_output
     from tofeval.pipeline.corrections import Calibration
 
     if method not in ("fourier", "linear"):
         raise InputError("--method", None, f"{method!r} is not 'fourier' or 'linear'")
     if model not in WOBBLE_MODELS:
         raise InputError("--model", None, f"{model!r} is not {' | '.join(WOBBLE_MODELS)}")
-    if out.exists() and not overwrite:
-        raise InputError(out, None, "exists already (pass --overwrite to replace it)")
+    if harmonics < 1:
+        raise InputError("--harmonics", None, f"must be >= 1 (got {harmonics}): the Fourier "
+                         "order of the fit, a series of 2 h + 1 terms")
+    if set_path is None and 2 * harmonics + 1 > _BENCH_WOBBLE_STEPS:
+        raise InputError("--harmonics", None, f"must be <= {(_BENCH_WOBBLE_STEPS - 1) // 2} on "
+                         f"the simulated bench (got {harmonics}): a fit of order h has 2 h + 1 "
+                         f"terms and the bench measures {_BENCH_WOBBLE_STEPS} delay steps")
+    check_output(out, overwrite=overwrite)
     cfg = _load(config)
     if set_path is None:
         cal, rep = calibrate_wobble_simulated(cfg, harmonics=harmonics, method=method,
@@ -308,14 +393,14 @@ def calibrate_temperature(
 ) -> None:
     """Temperature coefficient k_T from an incubator sweep 10..70 degC (paper 3.2)."""
     from tofeval.calibration import calibrate_temperature_simulated, fit_temperature_from_frames
-    from tofeval.calibration_file import load_calibration, save_calibration
+    from tofeval.calibration_file import save_calibration
     from tofeval.device import Device
+    from tofeval.io import check_output
     from tofeval.pipeline.corrections import Calibration
 
-    if out.exists() and not overwrite:
-        raise InputError(out, None, "exists already (pass --overwrite to replace it)")
+    check_output(out, overwrite=overwrite)
     cfg = _load(config)
-    base = None if calibration is None else load_calibration(calibration)
+    base = None if calibration is None else _load_calibration(calibration)
     if set_path is None:
         cal, rep = calibrate_temperature_simulated(cfg, calibration=base, absorb_offset=True)
     else:
@@ -359,11 +444,14 @@ def demo(
     import tempfile
 
     from tofeval.demo import run_demo, summary_text
-    from tofeval.io import write_json, write_point_cloud, write_text
+    from tofeval.io import dir_mode, write_json, write_point_cloud, write_text
 
+    if not (math.isfinite(distance_m) and distance_m > 0):
+        raise InputError("--distance", None, f"must be a positive number of metres (got "
+                         f"{distance_m!r})")
+    if frames < 1:
+        raise InputError("--frames", None, f"must be >= 1 (got {frames})")
     cfg = _load(config)
-    if not (distance_m > 0) or frames < 1:
-        raise InputError("command line", "--distance/--frames", "must be positive")
     summary, clouds = run_demo(cfg, distance_m=distance_m, frames=frames, seed=cfg.seed)
     root = out / "demo"
     root.mkdir(parents=True, exist_ok=True)
@@ -375,6 +463,7 @@ def demo(
         k += 1
     tmp = Path(tempfile.mkdtemp(prefix=".partial-", dir=root))
     try:
+        os.chmod(tmp, dir_mode())  # mkdtemp makes it 0700: give it the mode of any new folder
         for kind, xyz in clouds.items():
             write_point_cloud(tmp / f"{kind}.ply", xyz)
         write_json(tmp / "summary.json", summary)

@@ -48,7 +48,7 @@ def _split(text: str | None) -> list[str]:
 
 def _model(effects: str, model: Path | None):
     """(effect names, their params, pipeline config) from --effects and --model."""
-    from tofeval.config import EffectsConfig, parse_config, read_toml
+    from tofeval.config import EffectsConfig, check_numbers, parse_config, read_toml
     from tofeval.pipeline.options import PipelineConfig
 
     names, params, pipeline = [], {}, None
@@ -58,6 +58,7 @@ def _model(effects: str, model: Path | None):
                                                                  "exposure", "seed"})
         if unknown:
             raise InputError(model, unknown[0], "unknown table (expected [effects], [pipeline])")
+        check_numbers(data, model)  # every number finite, every temperature physical
         if "effects" in data:
             eff = parse_config(EffectsConfig, data["effects"], f"{model}: effects")
             names, params = list(eff.enabled), dict(eff.params)
@@ -70,6 +71,14 @@ def _model(effects: str, model: Path | None):
 
 
 _REPORT_SUFFIXES = (".html", ".htm", ".md", ".markdown")
+
+
+def _check_numbers(max_points: int, seed: int = 0) -> None:
+    """Refuse a numeric option out of its range before any work."""
+    if max_points < 0:
+        raise InputError("--max-points", None, f"must be >= 0 (got {max_points}; 0: every pixel)")
+    if seed < 0:
+        raise InputError("--seed", None, f"must be >= 0 (got {seed})")
 
 
 def _check_outputs(json_out: Path | None, report: Path | None, overwrite: bool) -> None:
@@ -128,6 +137,7 @@ def register(app: typer.Typer) -> None:
 
         from tofeval.compare import compare, noise_floor, points_table, resolve_effects, screen
 
+        _check_numbers(max_points)
         _check_outputs(json_out, report, overwrite)  # before any fit
         _importable_cwd()
         names, params, pipeline = _model(effects, model)
@@ -187,6 +197,7 @@ def register(app: typer.Typer) -> None:
         unexplained."""
         from tofeval.diagnose import diagnose
 
+        _check_numbers(max_points, seed)
         _check_outputs(json_out, report, overwrite)  # before any fit
         _importable_cwd()
         names, params, pipeline = _model(effects, model)

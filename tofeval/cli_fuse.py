@@ -14,17 +14,22 @@ ANGLES
     - JSON: ``{"angles_deg": [...]}`` or ``{"captures": [{"file": ..., "angle_deg": ...}]}``, with
       an optional axis prior: ``"axis_direction"`` (3-vector, camera frame of capture 0),
       ``"axis_point_m"`` (3-vector, m) and ``"mode"`` (``"camera_on_stage"`` or
-      ``"object_on_turntable"``). The command-line options override them.
+      ``"object_on_turntable"``) and ``"angle_sigma_deg"`` (the encoder's error). The
+      command-line options override them.
 
 Outputs: the fused cloud (PLY, reference frame = capture 0's camera frame) and a JSON report
 beside it (``<out>.json``, or ``--report``): fitted angles and corrections, the fitted axis,
-convergence figures, point counts, nearest-neighbour spacing of one capture and of the fused
-cloud; ``--picture`` adds a PNG of the first capture beside the fused cloud.
+convergence figures, point counts, density (nearest-neighbour spacing) and accuracy (RMS distance
+to the local surface of the other captures / of the fused cloud's other points, no ground truth
+needed) of one capture and of the fused cloud, each explained in ``"figures_explained"``, and the
+``"angle_check"``: a fitted angle correction beyond 5 sigma of the encoder's error
+(``--angle-sigma-deg``) prints a warning naming the captures and the likely cause (radians,
+wrong order); ``--picture`` adds a PNG of the first capture beside the fused cloud.
 
 Refusals (one line, exit 2): captures and angles of different counts, a capture with no finite
-point, an unreadable file. A registration that does not converge prints a warning with its
-figures and writes nothing, unless ``--allow-unconverged`` (then the report says
-``"converged": false``).
+point, an unreadable or truncated file (a PLY whose body lacks vertices its header declares). A
+registration that does not converge prints a warning with its figures and writes nothing, unless
+``--allow-unconverged`` (then the report says ``"converged": false``).
 """
 
 from __future__ import annotations
@@ -42,6 +47,11 @@ from tofeval.errors import InputError
 CLOUD_SUFFIXES = (".ply", ".pcd")
 RAW_SUFFIXES = (".npz",)
 MODES = ("camera_on_stage", "object_on_turntable")
+# the encoder error of experiments/fusion_rotation.toml (a typical motorised stage's 0.2 deg)
+DEFAULT_ANGLE_SIGMA_DEG = 0.2
+# neighbours of a local plane in the accuracy figures: 1/k of the neighbours' noise variance
+# enters the figure (+3 % in RMS), and the neighbourhood stays a few spot spacings wide
+SURFACE_K = 16
 BACKENDS = {"stage": "stage_constrained", "open3d": "open3d_multiway"}
 
 
@@ -98,7 +108,8 @@ def read_angles(path: Path, files: list[Path]) -> tuple[np.ndarray, dict[str, An
             entries = [(None, a) for a in data["angles_deg"]]
         else:
             raise InputError(path, None, "needs 'angles_deg' or 'captures'")
-        prior = {k: data[k] for k in ("axis_direction", "axis_point_m", "mode") if k in data}
+        prior = {k: data[k] for k in ("axis_direction", "axis_point_m", "mode", "angle_sigma_deg")
+                 if k in data}
     else:
         try:
             with path.open(newline="", encoding="utf-8") as fh:
@@ -146,10 +157,13 @@ def load_captures(files: list[Path], *, config: Path | None, calibration: Path |
             res = process_frame(raw, dev, calibration=cal, temperature_c=t, config=cfg.pipeline)
             clouds.append(np.asarray(res.xyz[res.valid], dtype=np.float64).reshape(-1, 3))
     else:
-        import open3d as o3d
+        from fusion.io import CloudFileError, read_points
 
         for f in files:
-            pts = np.asarray(o3d.io.read_point_cloud(str(f)).points, dtype=np.float64)
+            try:  # a truncated or malformed file is refused, never read as zeros
+                pts = read_points(f, allow_empty=True)
+            except CloudFileError as e:
+                raise InputError(f, "points", e.reason) from None
             clouds.append(pts.reshape(-1, 3))
     out = []
     for f, pts in zip(files, clouds, strict=True):
@@ -197,11 +211,20 @@ def fuse_command(
         help="write the fused cloud even if registration did not converge")] = False,
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="replace existing output files")] = False,
+    angle_sigma_deg: Annotated[float | None, typer.Option(
+        "--angle-sigma-deg", help="the encoder's angle error (sigma, deg): fitted corrections "
+        "beyond 5 sigma are flagged (default: JSON, else 0.2)")] = None,
 ) -> None:
     """Register rotation-stage captures from the stage prior and merge them into one cloud."""
     import warnings
 
     from fusion.merge import merge
+    from fusion.quality import (
+        check_angle_corrections,
+        median_nn_spacing_m,
+        surface_rms,
+        surface_rms_leave_one_out,
+    )
     from fusion.registration import FusionWarning
     from fusion.stage import RotationStage
     from metrics.cloud import nearest_neighbour_spacing
@@ -222,6 +245,15 @@ def fuse_command(
         raise InputError("--outlier-nb", None, f"must be >= 0 (got {outlier_nb})")
     files = capture_files(captures)
     nominal, prior = read_angles(angles, files)
+    if angle_sigma_deg is not None:
+        sigma_src, sigma = "--angle-sigma-deg", angle_sigma_deg
+    else:
+        sigma_src, sigma = f"{angles}: angle_sigma_deg", prior.get("angle_sigma_deg",
+                                                                  DEFAULT_ANGLE_SIGMA_DEG)
+    if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or \
+            not (np.isfinite(sigma) and sigma > 0):
+        raise InputError(sigma_src, None, f"must be a number > 0 (got {sigma!r})")
+    sigma = float(sigma)
     mode = mode or prior.get("mode", "camera_on_stage")
     if mode not in MODES:
         raise InputError("--mode" if "mode" not in prior else angles, "mode",
@@ -265,6 +297,22 @@ def fuse_command(
         fit = fit_stage_to_poses(res.poses, mode=mode, axis_hint=a)
         fitted, fitted_stage = fit.angles_deg - fit.angles_deg[0] + nominal[0], fit.stage
     single_spacing = float(np.median([nearest_neighbour_spacing(c) for c in clouds]))
+    check = check_angle_corrections(nominal, fitted, sigma)
+    if check.flagged:
+        names = [files[i].name for i in check.flagged]
+        shown = ", ".join(names[:6]) + (f" and {len(names) - 6} more" if len(names) > 6 else "")
+        worst = float(np.abs(_wrap(np.asarray(fitted) - nominal)).max())
+        typer.echo(f"warning: {angles}: angle_deg: fitted corrections up to {worst:.3g} deg "
+                   f"({check.max_sigma:.0f} sigma of the encoder's {sigma:g} deg about their "
+                   f"median) for "
+                   f"{len(names)} capture(s): {shown}; {check.hint}", err=True)
+    one_nn = float(np.median([median_nn_spacing_m(c) for c in clouds]))
+    fused_nn = median_nn_spacing_m(fused) if fused.shape[0] > 1 else float("nan")
+    loo = surface_rms_leave_one_out(clouds, res.poses, k=SURFACE_K) if len(clouds) > 1 else None
+    own = surface_rms(fused, k=SURFACE_K) if fused.shape[0] > 0 else None
+    one_rms = float(np.nanmedian(loo.rms_m)) if loo is not None and \
+        np.isfinite(loo.rms_m).any() else float("nan")
+    fused_rms = float(own.rms_m[0]) if own is not None else float("nan")
     summary = {
         "captures": [f.name for f in files],
         "backend": res.backend,
@@ -290,6 +338,32 @@ def fuse_command(
         "spacing_m": {"one_capture_median": single_spacing,
                       "fused": nearest_neighbour_spacing(fused)},
         "voxel_m": voxel,
+        "density": {"one_capture_median_nn_spacing_m": _finite(one_nn),
+                    "fused_median_nn_spacing_m": _finite(fused_nn),
+                    "fused_over_one_capture": _finite(fused_nn / one_nn)},
+        "accuracy": {
+            "one_capture_rms_to_others_m": _finite(one_rms),
+            "per_capture_rms_to_others_m": [_finite(x) for x in loo.rms_m] if loo else [],
+            "per_capture_points_used": loo.n_points.tolist() if loo else [],
+            "one_capture_robust_sigma_m": _finite(float(np.nanmedian(loo.robust_sigma_m)))
+            if loo is not None and np.isfinite(loo.robust_sigma_m).any() else None,
+            "fused_robust_sigma_m": _finite(float(own.robust_sigma_m[0])) if own else None,
+            "fused_rms_to_own_surface_m": _finite(fused_rms),
+            "fused_points_used": int(own.n_points[0]) if own else 0,
+            "neighbours_k": SURFACE_K,
+            "radius_m": _finite(loo.radius_m) if loo else None,
+        },
+        "angle_check": {
+            "prior_sigma_deg": sigma,
+            "threshold_deg": check.threshold_deg,
+            "max_correction_sigma": check.max_sigma,
+            "flagged": bool(check.flagged),
+            "flagged_captures": [files[i].name for i in check.flagged],
+            "likely_cause": check.cause,
+            "reordered_captures": [files[i].name for i in check.reordered],
+            "hint": check.hint,
+        },
+        "figures_explained": FIGURES_EXPLAINED,
     }
     write_point_cloud(out, fused, overwrite=overwrite)
     write_json(report, summary, overwrite=overwrite)
@@ -307,7 +381,58 @@ def fuse_command(
         atomic_write(picture, lambda t: t.write_bytes(png), overwrite=overwrite)
     state = "converged" if res.converged else "NOT converged"
     typer.echo(f"wrote {out}: {info.n_output} points from {len(clouds)} captures ({res.backend}, "
-               f"{state}, {res.time_s:.1f} s); report {report}", err=True)
+               f"{state}, {res.time_s:.1f} s); spacing {_mm(one_nn)} one capture, "
+               f"{_mm(fused_nn)} fused; RMS to surface {_mm(one_rms)} one capture, "
+               f"{_mm(fused_rms)} fused{'; ANGLES FLAGGED' if check.flagged else ''}; "
+               f"report {report}", err=True)
+
+
+def _finite(x: float) -> float | None:
+    """A float for the JSON report (None where it is not finite: JSON has no NaN)."""
+    return float(x) if np.isfinite(x) else None
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + 180.0) % 360.0 - 180.0
+
+
+def _mm(x: float) -> str:
+    return f"{x * 1e3:.1f} mm" if np.isfinite(x) else "n/a"
+
+
+FIGURES_EXPLAINED = {
+    "inlier_rmse_m": "the registration's RMS point-to-plane distance over its inlier "
+    "correspondences (trimmed at 3 robust sigma): how well the captures agree where they "
+    "overlap, optimistic as an accuracy (outliers excluded)",
+    "spacing_m": "mean nearest-neighbour distance: one_capture_median = median over captures, "
+    "fused = of the fused cloud",
+    "density.one_capture_median_nn_spacing_m": "density of one capture: median distance from a "
+    "point to its nearest neighbour in the same capture (median over captures; for spot "
+    "captures the spot spacing on the surface)",
+    "density.fused_median_nn_spacing_m": "the same for the fused cloud; fused_over_one_capture "
+    "is their ratio (1/sqrt(captures) when the captures interleave without overlap)",
+    "accuracy.one_capture_rms_to_others_m": "accuracy of one capture without ground truth: "
+    "each capture's points against the local surface of all the OTHER captures "
+    "(leave-one-capture-out; a plane through the k nearest other points within radius_m), RMS "
+    "point-to-plane distance per capture (per_capture_rms_to_others_m), median over captures. "
+    "It estimates the capture's error along the surface normal (noise and misplacement), "
+    "plus about 1/k of the others' noise variance (+3 % at k = 16) and the surface's curvature "
+    "over the neighbourhood; points outside the others' coverage are skipped",
+    "accuracy.one_capture_robust_sigma_m": "the same distances summarised by their median: "
+    "median(|d|) / 0.6745, the sigma of a Gaussian error with that median absolute value; "
+    "close to the RMS figure when the errors are Gaussian, lower when a few points (creases of "
+    "the surface inside a neighbourhood, outliers) dominate the RMS; fused_robust_sigma_m is "
+    "the same for the fused cloud",
+    "accuracy.fused_rms_to_own_surface_m": "the same figure for the fused cloud: each fused "
+    "point against the plane of its k nearest other fused points. It is the fused cloud's "
+    "scatter about its own surface (noise left after voxel averaging, and layers where "
+    "captures are misregistered); below one_capture_rms_to_others_m when voxels average "
+    "several captures' points, about equal when spots never share a voxel",
+    "angle_check": "fitted minus nominal angles, less their median (the reference capture's own "
+    "encoder error), against the encoder's prior sigma: beyond 5 sigma (a chance of 6e-7 per "
+    "capture for a Gaussian encoder error) a capture is flagged, with the likely cause when "
+    "radians or a different order of the angles explain every correction within that bound",
+}
 
 
 def register(app: typer.Typer) -> None:

@@ -6,6 +6,9 @@ import math
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
+from tofeval.config import temperature_problem
+from tofeval.errors import InputError
+
 
 @dataclass(frozen=True)
 class Conditions:
@@ -13,6 +16,11 @@ class Conditions:
 
     ``scene`` is ``"plane"`` (then ``distance_m`` is the perpendicular distance and the tilts
     apply) or a mesh path. Units: m, degrees, degC, s, W/m^2.
+
+    An impossible value is an :class:`InputError` (a ``ValueError``) with source
+    ``"conditions"`` and the field: a temperature below absolute zero or above 200 degC
+    (:func:`tofeval.config.temperature_problem`), a non-positive integration time, a
+    reflectivity outside 0..1, a negative ambient irradiance, any of them not finite.
     """
 
     distance_m: float = 1.0
@@ -35,8 +43,10 @@ class Conditions:
         for name, ok in checks.items():
             value = getattr(self, name)
             if not (math.isfinite(value) and ok):
-                msg = f"{name}={value!r} is out of range"
-                raise ValueError(msg)
+                raise InputError("conditions", name, f"{name}={value!r} is out of range")
+        problem = temperature_problem(self.temperature_c)
+        if problem is not None:
+            raise InputError("conditions", "temperature_c", problem)
 
     def replace(self, **changes: Any) -> Conditions:
         return replace(self, **changes)

@@ -13,7 +13,15 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from tofeval.camera import Intrinsics
 from tofeval.errors import InputError
@@ -23,6 +31,74 @@ Positive = Annotated[float, Field(gt=0)]
 NonNegative = Annotated[float, Field(ge=0)]
 Fraction = Annotated[float, Field(ge=0, le=1)]
 
+#: absolute zero, degC: no temperature lies below it
+ABSOLUTE_ZERO_C = -273.15
+#: the hottest module temperature accepted, degC. A ToF module is soldered electronics: lead-free
+#: (SAC305) solder melts at 217 degC, and ToF sensors and VCSELs are rated to 85-125 degC, so a
+#: module at more than 200 degC is no longer a camera; such a value is a typo (kelvin for degC)
+MAX_MODULE_TEMPERATURE_C = 200.0
+
+
+def temperature_problem(value: float) -> str | None:
+    """Why ``value`` (degC) is not a module temperature, or None when it is one."""
+    if not math.isfinite(value):
+        return f"{value!r} is not a finite number"
+    if value < ABSOLUTE_ZERO_C:
+        return f"{value:g} degC is below absolute zero ({ABSOLUTE_ZERO_C:g} degC)"
+    if value > MAX_MODULE_TEMPERATURE_C:
+        return (f"{value:g} degC is above {MAX_MODULE_TEMPERATURE_C:g} degC, the most a module "
+                "can be (its solder melts at 217 degC); kelvin given for degC?")
+    return None
+
+
+def check_temperature(value: float, source: object, field: str | None) -> float:
+    """``value`` (degC) if it is a module temperature, else an InputError naming the field and
+    the limits (absolute zero, :data:`MAX_MODULE_TEMPERATURE_C`)."""
+    problem = temperature_problem(value)
+    if problem is not None:
+        raise InputError(source, field, problem)
+    return float(value)
+
+
+def _temperature(value: float) -> float:
+    problem = temperature_problem(value)
+    if problem is not None:
+        raise ValueError(problem)
+    return value
+
+
+#: a module temperature in degC: finite, from absolute zero to :data:`MAX_MODULE_TEMPERATURE_C`
+TemperatureC = Annotated[float, AfterValidator(_temperature)]
+
+
+def is_temperature_key(key: str) -> bool:
+    """Whether a config key holds an absolute temperature in degC: its name ends in the unit,
+    ``_c``, and it is neither a rate (``..._per_c``) nor a step (``step_c``), differences that
+    absolute zero does not bound."""
+    return key.endswith("_c") and not key.endswith(("_per_c", "step_c"))
+
+
+def check_numbers(data: Any, source: object, path: str = "", key: str = "") -> None:
+    """Refuse a non-finite number (TOML's ``nan``, ``inf``) anywhere in a parsed table, and a
+    temperature (:func:`is_temperature_key`) outside the physical range, naming the dotted key
+    (``a.b``; ``a[2].b`` inside a list of tables; a list of numbers by its key).
+
+    No field of a camera model or an experiment gives ``inf`` or ``nan`` a meaning (an absent
+    limit is an unset key), so every number of those files must be finite.
+    """
+    if isinstance(data, dict):
+        for k, v in data.items():
+            check_numbers(v, source, f"{path}.{k}" if path else str(k), str(k))
+    elif isinstance(data, list | tuple):
+        for i, v in enumerate(data):
+            check_numbers(v, source, f"{path}[{i}]" if isinstance(v, dict) else path, key)
+    elif isinstance(data, int | float) and not isinstance(data, bool):
+        dotted = path or "(top level)"
+        if not math.isfinite(data):
+            raise InputError(source, dotted, f"must be finite (got {data!r})")
+        if is_temperature_key(key):
+            check_temperature(data, source, dotted)
+
 
 class Section(BaseModel):
     """Base of every config section: frozen, unknown keys refused, values validated on
@@ -31,7 +107,14 @@ class Section(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
 
 
-class CameraConfig(Section):
+class FiniteSection(Section):
+    """A section whose every float is finite (NaN and infinity refused, also when the section
+    is built in Python): the camera model's and the experiment's."""
+
+    model_config = ConfigDict(allow_inf_nan=False)
+
+
+class CameraConfig(FiniteSection):
     """Receiver: sensor geometry, intrinsics and lens."""
 
     width_px: int = Field(320, gt=0, description="sensor columns")
@@ -67,7 +150,7 @@ class CameraConfig(Section):
         )
 
 
-class FloodConfig(Section):
+class FloodConfig(FiniteSection):
     """Flood illuminator: uniform radiant intensity over a rectangular field of illumination."""
 
     fov_h_deg: Positive = Field(70.0, lt=180, description="full horizontal field of illumination")
@@ -81,7 +164,7 @@ class FloodConfig(Section):
         return 4.0 * math.asin(math.sin(a / 2) * math.sin(b / 2))
 
 
-class SpotsConfig(Section):
+class SpotsConfig(FiniteSection):
     """DOE spot projector: a rows x cols lattice of Gaussian beams (grating orders)."""
 
     rows: int = Field(45, gt=0)
@@ -94,7 +177,7 @@ class SpotsConfig(Section):
     doe_efficiency: Fraction = Field(0.8, description="fraction of power in the useful orders")
 
 
-class LightConfig(Section):
+class LightConfig(FiniteSection):
     """The light source. Both kinds share the optical power so that they compare fairly."""
 
     kind: Literal["flood", "spots"] = "spots"
@@ -107,7 +190,7 @@ class LightConfig(Section):
     spots: SpotsConfig = SpotsConfig()
 
 
-class SensorConfig(Section):
+class SensorConfig(FiniteSection):
     """Two-tap demodulation pixel, readout and ADC."""
 
     frequencies_hz: tuple[Positive, ...] = Field(
@@ -137,7 +220,7 @@ class SensorConfig(Section):
         return min(well, self.full_scale_dn)
 
 
-class ExposureConfig(Section):
+class ExposureConfig(FiniteSection):
     """Automatic integration time: scale t_int so a signal statistic hits a target, then clamp."""
 
     auto: bool = True
@@ -164,7 +247,7 @@ class ExposureConfig(Section):
 # (``package.module:Class``) take their parameters from ``effects.custom``.
 
 
-class EffectsConfig(Section):
+class EffectsConfig(FiniteSection):
     """Which physical effects the forward model contains, and their parameters."""
 
     enabled: tuple[str, ...] = Field(
@@ -184,8 +267,16 @@ class EffectsConfig(Section):
             raise ValueError(msg)
         return v
 
+    @field_validator("params")
+    @classmethod
+    def _physical(cls, v: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+        """The effects' own models check their parameters; finiteness and temperatures are
+        checked here too, so that a table built in Python is refused like a TOML file."""
+        check_numbers(v, "params")  # an InputError: its field is appended to the location
+        return v
 
-class TofConfig(Section):
+
+class TofConfig(FiniteSection):
     """A complete camera model: receiver, light source, sensor, effects, exposure and pipeline."""
 
     camera: CameraConfig = CameraConfig()
@@ -208,12 +299,20 @@ def validation_to_input_error(source: object, err: ValidationError) -> InputErro
     """The first pydantic error as a one-line InputError naming the dotted key."""
     first = err.errors()[0]
     msg = first["msg"]
+    loc = _format_loc(first["loc"])
+    if first["type"] == "value_error" and "error" in first.get("ctx", {}):
+        cause = first["ctx"]["error"]
+        msg = str(cause)  # a validator's own words, without "Value error, "
+        if isinstance(cause, InputError):  # raised by check_numbers inside the table at loc
+            msg = cause.message
+            if cause.field is not None:
+                loc = f"{loc}.{cause.field}" if first["loc"] else cause.field
     if first["type"] == "extra_forbidden":
         msg = "unknown key"
     inp = first.get("input")
-    if first["type"] != "extra_forbidden" and not isinstance(inp, dict):
+    if first["type"] not in ("extra_forbidden", "value_error") and not isinstance(inp, dict):
         msg = f"{msg} (got {inp!r})"
-    return InputError(source, _format_loc(first["loc"]), msg)
+    return InputError(source, loc, msg)
 
 
 def read_toml(path: str | Path) -> dict[str, Any]:
@@ -233,6 +332,7 @@ def read_toml(path: str | Path) -> dict[str, Any]:
 
 
 def parse_config(model: type[BaseModel], data: dict[str, Any], source: object) -> Any:
+    """Validate a parsed TOML table with ``model``; errors name the dotted key."""
     try:
         return model.model_validate(data)
     except ValidationError as e:
@@ -240,8 +340,11 @@ def parse_config(model: type[BaseModel], data: dict[str, Any], source: object) -
 
 
 def load_config(path: str | Path) -> TofConfig:
-    """Load a camera-model TOML file (any missing key takes its default)."""
-    return parse_config(TofConfig, read_toml(path), path)
+    """Load a camera-model TOML file (any missing key takes its default); every number must be
+    finite and every temperature physical (:func:`check_numbers`)."""
+    data = read_toml(path)
+    check_numbers(data, path)
+    return parse_config(TofConfig, data, path)
 
 
 def dump_config(config: BaseModel, *, comments: bool = True) -> str:

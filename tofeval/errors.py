@@ -33,6 +33,12 @@ class InputError(ValueError):
         where = self.source if field is None else f"{self.source}: {field}"
         super().__init__(_one_line(f"{where}: {message}"))
 
+    def __reduce__(self):
+        """Pickle by the three constructor arguments (``BaseException`` pickles ``args``, the one
+        formatted line, which ``__init__`` cannot take): an InputError raised in a process-pool or
+        Dask worker reaches the command line as itself, not as a broken pool."""
+        return (type(self), (self.source, self.field, self.message), self.__dict__)
+
 
 def _one_line(text: str) -> str:
     """``text`` with every non-printable character as its Python escape (``\\n``, ``\\x1b``)."""

@@ -3,7 +3,8 @@
 An experiment file has these tables (every section is frozen and refuses unknown keys, so a
 typo anywhere is a one-line error naming the dotted key)::
 
-    [experiment]   name, kind ("paper_fig11" | "mechanism"), seed, description
+    [experiment]   name, kind (one of ``ALL_KINDS``: "paper_fig11" | "mechanism" here,
+                   "multipath" | "fusion_rotation" by their study module), seed, description
     [model]        a camera model (a ``TofConfig`` table: camera, light, sensor, exposure,
                    effects, pipeline); ``base = "file.toml"`` inside it starts from that file
                    (relative to the experiment file) and the rest of the table overrides it.
@@ -15,8 +16,10 @@ typo anywhere is a one-line error naming the dotted key)::
     [outputs]      figure resolution, per-task files
     [mechanism]    (kind = "mechanism" only) the spot-projector variants to compare
 
-The resolved config (``dump_experiment``) spells every default out; running it again gives the
-same results.
+Every number must be finite (``nan``, ``inf`` refused) and every temperature (a key ``*_c``)
+lies between absolute zero and 200 degC (``tofeval.config.check_numbers``), in every table,
+``[model]`` included. The resolved config (``dump_experiment``) spells every default out;
+running it again gives the same results.
 """
 
 from __future__ import annotations
@@ -27,12 +30,25 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, model_validator
 
-from tofeval.config import Section, TofConfig, dump_config, parse_config, read_toml
+from tofeval.config import (
+    FiniteSection,
+    Section,
+    TemperatureC,
+    TofConfig,
+    check_numbers,
+    dump_config,
+    parse_config,
+    read_toml,
+)
 from tofeval.errors import InputError
 
 Positive = Annotated[float, Field(gt=0)]
 System = Literal["flood", "spots"]
+#: the kinds validated by :class:`ExperimentConfig`
 KINDS = ("paper_fig11", "mechanism")
+#: every kind ``tofeval run`` runs: ``KINDS`` and those with their own study config
+#: (``_STUDY_LOADERS``)
+ALL_KINDS = (*KINDS, "multipath", "fusion_rotation")
 
 
 def _grid(start: float, stop: float, step: float) -> list[float]:
@@ -41,7 +57,7 @@ def _grid(start: float, stop: float, step: float) -> list[float]:
     return [round(start + k * step, 9) for k in range(n + 1)]
 
 
-class StudyInfo(Section):
+class StudyInfo(FiniteSection):
     """``[experiment]`` of every study: name (the results sub-folder), seed, description; each
     study's subclass adds its ``kind``."""
 
@@ -57,7 +73,7 @@ class ExperimentInfo(StudyInfo):
     kind: Literal["paper_fig11", "mechanism"]
 
 
-class SweepConfig(Section):
+class SweepConfig(FiniteSection):
     """The wall: a plane facing the camera at each distance (paper 3.3 a-d)."""
 
     systems: tuple[System, ...] = Field(("flood", "spots"), min_length=1,
@@ -70,7 +86,8 @@ class SweepConfig(Section):
         "in the same steps, up to this distance, so that its range is measured, not censored")
     frames_per_distance: int = Field(8, ge=2, le=1000,
                                      description="frames collected and averaged per distance")
-    temperature_c: float = Field(25.0, description="module temperature during the sweep, degC")
+    temperature_c: TemperatureC = Field(
+        25.0, description="module temperature during the sweep, degC")
     reflectivity: float = Field(0.8, ge=0, le=1, description="wall albedo (Lambertian)")
     ambient_w_m2: float = Field(0.0, ge=0, description="ambient irradiance on the wall, W/m^2")
 
@@ -99,7 +116,7 @@ class SweepConfig(Section):
                 if d > self.distance_stop_m + 1e-9]
 
 
-class WobbleCalibrationConfig(Section):
+class WobbleCalibrationConfig(FiniteSection):
     """Paper 3.2 step 2: wall at 100 cm, the internal delay stepped through one period."""
 
     enabled: bool = True
@@ -116,16 +133,16 @@ class WobbleCalibrationConfig(Section):
         "fitted over every pixel plus a phase offset per pixel (the pixel's fixed delay, FPPN), "
         "compact and fast to apply")
     pool_stride_px: int = Field(4, ge=1, le=64, description="'pooled': pixel stride of the fit")
-    temperature_c: float | None = Field(
+    temperature_c: TemperatureC | None = Field(
         None, description="module temperature during the sweep; None: the drift's t_ref_c")
 
 
-class TemperatureCalibrationConfig(Section):
+class TemperatureCalibrationConfig(FiniteSection):
     """Paper 3.2 step 1: the module in an incubator, 10 to 70 degC in 5 degC steps."""
 
     enabled: bool = True
-    start_c: float = 10.0
-    stop_c: float = 70.0
+    start_c: TemperatureC = 10.0
+    stop_c: TemperatureC = 70.0
     step_c: Positive = 5.0
     distance_m: Positive = Field(1.0, description="target distance in the incubator")
     frames: int = Field(1, ge=1, le=100, description="frames per temperature")
@@ -141,14 +158,14 @@ class TemperatureCalibrationConfig(Section):
         return _grid(self.start_c, self.stop_c, self.step_c)
 
 
-class CalibrationConfig(Section):
+class CalibrationConfig(FiniteSection):
     """Calibrations run before the sweep, wobble first (see ``tofeval.calibration``)."""
 
     wobble: WobbleCalibrationConfig = WobbleCalibrationConfig()
     temperature: TemperatureCalibrationConfig = TemperatureCalibrationConfig()
 
 
-class AnalysisConfig(Section):
+class AnalysisConfig(FiniteSection):
     """How frames become the per-distance figures."""
 
     accuracy_threshold_m: Positive = Field(0.005, description="range at this accuracy")
@@ -170,7 +187,7 @@ METRIC_COLUMNS = {"mean_error": "mean_error_m", "mean_abs_error": "mean_abs_erro
                   "rmse": "rmse_m"}
 
 
-class ReferenceConfig(Section):
+class ReferenceConfig(FiniteSection):
     """What the paper states, for the report's comparison only (never used in a computation)."""
 
     source: str = ""
@@ -187,14 +204,14 @@ class ReferenceConfig(Section):
         default_factory=dict, description="(up to distance_m, error bound m) the paper quotes")
 
 
-class OutputsConfig(Section):
+class OutputsConfig(FiniteSection):
     """What the results folder holds besides results.json, config and versions."""
 
     figure_dpi: Annotated[int, Field(ge=30, le=600)] = 110
     task_files: bool = Field(True, description="one small JSON per finished task in tasks/")
 
 
-class MechanismConfig(Section):
+class MechanismConfig(FiniteSection):
     """Spot-projector variants: how the concentration gain G sets range and power ratios."""
 
     spot_grids: tuple[tuple[int, int], ...] = Field(
@@ -216,7 +233,7 @@ class MechanismConfig(Section):
         return self
 
 
-class ExperimentConfig(Section):
+class ExperimentConfig(FiniteSection):
     """A complete experiment: the study kind, the camera model, the sweep and its analysis."""
 
     experiment: ExperimentInfo
@@ -273,6 +290,7 @@ def resolve_model(data: dict[str, Any], source: Path, depth: int = 0) -> dict[st
     if not path.is_absolute():
         path = source.parent / path
     base = read_toml(path)
+    check_numbers(base, path)  # an error names the base file, where the value is
     if isinstance(base.get("experiment"), dict):
         base = resolve_model({"model": base.get("model", {})}, path, depth + 1)["model"]
     if not isinstance(base, dict):
@@ -285,18 +303,37 @@ _resolve_model = resolve_model  # the name tofeval.cli_fuse and older code impor
 
 def load_study_config(config_cls: type[Section], path: str | Path) -> Section:
     """Read, resolve (``[model] base = "file"``) and validate a study's experiment file with its
-    own config model; errors name the file and the dotted key."""
+    own config model; errors name the file and the dotted key. Every number must be finite and
+    every temperature physical (:func:`tofeval.config.check_numbers`)."""
     p = Path(path)
-    data = resolve_model(read_toml(p), p)
+    raw = read_toml(p)
+    check_numbers(raw, p)
+    data = resolve_model(raw, p)
     if not isinstance(data.get("experiment"), dict):
         raise InputError(p, "experiment", "missing table: [experiment] with name")
     return parse_config(config_cls, data, p)
+
+
+def _check_kind(data: dict[str, Any], source: object) -> None:
+    """An unknown ``experiment.kind`` names every kind that ``tofeval run`` runs."""
+    info = data.get("experiment")
+    kind = info.get("kind") if isinstance(info, dict) else None
+    if kind is None:
+        return  # the model's "field required"
+    if kind not in ALL_KINDS:
+        raise InputError(source, "experiment.kind",
+                         f"{kind!r} is not one of {', '.join(map(repr, ALL_KINDS))}")
 
 
 def parse_experiment(data: dict[str, Any], source: object = "experiment") -> ExperimentConfig:
     """Validate an experiment table (already parsed TOML); errors name the dotted key."""
     if not isinstance(data.get("experiment"), dict):
         raise InputError(source, "experiment", "missing table: [experiment] with name and kind")
+    _check_kind(data, source)
+    kind = data["experiment"].get("kind")
+    if kind in _STUDY_LOADERS:
+        raise InputError(source, "experiment.kind", f"{kind!r} has its own study config: load "
+                         "the file with tofeval.experiment.load_experiment")
     return parse_config(ExperimentConfig, data, source)
 
 
@@ -311,12 +348,16 @@ def load_experiment(path: str | Path):
     """Load an experiment TOML file (a model ``base`` file is read relative to it).
 
     ``paper_fig11`` and ``mechanism`` are validated here; the kinds of ``_STUDY_LOADERS`` by
-    their own study module's loader.
+    their own study module's loader. Before either, every number of the file (and of its model
+    ``base`` files) must be finite and every temperature physical (:func:`check_numbers`).
     """
     import importlib
 
     p = Path(path)
     raw = read_toml(p)
+    check_numbers(raw, p)
+    if isinstance(raw.get("experiment"), dict):
+        _check_kind(raw, p)
     kind = (raw.get("experiment", {}).get("kind") if isinstance(raw.get("experiment"), dict)
             else None)
     if kind in _STUDY_LOADERS:
@@ -332,6 +373,7 @@ def dump_experiment(config: ExperimentConfig) -> str:
 
 
 __all__ = [
+    "ALL_KINDS",
     "KINDS",
     "METRIC_COLUMNS",
     "AnalysisConfig",

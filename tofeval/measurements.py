@@ -23,8 +23,10 @@ Extensions to the document (it is silent on these):
 - ``captures.csv`` may start with a UTF-8 byte-order mark; surrounding spaces in header names are
   ignored; a repeated header name is refused (it would be ambiguous).
 - Numeric condition columns must be finite; ``integration_time_us`` must be positive,
-  ``reflectivity`` and ``ambient_w_m2`` non-negative; ``frame`` is an integer ``>= 0`` (``"2.0"`` is
-  accepted as 2). ``distance_m`` is optional for mesh scenes (NaN when absent).
+  ``reflectivity`` and ``ambient_w_m2`` non-negative, ``temperature_c`` a module's temperature
+  (from absolute zero to ``tofeval.config.MAX_MODULE_TEMPERATURE_C``); ``frame`` is an integer
+  ``>= 0`` (``"2.0"`` is accepted as 2). ``distance_m`` is optional for mesh scenes (NaN when
+  absent).
 - Paths in ``file`` and ``scene`` are relative to the set; ``..`` components and absolute paths are
   refused; backslashes are read as separators (sets written on Windows).
 - ``distortion`` may hold 4, 5, 8, 12 or 14 coefficients (OpenCV's lengths); the default is 5 zeros.
@@ -54,6 +56,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from tofeval.camera import Intrinsics
+from tofeval.config import temperature_problem
 from tofeval.errors import InputError
 from tofeval.io import dir_mode
 
@@ -514,6 +517,8 @@ def _parse_captures(header: list[str], rows: list[list[str]], source: str) -> pd
                     if name in _NON_NEGATIVE and value < 0:
                         raise InputError(source, name,
                                          f"{where} is {value!r}; must not be negative")
+                    if name == "temperature_c" and temperature_problem(value) is not None:
+                        raise InputError(source, name, f"{where}: {temperature_problem(value)}")
             columns[name].append(value)
         text = cell.get("frame", "")
         columns["frame"].append(0 if text.strip() == "" else _parse_frame_cell(text, source, where))

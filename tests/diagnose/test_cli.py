@@ -6,8 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from tofeval import cli
+from cli_helpers import run
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -35,17 +34,6 @@ distance_m = [0.5, 0.8, 1.1]
 temperature_c = [10.0, 30.0, 50.0]
 integration_time_us = [500.0, 1000.0]
 """
-
-
-def run(monkeypatch, capsys, *args):
-    monkeypatch.setattr(sys, "argv", ["tofeval", *map(str, args)])
-    code = 0
-    try:
-        cli.main()
-    except SystemExit as e:
-        code = e.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 @pytest.fixture(scope="module")

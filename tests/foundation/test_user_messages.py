@@ -8,11 +8,11 @@ checked only after the fit.
 
 import os
 import stat
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import run
 from typer.testing import CliRunner
 
 from tofeval import cli
@@ -48,20 +48,6 @@ kind = "factorial"
 repeats = 2
 distance_m = [0.8]
 """
-
-
-def run(monkeypatch, capsys, *args, cwd=None):
-    """``tofeval ARGS`` through the console entry point: (exit code, stdout, stderr)."""
-    monkeypatch.setattr(sys, "argv", ["tofeval", *map(str, args)])
-    if cwd is not None:
-        monkeypatch.chdir(cwd)
-    code = 0
-    try:
-        cli.main()
-    except SystemExit as e:
-        code = e.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def one_line_error(result, *needles):

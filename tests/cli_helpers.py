@@ -1,0 +1,22 @@
+"""Running the ``tofeval`` command line inside a test (``pythonpath = ["tests"]`` in
+pyproject.toml makes this module importable from every test directory)."""
+
+from __future__ import annotations
+
+import sys
+
+from tofeval import cli
+
+
+def run(monkeypatch, capsys, *args, cwd=None) -> tuple[int, str, str]:
+    """``tofeval ARGS`` through the console entry point: (exit code, stdout, stderr)."""
+    monkeypatch.setattr(sys, "argv", ["tofeval", *map(str, args)])
+    if cwd is not None:
+        monkeypatch.chdir(cwd)
+    code = 0
+    try:
+        cli.main()
+    except SystemExit as e:
+        code = e.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
