@@ -138,10 +138,15 @@ def simulate(
          f"t_int {cond.integration_time_s * 1e6:.1f} us")
 
 
-def _load_frame(path: Path, cfg):
+def _load_frame(path: Path, cfg, camera: Path | None = None):
     from tofeval.processing import load_frame
 
-    return load_frame(path, cfg)
+    if camera is None:
+        return load_frame(path, cfg)
+    from tofeval.device import Device
+    from tofeval.measurements import read_camera
+
+    return load_frame(path, cfg, device=Device.from_camera_info(read_camera(camera)))
 
 
 @app.command()
@@ -149,6 +154,9 @@ def process(
     frame: Annotated[Path, typer.Argument(help="raw frame .npz (n_freq, 4, H, W) in DN")],
     out: Annotated[Path, typer.Option("--out", "-o", help="point cloud to write (.ply or .pcd)")],
     config: ConfigOpt = None,
+    camera: Annotated[Path | None, typer.Option(
+        help="the frame's camera: a measurement set (folder) or its camera.json, instead of "
+        "--config (intrinsics, frequencies, illumination, emitter offset, full scale)")] = None,
     calibration: Annotated[Path | None, typer.Option(help="calibration file (.npz)")] = None,
     temperature_c: Annotated[float | None, typer.Option(
         "--temperature", help="module temperature, degC (default: the frame's, else none)")] = None,
@@ -168,8 +176,11 @@ def process(
     outputs = _process_outputs(out, depth_png, summary, overwrite)
     if temperature_c is not None:
         check_temperature(temperature_c, "--temperature", None)
-    cfg = _load(config)
-    raw, meta, dev = _load_frame(frame, cfg)
+    if camera is not None and config is not None:
+        raise InputError("--camera", None, "give the camera once: --camera (a set's camera.json) "
+                         "or --config (a camera model), not both")
+    cfg = _load(config)  # with --camera: the defaults' pipeline options
+    raw, meta, dev = _load_frame(frame, cfg, camera)
     if depth_png is not None and dev.illumination != "flood":
         raise InputError("--depth-png", None, f"a depth image needs a flood frame; {frame} is "
                          f"{dev.illumination} (a spot frame has no dense depth)")

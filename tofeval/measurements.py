@@ -68,6 +68,7 @@ __all__ = [
     "CameraInfo",
     "MeasurementSet",
     "check_set",
+    "read_camera",
     "read_set",
     "write_set",
 ]
@@ -373,6 +374,12 @@ class CameraInfo:
         normal = _normalise_camera(values, source)
         extra = {k: v for k, v in data.items() if k not in CAMERA_KEYS and k != "format"}
         return cls(**normal, extra=_copy_extra(extra, source))
+
+
+def read_camera(path: str | os.PathLike[str]) -> CameraInfo:
+    """The camera of a measurement set: ``path`` is the set's folder or its ``camera.json``."""
+    p = Path(path)
+    return _read_camera(p.parent if p.name == "camera.json" and not _is_dir(p) else p)
 
 
 def _reject_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:

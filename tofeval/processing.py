@@ -18,16 +18,17 @@ def load_model(path: str | Path | None):
     return TofConfig() if path is None else load_config(path)
 
 
-def load_frame(path: str | Path, config, /):
+def load_frame(path: str | Path, config, /, *, device: Device | None = None):
     """A raw ``.npz`` frame, its metadata and the Device that processes it.
 
-    The frame's own metadata (frequencies, illumination, emitter offset) overrides the camera
-    model ``config``; a frame whose shape does not fit them is refused naming the file.
+    The camera is ``device`` (a measurement set's, :meth:`Device.from_camera_info`) or else the
+    camera model ``config``'s; the frame's own metadata (frequencies, illumination, emitter
+    offset) overrides it. A frame whose shape does not fit them is refused naming the file.
     """
     from tofeval.io import load_raw
 
     raw, meta = load_raw(path)
-    dev = Device.from_config(config)
+    dev = device if device is not None else Device.from_config(config)
     freqs = meta.get("frequencies_hz", list(dev.frequencies_hz))
     if len(freqs) != raw.shape[0]:
         raise InputError(path, "raw", f"shape {raw.shape} does not match {len(freqs)} frequencies")

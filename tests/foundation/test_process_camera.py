@@ -1,0 +1,53 @@
+"""``tofeval process FRAME --camera SET``: a set's frame processed with the set's own camera."""
+
+import numpy as np
+import open3d as o3d
+from cli_helpers import run
+
+SET = """
+seed = 4
+[model.camera]
+width_px = 24
+height_px = 18
+fx_px = 17.15
+fy_px = 17.16
+cx_px = 11.5
+cy_px = 8.5
+[model.light]
+kind = "flood"
+optical_power_w = 4.0
+emitter_offset_m = [0.03, 0.0, 0.0]
+[model.effects]
+enabled = ["noise", "parallax"]
+[design]
+kind = "factorial"
+repeats = 1
+distance_m = [0.9]
+"""
+
+
+def test_a_set_frame_with_the_sets_camera(monkeypatch, capsys, tmp_path):
+    # the set's module has its emitter 3 cm beside the lens (camera.json says so); the default
+    # camera model has another offset, which tilts a wall by the parallax it does not remove
+    (tmp_path / "set.toml").write_text(SET, encoding="utf-8")
+    code, _, err = run(monkeypatch, capsys, "simulate-set", tmp_path / "set.toml", "--out",
+                       tmp_path / "s")
+    assert code == 0, err
+    frame = tmp_path / "s" / "frames" / "f00000.npz"
+    for i, camera in enumerate((tmp_path / "s", tmp_path / "s" / "camera.json")):
+        out = tmp_path / f"p{i}.ply"
+        code, _, err = run(monkeypatch, capsys, "process", frame, "--camera", camera, "--out", out)
+        assert code == 0, err
+        p = np.asarray(o3d.io.read_point_cloud(str(out)).points)
+        assert len(p) > 0.9 * 24 * 18  # the corners may be too dark
+        # the wall at 0.9 m, flat: z = a + b x with a = 0.9 and b = 0 within 4 standard errors
+        # of the per-pixel noise (with the emitter at the lens instead, b = -0.0038, 12 of them)
+        design = np.column_stack([np.ones(len(p)), p[:, 0]])
+        coef, *_ = np.linalg.lstsq(design, p[:, 2], rcond=None)
+        resid = p[:, 2] - design @ coef
+        se = np.sqrt(np.diag(np.linalg.inv(design.T @ design)) * resid.var())
+        assert abs(coef[0] - 0.9) < 4 * se[0] and abs(coef[1]) < 4 * se[1], (coef, se)
+    code, _, err = run(monkeypatch, capsys, "process", frame, "--camera", tmp_path / "s",
+                       "--config", tmp_path / "set.toml", "--out", tmp_path / "x.ply")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--camera" in err
+    assert not (tmp_path / "x.ply").exists()
