@@ -64,15 +64,19 @@ def node_support(
     [True, True, False, False, False, False, False, False]
     """
     meas = np.asarray(phase_meas_rad, dtype=np.float64)
-    flat = meas.reshape(meas.shape[0], -1)
-    grid = TWO_PI * np.arange(n_nodes) / n_nodes
+    flat = meas.reshape(meas.shape[0], -1)  # (S, m)
+    spacing = TWO_PI / n_nodes
     out = np.zeros((n_nodes, flat.shape[1]), dtype=bool)
-    step = max(1, 2_000_000 // max(1, flat.shape[0] * n_nodes))
-    for start in range(0, flat.shape[1], step):
-        part = flat[:, start : start + step]  # (S, m)
-        dist = np.abs(wrap_signed(grid[:, None, None] - part[None]))  # (G, S, m), NaN: no data
-        dist = np.where(np.isfinite(dist), dist, np.inf)
-        out[:, start : start + step] = dist.min(axis=1) <= radius_rad
+    # each datum marks the few nodes within the radius of it (from the first node at or above
+    # phase - radius on), not every node against every datum: the same test, 1/10 the work
+    ok = np.isfinite(flat)
+    m = np.where(ok, flat, 0.0)
+    first = np.floor((m - radius_rad) / spacing).astype(np.int64)
+    cols = np.broadcast_to(np.arange(flat.shape[1]), flat.shape)
+    for offset in range(int(np.ceil(2.0 * radius_rad / spacing)) + 2):
+        node = np.mod(first + offset, n_nodes)
+        near = ok & (np.abs(wrap_signed(TWO_PI * node / n_nodes - m)) <= radius_rad)
+        out[node[near], cols[near]] = True
     return out.reshape((n_nodes, *meas.shape[1:]))
 
 
@@ -553,9 +557,13 @@ def _fourier_coefficients(x: NDArray, err: NDArray, harmonics: int, *,
 def _noise_gain(inverse: NDArray, x: NDArray, harmonics: int) -> NDArray[np.float64]:
     """``sqrt(d(x)^T (A^T A)^-1 d(x))`` per pixel and phase: ``inverse (P, K, K)``, ``x (P, G)``:
     the noise of the fitted series at ``x`` in units of one node's noise."""
-    d = _fourier_design(np.where(np.isfinite(x), x, 0.0), harmonics)  # (P, G, K)
-    var = np.einsum("pgk,pkl,pgl->pg", d, inverse, d)
-    return np.where(np.isfinite(x), np.sqrt(np.maximum(var, 0.0)), np.inf)
+    ok = np.isfinite(x)
+    # the design [1, cos hx, sin hx] from the powers of e^{ix} (products, not 2h cos/sin calls)
+    z = np.exp(1j * np.where(ok, x, 0.0))
+    powers = np.cumprod(np.broadcast_to(z[..., None], (*z.shape, harmonics)), axis=-1)
+    d = np.concatenate([np.ones((*x.shape, 1)), powers.real, powers.imag], axis=-1)  # (P, G, K)
+    var = np.einsum("pgk,pgk->pg", np.matmul(d, inverse), d)  # batched products, not 3-way
+    return np.where(ok, np.sqrt(np.maximum(var, 0.0)), np.inf)
 
 
 def _series(coef: NDArray, x: NDArray) -> tuple[NDArray, NDArray]:
