@@ -7,6 +7,15 @@ import sys
 
 from tofeval import cli
 
+#: the optics of a 24 x 18 px camera (the default's, scaled): the body of a ``[camera]`` table
+TINY_OPTICS = """width_px = 24
+height_px = 18
+fx_px = 17.15
+fy_px = 17.16
+cx_px = 11.5
+cy_px = 8.5
+"""
+
 
 def run(monkeypatch, capsys, *args, cwd=None) -> tuple[int, str, str]:
     """``tofeval ARGS`` through the console entry point: (exit code, stdout, stderr)."""

@@ -6,20 +6,14 @@ import sys
 from pathlib import Path
 
 import pytest
-from cli_helpers import run
+from cli_helpers import TINY_OPTICS, run
 
 ROOT = Path(__file__).resolve().parents[2]
 
 SMALL = """
 seed = 2
 [model.camera]
-width_px = 24
-height_px = 18
-fx_px = 17.15
-fy_px = 17.16
-cx_px = 11.5
-cy_px = 8.5
-[model.light]
+""" + TINY_OPTICS + """[model.light]
 kind = "flood"
 optical_power_w = 4.0
 [model.effects]

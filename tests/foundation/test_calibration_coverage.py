@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import TINY_OPTICS
 
 from tofeval import pipeline as P
 from tofeval.camera import Intrinsics
@@ -31,13 +32,7 @@ _CAMERA = """seed = 3
 [model]
 seed = 3
 [model.camera]
-width_px = 24
-height_px = 18
-fx_px = 17.15
-fy_px = 17.16
-cx_px = 11.5
-cy_px = 8.5
-[model.light]
+""" + TINY_OPTICS + """[model.light]
 kind = "flood"
 optical_power_w = 4.0
 [model.effects]

@@ -2,18 +2,12 @@
 
 import numpy as np
 import open3d as o3d
-from cli_helpers import run
+from cli_helpers import TINY_OPTICS, run
 
 SET = """
 seed = 4
 [model.camera]
-width_px = 24
-height_px = 18
-fx_px = 17.15
-fy_px = 17.16
-cx_px = 11.5
-cy_px = 8.5
-[model.light]
+""" + TINY_OPTICS + """[model.light]
 kind = "flood"
 optical_power_w = 4.0
 emitter_offset_m = [0.03, 0.0, 0.0]

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_helpers import run
+from cli_helpers import TINY_OPTICS, run
 from typer.testing import CliRunner
 
 from tofeval import cli
@@ -20,13 +20,7 @@ from tofeval.errors import InputError
 
 MODEL = """
 [camera]
-width_px = 24
-height_px = 18
-fx_px = 17.15
-fy_px = 17.16
-cx_px = 11.5
-cy_px = 8.5
-[light]
+""" + TINY_OPTICS + """[light]
 kind = "flood"
 optical_power_w = 4.0
 """

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_helpers import run
+from cli_helpers import TINY_OPTICS, run
 
 from tofeval import cli
 from tofeval.conditions import Conditions
@@ -29,13 +29,7 @@ PAPER = ROOT / "experiments" / "paper_fig11.toml"
 
 MODEL = """
 [camera]
-width_px = 24
-height_px = 18
-fx_px = 17.15
-fy_px = 17.16
-cx_px = 11.5
-cy_px = 8.5
-[light]
+""" + TINY_OPTICS + """[light]
 kind = "flood"
 optical_power_w = 4.0
 [light.spots]
