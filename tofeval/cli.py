@@ -138,6 +138,31 @@ def simulate(
          f"t_int {cond.integration_time_s * 1e6:.1f} us")
 
 
+def _set_temperature(camera: Path, frame: Path) -> float | None:
+    """The module temperature that the set's captures.csv gives for ``frame`` (its
+    ``temperature_c`` column, when the set has one and lists the frame), else None."""
+    import csv
+
+    from tofeval.measurements import read_set
+
+    root = camera.parent if camera.name == "camera.json" and not camera.is_dir() else camera
+    try:
+        with (root / "captures.csv").open(encoding="utf-8-sig", newline="") as fh:
+            header = [name.strip() for name in next(csv.reader(fh), [])]
+    except OSError:
+        return None
+    if "temperature_c" not in header:  # the column is optional: its default is no measurement
+        return None
+    captures = read_set(root).captures
+    target = frame.resolve()
+    for file, capture_id, t in zip(captures["file"], captures["capture_id"],
+                                   captures["temperature_c"], strict=True):
+        if (root / file).resolve() == target:
+            _err(f"module temperature {t:g} degC: {root / 'captures.csv'}, capture {capture_id}")
+            return float(t)
+    return None
+
+
 def _load_frame(path: Path, cfg, camera: Path | None = None):
     from tofeval.processing import load_frame
 
@@ -159,7 +184,8 @@ def process(
         "--config (intrinsics, frequencies, illumination, emitter offset, full scale)")] = None,
     calibration: Annotated[Path | None, typer.Option(help="calibration file (.npz)")] = None,
     temperature_c: Annotated[float | None, typer.Option(
-        "--temperature", help="module temperature, degC (default: the frame's, else none)")] = None,
+        "--temperature", help="module temperature, degC (default: the frame's, else its row of "
+        "the --camera set's captures.csv, else none)")] = None,
     depth_png: Annotated[Path | None, typer.Option(
         help="flood mode: 16-bit z PNG (mm) + Open3D intrinsics JSON beside it")] = None,
     summary: Annotated[Path | None, typer.Option(help="JSON summary to write")] = None,
@@ -195,6 +221,8 @@ def process(
             if problem is not None:
                 raise InputError(frame, "conditions.temperature_c",
                                  f"{problem} (give --temperature)")
+    if temperature_c is None and camera is not None:
+        temperature_c = _set_temperature(camera, frame)
     if cal is not None and cal.temperature is not None and temperature_c is None:
         raise InputError(calibration, "--temperature",
                          f"has a temperature model, and {frame} records no module temperature: "

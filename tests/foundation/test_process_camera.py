@@ -1,5 +1,7 @@
 """``tofeval process FRAME --camera SET``: a set's frame processed with the set's own camera."""
 
+import json
+
 import numpy as np
 import open3d as o3d
 from cli_helpers import TINY_OPTICS, run
@@ -17,6 +19,7 @@ enabled = ["noise", "parallax"]
 kind = "factorial"
 repeats = 1
 distance_m = [0.9]
+temperature_c = [41.5]
 """
 
 
@@ -41,6 +44,11 @@ def test_a_set_frame_with_the_sets_camera(monkeypatch, capsys, tmp_path):
         resid = p[:, 2] - design @ coef
         se = np.sqrt(np.diag(np.linalg.inv(design.T @ design)) * resid.var())
         assert abs(coef[0] - 0.9) < 4 * se[0] and abs(coef[1]) < 4 * se[1], (coef, se)
+    # the module temperature comes from the frame's row of captures.csv
+    code, _, err = run(monkeypatch, capsys, "process", frame, "--camera", tmp_path / "s",
+                       "--out", tmp_path / "t.ply", "--summary", tmp_path / "t.json")
+    assert code == 0 and "module temperature 41.5 degC" in err, err
+    assert json.loads((tmp_path / "t.json").read_text())["temperature_c"] == 41.5
     code, _, err = run(monkeypatch, capsys, "process", frame, "--camera", tmp_path / "s",
                        "--config", tmp_path / "set.toml", "--out", tmp_path / "x.ply")
     assert code == 2 and len(err.strip().splitlines()) == 1 and "--camera" in err
