@@ -505,9 +505,15 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
     flagged = p_min < alpha
 
     ranking = sorted(scores.values(), key=_rank_key)
-    # the top candidate's parameters from the full (Gauss-Newton) fit when it is nonlinear
+    # the top candidate's parameters from the full fit when the screening's linear one is not
+    # exact: a nonlinear effect (Gauss-Newton), or one that moves or reads the phase the
+    # demodulator sees while the model has the wobble (compare.fit_model's repeated fit: a
+    # temperature drift screened beside the wobble read 17 % high)
     top_eff = next((e for e in candidates if ranking and e.name == ranking[0].effect), None)
-    if top_eff is not None and top_eff.nonlinear and ranking[0].rankable and ranking[0].k > 0:
+    coupled = top_eff is not None and (top_eff.delays_light or top_eff.reads_demod_phase) \
+        and any(e.reads_demod_phase for e in (*model, top_eff))
+    if top_eff is not None and (top_eff.nonlinear or coupled) and ranking[0].rankable \
+            and ranking[0].k > 0:
         refined = compare_points(points, noise, [*model, top_eff])
         ranking[0].parameters = dict(refined.parameters.get(top_eff.name, ranking[0].parameters))
     deps = depends_on(points, e_base, dof=n - rank_b - n_fe_base)

@@ -141,6 +141,18 @@ def test_a_missing_effect_is_found_next_to_wobble_and_temperature_drift(tmp_path
     assert abs(after.chi2_per_dof - 1) < 0.05
 
 
+def test_a_drift_found_beside_the_wobble_is_reported_at_its_size(tmp_path):
+    # the screening fit of a candidate is linear; a temperature drift moves the phase at which
+    # the model's wobble acts, and its screened k_T read 17 % high on a reviewer's set (1.6 %
+    # low here). The diagnosis reports the joint fit's value: within 0.5 % (it gives 0.002 %)
+    k_true = amplitude_for("temperature_drift", 30)
+    mset = make_set(tmp_path / "s", {"temperature_drift": k_true}, extra_effects=("wobble",),
+                    seed=5, design_seed=5)
+    d = diagnose(mset, effects=["noise", "wobble"], seed=5)
+    assert d.ranking[0].effect == "temperature_drift", d.message
+    assert d.ranking[0].parameters["k_t_m_per_c"] == pytest.approx(k_true, rel=0.005)
+
+
 def test_an_effect_outside_the_catalog_is_unexplained_with_its_variable_first(tmp_path):
     sys.path.insert(0, str(HIDDEN_EFFECT_DIR))
     try:
