@@ -201,11 +201,24 @@ def write_point_cloud(path: str | Path, xyz: np.ndarray, *, colors: np.ndarray |
         pcd.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64).reshape(-1, 3)[ok])
 
     def write(tmp: Path) -> None:
+        if not ok.any():  # Open3D refuses to write an empty cloud; the formats allow one
+            tmp.write_bytes(_EMPTY_CLOUD[p.suffix.lower()])
+            return
         if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
             msg = f"Open3D could not write {tmp}"
             raise OSError(msg)
 
     return atomic_write(p, write, overwrite=overwrite)
+
+
+#: a cloud of no points (a frame where nothing was in range is a result, not an error)
+_EMPTY_CLOUD = {
+    ".ply": b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty double x\n"
+            b"property double y\nproperty double z\nend_header\n",
+    ".pcd": b"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\n"
+            b"SIZE 8 8 8\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 0\nHEIGHT 1\n"
+            b"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 0\nDATA ascii\n",
+}
 
 
 def write_depth_png(path: str | Path, z_m: np.ndarray, *, depth_scale: float = 1000.0,

@@ -53,3 +53,24 @@ def test_a_set_frame_with_the_sets_camera(monkeypatch, capsys, tmp_path):
                        "--config", tmp_path / "set.toml", "--out", tmp_path / "x.ply")
     assert code == 2 and len(err.strip().splitlines()) == 1 and "--camera" in err
     assert not (tmp_path / "x.ply").exists()
+
+
+def test_a_frame_with_no_valid_point_gives_an_empty_cloud(monkeypatch, capsys, tmp_path):
+    # a black target: nothing is above the amplitude threshold. That is a result (an empty
+    # cloud and a summary that says 0), not a crash: Open3D refuses to write an empty cloud
+    from fusion.io import read_points
+
+    model = tmp_path / "m.toml"
+    model.write_text("[camera]\n" + TINY_OPTICS + '[light]\nkind = "flood"\n', encoding="utf-8")
+    frame = tmp_path / "black.npz"
+    code, _, err = run(monkeypatch, capsys, "simulate", "--config", model, "--reflectivity", 0,
+                       "--out", frame)
+    assert code == 0, err
+    for suffix in (".ply", ".pcd"):
+        out = tmp_path / f"empty{suffix}"
+        code, _, err = run(monkeypatch, capsys, "process", frame, "--config", model, "--out", out,
+                           "--summary", tmp_path / f"s{suffix}.json")
+        assert code == 0, err
+        assert "0 valid points" in err
+        assert read_points(out, allow_empty=True).shape == (0, 3)
+        assert json.loads((tmp_path / f"s{suffix}.json").read_text())["n_valid"] == 0

@@ -268,6 +268,7 @@ def test_unknown_class_of_a_user_module(tmp_path, monkeypatch, capsys):
                               "noise,h2lab.amp:Nope", cwd=tmp_path),
                           "h2lab.amp:Nope", "has no class 'Nope'")
     assert "subclass" not in line
+    assert line.startswith("tofeval: error: --effects: ")  # the option as typed, no ".enabled"
     one_line_error(run(monkeypatch, capsys, "compare", tmp_path / "noset", "--effects",
                        "h2lab.amp:Other", cwd=tmp_path), "is not a tofeval.effects.Effect")
 

@@ -79,7 +79,10 @@ def build_effects(
                          "parameters given for an effect not enabled")
     out = []
     for name in names:
-        cls = effect_class(name, source=f"{source}.enabled")
+        # a command-line option (--effects) is named as the user typed it, a config's table
+        # with its key
+        where = source if str(source).startswith("--") else f"{source}.enabled"
+        cls = effect_class(name, source=where)
         try:
             out.append(cls(params.get(name)))
         except ValidationError as e:
