@@ -1238,8 +1238,10 @@ def fit_model(points: pd.DataFrame, sigma_m: NDArray[np.float64], terms: Sequenc
     return fit
 
 
-#: the phase the demodulator sees has converged when a pass moves it by less than this
-DEMOD_TOL_RAD = 1e-7
+#: the phase the demodulator sees has converged when a pass moves it by less than this: the
+#: wobble's slope |dw/dphi| is at most ~0.1 rad/rad, so the fitted wobble is then within 1e-6
+#: rad (0.24 um of distance at 100 MHz) of the fixed point's, far below any noise floor
+DEMOD_TOL_RAD = 1e-5
 #: at most this many fits of the demodulator's phase (|dw/dphi| of a few % converges in ~5)
 DEMOD_MAX_PASSES = 20
 

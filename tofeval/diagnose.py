@@ -507,11 +507,13 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
     ranking = sorted(scores.values(), key=_rank_key)
     # the top candidate's parameters from the full fit when the screening's linear one is not
     # exact: a nonlinear effect (Gauss-Newton), or one that moves or reads the phase the
-    # demodulator sees while the model has the wobble (compare.fit_model's repeated fit: a
-    # temperature drift screened beside the wobble read 17 % high)
+    # demodulator sees beside a model effect that reads or moves it (compare.fit_model's
+    # repeated fit: a temperature drift screened beside the wobble read 17 % high). A wobble
+    # beside no delay but the nuisance offset was screened at the model's phase already.
     top_eff = next((e for e in candidates if ranking and e.name == ranking[0].effect), None)
-    coupled = top_eff is not None and (top_eff.delays_light or top_eff.reads_demod_phase) \
-        and any(e.reads_demod_phase for e in (*model, top_eff))
+    coupled = top_eff is not None and (
+        (top_eff.delays_light and any(e.reads_demod_phase for e in model))
+        or (top_eff.reads_demod_phase and any(e.delays_light for e in model)))
     if top_eff is not None and (top_eff.nonlinear or coupled) and ranking[0].rankable \
             and ranking[0].k > 0:
         refined = compare_points(points, noise, [*model, top_eff])
