@@ -35,6 +35,18 @@ PLANE_FIT_LOW, PLANE_FIT_HIGH = np.sqrt(1 + 1 / K), np.sqrt(1 + 3 / K)
 # ---- defect 1: a truncated PLY is refused in one line, nothing written ------------------------
 
 
+def _fuse_refused(tmp_path, folder, capfd):
+    """``tofeval fuse`` of ``folder`` (three captures) that must exit 2: (result, its one error
+    line, what reached the C-level stdout/stderr)."""
+    angles = tmp_path / "angles.csv"
+    angles.write_text("angle_deg\n0\n1\n2\n", encoding="utf-8")
+    capfd.readouterr()
+    res = fuse(folder, angles, "--out", tmp_path / "f.ply")
+    fd = capfd.readouterr()
+    assert res.returncode == 2, res.output
+    return res, _one_line(res), fd
+
+
 def _truncate(path, n_bytes):
     data = path.read_bytes()
     path.write_bytes(data[:n_bytes])
@@ -45,13 +57,7 @@ def test_truncated_binary_ply_is_one_line_exit_2_nothing_written(tmp_path, capfd
     bad = folder / "c01.ply"
     header_end = bad.read_bytes().index(b"end_header\n") + len(b"end_header\n")
     _truncate(bad, header_end + 24 * 100 + 7)  # 100 whole vertices of 400 and a part of one
-    angles = tmp_path / "angles.csv"
-    angles.write_text("angle_deg\n0\n1\n2\n", encoding="utf-8")
-    capfd.readouterr()
-    res = fuse(folder, angles, "--out", tmp_path / "f.ply")
-    fd = capfd.readouterr()
-    assert res.returncode == 2, res.output
-    line = _one_line(res)
+    res, line, fd = _fuse_refused(tmp_path, folder, capfd)
     assert "c01.ply: points: truncated or unreadable PLY" in line
     assert "100 of the header's 400 vertex rows" in line
     assert res.stderr.strip().splitlines() == [line]
@@ -67,13 +73,7 @@ def test_truncated_binary_ply_is_one_line_exit_2_nothing_written(tmp_path, capfd
 def test_empty_or_text_ply_is_the_only_line(tmp_path, capfd, content, why):
     folder = _plane_captures(tmp_path)
     (folder / "c02.ply").write_bytes(content)
-    angles = tmp_path / "angles.csv"
-    angles.write_text("angle_deg\n0\n1\n2\n", encoding="utf-8")
-    capfd.readouterr()
-    res = fuse(folder, angles, "--out", tmp_path / "f.ply")
-    fd = capfd.readouterr()
-    assert res.returncode == 2, res.output
-    line = _one_line(res)
+    res, line, fd = _fuse_refused(tmp_path, folder, capfd)
     assert "c02.ply: points: truncated or unreadable PLY" in line and why in line
     assert res.stderr.strip().splitlines() == [line]
     assert fd.err == "", fd.err
