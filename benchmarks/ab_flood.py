@@ -20,7 +20,7 @@ What it does:
   pixels whose validity (or NaN-ness) differs: a change of rounding must stay at rounding.
 
 The two versions must share the argument layout of ``flood_kernel(*args, threads=...)`` (the
-one :func:`tofeval.pipeline.flood.process_flood` builds). An older kernel whose arguments
+one :func:`tofeval.pipeline.flood_mode.process_flood` builds). An older kernel whose arguments
 differ is reported and exits 2. Exit status 1 when the outputs differ, 0 otherwise.
 
 Options: ``--kinds per_pixel,global``, ``--threads 1,2``, ``--repeats 31``, ``--size 640x480``,
@@ -135,7 +135,7 @@ def kernel_arguments(kind: str, width: int, height: int) -> tuple:
     import tofeval.pipeline.flood_kernel as current
     from benchmarks.bench_flood_pipeline import global_calibration
     from benchmarks.inputs import pipeline_input
-    from tofeval.pipeline.flood import process_flood
+    from tofeval.pipeline.flood_mode import process_flood
 
     inp = pipeline_input(width, height, "flood")
     kwargs = inp.kwargs()

@@ -1,4 +1,4 @@
-"""Diagnosis: ``tofeval.diagnose`` on a simulated set of 200 frames of 320 x 240 (target < 30 s).
+"""Diagnosis: ``tofeval.fit.diagnose`` on a simulated set of 200 frames of 320 x 240 (target < 30 s).
 
 The set: a flood module with shot/read noise and a wobble the model does not contain (custom
 harmonics 3 and 5, a few noise sigmas), 100 random conditions x 2 repeats. Timed: the whole
@@ -22,7 +22,7 @@ HIDDEN = {"waveform": "custom", "harmonics": ((3, 0.02, 0.3), (5, 0.008, -0.2))}
 
 
 def make_set(out: Path, *, width: int, height: int, n_conditions: int, repeats: int):
-    from tofeval.simulate_set import DesignConfig, SetConfig, simulate_set
+    from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
 
     model = camera_config(width, height, kind="flood", effects=("noise", "wobble"),
                           params={"wobble": HIDDEN})
@@ -36,7 +36,7 @@ def make_set(out: Path, *, width: int, height: int, n_conditions: int, repeats: 
 
 
 def run(*, smoke: bool = False) -> Result:
-    from tofeval.diagnose import diagnose
+    from tofeval.fit.diagnose import diagnose
 
     width, height = (40, 30) if smoke else (320, 240)
     n_conditions, repeats = (12, 2) if smoke else (100, 2)

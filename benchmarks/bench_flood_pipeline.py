@@ -84,7 +84,7 @@ def global_calibration(inp):
 def stage_times(inp, kw_global, repeats: int) -> dict[str, float]:
     """Median ms of the kernel with steps switched off (1 thread), interleaved with the copy."""
     from tofeval.pipeline.corrections import Calibration
-    from tofeval.pipeline.flood import process_flood
+    from tofeval.pipeline.flood_mode import process_flood
 
     raw = inp.raw
     base = dict(inp.kwargs(), emitter_offset_m=np.zeros(3), calibration=None, threads=1)
@@ -108,7 +108,7 @@ def stage_times(inp, kw_global, repeats: int) -> dict[str, float]:
 
 def table_traffic(inp) -> dict[str, float]:
     """Bytes of per-pixel wobble table a frame reads (distinct 64-byte cache lines), in the
-    tiled layout the kernel reads (:func:`tofeval.pipeline.flood._tiled_tables`) and in the
+    tiled layout the kernel reads (:func:`tofeval.pipeline.flood_mode._tiled_tables`) and in the
     pixel-major one (each pixel's own row), from the frame's measured phases (numpy)."""
     from tofeval.pipeline.flood_kernel import TILE_PX
 
@@ -159,7 +159,7 @@ def compile_seconds() -> float:
 
 
 def run(*, smoke: bool = False) -> Result:
-    from tofeval.pipeline.flood import process_flood
+    from tofeval.pipeline.flood_mode import process_flood
 
     width, height = (160, 120) if smoke else (640, 480)
     repeats, ref_repeats = (2, 1) if smoke else (21, 3)

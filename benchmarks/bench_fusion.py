@@ -68,7 +68,7 @@ class PanSet:
         import open3d as o3d
 
         import fusion as F
-        from tofeval.scene import Mesh
+        from tofeval.sim.scene import Mesh
 
         rng = np.random.default_rng(seed)
         mesh = room_mesh()

@@ -42,8 +42,8 @@ def _conditions():
 
 
 def oracle_checks(kind: str, width: int, height: int) -> tuple[list[Check], dict[str, float]]:
-    from tofeval.sensor import expected_taps, taps_to_raw
-    from tofeval.simulate import Simulator
+    from tofeval.sim.sensor import expected_taps, taps_to_raw
+    from tofeval.sim.simulate import Simulator
 
     sim = Simulator(camera_config(width, height, kind=kind))
     cond = _conditions()
@@ -129,7 +129,7 @@ def low_count_checks(n: int = 400_000) -> tuple[list[Check], dict[str, float]]:
 
 
 def timings(kind: str, width: int, height: int, repeats: int, ref_repeats: int) -> dict[str, float]:
-    from tofeval.simulate import Simulator
+    from tofeval.sim.simulate import Simulator
 
     cfg = camera_config(width, height, kind=kind)
     cond = _conditions()
@@ -172,7 +172,7 @@ def timings(kind: str, width: int, height: int, repeats: int, ref_repeats: int) 
 def _signal_stage(sim, conditions):
     """What a new module temperature costs before the readout: the signal (kept light paths, a
     new common delay) and the expected tap A of every sample in float32."""
-    from tofeval.simulate import _expected_tap_a32, _readout_plan
+    from tofeval.sim.simulate import _expected_tap_a32, _readout_plan
 
     plan = _readout_plan(sim.effects, sim.config.sensor)
     _, phasors, offset, terms, _ = sim._signal(conditions, np.random.default_rng(0), None)

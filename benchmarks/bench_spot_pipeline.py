@@ -57,7 +57,7 @@ def stage_times(inp, repeats: int) -> dict[str, float]:
     logs; ``spot_points``: the fused kernel; ``peak_phasors``: the separate gather of the spot
     pixels' samples, for comparison). ``opencv_*``: the whole-frame OpenCV path that the spot
     kernel replaces (still used for a frame it does not reproduce bit for bit)."""
-    from tofeval.pipeline import process as P
+    from tofeval.pipeline import spot_mode as P
     from tofeval.pipeline.phasor import amplitude_image
     from tofeval.pipeline.spot_kernel import peak_phasors, spot_candidates
     from tofeval.pipeline.spots import select_spots
@@ -121,7 +121,7 @@ def stage_times(inp, repeats: int) -> dict[str, float]:
 def run(*, smoke: bool = False) -> Result:
     import cv2
 
-    from tofeval.pipeline.process import process_spots
+    from tofeval.pipeline.spot_mode import process_spots
 
     width, height = (160, 120) if smoke else (640, 480)
     repeats, ref_repeats = (2, 1) if smoke else (25, 3)

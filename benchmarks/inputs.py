@@ -41,7 +41,7 @@ class PipelineInput:
 
 
 def simulator(width: int, height: int, kind: str):
-    from tofeval.simulate import Simulator
+    from tofeval.sim.simulate import Simulator
 
     return Simulator(camera_config(width, height, kind=kind))
 
@@ -50,7 +50,7 @@ def model_wobble_profile(config, *, n_steps: int = 24, n_nodes: int = 96):
     """The model's wobble as a per-frequency table ``(F, n_nodes)`` of error at measured phase."""
     from tofeval.conditions import Conditions
     from tofeval.pipeline.corrections import fit_wobble_table
-    from tofeval.simulate import Simulator
+    from tofeval.sim.simulate import Simulator
 
     sim = Simulator(config)
     ctx = sim.context(Conditions(), np.random.default_rng(0))
@@ -78,7 +78,7 @@ def pipeline_input(width: int = 640, height: int = 480, kind: str = "spots",
     from tofeval.conditions import Conditions
     from tofeval.pipeline.corrections import Calibration, TemperatureModel, WobbleTable
     from tofeval.pipeline.options import PipelineConfig
-    from tofeval.simulate import auto_exposure
+    from tofeval.sim.simulate import auto_exposure
 
     sim = simulator(width, height, kind)
     cfg = sim.config

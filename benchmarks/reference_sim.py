@@ -1,7 +1,7 @@
 """Plain reference implementation of the simulator's hot path (the oracle of bench_simulator).
 
-These are the straightforward forms the fast code in ``tofeval.sensor``, ``tofeval.light``,
-``tofeval.effects.noise`` and ``tofeval.simulate`` replaced: one ``bincount`` per harmonic,
+These are the straightforward forms the fast code in ``tofeval.sim.sensor``, ``tofeval.sim.light``,
+``tofeval.effects.noise`` and ``tofeval.sim.simulate`` replaced: one ``bincount`` per harmonic,
 frequency and real/imaginary part over all light paths; one complex image per harmonic for the
 taps; the flood and spot radiometry recomputed for every frame; the noise drawn on whole float64
 arrays. They follow the same physics and, for the noise, the same documented draw order (one
@@ -18,7 +18,7 @@ from scipy.special import erf
 
 from tofeval.effects.noise import Noise
 from tofeval.effects.saturation import Saturation
-from tofeval.forward import PHASE_OFFSETS_RAD, Phasors, Returns, Taps
+from tofeval.sim.forward import PHASE_OFFSETS_RAD, Phasors, Returns, Taps
 
 
 def flood_returns(*, light_cfg, truth, emitter_m, reflectivity, etendue_m2sr, electrons_per_w):
@@ -117,7 +117,7 @@ def signal(sim, conditions, *, rng=None):
                                 reflectivity=refl, etendue_m2sr=sim.etendue_m2sr,
                                 electrons_per_w=ctx.electrons_per_w)
     else:
-        from tofeval.light import spot_truth
+        from tofeval.sim.light import spot_truth
 
         spots = spot_truth(light_cfg=cfg.light, camera_cfg=cfg.camera, intrinsics=sim.intrinsics,
                            scene=ctx.scene, emitter_m=ctx.emitter_m, reflectivity=refl,

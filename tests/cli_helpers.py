@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import sys
 
-from tofeval import cli
+from tofeval.cli import main as cli
 
 #: the optics of a 24 x 18 px camera (the default's, scaled): the body of a ``[camera]`` table
 TINY_OPTICS = """width_px = 24

@@ -19,7 +19,7 @@ import pytest
 
 from tofeval.camera import Intrinsics
 from tofeval.errors import InputError
-from tofeval.measurements import (
+from tofeval.sets.format import (
     CAPTURE_COLUMNS,
     CONDITION_COLUMNS,
     FORMAT,

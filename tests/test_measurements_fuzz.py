@@ -25,7 +25,7 @@ from hypothesis.extra import numpy as hnp
 
 from tofeval.config import ABSOLUTE_ZERO_C, MAX_MODULE_TEMPERATURE_C
 from tofeval.errors import InputError
-from tofeval.measurements import CAMERA_KEYS, CAPTURE_COLUMNS, CameraInfo, read_set, write_set
+from tofeval.sets.format import CAMERA_KEYS, CAPTURE_COLUMNS, CameraInfo, read_set, write_set
 
 FUZZ = settings(max_examples=60, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow])

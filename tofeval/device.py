@@ -39,6 +39,6 @@ class Device:
 
     @classmethod
     def from_camera_info(cls, info) -> Device:
-        """From ``tofeval.measurements.CameraInfo`` (a set's camera.json)."""
+        """From ``tofeval.sets.format.CameraInfo`` (a set's camera.json)."""
         return cls(info.intrinsics(), tuple(info.frequencies_hz), info.illumination,
                    tuple(info.emitter_offset_m), info.full_scale_dn)

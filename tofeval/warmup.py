@@ -51,8 +51,8 @@ def warm_up() -> dict[str, float]:
     cold)."""
     from tofeval.conditions import Conditions
     from tofeval.device import Device
-    from tofeval.processing import process_frame
-    from tofeval.simulate import Simulator
+    from tofeval.pipeline.frame import process_frame
+    from tofeval.sim.simulate import Simulator
 
     seconds: dict[str, float] = {}
     for kind in ("flood", "spots"):

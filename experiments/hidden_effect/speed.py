@@ -14,8 +14,8 @@ from pathlib import Path
 
 def make(kind: str, out: Path):
     from tofeval.config import EffectsConfig, TofConfig
-    from tofeval.measurements import read_set
-    from tofeval.simulate_set import DesignConfig, SetConfig, simulate_set
+    from tofeval.sets.format import read_set
+    from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
 
     if (out / "camera.json").is_file():
         return read_set(out)
@@ -33,8 +33,8 @@ def main(kind: str = "spots", out: str | None = None) -> dict:
     out_path = Path(out or f"results/speed_{kind}")
     make(kind, out_path)
     w0, c0 = time.perf_counter(), time.process_time()
-    from tofeval.compare import noise_floor, points_table, screen
-    from tofeval.diagnose import diagnose
+    from tofeval.fit.compare import noise_floor, points_table, screen
+    from tofeval.fit.diagnose import diagnose
 
     w1, _c1 = time.perf_counter(), time.process_time()
     pts = points_table(out_path)

@@ -29,7 +29,7 @@ HERE = Path(__file__).resolve().parent
 
 def tofeval(*args: str) -> None:
     """Run one tofeval command in this process (exactly what the shell command does)."""
-    from tofeval.cli import app
+    from tofeval.cli.main import app
 
     print("$ tofeval " + " ".join(shlex.quote(a) for a in args), flush=True)
     app(list(args), standalone_mode=False)

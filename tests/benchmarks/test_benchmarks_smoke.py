@@ -61,8 +61,8 @@ def test_fused_readout_equals_effect_hooks_bit_for_bit(kind):
     from benchmarks.common import camera_config
     from tofeval.conditions import Conditions
     from tofeval.config import EffectsConfig
-    from tofeval.sensor import expected_taps, taps_to_raw
-    from tofeval.simulate import Simulator
+    from tofeval.sim.sensor import expected_taps, taps_to_raw
+    from tofeval.sim.simulate import Simulator
 
     cfg = camera_config(160, 120, kind=kind)  # > 131072 samples: two blocks of normals
     # no read noise: the exact-Poisson branch runs too (dark pixels, < 1100 e-)

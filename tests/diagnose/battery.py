@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tofeval.compare import noise_floor, nuisance_term, points_table
+from tofeval.fit.compare import noise_floor, nuisance_term, points_table
 from tofeval.config import CameraConfig, EffectsConfig, LightConfig, SpotsConfig, TofConfig
-from tofeval.simulate_set import DesignConfig, SetConfig, simulate_set
+from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
 
 WIDTH, HEIGHT = 32, 24  # flood sets
 SPOT_WIDTH, SPOT_HEIGHT = 64, 48  # spot sets: the 9 x 12 lattice 4.4 px apart

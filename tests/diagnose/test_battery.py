@@ -16,9 +16,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tofeval.compare import compare
-from tofeval.diagnose import diagnose
-from tofeval.simulate_set import DesignConfig, SetConfig, simulate_set
+from tofeval.fit.compare import compare
+from tofeval.fit.diagnose import diagnose
+from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
 
 from .battery import BATTERY, WEAK, _scaled, amplitude_for, make_set, model, noise_sigma_m
 

@@ -35,7 +35,7 @@ def small_set(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("cli")
     cfg = tmp / "small.toml"
     cfg.write_text(SMALL, encoding="utf-8")
-    from tofeval.simulate_set import load_set_config, simulate_set
+    from tofeval.sets.simulate import load_set_config, simulate_set
 
     return simulate_set(load_set_config(cfg), tmp / "set")
 

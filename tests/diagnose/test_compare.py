@@ -6,7 +6,7 @@ import json
 import numpy as np
 from scipy.constants import c
 
-from tofeval.compare import (
+from tofeval.fit.compare import (
     compare,
     fit_model,
     noise_floor,
@@ -14,7 +14,7 @@ from tofeval.compare import (
     points_table,
     residual_bins,
 )
-from tofeval.simulate_set import DesignConfig, SetConfig, simulate_set
+from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
 
 from .battery import design, make_set, model
 
@@ -138,7 +138,7 @@ def test_nan_free_fit_on_a_degenerate_model(tmp_path):
     mset = make_set(tmp_path / "s", n_conditions=3, temperature_c=(25.0,))
     pts = points_table(mset)
     nf = noise_floor(pts)
-    from tofeval.compare import effect_terms, resolve_effects
+    from tofeval.fit.compare import effect_terms, resolve_effects
 
     terms = [nuisance_term(pts), *effect_terms(pts, resolve_effects("temperature_drift"))]
     fit = fit_model(pts, nf.sigma_m, terms)
@@ -151,7 +151,7 @@ def test_spot_points_carry_the_global_light_between_the_spots(tmp_path):
     """A uniform background phasor G added to every pixel of a noise-free spot set shows up in
     ``global_re/global_im`` as exactly G over the spot's own phasor (the plane estimator is exact
     on a uniform background; the spots' own tails are what the set without G reports)."""
-    from tofeval.measurements import write_set
+    from tofeval.sets.format import write_set
 
     clean = simulate_set(SetConfig(model=model("spots", []), design=design(n_conditions=3,
                                                                           repeats=1)),

@@ -14,7 +14,7 @@ from tofeval.effects.fppn import Fppn
 from tofeval.effects.parallax import Parallax
 from tofeval.effects.wobble import Wobble
 from tofeval.pipeline.phasor import demodulate
-from tofeval.simulate import Simulator
+from tofeval.sim.simulate import Simulator
 
 from .battery import model
 

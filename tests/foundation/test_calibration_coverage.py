@@ -171,7 +171,7 @@ def test_kernels_turn_nan_nodes_into_invalid_points_and_leave_the_rest_bit_ident
 
 
 def test_process_counts_points_dropped_for_missing_table(tmp_path):
-    from tofeval.calibration_file import save_calibration
+    from tofeval.calibration.file import save_calibration
     from tofeval.io import save_raw
 
     h, w = 18, 24

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from tofeval.calibration import calibrate_temperature_simulated, calibrate_wobble_simulated
+from tofeval.calibration.bench import calibrate_temperature_simulated, calibrate_wobble_simulated
 from tofeval.conditions import Conditions
 from tofeval.config import EffectsConfig, TofConfig
 from tofeval.device import Device
-from tofeval.processing import process_frame, radial_errors
-from tofeval.simulate import Simulator, auto_exposure
+from tofeval.pipeline.frame import process_frame, radial_errors
+from tofeval.sim.simulate import Simulator, auto_exposure
 
 
 def _cfg(enabled, params=None, kind="flood"):

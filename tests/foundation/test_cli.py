@@ -149,7 +149,7 @@ def test_calibrate_then_process_removes_wobble_and_drift(tmp_path, model):
         z[name] = np.median(np.asarray(o3d.io.read_point_cloud(str(out)).points)[:, 2])
     assert abs(z["raw"] - 1.23) > 0.02, z
     assert abs(z["cal"] - 1.23) < 0.003, z
-    from tofeval.calibration_file import load_calibration
+    from tofeval.calibration.file import load_calibration
 
     c = load_calibration(cal)
     kind = {"per_pixel": "WobbleTable", "global_offset": "GlobalWobbleTable"}[model]

@@ -8,8 +8,8 @@ from metrics import fit_plane
 from tofeval.conditions import Conditions
 from tofeval.config import EffectsConfig, TofConfig
 from tofeval.device import Device
-from tofeval.processing import process_frame, radial_errors
-from tofeval.simulate import Simulator, auto_exposure
+from tofeval.pipeline.frame import process_frame, radial_errors
+from tofeval.sim.simulate import Simulator, auto_exposure
 
 DISTANCES_M = (0.2, 0.45, 0.9, 1.6, 2.5, 3.3, 4.0)
 
@@ -114,7 +114,7 @@ def test_spot_image_moves_as_f_b_over_z_in_detections():
     dev = Device.from_config(cfg)
     fx, cx = cfg.camera.fx_px, cfg.camera.cx_px
     b = cfg.light.emitter_offset_m[0]
-    from tofeval.light import spot_directions
+    from tofeval.sim.light import spot_directions
 
     dirs = spot_directions(cfg.light.spots)
     centre = np.argmin(np.abs(dirs[:, 0]) + np.abs(dirs[:, 1]) + (dirs[:, 0] < 0))

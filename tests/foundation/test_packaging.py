@@ -9,7 +9,7 @@ import sys
 
 def test_config_import_does_not_load_the_numerical_pipeline():
     code = ("import sys, tofeval.config; "
-            "print(sorted(m for m in ('numba', 'tofeval.pipeline.flood', 'scipy.optimize') "
+            "print(sorted(m for m in ('numba', 'tofeval.pipeline.flood_mode', 'scipy.optimize') "
             "if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -15,7 +15,7 @@ import pytest
 from cli_helpers import TINY_OPTICS, run
 from typer.testing import CliRunner
 
-from tofeval import cli
+from tofeval.cli import main as cli
 from tofeval.errors import InputError
 
 MODEL = """
@@ -90,10 +90,10 @@ def test_help_keeps_square_brackets(command, needles):
 
 
 def test_library_overwrite_messages_name_the_cli_option(tmp_path):
-    from tofeval.calibration_file import save_calibration
-    from tofeval.measurements import write_set
+    from tofeval.calibration.file import save_calibration
+    from tofeval.sets.format import write_set
     from tofeval.pipeline.corrections import Calibration, TemperatureModel
-    from tofeval.simulate_set import camera_info, load_set_config
+    from tofeval.sets.simulate import camera_info, load_set_config
 
     cal = tmp_path / "cal.npz"
     save_calibration(cal, Calibration(temperature=TemperatureModel(0.001, 25.0)))
@@ -137,9 +137,9 @@ def test_process_outputs_follow_the_umask(tmp_path, monkeypatch, capsys, umask_0
 
 def test_calibration_set_and_fused_cloud_follow_the_umask(tmp_path, umask_022):
     from fusion.io import write_ply
-    from tofeval.calibration_file import save_calibration
+    from tofeval.calibration.file import save_calibration
     from tofeval.pipeline.corrections import Calibration, TemperatureModel
-    from tofeval.simulate_set import load_set_config, simulate_set
+    from tofeval.sets.simulate import load_set_config, simulate_set
 
     save_calibration(tmp_path / "cal.npz", Calibration(temperature=TemperatureModel(1e-3, 25.0)))
     assert mode(tmp_path / "cal.npz") == 0o644
@@ -154,7 +154,7 @@ def test_calibration_set_and_fused_cloud_follow_the_umask(tmp_path, umask_022):
 
 
 def test_calibration_follows_another_umask(tmp_path):
-    from tofeval.calibration_file import save_calibration
+    from tofeval.calibration.file import save_calibration
     from tofeval.pipeline.corrections import Calibration, TemperatureModel
 
     old = os.umask(0o002)
@@ -169,7 +169,7 @@ def test_calibration_follows_another_umask(tmp_path):
 
 
 def test_non_npz_calibration_says_so_plainly(tmp_path, monkeypatch, capsys):
-    from tofeval.calibration_file import load_calibration
+    from tofeval.calibration.file import load_calibration
 
     toml = tmp_path / "some.toml"
     toml.write_text("[camera]\nwidth_px = 3\n")
@@ -192,7 +192,7 @@ def test_pickled_member_is_named_plainly(tmp_path):
     import io
     import zipfile
 
-    from tofeval.calibration_file import load_calibration
+    from tofeval.calibration.file import load_calibration
     from tofeval.io import load_raw
 
     p = tmp_path / "obj.npz"
@@ -236,7 +236,7 @@ def test_nan_in_design_is_refused_when_the_config_is_read(tmp_path, monkeypatch,
      "design.captures[0].delay_ns"),
 ])
 def test_non_finite_numbers_of_a_set_config_are_refused(tmp_path, edit, field):
-    from tofeval.simulate_set import load_set_config
+    from tofeval.sets.simulate import load_set_config
 
     cfg = tmp_path / "set.toml"
     text = SET.replace(*edit)
@@ -248,7 +248,7 @@ def test_non_finite_numbers_of_a_set_config_are_refused(tmp_path, edit, field):
 
 
 def test_finite_set_config_and_mesh_nan_distance_are_accepted(tmp_path):
-    from tofeval.simulate_set import load_set_config
+    from tofeval.sets.simulate import load_set_config
 
     cfg = tmp_path / "set.toml"
     cfg.write_text(SET.replace('kind = "factorial"', 'kind = "list"')

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from cli_helpers import TINY_OPTICS, run
 
-from tofeval import cli
+from tofeval.cli import main as cli
 from tofeval.conditions import Conditions
 from tofeval.config import TofConfig, load_config
 from tofeval.errors import InputError
-from tofeval.experiment import load_experiment
+from tofeval.runner.experiment import load_experiment
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "experiments" / "paper_fig11.toml"
@@ -104,7 +104,7 @@ def test_input_error_crosses_a_real_process_pool():
 
 
 def test_input_error_crosses_the_runners_process_executor():
-    from tofeval.runner import ProcessExecutor, task_seed
+    from tofeval.runner.run import ProcessExecutor, task_seed
 
     ex = ProcessExecutor(2)
     try:
@@ -291,7 +291,7 @@ def test_experiment_temperatures_must_be_physical(tmp_path, old, new, field):
 def test_temperature_limits_in_python():
     from pydantic import ValidationError
 
-    from tofeval.experiment import SweepConfig
+    from tofeval.runner.experiment import SweepConfig
 
     assert Conditions(temperature_c=-273.15).temperature_c == -273.15
     assert Conditions(temperature_c=200.0).temperature_c == 200.0
@@ -380,7 +380,7 @@ def test_numeric_options_are_checked(tmp_path, monkeypatch, capsys, args, needle
 
 
 def test_unknown_kind_lists_every_kind_the_runner_runs(tmp_path, monkeypatch, capsys):
-    from tofeval.runner import study_module
+    from tofeval.runner.run import study_module
 
     cfg = _paper(tmp_path, 'kind = "paper_fig11"', 'kind = "paper_fig12"')
     line = one_line_error(run(monkeypatch, capsys, "run", cfg, "--out", tmp_path / "r"),

@@ -12,14 +12,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def fuse(*args):
-    """``tofeval fuse ...`` through the console entry point ``tofeval.cli.main``, in this process
+    """``tofeval fuse ...`` through the console entry point ``tofeval.cli.main.main``, in this process
     (one-line errors and exit codes as in a shell; a child interpreter would add 4 s per call)."""
     import contextlib
     import io
     import os
     import types
 
-    from tofeval.cli import main
+    from tofeval.cli.main import main
 
     out, err = io.StringIO(), io.StringIO()
     argv, cwd = sys.argv, os.getcwd()

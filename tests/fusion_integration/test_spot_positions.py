@@ -23,9 +23,9 @@ def test_spot_positions_are_unbiased_over_the_field(tilt_y_deg):
     from tofeval.conditions import Conditions
     from tofeval.config import TofConfig
     from tofeval.device import Device
-    from tofeval.processing import process_frame
-    from tofeval.scene import Plane
-    from tofeval.simulate import Simulator, auto_exposure
+    from tofeval.pipeline.frame import process_frame
+    from tofeval.sim.scene import Plane
+    from tofeval.sim.simulate import Simulator, auto_exposure
 
     cfg = TofConfig.model_validate({"light": {"kind": "spots"},
                                     "effects": {"enabled": ["saturation", "parallax"]}})

@@ -66,7 +66,7 @@ def _pixels(fig) -> np.ndarray:
 
 def test_render_draws_the_points_where_the_view_projects_them():
     """Two clouds from one view: a non-blank picture each, points where the pinhole puts them."""
-    from tofeval.render import look_at, project_view, render_clouds
+    from tofeval.report.cloud_views import look_at, project_view, render_clouds
 
     rng = np.random.default_rng(0)
     wall = np.column_stack([rng.uniform(-1, 1, 3000), rng.uniform(-0.5, 0.5, 3000),
@@ -90,7 +90,7 @@ def test_render_draws_the_points_where_the_view_projects_them():
 
 
 def test_render_refuses_bad_input():
-    from tofeval.render import render_clouds
+    from tofeval.report.cloud_views import render_clouds
 
     with pytest.raises(ValueError, match="one title per cloud"):
         render_clouds([np.zeros((3, 3))], [], view=np.eye(4), backend="matplotlib")

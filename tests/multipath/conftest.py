@@ -19,21 +19,21 @@ def small_config(kind="flood", effects=("parallax", "multipath"), *, width=64, h
 
 @pytest.fixture(scope="session")
 def corner_scene():
-    from tofeval.scenes import corner
+    from tofeval.sim.scenes_multipath import corner
 
     return corner(distance_m=1.0)
 
 
 @pytest.fixture(scope="session")
 def floor_scene():
-    from tofeval.scenes import floor_and_wall
+    from tofeval.sim.scenes_multipath import floor_and_wall
 
     return floor_and_wall(wall_distance_m=1.0, camera_height_m=0.05)
 
 
 def context_for(config, scene, *, distance_m=1.0, reflectivity=0.8, integration_time_s=3e-4):
     from tofeval.conditions import Conditions
-    from tofeval.simulate import Simulator
+    from tofeval.sim.simulate import Simulator
 
     sim = Simulator(config)
     cond = Conditions(distance_m=distance_m, reflectivity=reflectivity,

@@ -8,8 +8,8 @@ from tofeval.conditions import Conditions
 from tofeval.effects import REGISTRY
 from tofeval.effects import lens_scatter as ls
 from tofeval.effects.lens_scatter import LensScatter, LensScatterParams, scatter_image
-from tofeval.forward import Phasors
-from tofeval.simulate import Simulator
+from tofeval.sim.forward import Phasors
+from tofeval.sim.simulate import Simulator
 
 from .conftest import small_config
 

@@ -19,10 +19,10 @@ from tofeval.effects.multipath import (
     spot_sources,
     two_path_bias_m,
 )
-from tofeval.forward import MULTIPATH
-from tofeval.scene import GroundTruth, Plane
-from tofeval.sensor import aggregate
-from tofeval.simulate import Simulator
+from tofeval.sim.forward import MULTIPATH
+from tofeval.sim.scene import GroundTruth, Plane
+from tofeval.sim.sensor import aggregate
+from tofeval.sim.simulate import Simulator
 
 from .conftest import context_for, small_config
 
@@ -127,7 +127,7 @@ def test_occluder_blocks_the_light():
     # two facing plates with a third plate between them: no light from one to the other
     import open3d as o3d
 
-    from tofeval.scene import Mesh
+    from tofeval.sim.scene import Mesh
 
     def plate(zc, half):
         v = np.array([[-half, -half, zc], [half, -half, zc], [half, half, zc], [-half, half, zc]])

@@ -6,8 +6,8 @@ import pytest
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.errors import InputError
-from tofeval.light import spot_directions
-from tofeval.parallax_unwrap import parallax_unwrap, triangulate
+from tofeval.sim.light import spot_directions
+from tofeval.pipeline.parallax_unwrap import parallax_unwrap, triangulate
 
 from .conftest import small_config
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from tofeval.errors import InputError
-from tofeval.separation import (
+from tofeval.pipeline.separation import (
     between_spot_mask,
     estimate_global,
     phasor_image,
@@ -129,7 +129,7 @@ def _spot_errors(cfg, scene, *, noise_seed=None, frames=1):
     from tofeval.conditions import Conditions
     from tofeval.pipeline.phasor import amplitude_image
     from tofeval.pipeline.spots import select_spots
-    from tofeval.simulate import Simulator
+    from tofeval.sim.simulate import Simulator
 
     def without(names):
         return cfg.model_copy(update={"effects": cfg.effects.model_copy(update={
@@ -178,7 +178,7 @@ def test_separation_halves_the_multipath_bias(scene_name, request):
 def test_multipath_free_plane_is_not_made_worse():
     # a plane (no multipath), noise on: the per-spot bias over 8 frames after separation stays
     # within twice the noise of that bias; the noise itself grows by less than 10 %
-    from tofeval.scene import Plane
+    from tofeval.sim.scene import Plane
 
     cfg = small_config("spots", effects=("noise", "parallax"), width=80, height=60)
     b, a = _spot_errors(cfg, Plane(1.0), noise_seed=10, frames=8)

@@ -58,7 +58,7 @@ def test_parallax_range_reads_the_first_failure():
 
 @pytest.fixture(scope="module")
 def reduced_run(tmp_path_factory):
-    from tofeval.runner import run_experiment
+    from tofeval.runner.run import run_experiment
 
     model = small_config("spots", effects=("noise", "saturation", "parallax", "multipath"),
                          width=80, height=60)
@@ -108,7 +108,7 @@ def test_reduced_run_shows_the_issue_claims(reduced_run):
 
 
 def test_scene_builders_refuse_bad_parameters():
-    from tofeval.scenes import build_scene
+    from tofeval.sim.scenes_multipath import build_scene
 
     with pytest.raises(InputError, match="kind"):
         build_scene("cube")

@@ -103,7 +103,7 @@ def test_tiled_tables_hold_the_padded_rows_node_by_node(shape):
     copy, bit for bit the pixel-major padded row; the last tile's missing pixels are NaN; it
     starts on a cache line."""
     from tofeval.pipeline.corrections import WobbleTable
-    from tofeval.pipeline.flood import _tiled_tables
+    from tofeval.pipeline.flood_mode import _tiled_tables
     from tofeval.pipeline.flood_kernel import TILE_PX
 
     rng = np.random.default_rng(3)

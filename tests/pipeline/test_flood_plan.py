@@ -14,7 +14,7 @@ from pipeline_synth import raw_from_phase
 
 from tofeval.camera import Intrinsics
 from tofeval.errors import InputError
-from tofeval.pipeline import flood
+from tofeval.pipeline import flood_mode as flood
 from tofeval.pipeline.corrections import Calibration, TemperatureModel, WobbleTable
 from tofeval.pipeline.options import PipelineConfig
 

@@ -8,7 +8,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from tofeval.calibration_file import FORMAT, load_calibration, save_calibration
+from tofeval.calibration.file import FORMAT, load_calibration, save_calibration
 from tofeval.errors import InputError
 from tofeval.pipeline import Calibration, TemperatureModel, WobbleTable
 

@@ -27,8 +27,8 @@ from tofeval.pipeline import (
     process_spots,
     wrap_phase,
 )
-from tofeval.pipeline import flood as flood_module
-from tofeval.pipeline import process as process_module
+from tofeval.pipeline import flood_mode as flood_module
+from tofeval.pipeline import spot_mode as process_module
 
 FREQS = (100e6, 80e6)
 NORMAL = np.array([0.25, -0.15, 1.0]) / np.linalg.norm([0.25, -0.15, 1.0])

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-import tofeval.pipeline.process as process_module
+import tofeval.pipeline.spot_mode as process_module
 from tofeval.camera import Intrinsics
 from tofeval.errors import InputError
 from tofeval.pipeline import PipelineConfig, amplitude_image, process_spots

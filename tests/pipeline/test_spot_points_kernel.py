@@ -1,6 +1,6 @@
 """The fused per-spot kernel against the numpy path of ``process_spots`` it replaces.
 
-``tofeval.pipeline.process._fused_spot_cloud`` (numba, :mod:`tofeval.pipeline.spot_points_kernel`)
+``tofeval.pipeline.spot_mode._fused_spot_cloud`` (numba, :mod:`tofeval.pipeline.spot_points_kernel`)
 and ``_numpy_spot_cloud`` (whole-array numpy, the path kept for ``spot_phasor='sum3x3'``) run
 the same floating-point operations in the same order, except ``atan2`` (the kernel's polynomial,
 within 1e-15 rad of ``numpy.arctan2``) and the log of the log-parabola (numpy's SIMD log and
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from pipeline_synth import bistatic_path, gaussian_blobs, lattice_centres, path_phase, plane_range
 
-import tofeval.pipeline.process as process_module
+import tofeval.pipeline.spot_mode as process_module
 from tofeval.camera import Intrinsics
 from tofeval.pipeline import (
     Calibration,

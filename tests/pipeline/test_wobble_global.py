@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from scipy.constants import c
 
-from tofeval.calibration import simulate_bench, sweep_phases, wobble_sweep_conditions
-from tofeval.calibration_file import load_calibration, save_calibration
+from tofeval.calibration.bench import simulate_bench, sweep_phases, wobble_sweep_conditions
+from tofeval.calibration.file import load_calibration, save_calibration
 from tofeval.config import EffectsConfig, TofConfig
 from tofeval.device import Device
 from tofeval.errors import InputError
@@ -27,7 +27,7 @@ from tofeval.pipeline.corrections import (
     fit_global_wobble_table,
     fit_wobble_table,
 )
-from tofeval.scene import Plane
+from tofeval.sim.scene import Plane
 
 TWO_PI = 2 * np.pi
 FREQS = (100e6, 80e6)

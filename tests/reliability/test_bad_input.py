@@ -1,4 +1,4 @@
-"""Bad-input battery through the real command line (``python -m tofeval.cli ...``).
+"""Bad-input battery through the real command line (``python -m tofeval.cli.main ...``).
 
 Every case is a user mistake: a config with a TOML syntax error, an unknown key in a nested
 section, a wrong type, a negative distance, a zero frequency, an albedo above 1; a truncated
@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tofeval.calibration_file import save_calibration
-from tofeval.measurements import CameraInfo, write_set
+from tofeval.calibration.file import save_calibration
+from tofeval.sets.format import CameraInfo, write_set
 from tofeval.pipeline.corrections import Calibration, TemperatureModel
 
 from .conftest import run_cli

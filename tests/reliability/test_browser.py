@@ -25,8 +25,8 @@ import cv2
 import numpy as np
 import pytest
 
-from tofeval.experiment import parse_experiment
-from tofeval.runner import run_experiment
+from tofeval.runner.experiment import parse_experiment
+from tofeval.runner.run import run_experiment
 
 from .chromium import Browser, ensure_chromium, screenshot
 from .conftest import small_experiment_toml

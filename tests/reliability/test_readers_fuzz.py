@@ -1,7 +1,7 @@
 """Property-based fuzzing of the readers not fuzzed elsewhere.
 
 ``tofeval.io.load_raw`` (raw frame .npz), ``tofeval.config.load_config`` (camera-model TOML) and
-``tofeval.calibration_file.load_calibration`` (calibration .npz): whatever the bytes on disk,
+``tofeval.calibration.file.load_calibration`` (calibration .npz): whatever the bytes on disk,
 the only exception that comes out is ``InputError`` with a one-line message naming the file;
 whatever does load is what the reader documents (a finite float64 ``(n_freq, 4, H, W)`` frame;
 a ``TofConfig``; a ``Calibration``). The measurement-set reader is fuzzed in
@@ -23,7 +23,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from tofeval.calibration_file import load_calibration, save_calibration
+from tofeval.calibration.file import load_calibration, save_calibration
 from tofeval.config import TofConfig, dump_config, load_config
 from tofeval.errors import InputError
 from tofeval.io import load_raw, save_raw

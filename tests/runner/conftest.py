@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from tofeval.experiment import parse_experiment
+from tofeval.runner.experiment import parse_experiment
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "experiments" / "paper_fig11.toml"

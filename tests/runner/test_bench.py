@@ -9,7 +9,7 @@ import pytest
 from tofeval.camera import Intrinsics
 from tofeval.conditions import Conditions
 from tofeval.pipeline.corrections import WobbleTable
-from tofeval.simulate import Simulator
+from tofeval.sim.simulate import Simulator
 from tofeval.studies.bench import (
     _match_spots,
     pooled_table,
@@ -23,7 +23,7 @@ from .conftest import tiny_experiment_data
 @pytest.mark.parametrize("kind", ["flood", "spots"])
 def test_repeated_frames_equal_simulator_frames_bit_for_bit(kind):
     """Oracle: one shared signal + per-frame noise == Simulator.frame with the same generator."""
-    from tofeval.experiment import parse_experiment
+    from tofeval.runner.experiment import parse_experiment
 
     exp = parse_experiment(tiny_experiment_data(calibrate=True), "tiny")
     sim = Simulator(exp.system_model(kind))

@@ -10,7 +10,7 @@ import tomllib
 import pytest
 
 from tofeval.errors import InputError
-from tofeval.experiment import dump_experiment, load_experiment, parse_experiment
+from tofeval.runner.experiment import dump_experiment, load_experiment, parse_experiment
 
 from .conftest import MECHANISM, PAPER, ROOT, tiny_experiment_data
 

@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from tofeval.experiment import parse_experiment
-from tofeval.runner import run_experiment
+from tofeval.runner.experiment import parse_experiment
+from tofeval.runner.run import run_experiment
 from tofeval.studies.mechanism import variant_models
 
 from .conftest import FIXED_NOW, tiny_experiment_data
@@ -30,7 +30,7 @@ def test_variants_keep_the_lattice_extent():
     exp = parse_experiment(tiny_experiment_data(), "tiny")
     exp = exp.model_copy(update={"experiment": exp.experiment.model_copy(
         update={"kind": "mechanism"})})
-    from tofeval.experiment import MechanismConfig
+    from tofeval.runner.experiment import MechanismConfig
 
     exp = exp.model_copy(update={"mechanism": MechanismConfig(spot_grids=((5, 6),),
                                                                doe_efficiencies=(0.5,))})

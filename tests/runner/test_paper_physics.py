@@ -14,8 +14,8 @@ import math
 import numpy as np
 import pytest
 
-from tofeval.experiment import load_experiment
-from tofeval.runner import ProcessExecutor, run_experiment
+from tofeval.runner.experiment import load_experiment
+from tofeval.runner.run import ProcessExecutor, run_experiment
 
 from .conftest import FIXED_NOW, PAPER
 

@@ -10,8 +10,8 @@ import re
 import numpy as np
 import pytest
 
-from tofeval import runner
-from tofeval.runner import (
+from tofeval.runner import run as runner
+from tofeval.runner.run import (
     ProcessExecutor,
     RunContext,
     SerialExecutor,
@@ -91,7 +91,7 @@ def test_strict_json_has_no_nan_and_sorted_keys():
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory):
     """One tiny run (no calibration, 2 distances, 2 frames) shared by the folder tests."""
-    from tofeval.experiment import parse_experiment
+    from tofeval.runner.experiment import parse_experiment
 
     from .conftest import tiny_experiment_data
 
@@ -141,7 +141,7 @@ def test_results_folder_layout_contract_and_latest(first_run):
     table = pd.read_parquet(folder / "sweep.parquet")
     assert table["mean_error_m"].tolist() == [r["mean_error_m"] for r in rows]
     # the resolved config runs as it is
-    from tofeval.experiment import load_experiment
+    from tofeval.runner.experiment import load_experiment
 
     assert load_experiment(folder / "config.resolved.toml") == first_run[0]
 

@@ -8,7 +8,7 @@ from scipy.constants import c, h
 from tests.sim.conftest import small_config
 from tofeval.conditions import Conditions
 from tofeval.config import TofConfig
-from tofeval.simulate import Simulator
+from tofeval.sim.simulate import Simulator
 
 PARALLAX_OFF = ()
 

@@ -7,7 +7,7 @@ from scipy.constants import c
 from tests.sim.conftest import demodulate, small_config
 from tofeval.conditions import Conditions
 from tofeval.config import EffectsConfig
-from tofeval.simulate import Simulator
+from tofeval.sim.simulate import Simulator
 
 
 def _distance(raw, freqs):

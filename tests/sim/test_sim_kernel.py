@@ -15,13 +15,13 @@ from scipy.constants import c
 from scipy.sparse import csc_array
 
 from tests.sim.conftest import small_config
-from tofeval import sim_kernel as K
+from tofeval.sim import kernel as K
 from tofeval.conditions import Conditions
 from tofeval.config import EffectsConfig
 from tofeval.effects import noise as noise_mod
-from tofeval.forward import Harmonic
-from tofeval.sensor import _correlation_table, expected_taps, tap_signal
-from tofeval.simulate import Simulator, _expected_tap_a32, _readout_plan
+from tofeval.sim.forward import Harmonic
+from tofeval.sim.sensor import _correlation_table, expected_taps, tap_signal
+from tofeval.sim.simulate import Simulator, _expected_tap_a32, _readout_plan
 
 F32 = np.float32
 

@@ -7,7 +7,7 @@ diagnosis fits those columns to what a model leaves and ranks effects by what th
 without special cases per effect. A user adds an effect by subclassing ``Effect`` in their own
 module and naming it as ``"package.module:Class"``; nothing in tofeval changes.
 
-Hooks, in the order the simulator calls them (see ``tofeval.forward`` for the data types):
+Hooks, in the order the simulator calls them (see ``tofeval.sim.forward`` for the data types):
 
 - ``emitter(e, ctx)``: the emitter position used for light paths (parallax);
 - ``correlation(harmonics, ctx)``: the terms of the correlation waveform (wobble);
@@ -31,10 +31,10 @@ in metres of each point (row of ``points``, a pandas DataFrame with at least the
 masks). ``covariates`` names the columns that must vary for the effect to be identifiable.
 ``parameters_from_fit(coef)`` turns fitted coefficients back into named parameters.
 
-Extensions used by ``tofeval.compare`` / ``tofeval.diagnose`` (all optional, backward compatible:
+Extensions used by ``tofeval.fit.compare`` / ``tofeval.fit.diagnose`` (all optional, backward compatible:
 an effect that defines only ``basis`` keeps working):
 
-- the point table also holds (``tofeval.compare.points_table`` documents every column):
+- the point table also holds (``tofeval.fit.compare.points_table`` documents every column):
   ``model_distance_m`` (ideal radial distance of the point, from the capture's scene),
   ``model_phase_rad`` (the ideal wrapped phase of this frequency), ``model_path_m`` (ideal light
   path emitter -> scene -> camera, including ``delay_ns``), ``emitter_x_m``, ``emitter_y_m``,
@@ -60,7 +60,7 @@ an effect that defines only ``basis`` keeps working):
   A basis that depends on that phase (``reads_demod_phase``) reads the column
   ``DEMOD_PHASE_COLUMN`` (``demod_phase_rad``): during a fit it is ``model_phase_rad`` plus the
   phase of the bias the model's ``delays_light`` terms fitted, and the fit is repeated until
-  that phase stops moving (:func:`tofeval.compare.fit_model`);
+  that phase stops moving (:func:`tofeval.fit.compare.fit_model`);
 - ``nonlinear`` with ``basis_at(points, coef)`` and ``predict(points, coef)``: an effect whose
   bias is not linear in its parameters (``parallax``: the emitter position; ``flying_pixels``,
   ``lens_scatter``: mixing fractions) is refined by
@@ -76,7 +76,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict
 
-from tofeval.forward import Context, Harmonic, Phasors, Returns, Taps
+from tofeval.sim.forward import Context, Harmonic, Phasors, Returns, Taps
 
 #: the point-table column of the phase the demodulator sees (``reads_demod_phase``): present
 #: while a fit evaluates such a basis, else the basis falls back to ``model_phase_rad``

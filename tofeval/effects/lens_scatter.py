@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.effects.base import Effect
-from tofeval.forward import Context, Phasors
+from tofeval.sim.forward import Context, Phasors
 
 
 class LensScatterParams(BaseModel):
@@ -135,7 +135,7 @@ class LensScatter(Effect):
         return Phasors(harmonic, electrons)
 
     def basis(self, points):
-        # With the point table of tofeval.compare, the halo is the frame's OWN light blurred at
+        # With the point table of tofeval.fit.compare, the halo is the frame's OWN light blurred at
         # four widths (columns halo<k>_*): the bias of a fraction f_k of light spread that wide
         # is c/(4 pi f) Im(H_k / Z) to first order, so the coefficients are the halo fractions
         # and the same at every frequency and in every capture (the image content changes,
@@ -145,7 +145,7 @@ class LensScatter(Effect):
             self.basis_names_ = tuple(f"fraction_halo{k}" for k in range(len(ratios)))
             return np.column_stack([scale * r.imag for r in ratios])
         # The ideal phase and the noise-averaged amplitude when the point table has them
-        # (tofeval.compare): columns built from the MEASURED phase correlate with its noise,
+        # (tofeval.fit.compare): columns built from the MEASURED phase correlate with its noise,
         # which biases the fit and makes the diagnosis' F tests reject a correct model.
         f = np.asarray(points["frequency_hz"], dtype=np.float64)
         key_p = "model_phase_rad" if "model_phase_rad" in points else "phase_rad"
@@ -165,7 +165,7 @@ class LensScatter(Effect):
         self.basis_names_ = tuple(names)
         return np.column_stack(cols)
 
-    # ---- Gauss-Newton refinement (tofeval.compare point tables) --------------------------------
+    # ---- Gauss-Newton refinement (tofeval.fit.compare point tables) --------------------------------
     @property
     def nonlinear(self) -> bool:  # type: ignore[override]
         return True

@@ -58,7 +58,7 @@ Signature (``basis``): multipath is scene dependent and DIFFERS between frequenc
 (a) the difference between each frequency and the first, times smooth functions of the ray
 direction ``(x, y, x^2, x y, y^2)`` (what a per-frequency nuisance offset cannot absorb), and
 (b) where the point table has the spot-mode global channel ``global_re``, ``global_im`` (the
-between-spot phasor at the spot over the spot's own phasor, ``tofeval.separation``), the exact
+between-spot phasor at the spot over the spot's own phasor, ``tofeval.pipeline.separation``), the exact
 bias that such a global phasor makes, ``-c / (4 pi f) * angle(1 - rho)`` (coefficient ~1 when
 the between-spot light is multipath).
 """
@@ -77,10 +77,10 @@ from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.effects.base import Effect
 from tofeval.errors import InputError
-from tofeval.forward import DIRECT, MULTIPATH, Context, Returns
-from tofeval.scene import GroundTruth, Plane, Scene
+from tofeval.sim.forward import DIRECT, MULTIPATH, Context, Returns
+from tofeval.sim.scene import GroundTruth, Plane, Scene
 
-#: columns of the point table for the spot-mode global channel (``tofeval.separation``)
+#: columns of the point table for the spot-mode global channel (``tofeval.pipeline.separation``)
 GLOBAL_COLUMNS = ("global_re", "global_im")
 
 _PAIR_BUDGET = 300_000  # receiver x cluster pairs per chunk
@@ -206,7 +206,7 @@ def spot_sources(scene: Scene, /, *, light_cfg, emitter_m: ArrayLike,
     The patch is a square on the tangent plane with the beam footprint's area
     ``2 pi sigma^2 t^2 / cos(incidence)`` (sigma the beam divergence).
     """
-    from tofeval.light import spot_directions
+    from tofeval.sim.light import spot_directions
 
     sc = light_cfg.spots
     e = np.asarray(emitter_m, dtype=np.float64)

@@ -12,7 +12,7 @@ threshold instead.
 Draws (float32): one standard normal per tap sample of the frame, in the raw frame's order, then
 the Poisson draws of the exact samples in the same order. In ``single_tap`` output only tap A is
 read out, so only tap A is drawn; tap B keeps its expected value. ``differential`` output draws
-tap A, then tap B. The simulator's fused readout (``tofeval.simulate``) computes the same numbers
+tap A, then tap B. The simulator's fused readout (``tofeval.sim.simulate``) computes the same numbers
 from the same draws without materialising the taps.
 """
 
@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from tofeval.effects.base import Effect
-from tofeval.forward import Taps
+from tofeval.sim.forward import Taps
 
 _F32_MAX = 3.0e38
 

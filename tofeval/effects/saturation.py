@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from tofeval.effects.base import Effect
-from tofeval.forward import Taps
+from tofeval.sim.forward import Taps
 
 
 class Saturation(Effect):

@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.effects.base import DEMOD_PHASE_COLUMN, Effect, frequency_index, per_frequency
-from tofeval.forward import Harmonic
+from tofeval.sim.forward import Harmonic
 
 
 class WobbleParams(BaseModel):

@@ -1,7 +1,7 @@
 """Raw frames to points: demodulation, spot selection, corrections, unwrapping, orchestrators.
 
 Pure computation on arrays (no files, no plots). The calibration file lives in
-:mod:`tofeval.calibration_file`.
+:mod:`tofeval.calibration.file`.
 
 Names load on first use (PEP 562): ``import tofeval.pipeline.options`` (which every config import
 does) then costs nothing of the numerical stack (SciPy, OpenCV, numba).
@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING, Any
 _EXPORTS = {
     "Calibration": "tofeval.pipeline.corrections",
     "Demodulated": "tofeval.pipeline.phasor",
-    "FloodDepth": "tofeval.pipeline.flood",
+    "FloodDepth": "tofeval.pipeline.flood_mode",
     "GlobalWobbleTable": "tofeval.pipeline.corrections",
     "PipelineConfig": "tofeval.pipeline.options",
-    "SpotCloud": "tofeval.pipeline.process",
+    "SpotCloud": "tofeval.pipeline.spot_mode",
     "Spots": "tofeval.pipeline.spots",
     "TemperatureFit": "tofeval.pipeline.corrections",
     "TemperatureModel": "tofeval.pipeline.corrections",
@@ -36,8 +36,8 @@ _EXPORTS = {
     "gross_error_probability_bound": "tofeval.pipeline.unwrap",
     "phase_from_iq": "tofeval.pipeline.phasor",
     "phase_to_distance_m": "tofeval.pipeline.phasor",
-    "process_flood": "tofeval.pipeline.flood",
-    "process_spots": "tofeval.pipeline.process",
+    "process_flood": "tofeval.pipeline.flood_mode",
+    "process_spots": "tofeval.pipeline.spot_mode",
     "saturated_mask": "tofeval.pipeline.phasor",
     "select_spots": "tofeval.pipeline.spots",
     "spot_phasor": "tofeval.pipeline.spots",
@@ -74,7 +74,7 @@ if TYPE_CHECKING:  # static checkers and IDEs see the eager imports
         fit_wobble_table,
         wrap_signed,
     )
-    from tofeval.pipeline.flood import FloodDepth, process_flood
+    from tofeval.pipeline.flood_mode import FloodDepth, process_flood
     from tofeval.pipeline.options import PipelineConfig
     from tofeval.pipeline.phasor import (
         Demodulated,
@@ -87,7 +87,7 @@ if TYPE_CHECKING:  # static checkers and IDEs see the eager imports
         saturated_mask,
         wrap_phase,
     )
-    from tofeval.pipeline.process import SpotCloud, process_spots
+    from tofeval.pipeline.spot_mode import SpotCloud, process_spots
     from tofeval.pipeline.spots import Spots, select_spots, spot_phasor, spot_saturated
     from tofeval.pipeline.unwrap import (
         Unwrapped,

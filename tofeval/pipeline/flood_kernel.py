@@ -20,18 +20,18 @@ wrap; then the dual-frequency unwrapping (the look-up of
 :func:`tofeval.pipeline.unwrap._pair_table`, the same cells as
 :func:`tofeval.pipeline.unwrap._unwrap_wrapped`), the bistatic range and the validity rules.
 Everything is computed in float64, in the order of the numpy operations of
-:mod:`tofeval.pipeline.process` (the spot mode's), except where noted:
+:mod:`tofeval.pipeline.spot_mode` (the spot mode's), except where noted:
 
 - ``atan2`` is :func:`tofeval.pipeline.kernel_math.atan2`: a vectorisable float64 form (a
   polynomial, no library call) within 1e-15 rad of ``numpy.arctan2``, i.e. < 3e-16 m of
   distance at 100 MHz (for float32 and 16-bit samples its ``atan2_moderate``, the same values
   without the halving of arguments above 2^1022).
 - the saturation test compares in float32 for float32 and 16-bit samples (exact: see
-  :func:`tofeval.pipeline.flood._full_scale`).
+  :func:`tofeval.pipeline.flood_mode._full_scale`).
 - a per-pixel table's cubic is evaluated in float64 from the float32 nodes (the numpy path
   evaluates it in float32): closer to the float64 formula of :meth:`WobbleTable.error_at`; a
   global table's cells are read as float64 polynomial coefficients computed once per table
-  (:func:`tofeval.pipeline.flood._cell_coefficients`), the same function to float64 rounding.
+  (:func:`tofeval.pipeline.flood_mode._cell_coefficients`), the same function to float64 rounding.
 - the amplitude test is ``I^2 + Q^2 >= (2 A_min)^2`` (no square root in float64; the amplitude
   image is the float32 square root), and the weights of ``unwrap_combine = "weighted"`` are
   ``(I^2 + Q^2) / 4 f^2``: the same decisions except at ties within an ulp.
@@ -39,7 +39,7 @@ Everything is computed in float64, in the order of the numpy operations of
 What is written: the range (float64), the validity, and the per-frequency amplitude and
 corrected phase and the unwrap residual rounded to float32 (diagnostic images: 6e-8 relative,
 2.4e-7 rad, far below any noise), 25 bytes per pixel at two frequencies. The points ``xyz`` are
-not: :class:`tofeval.pipeline.flood.FloodDepth` forms them from the range and the pixel rays
+not: :class:`tofeval.pipeline.flood_mode.FloodDepth` forms them from the range and the pixel rays
 when asked (24 bytes per pixel more).
 
 No fastmath: the NaN tests (no signal, NaN samples) and the exact rounding of ``I^2 + Q^2`` (an
@@ -115,7 +115,7 @@ def _zero_to_two_pi(p):
 def _any_saturated(s0, s1, s2, s3, full_scale):
     """Whether one of a pixel's four samples is ``>= full_scale``, compared in the type of
     ``full_scale`` (float32 for float32 and 16-bit samples: see
-    :func:`tofeval.pipeline.flood._full_scale`; NaN: none is)."""
+    :func:`tofeval.pipeline.flood_mode._full_scale`; NaN: none is)."""
     hit = s0 >= full_scale
     hit |= s1 >= full_scale
     hit |= s2 >= full_scale
@@ -210,7 +210,7 @@ def _cells(phase, m, n_nodes, base, step, index, frac):
 @njit(cache=True, error_model="numpy", nogil=True)
 def _table_error(table, origin, index, frac, m, linear, err):
     """``err[j]``: the wobble error of per-pixel tables in tiles (``table``: 1-D, see
-    :func:`tofeval.pipeline.flood._tiled_tables`) at the block's phases, the Catmull-Rom (or
+    :func:`tofeval.pipeline.flood_mode._tiled_tables`) at the block's phases, the Catmull-Rom (or
     linear) read in float64 of the four float32 nodes from ``origin + index[j]`` on (see
     :func:`_cells`) at fraction ``frac[j]``. A scalar loop: a gather, with the cubic in
     the same pass rather than the nodes stored for a vectorised one (the same values and, within
@@ -308,7 +308,7 @@ def _wobble_global(phase, coef, frac, offset, m, drift, last, out):
 @njit(cache=True, error_model="numpy", nogil=True)
 def _temperature(phase, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f, out):
     """In place on the block's phases: ``wrap(phi - drift)``: after the wobble (the order of
-    :func:`tofeval.pipeline.process._correct_phases`), or alone; and the phase in float32 into
+    :func:`tofeval.pipeline.spot_mode._correct_phases`), or alone; and the phase in float32 into
     ``out``."""
     for j in range(m):
         p = phase[j]
@@ -383,7 +383,7 @@ def _validity(d, residual, sat, power1, power2, m, power_threshold, max_residual
     """With ``has_e``, first the range ``t`` along the pixel's unit ray ``r`` from the half
     path ``d`` by the exact bistatic geometry ``|t r - e| + t = 2 d``:
     ``t = ((2 d)^2 - e.e) / (2 (2 d - r.e))``; then the rules
-    of :func:`tofeval.pipeline.process._validity`, the amplitude test as
+    of :func:`tofeval.pipeline.spot_mode._validity`, the amplitude test as
     ``I^2 + Q^2 >= (2 A_min)^2`` (``power2 is power1`` with one frequency), into ``valid`` (a
     uint8 view), and the range (NaN where invalid) into ``radial``."""
     check_residual = max_residual == max_residual  # NaN: no limit
@@ -415,7 +415,7 @@ def _flood_range(
     ``chunk_px``, each taken by whichever thread is free (an atomic increment of the counter),
     so that a thread slowed down by another program on its core does fewer of them.
     ``wob_kind``: 0 none, 1 per-pixel tables (``wob_table``: their padded nodes in tiles,
-    :func:`tofeval.pipeline.flood._tiled_tables`), 2 a global table (``wob_table``: the
+    :func:`tofeval.pipeline.flood_mode._tiled_tables`), 2 a global table (``wob_table``: the
     coefficients of its cells, ``wob_offset``: the pixels' offsets)."""
     n_freq = samples.shape[0]
     moderate = samples.itemsize <= 4  # float32 or 16-bit samples: no argument near 2^1022
@@ -518,7 +518,7 @@ def flood_kernel(*args, threads: int = 1) -> None:
     ``threads``: 1 runs the kernel in the calling thread (no thread pool). The positional
     arguments are those of :func:`_flood_range` without ``start, stop`` and the last three
     (``block_px, chunk_px, chunk_counter``);
-    :func:`tofeval.pipeline.flood.process_flood` prepares them.
+    :func:`tofeval.pipeline.flood_mode.process_flood` prepares them.
     """
     n = int(threads)
     n_px = args[0].shape[2]

@@ -1,7 +1,7 @@
 """Options of the raw-to-points pipeline: one frozen pydantic model, nested as ``[pipeline]``.
 
-Every field is used by :func:`tofeval.pipeline.process.process_spots` or
-:func:`tofeval.pipeline.flood.process_flood` (the spot-selection fields by the spot mode only).
+Every field is used by :func:`tofeval.pipeline.spot_mode.process_spots` or
+:func:`tofeval.pipeline.flood_mode.process_flood` (the spot-selection fields by the spot mode only).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ position, the bistatic range, the validity rules and ``xyz``. They replace about
 calls on arrays of a few thousand spots (a call overhead and temporaries each).
 
 The floating-point operations are those of the numpy path of
-:func:`tofeval.pipeline.process.process_spots` (``spots._log_parabola``,
+:func:`tofeval.pipeline.spot_mode.process_spots` (``spots._log_parabola``,
 ``process._correct_phases`` with ``WobbleTable._error_flat`` / ``GlobalWobbleTable._error_flat``
 and ``TemperatureModel._phase_offset_flat``, ``process._distances`` / ``unwrap._unwrap_wrapped``,
 ``process._rays``, ``process._bistatic_range_inplace``, ``process._validity``), in their order,

@@ -20,10 +20,10 @@ from numpy.typing import NDArray
 
 from tofeval.conditions import Conditions
 from tofeval.device import Device
-from tofeval.exposure import energy_per_frame_j
-from tofeval.forward import Taps
-from tofeval.scene import Plane
-from tofeval.sensor import expected_taps, taps_to_raw
+from tofeval.sim.exposure import energy_per_frame_j
+from tofeval.sim.forward import Taps
+from tofeval.sim.scene import Plane
+from tofeval.sim.sensor import expected_taps, taps_to_raw
 
 _SIMULATORS: dict[str, Any] = {}
 _EXPOSURES: dict[tuple, Any] = {}
@@ -31,7 +31,7 @@ _EXPOSURES: dict[tuple, Any] = {}
 
 def simulator(config):
     """The worker's ``Simulator`` for this camera model (built once per process)."""
-    from tofeval.simulate import Simulator
+    from tofeval.sim.simulate import Simulator
 
     key = config.model_dump_json()
     sim = _SIMULATORS.get(key)
@@ -53,7 +53,7 @@ def exposure_for(config, cond: Conditions):
     Returns ``(Exposure, conditions with its integration time)``; the integration time the
     conditions carry only sets the scale of the noise-free evaluation (signal is linear in it).
     """
-    from tofeval.simulate import auto_exposure
+    from tofeval.sim.simulate import auto_exposure
 
     sim = simulator(config)
     key = (config.model_dump_json(), cond.scene, cond.distance_m, cond.tilt_x_deg,
@@ -117,7 +117,7 @@ def calibration_frame(shared: dict[str, Any], params: dict[str, Any],
     pooled table). ``shared["models"][params["model"]]`` is the module as calibrated (the
     diffused spot module for the wobble sweep); the integration time is the model's automatic
     exposure for the target, the same for every step of the sweep (as
-    ``tofeval.calibration.simulate_bench``).
+    ``tofeval.calibration.bench.simulate_bench``).
     """
     config = shared["models"][params["model"]]
     cond = Conditions(**params["conditions"])
@@ -169,13 +169,13 @@ def _drift_reference_c(model) -> float:
 
 
 def calibrate(config, ctx) -> tuple[Any, dict[str, Any]]:
-    """Paper 3.2 on the simulated bench, frames simulated in parallel, fits by tofeval.calibration.
+    """Paper 3.2 on the simulated bench, frames simulated in parallel, fits by tofeval.calibration.bench.
 
     Wobble first (the spot module with the diffuser: a flood; 24 delay steps per frequency at
     the calibration plane), then the temperature coefficient (the module's own light in the
     incubator, wobble-corrected). Returns ``(Calibration or None, report dict)``.
     """
-    from tofeval.calibration import (
+    from tofeval.calibration.bench import (
         fit_temperature_from_frames,
         fit_wobble,
         temperature_sweep_conditions,
@@ -251,7 +251,7 @@ class WallShared:
 
     models: dict[str, Any]  # system -> TofConfig
     calibration: Any  # tofeval.pipeline.corrections.Calibration | None
-    analysis: Any  # tofeval.experiment.AnalysisConfig
+    analysis: Any  # tofeval.runner.experiment.AnalysisConfig
 
 
 def _match_spots(u: NDArray, v: NDArray, true_u: NDArray, true_v: NDArray,
@@ -293,7 +293,7 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
     Returns a row of figures (SI units, integration time in us): see the keys below.
     """
     from metrics.accuracy import mean_absolute_error, precision, rmse, trueness
-    from tofeval.processing import process_frame, radial_errors
+    from tofeval.pipeline.frame import process_frame, radial_errors
 
     config = shared.models[params["system"]]
     system = config.light.kind
@@ -315,7 +315,7 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
         inside = spot_truth.in_image(sim.intrinsics, margin_px=config.pipeline.border_px)
         half_path = 0.5 * spot_truth.path_m[inside]
     else:
-        from tofeval.scene import ground_truth
+        from tofeval.sim.scene import ground_truth
 
         pts = ground_truth(scene, sim.intrinsics).points.reshape(-1, 3)
         half_path = 0.5 * (np.linalg.norm(pts - device.emitter, axis=1)

@@ -2,7 +2,7 @@
 
 Two cases, each simulated with the foundation's simulator (raw frames through the spot pipeline):
 
-- ``pan``: the camera pans on a stage in small steps (:func:`tofeval.scenes_fusion.interleaved_pan`)
+- ``pan``: the camera pans on a stage in small steps (:func:`tofeval.sim.scenes_fusion.interleaved_pan`)
   in a furnished room corner, so the spot lattice sweeps the scene: density.
 - ``turntable``: an asymmetric object turns on a turntable in front of the fixed camera:
   coverage.
@@ -47,7 +47,7 @@ from pydantic import Field, model_validator
 
 from tofeval.config import Section, TofConfig
 from tofeval.errors import InputError
-from tofeval.experiment import StudyInfo, load_study_config
+from tofeval.runner.experiment import StudyInfo, load_study_config
 
 Positive = Annotated[float, Field(gt=0)]
 NonNegative = Annotated[float, Field(ge=0)]
@@ -209,7 +209,7 @@ class CaseSetup:
     """Everything fixed about one case: scene, nominal and true stage, angles, exposure."""
 
     name: str
-    scene: Any  # tofeval.scene.Mesh, reference camera frame
+    scene: Any  # tofeval.sim.scene.Mesh, reference camera frame
     nominal_stage: Any  # fusion.stage.RotationStage
     true_stage: Any
     nominal_deg: np.ndarray
@@ -226,7 +226,7 @@ def case_setup(study: FusionStudyConfig, model: TofConfig, name: str, seed: int)
     if key in _SETUPS:
         return _SETUPS[key]
     from fusion.stage import RotationStage
-    from tofeval import scenes_fusion as sf
+    from tofeval.sim import scenes_fusion as sf
 
     ss = np.random.SeedSequence(seed, spawn_key=(0xF05, CASES.index(name)))
     rng_axis, rng_angles = (np.random.default_rng(s) for s in ss.spawn(2))
@@ -271,7 +271,7 @@ _SIMS: dict[str, Any] = {}
 
 
 def _simulator(model: TofConfig):
-    from tofeval.simulate import Simulator
+    from tofeval.sim.simulate import Simulator
 
     key = model.model_dump_json()
     if key not in _SIMS:
@@ -289,8 +289,8 @@ def _conditions(study: FusionStudyConfig, name: str, t_int_s: float):
 
 def locked_exposure(model: TofConfig, study: FusionStudyConfig, name: str, seed: int) -> float:
     """Automatic integration time on capture 0, locked for the whole sweep (s)."""
-    from tofeval.scenes_fusion import scene_in_capture_frame
-    from tofeval.simulate import auto_exposure
+    from tofeval.sim.scenes_fusion import scene_in_capture_frame
+    from tofeval.sim.simulate import auto_exposure
 
     setup = case_setup(study, model, name, seed)
     sim = _simulator(model)
@@ -313,8 +313,8 @@ def simulate_capture(model: TofConfig, study: FusionStudyConfig, name: str, inde
         The capture's valid spot points in its own camera frame (m).
     """
     from tofeval.device import Device
-    from tofeval.processing import process_frame
-    from tofeval.scenes_fusion import scene_in_capture_frame
+    from tofeval.pipeline.frame import process_frame
+    from tofeval.sim.scenes_fusion import scene_in_capture_frame
 
     setup = case_setup(study, model, name, seed)
     sim = _simulator(model)
@@ -557,7 +557,7 @@ def _tasks(study: FusionStudyConfig, cases: list[str]) -> list[dict[str, Any]]:
 
 def run_fusion_study(config: FusionExperimentConfig, ctx=None):
     """Run the study; returns ``(tables, figures, results, report)`` pieces as a StudyOutput."""
-    from tofeval.runner import RunContext
+    from tofeval.runner.run import RunContext
 
     ctx = ctx or RunContext(seed=config.experiment.seed)
     study, model, seed = config.fusion, config.model, config.experiment.seed
@@ -580,14 +580,14 @@ def run_fusion_study(config: FusionExperimentConfig, ctx=None):
 
 
 def run(config, ctx):
-    """The runner's entry point (``tofeval.runner.run_experiment``)."""
+    """The runner's entry point (``tofeval.runner.run.run_experiment``)."""
     return run_fusion_study(config, ctx)
 
 
 def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
             clouds: dict[str, list[np.ndarray]], t_int: dict[str, float], capture_s: float):
-    from tofeval.report import Column, Report, ReportSection, TableRef
-    from tofeval.runner import StudyOutput
+    from tofeval.report.document import Column, Report, ReportSection, TableRef
+    from tofeval.runner.run import StudyOutput
 
     study = config.fusion
     table = pd.DataFrame([{k: v for k, v in r.items() if k not in ("angle_errors_deg", "poses")}
@@ -655,7 +655,7 @@ def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
 
 
 def _section(name: str, case, summary: dict[str, Any], sub: pd.DataFrame):
-    from tofeval.report import FigureRef, ReportSection, Text
+    from tofeval.report.document import FigureRef, ReportSection, Text
 
     lines = [f"- {case.n_captures} captures; one capture's depth noise (RMS point-to-mesh "
              f"distance at its true pose, median over captures): "
@@ -686,7 +686,7 @@ def _figures(config: FusionExperimentConfig, table: pd.DataFrame, angles: pd.Dat
              clouds: dict[str, list[np.ndarray]], poses: dict[str, np.ndarray]) -> dict[str, Any]:
     from matplotlib.figure import Figure
 
-    from tofeval.render import look_at, render_clouds
+    from tofeval.report.cloud_views import look_at, render_clouds
 
     study = config.fusion
     figs: dict[str, Any] = {}

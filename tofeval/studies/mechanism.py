@@ -25,9 +25,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from tofeval.experiment import METRIC_COLUMNS, ExperimentConfig
-from tofeval.report import Column, FigureRef, Report, ReportSection, TableRef, Text
-from tofeval.runner import RunContext, StudyOutput
+from tofeval.runner.experiment import METRIC_COLUMNS, ExperimentConfig
+from tofeval.report.document import Column, FigureRef, Report, ReportSection, TableRef, Text
+from tofeval.runner.run import RunContext, StudyOutput
 from tofeval.studies.bench import WallShared, calibrate, measure_wall
 from tofeval.studies.paper_fig11 import sweep_frame, wall_params
 

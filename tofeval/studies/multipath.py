@@ -1,18 +1,18 @@
 """Multipath study (issue 6): flood vs spots at equal power, separation, parallax unwrapping.
 
-Three parts, each a stage of small tasks for the runner (``tofeval.runner``):
+Three parts, each a stage of small tasks for the runner (``tofeval.runner.run``):
 
 1. ``scenes``: for every scene (robot-vacuum floor and wall, 90 degree corner), distance and light
    source, the one-bounce multipath of ``tofeval.effects.multipath`` (the model's parameters).
    Noise-free: the pipeline's range error of every flood pixel / every spot, with multipath and
    without (the difference is the multipath error), per frequency and after unwrapping; for the
-   spots also after direct/global separation (``tofeval.separation``). With noise: ``frames``
+   spots also after direct/global separation (``tofeval.pipeline.separation``). With noise: ``frames``
    frames at the automatic integration time; each point's bias (mean over the frames) before and
    after the separation, and the noise it costs.
 2. ``plane``: a multipath-free plane (spots): the separation must not make it worse beyond its
    noise.
 3. ``parallax``: a plane at each distance, one frequency at twice the integration time
-   (``tofeval.parallax_unwrap``) against the model's two frequencies at the integration time
+   (``tofeval.pipeline.parallax_unwrap``) against the model's two frequencies at the integration time
    (equal total exposure): gross-error rate and the range up to which it stays below a bound.
 
 The camera model is the experiment's ``[model]``; its ``effects.enabled`` must hold
@@ -39,7 +39,7 @@ from pydantic import Field, model_validator
 
 from tofeval.config import Section, TofConfig
 from tofeval.errors import InputError
-from tofeval.experiment import StudyInfo, load_study_config
+from tofeval.runner.experiment import StudyInfo, load_study_config
 
 Positive = Annotated[float, Field(gt=0)]
 SceneKind = Literal["corner", "floor_and_wall"]
@@ -51,7 +51,7 @@ DISTANCE_KEY = {"corner": "distance_m", "floor_and_wall": "wall_distance_m"}
 
 
 class SceneSpec(Section):
-    """One scene of the study: a ``tofeval.scenes`` builder and its fixed parameters."""
+    """One scene of the study: a ``tofeval.sim.scenes_multipath`` builder and its fixed parameters."""
 
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,40}$")
     kind: SceneKind
@@ -62,7 +62,7 @@ class SceneSpec(Section):
     def _known_params(self) -> SceneSpec:
         import inspect
 
-        from tofeval import scenes
+        from tofeval.sim import scenes_multipath as scenes
 
         if DISTANCE_KEY[self.kind] in self.params:
             msg = f"{DISTANCE_KEY[self.kind]} is swept by multipath.distances_m, not a parameter"
@@ -77,7 +77,7 @@ class SceneSpec(Section):
 
 
 class SeparationOptions(Section):
-    """``tofeval.separation.separate`` options (radii default to fractions of the spot pitch)."""
+    """``tofeval.pipeline.separation.separate`` options (radii default to fractions of the spot pitch)."""
 
     estimator: Literal["plane", "median", "mean"] = "plane"
     exclusion_px: Positive | None = Field(None, description="None: 0.4 x spot pitch")
@@ -194,7 +194,7 @@ def _simulators(config: TofConfig):
     """(noisy, noise-free, noise-free without multipath) simulators sharing one multipath object
     (its cache then serves all three for a given scene)."""
     from tofeval.effects import build_effects
-    from tofeval.simulate import Simulator
+    from tofeval.sim.simulate import Simulator
 
     key = config.model_dump_json()
     if key in _SIMS:
@@ -238,7 +238,7 @@ def _spot_errors(raw_list, device, scene, config: TofConfig, sep_opts: Separatio
     ``detect_raw`` (default: the mean of the frames: a static scene)."""
     from tofeval.pipeline.phasor import amplitude_image
     from tofeval.pipeline.spots import select_spots
-    from tofeval.separation import ranges_from_phasors, separate
+    from tofeval.pipeline.separation import ranges_from_phasors, separate
 
     pc = config.pipeline
     freqs = device.frequencies_hz
@@ -269,7 +269,7 @@ def _spot_errors(raw_list, device, scene, config: TofConfig, sep_opts: Separatio
 
 
 def _flood_errors(raw, device, scene, config: TofConfig):
-    from tofeval.processing import process_frame, radial_errors
+    from tofeval.pipeline.frame import process_frame, radial_errors
 
     res = process_frame(raw, device, config=config.pipeline)
     return radial_errors(res, device, scene)
@@ -324,8 +324,8 @@ def _stats(err: np.ndarray, prefix: str) -> dict[str, float]:
 def scene_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSequence):
     """One (scene, distance, system): noise-free errors (maps), then noisy biases."""
     from tofeval.conditions import Conditions
-    from tofeval.scenes import build_scene
-    from tofeval.simulate import auto_exposure
+    from tofeval.sim.scenes_multipath import build_scene
+    from tofeval.sim.simulate import auto_exposure
 
     study = shared.study
     spec = study.scenes[params["scene"]]
@@ -398,8 +398,8 @@ def scene_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSeque
 def plane_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSequence):
     """Spots on a multipath-free plane: per-spot bias and noise before and after separation."""
     from tofeval.conditions import Conditions
-    from tofeval.scene import Plane
-    from tofeval.simulate import auto_exposure
+    from tofeval.sim.scene import Plane
+    from tofeval.sim.simulate import auto_exposure
 
     study = shared.study
     config = shared.models["spots"]
@@ -438,11 +438,11 @@ def plane_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSeque
 def parallax_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSequence):
     """Dual frequency at t_int against one frequency at 2 t_int with parallax unwrapping."""
     from tofeval.conditions import Conditions
-    from tofeval.light import spot_directions
-    from tofeval.parallax_unwrap import parallax_unwrap
-    from tofeval.processing import process_frame, radial_errors
-    from tofeval.scene import Plane
-    from tofeval.simulate import auto_exposure
+    from tofeval.sim.light import spot_directions
+    from tofeval.pipeline.parallax_unwrap import parallax_unwrap
+    from tofeval.pipeline.frame import process_frame, radial_errors
+    from tofeval.sim.scene import Plane
+    from tofeval.sim.simulate import auto_exposure
 
     study = shared.study
     px = study.parallax
@@ -502,7 +502,7 @@ def parallax_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSe
 
 def run(config, ctx) -> Any:
     """The runner's entry point: stages ``scenes``, ``plane``, ``parallax``."""
-    from tofeval.runner import StudyOutput
+    from tofeval.runner.run import StudyOutput
 
     study: MultipathStudyConfig = config.multipath
     models = {s: config.model.with_light(s) for s in ("flood", "spots")}
@@ -541,7 +541,7 @@ def run(config, ctx) -> Any:
 
 def run_multipath_study(config) -> dict[str, Any]:
     """Run serially without writing a results folder: ``{"results", "tables", "figures"}``."""
-    from tofeval.runner import RunContext
+    from tofeval.runner.run import RunContext
 
     out = run(config, RunContext(seed=config.experiment.seed))
     return {"results": out.results, "tables": out.tables, "figures": out.figures,
@@ -704,7 +704,7 @@ def make_figures(scene_out, sweep: pd.DataFrame, parallax: pd.DataFrame,
 
 
 def build_report(config, summary, sweep, plane, parallax):
-    from tofeval.report import Column, FigureRef, Report, ReportSection, TableRef, Text
+    from tofeval.report.document import Column, FigureRef, Report, ReportSection, TableRef, Text
 
     study: MultipathStudyConfig = config.multipath
     m = config.model

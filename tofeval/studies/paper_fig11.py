@@ -24,9 +24,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from tofeval.experiment import METRIC_COLUMNS, ExperimentConfig
-from tofeval.report import Column, FigureRef, Report, ReportSection, TableRef, Text
-from tofeval.runner import RunContext, StudyOutput
+from tofeval.runner.experiment import METRIC_COLUMNS, ExperimentConfig
+from tofeval.report.document import Column, FigureRef, Report, ReportSection, TableRef, Text
+from tofeval.runner.run import RunContext, StudyOutput
 from tofeval.studies.bench import WallShared, calibrate, measure_wall
 
 #: the results.json per-system keys (the contract other tools read), then extra columns

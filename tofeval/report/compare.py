@@ -10,7 +10,7 @@ same axes, so the effect of adding an effect is visible at a glance.
 A diagnosis report opens with the verdict and its reason, the ranking of the candidate effects
 and the variables the residual depends on, then the comparison report of the model.
 
-Rendering reuses ``tofeval.report`` (self-contained HTML with inline PNGs, or Markdown with the
+Rendering reuses ``tofeval.report.document`` (self-contained HTML with inline PNGs, or Markdown with the
 PNGs beside it).
 """
 
@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from tofeval.compare import Comparison, bin_codes, sensor_map, varying_variables
-from tofeval.report import Column, FigureRef, Report, ReportSection, TableRef, Text
+from tofeval.fit.compare import Comparison, bin_codes, sensor_map, varying_variables
+from tofeval.report.document import Column, FigureRef, Report, ReportSection, TableRef, Text
 
 __all__ = ["compare_report", "diagnosis_report", "write_report"]
 
@@ -199,7 +199,7 @@ def _models(after: Comparison, before: Comparison | None) -> list[tuple[str, Com
 
 def compare_report(after: Comparison, /, *, before: Comparison | None = None,
                    max_variables: int = 14) -> tuple[Report, dict[str, Any], dict[str, bytes]]:
-    """The comparison report: (Report, tables, PNG figures) for ``tofeval.report`` renderers."""
+    """The comparison report: (Report, tables, PNG figures) for ``tofeval.report.document`` renderers."""
     models = _models(after, before)
     tables: dict[str, Any] = {"summary": _summary(models)}
     sections = [ReportSection("Summary", [
@@ -292,7 +292,7 @@ def write_report(path: str | Path, report: Report, tables: dict[str, Any],
     """Write ``.html`` (self-contained) or ``.md`` (PNGs ``<stem>_<figure>.png`` beside it)."""
     from tofeval.errors import InputError
     from tofeval.io import atomic_write, write_text
-    from tofeval.report import render_html, render_markdown
+    from tofeval.report.document import render_html, render_markdown
 
     p = Path(path)
     if p.suffix.lower() in (".html", ".htm"):

@@ -18,7 +18,7 @@ reads the spot pixels' samples in one gather
 (:func:`~tofeval.pipeline.spot_kernel.peak_phasors`) and turns them into points in fused numba
 kernels (:mod:`tofeval.pipeline.spot_points_kernel`: border, sub-pixel position, phase,
 corrections, unwrapping, rays, range, validity; the numpy path stays for
-``spot_phasor='sum3x3'``). The flood mode lives in :mod:`tofeval.pipeline.flood`. Everything is
+``spot_phasor='sum3x3'``). The flood mode lives in :mod:`tofeval.pipeline.flood_mode`. Everything is
 computed in float64 except the per-pixel wobble table's cubic (float32, like the table: about
 1e-7 of the table's magnitude, 1e-9 m) and the spot-finding image (float32). No BLAS call (its
 threads spin for milliseconds on a busy machine).

@@ -145,8 +145,8 @@ def load_captures(files: list[Path], *, config: Path | None, calibration: Path |
     """Each capture's finite points in its camera frame; an empty or all-NaN capture is refused."""
     clouds = []
     if files[0].suffix.lower() in RAW_SUFFIXES:
-        from tofeval.calibration_file import load_calibration
-        from tofeval.processing import load_frame, load_model, process_frame
+        from tofeval.calibration.file import load_calibration
+        from tofeval.pipeline.frame import load_frame, load_model, process_frame
 
         cfg = load_model(config)
         cal = None if calibration is None else load_calibration(calibration)
@@ -370,7 +370,7 @@ def fuse_command(
     if picture is not None:
         from metrics.plots import figure_to_png_bytes
         from tofeval.io import atomic_write
-        from tofeval.render import look_at, render_clouds
+        from tofeval.report.cloud_views import look_at, render_clouds
 
         centre = np.median(fused, axis=0)
         view = look_at(centre - np.array([0.0, 0.4, 1.0]) * np.linalg.norm(centre), centre,

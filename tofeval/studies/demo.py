@@ -11,12 +11,12 @@ import time
 
 import numpy as np
 
-from tofeval.calibration import calibrate_wobble_simulated
+from tofeval.calibration.bench import calibrate_wobble_simulated
 from tofeval.conditions import Conditions
 from tofeval.device import Device
-from tofeval.exposure import energy_per_frame_j
-from tofeval.processing import process_frame, radial_errors
-from tofeval.simulate import Simulator, auto_exposure
+from tofeval.sim.exposure import energy_per_frame_j
+from tofeval.pipeline.frame import process_frame, radial_errors
+from tofeval.sim.simulate import Simulator, auto_exposure
 
 
 def run_demo(config, *, distance_m: float = 1.0, frames: int = 5, seed: int = 0):

@@ -1,4 +1,4 @@
-"""Flood-mode pipeline: every pixel of ONE raw frame to depth (see :mod:`tofeval.pipeline.process`
+"""Flood-mode pipeline: every pixel of ONE raw frame to depth (see :mod:`tofeval.pipeline.spot_mode`
 for the order of the steps and the validity rules, shared with the spot mode).
 
 Speed (issue 8): one fused numba kernel (:mod:`tofeval.pipeline.flood_kernel`) does every step
@@ -30,7 +30,7 @@ from tofeval.camera import Intrinsics
 from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable, WobbleTable
 from tofeval.pipeline.options import PipelineConfig
 from tofeval.pipeline.phasor import SPEED_OF_LIGHT_M_PER_S, TWO_PI
-from tofeval.pipeline.process import _DEFAULT_CONFIG, _check
+from tofeval.pipeline.spot_mode import _DEFAULT_CONFIG, _check
 from tofeval.pipeline.unwrap import _pair_distance_table, _pair_table, coprime_ratio
 
 
@@ -172,7 +172,7 @@ class _FloodPlan:
         return 1, off, _NO_F64, dt, self.four_pi_f
 
     def fits(self, raw: np.ndarray, temperature_c) -> bool:
-        """Whether a frame passes the checks of :func:`tofeval.pipeline.process._check` that
+        """Whether a frame passes the checks of :func:`tofeval.pipeline.spot_mode._check` that
         depend on the frame (its shape, the temperature when the calibration has a model)."""
         if raw.shape != self.raw_shape:
             return False
@@ -196,7 +196,7 @@ _PLANS_PER_CALIBRATION = 8
 def _plan(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c,
           config, full_scale_dn) -> _FloodPlan:  # fmt: skip
     """The :class:`_FloodPlan` of a frame's camera, calibration, frequencies and options: the
-    kept one, or one made after every check of :func:`tofeval.pipeline.process._check` (which
+    kept one, or one made after every check of :func:`tofeval.pipeline.spot_mode._check` (which
     raises the one-line error of a bad input). The key holds the identities of the frozen
     camera and options (the plan holds them, so that no other object takes their ids) and the
     values of the rest."""

@@ -135,7 +135,7 @@ def register(app: typer.Typer) -> None:
         where it fails: residual RMS against the noise floor, chi2/dof, failing bins."""
         import json
 
-        from tofeval.compare import compare, noise_floor, points_table, resolve_effects, screen
+        from tofeval.fit.compare import compare, noise_floor, points_table, resolve_effects, screen
 
         _check_numbers(max_points)
         _check_outputs(json_out, report, overwrite)  # before any fit
@@ -170,7 +170,7 @@ def register(app: typer.Typer) -> None:
                        f"{int(c.bins['failing'].sum())}")
         parts = None
         if report is not None:
-            from tofeval.compare_report import compare_report, write_report
+            from tofeval.report.compare import compare_report, write_report
 
             parts = _report_parts(report, compare_report(after, before=prev), overwrite)
         _write_json(json_out, after.to_json(), overwrite)
@@ -195,7 +195,7 @@ def register(app: typer.Typer) -> None:
         """Rank the catalog's effects that the model lacks (held-out explained fraction, delta BIC,
         p-value, identifiability) and give a verdict: consistent, missing_effect, ambiguous or
         unexplained."""
-        from tofeval.diagnose import diagnose
+        from tofeval.fit.diagnose import diagnose
 
         _check_numbers(max_points, seed)
         _check_outputs(json_out, report, overwrite)  # before any fit
@@ -212,7 +212,7 @@ def register(app: typer.Typer) -> None:
                        f"{'' if c.identifiable else '  (not identifiable in this set)'}")
         parts = None
         if report is not None:
-            from tofeval.compare_report import diagnosis_report, write_report
+            from tofeval.report.compare import diagnosis_report, write_report
 
             parts = _report_parts(report, diagnosis_report(d), overwrite)
         _write_json(json_out, d.to_json(), overwrite)
@@ -229,7 +229,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Write a measurement set from a camera model and a capture plan, with any effects on."""
         from tofeval.io import check_parent
-        from tofeval.simulate_set import load_set_config, simulate_set
+        from tofeval.sets.simulate import load_set_config, simulate_set
 
         if (out.exists() or out.is_symlink()) and not overwrite:  # before any simulation
             raise InputError(out, None, "exists already (pass --overwrite to replace it)")

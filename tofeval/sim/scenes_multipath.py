@@ -1,7 +1,7 @@
 """Scene builders for multipath studies: triangle meshes in the camera frame (Open3D).
 
 Camera frame (OpenCV): x to the right, y DOWN, z forward along the optical axis; metres. Every
-builder returns a ``tofeval.scene.Mesh`` (Open3D ``RaycastingScene`` inside) made of a few large
+builder returns a ``tofeval.sim.scene.Mesh`` (Open3D ``RaycastingScene`` inside) made of a few large
 planar rectangles, so that the ground truth is exact and the geometry easy to reason about.
 
 - ``floor_and_wall``: the robot-vacuum case: the camera a few cm above a floor, looking
@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from tofeval.errors import InputError
-from tofeval.scene import Mesh
+from tofeval.sim.scene import Mesh
 
 SCENE_KINDS = ("floor_and_wall", "corner")
 

@@ -61,10 +61,10 @@ def run_command(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from tofeval import runner
+    from tofeval.runner import run as runner
     from tofeval.errors import InputError
-    from tofeval.executors import executor_from_spec
-    from tofeval.experiment import load_experiment
+    from tofeval.runner.executors import executor_from_spec
+    from tofeval.runner.experiment import load_experiment
     from tofeval.io import check_parent
 
     exp = load_experiment(config)

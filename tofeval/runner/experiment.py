@@ -159,7 +159,7 @@ class TemperatureCalibrationConfig(FiniteSection):
 
 
 class CalibrationConfig(FiniteSection):
-    """Calibrations run before the sweep, wobble first (see ``tofeval.calibration``)."""
+    """Calibrations run before the sweep, wobble first (see ``tofeval.calibration.bench``)."""
 
     wobble: WobbleCalibrationConfig = WobbleCalibrationConfig()
     temperature: TemperatureCalibrationConfig = TemperatureCalibrationConfig()
@@ -298,7 +298,7 @@ def resolve_model(data: dict[str, Any], source: Path, depth: int = 0) -> dict[st
     return {**data, "model": _deep_merge(base, rest)}
 
 
-_resolve_model = resolve_model  # the name tofeval.cli_fuse and older code import
+_resolve_model = resolve_model  # the name tofeval.cli.fuse and older code import
 
 
 def load_study_config(config_cls: type[Section], path: str | Path) -> Section:
@@ -333,7 +333,7 @@ def parse_experiment(data: dict[str, Any], source: object = "experiment") -> Exp
     kind = data["experiment"].get("kind")
     if kind in _STUDY_LOADERS:
         raise InputError(source, "experiment.kind", f"{kind!r} has its own study config: load "
-                         "the file with tofeval.experiment.load_experiment")
+                         "the file with tofeval.runner.experiment.load_experiment")
     return parse_config(ExperimentConfig, data, source)
 
 

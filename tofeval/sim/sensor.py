@@ -44,7 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.forward import PHASE_OFFSETS_RAD, Harmonic, Phasors, Returns, Taps
+from tofeval.sim.forward import PHASE_OFFSETS_RAD, Harmonic, Phasors, Returns, Taps
 
 #: largest correlation table (nodes); tables are powers of two, at least 64 nodes
 _MAX_TABLE = 1 << 16
@@ -118,7 +118,7 @@ class PathSignal:
         """``out[q, p] = sum over paths j into pixel p of electrons_j * run_values[q, run(j)]``.
 
         ``run_values`` ``(Q, R)``; returns ``(Q, n_pixels)``. Runs are summed in order
-        (:func:`tofeval.sim_kernel.gather_runs`).
+        (:func:`tofeval.sim.kernel.gather_runs`).
         """
         values = np.asarray(run_values, dtype=np.float64)
         if self.direct:
@@ -134,7 +134,7 @@ class PathSignal:
 
     def by_pixel(self):
         """The paths pixel by pixel, ``(pixel_start, path_run, path_electrons)``
-        (:func:`tofeval.sim_kernel.paths_by_pixel`; made once, shared by
+        (:func:`tofeval.sim.kernel.paths_by_pixel`; made once, shared by
         :meth:`with_common_delay`)."""
         layout = self._shared.get("by_pixel")
         if layout is None:
@@ -182,7 +182,7 @@ class PathSignal:
 
 def _kernels():
     """The compiled kernels (imported on first use: numba takes a second to import)."""
-    from tofeval import sim_kernel
+    from tofeval.sim import kernel as sim_kernel
 
     return sim_kernel
 
@@ -265,7 +265,7 @@ class LazyHarmonics(MutableMapping):
 
 
 class PathPhasors(Phasors):
-    """:class:`~tofeval.forward.Phasors` that keeps the light paths it was summed from.
+    """:class:`~tofeval.sim.forward.Phasors` that keeps the light paths it was summed from.
 
     ``harmonic`` is a :class:`LazyHarmonics`; ``electrons`` is computed on first read. Effects
     use it exactly like ``Phasors``.
@@ -367,7 +367,7 @@ def _waveform(path_m: NDArray[np.float64], frequency_hz: float, coef, *, common_
     """Tabulated ``g(phi - theta_k)`` at ``phi = 2 pi f (path + common) / c``, times ``scale``.
 
     Returns ``(n_offsets, len(path))`` (``out`` if given). One gather of a cell's coefficients
-    per path (:func:`tofeval.sim_kernel.waveform`).
+    per path (:func:`tofeval.sim.kernel.waveform`).
     """
     n = coef.shape[0]
     r = len(path_m)

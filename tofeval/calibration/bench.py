@@ -40,8 +40,8 @@ from tofeval.pipeline.corrections import (
     wrap_signed,
 )
 from tofeval.pipeline.phasor import demodulate
-from tofeval.processing import process_frame, radial_errors
-from tofeval.scene import Scene, ground_truth
+from tofeval.pipeline.frame import process_frame, radial_errors
+from tofeval.sim.scene import Scene, ground_truth
 
 Frames = Iterable[tuple[Conditions, NDArray[np.float64]]]
 
@@ -78,8 +78,8 @@ def simulate_bench(config, conditions: list[Conditions], *, seed: int = 0,
     With ``auto_exposure`` the integration time of each distinct target geometry is set once by
     the model's automatic exposure (the same for all delays/temperatures of the sweep).
     """
-    from tofeval.simulate import Simulator
-    from tofeval.simulate import auto_exposure as ae
+    from tofeval.sim.simulate import Simulator
+    from tofeval.sim.simulate import auto_exposure as ae
 
     sim = Simulator(config)
     seeds = np.random.SeedSequence(seed).spawn(len(conditions))
@@ -458,7 +458,7 @@ def calibrate_wobble_simulated(config, *, steps: int = 24, distance_m: float = 1
     device = Device.from_config(cfg)
     conds = wobble_sweep_conditions(cfg.sensor.frequencies_hz, steps=steps, distance_m=distance_m,
                                     temperature_c=t_ref)
-    from tofeval.scene import Plane
+    from tofeval.sim.scene import Plane
 
     table, report = fit_wobble(
         simulate_bench(cfg, conds, seed=seed), device,
@@ -479,7 +479,7 @@ def calibrate_temperature_simulated(config, *, calibration: Calibration | None =
 
     Returns ``(Calibration with both corrections, TemperatureReport)``.
     """
-    from tofeval.scene import Plane
+    from tofeval.sim.scene import Plane
 
     device = Device.from_config(config)
     conds = temperature_sweep_conditions(temperatures_c=temperatures_c, distance_m=distance_m,

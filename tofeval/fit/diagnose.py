@@ -2,7 +2,7 @@
 
 Every effect of the catalog (physics.md section 9: ``tofeval.effects.REGISTRY``, plus any
 ``package.module:Class`` candidates) that the model lacks is fitted, together with the model,
-to the set's point table (``tofeval.compare``), and scored four ways:
+to the set's point table (``tofeval.fit.compare``), and scored four ways:
 
 - ``explained_fraction``: the fraction of the model's EXCESS residual (beyond the noise floor)
   that the candidate removes on HELD-OUT conditions: the repeat groups (conditions) are split
@@ -51,7 +51,7 @@ import pandas as pd
 from numpy.typing import NDArray
 from scipy import stats
 
-from tofeval.compare import (
+from tofeval.fit.compare import (
     Comparison,
     NoiseFloor,
     Term,
@@ -278,7 +278,7 @@ def depends_on(points: pd.DataFrame, e_std: NDArray[np.float64], /, *,
     Variables: the captures.csv columns the set varies (``distance_m`` ... ``material``,
     ``scene``, ``frame``), ``amplitude``, ``row``, ``col``, ``frequency``.
     """
-    from tofeval.compare import CONDITION_VARIABLES
+    from tofeval.fit.compare import CONDITION_VARIABLES
 
     e = np.asarray(e_std, dtype=np.float64)
     n = e.size
@@ -327,7 +327,7 @@ def diagnose(source: Any, /, *, effects: Iterable[Any] | str | None = (),
     params : dict, optional
         Parameters of the model's effects, by name.
     pipeline, max_points_per_frame, points, noise
-        As in :func:`tofeval.compare.compare`.
+        As in :func:`tofeval.fit.compare.compare`.
     **options
         ``folds`` (5), ``n_boot`` (2000), ``seed`` (0), ``hold_fraction`` (0.25),
         ``chain_fraction`` (0.8), ``false_alarm`` (0.02): see :func:`diagnose_points`.

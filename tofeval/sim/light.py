@@ -26,7 +26,7 @@ from scipy.constants import h as PLANCK
 from scipy.special import erf
 
 from tofeval.camera import Intrinsics
-from tofeval.forward import Returns
+from tofeval.sim.forward import Returns
 
 
 def electrons_per_watt(integration_time_s: float, quantum_efficiency: float,

@@ -24,7 +24,7 @@ from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.camera import Intrinsics
 from tofeval.conditions import Conditions
-from tofeval.scene import GroundTruth, Scene
+from tofeval.sim.scene import GroundTruth, Scene
 
 #: return kinds, for diagnostics (direct/global separation, maps of where light came from)
 DIRECT, MULTIPATH, SCATTER = 0, 1, 2

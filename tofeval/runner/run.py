@@ -382,7 +382,7 @@ class StudyOutput:
     results: dict[str, Any]
     tables: dict[str, Any]  # name -> pandas.DataFrame
     figures: dict[str, Any]  # name -> matplotlib Figure
-    report: Any  # tofeval.report.Report
+    report: Any  # tofeval.report.document.Report
 
 
 def study_module(kind: str):
@@ -470,8 +470,8 @@ def resolve_latest(parent: str | Path) -> Path | None:
 
 
 def write_outputs(folder: Path, out: StudyOutput, *, dpi: int) -> None:
-    """results.json, then the tables, figures and reports (``tofeval.report.write_report``)."""
-    from tofeval.report import write_report
+    """results.json, then the tables, figures and reports (``tofeval.report.document.write_report``)."""
+    from tofeval.report.document import write_report
 
     atomic_text(folder / "results.json", strict_json(out.results))
     write_report(folder, out.report, out.tables, out.figures, dpi=dpi)
@@ -569,7 +569,7 @@ def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = N
                    keep_partial: bool = False, resume: bool = False) -> Path:
     """Run an experiment and write its results folder; returns the folder's path.
 
-    ``config`` is an :class:`tofeval.experiment.ExperimentConfig`. Everything is written into a
+    ``config`` is an :class:`tofeval.runner.experiment.ExperimentConfig`. Everything is written into a
     hidden sibling ``.<timestamp>.<pid>.partial`` that is renamed to its final name at the end,
     every file in it atomically (temporary file, then rename), so no half-written file ever
     carries a final name and an existing results folder is never overwritten.
@@ -584,7 +584,7 @@ def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = N
     """
     import time
 
-    from tofeval.experiment import dump_experiment
+    from tofeval.runner.experiment import dump_experiment
 
     executor = executor or SerialExecutor()
     progress = progress or NoProgress()

@@ -10,7 +10,7 @@ parameters and fitted by weighted least squares to the measured distances of eve
 Steps, each a pure function:
 
 1. :func:`points_table`: every frame of the set goes through the same pipeline as everything
-   else (``tofeval.processing.process_frame``, no calibration applied) and gives one row per
+   else (``tofeval.pipeline.frame.process_frame``, no calibration applied) and gives one row per
    point (spot or pixel) and frequency: the measured wrapped phase of THAT frequency, unwrapped
    with the model's distance (so frequency-dependent effects show and unwrapping errors cannot
    occur), the ideal distance, the residual (measured minus ideal, m of half path ~ radial) and
@@ -155,7 +155,7 @@ def _openblas_libs() -> tuple:
 
 def open_set(source: Any, /):
     """A MeasurementSet from a path (read lazily) or the set itself."""
-    from tofeval.measurements import MeasurementSet, read_set
+    from tofeval.sets.format import MeasurementSet, read_set
 
     if isinstance(source, MeasurementSet):
         return source
@@ -426,7 +426,7 @@ class _Scenes:
         self._maps: dict[tuple, tuple[Any, NDArray, NDArray]] = {}
 
     def get(self, i: int, row: pd.Series):
-        from tofeval.scene import Mesh, Plane, ground_truth
+        from tofeval.sim.scene import Mesh, Plane, ground_truth
 
         spec = str(row["scene"])
         if spec == "plane":
@@ -460,7 +460,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     source : MeasurementSet or path
         The set; frames are read one at a time.
     pipeline : PipelineConfig, optional
-        Options of ``tofeval.processing.process_frame`` (defaults: ``PipelineConfig()``). No
+        Options of ``tofeval.pipeline.frame.process_frame`` (defaults: ``PipelineConfig()``). No
         calibration is applied: the model's effects stand in for it.
     max_points_per_frame : int or None
         Flood sets keep a regular grid of at most this many pixels per frame, the same pixels in
@@ -477,7 +477,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         ``depth_step_m`` (largest ideal distance step to a neighbouring pixel: depth edges),
         spot sets only: ``global_re``, ``global_im`` (the light between the spots, per pixel,
         times the pixels the spot phasor sums, over the spot's own phasor:
-        ``tofeval.separation.Separation.global_ratio``; NaN where too few pixels lie between
+        ``tofeval.pipeline.separation.Separation.global_ratio``; NaN where too few pixels lie between
         spots; the ``multipath`` signature reads it),
         ``neighbour_phasor_re``, ``neighbour_phasor_im`` (ideal phasor of the 8 neighbouring
         pixels over the point's own, this frequency: depth edges), ``halo<k>_re``,
@@ -506,8 +506,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     from tofeval.camera import bistatic_range
     from tofeval.device import Device
     from tofeval.pipeline.options import PipelineConfig
-    from tofeval.processing import process_frame
-    from tofeval.separation import separate
+    from tofeval.pipeline.frame import process_frame
+    from tofeval.pipeline.separation import separate
 
     mset = open_set(source)
     cam = mset.camera

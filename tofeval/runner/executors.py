@@ -1,6 +1,6 @@
 """Where a sweep's tasks run: in this process, on a local process pool, or on a Dask cluster.
 
-Every executor implements :class:`tofeval.runner.Executor`: ``map(fn, shared, params, seeds,
+Every executor implements :class:`tofeval.runner.run.Executor`: ``map(fn, shared, params, seeds,
 on_result=...)`` returns ``[fn(shared, params[i], seeds[i]) for i in ...]`` in task order, and
 calls ``on_result(i, result)`` in the calling process as each task finishes. A task's noise
 stream is its own ``SeedSequence`` (keyed by stage and task index, never by worker), so the
@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from tofeval.errors import InputError
-from tofeval.runner import Executor, SerialExecutor, TaskFn, make_executor
+from tofeval.runner.run import Executor, SerialExecutor, TaskFn, make_executor
 
 EXECUTOR_SPECS = ("local", "serial", "dask-local", "dask://HOST:PORT")
 

@@ -8,7 +8,7 @@ no fused multiply-add contraction. All release the GIL (``nogil``) so a second t
 the frame's random numbers meanwhile.
 
 - :func:`waveform`: the correlation waveform of every light path, from the cubic Hermite table
-  of :func:`tofeval.sensor._correlation_table`, at the path's phase;
+  of :func:`tofeval.sim.sensor._correlation_table`, at the path's phase;
 - :func:`paths_by_pixel`, :func:`gather_runs`: runs of paths with one phase (a spot's pixels)
   summed pixel by pixel;
 - :func:`tap_a32`: expected tap A electrons of every sample, float32, clamped at 0;
@@ -17,7 +17,7 @@ the frame's random numbers meanwhile.
 Compile time: the first frame ever compiles the kernels it uses (measured at load average 3 on
 2 cores: 2.5 s for a 64 x 48 flood frame, 2.5 s more for spots); later processes load them from
 ``__pycache__`` (``cache=True``): the first flood frame then takes 0.6 s, of which 0.5 s is
-importing numba. ``numba`` is imported on first use (``tofeval.sensor._kernels``), not when
+importing numba. ``numba`` is imported on first use (``tofeval.sim.sensor._kernels``), not when
 ``tofeval`` is.
 """
 

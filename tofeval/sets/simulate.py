@@ -15,7 +15,7 @@ The config is a TOML file with two tables (every key of both is checked, typos a
 position; by default the model's own (zero unless the model has ``parallax``). Giving
 ``[0, 0, 0]`` with ``parallax`` switched on hides the baseline.
 
-The set is written through ``tofeval.measurements.write_set`` (lazily: one frame simulated and
+The set is written through ``tofeval.sets.format.write_set`` (lazily: one frame simulated and
 written at a time). Frame ``i`` uses the noise seed ``(seed, i)``.
 """
 
@@ -181,9 +181,9 @@ def _conditions(row: dict[str, Any]):
 
 
 def camera_info(model: TofConfig, /, *, declared_emitter_offset_m=None):
-    """The camera.json of a set made with this model (``tofeval.measurements.CameraInfo``)."""
+    """The camera.json of a set made with this model (``tofeval.sets.format.CameraInfo``)."""
     from tofeval.device import Device
-    from tofeval.measurements import CameraInfo
+    from tofeval.sets.format import CameraInfo
 
     dev = Device.from_config(model)
     cam = model.camera
@@ -214,8 +214,8 @@ def simulate_set(config: SetConfig, out: str | Path, /, *, base: str | Path | No
     MeasurementSet
         The written set, read back.
     """
-    from tofeval.measurements import write_set
-    from tofeval.simulate import Simulator, auto_exposure
+    from tofeval.sets.format import write_set
+    from tofeval.sim.simulate import Simulator, auto_exposure
 
     check_finite(config, "config")
     base = Path.cwd() if base is None else Path(base)

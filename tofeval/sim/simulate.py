@@ -17,7 +17,7 @@ Speed (``benchmarks/bench_simulator.py`` measures it against a plain reference i
   temperature only in ``delay``) and none has a ``phasors`` hook;
 - when the taps and raw hooks are those of ``noise`` and ``saturation`` only (``single_tap``
   output), the readout is fused: expected taps (from the light paths), noise, full
-  well, gain, quantisation and ADC clipping run in compiled kernels (``tofeval.sim_kernel``)
+  well, gain, quantisation and ADC clipping run in compiled kernels (``tofeval.sim.kernel``)
   over cache-sized chunks of the frame, drawing exactly the random numbers (and computing
   exactly the float32 values) that the effects' own hooks would;
 - ``Simulator.readout_threads = 2`` draws the normals in a second thread while the first
@@ -35,7 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval import light as light_mod
+from tofeval.sim import light as light_mod
 from tofeval.conditions import Conditions
 from tofeval.effects import Effect, build_effects
 from tofeval.effects import noise as noise_mod
@@ -48,9 +48,9 @@ from tofeval.effects.parallax import Parallax
 from tofeval.effects.saturation import Saturation
 from tofeval.effects.temperature import TemperatureDrift
 from tofeval.effects.wobble import Wobble
-from tofeval.forward import Context, Harmonic, Phasors, Returns
-from tofeval.scene import GroundTruth, Scene, ground_truth, scene_from_spec
-from tofeval.sensor import PathPhasors, aggregate, expected_taps, tap_signal, taps_to_raw
+from tofeval.sim.forward import Context, Harmonic, Phasors, Returns
+from tofeval.sim.scene import GroundTruth, Scene, ground_truth, scene_from_spec
+from tofeval.sim.sensor import PathPhasors, aggregate, expected_taps, tap_signal, taps_to_raw
 
 #: effects whose hooks before the taps stage draw no random numbers (their signal can be reused)
 _DETERMINISTIC_SIGNAL = (Noise, AmbientLight, Saturation, Wobble, TemperatureDrift, Parallax,
@@ -337,7 +337,7 @@ def auto_exposure(simulator: Simulator, conditions: Conditions, *, scene: Scene 
     Returns ``(Exposure, conditions with that integration time)``. With ``exposure.auto`` off,
     the conditions' own integration time is kept.
     """
-    from tofeval.exposure import Exposure, auto_integration_time, spot_peak_amplitudes
+    from tofeval.sim.exposure import Exposure, auto_integration_time, spot_peak_amplitudes
 
     ex = simulator.config.exposure
     if not ex.auto:
@@ -470,9 +470,9 @@ def _readout_inputs(m32: NDArray[np.float32], shape: tuple[int, int],
 
 def _expected_tap_a32(phasors, offset, terms, contrast: float, plan: _ReadoutPlan):
     """Expected tap A of every sample ``(F * 4, n_pixels)`` float32, clamped at 0, after the
-    full well before the noise (:func:`tofeval.sim_kernel.tap_a32` over
-    :func:`tofeval.sensor.tap_signal`: the numbers of the hooks, bit for bit)."""
-    from tofeval import sim_kernel
+    full well before the noise (:func:`tofeval.sim.kernel.tap_a32` over
+    :func:`tofeval.sim.sensor.tap_signal`: the numbers of the hooks, bit for bit)."""
+    from tofeval.sim import kernel as sim_kernel
 
     ts = tap_signal(phasors, offset, terms, contrast)
     m32 = np.empty((ts.n_freq * 4, ts.mean.shape[0]), dtype=np.float32)
@@ -550,9 +550,9 @@ def _fused_readout(inputs: _ReadoutInputs, plan: _ReadoutPlan, rng: np.random.Ge
 
     Uses one float32 normal per sample in raw order (``stream``), then draws one Poisson number
     per exact sample in raw order, as ``noise.noisy_taps`` does. The Gaussian part and the steps
-    after it run chunk by chunk in :func:`tofeval.sim_kernel.readout32`.
+    after it run chunk by chunk in :func:`tofeval.sim.kernel.readout32`.
     """
-    from tofeval import sim_kernel
+    from tofeval.sim import kernel as sim_kernel
 
     h, w = inputs.shape
     npix = h * w
@@ -581,7 +581,7 @@ def _fused_readout(inputs: _ReadoutInputs, plan: _ReadoutPlan, rng: np.random.Ge
 
 
 def _kernel_args(plan: _ReadoutPlan) -> tuple:
-    """The plan's scalars for :func:`tofeval.sim_kernel.readout32`, after the normal and
+    """The plan's scalars for :func:`tofeval.sim.kernel.readout32`, after the normal and
     before ``out``: the float32 values numpy uses for the Python scalars of
     :func:`_after_noise`."""
     rounds = [i for i, step in enumerate(plan.raw_steps) if step[0] == "round"]

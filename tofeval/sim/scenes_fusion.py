@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from tofeval.scene import Mesh
+from tofeval.sim.scene import Mesh
 
 __all__ = [
     "InterleavedPan",

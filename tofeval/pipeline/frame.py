@@ -46,8 +46,8 @@ def process_frame(raw: np.ndarray, device: Device, /, *, calibration=None,
                   temperature_c: float | None = None, config=None):
     """Spot mode (one point per spot) or flood mode (full-frame depth), by ``device.illumination``.
 
-    Returns ``SpotCloud`` (``tofeval.pipeline.process``) or ``FloodDepth``
-    (``tofeval.pipeline.flood``).
+    Returns ``SpotCloud`` (``tofeval.pipeline.spot_mode``) or ``FloodDepth``
+    (``tofeval.pipeline.flood_mode``).
     """
     from tofeval.pipeline import process_flood, process_spots
     from tofeval.pipeline.options import PipelineConfig

@@ -44,7 +44,7 @@ def _root(
 
 
 def _load(config: Path | None):
-    from tofeval.processing import load_model
+    from tofeval.pipeline.frame import load_model
 
     return load_model(config)
 
@@ -96,7 +96,7 @@ def simulate(
     from tofeval.conditions import Conditions
     from tofeval.config import check_temperature
     from tofeval.io import check_output, save_raw
-    from tofeval.simulate import Simulator, auto_exposure
+    from tofeval.sim.simulate import Simulator, auto_exposure
 
     check_output(out, overwrite=overwrite)  # before any simulation
     cfg = _load(config)
@@ -143,7 +143,7 @@ def _set_temperature(camera: Path, frame: Path) -> float | None:
     ``temperature_c`` column, when the set has one and lists the frame), else None."""
     import csv
 
-    from tofeval.measurements import read_set
+    from tofeval.sets.format import read_set
 
     root = camera.parent if camera.name == "camera.json" and not camera.is_dir() else camera
     try:
@@ -164,12 +164,12 @@ def _set_temperature(camera: Path, frame: Path) -> float | None:
 
 
 def _load_frame(path: Path, cfg, camera: Path | None = None):
-    from tofeval.processing import load_frame
+    from tofeval.pipeline.frame import load_frame
 
     if camera is None:
         return load_frame(path, cfg)
     from tofeval.device import Device
-    from tofeval.measurements import read_camera
+    from tofeval.sets.format import read_camera
 
     return load_frame(path, cfg, device=Device.from_camera_info(read_camera(camera)))
 
@@ -196,7 +196,7 @@ def process(
 
     from tofeval.config import check_temperature, temperature_problem
     from tofeval.io import intrinsics_json, write_depth_png, write_json, write_point_cloud
-    from tofeval.processing import process_frame, table_gap_points
+    from tofeval.pipeline.frame import process_frame, table_gap_points
 
     # every option is checked before anything is computed or written
     outputs = _process_outputs(out, depth_png, summary, overwrite)
@@ -298,7 +298,7 @@ def _load_calibration(path: Path):
     """``load_calibration``, with a plain message when the file is a raw frame."""
     import zipfile
 
-    from tofeval.calibration_file import load_calibration
+    from tofeval.calibration.file import load_calibration
 
     try:
         return load_calibration(path)
@@ -326,7 +326,7 @@ def _set_frames(ms):
 
 
 def _set_scene_for(ms):
-    from tofeval.scene import Mesh, Plane
+    from tofeval.sim.scene import Mesh, Plane
 
     cache = {}
 
@@ -362,8 +362,8 @@ def calibrate_wobble(
     overwrite: OverwriteOpt = False,
 ) -> None:
     """Wobble tables from a 24-step internal-delay sweep at 100 cm (paper 3.2)."""
-    from tofeval.calibration import WOBBLE_MODELS, calibrate_wobble_simulated, fit_wobble
-    from tofeval.calibration_file import save_calibration
+    from tofeval.calibration.bench import WOBBLE_MODELS, calibrate_wobble_simulated, fit_wobble
+    from tofeval.calibration.file import save_calibration
     from tofeval.device import Device
     from tofeval.io import check_output
     from tofeval.pipeline.corrections import Calibration
@@ -385,7 +385,7 @@ def calibrate_wobble(
         cal, rep = calibrate_wobble_simulated(cfg, harmonics=harmonics, method=method,
                                               model=model, held_out=True)
     else:
-        from tofeval.measurements import read_set
+        from tofeval.sets.format import read_set
 
         ms = read_set(set_path)
         dev = Device.from_camera_info(ms.camera)
@@ -431,8 +431,8 @@ def calibrate_temperature(
     overwrite: OverwriteOpt = False,
 ) -> None:
     """Temperature coefficient k_T from an incubator sweep 10..70 degC (paper 3.2)."""
-    from tofeval.calibration import calibrate_temperature_simulated, fit_temperature_from_frames
-    from tofeval.calibration_file import save_calibration
+    from tofeval.calibration.bench import calibrate_temperature_simulated, fit_temperature_from_frames
+    from tofeval.calibration.file import save_calibration
     from tofeval.device import Device
     from tofeval.io import check_output
     from tofeval.pipeline.corrections import Calibration
@@ -443,7 +443,7 @@ def calibrate_temperature(
     if set_path is None:
         cal, rep = calibrate_temperature_simulated(cfg, calibration=base, absorb_offset=True)
     else:
-        from tofeval.measurements import read_set
+        from tofeval.sets.format import read_set
 
         ms = read_set(set_path)
         dev = Device.from_camera_info(ms.camera)
@@ -482,7 +482,7 @@ def demo(
     import shutil
     import tempfile
 
-    from tofeval.demo import run_demo, summary_text
+    from tofeval.studies.demo import run_demo, summary_text
     from tofeval.io import dir_mode, write_json, write_point_cloud, write_text
 
     if not (math.isfinite(distance_m) and distance_m > 0):
@@ -518,7 +518,7 @@ def demo(
 
 # Command groups that live in their own modules; each defines ``register(app)`` and keeps its
 # heavy imports inside the commands.
-_COMMAND_MODULES: tuple[str, ...] = ("tofeval.cli_run", "tofeval.cli_compare", "tofeval.cli_fuse")
+_COMMAND_MODULES: tuple[str, ...] = ("tofeval.cli.run", "tofeval.cli.compare", "tofeval.cli.fuse")
 
 
 def _register_commands() -> None:
