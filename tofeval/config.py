@@ -295,8 +295,28 @@ def _format_loc(loc: tuple[Any, ...]) -> str:
     return ".".join(str(p) for p in loc) or "(top level)"
 
 
-def validation_to_input_error(source: object, err: ValidationError) -> InputError:
-    """The first pydantic error as a one-line InputError naming the dotted key."""
+def validation_to_input_error(source: object, err: ValidationError,
+                              model: type[BaseModel] | None = None) -> InputError:
+    """The first pydantic error as a one-line InputError naming the dotted key; with the
+    ``model`` that was validated, an unknown key's message lists the table's valid keys."""
+    from typing import get_args
+
+    def _model_in(annotation: Any) -> type[BaseModel] | None:
+        """The model of ``M``, ``M | None``, ``tuple[M, ...]``, ``list[M]``, or None."""
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            return annotation
+        return next((m for m in map(_model_in, get_args(annotation)) if m is not None), None)
+
+    def _table_of(root: type[BaseModel], where: tuple[Any, ...]) -> type[BaseModel] | None:
+        """The model of the table at ``where`` (an int: an entry of an array of tables)."""
+        current: type[BaseModel] | None = root
+        for part in where:
+            if isinstance(part, int):
+                continue
+            info = None if current is None else current.model_fields.get(str(part))
+            current = None if info is None else _model_in(info.annotation)
+        return current
+
     first = err.errors()[0]
     msg = first["msg"]
     loc = _format_loc(first["loc"])
@@ -309,6 +329,9 @@ def validation_to_input_error(source: object, err: ValidationError) -> InputErro
                 loc = f"{loc}.{cause.field}" if first["loc"] else cause.field
     if first["type"] == "extra_forbidden":
         msg = "unknown key"
+        table = None if model is None else _table_of(model, tuple(first["loc"])[:-1])
+        if table is not None and table.model_fields:
+            msg += "; valid keys: " + ", ".join(sorted(table.model_fields))
     inp = first.get("input")
     if first["type"] not in ("extra_forbidden", "value_error") and not isinstance(inp, dict):
         msg = f"{msg} (got {inp!r})"
@@ -336,7 +359,7 @@ def parse_config(model: type[BaseModel], data: dict[str, Any], source: object) -
     try:
         return model.model_validate(data)
     except ValidationError as e:
-        raise validation_to_input_error(source, e) from None
+        raise validation_to_input_error(source, e, model) from None
 
 
 def load_config(path: str | Path) -> TofConfig:
