@@ -76,7 +76,7 @@ def stage_times(inp, repeats: int) -> dict[str, float]:
     args = (raw, amp, cand, None, touch, inp.intrinsics, freqs, e, inp.calibration,
             inp.temperature_c, cfg, inp.full_scale_dn)
     captured = {}  # the arguments of the kernels in this frame
-    kernels = {name: getattr(P, name) for name in ("_spot_positions", "_spot_points")}
+    kernels = {name: getattr(P, name) for name in ("spot_positions", "spot_points_fused")}
 
     def spy(name):
         def call(*a):
@@ -91,11 +91,11 @@ def stage_times(inp, repeats: int) -> dict[str, float]:
     finally:
         for name, kernel in kernels.items():
             setattr(P, name, kernel)
-    positions = captured["_spot_positions"]
-    kept = captured["_spot_points"][4]
+    positions = captured["spot_positions"]
+    kept = captured["spot_points_fused"][4]
 
     def positions_and_logs():
-        kernels["_spot_positions"](*positions)
+        kernels["spot_positions"](*positions)
         # as process_spots takes them: the columns past the spots inside the border are
         # unwritten memory (any value)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -110,7 +110,7 @@ def stage_times(inp, repeats: int) -> dict[str, float]:
         "per_spot_numpy": lambda: P._numpy_spot_cloud(*args),
         "positions": positions_and_logs,
         "peak_phasors": lambda: peak_phasors(raw, kept, full_scale_dn=inp.full_scale_dn),
-        "spot_points": lambda: kernels["_spot_points"](*captured["_spot_points"]),
+        "spot_points": lambda: kernels["spot_points_fused"](*captured["spot_points_fused"]),
         "opencv_amplitude_image": lambda: amplitude_image(raw[hi]),
         "opencv_select_spots": lambda: select_spots(a_cv, **find, **rest),
     }

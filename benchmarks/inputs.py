@@ -93,4 +93,4 @@ def pipeline_input(width: int = 640, height: int = 480, kind: str = "spots",
     return PipelineInput(raw=raw, intrinsics=sim.intrinsics, frequencies_hz=freqs,
                          emitter_offset_m=np.asarray(cfg.light.emitter_offset_m, dtype=np.float64),
                          calibration=cal, temperature_c=TEMPERATURE_C, config=PipelineConfig(),
-                         full_scale_dn=float(cfg.sensor.saturation_dn), distance_m=DISTANCE_M)
+                         full_scale_dn=float(cfg.sensor.full_scale_dn), distance_m=DISTANCE_M)

@@ -3,7 +3,7 @@
 The obvious way to write the pipeline: demodulate every pixel of every frequency, correct every
 pixel (wobble table read over the whole frame, temperature), unwrap every pixel by trying all
 ``N1 x N2`` wrap pairs, and only then pick the spots with ``scipy.ndimage`` filters and label the
-plateaus one by one. It follows physics.md and the documented conventions of
+plateaus one by one. It follows docs/physics.md and the documented conventions of
 ``tofeval.pipeline`` (threshold, plateau rule, sub-pixel log-parabola, validity), written
 independently, so ``tofeval.pipeline.process_spots`` / ``process_flood`` must agree with it on
 the same input: the same spots, the same points to floating-point rounding (both find spots on a

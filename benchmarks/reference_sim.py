@@ -21,13 +21,13 @@ from tofeval.effects.saturation import Saturation
 from tofeval.sim.forward import PHASE_OFFSETS_RAD, Phasors, Returns, Taps
 
 
-def flood_returns(*, light_cfg, truth, emitter_m, reflectivity, etendue_m2sr, electrons_per_w):
+def flood_returns(*, light_cfg, truth, emitter_offset_m, reflectivity, etendue_m2sr, electrons_per_w):
     """Direct returns of the flood illuminator, recomputed from the geometry."""
     fc = light_cfg.flood
     valid = truth.valid
     x = truth.points[valid]
     n = truth.normals[valid]
-    v = x - emitter_m
+    v = x - emitter_offset_m
     r_e = np.linalg.norm(v, axis=1)
     u_e = v / r_e[:, None]
     half_h, half_v = np.radians(fc.fov_h_deg) / 2, np.radians(fc.fov_v_deg) / 2
@@ -113,14 +113,14 @@ def signal(sim, conditions, *, rng=None):
     ctx = sim.context(conditions, rng)
     refl = conditions.reflectivity
     if cfg.light.kind == "flood":
-        returns = flood_returns(light_cfg=cfg.light, truth=ctx.truth, emitter_m=ctx.emitter_m,
+        returns = flood_returns(light_cfg=cfg.light, truth=ctx.truth, emitter_offset_m=ctx.emitter_offset_m,
                                 reflectivity=refl, etendue_m2sr=sim.etendue_m2sr,
                                 electrons_per_w=ctx.electrons_per_w)
     else:
         from tofeval.sim.light import spot_truth
 
         spots = spot_truth(light_cfg=cfg.light, camera_cfg=cfg.camera, intrinsics=sim.intrinsics,
-                           scene=ctx.scene, emitter_m=ctx.emitter_m, reflectivity=refl,
+                           scene=ctx.scene, emitter_offset_m=ctx.emitter_offset_m, reflectivity=refl,
                            directions=sim._spot_dirs)
         ctx.extras["spots"] = spots
         returns = spot_returns(spots, intrinsics=sim.intrinsics,
@@ -180,7 +180,7 @@ def frame(sim, conditions, *, seed=0):
         if isinstance(eff, Noise) and eff.params.quantisation:
             raw = np.round(raw)
         elif isinstance(eff, Saturation):
-            fs = s.full_scale_dn
+            fs = s.adc_max_dn
             raw = np.clip(raw, 0.0, fs) if s.output == "single_tap" else np.clip(
                 raw, -(fs + 1) / 2, (fs + 1) / 2 - 1)
     return raw

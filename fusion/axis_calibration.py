@@ -31,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 from ._checks import as_angles, as_cloud, as_unit_vector
-from .stage import Mode, RotationStage, _perpendicular_basis
+from .stage import Mode, RotationStage, perpendicular_basis
 
 __all__ = [
     "AxisCalibration",
@@ -177,7 +177,7 @@ def fit_circle_3d(
     mean = pts.mean(axis=0)
     _, _, vt = np.linalg.svd(pts - mean, full_matrices=False)
     n0 = vt[2]
-    u1, u2 = _perpendicular_basis(n0)
+    u1, u2 = perpendicular_basis(n0)
     xy = np.column_stack([(pts - mean) @ u1, (pts - mean) @ u2])
     a = np.column_stack([2.0 * xy, np.ones(xy.shape[0])])
     sol, *_ = np.linalg.lstsq(a, np.sum(xy**2, axis=1), rcond=None)
@@ -242,7 +242,7 @@ class AxisCalibration:
 
 def _azimuths_deg(vectors: NDArray[np.float64], axis: NDArray[np.float64]) -> NDArray[np.float64]:
     """Unwrapped azimuth (deg) of each vector about the axis, relative to the first."""
-    u1, u2 = _perpendicular_basis(axis)
+    u1, u2 = perpendicular_basis(axis)
     az = np.arctan2(vectors @ u2, vectors @ u1)
     az = np.unwrap(az - az[0])
     return np.rad2deg(az)
@@ -429,7 +429,7 @@ def axis_from_planes(
     nrm = np.stack([f[0] for f in fits])
     d = np.array([f[1] for f in fits])
     axis = axis_from_plane_normals(nrm, angles_deg=angles_deg, mode=mode, axis_hint=axis_hint)
-    u1, u2 = _perpendicular_basis(axis)
+    u1, u2 = perpendicular_basis(axis)
     design = np.column_stack([nrm @ u1, nrm @ u2, np.ones(nrm.shape[0])])
     sol, *_ = np.linalg.lstsq(design, d, rcond=None)
     resid = d - design @ sol

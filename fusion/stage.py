@@ -180,12 +180,12 @@ class RotationStage:
             raise ValueError(msg)
         rng = np.random.default_rng(seed)
         a = self.axis_direction
-        u1, u2 = _perpendicular_basis(a)
+        u1, u2 = perpendicular_basis(a)
         phi = rng.uniform(0.0, 2.0 * np.pi)
         tilt_dir = np.cos(phi) * u1 + np.sin(phi) * u2
         tilt = np.deg2rad(tilt_deg)
         a_new = np.cos(tilt) * a + np.sin(tilt) * tilt_dir
-        v1, v2 = _perpendicular_basis(a_new)
+        v1, v2 = perpendicular_basis(a_new)
         psi = rng.uniform(0.0, 2.0 * np.pi)
         p_new = self.axis_point_m + shift_m * (np.cos(psi) * v1 + np.sin(psi) * v2)
         return RotationStage(a_new, p_new, self.mode)
@@ -206,7 +206,7 @@ class RotationStage:
         return f"RotationStage(axis_direction={a}, axis_point_m={p}, mode={self.mode!r})"
 
 
-def _perpendicular_basis(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def perpendicular_basis(a: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Two unit vectors that make a right-handed orthonormal basis ``(u1, u2, a)``."""
     helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u1 = np.cross(helper, a)

@@ -63,7 +63,7 @@ from .registration import Registration, RegistrationResult, median_spacing_m
 from .stage import (
     Mode,
     RotationStage,
-    _perpendicular_basis,
+    perpendicular_basis,
     fit_stage_to_poses,
     rotation_about_axis,
 )
@@ -239,7 +239,7 @@ class _StageModel:
     ) -> None:
         self.a0 = stage.axis_direction.copy()
         self.p0 = stage.axis_point_m.copy()
-        self.u1, self.u2 = _perpendicular_basis(self.a0)
+        self.u1, self.u2 = perpendicular_basis(self.a0)
         self.sign = stage.sign
         self.mode = stage.mode
         self.nominal_rad = np.deg2rad(nominal_deg)

@@ -127,19 +127,34 @@ def z_to_radial(z_m: ArrayLike, rays: ArrayLike) -> NDArray[np.float64]:
     return np.asarray(z_m, dtype=np.float64) / np.asarray(rays, dtype=np.float64)[..., 2]
 
 
+def bistatic_t(path_m, ray_dot_e_m, ee_m2):
+    """The range ``t`` (m) along a unit ray ``r`` of the point ``x = t r`` whose light path
+    ``|x - e| + |x|`` is ``path_m``, from ``r . e`` (m) and ``e . e`` (m^2).
+
+    The one copy of the bistatic rule: ``t = (L^2 - e.e) / (2 (L - r.e))`` (square
+    ``|x - e| = L - t`` and solve for ``t``). Works on floats and arrays alike; the pipeline's
+    compiled kernels compile this same function (``tofeval.pipeline.kernel_math``).
+
+    >>> bistatic_t(2.0, 0.0, 0.0)        # no offset: half the path
+    1.0
+    >>> bistatic_t(2.0, 0.0, 0.01)  # emitter 10 cm off, perpendicular to the ray: (4 - 0.01) / 4
+    0.9975
+    """
+    return (path_m * path_m - ee_m2) / (2.0 * (path_m - ray_dot_e_m))
+
+
 def bistatic_range(
-    path_m: ArrayLike, rays: ArrayLike, emitter_m: ArrayLike
+    path_m: ArrayLike, rays: ArrayLike, emitter_offset_m: ArrayLike
 ) -> NDArray[np.float64]:
     """Radial distance t of the point ``x = t * ray`` whose light path ``|x - e| + |x|`` is
-    ``path``.
+    ``path`` (:func:`bistatic_t` for rays ``(..., 3)`` and one emitter offset ``e``, m).
 
-    Exact inverse of the bistatic geometry: ``t = (L^2 - |e|^2) / (2 (L - ray . e))``. With
-    ``e = 0`` it reduces to ``t = L / 2``. NaN path gives NaN.
+    With ``e = 0`` it reduces to ``t = L / 2``. NaN path gives NaN.
     """
     L = np.asarray(path_m, dtype=np.float64)
     r = np.asarray(rays, dtype=np.float64)
-    e = np.asarray(emitter_m, dtype=np.float64)
+    e = np.asarray(emitter_offset_m, dtype=np.float64)
     ee = float(e @ e)
     if ee == 0.0:
         return L / 2.0
-    return (L * L - ee) / (2.0 * (L - r @ e))
+    return bistatic_t(L, r @ e, ee)

@@ -6,7 +6,6 @@ import math
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
-from tofeval.config import temperature_problem
 from tofeval.errors import InputError
 
 
@@ -44,6 +43,8 @@ class Conditions:
             value = getattr(self, name)
             if not (math.isfinite(value) and ok):
                 raise InputError("conditions", name, f"{name}={value!r} is out of range")
+        from tofeval.config import temperature_problem  # (config imports pydantic: not at start-up)
+
         problem = temperature_problem(self.temperature_c)
         if problem is not None:
             raise InputError("conditions", "temperature_c", problem)
@@ -69,18 +70,30 @@ class Conditions:
         return row
 
     @classmethod
+    def column_defaults(cls) -> dict[str, float]:
+        """The default of every numeric ``captures.csv`` column but ``distance_m`` (the
+        measurement format's defaults, in its units: us, ns)."""
+        row = cls().to_row()
+        return {k: float(v) for k, v in row.items() if k not in ("scene", "distance_m", "material")}
+
+    @classmethod
     def from_row(cls, row: Any) -> Conditions:
         """From a captures.csv row (mapping with the documented columns, defaults filled)."""
+        default = cls.column_defaults()
+
+        def number(key: str) -> float:
+            return float(row.get(key, default[key]))
+
         dist = row.get("distance_m", float("nan"))
         return cls(
             distance_m=float(dist) if dist is not None else float("nan"),
-            tilt_x_deg=float(row.get("tilt_x_deg", 0.0)),
-            tilt_y_deg=float(row.get("tilt_y_deg", 0.0)),
-            temperature_c=float(row.get("temperature_c", 25.0)),
-            integration_time_s=float(row.get("integration_time_us", 1000.0)) * 1e-6,
-            reflectivity=float(row.get("reflectivity", 0.8)),
-            ambient_w_m2=float(row.get("ambient_w_m2", 0.0)),
-            delay_s=float(row.get("delay_ns", 0.0)) * 1e-9,
-            scene=str(row.get("scene", "plane")),
+            tilt_x_deg=number("tilt_x_deg"),
+            tilt_y_deg=number("tilt_y_deg"),
+            temperature_c=number("temperature_c"),
+            integration_time_s=number("integration_time_us") * 1e-6,
+            reflectivity=number("reflectivity"),
+            ambient_w_m2=number("ambient_w_m2"),
+            delay_s=number("delay_ns") * 1e-9,
+            scene=str(row.get("scene", cls.scene)),
             material=str(row.get("material", "") or ""),
         )

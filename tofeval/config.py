@@ -208,16 +208,19 @@ class SensorConfig(FiniteSection):
     )
 
     @property
-    def full_scale_dn(self) -> float:
+    def adc_max_dn(self) -> float:
+        """The ADC's largest code, ``2^adc_bits - 1`` (DN)."""
         return float(2**self.adc_bits - 1)
 
     @property
-    def saturation_dn(self) -> float:
-        """The raw value at which a sample is saturated: full well or ADC full scale, first."""
+    def full_scale_dn(self) -> float:
+        """The raw value at or above which a sample is saturated (DN): the full well or the
+        ADC's largest code, whichever comes first (a differential readout has half the codes
+        on each side of zero). The measurement format's ``full_scale_dn``."""
         well = self.full_well_e / self.adc_gain_e_per_dn
         if self.output == "differential":
-            return min(well, (self.full_scale_dn + 1) / 2 - 1)
-        return min(well, self.full_scale_dn)
+            return min(well, (self.adc_max_dn + 1) / 2 - 1)
+        return min(well, self.adc_max_dn)
 
 
 class ExposureConfig(FiniteSection):
@@ -252,7 +255,7 @@ class EffectsConfig(FiniteSection):
 
     enabled: tuple[str, ...] = Field(
         ("noise", "ambient_light", "saturation", "wobble", "temperature_drift", "parallax"),
-        description="effect names (physics.md section 9) or 'package.module:Class'",
+        description="effect names (docs/physics.md section 9) or 'package.module:Class'",
     )
     params: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description="per-effect parameter tables, by effect name"

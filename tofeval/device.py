@@ -19,11 +19,7 @@ class Device:
     frequencies_hz: tuple[float, ...]
     illumination: str  # "spots" | "flood"
     emitter_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    saturation_dn: float | None = None  # raw samples at or above it are saturated
-
-    @property
-    def emitter(self) -> np.ndarray:
-        return np.asarray(self.emitter_offset_m, dtype=np.float64)
+    full_scale_dn: float | None = None  # raw samples at or above it are saturated
 
     @classmethod
     def from_config(cls, config, *, illumination: str | None = None) -> Device:
@@ -33,7 +29,7 @@ class Device:
         if parallax_on:
             own = config.effects.params.get("parallax", {}).get("offset_m")
             e = tuple(own) if own is not None else e
-        sat = config.sensor.saturation_dn if "saturation" in config.effects.enabled else None
+        sat = config.sensor.full_scale_dn if "saturation" in config.effects.enabled else None
         return cls(config.camera.intrinsics(), tuple(config.sensor.frequencies_hz),
                    illumination or config.light.kind, e, sat)
 

@@ -9,9 +9,10 @@ replace an existing file unless ``overwrite=True``. Readers turn every parsing f
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -90,6 +91,66 @@ def atomic_write(path: str | Path, write: Callable[[Path], None], *,
         if tmp_path.exists():
             tmp_path.unlink()
     return p
+
+
+def plain_json(x: Any) -> Any:
+    """Plain JSON types: numpy scalars and arrays to Python numbers and lists."""
+    if isinstance(x, Mapping):
+        return {str(k): plain_json(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [plain_json(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return [plain_json(v) for v in x.tolist()]
+    if isinstance(x, np.bool_ | bool):
+        return bool(x)
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.floating | float):
+        return float(x)
+    return x
+
+
+def canonical_json(x: Any) -> str:
+    """JSON text of a task result (NaN kept as ``NaN``: task files are ours)."""
+    return json.dumps(plain_json(x), sort_keys=True, allow_nan=True, separators=(",", ":"))
+
+
+def strict_json(x: Any) -> str:
+    """JSON text for other tools: NaN and infinities become ``null``; sorted keys, indented."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: clean(w) for k, w in v.items()}
+        if isinstance(v, list):
+            return [clean(w) for w in v]
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    return json.dumps(clean(plain_json(x)), sort_keys=True, indent=2, allow_nan=False) + "\n"
+
+
+TMP_SUFFIX = ".tmp"
+
+
+def atomic_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to a hidden temporary sibling, then rename it to ``path`` (atomic).
+
+    Interrupted (Ctrl-C), the temporary file is removed; killed (``kill -9``), a hidden
+    ``.<name>.<pid>.tmp`` may remain, never a half-written ``path`` (``--resume`` removes it).
+    """
+    tmp = path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def atomic_text(path: str | Path, text: str) -> None:
+    """Write UTF-8 ``text`` atomically (temporary sibling, then rename)."""
+    atomic_bytes(Path(path), text.encode("utf-8"))
 
 
 def write_text(path: str | Path, text: str, *, overwrite: bool = False) -> Path:

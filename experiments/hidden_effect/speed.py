@@ -33,8 +33,9 @@ def main(kind: str = "spots", out: str | None = None) -> dict:
     out_path = Path(out or f"results/speed_{kind}")
     make(kind, out_path)
     w0, c0 = time.perf_counter(), time.process_time()
-    from tofeval.fit.compare import noise_floor, points_table, screen
     from tofeval.fit.diagnose import diagnose
+    from tofeval.fit.noise_floor import noise_floor, screen
+    from tofeval.fit.points import points_table
 
     w1, _c1 = time.perf_counter(), time.process_time()
     pts = points_table(out_path)

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tofeval.fit.compare import noise_floor, nuisance_term, points_table
 from tofeval.config import CameraConfig, EffectsConfig, LightConfig, SpotsConfig, TofConfig
+from tofeval.fit.least_squares import nuisance_term
+from tofeval.fit.noise_floor import noise_floor
+from tofeval.fit.points import points_table
 from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
 
 WIDTH, HEIGHT = 32, 24  # flood sets

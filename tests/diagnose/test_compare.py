@@ -6,14 +6,11 @@ import json
 import numpy as np
 from scipy.constants import c
 
-from tofeval.fit.compare import (
-    compare,
-    fit_model,
-    noise_floor,
-    nuisance_term,
-    points_table,
-    residual_bins,
-)
+from tofeval.fit.binning import residual_bins
+from tofeval.fit.compare import compare
+from tofeval.fit.least_squares import fit_model, nuisance_term
+from tofeval.fit.noise_floor import noise_floor
+from tofeval.fit.points import points_table
 from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
 
 from .battery import design, make_set, model
@@ -138,7 +135,8 @@ def test_nan_free_fit_on_a_degenerate_model(tmp_path):
     mset = make_set(tmp_path / "s", n_conditions=3, temperature_c=(25.0,))
     pts = points_table(mset)
     nf = noise_floor(pts)
-    from tofeval.fit.compare import effect_terms, resolve_effects
+    from tofeval.fit.compare import resolve_effects
+    from tofeval.fit.least_squares import effect_terms
 
     terms = [nuisance_term(pts), *effect_terms(pts, resolve_effects("temperature_drift"))]
     fit = fit_model(pts, nf.sigma_m, terms)

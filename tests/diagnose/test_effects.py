@@ -187,7 +187,7 @@ def test_parallax_gauss_newton_pieces_match_the_exact_path():
 
 
 def test_wobble_basis_spans_the_square_wave_cyclic_error():
-    # the error of the ideal square-wave correlation (physics.md 7) versus the ideal phase
+    # the error of the ideal square-wave correlation (docs/physics.md 7) versus the ideal phase
     cfg = model("flood", (), width=4, height=3)
     sensor = cfg.sensor.model_copy(update={"frequencies_hz": (50e6,)})
     cfg = cfg.model_copy(update={"sensor": sensor})

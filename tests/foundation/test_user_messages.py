@@ -91,8 +91,8 @@ def test_help_keeps_square_brackets(command, needles):
 
 def test_library_overwrite_messages_name_the_cli_option(tmp_path):
     from tofeval.calibration.file import save_calibration
-    from tofeval.sets.format import write_set
     from tofeval.pipeline.corrections import Calibration, TemperatureModel
+    from tofeval.sets.format import write_set
     from tofeval.sets.simulate import camera_info, load_set_config
 
     cal = tmp_path / "cal.npz"

@@ -104,7 +104,8 @@ def test_input_error_crosses_a_real_process_pool():
 
 
 def test_input_error_crosses_the_runners_process_executor():
-    from tofeval.runner.run import ProcessExecutor, task_seed
+    from tofeval.runner.executors import ProcessExecutor
+    from tofeval.runner.run import task_seed
 
     ex = ProcessExecutor(2)
     try:

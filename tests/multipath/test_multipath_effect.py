@@ -42,7 +42,7 @@ def test_flood_sources_carry_the_emitted_power():
     # A wide plane catches the whole field of illumination: the samples' power sums to eta P,
     # their solid angles (exact per grid cell) to the FoI's solid angle.
     cfg = small_config("flood")
-    src = flood_sources(Plane(1.0), light_cfg=cfg.light, emitter_m=np.zeros(3), samples=(12, 16))
+    src = flood_sources(Plane(1.0), light_cfg=cfg.light, emitter_offset_m=np.zeros(3), samples=(12, 16))
     fc = cfg.light.flood
     assert len(src) == 12 * 16
     assert src.power_w.sum() == pytest.approx(fc.efficiency * cfg.light.optical_power_w, rel=1e-12)
@@ -53,7 +53,7 @@ def test_flood_sources_carry_the_emitted_power():
 
 def test_spot_sources_power_and_footprint():
     cfg = small_config("spots")
-    src = spot_sources(Plane(2.0), light_cfg=cfg.light, emitter_m=np.zeros(3))
+    src = spot_sources(Plane(2.0), light_cfg=cfg.light, emitter_offset_m=np.zeros(3))
     sc = cfg.light.spots
     assert len(src) == sc.rows * sc.cols
     assert np.allclose(src.power_w, sc.doe_efficiency * cfg.light.optical_power_w / len(src))
@@ -99,8 +99,8 @@ def test_single_spot_radiometry_by_hand(floor_scene):
     # rho^2/pi * etendue * e_per_w * (Phi/pi) cos_y cos_x / (r^2 + a/pi), path |y-e| + |x-y| + |x|.
     cfg = small_config("spots")
     _sim, ctx = context_for(cfg, floor_scene)
-    e = ctx.emitter_m
-    src = spot_sources(floor_scene, light_cfg=cfg.light, emitter_m=e,
+    e = ctx.emitter_offset_m
+    src = spot_sources(floor_scene, light_cfg=cfg.light, emitter_offset_m=e,
                        directions=np.array([[0.0, 0.0, 1.0]]))
     assert len(src) == 1 and src.points[0, 2] == pytest.approx(1.0, abs=1e-6)
     z, el = indirect_reference(ctx.truth, src, **_kw(ctx, floor_scene))

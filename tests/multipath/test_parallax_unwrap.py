@@ -6,8 +6,8 @@ import pytest
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.errors import InputError
-from tofeval.sim.light import spot_directions
 from tofeval.pipeline.parallax_unwrap import parallax_unwrap, triangulate
+from tofeval.sim.light import spot_directions
 
 from .conftest import small_config
 
@@ -49,7 +49,7 @@ def test_triangulation_is_exact():
 def test_noise_free_spots_unwrap_exactly(t_m):
     # one wrap at 100 MHz is 1.5 m of range: up to four wraps here, no second frequency
     phase, u, v, t_true, intr, dirs, e = _synthetic(np.full(80, t_m))
-    out = parallax_unwrap(phase, u, v, frequency_hz=F_HZ, intrinsics=intr, emitter_m=e,
+    out = parallax_unwrap(phase, u, v, frequency_hz=F_HZ, intrinsics=intr, emitter_offset_m=e,
                           directions=dirs)
     assert np.all(out.n_candidates >= 1)
     assert np.allclose(out.radial_m, t_true, atol=1e-6)
@@ -73,7 +73,7 @@ def test_position_noise_sets_the_range():
     rng = np.random.default_rng(2)
     t = rng.uniform(0.3, 4.5, 80)
     phase, u, v, t_true, intr, dirs, e = _synthetic(t, sigma_px=0.1, seed=3)
-    out = parallax_unwrap(phase, u, v, frequency_hz=F_HZ, intrinsics=intr, emitter_m=e,
+    out = parallax_unwrap(phase, u, v, frequency_hz=F_HZ, intrinsics=intr, emitter_offset_m=e,
                           directions=dirs, position_sigma_px=0.1)
     gross = np.abs(out.radial_m - t_true) > 0.25
     assert gross.mean() <= 0.02
@@ -85,17 +85,17 @@ def test_position_noise_sets_the_range():
 
 def test_bad_input():
     phase, u, v, _, intr, dirs, e = _synthetic(np.full(80, 1.0))
-    with pytest.raises(InputError, match="emitter_m"):
-        parallax_unwrap(phase, u, v, frequency_hz=F_HZ, intrinsics=intr, emitter_m=np.zeros(3),
+    with pytest.raises(InputError, match="emitter_offset_m"):
+        parallax_unwrap(phase, u, v, frequency_hz=F_HZ, intrinsics=intr, emitter_offset_m=np.zeros(3),
                         directions=dirs)
     with pytest.raises(InputError, match="shape"):
-        parallax_unwrap(phase[:-1], u, v, frequency_hz=F_HZ, intrinsics=intr, emitter_m=e,
+        parallax_unwrap(phase[:-1], u, v, frequency_hz=F_HZ, intrinsics=intr, emitter_offset_m=e,
                         directions=dirs)
     out = parallax_unwrap(np.full(3, np.nan), u[:3], v[:3], frequency_hz=F_HZ, intrinsics=intr,
-                          emitter_m=e, directions=dirs)
+                          emitter_offset_m=e, directions=dirs)
     assert np.all(np.isnan(out.radial_m)) and np.all(out.lattice_index == -1)
     far = parallax_unwrap(phase[:3], u[:3] + 500, v[:3], frequency_hz=F_HZ,
-                          intrinsics=intr, emitter_m=e, directions=dirs)
+                          intrinsics=intr, emitter_offset_m=e, directions=dirs)
     assert np.all(far.n_candidates == 0) and np.all(np.isnan(far.radial_m))
 
 

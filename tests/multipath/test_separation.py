@@ -116,7 +116,7 @@ def test_ranges_from_phasors_inverts_the_forward_model():
     path = np.linalg.norm(t[:, None] * rays - e, axis=1) + t
     f = np.array([100e6, 80e6])
     z = 50 * np.exp(1j * 2 * np.pi * f[:, None] * path[None] / c)
-    got = ranges_from_phasors(z, u, v, intrinsics=intr, frequencies_hz=f, emitter_m=e)
+    got = ranges_from_phasors(z, u, v, intrinsics=intr, frequencies_hz=f, emitter_offset_m=e)
     assert np.allclose(got, t, atol=1e-9)
 
 
@@ -146,7 +146,7 @@ def _spot_errors(cfg, scene, *, noise_seed=None, frames=1):
     rays = sim.intrinsics.rays_at(sp.u, sp.v)
     truth = scene.cast(np.zeros(3), rays).t
     kw = dict(intrinsics=sim.intrinsics, frequencies_hz=cfg.sensor.frequencies_hz,
-              emitter_m=np.asarray(cfg.light.emitter_offset_m))
+              emitter_offset_m=np.asarray(cfg.light.emitter_offset_m))
     direct = ranges_from_phasors(separate(raw_d, sp.rows, sp.cols).measured, sp.u, sp.v, **kw)
     raws = [raw0] if noise_seed is None else [sim.frame(cond, scene=scene, seed=noise_seed + k).raw
                                               for k in range(frames)]

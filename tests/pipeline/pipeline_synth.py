@@ -32,10 +32,10 @@ def plane_range(rays, normal, offset_m):
     return offset_m / (np.asarray(rays) @ n)
 
 
-def bistatic_path(points, emitter_m):
+def bistatic_path(points, emitter_offset_m):
     """``|x - e| + |x|`` for points ``(..., 3)``."""
     x = np.asarray(points, dtype=np.float64)
-    e = np.asarray(emitter_m, dtype=np.float64)
+    e = np.asarray(emitter_offset_m, dtype=np.float64)
     return np.linalg.norm(x - e, axis=-1) + np.linalg.norm(x, axis=-1)
 
 

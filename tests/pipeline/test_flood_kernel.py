@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from tofeval.pipeline import kernel_math
-from tofeval.pipeline.phasor import _wrap_atan2
+from tofeval.pipeline.phasor import wrap_atan2
 
 #: float32 rounding: relative (one unit in the last place), and of a phase in [0, 2 pi) (half
 #: an ulp at 2 pi)
@@ -77,7 +77,7 @@ def test_kernel_equals_the_numpy_pipeline_on_a_full_frame_of_integers():
     # amplitude and phase images are stored in float32 (computed in float64): one rounding
     assert out.amplitude_dn.dtype == out.phase_rad.dtype == np.float32
     np.testing.assert_allclose(out.amplitude_dn, np.sqrt(i * i + q * q) * 0.5, rtol=F32_EPS, atol=0)
-    ref = _wrap_atan2(np.arctan2(q, i))
+    ref = wrap_atan2(np.arctan2(q, i))
     assert np.all((out.phase_rad >= 0) & (out.phase_rad < 2 * np.pi))
     assert np.abs(wrap_signed(out.phase_rad - ref)).max() <= F32_PHASE_RAD
     np.testing.assert_array_equal(wrap_phase(out.phase_rad), out.phase_rad)
@@ -103,8 +103,8 @@ def test_tiled_tables_hold_the_padded_rows_node_by_node(shape):
     copy, bit for bit the pixel-major padded row; the last tile's missing pixels are NaN; it
     starts on a cache line."""
     from tofeval.pipeline.corrections import WobbleTable
-    from tofeval.pipeline.flood_mode import _tiled_tables
     from tofeval.pipeline.flood_kernel import TILE_PX
+    from tofeval.pipeline.flood_mode import _tiled_tables
 
     rng = np.random.default_rng(3)
     n = 6
@@ -114,7 +114,7 @@ def test_tiled_tables_hold_the_padded_rows_node_by_node(shape):
     assert _tiled_tables(wob) is tiles  # built once per table
     stride = n + 4
     n_px = shape[0] * shape[1]
-    rows = wob._padded.reshape(2, n_px, stride)
+    rows = wob.padded_nodes.reshape(2, n_px, stride)
     p = np.arange(n_px)[:, None]
     k = np.arange(stride)[None, :]
     index = ((p // TILE_PX) * stride + k) * TILE_PX + p % TILE_PX

@@ -52,8 +52,8 @@ def _same(a, b):
 @pytest.mark.parametrize("k_t", [0.01, "per_pixel"])
 def test_a_kept_plan_gives_the_results_of_a_fresh_one_at_every_temperature(k_t, monkeypatch):
     checks = []
-    check = flood._check
-    monkeypatch.setattr(flood, "_check", lambda *a: checks.append(1) or check(*a))
+    check = flood.check_frame_inputs
+    monkeypatch.setattr(flood, "check_frame_inputs", lambda *a: checks.append(1) or check(*a))
     k = _camera()
     k_t = np.linspace(0.005, 0.02, H * W).reshape(H, W) if k_t == "per_pixel" else k_t
     cal = _calibration(k_t)

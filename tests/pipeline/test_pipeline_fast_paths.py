@@ -45,7 +45,7 @@ from tofeval.pipeline import (
 )
 from tofeval.pipeline import flood_kernel as flood_kernel_module
 from tofeval.pipeline.corrections import GlobalWobbleTable
-from tofeval.pipeline.phasor import _wrap_atan2
+from tofeval.pipeline.phasor import wrap_atan2
 from tofeval.pipeline.unwrap import _search_set, _wrap_counts
 
 TWO_PI = 2 * np.pi
@@ -257,10 +257,10 @@ def test_wrap_of_atan2_equals_wrap_phase():
         ]
     )
     expected = wrap_phase(np.arctan2(q, i))
-    got = _wrap_atan2(np.arctan2(q, i))
+    got = wrap_atan2(np.arctan2(q, i))
     np.testing.assert_array_equal(got, expected)  # (-0.0 == 0.0)
     assert got.min() >= 0 and got.max() < TWO_PI
-    ints = _wrap_atan2(np.arctan2(q[5000:10000], i[5000:10000]), tiny_negative=False)
+    ints = wrap_atan2(np.arctan2(q[5000:10000], i[5000:10000]), tiny_negative=False)
     np.testing.assert_array_equal(ints, expected[5000:10000])
 
 
@@ -310,7 +310,7 @@ def test_wobble_table_reads_match_the_float64_formula(interpolation, n_nodes):
         np.testing.assert_allclose(
             tab.error_at(phase[f, -1, -2], f, -1, -2), expected[-1, -2], atol=tol
         )  # negative indices, as numpy
-    both = tab._error_flat(
+    both = tab.error_flat(
         np.where(np.isfinite(phase), phase, 0).reshape(2, -1), None, slice(0, h * w)
     )
     for f in range(2):

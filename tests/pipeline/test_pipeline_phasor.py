@@ -91,7 +91,7 @@ def test_distance_phase_exact_many_distances():
         phase = distance_to_phase_rad(d, f)
         np.testing.assert_allclose(phase_to_distance_m(phase, f), d, atol=1e-9, rtol=0)
         np.testing.assert_allclose(phase, 4 * np.pi * f * d / c, rtol=1e-15)
-    # unambiguous ranges of physics.md section 2
+    # unambiguous ranges of docs/physics.md section 2
     assert phase_to_distance_m(TWO_PI, 100e6) == pytest.approx(1.499, abs=5e-4)
     assert phase_to_distance_m(TWO_PI, 80e6) == pytest.approx(1.874, abs=5e-4)
     wrapped = distance_to_phase_rad(2.0, 100e6, wrap=True)

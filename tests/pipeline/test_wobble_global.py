@@ -86,7 +86,7 @@ def test_global_read_equals_its_per_pixel_table_and_pickles():
             np.testing.assert_array_equal(
                 tab.error_at(phase[rows, cols], k, rows, cols), a[rows, cols]
             )
-            flat = tab._error_flat(np.nan_to_num(phase).ravel(), k, slice(0, 42))
+            flat = tab.error_flat(np.nan_to_num(phase).ravel(), k, slice(0, 42))
             ok = np.isfinite(phase.ravel())
             np.testing.assert_allclose(flat[ok], a.ravel()[ok], atol=1e-15, rtol=0)
             corrected = tab.correct(phase, k)

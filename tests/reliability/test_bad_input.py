@@ -26,8 +26,8 @@ import numpy as np
 import pytest
 
 from tofeval.calibration.file import save_calibration
-from tofeval.sets.format import CameraInfo, write_set
 from tofeval.pipeline.corrections import Calibration, TemperatureModel
+from tofeval.sets.format import CameraInfo, write_set
 
 from .conftest import run_cli
 

@@ -14,8 +14,9 @@ import math
 import numpy as np
 import pytest
 
+from tofeval.runner.executors import ProcessExecutor
 from tofeval.runner.experiment import load_experiment
-from tofeval.runner.run import ProcessExecutor, run_experiment
+from tofeval.runner.run import run_experiment
 
 from .conftest import FIXED_NOW, PAPER
 
@@ -55,7 +56,7 @@ def test_power_ratio_equals_the_concentration_gain(paper_run):
     _, res = paper_run
     s = res["summary"]
     g = s["concentration_gain"]
-    assert 3.0 < g < 3.8  # (330 cm / 180 cm)^2 ~ 3.4 (physics.md section 4)
+    assert 3.0 < g < 3.8  # (330 cm / 180 cm)^2 ~ 3.4 (docs/physics.md section 4)
     assert s["power_ratio"] == pytest.approx(g, rel=0.02)  # t_int ratio = G while both free
     ef, es = _by_distance(res, "flood", "energy_per_frame_j"), _by_distance(res, "spots",
                                                                            "energy_per_frame_j")

@@ -10,16 +10,10 @@ import re
 import numpy as np
 import pytest
 
+from tofeval.io import strict_json
 from tofeval.runner import run as runner
-from tofeval.runner.run import (
-    ProcessExecutor,
-    RunContext,
-    SerialExecutor,
-    TaskStore,
-    run_experiment,
-    strict_json,
-    task_seed,
-)
+from tofeval.runner.executors import ProcessExecutor, SerialExecutor
+from tofeval.runner.run import RunContext, TaskStore, run_experiment, task_seed
 
 from .conftest import FIXED_NOW
 

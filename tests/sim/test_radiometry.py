@@ -1,4 +1,4 @@
-"""Radiometry against closed forms (physics.md section 4)."""
+"""Radiometry against closed forms (docs/physics.md section 4)."""
 
 import math
 

@@ -17,7 +17,7 @@ def _distance(raw, freqs):
 
 @pytest.mark.parametrize("integration_time_s", [100e-6, 316e-6, 1000e-6])
 def test_depth_noise_matches_shot_noise_formula(integration_time_s):
-    # physics.md section 3: sigma_phi = sqrt(var_sample) / (sqrt(2) A), var_sample in DN^2 =
+    # docs/physics.md section 3: sigma_phi = sqrt(var_sample) / (sqrt(2) A), var_sample in DN^2 =
     # (B + read^2) / gain^2 + 1/12. A 10x span of amplitude (t_int 0.1 .. 1 ms).
     cfg = small_config("flood", effects=("noise",), width=40, height=30)
     sim = Simulator(cfg)
@@ -45,7 +45,7 @@ def test_depth_noise_matches_shot_noise_formula(integration_time_s):
 
 
 def test_wobble_is_periodic_with_quarter_ambiguity_range_and_matches_square_wave_anchor():
-    # physics.md 7: ideal square x square correlation at 50 MHz gives about 68 mm peak-to-peak.
+    # docs/physics.md 7: ideal square x square correlation at 50 MHz gives about 68 mm peak-to-peak.
     cfg = small_config("flood", effects=("wobble",), width=8, height=6,
                        ).model_copy(update={})
     cfg = cfg.model_copy(
@@ -104,9 +104,9 @@ def test_saturation_clips_at_full_scale_only_when_enabled():
     sim = Simulator(cfg)
     hot = Conditions(distance_m=0.1, integration_time_s=1e-3, reflectivity=1.0)
     raw = sim.frame(hot).raw
-    assert raw.max() == cfg.sensor.saturation_dn  # full well (4000 DN) before ADC (4095)
+    assert raw.max() == cfg.sensor.full_scale_dn  # full well (4000 DN) before ADC (4095)
     raw_free = Simulator(cfg, effects=[]).frame(hot).raw
-    assert raw_free.max() > cfg.sensor.full_scale_dn
+    assert raw_free.max() > cfg.sensor.adc_max_dn
 
 
 def test_same_seed_same_frame():

@@ -15,10 +15,10 @@ from scipy.constants import c
 from scipy.sparse import csc_array
 
 from tests.sim.conftest import small_config
-from tofeval.sim import kernel as K
 from tofeval.conditions import Conditions
 from tofeval.config import EffectsConfig
 from tofeval.effects import noise as noise_mod
+from tofeval.sim import kernel as K
 from tofeval.sim.forward import Harmonic
 from tofeval.sim.sensor import _correlation_table, expected_taps, tap_signal
 from tofeval.sim.simulate import Simulator, _expected_tap_a32, _readout_plan
@@ -161,7 +161,7 @@ def test_temperature_sweep_reuses_paths_and_equals_fresh_simulators(kind):
 
 
 def test_sweep_phase_shift_is_the_common_delay():
-    # physics.md 6: d_meas = d_true + k_T (T - T_ref), i.e. a path delay 2 k_T dT, plus the
+    # docs/physics.md 6: d_meas = d_true + k_T (T - T_ref), i.e. a path delay 2 k_T dT, plus the
     # internal delay c * delay_s: the fundamental rotates by 2 pi f (2 k_T dT + c delay_s) / c
     k_t = 0.005
     cfg = small_config("spots", effects=("temperature_drift", "parallax"), width=64, height=48)

@@ -39,8 +39,8 @@ from tofeval.pipeline.corrections import (
     fit_wobble_table,
     wrap_signed,
 )
-from tofeval.pipeline.phasor import demodulate
 from tofeval.pipeline.frame import process_frame, radial_errors
+from tofeval.pipeline.phasor import demodulate
 from tofeval.sim.scene import Scene, ground_truth
 
 Frames = Iterable[tuple[Conditions, NDArray[np.float64]]]
@@ -50,7 +50,8 @@ Frames = Iterable[tuple[Conditions, NDArray[np.float64]]]
 
 
 def wobble_sweep_conditions(frequencies_hz, *, steps: int = 24, distance_m: float = 1.0,
-                            temperature_c: float = 25.0, integration_time_s: float = 1e-3
+                            temperature_c: float = Conditions.temperature_c,
+                            integration_time_s: float = Conditions.integration_time_s
                             ) -> list[Conditions]:
     """``steps`` internal delays ``k / (steps f)`` covering one period of EACH frequency."""
     out = []
@@ -142,7 +143,7 @@ class WobbleReport:
 def _true_path_m(scene: Scene, device: Device) -> NDArray[np.float64]:
     """Per-pixel light path ``|x - e| + |x|`` of the scene hit along each pixel ray."""
     truth = ground_truth(scene, device.intrinsics)
-    return np.linalg.norm(truth.points - device.emitter, axis=-1) + truth.radial_m
+    return np.linalg.norm(truth.points - np.asarray(device.emitter_offset_m), axis=-1) + truth.radial_m
 
 
 def sweep_phases(frames: Frames, device: Device, *, scene_for: Callable[[Conditions], Scene],

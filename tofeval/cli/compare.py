@@ -4,7 +4,7 @@
 ``tofeval diagnose SET --effects a,b [--candidates pkg.mod:Class] [--json OUT] [--report OUT.html]``
 ``tofeval simulate-set CONFIG --out DIR``
 
-Effects are catalog names (physics.md section 9) or a user's own class as
+Effects are catalog names (docs/physics.md section 9) or a user's own class as
 ``package.module:Class``; the current folder is importable, so a package beside the set works
 without installing it. A model config (``--model MODEL.toml``) may list effects and their
 parameters in ``[effects]`` (``enabled``, ``params``) and pipeline options in ``[pipeline]``.
@@ -135,7 +135,9 @@ def register(app: typer.Typer) -> None:
         where it fails: residual RMS against the noise floor, chi2/dof, failing bins."""
         import json
 
-        from tofeval.fit.compare import compare, noise_floor, points_table, resolve_effects, screen
+        from tofeval.fit.compare import compare, resolve_effects
+        from tofeval.fit.noise_floor import noise_floor, screen
+        from tofeval.fit.points import points_table
 
         _check_numbers(max_points)
         _check_outputs(json_out, report, overwrite)  # before any fit

@@ -14,6 +14,7 @@ from typing import Annotated
 import typer
 
 from tofeval import __version__
+from tofeval.conditions import Conditions
 from tofeval.errors import InputError
 
 app = typer.Typer(
@@ -77,23 +78,26 @@ def simulate(
     out: Annotated[Path, typer.Option("--out", "-o", help="raw frame .npz to write")],
     config: ConfigOpt = None,
     light: Annotated[str | None, typer.Option(help="override light.kind: spots | flood")] = None,
-    distance_m: Annotated[float, typer.Option("--distance", help="plane distance, m")] = 1.0,
-    tilt_x_deg: Annotated[float, typer.Option("--tilt-x", help="plane tilt about x, deg")] = 0.0,
-    tilt_y_deg: Annotated[float, typer.Option("--tilt-y", help="plane tilt about y, deg")] = 0.0,
+    distance_m: Annotated[float, typer.Option(
+        "--distance", help="plane distance, m")] = Conditions.distance_m,
+    tilt_x_deg: Annotated[float, typer.Option(
+        "--tilt-x", help="plane tilt about x, deg")] = Conditions.tilt_x_deg,
+    tilt_y_deg: Annotated[float, typer.Option(
+        "--tilt-y", help="plane tilt about y, deg")] = Conditions.tilt_y_deg,
     scene: Annotated[str, typer.Option(
-        help="'plane' or a mesh file (.ply/.obj), metres")] = "plane",
+        help="'plane' or a mesh file (.ply/.obj), metres")] = Conditions.scene,
     temperature_c: Annotated[float, typer.Option(
-        "--temperature", help="module temperature, degC")] = 25.0,
-    reflectivity: Annotated[float, typer.Option(help="target albedo (0..1)")] = 0.8,
+        "--temperature", help="module temperature, degC")] = Conditions.temperature_c,
+    reflectivity: Annotated[float, typer.Option(
+        help="target albedo (0..1)")] = Conditions.reflectivity,
     ambient_w_m2: Annotated[float, typer.Option(
-        "--ambient", help="ambient irradiance, W/m^2")] = 0.0,
+        "--ambient", help="ambient irradiance, W/m^2")] = Conditions.ambient_w_m2,
     integration_time_us: Annotated[float | None, typer.Option(
         "--integration-time-us", help="exposure per raw sample, us (default: automatic)")] = None,
     seed: Annotated[int | None, typer.Option(help="noise seed (default: config seed)")] = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
     """Simulate one raw frame (n_freq, 4, H, W) in DN of a plane or a mesh."""
-    from tofeval.conditions import Conditions
     from tofeval.config import check_temperature
     from tofeval.io import check_output, save_raw
     from tofeval.sim.simulate import Simulator, auto_exposure
@@ -121,7 +125,8 @@ def simulate(
         cond = Conditions(distance_m=distance_m, tilt_x_deg=tilt_x_deg, tilt_y_deg=tilt_y_deg,
                           temperature_c=temperature_c, reflectivity=reflectivity,
                           ambient_w_m2=ambient_w_m2, scene=scene,
-                          integration_time_s=(integration_time_us or 1000.0) * 1e-6)
+                          integration_time_s=(integration_time_us * 1e-6 if integration_time_us
+                                              else Conditions.integration_time_s))
     except InputError as e:  # name the option, not the Conditions field
         fields = {"reflectivity": "--reflectivity", "ambient_w_m2": "--ambient",
                   "temperature_c": "--temperature", "integration_time_s": "--integration-time-us"}
@@ -131,7 +136,7 @@ def simulate(
         _, cond = auto_exposure(sim, cond)
     frame = sim.frame(cond, seed=cfg.seed if seed is None else seed)
     meta = {"illumination": cfg.light.kind, "conditions": cond.to_row(),
-            "emitter_offset_m": list(map(float, frame.emitter_m))}
+            "emitter_offset_m": list(map(float, frame.emitter_offset_m))}
     save_raw(out, frame.raw, frequencies_hz=cfg.sensor.frequencies_hz, meta=meta,
              overwrite=overwrite)
     _err(f"wrote {out}: {cfg.light.kind}, {cond.scene} at {distance_m} m, "
@@ -431,7 +436,10 @@ def calibrate_temperature(
     overwrite: OverwriteOpt = False,
 ) -> None:
     """Temperature coefficient k_T from an incubator sweep 10..70 degC (paper 3.2)."""
-    from tofeval.calibration.bench import calibrate_temperature_simulated, fit_temperature_from_frames
+    from tofeval.calibration.bench import (
+        calibrate_temperature_simulated,
+        fit_temperature_from_frames,
+    )
     from tofeval.calibration.file import save_calibration
     from tofeval.device import Device
     from tofeval.io import check_output
@@ -482,8 +490,8 @@ def demo(
     import shutil
     import tempfile
 
-    from tofeval.studies.demo import run_demo, summary_text
     from tofeval.io import dir_mode, write_json, write_point_cloud, write_text
+    from tofeval.studies.demo import run_demo, summary_text
 
     if not (math.isfinite(distance_m) and distance_m > 0):
         raise InputError("--distance", None, f"must be a positive number of metres (got "

@@ -61,11 +61,11 @@ def run_command(
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from tofeval.runner import run as runner
     from tofeval.errors import InputError
+    from tofeval.io import check_parent
+    from tofeval.runner import run as runner
     from tofeval.runner.executors import executor_from_spec
     from tofeval.runner.experiment import load_experiment
-    from tofeval.io import check_parent
 
     exp = load_experiment(config)
     if seed is not None:

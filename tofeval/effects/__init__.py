@@ -1,7 +1,10 @@
-"""Physical effects: the catalog of physics.md section 9, each one switchable object.
+"""Physical effects: the catalog of docs/physics.md section 9, each one switchable object.
 
+Each module holds one effect: how it changes the forward model (returns, phasors, taps or raw
+samples) and its signature for the fit (``tofeval.effects.base.Effect``, the plugin contract).
 ``build_effects(config.effects)`` turns names (built-in, or ``package.module:Class`` for a
-user's own) into effect objects with their parameters.
+user's own) into effect objects with their parameters. May import the root modules and the
+simulator's data types (``tofeval.sim.forward``, ``tofeval.sim.scene``, ``tofeval.sim.light``).
 """
 
 from __future__ import annotations

@@ -34,7 +34,7 @@ masks). ``covariates`` names the columns that must vary for the effect to be ide
 Extensions used by ``tofeval.fit.compare`` / ``tofeval.fit.diagnose`` (all optional, backward compatible:
 an effect that defines only ``basis`` keeps working):
 
-- the point table also holds (``tofeval.fit.compare.points_table`` documents every column):
+- the point table also holds (``tofeval.fit.points.points_table`` documents every column):
   ``model_distance_m`` (ideal radial distance of the point, from the capture's scene),
   ``model_phase_rad`` (the ideal wrapped phase of this frequency), ``model_path_m`` (ideal light
   path emitter -> scene -> camera, including ``delay_ns``), ``emitter_x_m``, ``emitter_y_m``,
@@ -60,7 +60,7 @@ an effect that defines only ``basis`` keeps working):
   A basis that depends on that phase (``reads_demod_phase``) reads the column
   ``DEMOD_PHASE_COLUMN`` (``demod_phase_rad``): during a fit it is ``model_phase_rad`` plus the
   phase of the bias the model's ``delays_light`` terms fitted, and the fit is repeated until
-  that phase stops moving (:func:`tofeval.fit.compare.fit_model`);
+  that phase stops moving (:func:`tofeval.fit.least_squares.fit_model`);
 - ``nonlinear`` with ``basis_at(points, coef)`` and ``predict(points, coef)``: an effect whose
   bias is not linear in its parameters (``parallax``: the emitter position; ``flying_pixels``,
   ``lens_scatter``: mixing fractions) is refined by
@@ -94,7 +94,7 @@ class Effect:
     Params: ClassVar[type[BaseModel]] = NoParams
     #: columns of the point table that must vary for ``basis`` to be identifiable
     covariates: ClassVar[tuple[str, ...]] = ()
-    #: one line: how the effect shows in residuals (physics.md section 9)
+    #: one line: how the effect shows in residuals (docs/physics.md section 9)
     signature: ClassVar[str] = ""
 
     def __init__(self, params: BaseModel | dict[str, Any] | None = None) -> None:

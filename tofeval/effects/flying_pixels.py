@@ -1,7 +1,7 @@
 """``flying_pixels``: mixed returns at depth edges (a pixel's footprint straddles two surfaces).
 
 A pixel next to a depth discontinuity collects light from both sides of it, so its phasor is a
-mixture of the near and the far surface's: the point "flies" between them (physics.md section
+mixture of the near and the far surface's: the point "flies" between them (docs/physics.md section
 9: 1-2 px at discontinuities). Forward model: at every pixel whose ideal distance differs from a
 neighbour's by more than ``jump_m``, a fraction ``mix`` of its phasor (every harmonic and
 frequency, and its unmodulated signal) is replaced by the mean of its 8 neighbours'.

@@ -2,7 +2,7 @@
 
 Each pixel's demodulation signal arrives through its own row and column drivers, so every pixel
 has its own small fixed delay: a spatial pattern that is the same in every frame, at every
-distance and temperature (physics.md section 9; ESPROS quote +-30 cm before calibration).
+distance and temperature (docs/physics.md section 9; ESPROS quote +-30 cm before calibration).
 Forward model: a delay map, fixed by ``pattern_seed`` (the same camera every run),
 
     offset_m[row, col] = sigma_m * n[row, col] + row_sigma_m * r[row] + col_sigma_m * k[col]

@@ -1,6 +1,6 @@
 """``multipath``: one-bounce indirect light, ray cast with Open3D, or a parametric two-path form.
 
-Physics (one bounce, Lambertian surfaces, physics.md section 9). Every illuminated scene sample
+Physics (one bounce, Lambertian surfaces, docs/physics.md section 9). Every illuminated scene sample
 ``y`` (a secondary source) re-emits the power ``rho Phi_y`` that the light source puts on it, as
 a Lambertian radiator of radiant intensity ``rho Phi_y cos(theta_y) / pi``. A pixel's scene point
 ``x`` receives from it the irradiance
@@ -148,7 +148,7 @@ def _on_tangent_plane(e, y, n, u, max_t):
     return e + t[..., None] * u
 
 
-def flood_sources(scene: Scene, /, *, light_cfg, emitter_m: ArrayLike,
+def flood_sources(scene: Scene, /, *, light_cfg, emitter_offset_m: ArrayLike,
                   samples: tuple[int, int] = (36, 48)) -> Sources:
     """Samples of the flood-lit scene: the footprints of a grid of emitter rays over the FoI.
 
@@ -157,7 +157,7 @@ def flood_sources(scene: Scene, /, *, light_cfg, emitter_m: ArrayLike,
     scene : Scene
     light_cfg : LightConfig
         Its ``optical_power_w`` and ``flood`` (field of illumination, efficiency) are used.
-    emitter_m : array_like of shape (3,)
+    emitter_offset_m : array_like of shape (3,)
         Emitter position in the camera frame (m).
     samples : (int, int)
         ``(rows, cols)`` of the ray grid, equally spaced in the angles ``atan(x/z)``,
@@ -172,7 +172,7 @@ def flood_sources(scene: Scene, /, *, light_cfg, emitter_m: ArrayLike,
     rows, cols = (int(v) for v in samples)
     if rows < 1 or cols < 1:
         raise InputError("flood_sources", "samples", f"{samples!r} must be two positive counts")
-    e = np.asarray(emitter_m, dtype=np.float64)
+    e = np.asarray(emitter_offset_m, dtype=np.float64)
     fc = light_cfg.flood
     half_h, half_v = math.radians(fc.fov_h_deg) / 2, math.radians(fc.fov_v_deg) / 2
     ax = np.tan(np.linspace(-half_h, half_h, cols + 1))
@@ -198,7 +198,7 @@ def flood_sources(scene: Scene, /, *, light_cfg, emitter_m: ArrayLike,
                    area_m2=_quad_area(corners), path_m=t, grid_index=np.column_stack([ci, cj]))
 
 
-def spot_sources(scene: Scene, /, *, light_cfg, emitter_m: ArrayLike,
+def spot_sources(scene: Scene, /, *, light_cfg, emitter_offset_m: ArrayLike,
                  directions: NDArray[np.float64] | None = None) -> Sources:
     """The spot hits as sources, each with its beam's power ``doe_efficiency P / N``.
 
@@ -209,7 +209,7 @@ def spot_sources(scene: Scene, /, *, light_cfg, emitter_m: ArrayLike,
     from tofeval.sim.light import spot_directions
 
     sc = light_cfg.spots
-    e = np.asarray(emitter_m, dtype=np.float64)
+    e = np.asarray(emitter_offset_m, dtype=np.float64)
     dirs = spot_directions(sc) if directions is None else _unit(np.asarray(directions, np.float64))
     hits = scene.cast(np.broadcast_to(e, dirs.shape), dirs)
     ok = hits.hit
@@ -241,9 +241,9 @@ def sources_for(ctx: Context, *, flood_samples: tuple[int, int] = (36, 48)) -> S
     """The secondary sources of the frame being simulated (flood or spots, by the config)."""
     light_cfg = ctx.config.light
     if light_cfg.kind == "flood":
-        return flood_sources(ctx.scene, light_cfg=light_cfg, emitter_m=ctx.emitter_m,
+        return flood_sources(ctx.scene, light_cfg=light_cfg, emitter_offset_m=ctx.emitter_offset_m,
                              samples=flood_samples)
-    return spot_sources(ctx.scene, light_cfg=light_cfg, emitter_m=ctx.emitter_m)
+    return spot_sources(ctx.scene, light_cfg=light_cfg, emitter_offset_m=ctx.emitter_offset_m)
 
 
 # ---- visibility --------------------------------------------------------------------------------
@@ -892,7 +892,7 @@ class Multipath(Effect):
         """Indirect returns for unit albedo and unit electrons per W (cached per geometry)."""
         p = self.params
         cfg = ctx.config
-        key = (id(ctx.scene), tuple(np.round(ctx.emitter_m, 12)), cfg.light.model_dump_json(),
+        key = (id(ctx.scene), tuple(np.round(ctx.emitter_offset_m, 12)), cfg.light.model_dump_json(),
                cfg.camera.model_dump_json(), tuple(ctx.frequencies_hz))
         hit = self._cache.get(key)
         if hit is not None and hit[0] is ctx.scene:

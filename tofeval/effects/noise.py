@@ -51,7 +51,7 @@ class NoiseParams(BaseModel):
 class Noise(Effect):
     name = "noise"
     Params = NoiseParams
-    signature = "zero-mean; variance (B + read^2 + gain^2/12) per sample (physics.md section 3)"
+    signature = "zero-mean; variance (B + read^2 + gain^2/12) per sample (docs/physics.md section 3)"
 
     def read_e(self, sensor_cfg) -> float:
         return float(sensor_cfg.read_noise_e) if self.params.read else 0.0

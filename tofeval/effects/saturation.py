@@ -19,7 +19,7 @@ class Saturation(Effect):
 
     def raw(self, raw_dn, ctx):
         s = ctx.config.sensor
-        fs = s.full_scale_dn
+        fs = s.adc_max_dn
         if s.output == "single_tap":
             return np.clip(raw_dn, 0.0, fs)
         half = (fs + 1) / 2

@@ -1,4 +1,4 @@
-"""``temperature_drift``: driver and pixel delays grow with module temperature (physics.md 6).
+"""``temperature_drift``: driver and pixel delays grow with module temperature (docs/physics.md 6).
 
 Measured distance = true + k_T (T - T_ref), the same at every pixel and frequency; modelled as
 an electronic delay of 2 k_T (T - T_ref) of path length, common to every light path (the

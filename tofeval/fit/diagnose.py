@@ -1,6 +1,6 @@
 """Which physical effect does the model lack? (``tofeval diagnose SET --effects a,b``, issue 5)
 
-Every effect of the catalog (physics.md section 9: ``tofeval.effects.REGISTRY``, plus any
+Every effect of the catalog (docs/physics.md section 9: ``tofeval.effects.REGISTRY``, plus any
 ``package.module:Class`` candidates) that the model lacks is fitted, together with the model,
 to the set's point table (``tofeval.fit.compare``), and scored four ways:
 
@@ -51,26 +51,22 @@ import pandas as pd
 from numpy.typing import NDArray
 from scipy import stats
 
-from tofeval.fit.compare import (
-    Comparison,
-    NoiseFloor,
+from tofeval.effects import REGISTRY, Effect, effect_class
+from tofeval.fit.binning import bin_codes
+from tofeval.fit.compare import Comparison, compare_points, resolve_effects
+from tofeval.fit.least_squares import (
     Term,
-    _fe_components,
     absorb,
-    bin_codes,
-    blas_threads,
-    compare_points,
     demod_phase_column,
     drop_absorbed,
     effect_terms,
-    noise_floor,
-    points_table,
-    resolve_effects,
-    screen,
+    fe_components,
     solve_gram,
     user_call,
 )
-from tofeval.effects import REGISTRY, Effect, effect_class
+from tofeval.fit.noise_floor import NoiseFloor, noise_floor, screen
+from tofeval.fit.points import points_table
+from tofeval.fit.threads import blas_threads
 
 __all__ = ["CandidateScore", "Diagnosis", "catalog_candidates", "depends_on", "diagnose",
            "diagnose_points"]
@@ -278,7 +274,7 @@ def depends_on(points: pd.DataFrame, e_std: NDArray[np.float64], /, *,
     Variables: the captures.csv columns the set varies (``distance_m`` ... ``material``,
     ``scene``, ``frame``), ``amplitude``, ``row``, ``col``, ``frequency``.
     """
-    from tofeval.fit.compare import CONDITION_VARIABLES
+    from tofeval.fit.binning import CONDITION_VARIABLES
 
     e = np.asarray(e_std, dtype=np.float64)
     n = e.size
@@ -561,7 +557,7 @@ def _fe_candidate(y, xb, w, term: Term, base_labels, fold_of_row, n_folds, extra
     n_lab = _n_labels(term.labels)
     k = n_lab + (rank - rank_b)
     rest = y - np.column_stack([xb, extra_dense]) @ beta
-    offsets = _fe_components(rest, w, [term])[term.name]  # offsets in m
+    offsets = fe_components(rest, w, [term])[term.name]  # offsets in m
     cv = 0.0
     if n_folds > 1:
         full = np.column_stack([xb, extra_dense])

@@ -1,10 +1,18 @@
-"""Raw frames to points: demodulation, spot selection, corrections, unwrapping, orchestrators.
+"""Raw frames to points: pure computation on arrays (no files, no plots).
 
-Pure computation on arrays (no files, no plots). The calibration file lives in
-:mod:`tofeval.calibration.file`.
+In data-flow order: ``frame`` (the entry point: a raw frame and its device to the spot or flood
+mode), ``phasor`` (4-phase demodulation: I, Q, phase, amplitude, distance), ``spots`` (one point
+per projected spot), ``corrections`` (the correction types a calibration holds and applies:
+temperature drift, wobble tables, and the fits that make them), ``unwrap`` (two frequencies ->
+one distance), ``spot_mode`` and ``flood_mode`` (the two orchestrators: corrected, unwrapped
+ranges, validity and 3D points), ``separation`` (direct/global light from the spot lattice),
+``parallax_unwrap`` (one-frequency unwrapping from the spot's epipolar shift). ``kernel_math``,
+``spot_kernel``, ``spot_points_kernel``, ``flood_kernel`` and ``thread_pool`` are the compiled
+(numba) kernels the orchestrators call; each has a numpy reference in the tests. May import the
+root modules only (the calibration file is ``tofeval.calibration.file``).
 
-Names load on first use (PEP 562): ``import tofeval.pipeline.options`` (which every config import
-does) then costs nothing of the numerical stack (SciPy, OpenCV, numba).
+Names load on first use (PEP 562), so importing one module of the package does not pull in the
+numerical stack (SciPy, OpenCV, numba).
 """
 
 from __future__ import annotations

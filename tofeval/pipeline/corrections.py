@@ -2,7 +2,7 @@
 
 Sign conventions (the same in the calibration file):
 
-- Temperature (physics.md section 6): ``d_meas = d_true + k_T (T - T_ref)``, corrected by
+- Temperature (docs/physics.md section 6): ``d_meas = d_true + k_T (T - T_ref)``, corrected by
   ``d_cor = d_meas - k_T (T - T_ref)``; in a frequency's phase the drift is
   ``4 pi f k_T (T - T_ref) / c`` and is subtracted.
 - Wobble (section 7): ``phi_meas = phi_true + e(phi_meas)`` with the error ``e`` tabulated per
@@ -132,7 +132,7 @@ class TemperatureModel:
         drift = self.drift_m(temperature_c, rows, cols)
         return np.asarray(4.0 * np.pi * frequency_hz * drift / SPEED_OF_LIGHT_M_PER_S)
 
-    def _phase_offset_flat(
+    def phase_offset_flat(
         self, frequency_hz: float, temperature_c: float, pixels: slice | NDArray[np.intp]
     ) -> float | NDArray[np.float64]:
         """:meth:`phase_offset_rad` at raster pixels ``pixels`` (slice or index array)."""
@@ -368,6 +368,12 @@ class WobbleTable(_WobbleCorrection):
         How :meth:`error_at` reads the grid between nodes: periodic Catmull-Rom cubic (default;
         exact for quadratics, 4 nodes) or periodic piecewise-linear. For a ``sin 4 phi`` wobble
         on 96 nodes, linear leaves 0.9 % of the peak-to-peak and cubic < 0.1 %.
+
+    Attributes
+    ----------
+    padded_nodes : ndarray of float32, shape (n_freq, H * W * (n_nodes + 4))
+        The pixel-major padded tables described above (read-only): what the pipeline's compiled
+        kernels read; ``error_rad`` is a view into them.
     """
 
     frequencies_hz: tuple[float, ...]
@@ -406,13 +412,13 @@ class WobbleTable(_WobbleCorrection):
         """Keep the padded pixel-major tables ``(n_freq, H, W, n + 4)``; error_rad views them."""
         n_freq, h, w, stride = padded.shape
         padded.setflags(write=False)
-        object.__setattr__(self, "_padded", padded.reshape(n_freq, h * w * stride))
+        object.__setattr__(self, "padded_nodes", padded.reshape(n_freq, h * w * stride))
         object.__setattr__(self, "error_rad", np.moveaxis(padded[..., 1 : stride - 3], -1, 1))
 
     def __reduce__(self):
         # pickle the padded tables once (not error_rad as a second, transposed copy)
         h, w = self.shape
-        padded = self._padded.reshape(len(self.frequencies_hz), h, w, self.n_nodes + 4)
+        padded = self.padded_nodes.reshape(len(self.frequencies_hz), h, w, self.n_nodes + 4)
         fields = (self.frequencies_hz, self.coverage, self.n_steps, self.interpolation)
         return (_wobble_from_padded, (padded, *fields))
 
@@ -455,10 +461,10 @@ class WobbleTable(_WobbleCorrection):
             pixels = np.broadcast_to(flat, shape).ravel()
             phase, finite = np.broadcast_to(phase, shape), np.broadcast_to(finite, shape)
         pos = np.where(finite, wrap_phase(phase), 0.0).ravel()
-        err = self._error_flat(pos, freq_index, pixels).reshape(phase.shape)
+        err = self.error_flat(pos, freq_index, pixels).reshape(phase.shape)
         return np.where(finite, err, np.nan)
 
-    def _error_flat(
+    def error_flat(
         self,
         phase_rad: NDArray[np.float64],
         freq_index: int | None,
@@ -485,10 +491,10 @@ class WobbleTable(_WobbleCorrection):
         else:
             index += pixels * stride
         if freq_index is None:
-            table = self._padded.reshape(-1)
-            index += (np.arange(len(index)) * self._padded.shape[1])[:, None]
+            table = self.padded_nodes.reshape(-1)
+            index += (np.arange(len(index)) * self.padded_nodes.shape[1])[:, None]
         else:
-            table = self._padded[freq_index]
+            table = self.padded_nodes[freq_index]
         index = index.reshape(-1)
         linear = self.interpolation == "linear"
         rows = (1, 2) if linear else (0, 1, 2, 3)
@@ -784,7 +790,7 @@ class GlobalWobbleTable(_WobbleCorrection):
     row/column drivers: FPPN). If the demodulator sees ``psi = phi_true + delta_px`` and measures
     ``phi_meas = psi + w(psi)``, then ``phi_meas - phi_true = delta_px + g(phi_meas)`` with
     ``g(phi_meas) = w(psi)``: one ``g`` for every pixel, exactly. Same interface as
-    :class:`WobbleTable` (``error_at``, ``correct``, ``_error_flat``, ``shape``, ``thin``).
+    :class:`WobbleTable` (``error_at``, ``correct``, ``error_flat``, ``shape``, ``thin``).
 
     Parameters
     ----------
@@ -797,6 +803,12 @@ class GlobalWobbleTable(_WobbleCorrection):
         The pixel's offset (rad, float32, read-only); NaN where a pixel has no calibration.
     coverage, n_steps, interpolation
         As :class:`WobbleTable`.
+
+    Attributes
+    ----------
+    padded_nodes : ndarray of float32, shape (n_freq, n_nodes + 4)
+        ``table_rad`` with nodes ``n - 1`` and ``0, 1, 2`` repeated around it (read-only), as the
+        compiled kernels read it.
 
     Examples
     --------
@@ -838,8 +850,8 @@ class GlobalWobbleTable(_WobbleCorrection):
         object.__setattr__(self, "frequencies_hz", freqs)
         object.__setattr__(self, "table_rad", table)
         object.__setattr__(self, "offset_rad", offset)
-        object.__setattr__(self, "_padded", padded)
-        object.__setattr__(self, "_offset_flat", offset.reshape(len(freqs), -1))
+        object.__setattr__(self, "padded_nodes", padded)
+        object.__setattr__(self, "offset_flat", offset.reshape(len(freqs), -1))
         if self.coverage is not None:
             cov = np.asarray(self.coverage, dtype=np.int32)
             if cov.shape != offset.shape[1:]:
@@ -885,26 +897,26 @@ class GlobalWobbleTable(_WobbleCorrection):
         finite = np.isfinite(phase)
         pos = np.where(finite, wrap_phase(phase), 0.0)
         g = _periodic_read(
-            self._padded[freq_index], pos, self.n_nodes, self.interpolation == "linear"
+            self.padded_nodes[freq_index], pos, self.n_nodes, self.interpolation == "linear"
         )
         return np.where(finite, offset + g, np.nan)
 
-    def _error_flat(
+    def error_flat(
         self,
         phase_rad: NDArray[np.float64],
         freq_index: int | None,
         pixels: slice | NDArray[np.intp],
     ) -> NDArray[np.float64]:
         """Error at phases in ``[0, 2 pi]`` (no NaN) of raster pixels ``pixels``; the arguments
-        of :meth:`WobbleTable._error_flat`. Float64 (the offsets and nodes are float32)."""
+        of :meth:`WobbleTable.error_flat`. Float64 (the offsets and nodes are float32)."""
         linear = self.interpolation == "linear"
         if freq_index is not None:
-            g = _periodic_read(self._padded[freq_index], phase_rad, self.n_nodes, linear)
-            return g + self._offset_flat[freq_index][pixels]
+            g = _periodic_read(self.padded_nodes[freq_index], phase_rad, self.n_nodes, linear)
+            return g + self.offset_flat[freq_index][pixels]
         out = np.empty(np.shape(phase_rad))
         for k in range(len(out)):
-            out[k] = _periodic_read(self._padded[k], phase_rad[k], self.n_nodes, linear)
-            out[k] += self._offset_flat[k][pixels]
+            out[k] = _periodic_read(self.padded_nodes[k], phase_rad[k], self.n_nodes, linear)
+            out[k] += self.offset_flat[k][pixels]
         return out
 
     def per_pixel(self) -> WobbleTable:

@@ -17,8 +17,8 @@ Per pixel and frequency: ``I = S1 - S3``, ``Q = S2 - S4``, ``A = sqrt(I^2 + Q^2)
 ``phi = atan2(Q, I)`` wrapped to ``[0, 2 pi)``, the wobble correction at the measured phase (the
 pixel's own table, or the global table plus the pixel's offset), the temperature offset and the
 wrap; then the dual-frequency unwrapping (the look-up of
-:func:`tofeval.pipeline.unwrap._pair_table`, the same cells as
-:func:`tofeval.pipeline.unwrap._unwrap_wrapped`), the bistatic range and the validity rules.
+:func:`tofeval.pipeline.unwrap.pair_table`, the same cells as
+:func:`tofeval.pipeline.unwrap.unwrap_wrapped`), the bistatic range and the validity rules.
 Everything is computed in float64, in the order of the numpy operations of
 :mod:`tofeval.pipeline.spot_mode` (the spot mode's), except where noted:
 
@@ -61,6 +61,7 @@ from numba import njit
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.pipeline.kernel_math import (
+    bistatic_t,
     atan2,
     atan2_moderate,
     copy2,
@@ -106,7 +107,7 @@ def _phasor(s0, s1, s2, s3):
 
 @njit(cache=True, error_model="numpy")
 def _zero_to_two_pi(p):
-    """An ``atan2`` result in ``[-pi, pi]`` as a phase in ``[0, 2 pi)`` (``_wrap_atan2``)."""
+    """An ``atan2`` result in ``[-pi, pi]`` as a phase in ``[0, 2 pi)`` (``wrap_atan2``)."""
     p += TWO_PI if p < 0.0 else 0.0
     return 0.0 if p >= TWO_PI else p
 
@@ -323,7 +324,7 @@ def _temperature(phase, m, temp_kind, temp_off, temp_k, temp_dt, four_pi_f, out)
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _unwrap_cells(p1, p2, m, n1, n2, c_min, n_cells, cell):
-    """The cell of :func:`tofeval.pipeline.unwrap._pair_table` of each of the block's phase
+    """The cell of :func:`tofeval.pipeline.unwrap.pair_table` of each of the block's phase
     pairs (the operations of ``_wrap_cells``, clipped like ``take(mode="clip")``; NaN: entry
     0), in int32: a vectorised pass, split from the scalar loop of :func:`_unwrap_offsets`'s
     gather, which did a scalar division and conversion per pixel (split: 0.93-0.97x the
@@ -348,7 +349,7 @@ def _unwrap_offsets(cell, m, offsets, pair):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _unwrap(p1, p2, pair, m, r1_2pi, r2_2pi, d1_out, residual_out, residual32):
-    """``d1`` (into ``d1_out``) and the residual ``d1 - d2`` of the block (``_unwrap_wrapped``),
+    """``d1`` (into ``d1_out``) and the residual ``d1 - d2`` of the block (``unwrap_wrapped``),
     also in float32 into ``residual32`` (the image)."""
     for j in range(m):
         d1 = p1[j] * r1_2pi + pair[2 * j]
@@ -390,9 +391,7 @@ def _validity(d, residual, sat, power1, power2, m, power_threshold, max_residual
     for j in range(m):
         t = d[j]
         if has_e:
-            path = t * 2.0
-            den = (path - ray_dot_e[j]) * 2.0
-            t = (path * path - ee) / den
+            t = bistatic_t(t * 2.0, ray_dot_e[j], ee)
         good = (t > 0.0) & (t < math.inf) & (sat[j] == 0) & (power1[j] >= power_threshold)
         good &= power2[j] >= power_threshold
         if check_residual:

@@ -30,8 +30,8 @@ from tofeval.camera import Intrinsics
 from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable, WobbleTable
 from tofeval.pipeline.options import PipelineConfig
 from tofeval.pipeline.phasor import SPEED_OF_LIGHT_M_PER_S, TWO_PI
-from tofeval.pipeline.spot_mode import _DEFAULT_CONFIG, _check
-from tofeval.pipeline.unwrap import _pair_distance_table, _pair_table, coprime_ratio
+from tofeval.pipeline.spot_mode import DEFAULT_CONFIG, check_frame_inputs
+from tofeval.pipeline.unwrap import pair_distance_table, pair_table, coprime_ratio
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,7 +89,7 @@ def process_flood(
     emitter_offset_m: ArrayLike = (0.0, 0.0, 0.0),
     calibration: Calibration | None = None,
     temperature_c: float | None = None,
-    config: PipelineConfig = _DEFAULT_CONFIG,
+    config: PipelineConfig = DEFAULT_CONFIG,
     full_scale_dn: float | None = None,
     threads: int = 1,
 ) -> FloodDepth:
@@ -159,7 +159,7 @@ class _FloodPlan:
 
     def temperature_args(self, temperature_c) -> tuple:
         """``temp_kind, temp_off, temp_k, temp_dt, four_pi_f`` of one frame: kind 0 no model,
-        1 one coefficient (the phase offsets of :meth:`TemperatureModel._phase_offset_flat`),
+        1 one coefficient (the phase offsets of :meth:`TemperatureModel.phase_offset_flat`),
         2 a coefficient per pixel (the kernel computes the offsets)."""
         model = self.temperature_model
         if model is None:
@@ -167,12 +167,12 @@ class _FloodPlan:
         dt = float(temperature_c) - model.t_ref_c
         if self.temp_k is not _NO_F64:
             return 2, np.zeros(len(self.freqs)), self.temp_k, dt, self.four_pi_f
-        off = np.array([model._phase_offset_flat(f, temperature_c, slice(None))
+        off = np.array([model.phase_offset_flat(f, temperature_c, slice(None))
                         for f in self.freqs])  # fmt: skip
         return 1, off, _NO_F64, dt, self.four_pi_f
 
     def fits(self, raw: np.ndarray, temperature_c) -> bool:
-        """Whether a frame passes the checks of :func:`tofeval.pipeline.spot_mode._check` that
+        """Whether a frame passes the checks of :func:`tofeval.pipeline.spot_mode.check_frame_inputs` that
         depend on the frame (its shape, the temperature when the calibration has a model)."""
         if raw.shape != self.raw_shape:
             return False
@@ -196,7 +196,7 @@ _PLANS_PER_CALIBRATION = 8
 def _plan(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c,
           config, full_scale_dn) -> _FloodPlan:  # fmt: skip
     """The :class:`_FloodPlan` of a frame's camera, calibration, frequencies and options: the
-    kept one, or one made after every check of :func:`tofeval.pipeline.spot_mode._check` (which
+    kept one, or one made after every check of :func:`tofeval.pipeline.spot_mode.check_frame_inputs` (which
     raises the one-line error of a bad input). The key holds the identities of the frozen
     camera and options (the plan holds them, so that no other object takes their ids) and the
     values of the rest."""
@@ -206,7 +206,7 @@ def _plan(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temper
     plan = None if plans is None else plans.get(key)
     if plan is not None and plan.fits(raw, temperature_c):
         return plan
-    checked, freqs, e = _check(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration,
+    checked, freqs, e = check_frame_inputs(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration,
                                temperature_c)  # fmt: skip
     n_freq, _, h, w = checked.shape
     if plan is not None:  # a kept plan, and this frame passed the checks after all
@@ -289,7 +289,7 @@ def _wobble_args(calibration: Calibration | None, n_freq: int) -> tuple:
         return 0, _NO_F32, 0, 4, False, _NO_F32
     linear = wob.interpolation == "linear"
     if isinstance(wob, GlobalWobbleTable):
-        return 2, _cell_coefficients(wob), 0, wob.n_nodes, linear, wob._offset_flat
+        return 2, _cell_coefficients(wob), 0, wob.n_nodes, linear, wob.offset_flat
     return 1, _tiled_tables(wob), wob.n_nodes + 4, wob.n_nodes, linear, _NO_F32
 
 
@@ -301,7 +301,7 @@ def _tiled_tables(wob: WobbleTable) -> NDArray[np.float32]:
     """``(F, n_tiles * (n + 4) * TILE_PX)``: the padded per-pixel tables of ``wob`` in tiles of
     ``TILE_PX`` consecutive (raster) pixels, each tile node by node: entry ``k`` of pixel ``p``
     is at ``((p // TILE_PX) * (n + 4) + k) * TILE_PX + p % TILE_PX`` (the last tile padded with
-    NaN). The same float32 nodes as the pixel-major ``wob._padded`` (bit for bit), laid out so
+    NaN). The same float32 nodes as the pixel-major ``wob.padded_nodes`` (bit for bit), laid out so
     that pixels of similar phase read the same cache lines; built once per table (a transpose:
     0.4 s and one more copy of the tables at 640 x 480 x 2) and kept as long as the table."""
     tiles = _TILES.get(wob)
@@ -310,7 +310,7 @@ def _tiled_tables(wob: WobbleTable) -> NDArray[np.float32]:
 
         n_freq = len(wob.frequencies_hz)
         stride = wob.n_nodes + 4
-        rows = wob._padded.reshape(n_freq, -1, stride)  # (F, H * W, n + 4)
+        rows = wob.padded_nodes.reshape(n_freq, -1, stride)  # (F, H * W, n + 4)
         n_px = rows.shape[1]
         full = n_px // TILE_PX
         tiles = _cache_line_aligned((n_freq, -(-n_px // TILE_PX), stride, TILE_PX), np.float32)
@@ -350,7 +350,7 @@ def _cell_coefficients(wob: GlobalWobbleTable) -> NDArray[np.float64]:
     (to float64 rounding). Cell ``n_nodes`` repeats cell 0 (the padded nodes are periodic): a
     phase one ulp below 2 pi lands there for some ``n_nodes`` (``floor(p n / 2 pi) == n``)."""
     n = wob.n_nodes + 1
-    nodes = wob._padded.astype(np.float64)  # n_nodes + 4 padded nodes per table
+    nodes = wob.padded_nodes.astype(np.float64)  # n_nodes + 4 padded nodes per table
     p0, p1, p2, p3 = (nodes[:, j : j + n] for j in range(4))
     if wob.interpolation == "linear":
         zero = np.zeros_like(p1)
@@ -379,9 +379,9 @@ def _unwrap_args_of(freqs: tuple[float, ...], unwrap_combine: str) -> tuple:
     n1, n2 = coprime_ratio(f1, f2)
     r1 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f1)
     r2 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f2)
-    c_min = _pair_table(n1, n2)[0]
+    c_min = pair_table(n1, n2)[0]
     # per cell its two distances side by side (the kernel copies both at once)
-    offsets = np.ascontiguousarray(np.stack(_pair_distance_table(n1, n2, r1, r2)).T).ravel()
+    offsets = np.ascontiguousarray(np.stack(pair_distance_table(n1, n2, r1, r2)).T).ravel()
     # the kernel's rule: 0 keeps d1, 1 takes d2 (the higher frequency's), 2 the weighted mean
     higher = 0 if f1 >= f2 else 1
     combine = higher if unwrap_combine == "high" else 2

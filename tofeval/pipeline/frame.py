@@ -56,7 +56,7 @@ def process_frame(raw: np.ndarray, device: Device, /, *, calibration=None,
     return fn(raw, intrinsics=device.intrinsics, frequencies_hz=device.frequencies_hz,
               emitter_offset_m=device.emitter_offset_m, calibration=calibration,
               temperature_c=temperature_c, config=config or PipelineConfig(),
-              full_scale_dn=device.saturation_dn)
+              full_scale_dn=device.full_scale_dn)
 
 
 def point_rays(result, device: Device) -> np.ndarray:

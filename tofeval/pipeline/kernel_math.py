@@ -22,6 +22,8 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from tofeval.camera import bistatic_t as _bistatic_t_py
+
 TWO_PI = 2.0 * math.pi
 HALF_PI = 0.5 * math.pi
 QUARTER_PI = 0.25 * math.pi
@@ -253,3 +255,7 @@ __all__ = [
     "atan2", "atan2_array", "atan2_moderate", "copy2", "copy4", "fetch_add", "fma", "load",
     "prefetch", "wrap",
 ]
+
+
+#: :func:`tofeval.camera.bistatic_t` compiled for the kernels (inlined: no call in their loops)
+bistatic_t = njit(inline="always", cache=True)(_bistatic_t_py)

@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 
 class PipelineConfig(BaseModel):
-    """How raw frames become points (physics.md sections 2, 5-8; the paper's Section 2.3).
+    """How raw frames become points (docs/physics.md sections 2, 5-8; the paper's Section 2.3).
 
     Examples
     --------

@@ -71,7 +71,7 @@ class ParallaxUnwrapped:
     margin: NDArray[np.float64]
 
 
-def triangulate(rays: ArrayLike, directions: ArrayLike, emitter_m: ArrayLike, /
+def triangulate(rays: ArrayLike, directions: ArrayLike, emitter_offset_m: ArrayLike, /
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Closest approach of camera rays ``t r`` and emitter rays ``e + s d`` (broadcast).
 
@@ -81,7 +81,7 @@ def triangulate(rays: ArrayLike, directions: ArrayLike, emitter_m: ArrayLike, /
         Unit camera rays.
     directions : array_like of shape (..., 3)
         Unit emitter directions.
-    emitter_m : array_like of shape (3,)
+    emitter_offset_m : array_like of shape (3,)
 
     Returns
     -------
@@ -100,7 +100,7 @@ def triangulate(rays: ArrayLike, directions: ArrayLike, emitter_m: ArrayLike, /
     """
     r = np.asarray(rays, dtype=np.float64)
     d = np.asarray(directions, dtype=np.float64)
-    e = np.asarray(emitter_m, dtype=np.float64)
+    e = np.asarray(emitter_offset_m, dtype=np.float64)
     b = np.einsum("...i,...i->...", r, d)
     re = r @ e
     de = d @ e
@@ -113,7 +113,7 @@ def triangulate(rays: ArrayLike, directions: ArrayLike, emitter_m: ArrayLike, /
 
 
 def parallax_unwrap(phase_rad: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, frequency_hz: float,
-                    intrinsics: Intrinsics, emitter_m: ArrayLike, directions: ArrayLike,
+                    intrinsics: Intrinsics, emitter_offset_m: ArrayLike, directions: ArrayLike,
                     position_sigma_px: float = 0.1, max_miss_px: float = 1.5,
                     min_distance_m: float = 0.1, max_distance_m: float = 50.0
                     ) -> ParallaxUnwrapped:
@@ -127,7 +127,7 @@ def parallax_unwrap(phase_rad: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, freq
         Sub-pixel spot positions (column, row).
     frequency_hz : float
     intrinsics : Intrinsics
-    emitter_m : array_like of shape (3,)
+    emitter_offset_m : array_like of shape (3,)
         Emitter position in the camera frame (m); it must not be 0 (no parallax).
     directions : array_like of shape (M, 3)
         Unit directions of the lattice (``light.spot_directions``), in the emitter frame
@@ -146,13 +146,13 @@ def parallax_unwrap(phase_rad: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, freq
     phase = np.asarray(phase_rad, dtype=np.float64).ravel()
     uu = np.asarray(u, dtype=np.float64).ravel()
     vv = np.asarray(v, dtype=np.float64).ravel()
-    e = np.asarray(emitter_m, dtype=np.float64)
+    e = np.asarray(emitter_offset_m, dtype=np.float64)
     dirs = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
     if not (phase.shape == uu.shape == vv.shape):
         raise InputError("parallax_unwrap", "shape",
                          f"phase {phase.shape}, u {uu.shape}, v {vv.shape} differ")
     if e.shape != (3,) or not np.all(np.isfinite(e)) or not np.any(e != 0):
-        raise InputError("parallax_unwrap", "emitter_m",
+        raise InputError("parallax_unwrap", "emitter_offset_m",
                          f"{e.tolist()}: a non-zero finite emitter offset is needed")
     if not (frequency_hz > 0 and position_sigma_px > 0 and max_miss_px > 0
             and 0 < min_distance_m < max_distance_m):

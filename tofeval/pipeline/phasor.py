@@ -1,6 +1,6 @@
 """Four-phase demodulation: raw samples to I/Q, phase, amplitude, offset and radial distance.
 
-Conventions (physics.md section 2): the four samples of one frequency are
+Conventions (docs/physics.md section 2): the four samples of one frequency are
 ``S_k = B + A cos(phi - theta_k)`` with ``theta_k = 0, pi/2, pi, 3pi/2`` in this order along the
 sample axis; ``I = S1 - S3 = 2A cos(phi)``, ``Q = S2 - S4 = 2A sin(phi)``,
 ``phi = atan2(Q, I) mod 2pi`` in ``[0, 2pi)``, ``A = sqrt(I^2 + Q^2) / 2``,
@@ -79,7 +79,7 @@ def phase_from_iq(i: ArrayLike, q: ArrayLike, /) -> NDArray[np.float64]:
     phase = np.arctan2(np.asarray(q, dtype=np.float64), np.asarray(i, dtype=np.float64))
     if phase.ndim == 0:
         return wrap_phase(phase)
-    return _wrap_atan2(phase)
+    return wrap_atan2(phase)
 
 
 def _check_samples(raw: NDArray, axis: int, name: str) -> None:
@@ -88,7 +88,7 @@ def _check_samples(raw: NDArray, axis: int, name: str) -> None:
         raise InputError(name, "shape", msg)
 
 
-def _amplitude_from_iq(i: NDArray, q: NDArray, out: NDArray | None = None) -> NDArray:
+def amplitude_from_iq(i: NDArray, q: NDArray, out: NDArray | None = None) -> NDArray:
     """``sqrt(i^2 + q^2) / 2`` in the inputs' float dtype, written into ``out`` if given."""
     amp = np.multiply(i, i, out=out)
     amp += q * q
@@ -97,7 +97,7 @@ def _amplitude_from_iq(i: NDArray, q: NDArray, out: NDArray | None = None) -> ND
     return amp
 
 
-def _wrap_atan2(phase_rad: NDArray, *, tiny_negative: bool = True) -> NDArray:
+def wrap_atan2(phase_rad: NDArray, *, tiny_negative: bool = True) -> NDArray:
     """In place: ``atan2`` output in ``[-pi, pi]`` to ``[0, 2 pi)``, as :func:`wrap_phase` does.
 
     ``tiny_negative=False`` skips the test for ``-1e-17 + 2 pi`` rounding to ``2 pi``: a phasor of
@@ -124,8 +124,8 @@ def _demodulate_axis(raw: NDArray, axis: int) -> Demodulated:
     return Demodulated(
         i=i,
         q=q,
-        phase_rad=_wrap_atan2(np.arctan2(q, i)),
-        amplitude=_amplitude_from_iq(i, q),
+        phase_rad=wrap_atan2(np.arctan2(q, i)),
+        amplitude=amplitude_from_iq(i, q),
         offset=offset,
     )
 
@@ -199,7 +199,7 @@ def amplitude_image(raw_f: ArrayLike, /) -> NDArray[np.float32]:
         return np.sqrt(half_i, out=half_i)
     i = np.subtract(raw_f[..., 0, :, :], raw_f[..., 2, :, :], dtype=np.float32)
     q = np.subtract(raw_f[..., 1, :, :], raw_f[..., 3, :, :], dtype=np.float32)
-    return _amplitude_from_iq(i, q)
+    return amplitude_from_iq(i, q)
 
 
 def phase_to_distance_m(phase_rad: ArrayLike, frequency_hz: ArrayLike) -> NDArray[np.float64]:

@@ -10,7 +10,7 @@ subtracted from the spot's phasor:
 
     Z_direct(spot) = Z(spot) - n_px * G(spot)
 
-``Z = I + i Q`` (DN) with ``I = S1 - S3``, ``Q = S2 - S4`` (physics.md section 2), ``G`` the
+``Z = I + i Q`` (DN) with ``I = S1 - S3``, ``Q = S2 - S4`` (docs/physics.md section 2), ``G`` the
 global phasor per pixel, ``n_px`` the number of pixels summed into the spot's phasor (1 for the
 representative pixel, up to 9 for ``sum3x3``).
 
@@ -297,7 +297,7 @@ def separate(raw: ArrayLike, rows: ArrayLike, cols: ArrayLike, /, *,
 
 
 def ranges_from_phasors(z: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, intrinsics,
-                        frequencies_hz, emitter_m: ArrayLike = (0.0, 0.0, 0.0),
+                        frequencies_hz, emitter_offset_m: ArrayLike = (0.0, 0.0, 0.0),
                         combine: Literal["high", "weighted"] = "high") -> NDArray[np.float64]:
     """Range along each spot's ray from its phasors, as the spot pipeline computes it.
 
@@ -312,7 +312,7 @@ def ranges_from_phasors(z: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, intrinsi
         Sub-pixel spot positions (column, row).
     intrinsics : Intrinsics
     frequencies_hz : sequence of F float
-    emitter_m : array_like of shape (3,)
+    emitter_offset_m : array_like of shape (3,)
     combine : {'high', 'weighted'}
         As ``PipelineConfig.unwrap_combine``.
 
@@ -339,7 +339,7 @@ def ranges_from_phasors(z: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, intrinsi
                                  weight1=amp[0] ** 2 * f[0] ** 2,
                                  weight2=amp[1] ** 2 * f[1] ** 2).distance_m
     rays = intrinsics.rays_at(np.asarray(u, np.float64), np.asarray(v, np.float64)).reshape(-1, 3)
-    return bistatic_range(2.0 * d, rays, np.asarray(emitter_m, dtype=np.float64))
+    return bistatic_range(2.0 * d, rays, np.asarray(emitter_offset_m, dtype=np.float64))
 
 
 __all__ = ["GlobalEstimate", "Separation", "between_spot_mask", "estimate_global",

@@ -34,15 +34,15 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from tofeval.camera import Intrinsics
+from tofeval.camera import Intrinsics, bistatic_t
 from tofeval.errors import InputError
 from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable, WobbleTable
 from tofeval.pipeline.options import PipelineConfig
 from tofeval.pipeline.phasor import (
     SPEED_OF_LIGHT_M_PER_S,
     TWO_PI,
-    _amplitude_from_iq,
-    _wrap_atan2,
+    amplitude_from_iq,
+    wrap_atan2,
     amplitude_image,
     phase_to_distance_m,
     wrap_phase,
@@ -52,24 +52,24 @@ from tofeval.pipeline.spot_points_kernel import (
     SUBPIXEL_GAUSSIAN,
     SUBPIXEL_GIVEN,
     SUBPIXEL_NONE,
-    _spot_points,
-    _spot_positions,
+    spot_points_fused,
+    spot_positions,
 )
 from tofeval.pipeline.spots import (
-    _candidate_pixels,
-    _one_per_plateau,
-    _spots_from_candidates,
+    candidate_pixels,
+    one_per_plateau,
+    spots_from_candidates,
     spot_phasor,
     spot_saturated,
 )
 from tofeval.pipeline.unwrap import (
-    _pair_distance_table,
-    _pair_table,
-    _unwrap_wrapped,
+    pair_distance_table,
+    pair_table,
+    unwrap_wrapped,
     coprime_ratio,
 )
 
-_DEFAULT_CONFIG = PipelineConfig()
+DEFAULT_CONFIG = PipelineConfig()
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,7 +143,7 @@ class SpotCloud:
         return pd.DataFrame(cols)
 
 
-def _check(
+def check_frame_inputs(
     raw: ArrayLike,
     intrinsics: Intrinsics,
     frequencies_hz: Sequence[float] | ArrayLike,
@@ -220,10 +220,10 @@ def _correct_phases(
             bad = np.isnan(phase)
             if bad.any():
                 clean = np.where(bad, 0.0, phase)
-        phase -= calibration.wobble._error_flat(clean, None, pixels)
+        phase -= calibration.wobble.error_flat(clean, None, pixels)
     if calibration.temperature is not None:
         for k, f in enumerate(freqs):
-            phase[k] -= calibration.temperature._phase_offset_flat(f, temperature_c, pixels)
+            phase[k] -= calibration.temperature.phase_offset_flat(f, temperature_c, pixels)
     phase[...] = wrap_phase(phase)
     return phase
 
@@ -242,7 +242,7 @@ def _distances(
     weights = (None, None)
     if config.unwrap_combine == "weighted":
         weights = (amplitude[0] ** 2 * freqs[0] ** 2, amplitude[1] ** 2 * freqs[1] ** 2)
-    d, residual, _ = _unwrap_wrapped(
+    d, residual, _ = unwrap_wrapped(
         phase[0],
         phase[1],
         freqs[0],
@@ -283,7 +283,7 @@ def process_spots(
     emitter_offset_m: ArrayLike = (0.0, 0.0, 0.0),
     calibration: Calibration | None = None,
     temperature_c: float | None = None,
-    config: PipelineConfig = _DEFAULT_CONFIG,
+    config: PipelineConfig = DEFAULT_CONFIG,
     full_scale_dn: float | None = None,
     threads: int = 1,
 ) -> SpotCloud:
@@ -324,7 +324,7 @@ def process_spots(
     frequencies, per ``config.spot_amplitude``); phases are computed in float64 at the spot
     pixels only. Validity uses the peak pixel's amplitude at each frequency.
     """
-    raw, freqs, e = _check(
+    raw, freqs, e = check_frame_inputs(
         raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c
     )
     if isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1:
@@ -362,7 +362,7 @@ def _numpy_spot_cloud(
 ) -> SpotCloud:  # fmt: skip
     """The spots' points by numpy, a few calls per step on arrays of all the spots: the path of
     the configurations :func:`_fused_spot_cloud` does not cover (``spot_phasor='sum3x3'``)."""
-    spots = _spots_from_candidates(amp_img, flat, cand, touch=touch, **_subpixel_options(config))
+    spots = spots_from_candidates(amp_img, flat, cand, touch=touch, **_subpixel_options(config))
     rows, cols = spots.rows, spots.cols
     w = raw.shape[-1]
     flat = rows * w + cols
@@ -373,15 +373,15 @@ def _numpy_spot_cloud(
     if config.spot_phasor != "peak":
         z = spot_phasor(raw, rows, cols, mode=config.spot_phasor)
         i, q = z.real, z.imag
-        amplitude = _amplitude_from_iq(i, q)
+        amplitude = amplitude_from_iq(i, q)
         if check_saturation:
             saturated = spot_saturated(
                 raw, rows, cols, full_scale_dn=full_scale_dn, mode=config.spot_phasor
             )
-    phase = _correct_phases(_wrap_atan2(np.arctan2(q, i)), freqs, calibration, temperature_c, flat)
+    phase = _correct_phases(wrap_atan2(np.arctan2(q, i)), freqs, calibration, temperature_c, flat)
     d, residual = _distances(phase, amplitude, freqs, config)
     rays = _rays(intrinsics, spots.u, spots.v)
-    radial = _bistatic_range_inplace(d, _dot3(rays, e) if float(e @ e) else None, e)
+    radial = bistatic_t(2.0 * d, _dot3(rays, e), float(e @ e)) if float(e @ e) else d
     valid = _validity(peak_amplitude, residual, radial, saturated, config)
     return SpotCloud(
         xyz=radial[:, None] * rays,
@@ -413,7 +413,7 @@ def _gather(
     saturated = None
     if full_scale_dn is not None:
         saturated = np.any(samples >= full_scale_dn, axis=(0, 1))
-    return i, q, _amplitude_from_iq(i, q), saturated
+    return i, q, amplitude_from_iq(i, q), saturated
 
 
 def _records(raw: np.ndarray, flat: NDArray[np.intp], full_scale_dn: float | None) -> NDArray:
@@ -474,7 +474,7 @@ def _fused_spot_cloud(
     distortion = _has_distortion(intrinsics)
     if config.subpixel == "centroid" or distortion:
         # positions (and undistorted rays) by numpy, then the kernel from the positions on
-        spots = _spots_from_candidates(amp_img, flat, cand, touch=touch,
+        spots = spots_from_candidates(amp_img, flat, cand, touch=touch,
                                        **_subpixel_options(config))  # fmt: skip
         pixels = spots.rows * w + spots.cols
         u_in, v_in, border, subpixel = spots.u, spots.v, 0, SUBPIXEL_GIVEN
@@ -483,7 +483,7 @@ def _fused_spot_cloud(
     else:
         pixels = flat
         if touch is not False:  # plateaus to merge (or not tested: the OpenCV path)
-            rows, cols = _one_per_plateau(flat, cand, amp_img, touch=touch)
+            rows, cols = one_per_plateau(flat, cand, amp_img, touch=touch)
             pixels = rows * w + cols
         subpixel = SUBPIXEL_GAUSSIAN if config.subpixel == "gaussian" else SUBPIXEL_NONE
     pixels = np.ascontiguousarray(pixels, dtype=np.intp)
@@ -494,7 +494,7 @@ def _fused_spot_cloud(
     index = np.empty(n_all, dtype=np.intp)
     gaussian = subpixel == SUBPIXEL_GAUSSIAN
     vals = np.empty((5, n_all if gaussian else 1))
-    n = _spot_positions(amp_img, pixels, int(border), gaussian, rows, cols, kept, index, vals)
+    n = spot_positions(amp_img, pixels, int(border), gaussian, rows, cols, kept, index, vals)
     if n < n_all:  # spots outside the border (views: no copies)
         rows, cols, kept, index = rows[:n], cols[:n], kept[:n], index[:n]
     logs = vals
@@ -511,10 +511,10 @@ def _fused_spot_cloud(
     if wob is None:
         wob_args = (0, _NO_F32, 0, 4, False, _NO_F32)
     elif isinstance(wob, GlobalWobbleTable):
-        wob_args = (2, wob._padded, 0, wob.n_nodes, wob.interpolation == "linear",
-                    wob._offset_flat)  # fmt: skip
+        wob_args = (2, wob.padded_nodes, 0, wob.n_nodes, wob.interpolation == "linear",
+                    wob.offset_flat)  # fmt: skip
     else:
-        wob_args = (1, wob._padded, wob.n_nodes + 4, wob.n_nodes,
+        wob_args = (1, wob.padded_nodes, wob.n_nodes + 4, wob.n_nodes,
                     wob.interpolation == "linear", _NO_F32)  # fmt: skip
     temp_kind, temp_off, temp_k, temp_dt = _temperature_kernel_args(
         calibration, freqs, temperature_c, h * w
@@ -530,7 +530,7 @@ def _fused_spot_cloud(
         valid=np.empty(n, dtype=np.bool_),
         xyz=np.empty((n, 3)),
     )
-    _spot_points(
+    spot_points_fused(
         h, w, rows, cols, kept, n, subpixel, vals, logs, _readonly(u_in), _readonly(v_in),
         records, index, check,
         wob_args[0], _readonly(wob_args[1]), *wob_args[2:5], _readonly(wob_args[5]),
@@ -566,7 +566,7 @@ def _squared_norm(e: tuple[float, float, float]) -> float:
 
 def _temperature_kernel_args(calibration, freqs, temperature_c, n_px: int) -> tuple:
     """``temp_kind, temp_off, temp_k, temp_dt`` of the kernel: the operations of
-    :meth:`TemperatureModel._phase_offset_flat` (kind 1: a global coefficient, the phase offset
+    :meth:`TemperatureModel.phase_offset_flat` (kind 1: a global coefficient, the phase offset
     per frequency; kind 2: per pixel, ``k_T`` and ``T - T_ref``)."""
     model = None if calibration is None else calibration.temperature
     if model is None:
@@ -575,7 +575,7 @@ def _temperature_kernel_args(calibration, freqs, temperature_c, n_px: int) -> tu
     dt = float(temperature_c) - model.t_ref_c
     if isinstance(k, np.ndarray):  # (H, W): TemperatureModel keeps a float or a 2-D array
         return 2, _NO_F64, np.ascontiguousarray(k, dtype=np.float64).reshape(n_px), dt
-    # TemperatureModel._phase_offset_flat of a global k: the same Python float operations
+    # TemperatureModel.phase_offset_flat of a global k: the same Python float operations
     off = np.array([4.0 * np.pi * f * (k * dt) / SPEED_OF_LIGHT_M_PER_S for f in freqs])
     off.setflags(write=False)
     return 1, off, _NO_F64, dt
@@ -591,7 +591,7 @@ def _four_pi_f(freqs: tuple[float, ...]) -> NDArray[np.float64]:
 @lru_cache(maxsize=16)
 def _unwrap_kernel_args(freqs: tuple[float, ...], combine: str) -> tuple:
     """``one_freq_scale, n1, n2, c_min, offsets, r1_2pi, r2_2pi, combine, f1sq, f2sq`` of the
-    kernel: the constants of :func:`_distances` (``phase_to_distance_m``, ``_unwrap_wrapped``)."""
+    kernel: the constants of :func:`_distances` (``phase_to_distance_m``, ``unwrap_wrapped``)."""
     if len(freqs) == 1:
         scale = SPEED_OF_LIGHT_M_PER_S / (4.0 * np.pi * freqs[0])
         return scale, 1, 1, 0, _NO_OFFSETS, 0.0, 0.0, 0, 0.0, 0.0
@@ -599,10 +599,10 @@ def _unwrap_kernel_args(freqs: tuple[float, ...], combine: str) -> tuple:
     n1, n2 = coprime_ratio(f1, f2)
     r1 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f1)
     r2 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f2)
-    offsets = np.stack(_pair_distance_table(n1, n2, r1, r2))
+    offsets = np.stack(pair_distance_table(n1, n2, r1, r2))
     offsets.setflags(write=False)
     kind = (0 if f1 >= f2 else 1) if combine == "high" else 2
-    c_min = _pair_table(n1, n2)[0]
+    c_min = pair_table(n1, n2)[0]
     return 0.0, n1, n2, c_min, offsets, r1 / TWO_PI, r2 / TWO_PI, kind, f1**2, f2**2
 
 
@@ -612,7 +612,7 @@ def _find_candidates(
 ) -> tuple:  # fmt: skip
     """Spot candidates on the sum of the amplitude images of ``spot_freqs``: the one-pass kernel
     of :mod:`tofeval.pipeline.spot_kernel` where it reproduces the OpenCV path bit for bit, else
-    ``amplitude_image`` and ``spots._candidate_pixels``.
+    ``amplitude_image`` and ``spots.candidate_pixels``.
 
     Returns ``(amplitude, flat, cand, touch, records)``: the amplitude image (finite), the
     candidates' raster indices (ascending), and either ``touch`` (kernel: whether two
@@ -636,7 +636,7 @@ def _find_candidates(
     amp_img = amplitude_image(raw[spot_freqs[0]])
     for k in spot_freqs[1:]:
         amp_img += amplitude_image(raw[k])
-    amp_img, flat, cand = _candidate_pixels(
+    amp_img, flat, cand = candidate_pixels(
         amp_img,
         sigma_px=config.gaussian_sigma_px,
         threshold_dn=config.amplitude_threshold_dn,
@@ -669,23 +669,6 @@ def _rays(intrinsics: Intrinsics, u: NDArray, v: NDArray) -> NDArray[np.float64]
     np.multiply(y, inv, out=rays[:, 1])
     rays[:, 2] = inv
     return rays
-
-
-def _bistatic_range_inplace(
-    d: NDArray[np.float64], ray_dot_e: NDArray[np.float64] | None, e: NDArray
-) -> NDArray[np.float64]:
-    """:func:`tofeval.camera.bistatic_range` of the path ``2 d`` (``ray_dot_e``: ``ray . e``, None
-    if ``e = 0``), reusing ``d``'s memory: ``t = (L^2 - |e|^2) / (2 (L - ray . e))``."""
-    if ray_dot_e is None:  # e = 0: t = L / 2 = d
-        return d
-    ee = float(e @ e)
-    path = np.multiply(d, 2.0, out=d)
-    den = np.subtract(path, ray_dot_e)
-    den *= 2.0
-    path *= path
-    path -= ee
-    path /= den
-    return path
 
 
 def _dot3(rays: NDArray[np.float64], e: NDArray) -> NDArray[np.float64]:

@@ -1,9 +1,9 @@
 """The per-spot half of the spot pipeline as fused numba kernels: spot pixels to 3D points.
 
 After the spot kernel (:mod:`tofeval.pipeline.spot_kernel`) has found the candidates (and the
-plateaus are merged), :func:`_spot_positions` keeps the spots inside the border and reads the
+plateaus are merged), :func:`spot_positions` keeps the spots inside the border and reads the
 amplitudes the sub-pixel log-parabola needs; after the gather of the peak pixels' phasors
-(:func:`~tofeval.pipeline.spot_kernel.peak_phasors`), :func:`_spot_points` does everything else
+(:func:`~tofeval.pipeline.spot_kernel.peak_phasors`), :func:`spot_points_fused` does everything else
 in blocks of :data:`BLOCK_SPOTS` spots: the sub-pixel position, the wrapped phase, the wobble
 read (a per-pixel :class:`~tofeval.pipeline.corrections.WobbleTable` or a
 :class:`~tofeval.pipeline.corrections.GlobalWobbleTable`, Catmull-Rom or linear), the
@@ -13,15 +13,15 @@ calls on arrays of a few thousand spots (a call overhead and temporaries each).
 
 The floating-point operations are those of the numpy path of
 :func:`tofeval.pipeline.spot_mode.process_spots` (``spots._log_parabola``,
-``process._correct_phases`` with ``WobbleTable._error_flat`` / ``GlobalWobbleTable._error_flat``
-and ``TemperatureModel._phase_offset_flat``, ``process._distances`` / ``unwrap._unwrap_wrapped``,
-``process._rays``, ``process._bistatic_range_inplace``, ``process._validity``), in their order,
+``spot_mode._correct_phases`` with ``WobbleTable.error_flat`` / ``GlobalWobbleTable.error_flat``
+and ``TemperatureModel.phase_offset_flat``, ``spot_mode._distances`` / ``unwrap.unwrap_wrapped``,
+``spot_mode._rays``, ``tofeval.camera.bistatic_t``, ``spot_mode._validity``), in their order,
 so that the results are the same to the last bit except ``atan2``: the kernel's is
 :func:`tofeval.pipeline.kernel_math.atan2` (within 1e-15 rad of ``numpy.arctan2``, 2e-16 m at
 100 MHz). The logs of the log-parabola are numpy's (taken between the two kernels: libm's
 differ from numpy's SIMD log by one unit in the last place in about 1e-4 of the values). The
-per-pixel table's cubic (or line) is evaluated in float32, as ``WobbleTable._error_flat`` does,
-the global table's in float64, as ``GlobalWobbleTable._error_flat`` does. No fastmath (the NaN
+per-pixel table's cubic (or line) is evaluated in float32, as ``WobbleTable.error_flat`` does,
+the global table's in float64, as ``GlobalWobbleTable.error_flat`` does. No fastmath (the NaN
 tests and the rounding of every operation must stay as written).
 
 Blocks: a loop over the spots doing every step for one spot is latency-bound (the phase, the
@@ -39,9 +39,9 @@ read.
 
 Speed at 640 x 480 (2405 spots, two frequencies, per-pixel wobble tables of 100 entries,
 temperature, emitter offset; minima of 300 calls on an idle machine, 2026-12-23):
-:func:`_spot_points` 96-99 us, of it the wobble read about 40 us (half of it the cache misses
+:func:`spot_points_fused` 96-99 us, of it the wobble read about 40 us (half of it the cache misses
 of the node gather from the 246 MB tables: 79 us when every spot reads one cached row), the
-sub-pixel step 3 us; :func:`_spot_positions` 33 us and numpy's logs 57 us (libm's, scalar,
+sub-pixel step 3 us; :func:`spot_positions` 33 us and numpy's logs 57 us (libm's, scalar,
 without AVX-512); the numpy path they replace took 1.0 ms.
 """
 
@@ -53,11 +53,11 @@ import numpy as np
 from numba import njit
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.pipeline.kernel_math import atan2, wrap
+from tofeval.pipeline.kernel_math import atan2, bistatic_t, wrap
 
 TWO_PI = 2.0 * math.pi
 
-#: sub-pixel modes of :func:`_spot_points`: none (pixel centre), the 3-point log-parabola
+#: sub-pixel modes of :func:`spot_points_fused`: none (pixel centre), the 3-point log-parabola
 #: (``subpixel='gaussian'``), or positions given by the caller (``u_in``, ``v_in``)
 SUBPIXEL_NONE, SUBPIXEL_GAUSSIAN, SUBPIXEL_GIVEN = 0, 1, 2
 
@@ -68,7 +68,7 @@ BLOCK_SPOTS = 256
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _spot_positions(amp, pixels, border, gaussian, rows, cols, kept, index, vals):
+def spot_positions(amp, pixels, border, gaussian, rows, cols, kept, index, vals):
     """The spots inside the border, in order: ``rows[:n]``, ``cols[:n]``, their raster index
     ``kept[:n]`` and their entry in ``pixels`` ``index[:n]``; with ``gaussian``, ``vals[:, :n]``
     the amplitudes (float64) of the peak and its left, upper, right and lower neighbours,
@@ -96,7 +96,7 @@ def _spot_positions(amp, pixels, border, gaussian, rows, cols, kept, index, vals
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _spot_points(
+def spot_points_fused(
     h, w, rows, cols, pixels, n, subpixel, vals, logs, u_in, v_in,
     records, index, check_saturation,
     wob_kind, wob_table, wob_stride, wob_nodes, wob_linear, wob_offset,
@@ -105,7 +105,7 @@ def _spot_points(
     e0, e1, e2, ee, has_e, rays_kind, rays, fx, fy, cx, cy, threshold, max_residual,
     u, v, amplitude, phase, radial, residual, valid, xyz,
 ):  # fmt: skip
-    """Points of the spots ``0 .. n - 1`` found by :func:`_spot_positions` (``rows``, ``cols``,
+    """Points of the spots ``0 .. n - 1`` found by :func:`spot_positions` (``rows``, ``cols``,
     raster index ``pixels``); ``records[index[s]]`` is spot ``s``'s peak-pixel record (``I, Q, A``
     of each frequency, then its saturation flag: :func:`tofeval.pipeline.spot_kernel.
     _gather_record`, read with ``check_saturation``); outputs ``[:n]``.
@@ -184,7 +184,7 @@ def _spot_points(
             tab = wob_table[k]
             pix = pixels[lo : lo + m]
             n0, n1_, n2_, n3 = nodes[0], nodes[1], nodes[2], nodes[3]
-            # wrapped phase (process: _wrap_atan2(arctan2(q, i)))
+            # wrapped phase (process: wrap_atan2(arctan2(q, i)))
             for j in range(m):
                 a = lak[j]
                 amp_k[j] = a
@@ -218,7 +218,7 @@ def _spot_points(
                         n2_[j] = tab[i + 2]
                         n3[j] = tab[i + 3]
                         extra[j] = off_k[pix[j]]
-                if wob_kind == 1 and wob_linear:  # WobbleTable._error_flat: float32
+                if wob_kind == 1 and wob_linear:  # WobbleTable.error_flat: float32
                     for j in range(m):
                         frac = np.float32(pos[j])
                         q1 = n1_[j]
@@ -236,7 +236,7 @@ def _spot_points(
                         c2 = p0 - p1 + c1 - c3
                         err = ((c3 * frac + c2) * frac + c1) * frac + p1
                         ph[j] -= np.float64(err)
-                elif wob_linear:  # GlobalWobbleTable._error_flat: float64
+                elif wob_linear:  # GlobalWobbleTable.error_flat: float64
                     for j in range(m):
                         f = pos[j]
                         q1 = np.float64(n1_[j])
@@ -253,7 +253,7 @@ def _spot_points(
                         g = q1 + 0.5 * f * (q2 - q0 + f * (2.0 * q0 - 5.0 * q1 + 4.0 * q2 - q3
                                                            + f * c3))  # fmt: skip
                         ph[j] -= g + np.float64(extra[j])
-            # temperature, then the wrap (process._correct_phases)
+            # temperature, then the wrap (spot_mode._correct_phases)
             if temp_kind == 1:
                 drift = temp_off[k]
                 for j in range(m):
@@ -266,7 +266,7 @@ def _spot_points(
             if correct:
                 for j in range(m):
                     ph[j] = wrap(ph[j])
-        # distance (half path) and unwrap residual (process._distances), on 1-D views
+        # distance (half path) and unwrap residual (spot_mode._distances), on 1-D views
         ph0 = phase[0, lo : lo + m]
         ph1 = phase[n_freq - 1, lo : lo + m]
         res = residual[lo : lo + m]
@@ -301,8 +301,8 @@ def _spot_points(
                     w2 = (a2 * a2) * f2sq
                     d = (w1 * d1 + w2 * d2) / (w1 + w2)
                 dist[j] = d
-        # ray through (u, v) (process._rays), range along it (process._bistatic_range_inplace),
-        # validity (process._validity; invalid points keep their values), xyz: one loop each
+        # ray through (u, v) (spot_mode._rays), range along it (tofeval.camera.bistatic_t),
+        # validity (spot_mode._validity; invalid points keep their values), xyz: one loop each
         r0, r1, r2 = ray[0], ray[1], ray[2]
         if rays_kind == 0:
             ub = u[lo : lo + m]
@@ -327,8 +327,7 @@ def _spot_points(
                 rde = r0[j] * e0
                 rde += r1[j] * e1
                 rde += r2[j] * e2
-                path = dist[j] * 2.0
-                dist[j] = (path * path - ee) / ((path - rde) * 2.0)
+                dist[j] = bistatic_t(dist[j] * 2.0, rde, ee)
         valid_b = valid[lo : lo + m]
         radial_b = radial[lo : lo + m]
         for j in range(m):

@@ -58,7 +58,7 @@ def _candidates_touch(
     return False
 
 
-def _one_per_plateau(
+def one_per_plateau(
     flat: NDArray[np.intp],
     cand: NDArray[np.uint8] | None,
     amp: NDArray[np.float32],
@@ -265,10 +265,10 @@ def _select_spots(
     finite: bool,
 ) -> Spots:
     """:func:`select_spots` on a checked C-contiguous float32 image; ``finite``: no NaN/inf."""
-    a, flat, cand = _candidate_pixels(
+    a, flat, cand = candidate_pixels(
         a, sigma_px=sigma_px, threshold_dn=threshold_dn, window_px=window_px, finite=finite
     )
-    return _spots_from_candidates(
+    return spots_from_candidates(
         a,
         flat,
         cand,
@@ -278,7 +278,7 @@ def _select_spots(
     )
 
 
-def _candidate_pixels(
+def candidate_pixels(
     a: NDArray[np.float32], *, sigma_px: float, threshold_dn: float, window_px: int, finite: bool
 ) -> tuple[NDArray[np.float32], NDArray[np.intp], NDArray[np.uint8]]:
     """The candidates of :func:`_select_spots` (OpenCV): the image with non-finite values as 0,
@@ -307,7 +307,7 @@ def _candidate_pixels(
     return a, flat, cand
 
 
-def _spots_from_candidates(
+def spots_from_candidates(
     a: NDArray[np.float32],
     flat: NDArray[np.intp],
     cand: NDArray[np.uint8] | None,
@@ -318,9 +318,9 @@ def _spots_from_candidates(
     centroid_radius_px: int,
 ) -> Spots:
     """The rest of :func:`_select_spots` from the candidates (raster indices ``flat``, ascending;
-    ``cand`` and ``touch`` as in :func:`_one_per_plateau`) on the amplitude image ``a`` (finite)."""
+    ``cand`` and ``touch`` as in :func:`one_per_plateau`) on the amplitude image ``a`` (finite)."""
     h, w = a.shape
-    rows, cols = _one_per_plateau(flat, cand, a, touch=touch)
+    rows, cols = one_per_plateau(flat, cand, a, touch=touch)
     if border_px > 0:
         keep = (
             (rows >= border_px)

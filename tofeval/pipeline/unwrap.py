@@ -1,4 +1,4 @@
-"""Dual-frequency phase unwrapping (physics.md section 8, the paper's eqs 11-13 with errata).
+"""Dual-frequency phase unwrapping (docs/physics.md section 8, the paper's eqs 11-13 with errata).
 
 With ``f1 : f2 = N1 : N2`` coprime and ``g = gcd(f1, f2)`` (whole Hz), the two wrapped distances
 ``d_i(n_i) = r_i (phi_i / 2pi + n_i)``, ``r_i = c / (2 f_i)``, agree at the true distance for one
@@ -96,7 +96,7 @@ def _search_set(n1: int, n2: int) -> tuple[NDArray[np.int64], NDArray[np.int64],
 
 
 @lru_cache(maxsize=64)
-def _pair_table(n1: int, n2: int) -> tuple[int, NDArray[np.int64], NDArray[np.int64]]:
+def pair_table(n1: int, n2: int) -> tuple[int, NDArray[np.int64], NDArray[np.int64]]:
     """The search as a look-up table: ``(c_min, k1, k2)`` indexed by ``ceil(2 t) - c_min``.
 
     Entry 0 is not a cell: NaN phases land there (counts -1, distances NaN).
@@ -120,13 +120,13 @@ def _pair_table(n1: int, n2: int) -> tuple[int, NDArray[np.int64], NDArray[np.in
 
 
 def _wrap_cells(p1: NDArray[np.float64], p2: NDArray[np.float64], n1: int, n2: int) -> NDArray:
-    """Index ``ceil(2 t) - c_min`` into :func:`_pair_table` of phases in ``[0, 2 pi)``.
+    """Index ``ceil(2 t) - c_min`` into :func:`pair_table` of phases in ``[0, 2 pi)``.
 
     ``2 t = (N1 phi2 - N2 phi1) / pi`` exactly as ``2 * (-(N2 phi1 - N1 phi2) / 2pi)`` rounds.
     Read the tables with ``take(mode="clip")``: out-of-range cells are the end members (as in
     the clipped search); NaN phases, cast to the most negative integer (or 0), read entry 0.
     """
-    c_min = _pair_table(n1, n2)[0]
+    c_min = pair_table(n1, n2)[0]
     u = np.multiply(p2, n1, out=np.empty(np.broadcast_shapes(np.shape(p1), np.shape(p2))))
     u -= np.multiply(p1, n2)
     u /= np.pi
@@ -140,17 +140,17 @@ def _wrap_counts(
     p1: NDArray[np.float64], p2: NDArray[np.float64], n1: int, n2: int
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Chosen ``(n1, n2)`` for phases in ``[0, 2 pi)``; NaN phases give some pair (not -1)."""
-    _, k1, k2 = _pair_table(n1, n2)
+    _, k1, k2 = pair_table(n1, n2)
     cell = _wrap_cells(p1, p2, n1, n2)
     return np.asarray(k1.take(cell, mode="clip")), np.asarray(k2.take(cell, mode="clip"))
 
 
 @lru_cache(maxsize=64)
-def _pair_distance_table(
+def pair_distance_table(
     n1: int, n2: int, r1: float, r2: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """``r_i n_i`` of each cell of :func:`_pair_table` (m); NaN in entry 0 (NaN phases)."""
-    _, k1, k2 = _pair_table(n1, n2)
+    """``r_i n_i`` of each cell of :func:`pair_table` (m); NaN in entry 0 (NaN phases)."""
+    _, k1, k2 = pair_table(n1, n2)
     d1, d2 = k1 * r1, k2 * r2
     d1[0] = d2[0] = np.nan
     return d1, d2
@@ -219,25 +219,25 @@ def unwrap_two_frequency(
     if combine not in ("high", "weighted"):
         raise InputError("unwrap_two_frequency", "combine", f"{combine!r} is not high|weighted")
     p1, p2 = np.broadcast_arrays(wrap_phase(phase1_rad), wrap_phase(phase2_rad))
-    dist, residual, cell = _unwrap_wrapped(
+    dist, residual, cell = unwrap_wrapped(
         p1, p2, f1_hz, f2_hz, (n1_ratio, n2_ratio), combine, weight1, weight2
     )
-    _, k1, k2 = _pair_table(n1_ratio, n2_ratio)
+    _, k1, k2 = pair_table(n1_ratio, n2_ratio)
     n1 = np.asarray(k1.take(cell, mode="clip"))  # -1 where a phase is NaN
     n2 = np.asarray(k2.take(cell, mode="clip"))
     return Unwrapped(distance_m=dist, n1=n1, n2=n2, residual_m=residual)
 
 
-def _unwrap_wrapped(p1, p2, f1_hz, f2_hz, ratio, combine, weight1=None, weight2=None):
+def unwrap_wrapped(p1, p2, f1_hz, f2_hz, ratio, combine, weight1=None, weight2=None):
     """:func:`unwrap_two_frequency` on phases already in ``[0, 2 pi)`` (or NaN), options checked.
 
-    Returns ``(distance_m, residual_m, cell)``: ``cell`` indexes :func:`_pair_table`
+    Returns ``(distance_m, residual_m, cell)``: ``cell`` indexes :func:`pair_table`
     (``mode="clip"``); a NaN phase (of either frequency) gives NaN distances.
     """
     r1 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f1_hz)
     r2 = SPEED_OF_LIGHT_M_PER_S / (2.0 * f2_hz)
     cell = _wrap_cells(p1, p2, *ratio)
-    offset1, offset2 = _pair_distance_table(*ratio, r1, r2)
+    offset1, offset2 = pair_distance_table(*ratio, r1, r2)
     d1 = np.multiply(p1, r1 / TWO_PI)  # r1 (phi1 / 2 pi + n1), to rounding
     d1 += offset1.take(cell, mode="clip")
     d2 = np.multiply(p2, r2 / TWO_PI)

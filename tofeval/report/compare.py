@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from tofeval.fit.compare import Comparison, bin_codes, sensor_map, varying_variables
+from tofeval.fit.binning import bin_codes, sensor_map, varying_variables
+from tofeval.fit.compare import Comparison
 from tofeval.report.document import Column, FigureRef, Report, ReportSection, TableRef, Text
 
 __all__ = ["compare_report", "diagnosis_report", "write_report"]

@@ -40,7 +40,7 @@ REGENERATE = "python -m tofeval.report.config_reference > docs/config-reference.
 
 # ---- units ------------------------------------------------------------------------------------
 
-#: unit of a key by the suffix of its name, longest suffix first (``physics.md``: every field
+#: unit of a key by the suffix of its name, longest suffix first (``docs/physics.md``: every field
 #: carries its unit in its name)
 _SUFFIX_UNITS: tuple[tuple[str, str], ...] = (
     ("_w_m2", "W/m^2"),

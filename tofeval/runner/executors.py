@@ -1,6 +1,6 @@
 """Where a sweep's tasks run: in this process, on a local process pool, or on a Dask cluster.
 
-Every executor implements :class:`tofeval.runner.run.Executor`: ``map(fn, shared, params, seeds,
+Every executor implements :class:`Executor`: ``map(fn, shared, params, seeds,
 on_result=...)`` returns ``[fn(shared, params[i], seeds[i]) for i in ...]`` in task order, and
 calls ``on_result(i, result)`` in the calling process as each task finishes. A task's noise
 stream is its own ``SeedSequence`` (keyed by stage and task index, never by worker), so the
@@ -24,16 +24,160 @@ from __future__ import annotations
 
 import os
 import pickle
+import shutil
 import zlib
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from tofeval.errors import InputError
-from tofeval.runner.run import Executor, SerialExecutor, TaskFn, make_executor
 
 EXECUTOR_SPECS = ("local", "serial", "dask-local", "dask://HOST:PORT")
+
+TaskFn = Callable[[Any, dict[str, Any], np.random.SeedSequence], Any]
+
+_WORKER_SHARED: dict[str, Any] = {}
+
+
+def _worker_init() -> None:
+    import signal
+
+    # Ctrl-C reaches the whole process group: only the parent handles it (it stops the pool,
+    # keeps the finished tasks' files and exits); a worker just finishes or is shut down.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _worker_call(fn: TaskFn, token: str, payload_path: str, params: dict[str, Any],
+                 seed: np.random.SeedSequence) -> Any:
+    shared = _WORKER_SHARED.get(token)
+    if shared is None:  # first task of this stage in this worker: read the stage's shared value
+        _WORKER_SHARED.clear()  # one stage at a time: the previous stage's value can go
+        with open(payload_path, "rb") as f:
+            shared = _WORKER_SHARED[token] = pickle.load(f)
+    return fn(shared, params, seed)
+
+
+class Executor(ABC):
+    """Maps a task function over a stage's tasks; results come back in task order.
+
+    ``on_result(index, result)`` is called in the calling process as each task finishes (in
+    completion order): progress bars and task files hang there.
+    """
+
+    workers: int = 1
+
+    @abstractmethod
+    def map(self, fn: TaskFn, shared: Any, params: Sequence[dict[str, Any]],
+            seeds: Sequence[np.random.SeedSequence], *,
+            on_result: Callable[[int, Any], None] | None = None) -> list[Any]:
+        """``[fn(shared, params[i], seeds[i]) for i in range(len(params))]``."""
+
+    def close(self) -> None:  # noqa: B027 (optional hook: most executors hold nothing)
+        """Release workers."""
+
+    def __enter__(self) -> Executor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class SerialExecutor(Executor):
+    """Every task in the calling process, in order."""
+
+    workers = 1
+
+    def map(self, fn, shared, params, seeds, *, on_result=None):
+        out = []
+        for i, (p, s) in enumerate(zip(params, seeds, strict=True)):
+            r = fn(shared, p, s)
+            if on_result is not None:
+                on_result(i, r)
+            out.append(r)
+        return out
+
+
+class ProcessExecutor(Executor):
+    """A local process pool (``concurrent.futures.ProcessPoolExecutor``, spawn start method).
+
+    One pool serves every stage of a run (a spawned worker spends seconds importing numpy,
+    SciPy and Open3D, and keeps its simulators cached across stages). Each stage's ``shared`` is
+    pickled once to a private temporary file; a worker reads it on its first task of the stage,
+    so tasks carry only their small params.
+    """
+
+    def __init__(self, workers: int) -> None:
+        if workers < 1:
+            raise InputError("--workers", None, f"must be at least 1 (got {workers})")
+        self.workers = int(workers)
+        self._pool: ProcessPoolExecutor | None = None
+        self._dir: str | None = None
+        self._payloads: dict[str, str] = {}
+
+    def _pool_for(self, shared: Any) -> tuple[ProcessPoolExecutor, str, str]:
+        import multiprocessing as mp
+        import tempfile
+
+        payload = pickle.dumps(shared, protocol=pickle.HIGHEST_PROTOCOL)
+        token = f"{zlib.crc32(payload):08x}-{len(payload)}"
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.workers, mp_context=mp.get_context("spawn"),
+                initializer=_worker_init)
+            self._dir = tempfile.mkdtemp(prefix="tofeval-shared-")
+        path = self._payloads.get(token)
+        if path is None:
+            path = str(Path(self._dir) / f"{token}.pickle")
+            with open(path, "wb") as f:
+                f.write(payload)
+            self._payloads[token] = path
+        return self._pool, token, path
+
+    def map(self, fn, shared, params, seeds, *, on_result=None):
+        if len(params) != len(seeds):
+            msg = f"{len(params)} params but {len(seeds)} seeds"
+            raise ValueError(msg)
+        if not params:
+            return []
+        pool, token, path = self._pool_for(shared)
+        futures = {pool.submit(_worker_call, fn, token, path, p, s): i
+                   for i, (p, s) in enumerate(zip(params, seeds, strict=True))}
+        out: list[Any] = [None] * len(params)
+        pending = set(futures)
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in sorted(done, key=futures.__getitem__):
+                    i = futures[fut]
+                    out[i] = fut.result()
+                    if on_result is not None:
+                        on_result(i, out[i])
+        except BaseException:
+            for fut in pending:
+                fut.cancel()
+            self.close()
+            raise
+        return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        if self._dir is not None:
+            shutil.rmtree(self._dir, ignore_errors=True)
+            self._dir = None
+            self._payloads.clear()
+
+
+def make_executor(workers: int) -> Executor:
+    """Serial for one worker, else a process pool of ``workers``."""
+    return SerialExecutor() if workers == 1 else ProcessExecutor(workers)
+
+
 
 
 def _call_shared(fn: TaskFn, shared: Any, params: dict[str, Any],

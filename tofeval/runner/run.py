@@ -33,15 +33,11 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-import math
 import os
-import pickle
 import platform
 import shutil
 import zlib
-from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -49,9 +45,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from tofeval.errors import InputError
-
-TaskFn = Callable[[Any, dict[str, Any], np.random.SeedSequence], Any]
-
+from tofeval.io import TMP_SUFFIX, atomic_bytes, atomic_text, canonical_json, strict_json
+from tofeval.runner.executors import Executor, SerialExecutor, TaskFn
 
 # ---- seeds -----------------------------------------------------------------------------------
 
@@ -64,209 +59,6 @@ def stage_key(stage: str) -> int:
 def task_seed(root_seed: int, stage: str, index: int) -> np.random.SeedSequence:
     """The noise stream of task ``index`` of ``stage``: independent of worker and task count."""
     return np.random.SeedSequence(int(root_seed), spawn_key=(stage_key(stage), int(index)))
-
-
-# ---- executors -------------------------------------------------------------------------------
-
-_WORKER_SHARED: dict[str, Any] = {}
-
-
-def _worker_init() -> None:
-    import signal
-
-    # Ctrl-C reaches the whole process group: only the parent handles it (it stops the pool,
-    # keeps the finished tasks' files and exits); a worker just finishes or is shut down.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def _worker_call(fn: TaskFn, token: str, payload_path: str, params: dict[str, Any],
-                 seed: np.random.SeedSequence) -> Any:
-    shared = _WORKER_SHARED.get(token)
-    if shared is None:  # first task of this stage in this worker: read the stage's shared value
-        _WORKER_SHARED.clear()  # one stage at a time: the previous stage's value can go
-        with open(payload_path, "rb") as f:
-            shared = _WORKER_SHARED[token] = pickle.load(f)
-    return fn(shared, params, seed)
-
-
-class Executor(ABC):
-    """Maps a task function over a stage's tasks; results come back in task order.
-
-    ``on_result(index, result)`` is called in the calling process as each task finishes (in
-    completion order): progress bars and task files hang there.
-    """
-
-    workers: int = 1
-
-    @abstractmethod
-    def map(self, fn: TaskFn, shared: Any, params: Sequence[dict[str, Any]],
-            seeds: Sequence[np.random.SeedSequence], *,
-            on_result: Callable[[int, Any], None] | None = None) -> list[Any]:
-        """``[fn(shared, params[i], seeds[i]) for i in range(len(params))]``."""
-
-    def close(self) -> None:  # noqa: B027 (optional hook: most executors hold nothing)
-        """Release workers."""
-
-    def __enter__(self) -> Executor:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-class SerialExecutor(Executor):
-    """Every task in the calling process, in order."""
-
-    workers = 1
-
-    def map(self, fn, shared, params, seeds, *, on_result=None):
-        out = []
-        for i, (p, s) in enumerate(zip(params, seeds, strict=True)):
-            r = fn(shared, p, s)
-            if on_result is not None:
-                on_result(i, r)
-            out.append(r)
-        return out
-
-
-class ProcessExecutor(Executor):
-    """A local process pool (``concurrent.futures.ProcessPoolExecutor``, spawn start method).
-
-    One pool serves every stage of a run (a spawned worker spends seconds importing numpy,
-    SciPy and Open3D, and keeps its simulators cached across stages). Each stage's ``shared`` is
-    pickled once to a private temporary file; a worker reads it on its first task of the stage,
-    so tasks carry only their small params.
-    """
-
-    def __init__(self, workers: int) -> None:
-        if workers < 1:
-            raise InputError("--workers", None, f"must be at least 1 (got {workers})")
-        self.workers = int(workers)
-        self._pool: ProcessPoolExecutor | None = None
-        self._dir: str | None = None
-        self._payloads: dict[str, str] = {}
-
-    def _pool_for(self, shared: Any) -> tuple[ProcessPoolExecutor, str, str]:
-        import multiprocessing as mp
-        import tempfile
-
-        payload = pickle.dumps(shared, protocol=pickle.HIGHEST_PROTOCOL)
-        token = f"{zlib.crc32(payload):08x}-{len(payload)}"
-        if self._pool is None:
-            self._pool = ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=mp.get_context("spawn"),
-                initializer=_worker_init)
-            self._dir = tempfile.mkdtemp(prefix="tofeval-shared-")
-        path = self._payloads.get(token)
-        if path is None:
-            path = str(Path(self._dir) / f"{token}.pickle")
-            with open(path, "wb") as f:
-                f.write(payload)
-            self._payloads[token] = path
-        return self._pool, token, path
-
-    def map(self, fn, shared, params, seeds, *, on_result=None):
-        if len(params) != len(seeds):
-            msg = f"{len(params)} params but {len(seeds)} seeds"
-            raise ValueError(msg)
-        if not params:
-            return []
-        pool, token, path = self._pool_for(shared)
-        futures = {pool.submit(_worker_call, fn, token, path, p, s): i
-                   for i, (p, s) in enumerate(zip(params, seeds, strict=True))}
-        out: list[Any] = [None] * len(params)
-        pending = set(futures)
-        try:
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in sorted(done, key=futures.__getitem__):
-                    i = futures[fut]
-                    out[i] = fut.result()
-                    if on_result is not None:
-                        on_result(i, out[i])
-        except BaseException:
-            for fut in pending:
-                fut.cancel()
-            self.close()
-            raise
-        return out
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
-        if self._dir is not None:
-            shutil.rmtree(self._dir, ignore_errors=True)
-            self._dir = None
-            self._payloads.clear()
-
-
-def make_executor(workers: int) -> Executor:
-    """Serial for one worker, else a process pool of ``workers``."""
-    return SerialExecutor() if workers == 1 else ProcessExecutor(workers)
-
-
-# ---- JSON ------------------------------------------------------------------------------------
-
-
-def _jsonable(x: Any) -> Any:
-    """Plain JSON types: numpy scalars and arrays to Python numbers and lists."""
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return [_jsonable(v) for v in x.tolist()]
-    if isinstance(x, np.bool_ | bool):
-        return bool(x)
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.floating | float):
-        return float(x)
-    return x
-
-
-def canonical_json(x: Any) -> str:
-    """JSON text of a task result (NaN kept as ``NaN``: task files are ours)."""
-    return json.dumps(_jsonable(x), sort_keys=True, allow_nan=True, separators=(",", ":"))
-
-
-def strict_json(x: Any) -> str:
-    """JSON text for other tools: NaN and infinities become ``null``; sorted keys, indented."""
-
-    def clean(v: Any) -> Any:
-        if isinstance(v, dict):
-            return {k: clean(w) for k, w in v.items()}
-        if isinstance(v, list):
-            return [clean(w) for w in v]
-        if isinstance(v, float) and not math.isfinite(v):
-            return None
-        return v
-
-    return json.dumps(clean(_jsonable(x)), sort_keys=True, indent=2, allow_nan=False) + "\n"
-
-
-TMP_SUFFIX = ".tmp"
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to a hidden temporary sibling, then rename it to ``path`` (atomic).
-
-    Interrupted (Ctrl-C), the temporary file is removed; killed (``kill -9``), a hidden
-    ``.<name>.<pid>.tmp`` may remain, never a half-written ``path`` (``--resume`` removes it).
-    """
-    tmp = path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def atomic_text(path: str | Path, text: str) -> None:
-    """Write UTF-8 ``text`` atomically (temporary sibling, then rename)."""
-    _atomic_bytes(Path(path), text.encode("utf-8"))
 
 
 # ---- task store ------------------------------------------------------------------------------
@@ -284,7 +76,7 @@ class TaskStore:
     def save(self, stage: str, index: int, result: Any) -> None:
         p = self.path(stage, index)
         p.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_bytes(p, (canonical_json(result) + "\n").encode("utf-8"))
+        atomic_bytes(p, (canonical_json(result) + "\n").encode("utf-8"))
 
     def load(self, stage: str, index: int) -> Any | None:
         p = self.path(stage, index)
@@ -456,7 +248,7 @@ def _point_latest(parent: Path, target: Path) -> None:
     except OSError:
         if tmp.is_symlink() or tmp.exists():
             tmp.unlink()
-        _atomic_bytes(latest, (target.name + "\n").encode("utf-8"))
+        atomic_bytes(latest, (target.name + "\n").encode("utf-8"))
 
 
 def resolve_latest(parent: str | Path) -> Path | None:
@@ -648,23 +440,16 @@ def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = N
 
 
 __all__ = [
-    "Executor",
     "NoProgress",
-    "ProcessExecutor",
     "Progress",
     "RunContext",
     "RunInfo",
-    "SerialExecutor",
     "StudyOutput",
     "TaskStore",
-    "atomic_text",
-    "canonical_json",
     "find_resumable",
-    "make_executor",
     "resolve_latest",
     "run_experiment",
     "stage_key",
-    "strict_json",
     "task_seed",
     "timestamp",
     "versions",

@@ -1,1 +1,7 @@
-"""tofeval.sets."""
+"""Measurement sets: the on-disk contract for real and simulated captures (docs/measurement-format.md).
+
+``format`` reads a set lazily (``camera.json``, ``captures.csv``, ``frames/``, ``scenes/``),
+checks it field by field and writes one atomically; ``simulate`` writes a set from a simulate-set
+plan (``[design]`` and ``[effects]``, docs/config-reference.md) with tofeval's own simulator, any
+effects hidden. May import the root modules and ``tofeval.sim``.
+"""

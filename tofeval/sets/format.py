@@ -56,6 +56,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from tofeval.camera import Intrinsics
+from tofeval.conditions import Conditions
 from tofeval.config import temperature_problem
 from tofeval.errors import InputError
 from tofeval.io import dir_mode
@@ -97,10 +98,7 @@ CAPTURE_COLUMNS = ("capture_id", "file", "scene", *CONDITION_COLUMNS[:-1], "fram
 """Every documented column of ``captures.csv``, in the document's order."""
 
 _REQUIRED_COLUMNS = ("capture_id", "file", "scene")
-_FLOAT_DEFAULTS = {
-    "tilt_x_deg": 0.0, "tilt_y_deg": 0.0, "temperature_c": 25.0, "integration_time_us": 1000.0,
-    "reflectivity": 0.8, "ambient_w_m2": 0.0, "delay_ns": 0.0,
-}
+_FLOAT_DEFAULTS = Conditions.column_defaults()  # the format's documented defaults
 _FLOAT_COLUMNS = ("distance_m", *_FLOAT_DEFAULTS)
 _STR_COLUMNS = ("capture_id", "file", "scene", "material")
 _POSITIVE = ("integration_time_us",)

@@ -115,12 +115,22 @@ class Context:
     scene: Scene
     truth: GroundTruth
     rng: np.random.Generator
-    emitter_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    #: the emitter's position in the camera frame (m): the light source of every light path
+    emitter_offset_m: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
     #: per-pixel light-gathering factor A_ap * cos(theta) * Omega_pix * transmission * fill (m^2 sr)
     etendue_m2sr: NDArray[np.float64] | None = None
     #: electrons per joule of light reaching a pixel, over one sample: t_int * QE * lambda / (h c)
     electrons_per_j: float = 0.0
     extras: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def emitter_m(self) -> NDArray[np.float64]:
+        """``emitter_offset_m`` under its former name (user effects written against it)."""
+        return self.emitter_offset_m
+
+    @emitter_m.setter
+    def emitter_m(self, value: NDArray[np.float64]) -> None:
+        self.emitter_offset_m = value
 
     @property
     def frequencies_hz(self) -> NDArray[np.float64]:

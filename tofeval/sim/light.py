@@ -1,6 +1,6 @@
 """Light sources and radiometry: flood illuminator and DOE spot projector at equal optical power.
 
-Radiometry (physics.md section 4). A Lambertian target of albedo rho under irradiance E has
+Radiometry (docs/physics.md section 4). A Lambertian target of albedo rho under irradiance E has
 radiance ``rho E / pi``; a pixel collects radiance times its etendue ``A_ap cos(theta) Omega_pix``
 (A_ap the entrance pupil, theta the field angle, Omega_pix the pixel's solid angle: this is the
 cos^4 law for a pinhole and stays right with distortion), times lens transmission and fill factor.
@@ -100,7 +100,7 @@ class SpotTruth:
         return np.linalg.norm(self.points, axis=1)
 
 
-def flood_returns(*, light_cfg, intrinsics: Intrinsics, truth, emitter_m, reflectivity: float,
+def flood_returns(*, light_cfg, intrinsics: Intrinsics, truth, emitter_offset_m, reflectivity: float,
                   etendue_m2sr, electrons_per_w: float) -> Returns:
     """Direct returns of the flood illuminator: one path per pixel that sees the scene.
 
@@ -109,16 +109,16 @@ def flood_returns(*, light_cfg, intrinsics: Intrinsics, truth, emitter_m, reflec
     a frame of a known geometry only scales it by albedo and integration time. ``pixel`` and
     ``path_m`` of the returns are that kept geometry, read-only (effects make new arrays).
     """
-    pixel, q, path = _flood_geometry(light_cfg, truth, emitter_m, etendue_m2sr)
+    pixel, q, path = _flood_geometry(light_cfg, truth, emitter_offset_m, etendue_m2sr)
     return Returns.direct(pixel, q * (reflectivity * electrons_per_w), path)
 
 
 _FLOOD_CACHE: dict[tuple, tuple] = {}
 
 
-def _flood_geometry(light_cfg, truth, emitter_m, etendue_m2sr):
+def _flood_geometry(light_cfg, truth, emitter_offset_m, etendue_m2sr):
     """``(pixel, irradiance / pi * etendue, path)`` of the lit pixels, per unit albedo (cached)."""
-    e = np.asarray(emitter_m, dtype=np.float64)
+    e = np.asarray(emitter_offset_m, dtype=np.float64)
     fc = light_cfg.flood
     key = (id(truth), id(etendue_m2sr), e.tobytes(), fc, float(light_cfg.optical_power_w))
     hit = _FLOOD_CACHE.get(key)
@@ -174,15 +174,15 @@ def _within_angle(across, along, half_rad: float):
     return sure_in
 
 
-def spot_truth(*, light_cfg, camera_cfg, intrinsics: Intrinsics, scene, emitter_m,
+def spot_truth(*, light_cfg, camera_cfg, intrinsics: Intrinsics, scene, emitter_offset_m,
                reflectivity: float, directions=None) -> SpotTruth:
     """Cast every grating order from the emitter and follow its light back to the camera."""
     sc = light_cfg.spots
     dirs = spot_directions(sc) if directions is None else directions
     n_spots = len(dirs)
-    hits = scene.cast(np.broadcast_to(emitter_m, dirs.shape), dirs)
+    hits = scene.cast(np.broadcast_to(emitter_offset_m, dirs.shape), dirs)
     t_e = np.where(hits.hit, hits.t, np.nan)
-    x = emitter_m + t_e[:, None] * dirs
+    x = emitter_offset_m + t_e[:, None] * dirs
     r_c = np.linalg.norm(x, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         to_cam = -x / r_c[:, None]

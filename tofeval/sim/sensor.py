@@ -292,6 +292,24 @@ class PathPhasors(Phasors):
         self.electrons_replaced = True
         self._electrons = value
 
+    def keep_electrons(self, electrons: NDArray[np.float64]) -> None:
+        """Use ``electrons`` as the electron image computed from these light paths (a cache
+        filled from another ``PathPhasors`` over the same paths; not a replacement)."""
+        self._electrons = electrons
+
+    def fresh(self, *, copy: bool = True) -> PathPhasors:
+        """A new ``PathPhasors`` over the same light paths, which callers may change freely; with
+        ``copy=False`` its electron image is a read-only view of this one's."""
+        out = PathPhasors(self.signal, self.frequencies_hz, list(self.harmonic))
+        if self._electrons is not None:
+            if copy:
+                out._electrons = self._electrons.copy()
+            else:
+                out._electrons = self._electrons.view()
+                out._electrons.flags.writeable = False
+        out._tap_cache = self._tap_cache
+        return out
+
     @property
     def pristine(self) -> bool:
         """True while the harmonic images are those of the light paths (nothing touched them)."""
@@ -515,7 +533,7 @@ def taps_to_raw(taps: Taps, sensor_cfg) -> NDArray[np.float64]:
 
 
 def sample_variance_e2(offset_total_e, sensor_cfg) -> NDArray[np.float64]:
-    """Shot + read variance of one raw sample in e^2 (physics.md section 3), for a pixel whose
+    """Shot + read variance of one raw sample in e^2 (docs/physics.md section 3), for a pixel whose
     taps hold ``offset_total_e / 2`` each on average (signal plus background, both taps)."""
     r2 = sensor_cfg.read_noise_e**2
     if sensor_cfg.output == "single_tap":

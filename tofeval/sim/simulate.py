@@ -67,7 +67,7 @@ class Simulation:
     truth: GroundTruth  # per pixel, seen from the camera centre
     spots: light_mod.SpotTruth | None  # spot mode: where every spot landed
     conditions: Conditions
-    emitter_m: NDArray[np.float64]
+    emitter_offset_m: NDArray[np.float64]
     #: noise-free per-pixel signal (diagnostics: direct/global light maps); ``offset_e``:
     #: unmodulated background electrons per sample (both taps). Both may be read-only views of
     #: the simulator's kept signal: copy them to change them.
@@ -135,7 +135,7 @@ class Simulator:
         e = np.zeros(3)
         for eff in self.effects:
             e = eff.emitter(e, ctx)
-        ctx.emitter_m = np.asarray(e, dtype=np.float64)
+        ctx.emitter_offset_m = np.asarray(e, dtype=np.float64)
         return ctx
 
     def direct_returns(self, ctx: Context) -> tuple[Returns, light_mod.SpotTruth | None]:
@@ -144,12 +144,12 @@ class Simulator:
         if cfg.light.kind == "flood":
             r = light_mod.flood_returns(
                 light_cfg=cfg.light, intrinsics=self.intrinsics, truth=ctx.truth,
-                emitter_m=ctx.emitter_m, reflectivity=refl, etendue_m2sr=self.etendue_m2sr,
+                emitter_offset_m=ctx.emitter_offset_m, reflectivity=refl, etendue_m2sr=self.etendue_m2sr,
                 electrons_per_w=ctx.electrons_per_w)
             return r, None
         spots = light_mod.spot_truth(
             light_cfg=cfg.light, camera_cfg=cfg.camera, intrinsics=self.intrinsics,
-            scene=ctx.scene, emitter_m=ctx.emitter_m, reflectivity=refl,
+            scene=ctx.scene, emitter_offset_m=ctx.emitter_offset_m, reflectivity=refl,
             directions=self._spot_dirs)
         ctx.extras["spots"] = spots
         r = light_mod.spot_returns(spots, intrinsics=self.intrinsics,
@@ -173,7 +173,7 @@ class Simulator:
             # hand out copies of what the cache keeps
             ctx = copy.copy(ctx)  # keeps electrons_per_w (set beyond the dataclass fields)
             ctx.extras = dict(ctx.extras)
-            phasors = _fresh_phasors(phasors)
+            phasors = phasors.fresh()
             offset = offset.copy()
         return ctx, phasors, offset, terms, spots
 
@@ -256,7 +256,7 @@ class Simulator:
         terms = self.harmonics(ctx)
         signal = phasors0.signal.with_common_delay(self.common_delay_m(ctx))
         phasors = PathPhasors(signal, ctx.frequencies_hz, [t.order for t in terms])
-        phasors._electrons = phasors0.electrons
+        phasors.keep_electrons(phasors0.electrons)
         for eff in self.effects:
             phasors = eff.phasors(phasors, ctx)
         return (ctx, phasors, offset, terms, spots)
@@ -295,8 +295,8 @@ class Simulator:
         cache = self._signal_cache
         if isinstance(phasors, PathPhasors) and cache is not None and cache[2][1] is phasors:
             # the kept signal's arrays, read-only (a copy each would cost a pass per frame)
-            phasors, offset = _fresh_phasors(phasors, copy=False), _read_only(offset)
-        return Simulation(raw, ctx.truth, spots, conditions, ctx.emitter_m, phasors, offset)
+            phasors, offset = phasors.fresh(copy=False), _read_only(offset)
+        return Simulation(raw, ctx.truth, spots, conditions, ctx.emitter_offset_m, phasors, offset)
 
     def _readout_inputs(self, phasors, offset, terms, plan: _ReadoutPlan) -> _ReadoutInputs:
         """The fused readout's inputs, kept with the cached signal."""
@@ -355,16 +355,6 @@ def auto_exposure(simulator: Simulator, conditions: Conditions, *, scene: Scene 
 # ---- internals: reuse of the signal, fused readout ---------------------------------------------
 
 
-def _fresh_phasors(cached: PathPhasors, *, copy: bool = True) -> PathPhasors:
-    """A new ``PathPhasors`` over the same light paths (callers may change it freely; with
-    ``copy=False`` its electron image is a read-only view of the cached one)."""
-    out = PathPhasors(cached.signal, cached.frequencies_hz, list(cached.harmonic))
-    if cached._electrons is not None:
-        out._electrons = cached._electrons.copy() if copy else _read_only(cached._electrons)
-    out._tap_cache = cached._tap_cache
-    return out
-
-
 def _read_only(a: NDArray) -> NDArray:
     v = a.view()
     v.flags.writeable = False
@@ -420,7 +410,7 @@ def _readout_plan(effects: list[Effect], sensor_cfg) -> _ReadoutPlan | None:
             if any(step[0] == "well" for step in taps_steps):
                 return None  # one full well and one ADC range (the kernel's steps)
             taps_steps.append(("well", float(sensor_cfg.full_well_e)))
-            raw_steps.append(("clip", 0.0, float(sensor_cfg.full_scale_dn)))
+            raw_steps.append(("clip", 0.0, float(sensor_cfg.adc_max_dn)))
         else:
             return None
     if noise is None:

@@ -318,7 +318,7 @@ def measure_wall(shared: WallShared, params: dict[str, Any],
         from tofeval.sim.scene import ground_truth
 
         pts = ground_truth(scene, sim.intrinsics).points.reshape(-1, 3)
-        half_path = 0.5 * (np.linalg.norm(pts - device.emitter, axis=1)
+        half_path = 0.5 * (np.linalg.norm(pts - np.asarray(device.emitter_offset_m), axis=1)
                            + np.linalg.norm(pts, axis=1))
 
     errors, amps = [], []

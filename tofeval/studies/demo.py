@@ -14,8 +14,8 @@ import numpy as np
 from tofeval.calibration.bench import calibrate_wobble_simulated
 from tofeval.conditions import Conditions
 from tofeval.device import Device
-from tofeval.sim.exposure import energy_per_frame_j
 from tofeval.pipeline.frame import process_frame, radial_errors
+from tofeval.sim.exposure import energy_per_frame_j
 from tofeval.sim.simulate import Simulator, auto_exposure
 
 

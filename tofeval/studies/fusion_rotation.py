@@ -45,6 +45,7 @@ import numpy as np
 import pandas as pd
 from pydantic import Field, model_validator
 
+from tofeval.conditions import Conditions
 from tofeval.config import Section, TofConfig
 from tofeval.errors import InputError
 from tofeval.runner.experiment import StudyInfo, load_study_config
@@ -153,8 +154,8 @@ class FusionStudyConfig(Section):
     registration: RegistrationConfig = RegistrationConfig()
     merge: MergeConfig = MergeConfig()
     metrics: MetricsConfig = MetricsConfig()
-    reflectivity: Annotated[float, Field(gt=0, le=1)] = 0.8
-    temperature_c: float = 25.0
+    reflectivity: Annotated[float, Field(gt=0, le=1)] = Conditions.reflectivity
+    temperature_c: float = Conditions.temperature_c
 
     @model_validator(mode="after")
     def _counts(self) -> FusionStudyConfig:

@@ -1,7 +1,7 @@
 """Why the spots win, and where they stop: the concentration gain G sets both ratios.
 
 At equal optical power a DOE puts ``eta_doe P / N`` into each of N small spots; the brightest
-pixel of a spot then collects G times what a flood pixel collects (physics.md section 4). With
+pixel of a spot then collects G times what a flood pixel collects (docs/physics.md section 4). With
 automatic exposure the integration time grows as ``d^2 / G`` until it hits its maximum, so
 
 - power ratio at equal distance (flood / spots, both exposures free) = G;
@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from tofeval.runner.experiment import METRIC_COLUMNS, ExperimentConfig
 from tofeval.report.document import Column, FigureRef, Report, ReportSection, TableRef, Text
+from tofeval.runner.experiment import METRIC_COLUMNS, ExperimentConfig
 from tofeval.runner.run import RunContext, StudyOutput
 from tofeval.studies.bench import WallShared, calibrate, measure_wall
 from tofeval.studies.paper_fig11 import sweep_frame, wall_params
@@ -225,7 +225,7 @@ def _report(config, var, flood, fits, d_amb, column) -> Report:
         f"cm ({column}), t_int reaches its maximum at {flood['t_int_max_distance_m']:.2f} m, "
         f"{flood['points_per_frame']:.0f} points per frame.\n\n"
         f"- power ratio against G: log-log slope {fits['power_ratio_slope']:.3f} over "
-        f"{fits['power_ratio_points']} variants (physics.md section 4: 1, power ratio = G)\n"
+        f"{fits['power_ratio_points']} variants (docs/physics.md section 4: 1, power ratio = G)\n"
         f"- range ratio against G: log-log slope {fits['range_ratio_slope']:.3f} over the "
         f"{fits['range_ratio_points']} variants whose range is below the cap (prediction 1/2, "
         "range ratio ~ sqrt(G))\n"
@@ -260,6 +260,6 @@ def _report(config, var, flood, fits, d_amb, column) -> Report:
         intro=intro,
         sections=[ReportSection("Findings", [Text(txt), TableRef("variants", cols)]),
                   ReportSection("Figures", [
-                      FigureRef("ratios", "measured ratios and the physics.md section 4 "
+                      FigureRef("ratios", "measured ratios and the docs/physics.md section 4 "
                                 "predictions against G"),
                       FigureRef("resolution", "valid points per frame")])])

@@ -37,6 +37,7 @@ import numpy as np
 import pandas as pd
 from pydantic import Field, model_validator
 
+from tofeval.conditions import Conditions
 from tofeval.config import Section, TofConfig
 from tofeval.errors import InputError
 from tofeval.runner.experiment import StudyInfo, load_study_config
@@ -122,7 +123,7 @@ class MultipathStudyConfig(Section):
     map_distance_m: Positive = Field(1.0, description="error maps at this distance")
     systems: tuple[Literal["flood", "spots"], ...] = ("flood", "spots")
     frames: int = Field(4, ge=1, le=200, description="noisy frames per scene, distance, system")
-    reflectivity: Annotated[float, Field(gt=0, le=1)] = 0.8
+    reflectivity: Annotated[float, Field(gt=0, le=1)] = Conditions.reflectivity
     separation: SeparationOptions = SeparationOptions()
     plane: PlaneCheck = PlaneCheck()
     parallax: ParallaxStudy = ParallaxStudy()
@@ -237,8 +238,8 @@ def _spot_errors(raw_list, device, scene, config: TofConfig, sep_opts: Separatio
     """Per-spot range errors (frames, N) before and after separation, spots found on
     ``detect_raw`` (default: the mean of the frames: a static scene)."""
     from tofeval.pipeline.phasor import amplitude_image
-    from tofeval.pipeline.spots import select_spots
     from tofeval.pipeline.separation import ranges_from_phasors, separate
+    from tofeval.pipeline.spots import select_spots
 
     pc = config.pipeline
     freqs = device.frequencies_hz
@@ -249,14 +250,14 @@ def _spot_errors(raw_list, device, scene, config: TofConfig, sep_opts: Separatio
                       subpixel=pc.subpixel, centroid_radius_px=pc.centroid_radius_px)
     truth = _truth_along(scene, device.intrinsics, sp.u, sp.v)
     before, after, amp_ok = [], [], []
-    sat = device.saturation_dn
+    sat = device.full_scale_dn
     for raw in raw_list:
         s = separate(raw, sp.rows, sp.cols, mode=pc.spot_phasor, exclusion_px=sep_opts.exclusion_px,
                      radius_px=sep_opts.radius_px, estimator=sep_opts.estimator,
                      min_pixels=sep_opts.min_pixels,
                      valid=None if sat is None else ~np.any(raw >= sat, axis=(0, 1)))
         kw = dict(intrinsics=device.intrinsics, frequencies_hz=freqs,
-                  emitter_m=device.emitter_offset_m, combine=pc.unwrap_combine)
+                  emitter_offset_m=device.emitter_offset_m, combine=pc.unwrap_combine)
         before.append(ranges_from_phasors(s.measured, sp.u, sp.v, **kw) - truth)
         after.append(ranges_from_phasors(s.direct, sp.u, sp.v, **kw) - truth)
         ok = np.all(0.5 * np.abs(s.measured) >= pc.amplitude_threshold_dn, axis=0)
@@ -438,9 +439,9 @@ def plane_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSeque
 def parallax_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSequence):
     """Dual frequency at t_int against one frequency at 2 t_int with parallax unwrapping."""
     from tofeval.conditions import Conditions
-    from tofeval.sim.light import spot_directions
-    from tofeval.pipeline.parallax_unwrap import parallax_unwrap
     from tofeval.pipeline.frame import process_frame, radial_errors
+    from tofeval.pipeline.parallax_unwrap import parallax_unwrap
+    from tofeval.sim.light import spot_directions
     from tofeval.sim.scene import Plane
     from tofeval.sim.simulate import auto_exposure
 
@@ -472,7 +473,7 @@ def parallax_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSe
         res1 = process_frame(r1.raw, dev1, config=single.pipeline)
         pu = parallax_unwrap(res1.phase_rad[0], res1.u, res1.v,
                              frequency_hz=single.sensor.frequencies_hz[0],
-                             intrinsics=dev1.intrinsics, emitter_m=dev1.emitter_offset_m,
+                             intrinsics=dev1.intrinsics, emitter_offset_m=dev1.emitter_offset_m,
                              directions=dirs, position_sigma_px=px.position_sigma_px,
                              max_miss_px=px.max_miss_px, min_distance_m=px.min_distance_m,
                              max_distance_m=px.max_distance_m)

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from tofeval.runner.experiment import METRIC_COLUMNS, ExperimentConfig
 from tofeval.report.document import Column, FigureRef, Report, ReportSection, TableRef, Text
+from tofeval.runner.experiment import METRIC_COLUMNS, ExperimentConfig
 from tofeval.runner.run import RunContext, StudyOutput
 from tofeval.studies.bench import WallShared, calibrate, measure_wall
 
@@ -330,7 +330,7 @@ def build_report(config: ExperimentConfig, summary: dict[str, Any], cal: dict[st
     if "concentration_gain" in summary:
         g = summary["concentration_gain"]
         lines.append(f"- measured concentration gain G (AE statistic per unit t_int, spots / "
-                     f"flood): {_fmt(g)}; physics.md section 4 predicts power ratio = G = "
+                     f"flood): {_fmt(g)}; docs/physics.md section 4 predicts power ratio = G = "
                      f"{_fmt(g)} and range ratio ~ sqrt(G) = {_fmt(math.sqrt(g))}")
     intro = (f"{config.experiment.description.strip()}\n\n" if config.experiment.description
              else "") + (
