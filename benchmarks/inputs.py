@@ -76,8 +76,8 @@ def pipeline_input(width: int = 640, height: int = 480, kind: str = "spots",
                    seed: int = 1) -> PipelineInput:
     """A raw frame and everything the pipeline needs to turn it into points (cached)."""
     from tofeval.conditions import Conditions
+    from tofeval.config import PipelineConfig
     from tofeval.pipeline.corrections import Calibration, TemperatureModel, WobbleTable
-    from tofeval.pipeline.options import PipelineConfig
     from tofeval.sim.simulate import auto_exposure
 
     sim = simulator(width, height, kind)

@@ -80,6 +80,13 @@ def voxel_average(
         Mean of the points in each occupied voxel, in order of first occurrence.
     counts : ndarray of shape (M,)
         Number of input points averaged into each output point.
+
+    Examples
+    --------
+    >>> pts = [[0.01, 0.02, 1.05], [0.03, 0.04, 1.05], [0.51, 0.0, 1.05], [np.nan, 0.0, 1.0]]
+    >>> avg, counts = voxel_average(pts, voxel_m=0.1)  # the NaN row is left out
+    >>> np.round(avg, 9).tolist(), counts.tolist()
+    ([[0.02, 0.03, 1.05], [0.51, 0.0, 1.05]], [2, 1])
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:

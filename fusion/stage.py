@@ -135,6 +135,14 @@ class RotationStage:
         -------
         ndarray of shape (n, 4, 4)
             ``poses[i]`` maps points of capture ``i`` (its camera frame) into the reference frame.
+
+        Examples
+        --------
+        >>> poses = RotationStage([0, 0, 1], [1.0, 0.0, 0.0]).poses([0.0, 180.0])
+        >>> poses.shape
+        (2, 4, 4)
+        >>> (np.round(poses[1, :3, 3], 12) + 0.0).tolist()  # half a turn about x = 1: 0 -> x = 2
+        [2.0, 0.0, 0.0]
         """
         theta = np.deg2rad(as_angles(angles_deg, "angles_deg")) * self.sign
         rot = rotation_about_axis(self.axis_direction, theta)
@@ -233,6 +241,14 @@ def noisy_angles(
     -------
     ndarray of shape (n,)
         ``angles_deg + N(0, sigma_deg^2)``.
+
+    Examples
+    --------
+    >>> a = noisy_angles([0.0, 10.0, 20.0], sigma_deg=0.1, seed=1)
+    >>> bool(np.all(np.abs(a - [0.0, 10.0, 20.0]) < 1.0))  # within 10 sigma of the nominal
+    True
+    >>> np.array_equal(a, noisy_angles([0.0, 10.0, 20.0], sigma_deg=0.1, seed=1))  # same seed
+    True
     """
     base = as_angles(angles_deg, "angles_deg")
     if not (np.isfinite(sigma_deg) and sigma_deg >= 0):
@@ -294,6 +310,21 @@ def fit_stage_to_poses(
     The direction is the principal direction of the poses' rotation vectors (each is
     ``sign * theta_i * a``). The axis point ``p`` solves ``t_i = (I - R_i) p`` for all poses in the
     least-squares sense; its component along the axis is undetermined and set to 0 (minimum norm).
+
+    Examples
+    --------
+    Poses of a known stage give the stage back:
+
+    >>> stage = RotationStage([0.0, 1.0, 0.0], [0.0, 0.0, 0.5])
+    >>> fit = fit_stage_to_poses(stage.poses([0.0, 10.0, 20.0]))
+    >>> np.round(fit.angles_deg, 9).tolist()
+    [0.0, 10.0, 20.0]
+    >>> (np.round(fit.stage.axis_point_m, 9) + 0.0).tolist()
+    [0.0, 0.0, 0.5]
+    >>> round(fit.stage.axis_angle_to_deg(stage), 9)
+    0.0
+    >>> fit.rotation_rms_deg < 1e-9, fit.translation_rms_m < 1e-12
+    (True, True)
     """
     arr = as_poses(poses, "poses")
     if mode not in _MODES:

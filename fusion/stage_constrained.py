@@ -63,17 +63,17 @@ from .registration import Registration, RegistrationResult, median_spacing_m
 from .stage import (
     Mode,
     RotationStage,
-    perpendicular_basis,
     fit_stage_to_poses,
+    perpendicular_basis,
     rotation_about_axis,
 )
 
 __all__ = ["StageConstrained", "capture_normals"]
 
 #: largest dense Jacobian (entries, 8 bytes each) before the sparse form is used: the dense
-#: normal equations cost rows x parameters^2, the sparse ones rows x (entries per row)^2, and in
-#: the fusion benchmark's pans they took the same time at 1e6 entries (18 captures), the sparse
-#: ones 9 % less at 2e6 (27 captures) and 17 % less at 3.5e6 (36 captures; measured 2026-12-23)
+#: normal equations cost rows x parameters^2, the sparse ones rows x (entries per row)^2, so
+#: the sparse form pays for large Jacobians; the limit is where both took the same time in
+#: the fusion benchmark's pans (figures in benchmarks/README.md)
 _DENSE_JACOBIAN_MAX = 1_000_000
 #: pairs (and sources) per chunk of the per-pair arithmetic: its (chunk, 3) temporaries stay
 #: in the L2 cache (whole-array temporaries, 9-18 MB each at 36-72 captures, made the time per
@@ -492,12 +492,10 @@ class StageConstrained(Registration):
     ``anchors_per_point`` matters on interleaved pans: a source's anchors closest to its ray
     come from the captures nearest it in the interleave, so with few anchors each capture is
     tied to a chain of neighbours and the errors add up along the pan (an angle error growing
-    with the angle, with the axis rolled). On simulated pipeline captures of a room corner
-    (2300 spots, 4.4 mm range noise; Cramer-Rao bound with the surfaces unknown 0.0073 deg
-    RMS) the worst angle error over five noise realisations was 0.020-0.039 deg with 4 anchors,
-    0.015-0.039 with 12 and 0.012-0.030 with 16 (RMS 0.0055-0.014), axis 0.12-0.2 deg off with
-    4 anchors and 0.02-0.03 deg with 12-16; about 20 s CPU with 16 anchors. Small sparse objects
-    (a turntable) want few, near anchors instead: far ones sit on other curved parts.
+    with the angle, with the axis rolled). On simulated pipeline captures of a room corner,
+    12-16 anchors gave smaller worst angle errors than 4 and an axis several times closer to
+    the truth, at more CPU time (figures in benchmarks/README.md). Small sparse objects (a
+    turntable) want few, near anchors instead: far ones sit on other curved parts.
     """
 
     name: ClassVar[str] = "stage_constrained"
@@ -781,8 +779,8 @@ class StageConstrained(Registration):
         k_min = 12 if self.selection == "ray" else 8
         k_query = min(anchors.size, max(k_min, 3 * self.anchors_per_point))
         tree = cKDTree(x_all[anchors])
-        # queried in the tree's own (spatial) order, for cache locality (0.76x the time at 72
-        # captures), and put back in the sources' order
+        # queried in the tree's own (spatial) order, for cache locality, and put back in the
+        # sources' order
         rank = np.empty(anchors.size, dtype=np.int64)
         rank[tree.indices] = np.arange(anchors.size)
         order = np.argsort(rank[np.searchsorted(anchors, src)], kind="stable")

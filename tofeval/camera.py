@@ -19,7 +19,18 @@ _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-
 
 @dataclass(frozen=True, eq=False)
 class Intrinsics:
-    """Pinhole intrinsics in pixels; ``distortion`` in OpenCV order ``[k1, k2, p1, p2, k3]``."""
+    """Pinhole intrinsics in pixels; ``distortion`` in OpenCV order ``[k1, k2, p1, p2, k3]``.
+
+    Examples
+    --------
+    A 4 x 3 sensor with focal lengths of 2 px and the principal point at its centre:
+
+    >>> cam = Intrinsics(width=4, height=3, fx=2.0, fy=2.0, cx=1.5, cy=1.0)
+    >>> cam.shape, cam.pixel_rays.shape
+    ((3, 4), (3, 4, 3))
+    >>> np.round(cam.pixel_rays[1, 0], 6).tolist()  # row 1, column 0: x / z = (0 - 1.5) / 2
+    [-0.6, 0.0, 0.8]
+    """
 
     width: int
     height: int
@@ -64,7 +75,14 @@ class Intrinsics:
         return rays
 
     def rays_at(self, u: ArrayLike, v: ArrayLike) -> NDArray[np.float64]:
-        """Unit rays through sub-pixel positions ``(u, v)`` (column, row); shape ``(..., 3)``."""
+        """Unit rays through sub-pixel positions ``(u, v)`` (column, row); shape ``(..., 3)``.
+
+        Examples
+        --------
+        >>> cam = Intrinsics(width=4, height=3, fx=2.0, fy=2.0, cx=1.5, cy=1.0)
+        >>> np.round(cam.rays_at([1.5, 3.5], [1.0, 1.0]), 6).tolist()  # centre; 45 deg right
+        [[0.0, 0.0, 1.0], [0.707107, 0.0, 0.707107]]
+        """
         u = np.asarray(u, dtype=np.float64)
         v = np.asarray(v, dtype=np.float64)
         shape = np.broadcast_shapes(u.shape, v.shape)
@@ -82,7 +100,15 @@ class Intrinsics:
         return rays.reshape(*shape, 3)
 
     def project(self, points: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Project camera-frame points ``(..., 3)`` to ``(u, v)``; points with z <= 0 give NaN."""
+        """Project camera-frame points ``(..., 3)`` to ``(u, v)``; points with z <= 0 give NaN.
+
+        Examples
+        --------
+        >>> cam = Intrinsics(width=4, height=3, fx=2.0, fy=2.0, cx=1.5, cy=1.0)
+        >>> u, v = cam.project([[1.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+        >>> u.tolist(), v.tolist()
+        ([3.5, nan], [1.0, nan])
+        """
         p = np.asarray(points, dtype=np.float64)
         shape = p.shape[:-1]
         flat = p.reshape(-1, 3)
@@ -113,17 +139,35 @@ class Intrinsics:
 
 
 def radial_to_points(radial_m: ArrayLike, rays: ArrayLike) -> NDArray[np.float64]:
-    """3D points ``radial * ray`` from radial distances ``(...)`` and unit rays ``(..., 3)``."""
+    """3D points ``radial * ray`` from radial distances ``(...)`` and unit rays ``(..., 3)``.
+
+    Examples
+    --------
+    >>> radial_to_points([2.0], [[0.6, 0.0, 0.8]]).tolist()
+    [[1.2, 0.0, 1.6]]
+    """
     return np.asarray(radial_m, dtype=np.float64)[..., None] * np.asarray(rays, dtype=np.float64)
 
 
 def radial_to_z(radial_m: ArrayLike, rays: ArrayLike) -> NDArray[np.float64]:
-    """z coordinate of points at radial distance along unit rays: ``radial * ray_z``."""
+    """z coordinate of points at radial distance along unit rays: ``radial * ray_z``.
+
+    Examples
+    --------
+    >>> float(radial_to_z(2.0, [0.6, 0.0, 0.8]))  # 2 m along a ray 36.9 deg off the axis
+    1.6
+    """
     return np.asarray(radial_m, dtype=np.float64) * np.asarray(rays, dtype=np.float64)[..., 2]
 
 
 def z_to_radial(z_m: ArrayLike, rays: ArrayLike) -> NDArray[np.float64]:
-    """Radial distance of points with optical-axis coordinate ``z`` on unit rays."""
+    """Radial distance of points with optical-axis coordinate ``z`` on unit rays: ``z / ray_z``.
+
+    Examples
+    --------
+    >>> float(z_to_radial(1.6, [0.6, 0.0, 0.8]))  # the inverse of radial_to_z
+    2.0
+    """
     return np.asarray(z_m, dtype=np.float64) / np.asarray(rays, dtype=np.float64)[..., 2]
 
 
@@ -150,6 +194,14 @@ def bistatic_range(
     ``path`` (:func:`bistatic_t` for rays ``(..., 3)`` and one emitter offset ``e``, m).
 
     With ``e = 0`` it reduces to ``t = L / 2``. NaN path gives NaN.
+
+    Examples
+    --------
+    >>> rays = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 0.8]])
+    >>> bistatic_range([2.0, 2.0], rays, (0.0, 0.0, 0.0)).tolist()
+    [1.0, 1.0]
+    >>> np.round(bistatic_range([2.0, 2.0], rays, (0.1, 0.0, 0.0)), 6).tolist()  # 10 cm offset
+    [0.9975, 1.028351]
     """
     L = np.asarray(path_m, dtype=np.float64)
     r = np.asarray(rays, dtype=np.float64)

@@ -53,7 +53,16 @@ class Conditions:
         return replace(self, **changes)
 
     def to_row(self) -> dict[str, Any]:
-        """The measurement-format columns (integration time in us, delay in ns)."""
+        """The measurement-format columns (integration time in us, delay in ns).
+
+        Examples
+        --------
+        >>> row = Conditions(distance_m=2.0, integration_time_s=5e-4).to_row()
+        >>> row["scene"], row["distance_m"], row["integration_time_us"], row["delay_ns"]
+        ('plane', 2.0, 500.0, 0.0)
+        >>> Conditions.from_row(row) == Conditions(distance_m=2.0, integration_time_s=5e-4)
+        True
+        """
         d = asdict(self)
         row = {
             "scene": d["scene"],
@@ -78,7 +87,14 @@ class Conditions:
 
     @classmethod
     def from_row(cls, row: Any) -> Conditions:
-        """From a captures.csv row (mapping with the documented columns, defaults filled)."""
+        """From a captures.csv row (mapping with the documented columns, defaults filled).
+
+        Examples
+        --------
+        >>> c = Conditions.from_row({"distance_m": 1.5, "temperature_c": 40, "delay_ns": 2.0})
+        >>> c.distance_m, c.temperature_c, c.integration_time_s, c.delay_s
+        (1.5, 40.0, 0.001, 2e-09)
+        """
         default = cls.column_defaults()
 
         def number(key: str) -> float:

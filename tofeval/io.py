@@ -94,7 +94,13 @@ def atomic_write(path: str | Path, write: Callable[[Path], None], *,
 
 
 def plain_json(x: Any) -> Any:
-    """Plain JSON types: numpy scalars and arrays to Python numbers and lists."""
+    """Plain JSON types: numpy scalars and arrays to Python numbers and lists.
+
+    Examples
+    --------
+    >>> plain_json({"x": np.arange(2), 3: np.bool_(True)})
+    {'x': [0, 1], '3': True}
+    """
     if isinstance(x, Mapping):
         return {str(k): plain_json(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
@@ -111,12 +117,32 @@ def plain_json(x: Any) -> Any:
 
 
 def canonical_json(x: Any) -> str:
-    """JSON text of a task result (NaN kept as ``NaN``: task files are ours)."""
+    """JSON text of a task result (NaN kept as ``NaN``: task files are ours).
+
+    Examples
+    --------
+    >>> canonical_json({"b": float("nan"), "a": np.int64(1)})
+    '{"a":1,"b":NaN}'
+    """
     return json.dumps(plain_json(x), sort_keys=True, allow_nan=True, separators=(",", ":"))
 
 
 def strict_json(x: Any) -> str:
-    """JSON text for other tools: NaN and infinities become ``null``; sorted keys, indented."""
+    """JSON text for other tools: NaN and infinities become ``null``; sorted keys, indented.
+
+    Examples
+    --------
+    >>> text = strict_json({"b": float("nan"), "a": np.float32(0.5), "c": [1, float("inf")]})
+    >>> print(text, end="")
+    {
+      "a": 0.5,
+      "b": null,
+      "c": [
+        1,
+        null
+      ]
+    }
+    """
 
     def clean(v: Any) -> Any:
         if isinstance(v, dict):

@@ -13,10 +13,10 @@ import pytest
 from pipeline_synth import raw_from_phase
 
 from tofeval.camera import Intrinsics
+from tofeval.config import PipelineConfig
 from tofeval.errors import InputError
 from tofeval.pipeline import flood_mode as flood
 from tofeval.pipeline.corrections import Calibration, TemperatureModel, WobbleTable
-from tofeval.pipeline.options import PipelineConfig
 
 H, W = 12, 17
 FREQS = (100e6, 80e6)

@@ -15,7 +15,7 @@ from tofeval.runner import run as runner
 from tofeval.runner.executors import ProcessExecutor, SerialExecutor
 from tofeval.runner.run import RunContext, TaskStore, run_experiment, task_seed
 
-from .conftest import FIXED_NOW
+from runner_helpers import FIXED_NOW
 
 
 def draw(shared, params, seed):
@@ -87,7 +87,7 @@ def first_run(tmp_path_factory):
     """One tiny run (no calibration, 2 distances, 2 frames) shared by the folder tests."""
     from tofeval.runner.experiment import parse_experiment
 
-    from .conftest import tiny_experiment_data
+    from runner_helpers import tiny_experiment_data
 
     exp = parse_experiment(tiny_experiment_data(calibrate=False, frames=2, distances=(0.6, 1.2)),
                            "tiny")

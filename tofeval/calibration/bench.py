@@ -143,7 +143,8 @@ class WobbleReport:
 def _true_path_m(scene: Scene, device: Device) -> NDArray[np.float64]:
     """Per-pixel light path ``|x - e| + |x|`` of the scene hit along each pixel ray."""
     truth = ground_truth(scene, device.intrinsics)
-    return np.linalg.norm(truth.points - np.asarray(device.emitter_offset_m), axis=-1) + truth.radial_m
+    return (np.linalg.norm(truth.points - np.asarray(device.emitter_offset_m), axis=-1)
+            + truth.radial_m)
 
 
 def sweep_phases(frames: Frames, device: Device, *, scene_for: Callable[[Conditions], Scene],

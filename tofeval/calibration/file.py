@@ -31,7 +31,7 @@ Keys
 ``wobble_coverage`` (optional, with the wobble)
     int32, shape ``(H, W)``: table nodes per pixel that the calibration sweep supports (least
     over frequencies); ``meta.wobble.n_steps`` is the count of a fully covered pixel (the node
-    count; files written before 2026-12-24 counted the sweep's steps).
+    count; files of an older format counted the sweep's steps).
 ``temperature_k_t_m_per_c`` (present iff ``meta.temperature.per_pixel``)
     float64, shape ``(H, W)``: per-pixel temperature coefficient (m/degC).
 

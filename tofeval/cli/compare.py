@@ -1,4 +1,4 @@
-"""Commands ``compare``, ``diagnose`` and ``simulate-set`` (issue 5): model against measurement.
+"""Commands ``compare``, ``diagnose`` and ``simulate-set``: model against measurement.
 
 ``tofeval compare SET --effects a,b [--before a] [--json OUT] [--report OUT.html]``
 ``tofeval diagnose SET --effects a,b [--candidates pkg.mod:Class] [--json OUT] [--report OUT.html]``
@@ -48,8 +48,7 @@ def _split(text: str | None) -> list[str]:
 
 def _model(effects: str, model: Path | None):
     """(effect names, their params, pipeline config) from --effects and --model."""
-    from tofeval.config import EffectsConfig, check_numbers, parse_config, read_toml
-    from tofeval.pipeline.options import PipelineConfig
+    from tofeval.config import EffectsConfig, PipelineConfig, check_numbers, parse_config, read_toml
 
     names, params, pipeline = [], {}, None
     if model is not None:

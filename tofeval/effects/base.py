@@ -31,8 +31,8 @@ in metres of each point (row of ``points``, a pandas DataFrame with at least the
 masks). ``covariates`` names the columns that must vary for the effect to be identifiable.
 ``parameters_from_fit(coef)`` turns fitted coefficients back into named parameters.
 
-Extensions used by ``tofeval.fit.compare`` / ``tofeval.fit.diagnose`` (all optional, backward compatible:
-an effect that defines only ``basis`` keeps working):
+Extensions used by ``tofeval.fit.compare`` / ``tofeval.fit.diagnose`` (all optional, backward
+compatible: an effect that defines only ``basis`` keeps working):
 
 - the point table also holds (``tofeval.fit.points.points_table`` documents every column):
   ``model_distance_m`` (ideal radial distance of the point, from the capture's scene),

@@ -2,8 +2,8 @@
 
 The illumination driver and the pixel's demodulation clock warm up and settle during a long
 exposure, so the mean delay over the exposure depends on the integration time even where the
-amplitude is the same (docs/physics.md section 9: vary t_int at constant amplitude). Forward model: an
-electronic delay, the same at every pixel,
+amplitude is the same (docs/physics.md section 9: vary t_int at constant amplitude). Forward
+model: an electronic delay, the same at every pixel,
 
     offset_m = k_m_per_ms * (t_int - t_ref)        (t_int, t_ref in ms)
 

@@ -2,8 +2,8 @@
 
 Many ToF sensors read bright pixels a little earlier or later than dim ones (comparator and
 column-amplifier delays that depend on the signal swing), so the measured distance depends on the
-amplitude even at a fixed distance (docs/physics.md section 9: vary albedo or integration time to see
-it). Forward model: a distance offset
+amplitude even at a fixed distance (docs/physics.md section 9: vary albedo or integration time to
+see it). Forward model: a distance offset
 
     bias_m = bias_m_per_decade * log10(A / reference_dn)          (A the pixel's amplitude in DN)
 

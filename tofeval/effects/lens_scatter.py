@@ -165,7 +165,7 @@ class LensScatter(Effect):
         self.basis_names_ = tuple(names)
         return np.column_stack(cols)
 
-    # ---- Gauss-Newton refinement (tofeval.fit.compare point tables) --------------------------------
+    # ---- Gauss-Newton refinement (tofeval.fit.compare point tables) ---------------------------
     @property
     def nonlinear(self) -> bool:  # type: ignore[override]
         return True

@@ -44,7 +44,7 @@ Fast evaluation (``indirect_returns``), three approximations, each with its own 
 
 Measured at 320 x 240 px (corner and floor/wall at 1 m, flood 36 x 48 samples, 300 spots):
 largest per-pixel deviation from the brute-force reference 1.1 - 1.8 % of the indirect phasor
-(image-wide 0.3 - 0.5 %), 3 - 8 s per scene on a loaded 2-core machine against 30 - 150 s.
+(image-wide 0.3 - 0.5 %), in a small fraction of the reference's time (benchmarks/README.md).
 
 ``indirect_reference`` is the brute-force oracle: every sample at every pixel, no grid, no
 interpolation, no binning; the tests hold the fast path to it.
@@ -58,9 +58,9 @@ Signature (``basis``): multipath is scene dependent and DIFFERS between frequenc
 (a) the difference between each frequency and the first, times smooth functions of the ray
 direction ``(x, y, x^2, x y, y^2)`` (what a per-frequency nuisance offset cannot absorb), and
 (b) where the point table has the spot-mode global channel ``global_re``, ``global_im`` (the
-between-spot phasor at the spot over the spot's own phasor, ``tofeval.pipeline.separation``), the exact
-bias that such a global phasor makes, ``-c / (4 pi f) * angle(1 - rho)`` (coefficient ~1 when
-the between-spot light is multipath).
+between-spot phasor at the spot over the spot's own phasor, ``tofeval.pipeline.separation``), the
+exact bias that such a global phasor makes, ``-c / (4 pi f) * angle(1 - rho)`` (coefficient ~1
+when the between-spot light is multipath).
 """
 
 from __future__ import annotations
@@ -892,8 +892,9 @@ class Multipath(Effect):
         """Indirect returns for unit albedo and unit electrons per W (cached per geometry)."""
         p = self.params
         cfg = ctx.config
-        key = (id(ctx.scene), tuple(np.round(ctx.emitter_offset_m, 12)), cfg.light.model_dump_json(),
-               cfg.camera.model_dump_json(), tuple(ctx.frequencies_hz))
+        key = (id(ctx.scene), tuple(np.round(ctx.emitter_offset_m, 12)),
+               cfg.light.model_dump_json(), cfg.camera.model_dump_json(),
+               tuple(ctx.frequencies_hz))
         hit = self._cache.get(key)
         if hit is not None and hit[0] is ctx.scene:
             return hit[1]

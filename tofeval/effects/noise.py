@@ -12,8 +12,8 @@ threshold instead.
 Draws (float32): one standard normal per tap sample of the frame, in the raw frame's order, then
 the Poisson draws of the exact samples in the same order. In ``single_tap`` output only tap A is
 read out, so only tap A is drawn; tap B keeps its expected value. ``differential`` output draws
-tap A, then tap B. The simulator's fused readout (``tofeval.sim.simulate``) computes the same numbers
-from the same draws without materialising the taps.
+tap A, then tap B. The simulator's fused readout (``tofeval.sim.simulate``) computes the same
+numbers from the same draws without materialising the taps.
 """
 
 from __future__ import annotations
@@ -51,7 +51,8 @@ class NoiseParams(BaseModel):
 class Noise(Effect):
     name = "noise"
     Params = NoiseParams
-    signature = "zero-mean; variance (B + read^2 + gain^2/12) per sample (docs/physics.md section 3)"
+    signature = ("zero-mean; variance (B + read^2 + gain^2/12) per sample "
+                 "(docs/physics.md section 3)")
 
     def read_e(self, sensor_cfg) -> float:
         return float(sensor_cfg.read_noise_e) if self.params.read else 0.0

@@ -9,13 +9,13 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-CONDITION_VARIABLES = ("distance_m", "tilt_x_deg", "tilt_y_deg", "temperature_c",
-                       "integration_time_us", "reflectivity", "ambient_w_m2", "delay_ns",
-                       "material", "scene")
+from tofeval.sets.format import CONDITION_COLUMNS
+
+CONDITION_VARIABLES = (*CONDITION_COLUMNS, "scene")
 #: the point-level variables besides the conditions
 POINT_VARIABLES = ("amplitude", "frequency", "row", "col")
 
-_FAIL_SE = 3.0  # a bin fails when |mean| > 3 standard errors (issue 5)
+_FAIL_SE = 3.0  # a bin fails when |mean| > 3 standard errors
 _MAX_CATEGORIES = 12  # numeric variables with at most this many values are binned per value
 _N_QUANTILE_BINS = 10
 

@@ -1,6 +1,6 @@
 """Model versus measurement: point table, noise floor, model fit, residuals, failing bins.
 
-``tofeval compare SET --effects a,b`` (issue 5). The *model* of a capture is its ideal geometry
+``tofeval compare SET --effects a,b``. The *model* of a capture is its ideal geometry
 (the capture's scene ray cast along each point's ray: a plane from ``distance_m`` and the tilts,
 or the mesh) plus the listed effects plus nuisance terms (a global offset and a scale per
 frequency). The effects enter through their signature (``Effect.basis`` columns and
@@ -141,7 +141,7 @@ class Comparison:
         return int(self.points.attrs.get("n_frames", self.points["capture_index"].nunique()))
 
     def to_json(self) -> dict[str, Any]:
-        """The ``compare --json`` document (issue 5 keys, then ``uncertainties`` and counts)."""
+        """The ``compare --json`` document: its documented keys, then ``uncertainties``, counts."""
         fb = [{k: _json_value(v) for k, v in row.items()}
               for row in self.failing_bins.drop(columns="failing").to_dict("records")]
         return {

@@ -1,4 +1,4 @@
-"""Which physical effect does the model lack? (``tofeval diagnose SET --effects a,b``, issue 5)
+"""Which physical effect does the model lack? (``tofeval diagnose SET --effects a,b``)
 
 Every effect of the catalog (docs/physics.md section 9: ``tofeval.effects.REGISTRY``, plus any
 ``package.module:Class`` candidates) that the model lacks is fitted, together with the model,
@@ -109,7 +109,7 @@ def _finite(v: float, default: float = 0.0) -> float:
 
 @dataclass
 class Diagnosis:
-    """The result of :func:`diagnose` (``to_json`` writes the issue's exact keys)."""
+    """The result of :func:`diagnose` (``to_json``: the documented keys of ``diagnose --json``)."""
 
     set_name: str
     model_effects: list[str]
@@ -132,7 +132,7 @@ class Diagnosis:
     n_folds: int = 0
 
     def to_json(self) -> dict[str, Any]:
-        """The ``diagnose --json`` document, exactly the keys of issue 5."""
+        """The ``diagnose --json`` document, exactly its documented keys."""
         return {
             "set": self.set_name,
             "model_effects": list(self.model_effects),
@@ -365,7 +365,7 @@ def diagnose_points(points: pd.DataFrame, noise: NoiseFloor, model: Sequence[Eff
         correlation of a catalog effect with one the catalog lacks explains only part of it).
     false_alarm : float
         Rate at which a correct model is flagged, the target of the bootstrap calibration.
-        The default 2 % keeps the issue's limit (at most 5 %) with margin over a finite number
+        The default 2 % keeps the required limit (at most 5 %) with margin over a finite number
         of sets: measured over 100 noise-only battery sets, calibrating at 5 % flagged exactly
         5 of them.
     """

@@ -60,7 +60,8 @@ def _strided_intrinsics(intr, step: int, r0: int, c0: int):
                       (intr.cy - r0) / step, tuple(intr.distortion))
 
 
-def _capture_offset_m(result, spots: bool, where, ok, path, emitter_offset_m, wrap_m: float | None) -> float:
+def _capture_offset_m(result, spots: bool, where, ok, path, emitter_offset_m,
+                      wrap_m: float | None) -> float:
     """Median of (pipeline half path - model half path) over a frame's valid points; with a
     single frequency (``wrap_m``: its unambiguous range) the difference is taken modulo it."""
     if spots:
@@ -142,7 +143,8 @@ class _Scenes:
             if len(self._maps) > 64:
                 self._maps.clear()
             hit = (scene, radial, neighbour_delta(radial), depth_step(radial),
-                   neighbour_phasor(radial, self.intrinsics, self.emitter_offset_m, self.frequencies_hz))
+                   neighbour_phasor(radial, self.intrinsics, self.emitter_offset_m,
+                                    self.frequencies_hz))
             self._maps[key] = hit
         return hit
 
@@ -173,8 +175,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         ``depth_step_m`` (largest ideal distance step to a neighbouring pixel: depth edges),
         spot sets only: ``global_re``, ``global_im`` (the light between the spots, per pixel,
         times the pixels the spot phasor sums, over the spot's own phasor:
-        ``tofeval.pipeline.separation.Separation.global_ratio``; NaN where too few pixels lie between
-        spots; the ``multipath`` signature reads it),
+        ``tofeval.pipeline.separation.Separation.global_ratio``; NaN where too few pixels lie
+        between spots; the ``multipath`` signature reads it),
         ``neighbour_phasor_re``, ``neighbour_phasor_im`` (ideal phasor of the 8 neighbouring
         pixels over the point's own, this frequency: depth edges), ``halo<k>_re``,
         ``halo<k>_im`` for k = 0..3 (the frame's measured I + iQ image blurred by a Gaussian of
@@ -200,9 +202,9 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         point.
     """
     from tofeval.camera import bistatic_range
+    from tofeval.config import PipelineConfig
     from tofeval.device import Device
     from tofeval.pipeline.frame import process_frame
-    from tofeval.pipeline.options import PipelineConfig
     from tofeval.pipeline.separation import separate
 
     mset = open_set(source)
@@ -357,7 +359,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     cap_idx = table["capture_index"].to_numpy()
     table.insert(1, "capture_id", pd.Categorical.from_codes(
         cap_idx, categories=pd.Index(caps["capture_id"].astype(str))))
-    for name, value in zip(("emitter_x_m", "emitter_y_m", "emitter_z_m"), emitter_offset_m, strict=True):
+    for name, value in zip(("emitter_x_m", "emitter_y_m", "emitter_z_m"), emitter_offset_m,
+                           strict=True):
         table[name] = float(value)
     table["capture_distance_m"] = caps["distance_m"].to_numpy(dtype=np.float64)[cap_idx]
     for name in ("tilt_x_deg", "tilt_y_deg", "temperature_c", "integration_time_us",

@@ -14,8 +14,8 @@ def blas_threads(n: int = 1):
     """Limit numpy's BLAS to ``n`` threads inside the block.
 
     The fits here multiply tall, narrow matrices; on a small machine shared with other work,
-    OpenBLAS's spinning threads make those products 20-30x slower than one thread (measured:
-    a 57600 x 73 Gram matrix in 1.6 s with the default threads under load, 0.07 s with one).
+    OpenBLAS's spinning threads make those products many times slower than one thread
+    (figures in benchmarks/README.md).
     Uses ``threadpoolctl`` when installed, else OpenBLAS's own setter through ctypes; does
     nothing when neither is available.
     """

@@ -25,7 +25,7 @@ _EXPORTS = {
     "Demodulated": "tofeval.pipeline.phasor",
     "FloodDepth": "tofeval.pipeline.flood_mode",
     "GlobalWobbleTable": "tofeval.pipeline.corrections",
-    "PipelineConfig": "tofeval.pipeline.options",
+    "PipelineConfig": "tofeval.config",
     "SpotCloud": "tofeval.pipeline.spot_mode",
     "Spots": "tofeval.pipeline.spots",
     "TemperatureFit": "tofeval.pipeline.corrections",
@@ -71,6 +71,7 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # static checkers and IDEs see the eager imports
+    from tofeval.config import PipelineConfig
     from tofeval.pipeline.corrections import (
         Calibration,
         GlobalWobbleTable,
@@ -83,7 +84,6 @@ if TYPE_CHECKING:  # static checkers and IDEs see the eager imports
         wrap_signed,
     )
     from tofeval.pipeline.flood_mode import FloodDepth, process_flood
-    from tofeval.pipeline.options import PipelineConfig
     from tofeval.pipeline.phasor import (
         Demodulated,
         amplitude_image,

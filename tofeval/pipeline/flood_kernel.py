@@ -3,11 +3,10 @@
 The pixels run in blocks of ``BLOCK_PX`` (raster order); each step is one short loop over the
 block, whose float64 temporaries stay in L1/L2, so the raw samples are read once and every
 result is written once. A loop touches few arrays: LLVM vectorises it (AVX2 here) only when its
-run-time alias checks between them stay within a limit (the validity test and every store in
-one loop, xyz included, took 4.7x the time of thinner loops); within that limit, fewer passes
-are faster (the amplitude and the float32 images each in the pass that computes them saved
-2-6 % of the kernel each, measured; the saturation test has a pass of its own: see
-:func:`_saturation`). The table reads (gathers: wobble
+run-time alias checks between them stay within a limit (a loop with the validity test and every
+store, xyz included, stays scalar); within that limit, fewer passes are faster (the amplitude
+and the float32 images are each stored in the pass that computes them; the saturation test has
+a pass of its own: see :func:`_saturation`). The table reads (gathers: wobble
 nodes or coefficients, unwrapping distances) are scalar loops of their own, because numba
 cannot tell LLVM that the tables do not alias the outputs; per-pixel wobble tables (hundreds of
 MB) are read in tiles of ``TILE_PX`` pixels stored node by node (neighbours share cache lines),
@@ -61,9 +60,9 @@ from numba import njit
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.pipeline.kernel_math import (
-    bistatic_t,
     atan2,
     atan2_moderate,
+    bistatic_t,
     copy2,
     copy4,
     fetch_add,
@@ -80,13 +79,11 @@ TWO_PI = 2.0 * math.pi
 CHUNK_PX = 8192
 #: pixels per block of the serial loop: the block's temporaries (360-450 kB) stay in L2. With
 #: per-pixel tables a block's first ``PREFETCH_PX`` pixels read their table lines unprefetched,
-#: so fewer, longer blocks pay: 4096 (chunks of 8192) took 0.96x (1 thread) and 0.98x
-#: (2 threads) the per-pixel kernel's time of 2048 (chunks of 4096), 1.00x the compact table's
-#: (``python -m benchmarks.ab_flood``).
+#: so fewer, longer blocks pay (``python -m benchmarks.ab_flood`` measures such changes).
 BLOCK_PX = 4096
 #: pixels per tile of the per-pixel wobble tables (one cache line of float32 nodes)
 TILE_PX = 16
-#: how far ahead (pixels) the per-pixel wobble tables are prefetched (48-128 best, measured)
+#: how far ahead (pixels) the per-pixel wobble tables are prefetched
 PREFETCH_PX = 64
 
 
@@ -156,10 +153,10 @@ def _saturation(s0, s1, s2, s3, m, full_scale, sat):
     already, and the test read them again from L1 where the helper was compiled alone. But
     the kernel loaded from numba's disk cache runs its own copies of the helpers, which LLVM
     optimised a second time inside the kernel's module: that second pass kept the four sample
-    vectors in registers through the ``atan2`` (more spills), and the kernel took 1.03-1.10x
-    the time of the same code compiled in the process. Apart, both copies are the same code:
-    0.98-0.99x the time of the fused pass on one thread, 0.98-1.00x on two, as the product
-    runs it (``python -m benchmarks.ab_flood``, loaded from the cache)."""
+    vectors in registers through the ``atan2`` (more spills), and the cached kernel was slower
+    than the same code compiled in the process. Apart, both copies are the same code, and the
+    kernel as the product runs it (loaded from the cache) is no slower than with the fused
+    pass (``python -m benchmarks.ab_flood``; figures in benchmarks/README.md)."""
     for j in range(m):
         sat[j] |= np.int64(_any_saturated(s0[j], s1[j], s2[j], s3[j], full_scale))
 
@@ -193,11 +190,9 @@ def _cells(phase, m, n_nodes, base, step, index, frac):
     first tile (``base``: that of node 0 of the block's pixel ``j``, see :func:`_flood_range`);
     for a global table (``step = 4``, ``base`` zero) that of the cell's coefficients.
 
-    A vectorised pass of its own, so that the gathers' scalar loops only read the index (for
-    the tiles 0.97-1.00x the per-pixel kernel), and in int32: AVX2 has no vector conversion
-    from float64 to int64 and no int64 product, and an int64 index was converted lane by lane
-    (int32: 0.91-0.95x the per-pixel kernel over four A/Bs, 0.97x with 2 threads; 0.91-0.97x
-    the global-table kernel, whose cells were computed in its gather's loop)."""
+    A vectorised pass of its own, so that the gathers' scalar loops only read the index, and
+    in int32: AVX2 has no vector conversion from float64 to int64 and no int64 product, so an
+    int64 index would be converted lane by lane."""
     scale = n_nodes / TWO_PI
     for j in range(m):
         p = phase[j]
@@ -214,26 +209,23 @@ def _table_error(table, origin, index, frac, m, linear, err):
     :func:`tofeval.pipeline.flood_mode._tiled_tables`) at the block's phases, the Catmull-Rom (or
     linear) read in float64 of the four float32 nodes from ``origin + index[j]`` on (see
     :func:`_cells`) at fraction ``frac[j]``. A scalar loop: a gather, with the cubic in
-    the same pass rather than the nodes stored for a vectorised one (the same values and, within
-    this machine's noise, the same time: 0.99-1.01x the per-pixel kernel over two A/Bs of
-    ``benchmarks.ab_flood``; one block buffer and one pass fewer).
+    the same pass rather than the nodes stored for a vectorised one (the same values and the
+    same time, one block buffer and one pass fewer).
 
     The cubic is written with fused multiply-adds. As plain products and sums its 11 additions
     (and, probably, the 4 float32 conversions) queue for Zen 3's two floating-point add pipes,
-    about 7.5 cycles per pixel, while the two multiply pipes idle; FMAs run on the latter:
-    0.70x this loop's time on a table in L2, 0.94x the per-pixel kernel's on 1 and 2 threads
-    (``ab_flood``, streaming frames). The same function to float64 rounding: ranges within
-    7e-16 m of the unfused form's.
+    about 7.5 cycles per pixel, while the two multiply pipes idle; FMAs run on the latter. The
+    same function to float64 rounding: ranges within 7e-16 m of the unfused form's.
 
     A tile holds ``TILE_PX`` consecutive pixels node by node, so node ``i`` of the tile's
     pixels is one cache line: neighbours of similar phase share the lines of their cells (about
     25 bytes per pixel on a smooth scene instead of the 64-76 of the pixel's own row). The four
     lines of the cell of the pixel ``PREFETCH_PX`` ahead are prefetched (the table, hundreds of
-    MB, is far beyond any cache; all four rather than the first and last: 0.96x); ``index``
-    holds ``PREFETCH_PX`` more entries, the block's last cell repeated, so that no read ahead
-    needs a bound (0.99x the per-pixel kernel against a ``min`` per pixel). The reads
-    skip numba's negative-index handling (``kernel_math.load``: 0.95x): a cell is in
-    ``[0, n_nodes]`` and its four nodes within the padded ``n_nodes + 4``."""
+    MB, is far beyond any cache; all four rather than the first and last); ``index`` holds
+    ``PREFETCH_PX`` more entries, the block's last cell repeated, so that no read ahead needs a
+    bound (no ``min`` per pixel). The reads skip numba's negative-index handling
+    (``kernel_math.load``): a cell is in ``[0, n_nodes]`` and its four nodes within the padded
+    ``n_nodes + 4``."""
     for j in range(m):
         first = origin + index[j + PREFETCH_PX]
         prefetch(table, first)
@@ -286,8 +278,8 @@ def _wobble_global(phase, coef, frac, offset, m, drift, last, out):
     ``c0 + f (c1 + f (c2 + f c3))`` (``coef[4 j : 4 j + 4]``: the Catmull-Rom or linear piece
     of a global table); with ``last``, then :func:`_temperature`'s step in the same pass:
     ``- drift`` (the temperature's phase offset, 0: none), the wrap, and the phase in float32
-    into ``out``. Horner's scheme with fused multiply-adds (0.97x the compact table's kernel
-    on 1 and 2 threads against plain products and sums; ranges within 7e-16 m)."""
+    into ``out``. Horner's scheme with fused multiply-adds (ranges within 7e-16 m of those of
+    plain products and sums)."""
     if last:
         for j in range(m):
             f = frac[j]
@@ -327,8 +319,7 @@ def _unwrap_cells(p1, p2, m, n1, n2, c_min, n_cells, cell):
     """The cell of :func:`tofeval.pipeline.unwrap.pair_table` of each of the block's phase
     pairs (the operations of ``_wrap_cells``, clipped like ``take(mode="clip")``; NaN: entry
     0), in int32: a vectorised pass, split from the scalar loop of :func:`_unwrap_offsets`'s
-    gather, which did a scalar division and conversion per pixel (split: 0.93-0.97x the
-    per-pixel kernel, 0.90-0.96x the global-table kernel, two A/Bs each)."""
+    gather, which would otherwise do a scalar division and conversion per pixel."""
     for j in range(m):
         u = p2[j] * n1
         u -= p1[j] * n2
@@ -422,8 +413,7 @@ def _flood_range(
     power = np.zeros((n_freq, block_px))
     phase = np.zeros((n_freq, block_px))
     # int64, not uint8: the validity test's other conditions are float64 lanes, and a byte
-    # flag made LLVM narrow every mask to 32 bits (shuffles; 0.76x that pass's time, 0.99x
-    # the kernel's)
+    # flag makes LLVM narrow every mask to 32 bits (shuffles)
     sat = np.zeros(block_px, dtype=np.int64)
     # the position of a pixel's wobble cell (per-pixel tables: relative to its block's first
     # tile; global table: of its coefficients), then of its unwrapping cell
@@ -528,7 +518,7 @@ def flood_kernel(*args, threads: int = 1) -> None:
     # shared counter until none is left (no compile of a parallel variant, no second thread
     # pool; a fixed split in halves waited for the slower core whenever another program ran on
     # it). The caller works rather than waits, as the spot kernel does: one thread fewer to
-    # wake per frame, 0.97-0.99x the 2-thread time (two A/Bs of benchmarks.ab_flood).
+    # wake per frame.
     counter = np.zeros(1, dtype=np.int64)
     threads_pool = pool(n - 1, "tofeval-flood")
     jobs = [threads_pool.submit(_flood_range, 0, n_px, *args, BLOCK_PX, CHUNK_PX, counter)

@@ -1,7 +1,7 @@
 """Flood-mode pipeline: every pixel of ONE raw frame to depth (see :mod:`tofeval.pipeline.spot_mode`
 for the order of the steps and the validity rules, shared with the spot mode).
 
-Speed (issue 8): one fused numba kernel (:mod:`tofeval.pipeline.flood_kernel`) does every step
+Speed: one fused numba kernel (:mod:`tofeval.pipeline.flood_kernel`) does every step
 block by block: the raw samples are read once and every result written once, nothing else goes
 through memory except the wobble table. A per-pixel :class:`WobbleTable` (246 MB at
 640 x 480 x 2: far beyond any cache) is read from a copy in tiles of 16 pixels stored node by
@@ -27,11 +27,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tofeval.camera import Intrinsics
+from tofeval.config import PipelineConfig
 from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable, WobbleTable
-from tofeval.pipeline.options import PipelineConfig
 from tofeval.pipeline.phasor import SPEED_OF_LIGHT_M_PER_S, TWO_PI
 from tofeval.pipeline.spot_mode import DEFAULT_CONFIG, check_frame_inputs
-from tofeval.pipeline.unwrap import pair_distance_table, pair_table, coprime_ratio
+from tofeval.pipeline.unwrap import coprime_ratio, pair_distance_table, pair_table
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,8 +97,9 @@ def process_flood(
 
     The spot-selection options of ``config`` are not used. ``threads``: threads of the kernel
     (default 1: the runner's workers are processes already, and on a busy machine a second
-    thread waits for a core; on an idle one 2 threads take about 0.55x the time of one,
-    benchmarks/bench_flood_pipeline.py measures both). The results do not depend on it.
+    thread waits for a core; a second thread pays only when a core is free:
+    benchmarks/bench_flood_pipeline.py measures both, benchmarks/README.md gives the figures).
+    The results do not depend on it.
 
     Frames of a stream (the same camera, calibration, frequencies, emitter, level and options
     objects) share one preparation of the kernel's arguments, checked when it is made and kept
@@ -140,9 +141,8 @@ def process_flood(
 class _FloodPlan:
     """The kernel's arguments that stay the same from frame to frame of one camera: prepared,
     and its inputs checked, once (:func:`_plan`). A frame then costs a look-up, its own checks
-    and its temperature's offsets. On a stream of 640 x 480 frames, with the caches the
-    kernel had just flushed, the call's Python took 0.16 ms per frame before (4-5 % of the
-    frame on two threads) and 0.08 ms with the plan."""
+    and its temperature's offsets; rebuilding the arguments at every frame would be a
+    noticeable part of the frame's time."""
 
     intrinsics: Intrinsics  # held, so that the identities in the key stay theirs
     config: PipelineConfig
@@ -172,8 +172,9 @@ class _FloodPlan:
         return 1, off, _NO_F64, dt, self.four_pi_f
 
     def fits(self, raw: np.ndarray, temperature_c) -> bool:
-        """Whether a frame passes the checks of :func:`tofeval.pipeline.spot_mode.check_frame_inputs` that
-        depend on the frame (its shape, the temperature when the calibration has a model)."""
+        """Whether a frame passes the checks of
+        :func:`tofeval.pipeline.spot_mode.check_frame_inputs` that depend on the frame (its shape,
+        the temperature when the calibration has a model)."""
         if raw.shape != self.raw_shape:
             return False
         if self.temperature_model is None:
@@ -196,8 +197,9 @@ _PLANS_PER_CALIBRATION = 8
 def _plan(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c,
           config, full_scale_dn) -> _FloodPlan:  # fmt: skip
     """The :class:`_FloodPlan` of a frame's camera, calibration, frequencies and options: the
-    kept one, or one made after every check of :func:`tofeval.pipeline.spot_mode.check_frame_inputs` (which
-    raises the one-line error of a bad input). The key holds the identities of the frozen
+    kept one, or one made after every check of
+    :func:`tofeval.pipeline.spot_mode.check_frame_inputs` (which raises the one-line error of a
+    bad input). The key holds the identities of the frozen
     camera and options (the plan holds them, so that no other object takes their ids) and the
     values of the rest."""
     key = (id(intrinsics), id(config), _frequency_key(frequencies_hz),
@@ -206,8 +208,8 @@ def _plan(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temper
     plan = None if plans is None else plans.get(key)
     if plan is not None and plan.fits(raw, temperature_c):
         return plan
-    checked, freqs, e = check_frame_inputs(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration,
-                               temperature_c)  # fmt: skip
+    checked, freqs, e = check_frame_inputs(raw, intrinsics, frequencies_hz, emitter_offset_m,
+                                           calibration, temperature_c)  # fmt: skip
     n_freq, _, h, w = checked.shape
     if plan is not None:  # a kept plan, and this frame passed the checks after all
         return plan
@@ -302,8 +304,8 @@ def _tiled_tables(wob: WobbleTable) -> NDArray[np.float32]:
     ``TILE_PX`` consecutive (raster) pixels, each tile node by node: entry ``k`` of pixel ``p``
     is at ``((p // TILE_PX) * (n + 4) + k) * TILE_PX + p % TILE_PX`` (the last tile padded with
     NaN). The same float32 nodes as the pixel-major ``wob.padded_nodes`` (bit for bit), laid out so
-    that pixels of similar phase read the same cache lines; built once per table (a transpose:
-    0.4 s and one more copy of the tables at 640 x 480 x 2) and kept as long as the table."""
+    that pixels of similar phase read the same cache lines; built once per table (a transpose,
+    and one more copy of the tables) and kept as long as the table."""
     tiles = _TILES.get(wob)
     if tiles is None:
         from tofeval.pipeline.flood_kernel import TILE_PX
@@ -332,7 +334,7 @@ def _tiled_tables(wob: WobbleTable) -> NDArray[np.float32]:
 def _cache_line_aligned(shape: tuple[int, ...], dtype) -> NDArray:
     """An empty array whose first element starts a 64-byte cache line. numpy aligns large
     arrays to 16 bytes only; a tile's line of 16 float32 nodes then straddles two cache lines
-    (twice the lines read per tile; aligned: 0.97x the per-pixel kernel's time on one thread)."""
+    (twice the lines read per tile)."""
     dtype = np.dtype(dtype)
     n_bytes = int(np.prod(shape)) * dtype.itemsize
     buf = np.empty(n_bytes + 64, dtype=np.uint8)
@@ -371,7 +373,7 @@ def _unwrap_args(freqs, config: PipelineConfig) -> tuple:
 @functools.lru_cache(maxsize=16)
 def _unwrap_args_of(freqs: tuple[float, ...], unwrap_combine: str) -> tuple:
     """:func:`_unwrap_args` of a frequency pair and combine rule, kept between frames (its
-    look-up table cost 0.04 ms per call, 1 % of a 640 x 480 frame)."""
+    look-up table is built once per pair, not per frame)."""
     if len(freqs) == 1:
         return (SPEED_OF_LIGHT_M_PER_S / (4.0 * np.pi * freqs[0]), 1, 1, 0, _NO_OFFSETS,
                 0.0, 0.0, 0, 0.0, 0.0)  # fmt: skip

@@ -49,8 +49,8 @@ def process_frame(raw: np.ndarray, device: Device, /, *, calibration=None,
     Returns ``SpotCloud`` (``tofeval.pipeline.spot_mode``) or ``FloodDepth``
     (``tofeval.pipeline.flood_mode``).
     """
+    from tofeval.config import PipelineConfig
     from tofeval.pipeline import process_flood, process_spots
-    from tofeval.pipeline.options import PipelineConfig
 
     fn = process_spots if device.illumination == "spots" else process_flood
     return fn(raw, intrinsics=device.intrinsics, frequencies_hz=device.frequencies_hz,
@@ -90,7 +90,7 @@ def table_gap_points(raw: np.ndarray, device: Device, result, calibration, confi
     and whose table reads NaN at the measured phase of some frequency: the points a better
     covered sweep would have kept. 0 without a wobble table.
     """
-    from tofeval.pipeline.options import PipelineConfig
+    from tofeval.config import PipelineConfig
     from tofeval.pipeline.phasor import demodulate
 
     wob = None if calibration is None else calibration.wobble

@@ -175,7 +175,7 @@ def atan2(y: float, x: float) -> float:
 def atan2_moderate(y: float, x: float) -> float:
     """:func:`atan2` for arguments that are infinite, NaN or at most ``2^1022`` in magnitude
     (differences of float32 or 16-bit samples: at most 2 x 3.4e38), the same value bit for bit
-    without the halving of huge arguments (2 % of the flood kernel)."""
+    without the halving of huge arguments (a test per call fewer)."""
     return _atan2(y, x, False)
 
 

@@ -75,7 +75,15 @@ def wrap_phase(phase_rad: ArrayLike, /) -> NDArray[np.float64]:
 
 
 def phase_from_iq(i: ArrayLike, q: ArrayLike, /) -> NDArray[np.float64]:
-    """``atan2(q, i)`` wrapped to ``[0, 2 pi)`` (float64); NaN in, NaN out."""
+    """``atan2(q, i)`` wrapped to ``[0, 2 pi)`` (float64); NaN in, NaN out.
+
+    Examples
+    --------
+    >>> float(phase_from_iq(0.0, 1.0)) == np.pi / 2
+    True
+    >>> np.round(phase_from_iq([1.0, 0.0], [0.0, -1.0]), 6).tolist()  # -pi/2 wraps to 3 pi/2
+    [0.0, 4.712389]
+    """
     phase = np.arctan2(np.asarray(q, dtype=np.float64), np.asarray(i, dtype=np.float64))
     if phase.ndim == 0:
         return wrap_phase(phase)
@@ -145,10 +153,21 @@ def demodulate(raw: ArrayLike, /) -> Demodulated:
 
     Examples
     --------
-    >>> phi = np.array([[0.5]]); s = [10 + 3 * np.cos(phi - t) for t in np.arange(4) * np.pi / 2]
-    >>> dm = demodulate(np.stack(s))
-    >>> [round(float(x[0, 0]), 12) for x in (dm.phase_rad, dm.amplitude, dm.offset)]
-    [0.5, 3.0, 10.0]
+    A synthetic 2 x 3 frame ``S_k = B + A cos(phi - theta_k)`` with ``B = 100`` DN,
+    ``A = 20`` DN and one phase per pixel gives back ``phi``, ``A`` and ``B``:
+
+    >>> phi = np.array([[0.5, 2.0, 4.0], [5.0, 1.0, 3.0]])
+    >>> theta = np.deg2rad([0, 90, 180, 270])
+    >>> raw = np.stack([100 + 20 * np.cos(phi - t) for t in theta])  # (4, H, W)
+    >>> dm = demodulate(raw)
+    >>> dm.phase_rad.shape
+    (2, 3)
+    >>> np.round(dm.phase_rad, 12).tolist()
+    [[0.5, 2.0, 4.0], [5.0, 1.0, 3.0]]
+    >>> np.round(dm.amplitude, 12).tolist()
+    [[20.0, 20.0, 20.0], [20.0, 20.0, 20.0]]
+    >>> round(float(dm.offset.mean()), 12)
+    100.0
     """
     raw = np.asarray(raw)
     _check_samples(raw, -3, "raw")
@@ -168,6 +187,15 @@ def demodulate_at(raw: ArrayLike, rows: ArrayLike, cols: ArrayLike, /) -> Demodu
     -------
     Demodulated
         float64 arrays of shape ``(n_freq, N)``.
+
+    Examples
+    --------
+    >>> raw = np.zeros((2, 4, 3, 3)); raw[:, 1, 2, 0] = 8.0  # S2 = 8 at pixel (2, 0): Q = 8
+    >>> dm = demodulate_at(raw, [2, 0], [0, 0])
+    >>> dm.amplitude.tolist()
+    [[4.0, 0.0], [4.0, 0.0]]
+    >>> float(dm.phase_rad[0, 0]) == np.pi / 2
+    True
     """
     raw = np.asarray(raw)
     if raw.ndim != 4 or raw.shape[1] != 4:
@@ -209,6 +237,8 @@ def phase_to_distance_m(phase_rad: ArrayLike, frequency_hz: ArrayLike) -> NDArra
     --------
     >>> round(float(phase_to_distance_m(np.pi, 100e6)), 9)  # half the 1.499 m ambiguity
     0.749481145
+    >>> np.round(phase_to_distance_m(np.pi, [100e6, 80e6]), 6).tolist()  # broadcast
+    [0.749481, 0.936851]
     """
     f = np.asarray(frequency_hz, dtype=np.float64)
     return np.asarray(phase_rad, dtype=np.float64) * (SPEED_OF_LIGHT_M_PER_S / (4.0 * np.pi * f))
@@ -217,7 +247,17 @@ def phase_to_distance_m(phase_rad: ArrayLike, frequency_hz: ArrayLike) -> NDArra
 def distance_to_phase_rad(
     distance_m: ArrayLike, frequency_hz: ArrayLike, *, wrap: bool = False
 ) -> NDArray[np.float64]:
-    """Phase ``4 pi f d / c`` of a distance (half path); ``wrap=True`` wraps it to ``[0, 2 pi)``."""
+    """Phase ``4 pi f d / c`` of a distance (half path); ``wrap=True`` wraps it to ``[0, 2 pi)``.
+
+    Examples
+    --------
+    >>> round(float(distance_to_phase_rad(1.0, 100e6)), 9)  # 1 m at 100 MHz: 4.19 rad
+    4.191690044
+    >>> round(float(distance_to_phase_rad(1.0, 100e6, wrap=True)), 9)  # less than 2 pi already
+    4.191690044
+    >>> round(float(distance_to_phase_rad(2.0, 100e6, wrap=True)), 9)  # 8.38 rad - 2 pi
+    2.100194781
+    """
     f = np.asarray(frequency_hz, dtype=np.float64)
     phase = np.asarray(distance_m, dtype=np.float64) * (4.0 * np.pi * f / SPEED_OF_LIGHT_M_PER_S)
     return wrap_phase(phase) if wrap else phase
@@ -236,6 +276,12 @@ def saturated_mask(raw: ArrayLike, full_scale_dn: float) -> NDArray[np.bool_]:
     -------
     ndarray of bool, shape (H, W)
         NaN samples do not count as saturated.
+
+    Examples
+    --------
+    >>> raw = np.zeros((2, 4, 2, 2)); raw[1, 0, 1, 0] = 4095.0  # one sample of frequency 1
+    >>> saturated_mask(raw, 4095).tolist()
+    [[False, False], [True, False]]
     """
     raw = np.asarray(raw)
     _check_samples(raw, -3, "raw")

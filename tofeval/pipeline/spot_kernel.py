@@ -25,26 +25,20 @@ Verified bit for bit against the OpenCV path on random images of many shapes (od
 single row or column) and sigmas in ``tests/pipeline/test_spot_kernel.py``.
 
 Speed: each row passes through small vectorised loops whose buffers stay in L1; the row
-helpers are inlined into the kernel (``inline="always"``, measured 8 % faster than calls). The
-Gaussian taps are an array: as a tuple (the row filter's loop over them unrolled, its sum in a
-register) the kernel was 3-5 % faster but compiled once per number of taps. Numba slice
-assignments (``a[:] = b``) are several times slower than the explicit
-loops used here. The default 3 x 3 window is tested in two passes over the row (its vertical,
-then its horizontal maximum and the comparisons) and the flags are read a set bit at a time
-(trailing zeros of each 8-byte word): together 5-8 % of the kernel, measured. The candidates'
-phasor records (``gather``) are read in one loop over the band's candidates after its last
-row (:func:`_gather_records`): their samples are then mostly out of cache again, but a loop of
-nothing but independent reads keeps many of them in flight. Against reading each record when
-its row was found (the spot-finding frequency's samples still in cache, between the filters'
-loops): 0.86-0.92x the kernel's time on one thread, 0.89-0.96x on two (four in-process A/Bs on
-streaming frames, records identical). Gathering each row's records after the next row took
-0.90-0.91x and 0.92-1.00x; prefetching the samples of the candidates 4-16 ahead cost 1.05-1.15x
-more. At 640 x 480 (float32, sigma 1 px, window 3; two cores shared with other jobs,
-load average about 3) the kernel takes about 1.2 ms where the OpenCV path took 2.2 ms: reading
-the four sample planes about 0.3 ms (the memory floor), the row and column filters 0.3 ms, the
-window test 0.4 ms. Compiling takes about 6-7 s of CPU for each raw dtype (with the record
-gather; 4.5-5.5 s before it, measured in fresh processes with an empty ``NUMBA_CACHE_DIR`` at
-load 1); ``cache=True`` keeps the machine code on disk (loaded in about 0.5 s).
+helpers are inlined into the kernel (``inline="always"``: faster than calls). The Gaussian taps
+are an array: as a tuple (the row filter's loop over them unrolled, its sum in a register) the
+kernel was a little faster but compiled once per number of taps. Numba slice assignments
+(``a[:] = b``) are several times slower than the explicit loops used here. The default 3 x 3
+window is tested in two passes over the row (its vertical, then its horizontal maximum and the
+comparisons) and the flags are read a set bit at a time (trailing zeros of each 8-byte word).
+The candidates' phasor records (``gather``) are read in one loop over the band's candidates
+after its last row (:func:`_gather_records`): their samples are then mostly out of cache again,
+but a loop of nothing but independent reads keeps many of them in flight, which is faster than
+reading each record when its row was found (the spot-finding frequency's samples still in
+cache) or prefetching the candidates' samples ahead. The kernel reads the raw frame once and
+holds no whole-frame intermediate image, so it is faster than the OpenCV path; timings are in
+benchmarks/README.md. Compiling takes seconds of CPU for each raw dtype; ``cache=True`` keeps
+the machine code on disk.
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ sample it uses is saturated (``reject_saturated`` with ``full_scale_dn`` given),
 frequencies agree within ``max_unwrap_residual_m`` (if set), its calibration entries exist and the
 range is finite and positive.
 
-Speed (issue 8): the spot mode finds its spots in one pass over the raw rows of the spot-finding
+Speed: the spot mode finds its spots in one pass over the raw rows of the spot-finding
 frequency (:mod:`tofeval.pipeline.spot_kernel`: amplitude image, Gaussian, maximum filter and
 threshold, bit for bit the OpenCV path, which stays for the frames the kernel does not cover),
 reads the spot pixels' samples in one gather
@@ -35,16 +35,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tofeval.camera import Intrinsics, bistatic_t
+from tofeval.config import PipelineConfig
 from tofeval.errors import InputError
 from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable, WobbleTable
-from tofeval.pipeline.options import PipelineConfig
 from tofeval.pipeline.phasor import (
     SPEED_OF_LIGHT_M_PER_S,
     TWO_PI,
     amplitude_from_iq,
-    wrap_atan2,
     amplitude_image,
     phase_to_distance_m,
+    wrap_atan2,
     wrap_phase,
 )
 from tofeval.pipeline.spot_kernel import peak_phasors, spot_candidates
@@ -58,15 +58,15 @@ from tofeval.pipeline.spot_points_kernel import (
 from tofeval.pipeline.spots import (
     candidate_pixels,
     one_per_plateau,
-    spots_from_candidates,
     spot_phasor,
     spot_saturated,
+    spots_from_candidates,
 )
 from tofeval.pipeline.unwrap import (
+    coprime_ratio,
     pair_distance_table,
     pair_table,
     unwrap_wrapped,
-    coprime_ratio,
 )
 
 DEFAULT_CONFIG = PipelineConfig()
@@ -307,12 +307,10 @@ def process_spots(
         ADC full scale for the saturation test; None skips it.
     threads : int, optional
         Threads of the spot-finding kernel (bands of rows run from a small thread pool); the
-        default 1 runs in the calling thread, and the per-spot steps always do (about 0.2 ms
-        at 640 x 480: positions, numpy's logs, the per-spot kernel). More pays on an idle
-        machine only: at 640 x 480 two bands took 0.73x the time of one at best, but their
-        median was several times one band's on a machine loaded to 5 runnable processes per 2
-        cores (a band waits for a descheduled thread), and a runner's worker processes already
-        fill the cores. Results do not depend on it.
+        default 1 runs in the calling thread, and the per-spot steps always do (positions,
+        numpy's logs, the per-spot kernel). More threads pay only when cores are free: on a
+        loaded machine a band waits for a descheduled thread, and a runner's worker processes
+        already fill the cores (figures in benchmarks/README.md). Results do not depend on it.
 
     Returns
     -------

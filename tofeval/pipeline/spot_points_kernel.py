@@ -25,24 +25,19 @@ the global table's in float64, as ``GlobalWobbleTable.error_flat`` does. No fast
 tests and the rounding of every operation must stay as written).
 
 Blocks: a loop over the spots doing every step for one spot is latency-bound (the phase, the
-table read, the unwrapping and the range depend on each other: 2.4x slower, measured at
-640 x 480); one short loop per step over a block pipelines, the arithmetic loops vectorise and
-the table reads of a block overlap. The loops read and write 1-D views of the block's rows
-(``phase[k, lo:lo + m]`` once, then ``ph[j]``), not ``phase[k, lo + j]``: the same operations,
-and the kernel took 0.71x the time (136 -> 97 us at 640 x 480, idle machine).
+table read, the unwrapping and the range depend on each other); one short loop per step over a
+block pipelines, the arithmetic loops vectorise and the table reads of a block overlap. The
+loops read and write 1-D views of the block's rows (``phase[k, lo:lo + m]`` once, then
+``ph[j]``), not ``phase[k, lo + j]``: the same operations, in less time.
 
 The kernels do not depend on the raw dtype (the gathered phasors are float64) and every table
-argument is passed read-only: each compiles once, about 6 s of CPU for both (measured in a
-fresh process with an empty ``NUMBA_CACHE_DIR``, load 1; ``cache=True`` keeps them on disk).
-Rays are computed per spot without distortion (the formula of ``Intrinsics.rays_at``), else
-read.
+argument is passed read-only: each compiles once, in seconds of CPU (``cache=True`` keeps them
+on disk). Rays are computed per spot without distortion (the formula of ``Intrinsics.rays_at``),
+else read.
 
-Speed at 640 x 480 (2405 spots, two frequencies, per-pixel wobble tables of 100 entries,
-temperature, emitter offset; minima of 300 calls on an idle machine, 2026-12-23):
-:func:`spot_points_fused` 96-99 us, of it the wobble read about 40 us (half of it the cache misses
-of the node gather from the 246 MB tables: 79 us when every spot reads one cached row), the
-sub-pixel step 3 us; :func:`spot_positions` 33 us and numpy's logs 57 us (libm's, scalar,
-without AVX-512); the numpy path they replace took 1.0 ms.
+Speed: the wobble read is the largest step of :func:`spot_points_fused`, and about half of it
+is the cache misses of the node gather from the per-pixel tables (hundreds of MB); the timings
+are in benchmarks/README.md.
 """
 
 from __future__ import annotations

@@ -10,8 +10,8 @@ same axes, so the effect of adding an effect is visible at a glance.
 A diagnosis report opens with the verdict and its reason, the ranking of the candidate effects
 and the variables the residual depends on, then the comparison report of the model.
 
-Rendering reuses ``tofeval.report.document`` (self-contained HTML with inline PNGs, or Markdown with the
-PNGs beside it).
+Rendering reuses ``tofeval.report.document`` (self-contained HTML with inline PNGs, or Markdown
+with the PNGs beside it).
 """
 
 from __future__ import annotations
@@ -200,7 +200,8 @@ def _models(after: Comparison, before: Comparison | None) -> list[tuple[str, Com
 
 def compare_report(after: Comparison, /, *, before: Comparison | None = None,
                    max_variables: int = 14) -> tuple[Report, dict[str, Any], dict[str, bytes]]:
-    """The comparison report: (Report, tables, PNG figures) for ``tofeval.report.document`` renderers."""
+    """The comparison report: (Report, tables, PNG figures) for the ``tofeval.report.document``
+    renderers."""
     models = _models(after, before)
     tables: dict[str, Any] = {"summary": _summary(models)}
     sections = [ReportSection("Summary", [

@@ -262,7 +262,8 @@ def resolve_latest(parent: str | Path) -> Path | None:
 
 
 def write_outputs(folder: Path, out: StudyOutput, *, dpi: int) -> None:
-    """results.json, then the tables, figures and reports (``tofeval.report.document.write_report``)."""
+    """results.json, then the tables, figures and reports
+    (``tofeval.report.document.write_report``)."""
     from tofeval.report.document import write_report
 
     atomic_text(folder / "results.json", strict_json(out.results))
@@ -361,9 +362,9 @@ def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = N
                    keep_partial: bool = False, resume: bool = False) -> Path:
     """Run an experiment and write its results folder; returns the folder's path.
 
-    ``config`` is an :class:`tofeval.runner.experiment.ExperimentConfig`. Everything is written into a
-    hidden sibling ``.<timestamp>.<pid>.partial`` that is renamed to its final name at the end,
-    every file in it atomically (temporary file, then rename), so no half-written file ever
+    ``config`` is an :class:`tofeval.runner.experiment.ExperimentConfig`. Everything is written
+    into a hidden sibling ``.<timestamp>.<pid>.partial`` that is renamed to its final name at the
+    end, every file in it atomically (temporary file, then rename), so no half-written file ever
     carries a final name and an existing results folder is never overwritten.
 
     A failure removes the partial folder (``keep_partial``: leave it, for inspection). An

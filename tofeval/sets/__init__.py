@@ -1,4 +1,6 @@
-"""Measurement sets: the on-disk contract for real and simulated captures (docs/measurement-format.md).
+"""Measurement sets: the on-disk contract for real and simulated captures.
+
+The contract is docs/measurement-format.md.
 
 ``format`` reads a set lazily (``camera.json``, ``captures.csv``, ``frames/``, ``scenes/``),
 checks it field by field and writes one atomically; ``simulate`` writes a set from a simulate-set

@@ -30,11 +30,12 @@ from pydantic import BaseModel, Field, model_validator
 
 from tofeval.config import Section, TofConfig, parse_config, read_toml
 from tofeval.errors import InputError
+from tofeval.sets.format import CONDITION_COLUMNS
 
 __all__ = ["DesignConfig", "SetConfig", "design_conditions", "load_set_config", "simulate_set"]
 
-_VARIABLES = ("distance_m", "tilt_x_deg", "tilt_y_deg", "temperature_c", "integration_time_us",
-              "reflectivity", "ambient_w_m2", "delay_ns", "scene", "material")
+#: the capture variables a design may set (the condition columns and the scene)
+CAPTURE_VARIABLES = (*CONDITION_COLUMNS[:-1], "scene", "material")
 
 
 class DesignConfig(Section):
@@ -89,7 +90,7 @@ def load_set_config(path: str | Path) -> SetConfig:
     return config
 
 
-_NUMERIC_VARIABLES = tuple(v for v in _VARIABLES if v not in ("scene", "material"))
+NUMERIC_CAPTURE_VARIABLES = tuple(v for v in CAPTURE_VARIABLES if v not in ("scene", "material"))
 
 
 def check_finite(config: SetConfig, source: object, /) -> None:
@@ -98,7 +99,7 @@ def check_finite(config: SetConfig, source: object, /) -> None:
     ``distance_m`` NaN, as captures.csv does)."""
     _finite_values(config, [], source)
     for i, cap in enumerate(config.design.captures):
-        for key in _NUMERIC_VARIABLES:
+        for key in NUMERIC_CAPTURE_VARIABLES:
             value = cap.get(key)
             if isinstance(value, bool) or not isinstance(value, int | float | str):
                 continue
@@ -134,7 +135,7 @@ def _finite_values(value: Any, where: list[str], source: object) -> None:
 
 
 def _levels(design: DesignConfig) -> dict[str, tuple]:
-    lv = {v: tuple(getattr(design, v)) for v in _VARIABLES}
+    lv = {v: tuple(getattr(design, v)) for v in CAPTURE_VARIABLES}
     if not lv["integration_time_us"]:
         lv["integration_time_us"] = (None,)
     return lv
@@ -145,26 +146,27 @@ def design_conditions(design: DesignConfig, /) -> list[dict[str, Any]]:
     if design.kind == "list":
         out = []
         for i, cap in enumerate(design.captures):
-            unknown = sorted(set(cap) - set(_VARIABLES))
+            unknown = sorted(set(cap) - set(CAPTURE_VARIABLES))
             if unknown:
                 raise InputError("design.captures", f"[{i}].{unknown[0]}", "unknown key")
-            row = {v: getattr(design, v)[0] if getattr(design, v) else None for v in _VARIABLES}
+            row = {v: getattr(design, v)[0] if getattr(design, v) else None
+                   for v in CAPTURE_VARIABLES}
             row.update(cap)
             out.append(row)
         return out
     lv = _levels(design)
     if design.kind == "factorial":
-        return [dict(zip(_VARIABLES, combo, strict=True))
-                for combo in itertools.product(*(lv[v] for v in _VARIABLES))]
+        return [dict(zip(CAPTURE_VARIABLES, combo, strict=True))
+                for combo in itertools.product(*(lv[v] for v in CAPTURE_VARIABLES))]
     rng = np.random.default_rng(design.seed)
     n = design.n_conditions
     cols = {}
-    for v in _VARIABLES:
+    for v in CAPTURE_VARIABLES:
         levels = lv[v]
         reps = -(-n // len(levels))
         tiled = np.array(list(levels) * reps, dtype=object)[:n]
         cols[v] = tiled[rng.permutation(n)]
-    return [{v: cols[v][i] for v in _VARIABLES} for i in range(n)]
+    return [{v: cols[v][i] for v in CAPTURE_VARIABLES} for i in range(n)]
 
 
 def _conditions(row: dict[str, Any]):

@@ -14,11 +14,10 @@ the frame's random numbers meanwhile.
 - :func:`tap_a32`: expected tap A electrons of every sample, float32, clamped at 0;
 - :func:`readout32`: shot and read noise, full well, gain, rounding and ADC clipping, float32.
 
-Compile time: the first frame ever compiles the kernels it uses (measured at load average 3 on
-2 cores: 2.5 s for a 64 x 48 flood frame, 2.5 s more for spots); later processes load them from
-``__pycache__`` (``cache=True``): the first flood frame then takes 0.6 s, of which 0.5 s is
-importing numba. ``numba`` is imported on first use (``tofeval.sim.sensor._kernels``), not when
-``tofeval`` is.
+Compile time: the first frame ever compiles the kernels it uses (seconds); later processes
+load them from ``__pycache__`` (``cache=True``), and most of their first frame's time is then
+importing numba (figures in benchmarks/README.md). ``numba`` is imported on first use
+(``tofeval.sim.sensor._kernels``), not when ``tofeval`` is.
 """
 
 from __future__ import annotations
@@ -41,7 +40,7 @@ def waveform(path_m, common_m, step, coef, scale, out):  # pragma: no cover - co
     ``i = floor(x) mod n`` holds ``g = c0 + t (c1 + t (c2 + t c3))``, ``t = x - floor(x)``;
     evaluated as ``((c3 t + c2) t + c1) t + c0``, then times ``scale[j]``. ``out``
     ``(K, len(path_m))``, the taps' ``mod`` rows. The offsets are written out (a loop over
-    them runs 4x slower).
+    them is slower).
     """
     mask = coef.shape[0] - 1
     four = coef.shape[2] == 4
@@ -91,7 +90,7 @@ def gather_runs(pixel_start, path_run, path_e, run_values, out):  # pragma: no c
     The layout of :func:`paths_by_pixel`; ``run_values`` ``(R, Q)`` and ``out`` ``(Q, n_pixels)``
     with Q a multiple of 4 (pad with zeros). Each sum starts at 0 and adds the runs in order:
     the operations of the CSC product of the runs' electrons with ``run_values``, run by run.
-    Four sums at a time in registers (a loop over Q runs 2x slower).
+    Four sums at a time in registers (a loop over Q is slower).
     """
     for q in range(0, run_values.shape[1], 4):
         for p in range(out.shape[1]):
@@ -120,7 +119,7 @@ def tap_a32(mean, mod, plane_row, plane_add, well_e, out):  # pragma: no cover -
     where ``plane_add[p]`` (``mod`` ``(J, n_pixels)``): what ``mean + mod`` (or
     ``mean - mod``) in float64, ``np.minimum`` by the full well (``inf``: none) and
     ``tofeval.effects.noise.clamp32`` compute (NaN stays NaN). One plain loop per plane (it
-    vectorises; a version in cache-sized pixel blocks measured 3.6x slower).
+    vectorises; a version in cache-sized pixel blocks was slower).
     """
     zero = np.float32(0.0)
     for p in range(out.shape[0]):

@@ -100,8 +100,8 @@ class SpotTruth:
         return np.linalg.norm(self.points, axis=1)
 
 
-def flood_returns(*, light_cfg, intrinsics: Intrinsics, truth, emitter_offset_m, reflectivity: float,
-                  etendue_m2sr, electrons_per_w: float) -> Returns:
+def flood_returns(*, light_cfg, intrinsics: Intrinsics, truth, emitter_offset_m,
+                  reflectivity: float, etendue_m2sr, electrons_per_w: float) -> Returns:
     """Direct returns of the flood illuminator: one path per pixel that sees the scene.
 
     The geometry (irradiance per unit albedo times etendue, path lengths) depends only on the

@@ -253,7 +253,7 @@ def interleaved_pan(pitch_x_deg: float, pitch_y_deg: float, /, *, n: int,
     >>> round(p.roll_deg, 6), round(p.step_deg, 6), p.n_captures
     (9.462322, 0.168966, 36)
     >>> round(interleaved_pan(1.0, 1.0, n=6, whole_pitches=1).step_deg, 6)
-    1.16699
+    1.166997
     """
     _positive(pitch_x_deg=pitch_x_deg, pitch_y_deg=pitch_y_deg)
     if int(n) != n or n < 1:

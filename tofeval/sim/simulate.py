@@ -35,7 +35,6 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.sim import light as light_mod
 from tofeval.conditions import Conditions
 from tofeval.effects import Effect, build_effects
 from tofeval.effects import noise as noise_mod
@@ -48,6 +47,7 @@ from tofeval.effects.parallax import Parallax
 from tofeval.effects.saturation import Saturation
 from tofeval.effects.temperature import TemperatureDrift
 from tofeval.effects.wobble import Wobble
+from tofeval.sim import light as light_mod
 from tofeval.sim.forward import Context, Harmonic, Phasors, Returns
 from tofeval.sim.scene import GroundTruth, Scene, ground_truth, scene_from_spec
 from tofeval.sim.sensor import PathPhasors, aggregate, expected_taps, tap_signal, taps_to_raw
@@ -144,8 +144,8 @@ class Simulator:
         if cfg.light.kind == "flood":
             r = light_mod.flood_returns(
                 light_cfg=cfg.light, intrinsics=self.intrinsics, truth=ctx.truth,
-                emitter_offset_m=ctx.emitter_offset_m, reflectivity=refl, etendue_m2sr=self.etendue_m2sr,
-                electrons_per_w=ctx.electrons_per_w)
+                emitter_offset_m=ctx.emitter_offset_m, reflectivity=refl,
+                etendue_m2sr=self.etendue_m2sr, electrons_per_w=ctx.electrons_per_w)
             return r, None
         spots = light_mod.spot_truth(
             light_cfg=cfg.light, camera_cfg=cfg.camera, intrinsics=self.intrinsics,

@@ -169,7 +169,8 @@ def _drift_reference_c(model) -> float:
 
 
 def calibrate(config, ctx) -> tuple[Any, dict[str, Any]]:
-    """Paper 3.2 on the simulated bench, frames simulated in parallel, fits by tofeval.calibration.bench.
+    """Paper 3.2 on the simulated bench: frames simulated in parallel, fitted by
+    tofeval.calibration.bench.
 
     Wobble first (the spot module with the diffuser: a flood; 24 delay steps per frequency at
     the calibration plane), then the temperature coefficient (the module's own light in the

@@ -1,9 +1,10 @@
-"""Rotation-stage fusion study (issue 4): simulated sparse spot captures, registration, merge.
+"""Rotation-stage fusion study: simulated sparse spot captures, registration, merge.
 
 Two cases, each simulated with the foundation's simulator (raw frames through the spot pipeline):
 
-- ``pan``: the camera pans on a stage in small steps (:func:`tofeval.sim.scenes_fusion.interleaved_pan`)
-  in a furnished room corner, so the spot lattice sweeps the scene: density.
+- ``pan``: the camera pans on a stage in small steps
+  (:func:`tofeval.sim.scenes_fusion.interleaved_pan`) in a furnished room corner, so the spot
+  lattice sweeps the scene: density.
 - ``turntable``: an asymmetric object turns on a turntable in front of the fixed camera:
   coverage.
 

@@ -1,4 +1,4 @@
-"""Multipath study (issue 6): flood vs spots at equal power, separation, parallax unwrapping.
+"""Multipath study: flood vs spots at equal power, separation, parallax unwrapping.
 
 Three parts, each a stage of small tasks for the runner (``tofeval.runner.run``):
 
@@ -6,14 +6,15 @@ Three parts, each a stage of small tasks for the runner (``tofeval.runner.run``)
    source, the one-bounce multipath of ``tofeval.effects.multipath`` (the model's parameters).
    Noise-free: the pipeline's range error of every flood pixel / every spot, with multipath and
    without (the difference is the multipath error), per frequency and after unwrapping; for the
-   spots also after direct/global separation (``tofeval.pipeline.separation``). With noise: ``frames``
-   frames at the automatic integration time; each point's bias (mean over the frames) before and
-   after the separation, and the noise it costs.
+   spots also after direct/global separation (``tofeval.pipeline.separation``). With noise:
+   ``frames`` frames at the automatic integration time; each point's bias (mean over the frames)
+   before and after the separation, and the noise it costs.
 2. ``plane``: a multipath-free plane (spots): the separation must not make it worse beyond its
    noise.
 3. ``parallax``: a plane at each distance, one frequency at twice the integration time
-   (``tofeval.pipeline.parallax_unwrap``) against the model's two frequencies at the integration time
-   (equal total exposure): gross-error rate and the range up to which it stays below a bound.
+   (``tofeval.pipeline.parallax_unwrap``) against the model's two frequencies at the integration
+   time (equal total exposure): gross-error rate and the range up to which it stays below a
+   bound.
 
 The camera model is the experiment's ``[model]``; its ``effects.enabled`` must hold
 ``multipath``. Other effects in the list stay on in every frame; the "without multipath" frames
@@ -52,7 +53,8 @@ DISTANCE_KEY = {"corner": "distance_m", "floor_and_wall": "wall_distance_m"}
 
 
 class SceneSpec(Section):
-    """One scene of the study: a ``tofeval.sim.scenes_multipath`` builder and its fixed parameters."""
+    """One scene of the study: a ``tofeval.sim.scenes_multipath`` builder and its fixed
+    parameters."""
 
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]{1,40}$")
     kind: SceneKind
@@ -78,7 +80,8 @@ class SceneSpec(Section):
 
 
 class SeparationOptions(Section):
-    """``tofeval.pipeline.separation.separate`` options (radii default to fractions of the spot pitch)."""
+    """``tofeval.pipeline.separation.separate`` options (radii default to fractions of the spot
+    pitch)."""
 
     estimator: Literal["plane", "median", "mean"] = "plane"
     exclusion_px: Positive | None = Field(None, description="None: 0.4 x spot pitch")

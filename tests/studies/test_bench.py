@@ -17,7 +17,7 @@ from tofeval.studies.bench import (
     subsampled_intrinsics,
 )
 
-from .conftest import tiny_experiment_data
+from runner_helpers import tiny_experiment_data
 
 
 @pytest.mark.parametrize("kind", ["flood", "spots"])

@@ -9,7 +9,7 @@ import pytest
 
 from tofeval.runner.experiment import parse_experiment
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "experiments" / "paper_fig11.toml"
 MECHANISM = ROOT / "experiments" / "mechanism.toml"
 

@@ -16,7 +16,7 @@ from tofeval.effects.wobble import Wobble
 from tofeval.pipeline.phasor import demodulate
 from tofeval.sim.simulate import Simulator
 
-from .battery import model
+from fit_battery import model
 
 
 def _distance(cfg, effects, cond, params=None):

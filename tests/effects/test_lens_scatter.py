@@ -11,7 +11,7 @@ from tofeval.effects.lens_scatter import LensScatter, LensScatterParams, scatter
 from tofeval.sim.forward import Phasors
 from tofeval.sim.simulate import Simulator
 
-from .conftest import small_config
+from multipath_helpers import small_config
 
 
 def test_registered_and_validated():

@@ -13,7 +13,7 @@ from tofeval.studies.multipath import (
     parallax_range_m,
 )
 
-from .conftest import small_config
+from multipath_helpers import small_config
 
 EXPERIMENT = Path(__file__).resolve().parents[2] / "experiments" / "multipath.toml"
 
@@ -123,7 +123,7 @@ def test_scene_builders_refuse_bad_parameters():
 def test_multipath_effect_pickles_without_its_cache(corner_scene):
     import pickle
 
-    from .conftest import context_for
+    from multipath_helpers import context_for
 
     cfg = small_config("flood")
     sim, ctx = context_for(cfg, corner_scene)

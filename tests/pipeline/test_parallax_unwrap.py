@@ -9,7 +9,7 @@ from tofeval.errors import InputError
 from tofeval.pipeline.parallax_unwrap import parallax_unwrap, triangulate
 from tofeval.sim.light import spot_directions
 
-from .conftest import small_config
+from multipath_helpers import small_config
 
 F_HZ = 100e6
 

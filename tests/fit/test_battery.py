@@ -20,7 +20,7 @@ from tofeval.fit.compare import compare
 from tofeval.fit.diagnose import diagnose
 from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
 
-from .battery import BATTERY, WEAK, _scaled, amplitude_for, make_set, model, noise_sigma_m
+from fit_battery import BATTERY, WEAK, scaled, amplitude_for, make_set, model, noise_sigma_m
 
 SEEDS = {3: 2, 10: 4, 30: 2}
 HIDDEN_EFFECT_DIR = Path(__file__).resolve().parents[2] / "experiments" / "hidden_effect"
@@ -185,7 +185,7 @@ def test_effects_the_design_confounds_are_ambiguous_and_the_separating_capture_i
                                                   (0.6, 0.9, 1.2), (0.5, 0.9))]
     k = amplitude_for("temperature_drift", 10)
     cfg = SetConfig(model=model("flood", ["noise", "temperature_drift"],
-                                {"temperature_drift": _scaled("temperature_drift", k)}),
+                                {"temperature_drift": scaled("temperature_drift", k)}),
                     design=DesignConfig(kind="list", captures=tuple(caps), repeats=2), seed=3,
                     declared_emitter_offset_m=(0.0, 0.0, 0.0))
     d = diagnose(simulate_set(cfg, tmp_path / "conf"), effects="noise")

@@ -13,7 +13,7 @@ from tofeval.fit.noise_floor import noise_floor
 from tofeval.fit.points import points_table
 from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
 
-from .battery import design, make_set, model
+from fit_battery import design, make_set, model
 
 
 def test_points_table_is_exact_on_noise_free_bistatic_data(tmp_path):

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import cli_command, cli_env, result_files, run_cli, small_experiment_toml
+from run_helpers import cli_command, cli_env, result_files, run_cli, small_experiment_toml
 
 NAME = "sweep"
 # 2 systems x 8 distances = 16 wall tasks (~0.1-0.3 s each): enough left to run when the

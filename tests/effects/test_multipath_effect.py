@@ -24,7 +24,7 @@ from tofeval.sim.scene import GroundTruth, Plane
 from tofeval.sim.sensor import aggregate
 from tofeval.sim.simulate import Simulator
 
-from .conftest import context_for, small_config
+from multipath_helpers import context_for, small_config
 
 
 def _kw(ctx, scene):

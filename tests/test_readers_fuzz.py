@@ -5,7 +5,7 @@
 the only exception that comes out is ``InputError`` with a one-line message naming the file;
 whatever does load is what the reader documents (a finite float64 ``(n_freq, 4, H, W)`` frame;
 a ``TofConfig``; a ``Calibration``). The measurement-set reader is fuzzed in
-``tests/test_measurements_fuzz.py``.
+``tests/sets/test_set_format_fuzz.py``.
 """
 
 from __future__ import annotations

@@ -67,7 +67,7 @@ def design(seed: int = 0, *, n_conditions: int = 12, repeats: int = 2, **levels)
     return DesignConfig(**base)
 
 
-def _scaled(name: str, amplitude: float) -> dict:
+def scaled(name: str, amplitude: float) -> dict:
     unit = UNIT[name]
     if name == "wobble":
         return {"waveform": "custom",
@@ -121,7 +121,7 @@ def make_set(out, hidden: dict[str, float] | None = None, *, kind: str = "flood"
     """Write a set with ``hidden`` effects (name -> amplitude parameter) to ``out``."""
     hidden = dict(hidden or {})
     effects = ["noise", *hidden, *extra_effects]
-    params = {n: _scaled(n, a) for n, a in hidden.items()}
+    params = {n: scaled(n, a) for n, a in hidden.items()}
     params.update(extra_params or {})
     des, base = _design_for(hidden, design_seed, **design_kw)
     cfg = SetConfig(model=model(kind, effects, params), design=des,
@@ -145,7 +145,7 @@ def unit_rms_m(name: str, kind: str = "flood", design_seed: int = 0) -> float:
     amp = 1e-3  # small: first-order regime for wobble; linear for the others
     with tempfile.TemporaryDirectory() as tmp:
         des, base = _design_for([name], design_seed, repeats=1)
-        cfg = SetConfig(model=model(kind, [name], {name: _scaled(name, amp)}), design=des,
+        cfg = SetConfig(model=model(kind, [name], {name: scaled(name, amp)}), design=des,
                         declared_emitter_offset_m=(0.0, 0.0, 0.0))
         pts = points_table(simulate_set(cfg, Path(tmp) / "u", base=base))
     r = pts["residual_m"].to_numpy()

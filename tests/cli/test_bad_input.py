@@ -29,7 +29,7 @@ from tofeval.calibration.file import save_calibration
 from tofeval.pipeline.corrections import Calibration, TemperatureModel
 from tofeval.sets.format import CameraInfo, write_set
 
-from .conftest import run_cli
+from run_helpers import run_cli
 
 H, W = 6, 8  # a tiny camera: frames of a few hundred bytes
 

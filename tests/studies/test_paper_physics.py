@@ -18,7 +18,7 @@ from tofeval.runner.executors import ProcessExecutor
 from tofeval.runner.experiment import load_experiment
 from tofeval.runner.run import run_experiment
 
-from .conftest import FIXED_NOW, PAPER
+from runner_helpers import FIXED_NOW, PAPER
 
 
 @pytest.fixture(scope="module")

@@ -28,8 +28,8 @@ import pytest
 from tofeval.runner.experiment import parse_experiment
 from tofeval.runner.run import run_experiment
 
-from .chromium import Browser, ensure_chromium, screenshot
-from .conftest import small_experiment_toml
+from chromium import Browser, ensure_chromium, screenshot
+from run_helpers import small_experiment_toml
 
 WIDTH = 1280
 

@@ -14,7 +14,7 @@ from tofeval.pipeline.separation import (
     spot_pitch_px,
 )
 
-from .conftest import small_config
+from multipath_helpers import small_config
 
 
 def _raw_from_phasor(z):

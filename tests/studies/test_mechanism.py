@@ -11,7 +11,7 @@ from tofeval.runner.experiment import parse_experiment
 from tofeval.runner.run import run_experiment
 from tofeval.studies.mechanism import variant_models
 
-from .conftest import FIXED_NOW, tiny_experiment_data
+from runner_helpers import FIXED_NOW, tiny_experiment_data
 
 
 @pytest.fixture(scope="module")

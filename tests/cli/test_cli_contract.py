@@ -1,0 +1,62 @@
+"""The command line is a contract other tools call: every command and option that README.md's
+"Command line" block shows exists under that name (a rename fails here), and
+``python -m tofeval.cli`` is the same program as the ``tofeval`` script."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from cli_helpers import run
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def readme_commands() -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
+    text = (ROOT / "README.md").read_text()
+    block = text.split("## Command line", 1)[1].split("```", 2)[1]
+    out = []
+    for line in block.splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line.startswith("tofeval "):
+            continue
+        words = line.split()[1:]
+        command = tuple(w for w in words[:2] if re.fullmatch(r"[a-z][a-z-]*", w))
+        if command and command[0] in ("calibrate",):
+            command = command[:2]
+        else:
+            command = command[:1]
+        options = tuple(sorted(set(re.findall(r"(--[a-z][a-z-]*)", line))))
+        out.append((command, options))
+    return out
+
+
+COMMANDS = readme_commands()
+
+
+def test_the_readme_block_is_read():
+    names = {c for c, _ in COMMANDS}
+    assert {("simulate",), ("process",), ("run",), ("compare",), ("diagnose",), ("fuse",),
+            ("simulate-set",), ("calibrate", "wobble"), ("calibrate", "temperature")} <= names
+
+
+@pytest.mark.parametrize(("command", "options"), COMMANDS,
+                         ids=[" ".join(c) or "tofeval" for c, _ in COMMANDS])
+def test_every_readme_command_and_option_exists(command, options, monkeypatch, capsys):
+    code, out, err = run(monkeypatch, capsys, *command, "--help")
+    assert code == 0, err
+    plain = re.sub(r"\x1b\[[0-9;]*m", "", out)
+    for option in options:
+        if option in ("--help", "--version") and not command:
+            continue
+        assert option in plain, f"tofeval {' '.join(command)}: {option} not in --help"
+
+
+def test_module_entry_point_is_the_same_program():
+    r = subprocess.run([sys.executable, "-m", "tofeval.cli", "--version"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("tofeval ")
