@@ -1,4 +1,5 @@
-"""Diagnosis: ``tofeval.fit.diagnose`` on a simulated set of 200 frames of 320 x 240 (target < 30 s).
+"""Diagnosis: ``tofeval.fit.diagnose`` on a simulated set of 200 frames of 320 x 240
+(target < 30 s).
 
 The set: a flood module with shot/read noise and a wobble the model does not contain (custom
 harmonics 3 and 5, a few noise sigmas), 100 random conditions x 2 repeats. Timed: the whole

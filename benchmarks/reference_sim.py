@@ -21,7 +21,8 @@ from tofeval.effects.saturation import Saturation
 from tofeval.sim.forward import PHASE_OFFSETS_RAD, Phasors, Returns, Taps
 
 
-def flood_returns(*, light_cfg, truth, emitter_offset_m, reflectivity, etendue_m2sr, electrons_per_w):
+def flood_returns(*, light_cfg, truth, emitter_offset_m, reflectivity, etendue_m2sr,
+                  electrons_per_w):
     """Direct returns of the flood illuminator, recomputed from the geometry."""
     fc = light_cfg.flood
     valid = truth.valid
@@ -113,14 +114,16 @@ def signal(sim, conditions, *, rng=None):
     ctx = sim.context(conditions, rng)
     refl = conditions.reflectivity
     if cfg.light.kind == "flood":
-        returns = flood_returns(light_cfg=cfg.light, truth=ctx.truth, emitter_offset_m=ctx.emitter_offset_m,
+        returns = flood_returns(light_cfg=cfg.light, truth=ctx.truth,
+                                emitter_offset_m=ctx.emitter_offset_m,
                                 reflectivity=refl, etendue_m2sr=sim.etendue_m2sr,
                                 electrons_per_w=ctx.electrons_per_w)
     else:
         from tofeval.sim.light import spot_truth
 
         spots = spot_truth(light_cfg=cfg.light, camera_cfg=cfg.camera, intrinsics=sim.intrinsics,
-                           scene=ctx.scene, emitter_offset_m=ctx.emitter_offset_m, reflectivity=refl,
+                           scene=ctx.scene, emitter_offset_m=ctx.emitter_offset_m,
+                           reflectivity=refl,
                            directions=sim._spot_dirs)
         ctx.extras["spots"] = spots
         returns = spot_returns(spots, intrinsics=sim.intrinsics,

@@ -172,7 +172,12 @@ class Registration(abc.ABC):
         else:
             prior = as_poses(prior_poses, "prior_poses", n)
         start, cpu_start = time.perf_counter(), time.process_time()
-        result = self._register(checked, prior, stage, angles)
+        if len(checked) == 1:  # nothing to register: every back-end returns the prior
+            result = RegistrationResult(prior.copy(), True, 1.0, 0.0, 0, 0.0, self.name,
+                                        "one capture")
+        else:
+            result = self._register(checked, prior, stage, angles)
+        result = _checked_against_prior(result, checked, prior)
         elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu_start
         result = RegistrationResult(
             **{**result.__dict__, "time_s": elapsed, "cpu_time_s": cpu, "backend": self.name}
@@ -191,7 +196,43 @@ class Registration(abc.ABC):
         stage: RotationStage | None,
         angles_deg: NDArray[np.float64] | None,
     ) -> RegistrationResult:
-        """Back-end work on checked input; the caller fills in ``time_s`` and ``backend``."""
+        """Back-end work on checked input of two or more clouds; the caller fills in
+        ``time_s`` and ``backend``."""
+
+
+#: a converged registration must not make the captures agree less than the prior did, beyond
+#: this factor on the leave-one-capture-out surface RMS (the figure's own scatter between two
+#: correct registrations of the same captures is a few per cent)
+PRIOR_AGREEMENT_FACTOR = 1.1
+
+
+def _checked_against_prior(result: RegistrationResult, clouds: list[NDArray[np.float64]],
+                           prior: NDArray[np.float64]) -> RegistrationResult:
+    """A back-end's ``converged`` checked with a residual it did not optimise.
+
+    The leave-one-capture-out surface RMS (:func:`fusion.quality.surface_rms_leave_one_out`:
+    every capture's distance to the local surface of the others, no ground truth) at the result's
+    poses against the same figure at the prior. A fit that calls itself converged but places
+    the captures worse than the prior did (a wrong gradient, a false minimum) is reported as not
+    converged. Both figures go into ``details``.
+    """
+    from .quality import surface_rms_leave_one_out
+
+    if len(clouds) < 2 or not result.converged:
+        return result
+    def agreement(poses: NDArray[np.float64]) -> float:
+        figure = surface_rms_leave_one_out(clouds, poses, max_points=500)
+        return float(np.nanmedian(figure.robust_sigma_m))
+
+    after, before = agreement(result.poses), agreement(prior)
+    details = {**result.details, "agreement_rms_m": after, "prior_agreement_rms_m": before}
+    if after <= PRIOR_AGREEMENT_FACTOR * before or not np.isfinite(before):
+        return RegistrationResult(**{**result.__dict__, "details": details})
+    message = (f"not converged: the captures agree less than at the prior (leave-one-out "
+               f"surface RMS {after * 1e3:.3g} mm against {before * 1e3:.3g} mm); "
+               f"{result.message}")
+    return RegistrationResult(**{**result.__dict__, "converged": False, "message": message,
+                                 "details": details})
 
 
 def _kernel(kind: Kernel, scale_m: float) -> Any:
@@ -428,10 +469,6 @@ class Open3DMultiway(Registration):
         angles_deg: NDArray[np.float64] | None,
     ) -> RegistrationResult:
         n = len(clouds)
-        if n == 1:
-            return RegistrationResult(
-                prior.copy(), True, 1.0, 0.0, 0, 0.0, self.name, "one capture"
-            )
         spacing = median_spacing_m(clouds)
         max_corr = self.max_correspondence_m or 1.5 * spacing
         radius = self.normal_radius_m or 2.5 * spacing

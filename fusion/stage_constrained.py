@@ -586,10 +586,6 @@ class StageConstrained(Registration):
         angles_deg: NDArray[np.float64] | None,
     ) -> RegistrationResult:
         n = len(clouds)
-        if n == 1:
-            return RegistrationResult(
-                prior.copy(), True, 1.0, 0.0, 0, 0.0, self.name, "one capture"
-            )
         if stage is None:
             fit = fit_stage_to_poses(prior, mode=self.mode)
             stage, angles_deg = fit.stage, fit.angles_deg

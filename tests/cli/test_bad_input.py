@@ -24,12 +24,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from run_helpers import run_cli
 
 from tofeval.calibration.file import save_calibration
 from tofeval.pipeline.corrections import Calibration, TemperatureModel
 from tofeval.sets.format import CameraInfo, write_set
-
-from run_helpers import run_cli
 
 H, W = 6, 8  # a tiny camera: frames of a few hundred bytes
 

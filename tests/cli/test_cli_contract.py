@@ -25,10 +25,7 @@ def readme_commands() -> list[tuple[tuple[str, ...], tuple[str, ...]]]:
             continue
         words = line.split()[1:]
         command = tuple(w for w in words[:2] if re.fullmatch(r"[a-z][a-z-]*", w))
-        if command and command[0] in ("calibrate",):
-            command = command[:2]
-        else:
-            command = command[:1]
+        command = command[:2] if command and command[0] == "calibrate" else command[:1]
         options = tuple(sorted(set(re.findall(r"(--[a-z][a-z-]*)", line))))
         out.append((command, options))
     return out

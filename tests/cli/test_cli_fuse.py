@@ -12,7 +12,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def fuse(*args):
-    """``tofeval fuse ...`` through the console entry point ``tofeval.cli.main.main``, in this process
+    """``tofeval fuse ...`` through the console entry point ``tofeval.cli.main.main``, in this
+    process
     (one-line errors and exit codes as in a shell; a child interpreter would add 4 s per call)."""
     import contextlib
     import io

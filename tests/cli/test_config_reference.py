@@ -10,10 +10,10 @@ from typing import Annotated, Any, Literal, get_args
 import pytest
 from pydantic import BaseModel, Field
 
+from tofeval.cli.config_reference import REGENERATE, config_reference, table_reference
 from tofeval.config import Section, SensorConfig, TofConfig, load_config
 from tofeval.effects import REGISTRY
 from tofeval.errors import InputError
-from tofeval.cli.config_reference import REGENERATE, config_reference, table_reference
 from tofeval.runner.experiment import ExperimentConfig, load_experiment
 from tofeval.sets.simulate import DesignConfig, SetConfig
 from tofeval.studies.fusion_rotation import FusionExperimentConfig

@@ -4,6 +4,7 @@ signature methods (basis, groups, identifiable, Gauss-Newton refinement) against
 import numpy as np
 import pandas as pd
 import pytest
+from fit_battery import model
 from scipy.constants import c
 
 from tofeval.conditions import Conditions
@@ -15,8 +16,6 @@ from tofeval.effects.parallax import Parallax
 from tofeval.effects.wobble import Wobble
 from tofeval.pipeline.phasor import demodulate
 from tofeval.sim.simulate import Simulator
-
-from fit_battery import model
 
 
 def _distance(cfg, effects, cond, params=None):

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from multipath_helpers import small_config
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.conditions import Conditions
@@ -10,8 +11,6 @@ from tofeval.effects import lens_scatter as ls
 from tofeval.effects.lens_scatter import LensScatter, LensScatterParams, scatter_image
 from tofeval.sim.forward import Phasors
 from tofeval.sim.simulate import Simulator
-
-from multipath_helpers import small_config
 
 
 def test_registered_and_validated():

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from multipath_helpers import context_for, small_config
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.conditions import Conditions
@@ -24,8 +25,6 @@ from tofeval.sim.scene import GroundTruth, Plane
 from tofeval.sim.sensor import aggregate
 from tofeval.sim.simulate import Simulator
 
-from multipath_helpers import context_for, small_config
-
 
 def _kw(ctx, scene):
     return dict(scene=scene, etendue_m2sr=ctx.etendue_m2sr, electrons_per_w=ctx.electrons_per_w,
@@ -42,7 +41,8 @@ def test_flood_sources_carry_the_emitted_power():
     # A wide plane catches the whole field of illumination: the samples' power sums to eta P,
     # their solid angles (exact per grid cell) to the FoI's solid angle.
     cfg = small_config("flood")
-    src = flood_sources(Plane(1.0), light_cfg=cfg.light, emitter_offset_m=np.zeros(3), samples=(12, 16))
+    src = flood_sources(Plane(1.0), light_cfg=cfg.light, emitter_offset_m=np.zeros(3),
+                        samples=(12, 16))
     fc = cfg.light.flood
     assert len(src) == 12 * 16
     assert src.power_w.sum() == pytest.approx(fc.efficiency * cfg.light.optical_power_w, rel=1e-12)

@@ -15,12 +15,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from fit_battery import BATTERY, WEAK, amplitude_for, make_set, model, noise_sigma_m, scaled
 
 from tofeval.fit.compare import compare
 from tofeval.fit.diagnose import diagnose
 from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
-
-from fit_battery import BATTERY, WEAK, scaled, amplitude_for, make_set, model, noise_sigma_m
 
 SEEDS = {3: 2, 10: 4, 30: 2}
 HIDDEN_EFFECT_DIR = Path(__file__).resolve().parents[2] / "experiments" / "hidden_effect"

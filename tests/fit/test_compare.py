@@ -4,6 +4,7 @@ the fit recovers parameters within their uncertainties, failing bins mark the mi
 import json
 
 import numpy as np
+from fit_battery import design, make_set, model
 from scipy.constants import c
 
 from tofeval.fit.binning import residual_bins
@@ -12,8 +13,6 @@ from tofeval.fit.least_squares import fit_model, nuisance_term
 from tofeval.fit.noise_floor import noise_floor
 from tofeval.fit.points import points_table
 from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
-
-from fit_battery import design, make_set, model
 
 
 def test_points_table_is_exact_on_noise_free_bistatic_data(tmp_path):

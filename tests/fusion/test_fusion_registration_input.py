@@ -208,3 +208,31 @@ def test_angle_prior_holds_unmeasurable_angles_and_leaves_measured_ones(small_pa
     np.testing.assert_allclose(tied.angles_deg, free.angles_deg, rtol=0, atol=2e-3)
     with pytest.raises(ValueError, match="angle_sigma_deg"):
         F.StageConstrained(angle_sigma_deg=0.0)
+
+
+class _Claims(F.Registration):
+    """A back-end that returns given poses and calls them converged (a wrong gradient would)."""
+
+    name = "claims"
+
+    def __init__(self, poses):
+        self.poses = poses
+
+    def _register(self, clouds, prior, stage, angles_deg):
+        return F.RegistrationResult(self.poses, True, 1.0, 0.0, 1, 0.0, self.name, "claims")
+
+
+def test_a_fit_worse_than_its_prior_is_not_called_converged(small_pan):
+    """``converged`` is checked with the leave-one-out surface RMS, a residual no back-end
+    optimises: poses up to 8 deg off the truth, started from the true stage, are refused; the true
+    poses pass and the figures are reported."""
+    clouds, stage, angles = small_pan
+    wrong = stage.poses(angles * 3.0)  # 0 to 8 deg off the truth
+    with pytest.warns(F.FusionWarning, match="agree less than at the prior"):
+        res = _Claims(wrong).register(clouds, stage=stage, angles_deg=angles)
+    assert not res.converged
+    assert res.details["agreement_rms_m"] > 1.1 * res.details["prior_agreement_rms_m"]
+    good = _Claims(stage.poses(angles)).register(clouds, stage=stage, angles_deg=angles)
+    assert good.converged
+    assert good.details["agreement_rms_m"] == pytest.approx(
+        good.details["prior_agreement_rms_m"])

@@ -3,13 +3,12 @@ beyond one wrap, and fewer gross errors than dual frequency at equal total expos
 
 import numpy as np
 import pytest
+from multipath_helpers import small_config
 from scipy.constants import c as SPEED_OF_LIGHT
 
 from tofeval.errors import InputError
 from tofeval.pipeline.parallax_unwrap import parallax_unwrap, triangulate
 from tofeval.sim.light import spot_directions
-
-from multipath_helpers import small_config
 
 F_HZ = 100e6
 
@@ -86,7 +85,8 @@ def test_position_noise_sets_the_range():
 def test_bad_input():
     phase, u, v, _, intr, dirs, e = _synthetic(np.full(80, 1.0))
     with pytest.raises(InputError, match="emitter_offset_m"):
-        parallax_unwrap(phase, u, v, frequency_hz=F_HZ, intrinsics=intr, emitter_offset_m=np.zeros(3),
+        parallax_unwrap(phase, u, v, frequency_hz=F_HZ, intrinsics=intr,
+                        emitter_offset_m=np.zeros(3),
                         directions=dirs)
     with pytest.raises(InputError, match="shape"):
         parallax_unwrap(phase[:-1], u, v, frequency_hz=F_HZ, intrinsics=intr, emitter_offset_m=e,

@@ -3,6 +3,7 @@ at spots in both scenes, never worse than noise on a multipath-free plane."""
 
 import numpy as np
 import pytest
+from multipath_helpers import small_config
 
 from tofeval.errors import InputError
 from tofeval.pipeline.separation import (
@@ -13,8 +14,6 @@ from tofeval.pipeline.separation import (
     separate,
     spot_pitch_px,
 )
-
-from multipath_helpers import small_config
 
 
 def _raw_from_phasor(z):

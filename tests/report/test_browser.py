@@ -24,12 +24,11 @@ import re
 import cv2
 import numpy as np
 import pytest
+from chromium import Browser, ensure_chromium, screenshot
+from run_helpers import small_experiment_toml
 
 from tofeval.runner.experiment import parse_experiment
 from tofeval.runner.run import run_experiment
-
-from chromium import Browser, ensure_chromium, screenshot
-from run_helpers import small_experiment_toml
 
 WIDTH = 1280
 

@@ -8,11 +8,10 @@ import sys
 import tomllib
 
 import pytest
+from runner_helpers import MECHANISM, PAPER, ROOT, tiny_experiment_data
 
 from tofeval.errors import InputError
 from tofeval.runner.experiment import dump_experiment, load_experiment, parse_experiment
-
-from runner_helpers import MECHANISM, PAPER, ROOT, tiny_experiment_data
 
 
 def test_paper_config_loads_with_the_papers_bench():

@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from run_helpers import cli_command, cli_env, result_files, run_cli, small_experiment_toml
 
 NAME = "sweep"

@@ -9,13 +9,12 @@ import re
 
 import numpy as np
 import pytest
+from runner_helpers import FIXED_NOW
 
 from tofeval.io import strict_json
 from tofeval.runner import run as runner
 from tofeval.runner.executors import ProcessExecutor, SerialExecutor
 from tofeval.runner.run import RunContext, TaskStore, run_experiment, task_seed
-
-from runner_helpers import FIXED_NOW
 
 
 def draw(shared, params, seed):
@@ -85,9 +84,9 @@ def test_strict_json_has_no_nan_and_sorted_keys():
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory):
     """One tiny run (no calibration, 2 distances, 2 frames) shared by the folder tests."""
-    from tofeval.runner.experiment import parse_experiment
-
     from runner_helpers import tiny_experiment_data
+
+    from tofeval.runner.experiment import parse_experiment
 
     exp = parse_experiment(tiny_experiment_data(calibrate=False, frames=2, distances=(0.6, 1.2)),
                            "tiny")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from runner_helpers import tiny_experiment_data
 
 from tofeval.camera import Intrinsics
 from tofeval.conditions import Conditions
@@ -16,8 +17,6 @@ from tofeval.studies.bench import (
     repeated_frames,
     subsampled_intrinsics,
 )
-
-from runner_helpers import tiny_experiment_data
 
 
 @pytest.mark.parametrize("kind", ["flood", "spots"])

@@ -6,12 +6,11 @@ import json
 import math
 
 import pytest
+from runner_helpers import FIXED_NOW, tiny_experiment_data
 
 from tofeval.runner.experiment import parse_experiment
 from tofeval.runner.run import run_experiment
 from tofeval.studies.mechanism import variant_models
-
-from runner_helpers import FIXED_NOW, tiny_experiment_data
 
 
 @pytest.fixture(scope="module")

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from multipath_helpers import small_config
 
 from tofeval.errors import InputError
 from tofeval.studies.multipath import (
@@ -12,8 +13,6 @@ from tofeval.studies.multipath import (
     load_multipath_experiment,
     parallax_range_m,
 )
-
-from multipath_helpers import small_config
 
 EXPERIMENT = Path(__file__).resolve().parents[2] / "experiments" / "multipath.toml"
 

@@ -13,12 +13,11 @@ import math
 
 import numpy as np
 import pytest
+from runner_helpers import FIXED_NOW, PAPER
 
 from tofeval.runner.executors import ProcessExecutor
 from tofeval.runner.experiment import load_experiment
 from tofeval.runner.run import run_experiment
-
-from runner_helpers import FIXED_NOW, PAPER
 
 
 @pytest.fixture(scope="module")

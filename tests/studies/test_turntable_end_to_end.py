@@ -46,11 +46,19 @@ def test_turntable_converges_from_the_prior_and_covers_the_object(turntable, exp
                        anchors_per_point=study.turntable.anchors_per_point)
     res = reg.register(clouds, stage=setup.nominal_stage, angles_deg=setup.nominal_deg)
     assert res.converged, res.message
+    # converged is checked against a residual the back-end did not optimise: the captures
+    # agree better than at the prior (leave-one-out surface RMS, no ground truth)
+    assert res.details["agreement_rms_m"] < res.details["prior_agreement_rms_m"]
     err, stage = _angle_errors(res, setup, 18)
     prior = setup.nominal_deg - setup.true_rel_deg
-    assert np.sqrt(np.mean(err**2)) <= 1.1 * np.sqrt(np.mean(prior**2)), (err, prior)
-    assert stage.axis_angle_to_deg(setup.true_stage) < 0.35
-    assert setup.true_stage.axis_distance_to_m(stage) < 3e-3
+    # what the registration must reach, not what the prior already has: a back-end that
+    # returns the prior fails every one of these (measured: angles 0.67 x the encoder's RMS,
+    # axis direction 0.42 x and position 0.73 x the prior's errors)
+    assert np.sqrt(np.mean(err**2)) <= 0.85 * np.sqrt(np.mean(prior**2)), (err, prior)
+    prior_tilt = setup.nominal_stage.axis_angle_to_deg(setup.true_stage)
+    prior_shift = setup.true_stage.axis_distance_to_m(setup.nominal_stage)
+    assert stage.axis_angle_to_deg(setup.true_stage) <= 0.6 * prior_tilt
+    assert setup.true_stage.axis_distance_to_m(stage) <= 0.9 * prior_shift
     truth = _Truth(setup, experiment.model.camera.intrinsics(), study)
     got = fused_figures(truth, clouds, res.poses, study)
     ideal = fused_figures(truth, clouds, setup.true_poses, study)

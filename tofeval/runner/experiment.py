@@ -202,6 +202,25 @@ class ReferenceConfig(FiniteSection):
         default_factory=dict, description="(distance_m, amplitude_dn) pairs the paper quotes")
     error_within_m: dict[System, tuple[Positive, Positive]] = Field(
         default_factory=dict, description="(up to distance_m, error bound m) the paper quotes")
+    fitted: dict[str, tuple[str, ...]] = Field(
+        default_factory=dict,
+        description="reference figures that model parameters were tuned to reproduce: "
+        "figure key (e.g. 't_int_max_distance_m.flood') -> the tuned [model] parameters "
+        "(e.g. ['light.optical_power_w']); the report labels those figures fitted, not "
+        "predicted")
+    agreement: Annotated[float, Field(gt=0, lt=1)] = Field(
+        0.1, description="relative band within which a figure counts as reproducing the "
+        "reference (the report says 'reproduced' only inside it)")
+
+    def figure_keys(self) -> list[str]:
+        """The keys of every figure this reference states (what ``fitted`` may name)."""
+        keys = [f"t_int_max_distance_m.{s}" for s in self.t_int_max_distance_m]
+        keys += [f"range_at_accuracy_m.{s}" for s in self.range_at_accuracy_m]
+        keys += ["range_ratio"] * (self.range_ratio is not None)
+        keys += ["power_ratio"] * (self.power_ratio is not None)
+        keys += [f"amplitude_dn.{s}" for s in self.amplitude_dn]
+        keys += [f"error_within_m.{s}" for s in self.error_within_m]
+        return keys
 
 
 class OutputsConfig(FiniteSection):
@@ -233,6 +252,18 @@ class MechanismConfig(FiniteSection):
         return self
 
 
+def model_value(model: TofConfig, name: str) -> Any:
+    """The value of a dotted ``[model]`` parameter (``'light.spots.divergence_deg'``), or None
+    when there is no such parameter."""
+    value: Any = model
+    for part in name.split("."):
+        fields = getattr(type(value), "model_fields", None)
+        if fields is None or part not in fields:
+            return None
+        value = getattr(value, part)
+    return value
+
+
 class ExperimentConfig(FiniteSection):
     """A complete experiment: the study kind, the camera model, the sweep and its analysis."""
 
@@ -254,6 +285,16 @@ class ExperimentConfig(FiniteSection):
             msg = ("a [mechanism] table is only read by kind 'mechanism', not "
                    f"{self.experiment.kind!r}")
             raise ValueError(msg)
+        known = self.reference.figure_keys()
+        for key, params in self.reference.fitted.items():
+            if key not in known:
+                msg = (f"reference.fitted: {key!r} is not a figure of [reference] "
+                       f"(figures: {', '.join(known) or 'none'})")
+                raise ValueError(msg)
+            for name in params:
+                if model_value(self.model, name) is None:
+                    msg = f"reference.fitted.{key}: {name!r} is not a [model] parameter"
+                    raise ValueError(msg)
         return self
 
     def system_model(self, system: str) -> TofConfig:

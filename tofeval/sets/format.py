@@ -392,12 +392,7 @@ def _reject_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
 def _read_camera(set_path: Path) -> CameraInfo:
     source = _src(set_path, "camera.json")
     file = set_path / "camera.json"
-    if not _is_file(file):
-        raise InputError(source, None, "missing required file")
-    try:
-        text = file.read_bytes().decode("utf-8-sig")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(source, None, f"cannot be read as UTF-8 ({_one_line(exc)})") from None
+    text = _read_required_text(file, source)
     try:
         data = json.loads(text, object_pairs_hook=_reject_duplicate_keys)
     except (ValueError, RecursionError) as exc:
@@ -547,13 +542,19 @@ def _dtype_of(column: str) -> str:
     return "str"
 
 
-def _read_csv_cells(file: Path, source: str) -> tuple[list[str], list[list[str]]]:
+def _read_required_text(file: Path, source: str) -> str:
+    """A set's required text file as UTF-8 (a byte-order mark allowed)."""
     if not _is_file(file):
         raise InputError(source, None, "missing required file")
     try:
         text = file.read_bytes().decode("utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(source, None, f"cannot be read as UTF-8 ({_one_line(exc)})") from None
+    return text
+
+
+def _read_csv_cells(file: Path, source: str) -> tuple[list[str], list[list[str]]]:
+    text = _read_required_text(file, source)
     try:
         records = [r for r in csv.reader(io.StringIO(text, newline=""), strict=True) if r]
     except csv.Error as exc:

@@ -195,22 +195,48 @@ def summary_table(summary: dict[str, Any], df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-_DRIVERS = {
-    "t_int_max_distance_m.flood": "t_int grows as d^2 x target / (P QE etendue) until t_max: "
-    "light.optical_power_w, sensor.quantum_efficiency, exposure.integration_time_max_s, "
-    "exposure.target_amplitude_dn, exposure.percentile",
-    "t_int_max_distance_m.spots": "the flood's distance x sqrt(G); G from light.spots (rows x "
-    "cols, doe_efficiency, divergence_deg) and camera.psf_sigma_px; on a 0.2 m grid",
-    "range_at_accuracy_m.flood": "noise per DN at low amplitude: sensor.adc_gain_e_per_dn, "
-    "read_noise_e, demodulation_contrast; sweep.frames_per_distance (noise / sqrt(N)); "
-    "gross unwrapping errors beyond ~3 m",
-    "range_at_accuracy_m.spots": "sqrt(G) x the flood's range; bounded by the sweep's end "
-    "unless sweep.extend_to_m",
-    "range_ratio": "~ sqrt(G) in the shot-noise regime (G: light.spots)",
-    "power_ratio": "= G while neither exposure is clamped (light.spots)",
-    "amplitude_dn.flood": "exposure.target_amplitude_dn x (d_tmax / d)^2 beyond t_max",
-    "amplitude_dn.spots": "exposure.target_amplitude_dn x (d_tmax / d)^2 beyond t_max",
-}
+def drivers(config: ExperimentConfig, df: pd.DataFrame) -> dict[str, str]:
+    """What drives each compared figure: the parameters, and what this run's data say."""
+    step = config.sweep.distance_step_m
+    flood = df[df.system == "flood"]
+    gross = flood[flood["gross_error_fraction"] > 0]["distance_m"]
+    wraps = (f"gross unwrapping errors from {gross.min():g} m" if len(gross)
+             else "no gross unwrapping errors in the sweep")
+    return {
+        "t_int_max_distance_m.flood": "t_int grows as d^2 x target / (P QE etendue) until "
+        "t_max: light.optical_power_w, sensor.quantum_efficiency, "
+        "exposure.integration_time_max_s, exposure.target_amplitude_dn, exposure.percentile",
+        "t_int_max_distance_m.spots": "the flood's distance x sqrt(G); G from light.spots (rows "
+        f"x cols, doe_efficiency, divergence_deg) and camera.psf_sigma_px; on a {step:g} m grid",
+        "range_at_accuracy_m.flood": "noise per DN at low amplitude: sensor.adc_gain_e_per_dn, "
+        "read_noise_e, demodulation_contrast; sweep.frames_per_distance (noise / sqrt(N)); "
+        + wraps,
+        "range_at_accuracy_m.spots": "sqrt(G) x the flood's range; bounded by the sweep's end "
+        "unless sweep.extend_to_m",
+        "error_within_m.spots": "sqrt(G) x the flood's range; bounded by the sweep's end "
+        "unless sweep.extend_to_m",
+        "error_within_m.flood": "noise per DN at low amplitude (as the flood's range)",
+        "range_ratio": "~ sqrt(G) in the shot-noise regime (G: light.spots)",
+        "power_ratio": "= G while neither exposure is clamped (light.spots)",
+        "amplitude_dn.flood": "exposure.target_amplitude_dn x (d_tmax / d)^2 beyond t_max",
+        "amplitude_dn.spots": "exposure.target_amplitude_dn x (d_tmax / d)^2 beyond t_max",
+    }
+
+
+#: figures computed from others: a prediction that uses a fitted figure says so
+_DEPENDS_ON = {"range_ratio": ("range_at_accuracy_m.flood", "range_at_accuracy_m.spots"),
+               # power ratio = G, and G = (spots' / flood's t_int-max distance)^2 (section 4)
+               "power_ratio": ("t_int_max_distance_m.flood", "t_int_max_distance_m.spots")}
+
+
+def basis(key: str, config: ExperimentConfig) -> str:
+    """'fitted: PARAM, ...' for a figure the model was tuned to, else 'predicted' (with the
+    fitted figures it is computed from, if any)."""
+    fitted = config.reference.fitted
+    if key in fitted:
+        return "fitted: " + ", ".join(fitted[key])
+    uses = [k for k in _DEPENDS_ON.get(key, ()) if k in fitted]
+    return "predicted" + (f" (uses the fitted {', '.join(uses)})" if uses else "")
 
 
 def _value_at(df: pd.DataFrame, system: str, distance_m: float, column: str) -> float:
@@ -223,13 +249,15 @@ def comparison_table(summary: dict[str, Any], df: pd.DataFrame,
     """The paper's statements ([reference]) beside the reproduction, with what drives each."""
     ref = config.reference
     rows = []
+    driven = drivers(config, df)
 
-    def add(quantity: str, paper: float, got: float, driver_key: str, note: str = "") -> None:
+    def add(quantity: str, paper: float, got: float, key: str, note: str = "") -> None:
         diff = got - paper if math.isfinite(got) and math.isfinite(paper) else math.nan
         rel = diff / paper if math.isfinite(diff) and paper else math.nan
         rows.append({"quantity": quantity, "paper": paper, "reproduction": got,
                      "difference": diff, "relative_difference": rel, "note": note,
-                     "driven_by": _DRIVERS.get(driver_key, "")})
+                     "driven_by": driven.get(key, ""), "key": key,
+                     "basis": basis(key, config)})
 
     for s, v in sorted(ref.t_int_max_distance_m.items()):
         add(f"t_int reaches max, {s} (m)", v, summary["t_int_max_distance_m"].get(s, math.nan),
@@ -256,10 +284,11 @@ def comparison_table(summary: dict[str, Any], df: pd.DataFrame,
     for s, (d, e) in sorted(ref.error_within_m.items()):
         g = df[(df.system == s) & (df.distance_m <= d + 1e-9)]
         worst = float(np.nanmax(np.abs(g[col]))) if len(g) else math.nan
-        add(f"worst {col} up to {d:g} m, {s} (m)", e, worst, f"range_at_accuracy_m.{s}",
+        add(f"worst {col} up to {d:g} m, {s} (m)", e, worst, f"error_within_m.{s}",
             "paper: within")
     return pd.DataFrame(rows, columns=["quantity", "paper", "reproduction", "difference",
-                                       "relative_difference", "note", "driven_by"])
+                                       "relative_difference", "note", "driven_by", "key",
+                                       "basis"])
 
 
 # ---- figures ---------------------------------------------------------------------------------
@@ -355,10 +384,11 @@ def build_report(config: ExperimentConfig, summary: dict[str, Any], cal: dict[st
         "validity", "per observation (point x frame): fraction with |error| > "
         f"{a.gross_error_m:g} m (wrong unwrapping pair) and fraction valid")]))
     sections.append(ReportSection("Against the paper", [
-        Text(difference_text(summary, tables["comparison"], config)),
+        Text(difference_text(summary, tables["comparison"], config, tables["sweep"])),
         TableRef("comparison", [Column("quantity"), Column("paper", fmt="{:.3g}"),
                                 Column("reproduction", fmt="{:.3g}"),
                                 Column("difference", fmt="{:+.3g}"),
+                                Column("basis", "fitted or predicted"),
                                 Column("note"), Column("driven_by", "driven by")])]))
     sections.append(ReportSection("Calibration", [Text(calibration_text(cal))]))
     sections.append(ReportSection("Per distance", [TableRef("sweep", [
@@ -378,34 +408,94 @@ def build_report(config: ExperimentConfig, summary: dict[str, Any], cal: dict[st
                   intro=intro, sections=sections)
 
 
+def _agreement(rec: Any, band: float) -> str:
+    """How a figure compares with the paper's, judged with the reference's band."""
+    if not math.isfinite(rec.difference):
+        return "not computed"
+    if "paper: at least" in rec.note:
+        ok = rec.reproduction >= rec.paper * (1 - band)
+        return ("consistent with the paper's lower bound" if ok
+                else f"below the paper's lower bound by more than {100 * band:g} %")
+    if "paper: within" in rec.note:
+        return ("within the paper's bound" if rec.reproduction <= rec.paper
+                else "outside the paper's bound")
+    if abs(rec.relative_difference) <= band:
+        return f"reproduced (within {100 * band:g} %)"
+    return f"not reproduced (more than {100 * band:g} % off)"
+
+
+def _value_text(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _row_text(rec: Any) -> str:
+    return (f"{rec.quantity}: paper {rec.paper:.3g}, here {rec.reproduction:.3g} "
+            f"({rec.difference:+.3g}, {100 * rec.relative_difference:+.0f} %)"
+            + (f" [{rec.note}]" if rec.note else ""))
+
+
 def difference_text(summary: dict[str, Any], comparison: pd.DataFrame,
-                    config: ExperimentConfig) -> str:
-    """Where the reproduction differs from the paper, by how much, and what drives it."""
+                    config: ExperimentConfig, df: pd.DataFrame | None = None) -> str:
+    """The comparison in words, every figure from this run: what was fitted to the paper (and
+    so reproduces it by construction), what the physics predicts and whether it agrees, and
+    what the flood's gross unwrapping errors do to its figures."""
+    from tofeval.pipeline.unwrap import unambiguous_range_m
+    from tofeval.runner.experiment import model_value
+
+    ref, band = config.reference, config.reference.agreement
+    rows = [r for r in comparison.itertuples(index=False) if math.isfinite(r.difference)]
+    fitted = [r for r in rows if r.basis.startswith("fitted")]
+    predicted = [r for r in rows if not r.basis.startswith("fitted")]
     out = []
-    for rec in comparison.itertuples(index=False):
-        if not math.isfinite(rec.difference):
-            continue
-        out.append(f"- {rec.quantity}: paper {rec.paper:.3g}, here {rec.reproduction:.3g} "
-                   f"({rec.difference:+.3g}, {100 * rec.relative_difference:+.0f} %)"
-                   + (f" [{rec.note}]" if rec.note else "") + f"; driven by {rec.driven_by}.")
+    if fitted:
+        out.append("Fitted to the paper (model parameters tuned so that these come out: they "
+                   "reproduce the paper by construction and test nothing):")
+        for r in fitted:
+            params = ", ".join(f"{name} = {_value_text(model_value(config.model, name))}"
+                               for name in ref.fitted[r.key])
+            out.append(f"- {_row_text(r)}; tuned: {params}.")
+    out.append("Predicted from the physics (nothing was tuned to these):" if fitted else
+               "Predicted from the physics:")
+    for r in predicted:
+        extra = r.basis[len("predicted"):].strip()
+        out.append(f"- {_row_text(r)}: {_agreement(r, band)}"
+                   + (f" {extra}" if extra else "") + f"; driven by {r.driven_by}.")
     col = _metric_column(config)
     sm = summary["range_at_accuracy_by_metric"]
     text = (f"- the range is read from `{col}`. By the points' signed mean error (trueness, "
             "`mean_error_m`) the ranges would be "
             + ", ".join(f"{s} {_fmt(v, ' m')}" for s, v in sorted(sm["mean_error_m"].items())))
-    g = summary.get("gross_errors", {})
-    if g.get("flood", {}).get("count"):
-        f = g["flood"]
-        up = f["positive"] / f["count"]
-        text += (f". Within the paper's sweep the flood made {f['count']} gross errors (a wrong "
-                 f"unwrapping pair, |error| > {config.analysis.gross_error_m:g} m, one wrap of "
-                 f"~1.5 m), {100 * up:.0f} % of them up and {100 * (1 - up):.0f} % down. They "
-                 "are rare (see the gross-error fraction) and of both signs, so they move the "
-                 "signed mean by (fraction) x (up - down) x 1.5 m, a fraction of a millimetre; "
-                 f"but each puts ~1.5 m / {config.sweep.frames_per_distance} into its point's "
-                 "average, which the RMS squares. The paper's statement that the flood's error "
-                 "rises fast beyond ~2.8 m as the return light fails is reproduced by the RMS "
-                 "of the averaged points (noise / sqrt(N), then the wraps), not by a signed mean")
+    g = summary.get("gross_errors", {}).get("flood", {})
+    if g.get("count"):
+        wrap = unambiguous_range_m([max(config.model.sensor.frequencies_hz)])
+        up, n = g["positive"], g["count"]
+        signs = ("of both signs" if 0 < up < n else "all upward" if up == n else "all downward")
+        text += (f". Within the paper's sweep the flood made {n} gross errors (a wrong "
+                 f"unwrapping pair, |error| > {config.analysis.gross_error_m:g} m, about one "
+                 f"wrap of the higher frequency, c / 2f = {wrap:.3g} m): {up} up and {n - up} "
+                 f"down, {signs}")
+        if df is not None:
+            fl = df[(df.system == "flood") & (df.gross_errors > 0)
+                    & (df.distance_m <= config.sweep.distance_stop_m + 1e-9)]
+            obs = fl["gross_errors"] / fl["gross_error_fraction"]
+            shift = ((2 * fl["gross_errors_positive"] - fl["gross_errors"]) / obs * wrap).abs()
+            if len(shift):
+                text += (f". They move the signed mean of a distance by (up - down) / "
+                         f"observations x {wrap:.3g} m, at most {1e3 * shift.max():.3g} mm "
+                         f"here, but each puts about {wrap:.3g} m / "
+                         f"{config.sweep.frames_per_distance} into its point's average, which "
+                         "the RMS squares")
+    paper_flood = ref.range_at_accuracy_m.get("flood")
+    flood_row = next((r for r in rows if r.key == "range_at_accuracy_m.flood"), None)
+    if paper_flood is not None and flood_row is not None:
+        agrees = abs(flood_row.relative_difference) <= band
+        text += (f". The paper's statement that the flood's error rises fast beyond "
+                 f"{paper_flood:g} m as the return light fails is "
+                 + (f"reproduced by the {col} of the averaged points (the flood's range is "
+                    f"{flood_row.reproduction:.3g} m here)" if agrees else
+                    f"not reproduced here: the flood's range is {flood_row.reproduction:.3g} m")
+                 + (" (a fitted figure: see above)" if flood_row.basis.startswith("fitted")
+                    else ""))
     out.append(text + ".")
     return "\n".join(out)
 
