@@ -8,9 +8,11 @@ replace an existing file unless ``overwrite=True``. Readers turn every parsing f
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import shutil
 import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -21,6 +23,8 @@ import numpy as np
 from tofeval.errors import UNREADABLE_ARCHIVE_ERRORS, InputError
 
 RAW_FORMAT = "tofeval.raw/1"
+#: what a writer says when its output exists and may not be replaced
+EXISTS_MESSAGE = "exists already (pass --overwrite to replace it)"
 
 
 def current_umask() -> int:
@@ -73,28 +77,47 @@ def check_parent(path: str | Path) -> None:
 
 
 def atomic_write(path: str | Path, write: Callable[[Path], None], *,
-                 overwrite: bool = False) -> Path:
-    """Call ``write(tmp_path)`` then move the result onto ``path`` in one step (mode
-    ``0o666 & ~umask``, like any new file)."""
+                 overwrite: bool = False, exists_message: str = EXISTS_MESSAGE) -> Path:
+    """Call ``write(tmp_path)``, flush it to disk, then move it onto ``path`` in one step (mode
+    ``0o666 & ~umask``, like any new file).
+
+    The package's one file writer: a reader never sees a half-written file, and an interrupted
+    write leaves none. Without ``overwrite`` the move is a hard link, which refuses an existing
+    ``path`` atomically (of two writers racing, one wins and the other is refused); on a file
+    system without hard links, an existence check and a rename.
+    """
     p = Path(path)
-    if p.exists() and not overwrite:
-        raise InputError(p, None, "exists already (pass --overwrite to replace it)")
+    if (p.exists() or p.is_symlink()) and not overwrite:
+        raise InputError(p, None, exists_message)
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=p.suffix or ".tmp", dir=p.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
         write(tmp_path)
+        with open(tmp_path, "rb+") as fh:
+            os.fsync(fh.fileno())
         os.chmod(tmp_path, file_mode())
-        os.replace(tmp_path, p)
+        if overwrite:
+            os.replace(tmp_path, p)
+        else:
+            try:
+                os.link(tmp_path, p)
+            except FileExistsError:
+                raise InputError(p, None, exists_message) from None
+            except OSError:  # a file system without hard links
+                if p.exists():
+                    raise InputError(p, None, exists_message) from None
+                os.replace(tmp_path, p)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
     return p
 
 
-def plain_json(x: Any) -> Any:
-    """Plain JSON types: numpy scalars and arrays to Python numbers and lists.
+def plain_json(x: Any, *, finite: bool = False) -> Any:
+    """Plain JSON types: numpy scalars and arrays to Python numbers and lists; with ``finite``,
+    NaN and infinities become None (JSON has no NaN, and other tools refuse it).
 
     Examples
     --------
@@ -102,17 +125,17 @@ def plain_json(x: Any) -> Any:
     {'x': [0, 1], '3': True}
     """
     if isinstance(x, Mapping):
-        return {str(k): plain_json(v) for k, v in x.items()}
+        return {str(k): plain_json(v, finite=finite) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [plain_json(v) for v in x]
+        return [plain_json(v, finite=finite) for v in x]
     if isinstance(x, np.ndarray):
-        return [plain_json(v) for v in x.tolist()]
+        return [plain_json(v, finite=finite) for v in x.tolist()]
     if isinstance(x, np.bool_ | bool):
         return bool(x)
     if isinstance(x, np.integer):
         return int(x)
     if isinstance(x, np.floating | float):
-        return float(x)
+        return None if finite and not math.isfinite(x) else float(x)
     return x
 
 
@@ -144,16 +167,8 @@ def strict_json(x: Any) -> str:
     }
     """
 
-    def clean(v: Any) -> Any:
-        if isinstance(v, dict):
-            return {k: clean(w) for k, w in v.items()}
-        if isinstance(v, list):
-            return [clean(w) for w in v]
-        if isinstance(v, float) and not math.isfinite(v):
-            return None
-        return v
-
-    return json.dumps(clean(plain_json(x)), sort_keys=True, indent=2, allow_nan=False) + "\n"
+    return json.dumps(plain_json(x, finite=True), sort_keys=True, indent=2,
+                      allow_nan=False) + "\n"
 
 
 TMP_SUFFIX = ".tmp"
@@ -177,6 +192,60 @@ def atomic_bytes(path: Path, data: bytes) -> None:
 def atomic_text(path: str | Path, text: str) -> None:
     """Write UTF-8 ``text`` atomically (temporary sibling, then rename)."""
     atomic_bytes(Path(path), text.encode("utf-8"))
+
+
+def new_partial_folder(parent: Path, prefix: str) -> Path:
+    """A new empty hidden folder in ``parent`` to write a result into before it is moved into
+    place (the mode of any new folder: ``mkdtemp`` alone makes it 0700)."""
+    folder = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
+    os.chmod(folder, dir_mode())
+    return folder
+
+
+def rename_into_place(partial: Path, parent: Path, stamp: str) -> Path:
+    """Rename the finished folder ``partial`` to ``parent/stamp`` or, when taken, ``stamp-1``,
+    ``stamp-2``, ...: an earlier result is never replaced. Returns the final path."""
+    k = 0
+    while True:
+        cand = parent / (stamp if k == 0 else f"{stamp}-{k}")
+        k += 1
+        if cand.exists() or cand.is_symlink():
+            continue
+        try:
+            os.rename(partial, cand)
+        except OSError:
+            if cand.exists():  # taken between the check and the rename: next suffix
+                continue
+            raise
+        return cand
+
+
+def swap_folder(root: Path, set_path: Path, *, overwrite: bool) -> None:
+    """Move the finished folder ``root`` onto ``set_path`` (a sibling): a rename when the target
+    is free; with ``overwrite``, the old folder renamed aside first and put back if the move
+    fails, so that either the old or the new folder is there, never a mix."""
+    if not (set_path.exists() or set_path.is_symlink()):
+        try:
+            os.rename(root, set_path)
+        except OSError as exc:
+            raise InputError(str(set_path), None,
+                             f"could not be created ({' '.join(str(exc).split())})") from None
+        return
+    if not overwrite:
+        raise InputError(str(set_path), None, "appeared while writing; not replaced")
+    backup = Path(tempfile.mkdtemp(prefix=f".{set_path.name}.old-", dir=set_path.parent))
+    os.rmdir(backup)
+    os.rename(set_path, backup)
+    try:
+        os.rename(root, set_path)
+    except BaseException:
+        os.rename(backup, set_path)
+        raise
+    if backup.is_dir() and not backup.is_symlink():
+        shutil.rmtree(backup)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            backup.unlink()
 
 
 def write_text(path: str | Path, text: str, *, overwrite: bool = False) -> Path:
@@ -233,28 +302,46 @@ def archive_error_text(exc: BaseException, *, with_type: bool = False) -> str:
     return " ".join(text.split())[:200]
 
 
+def read_npz(path: Path, *, what: str, readable: str | None = None,
+             with_type: bool = False) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` archive, read safely: through our own handle (``np.load`` of a
+    path leaks its file when the archive is corrupt), never unpickling, and refusing what is not
+    an archive. Every failure is an InputError naming ``path`` and saying it is not a ``what``
+    (``readable``: the word in "not a readable .npz ...", default ``what``)."""
+    try:
+        with open(path, "rb") as fh:
+            not_npz = not_an_npz(fh)
+            if not_npz is not None:
+                raise InputError(path, None, f"not a {what}: {not_npz}")
+            z = np.load(fh, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError("a single .npy array, not an .npz archive")
+            with z:
+                return {k: z[k] for k in z.files}
+    except InputError:
+        raise
+    except FileNotFoundError:
+        raise InputError(path, None, "no such file") from None
+    except IsADirectoryError:
+        raise InputError(path, None, f"is a folder, not a {what}") from None
+    except UNREADABLE_ARCHIVE_ERRORS as e:  # a corrupt archive
+        msg = archive_error_text(e, with_type=with_type)
+        raise InputError(path, None, f"not a readable .npz {readable or what} ({msg})") from None
+
+
 def load_raw(path: str | Path) -> tuple[np.ndarray, dict]:
     """Read a raw frame written by ``save_raw`` (or any .npz with ``raw`` and ``frequencies_hz``
     in its meta); returns ``(raw float64, meta)``."""
     p = Path(path)
     if not p.is_file():
         raise InputError(p, None, "file not found")
-    try:  # our own handle: np.load(path) leaks its file when the archive is corrupt
-        with p.open("rb") as fh:
-            not_npz = not_an_npz(fh)
-            if not_npz is not None:
-                raise InputError(p, None, f"not a raw frame: {not_npz}")
-            z = np.load(fh, allow_pickle=False)
-            if not isinstance(z, np.lib.npyio.NpzFile):
-                raise ValueError("a single .npy array, not an .npz archive")
-            with z:
-                if "raw" not in z.files:
-                    raise InputError(p, "raw", "missing array")
-                raw = z["raw"]
-                meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
-    except InputError:
-        raise
-    except UNREADABLE_ARCHIVE_ERRORS as e:  # a corrupt archive
+    arrays = read_npz(p, what="raw frame", readable="frame", with_type=True)
+    if "raw" not in arrays:
+        raise InputError(p, "raw", "missing array")
+    raw = arrays["raw"]
+    try:
+        meta = json.loads(str(arrays["meta"])) if "meta" in arrays else {}
+    except ValueError as e:  # as a corrupt member
         msg = archive_error_text(e, with_type=True)
         raise InputError(p, None, f"not a readable .npz frame ({msg})") from None
     if not isinstance(meta, dict):

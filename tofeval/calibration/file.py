@@ -50,17 +50,15 @@ problem into :class:`tofeval.errors.InputError` naming the file and the key.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from tofeval.errors import UNREADABLE_ARCHIVE_ERRORS, InputError
-from tofeval.io import archive_error_text, file_mode, not_an_npz
+from tofeval.errors import InputError
+from tofeval.io import atomic_write, read_npz
 from tofeval.pipeline.corrections import (
     Calibration,
     GlobalWobbleTable,
@@ -166,27 +164,12 @@ def save_calibration(
         meta_json = json.dumps(meta, allow_nan=True)
     except (TypeError, ValueError) as e:
         raise InputError(path, "meta", f"provenance is not JSON-serialisable: {e}") from None
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
             np.savez(fh, format=np.array(FORMAT), meta=np.array(meta_json), **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, file_mode())  # mkstemp makes 0600: give the umask's ordinary mode
-        if overwrite:
-            os.replace(tmp, path)
-        else:
-            try:
-                os.link(tmp, path)  # atomic and refuses an existing target
-            except FileExistsError:
-                raise InputError(path, None, _EXISTS) from None
-            except OSError:  # file system without hard links
-                if path.exists():
-                    raise InputError(path, None, _EXISTS) from None
-                os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+
+    atomic_write(path, write, overwrite=overwrite, exists_message=_EXISTS)
     return path
 
 
@@ -196,25 +179,7 @@ def _require(cond: bool, path: Path, key: str, message: str) -> None:
 
 
 def _read_all(path: Path) -> dict[str, np.ndarray]:
-    try:  # our own handle: np.load(path) leaks its file when the archive is corrupt
-        with open(path, "rb") as fh:
-            not_npz = not_an_npz(fh)
-            if not_npz is not None:
-                raise InputError(path, None, f"not a calibration file: {not_npz}")
-            z = np.load(fh, allow_pickle=False)
-            if not isinstance(z, np.lib.npyio.NpzFile):
-                raise ValueError("a single .npy array, not an .npz archive")
-            with z:
-                return {k: z[k] for k in z.files}
-    except InputError:
-        raise
-    except FileNotFoundError:
-        raise InputError(path, None, "no such file") from None
-    except IsADirectoryError:
-        raise InputError(path, None, "is a folder, not a calibration file") from None
-    except UNREADABLE_ARCHIVE_ERRORS as e:  # a corrupt archive
-        msg = archive_error_text(e)
-        raise InputError(path, None, f"not a readable .npz calibration file ({msg})") from None
+    return read_npz(path, what="calibration file")
 
 
 def _string(arrays: dict[str, np.ndarray], key: str, path: Path) -> str:

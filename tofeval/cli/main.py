@@ -486,11 +486,15 @@ def demo(
 ) -> None:
     """Main job on built-in defaults: a wall with flood and with spots, point clouds + summary."""
     import datetime as dt
-    import os
     import shutil
-    import tempfile
 
-    from tofeval.io import dir_mode, write_json, write_point_cloud, write_text
+    from tofeval.io import (
+        new_partial_folder,
+        rename_into_place,
+        write_json,
+        write_point_cloud,
+        write_text,
+    )
     from tofeval.studies.demo import run_demo, summary_text
 
     if not (math.isfinite(distance_m) and distance_m > 0):
@@ -503,20 +507,14 @@ def demo(
     root = out / "demo"
     root.mkdir(parents=True, exist_ok=True)
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    final = root / stamp
-    k = 1
-    while final.exists():
-        final = root / f"{stamp}-{k}"
-        k += 1
-    tmp = Path(tempfile.mkdtemp(prefix=".partial-", dir=root))
+    tmp = new_partial_folder(root, ".partial-")
     try:
-        os.chmod(tmp, dir_mode())  # mkdtemp makes it 0700: give it the mode of any new folder
         for kind, xyz in clouds.items():
             write_point_cloud(tmp / f"{kind}.ply", xyz)
         write_json(tmp / "summary.json", summary)
         text = summary_text(summary)
         write_text(tmp / "summary.txt", text)
-        os.replace(tmp, final)
+        final = rename_into_place(tmp, root, stamp)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)

@@ -37,7 +37,6 @@ built-in bases are flexible: per-frequency Fourier series, polynomials, per-pixe
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -53,6 +52,7 @@ from tofeval.fit.least_squares import Fit, effect_terms, fit_model, nuisance_ter
 from tofeval.fit.noise_floor import NoiseFloor, noise_floor, screen
 from tofeval.fit.points import points_table
 from tofeval.fit.threads import blas_threads
+from tofeval.io import plain_json
 
 
 def resolve_effects(effects: Iterable[Any] | str | None, params: dict | None = None, /, *,
@@ -142,35 +142,21 @@ class Comparison:
 
     def to_json(self) -> dict[str, Any]:
         """The ``compare --json`` document: its documented keys, then ``uncertainties``, counts."""
-        fb = [{k: _json_value(v) for k, v in row.items()}
+        fb = [plain_json(row, finite=True)
               for row in self.failing_bins.drop(columns="failing").to_dict("records")]
         return {
             "set": self.set_name,
             "model_effects": list(self.model_effects),
-            "parameters": _json_value(self.parameters),
+            "parameters": plain_json(self.parameters, finite=True),
             "residual_rms_m": self.residual_rms_m,
             "noise_floor_m": self.noise_floor_m,
             "chi2_per_dof": self.chi2_per_dof,
             "failing_bins": fb,
-            "uncertainties": _json_value(self.uncertainties),
+            "uncertainties": plain_json(self.uncertainties, finite=True),
             "n_frames": self.n_frames,
             "n_points": self.n_points,
             "noise_source": self.noise.source,
         }
-
-
-def _json_value(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _json_value(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_json_value(x) for x in v]
-    if isinstance(v, np.integer | int) and not isinstance(v, bool):
-        return int(v)
-    if isinstance(v, np.floating | float):
-        return float(v) if math.isfinite(v) else None
-    if isinstance(v, np.bool_):
-        return bool(v)
-    return v
 
 
 def compare_points(points: pd.DataFrame, noise: NoiseFloor, effects: Sequence[Effect], /, *,

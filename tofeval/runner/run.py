@@ -45,7 +45,14 @@ from typing import Any, Protocol
 import numpy as np
 
 from tofeval.errors import InputError
-from tofeval.io import TMP_SUFFIX, atomic_bytes, atomic_text, canonical_json, strict_json
+from tofeval.io import (
+    TMP_SUFFIX,
+    atomic_bytes,
+    atomic_text,
+    canonical_json,
+    rename_into_place,
+    strict_json,
+)
 from tofeval.runner.executors import Executor, SerialExecutor, TaskFn
 
 # ---- seeds -----------------------------------------------------------------------------------
@@ -215,23 +222,6 @@ def versions(seed: int) -> dict[str, Any]:
 def timestamp(now: _dt.datetime | None = None) -> str:
     now = now or _dt.datetime.now()
     return now.strftime("%Y%m%d-%H%M%S")
-
-
-def _rename_into_place(partial: Path, parent: Path, stamp: str) -> Path:
-    """Rename ``partial`` to ``parent/stamp`` or, when taken, ``stamp-1``, ``stamp-2``, ..."""
-    k = 0
-    while True:
-        cand = parent / (stamp if k == 0 else f"{stamp}-{k}")
-        k += 1
-        if cand.exists() or cand.is_symlink():
-            continue
-        try:
-            os.rename(partial, cand)
-        except OSError:
-            if cand.exists():  # taken between the check and the rename: next suffix
-                continue
-            raise
-        return cand
 
 
 def _point_latest(parent: Path, target: Path) -> None:
@@ -420,7 +410,7 @@ def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = N
         out.report.stage_seconds = dict(ctx.stage_seconds)
         out.report.workers = executor.workers
         write_outputs(partial, out, dpi=config.outputs.figure_dpi)
-        final = _rename_into_place(partial, parent, stamp)
+        final = rename_into_place(partial, parent, stamp)
     except (KeyboardInterrupt, SystemExit):
         interrupted = True
         raise

@@ -35,7 +35,6 @@ Extensions to the document (it is silent on these):
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
 import json
@@ -44,7 +43,6 @@ import operator
 import os
 import re
 import shutil
-import tempfile
 import zipfile
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -59,7 +57,7 @@ from tofeval.camera import Intrinsics
 from tofeval.conditions import Conditions
 from tofeval.config import temperature_problem
 from tofeval.errors import InputError
-from tofeval.io import dir_mode
+from tofeval.io import new_partial_folder, swap_folder
 
 __all__ = [
     "CAMERA_KEYS",
@@ -1066,9 +1064,8 @@ def write_set(
     _refuse_clashes(table, copies, csv_source)
 
     set_path.parent.mkdir(parents=True, exist_ok=True)
-    root = Path(tempfile.mkdtemp(prefix=f".{set_path.name}.tmp-", dir=set_path.parent))
+    root = new_partial_folder(set_path.parent, f".{set_path.name}.tmp-")
     try:
-        os.chmod(root, dir_mode())  # mkdtemp makes 0700: give the umask's ordinary mode
         (root / "camera.json").write_text(_camera_text(camera), encoding="utf-8")
         _write_csv(root / "captures.csv", table)
         for rel, source_file in copies.items():
@@ -1076,7 +1073,7 @@ def write_set(
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(source_file, target)
         _write_frames(root, set_path, camera, table, frames, compress=compress)
-        _swap_into_place(root, set_path, overwrite=overwrite)
+        swap_folder(root, set_path, overwrite=overwrite)
     except BaseException:
         shutil.rmtree(root, ignore_errors=True)
         raise
@@ -1129,28 +1126,3 @@ def _refuse_clashes(table: pd.DataFrame, copies: Mapping[str, Path], csv_source:
                              f"row {n} (capture_id {_show(cid, 40)}) names {_show(rel)}, "
                              f"already used by {owner[key]}")
         owner[key] = f"row {n}"
-
-
-def _swap_into_place(root: Path, set_path: Path, *, overwrite: bool) -> None:
-    if not (set_path.exists() or set_path.is_symlink()):
-        try:
-            os.rename(root, set_path)
-        except OSError as exc:
-            raise InputError(str(set_path), None,
-                             f"could not be created ({_one_line(exc)})") from None
-        return
-    if not overwrite:
-        raise InputError(str(set_path), None, "appeared while writing; not replaced")
-    backup = Path(tempfile.mkdtemp(prefix=f".{set_path.name}.old-", dir=set_path.parent))
-    os.rmdir(backup)
-    os.rename(set_path, backup)
-    try:
-        os.rename(root, set_path)
-    except BaseException:
-        os.rename(backup, set_path)
-        raise
-    if backup.is_dir() and not backup.is_symlink():
-        shutil.rmtree(backup)
-    else:
-        with contextlib.suppress(FileNotFoundError):
-            backup.unlink()
