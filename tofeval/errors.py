@@ -40,6 +40,11 @@ class InputError(ValueError):
         return (type(self), (self.source, self.field, self.message), self.__dict__)
 
 
+class NotConverged(InputError):
+    """The input was fine but the computation did not reach its result (a registration that did
+    not converge): the command line exits 3, not 2, so that a script can tell the two apart."""
+
+
 def _one_line(text: str) -> str:
     """``text`` with every non-printable character as its Python escape (``\\n``, ``\\x1b``)."""
     if text.isprintable():

@@ -253,8 +253,9 @@ def write_text(path: str | Path, text: str, *, overwrite: bool = False) -> Path:
 
 
 def write_json(path: str | Path, data: Any, *, overwrite: bool = False) -> Path:
-    return write_text(path, json.dumps(data, indent=2, sort_keys=True, allow_nan=True) + "\n",
-                      overwrite=overwrite)
+    """``data`` as strict JSON (:func:`strict_json`: NaN and infinities as null, which jq and
+    ``JSON.parse`` accept), written atomically."""
+    return write_text(path, strict_json(data), overwrite=overwrite)
 
 
 def save_raw(path: str | Path, raw: np.ndarray, *, frequencies_hz, meta: dict | None = None,

@@ -98,7 +98,7 @@ def test_unconverged_registration_writes_nothing(tmp_path):
     angles.write_text("file,angle_deg\nc2.ply,2\nc0.ply,0\nc1.ply,1\n", encoding="utf-8")
     out = tmp_path / "f.ply"
     res = fuse(folder, angles, "--out", out)
-    assert res.returncode == 2, res.output
+    assert res.returncode == 3, res.output
     assert "did not converge" in _one_line(res)
     assert "warning:" in res.stderr  # the figures, before the refusal
     assert not out.exists()

@@ -28,8 +28,8 @@ wrong order); ``--picture`` adds a PNG of the first capture beside the fused clo
 
 Refusals (one line, exit 2): captures and angles of different counts, a capture with no finite
 point, an unreadable or truncated file (a PLY whose body lacks vertices its header declares). A
-registration that does not converge prints a warning with its figures and writes nothing, unless
-``--allow-unconverged`` (then the report says ``"converged": false``).
+registration that does not converge prints a warning with its figures, writes nothing and exits
+3, unless ``--allow-unconverged`` (then the report says ``"converged": false``).
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from tofeval.errors import InputError
+from tofeval.errors import InputError, NotConverged
 
 CLOUD_SUFFIXES = (".ply", ".pcd")
 RAW_SUFFIXES = (".npz",)
@@ -283,7 +283,7 @@ def fuse_command(
     for w in caught:
         typer.echo(f"warning: {w.message}", err=True)
     if not res.converged and not allow_unconverged:
-        raise InputError(captures, None, f"registration ({res.backend}) did not converge: "
+        raise NotConverged(captures, None, f"registration ({res.backend}) did not converge: "
                          f"{res.message}; nothing written (pass --allow-unconverged to write "
                          "it anyway)")
     voxel = voxel_mm * 1e-3 if voxel_mm > 0 else None

@@ -15,7 +15,7 @@ import typer
 
 from tofeval import __version__
 from tofeval.conditions import Conditions
-from tofeval.errors import InputError
+from tofeval.errors import InputError, NotConverged
 
 app = typer.Typer(
     name="tofeval", no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -538,7 +538,8 @@ _register_commands()
 
 
 def main() -> None:
-    """Console entry point: one-line errors with exit code 2, Ctrl-C exits 130."""
+    """Console entry point: one-line errors; exit 0 success, 2 bad input, 3 ran but did not
+    converge, 130 interrupted (Ctrl-C)."""
     try:
         rc = app(standalone_mode=False)
         # click >= 8.2 with standalone_mode=False returns the exit code of an Abort (Ctrl-C:
@@ -547,6 +548,9 @@ def main() -> None:
             if rc == 130:
                 _err("tofeval: interrupted")
             sys.exit(rc)
+    except NotConverged as e:
+        _err(f"tofeval: error: {e}")
+        sys.exit(3)
     except InputError as e:
         _err(f"tofeval: error: {e}")
         sys.exit(2)

@@ -210,7 +210,8 @@ def versions(seed: int) -> dict[str, Any]:
         "platform": platform.platform(),
         "seed": int(seed),
     }
-    for name in ("open3d", "cv2", "matplotlib", "pyarrow", "pydantic"):
+    for name in ("open3d", "cv2", "matplotlib", "pyarrow", "pydantic", "numba", "llvmlite",
+                 "threadpoolctl", "dask", "distributed"):
         try:
             mod = __import__(name)
             out["opencv" if name == "cv2" else name] = str(getattr(mod, "__version__", "?"))
