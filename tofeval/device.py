@@ -18,6 +18,9 @@ class Device:
     illumination: str  # "spots" | "flood"
     emitter_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     full_scale_dn: float | None = None  # raw samples at or above it are saturated
+    #: for each canonical phase 0, 90, 180, 270 deg, the stored sample taken at it (a
+    #: measurement set's ``tap_phases_deg``): ``raw[:, tap_order]`` is what the pipeline reads
+    tap_order: tuple[int, int, int, int] = (0, 1, 2, 3)
 
     @classmethod
     def from_config(cls, config, *, illumination: str | None = None) -> Device:
@@ -35,4 +38,4 @@ class Device:
     def from_camera_info(cls, info) -> Device:
         """From ``tofeval.sets.format.CameraInfo`` (a set's camera.json)."""
         return cls(info.intrinsics(), tuple(info.frequencies_hz), info.illumination,
-                   tuple(info.emitter_offset_m), info.full_scale_dn)
+                   tuple(info.emitter_offset_m), info.full_scale_dn, tuple(info.tap_order))

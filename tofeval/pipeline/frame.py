@@ -23,7 +23,9 @@ def load_frame(path: str | Path, config, /, *, device: Device | None = None):
 
     The camera is ``device`` (a measurement set's, :meth:`Device.from_camera_info`) or else the
     camera model ``config``'s; the frame's own metadata (frequencies, illumination, emitter
-    offset) overrides it. A frame whose shape does not fit them is refused naming the file.
+    offset) overrides it. A frame whose shape does not fit them is refused naming the file. The
+    frame comes back in the canonical 0, 90, 180, 270 degree sample order (the device's
+    ``tap_order``: a set's ``tap_phases_deg``).
     """
     from tofeval.io import load_raw
 
@@ -39,6 +41,8 @@ def load_frame(path: str | Path, config, /, *, device: Device | None = None):
         dev, frequencies_hz=tuple(map(float, freqs)),
         illumination=meta.get("illumination", dev.illumination),
         emitter_offset_m=tuple(meta.get("emitter_offset_m", dev.emitter_offset_m)))
+    if tuple(dev.tap_order) != (0, 1, 2, 3):  # a set's camera stores its taps in another order
+        raw = raw[:, list(dev.tap_order)]
     return raw, meta, dev
 
 

@@ -77,13 +77,15 @@ FORMAT = "tofeval.measurements/1"
 
 CAMERA_KEYS = (
     "width", "height", "fx", "fy", "cx", "cy", "distortion", "frequencies_hz", "illumination",
-    "emitter_offset_m", "full_scale_dn",
+    "emitter_offset_m", "full_scale_dn", "tap_phases_deg",
 )
 """Documented keys of ``camera.json`` besides ``format``, in the document's order."""
 
 _REQUIRED_CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "frequencies_hz",
                          "illumination")
 _ILLUMINATIONS = ("spots", "flood")
+#: the phase offset of each sample along a frame's axis 1 that the pipeline reads
+CANONICAL_TAP_PHASES_DEG = (0.0, 90.0, 180.0, 270.0)
 _DISTORTION_LENGTHS = (4, 5, 8, 12, 14)
 
 CONDITION_COLUMNS = (
@@ -260,7 +262,37 @@ def _normalise_camera(values: Mapping[str, Any], source: str) -> dict[str, Any]:
     fs = values["full_scale_dn"]
     out["full_scale_dn"] = None if fs is None else _as_float(fs, source, "full_scale_dn",
                                                              positive=True)
+    taps = _as_float_tuple(values["tap_phases_deg"], source, "tap_phases_deg", lengths=(4,))
+    tap_order(taps, source)  # refuses what is not an order of the four quadrature phases
+    out["tap_phases_deg"] = taps
     return out
+
+
+def tap_order(tap_phases_deg: tuple[float, ...], source: str = "camera.json") -> tuple[int, ...]:
+    """For each canonical phase 0, 90, 180, 270 degrees, the index along a stored frame's axis 1
+    of the sample taken at it (``raw[:, order]`` is in the pipeline's order).
+
+    The four phases must be the four quadrature phases in some order, each given modulo 360
+    degrees (a sign flip is an order: ``[0, -90, 180, 90]`` is ``[0, 270, 180, 90]``); other
+    phases are refused, since the pipeline's demodulation (``I = S1 - S3``, ``Q = S2 - S4``)
+    and its saturation test read the samples one by one.
+
+    >>> tap_order((0.0, 90.0, 180.0, 270.0))
+    (0, 1, 2, 3)
+    >>> tap_order((0.0, -90.0, 180.0, 90.0))  # the second tap lags: Q has the other sign
+    (0, 3, 2, 1)
+    """
+    if len(tap_phases_deg) != 4 or not all(math.isfinite(float(p)) for p in tap_phases_deg):
+        raise InputError(source, "tap_phases_deg",
+                         f"is {list(tap_phases_deg)}; must be four finite phases in degrees")
+    quarter = [round((float(p) % 360.0) / 90.0) % 4 for p in tap_phases_deg]
+    exact = all(abs((float(p) % 360.0) - 90.0 * round((float(p) % 360.0) / 90.0)) < 1e-6
+                for p in tap_phases_deg)
+    if not exact or sorted(quarter) != [0, 1, 2, 3]:
+        raise InputError(source, "tap_phases_deg",
+                         f"is {list(tap_phases_deg)}; must be 0, 90, 180 and 270 degrees in "
+                         "some order (each modulo 360); other tap phases are not supported")
+    return tuple(quarter.index(k) for k in range(4))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -283,6 +315,9 @@ class CameraInfo:
         Emitter position in the camera frame, in m.
     full_scale_dn : float or None
         Raw samples at or above it are saturated; None when unknown.
+    tap_phases_deg : tuple of 4 float
+        The phase offset of each stored sample along a frame's axis 1 (default 0, 90, 180,
+        270); :meth:`MeasurementSet.frame` returns frames in that canonical order.
     extra : dict
         Keys of ``camera.json`` that format 1 does not define, kept so that a rewrite preserves
         them. Must be JSON-serialisable; it is stored as a deep copy.
@@ -313,6 +348,7 @@ class CameraInfo:
     illumination: str
     emitter_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     full_scale_dn: float | None = None
+    tap_phases_deg: tuple[float, float, float, float] = CANONICAL_TAP_PHASES_DEG
     extra: dict[str, Any] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
@@ -326,6 +362,11 @@ class CameraInfo:
     def n_freq(self) -> int:
         """Number of modulation frequencies (the frames' first axis)."""
         return len(self.frequencies_hz)
+
+    @property
+    def tap_order(self) -> tuple[int, ...]:
+        """Index of the stored sample at each canonical phase (:func:`tap_order`)."""
+        return tap_order(self.tap_phases_deg, "CameraInfo")
 
     @property
     def frame_shape(self) -> tuple[int, int, int, int]:
@@ -342,6 +383,8 @@ class CameraInfo:
         out: dict[str, Any] = {"format": FORMAT}
         for key in CAMERA_KEYS:
             value = getattr(self, key)
+            if key == "tap_phases_deg" and value == CANONICAL_TAP_PHASES_DEG:
+                continue  # optional: written only when the camera declares another order
             out[key] = list(value) if isinstance(value, tuple) else value
         out.update(json.loads(json.dumps(self.extra)))
         return out
@@ -365,6 +408,7 @@ class CameraInfo:
             "distortion": (0.0, 0.0, 0.0, 0.0, 0.0),
             "emitter_offset_m": (0.0, 0.0, 0.0),
             "full_scale_dn": None,
+            "tap_phases_deg": CANONICAL_TAP_PHASES_DEG,
         }
         values.update({k: data[k] for k in CAMERA_KEYS if k in data})
         normal = _normalise_camera(values, source)
@@ -721,7 +765,9 @@ class MeasurementSet:
         key : int or str
             Row position (0-based) or ``capture_id``.
         as_stored : bool
-            Return the dtype stored in the file (native byte order) instead of float64.
+            Return the frame as stored in the file: its dtype (native byte order) and its
+            samples' order, instead of float64 in the canonical 0, 90, 180, 270 degree order
+            (``camera.json``'s ``tap_phases_deg`` applied).
 
         Returns
         -------
@@ -741,7 +787,11 @@ class MeasurementSet:
         assert found is not None and found[1] is not None
         raw = found[1]
         _check_raw(raw, expected, source)
-        return raw if as_stored else raw.astype(np.float64, copy=False)
+        if as_stored:
+            return raw
+        order = self.camera.tap_order
+        raw = raw if order == (0, 1, 2, 3) else raw[:, list(order)]
+        return raw.astype(np.float64, copy=False)
 
     def raw_dtype(self, key: int | str, /) -> np.dtype:
         """The dtype a frame is stored in (``int16``, ``float32``, ...), from its header only."""
