@@ -66,6 +66,12 @@ class Intrinsics:
     def has_distortion(self) -> bool:
         return bool(np.any(self.dist_coeffs != 0.0))
 
+    def rectified(self) -> Intrinsics:
+        """The same camera matrix without lens distortion (the grid of
+        :func:`rectified_radial`)."""
+        return Intrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy,
+                          (0.0,) * 5)
+
     @cached_property
     def pixel_rays(self) -> NDArray[np.float64]:
         """Unit ray through every pixel centre, ``ndarray of shape (H, W, 3)`` (cached)."""
@@ -136,6 +142,27 @@ class Intrinsics:
         return o3d.camera.PinholeCameraIntrinsic(
             self.width, self.height, self.fx, self.fy, self.cx, self.cy
         )
+
+
+def rectified_radial(radial_m: ArrayLike, intrinsics: Intrinsics) -> NDArray[np.float64]:
+    """The range image ``(H, W)`` of a camera with lens distortion resampled onto the pinhole
+    grid of the same camera matrix and no distortion (``intrinsics.rectified()``).
+
+    Every pixel of the pinhole grid takes the range of the distorted pixel that sees its ray
+    (OpenCV's undistortion map, nearest pixel: a range is never mixed across a depth edge), so
+    that a consumer that knows only the pinhole part of the intrinsics (Open3D's
+    ``create_from_depth_image``) rebuilds each point within a pixel's footprint. Pixels whose
+    ray no pixel of the sensor sees are NaN.
+    """
+    r = np.asarray(radial_m, dtype=np.float32)
+    if not intrinsics.has_distortion:
+        return r.astype(np.float64)
+    map_x, map_y = cv2.initUndistortRectifyMap(
+        intrinsics.matrix, intrinsics.dist_coeffs, None, intrinsics.matrix,
+        (intrinsics.width, intrinsics.height), cv2.CV_32FC1)
+    out = cv2.remap(r, map_x, map_y, interpolation=cv2.INTER_NEAREST,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+    return out.astype(np.float64)
 
 
 def radial_to_points(radial_m: ArrayLike, rays: ArrayLike) -> NDArray[np.float64]:

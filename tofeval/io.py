@@ -414,6 +414,19 @@ def write_depth_png(path: str | Path, z_m: np.ndarray, *, depth_scale: float = 1
     return atomic_write(path, write, overwrite=overwrite)
 
 
+def depth_image(result, intrinsics) -> tuple[np.ndarray, Any]:
+    """The z image ``(H, W)`` (m) of a flood result and the camera it is in: the result's own
+    for a pinhole camera, else resampled onto the pinhole grid (``camera.rectified_radial``),
+    so that a depth-image consumer that knows no distortion (Open3D) rebuilds the points."""
+    from tofeval.camera import rectified_radial
+
+    if not intrinsics.has_distortion:
+        return result.z_m, intrinsics
+    pinhole = intrinsics.rectified()
+    radial = np.where(result.valid, result.radial_m, np.nan)
+    return rectified_radial(radial, intrinsics) * pinhole.pixel_rays[..., 2], pinhole
+
+
 def intrinsics_json(intrinsics) -> dict:
     """Open3D's PinholeCameraIntrinsic JSON (column-major intrinsic matrix)."""
     k = intrinsics.matrix

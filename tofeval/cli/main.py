@@ -200,7 +200,13 @@ def process(
     import numpy as np
 
     from tofeval.config import check_temperature, temperature_problem
-    from tofeval.io import intrinsics_json, write_depth_png, write_json, write_point_cloud
+    from tofeval.io import (
+        depth_image,
+        intrinsics_json,
+        write_depth_png,
+        write_json,
+        write_point_cloud,
+    )
     from tofeval.pipeline.frame import process_frame, table_gap_points
 
     # every option is checked before anything is computed or written
@@ -245,9 +251,13 @@ def process(
             "temperature_c": temperature_c}
     writers = [lambda: write_point_cloud(out, xyz, overwrite=overwrite)]
     if depth_png is not None:
-        writers += [lambda: write_depth_png(depth_png, res.z_m, overwrite=overwrite),
-                    lambda: write_json(depth_png.with_suffix(".json"),
-                                       intrinsics_json(dev.intrinsics), overwrite=overwrite)]
+        z_png, png_camera = depth_image(res, dev.intrinsics)
+        json_camera = intrinsics_json(png_camera)
+        if dev.intrinsics.has_distortion:
+            json_camera["rectified_from_distortion_opencv"] = list(dev.intrinsics.distortion)
+        writers += [lambda: write_depth_png(depth_png, z_png, overwrite=overwrite),
+                    lambda: write_json(depth_png.with_suffix(".json"), json_camera,
+                                       overwrite=overwrite)]
     if summary is not None:
         writers.append(lambda: write_json(summary, info, overwrite=overwrite))
     _write_all(writers, outputs)
