@@ -362,8 +362,16 @@ def load_raw(path: str | Path) -> tuple[np.ndarray, dict]:
 
 
 def write_point_cloud(path: str | Path, xyz: np.ndarray, *, colors: np.ndarray | None = None,
+                      normals: np.ndarray | None = None,
+                      attributes: dict[str, np.ndarray] | None = None,
                       overwrite: bool = False) -> Path:
-    """Valid (finite) points as PLY or PCD (by the file's suffix), binary, via Open3D."""
+    """Valid (finite) points as PLY or PCD (by the file's suffix), binary, via Open3D.
+
+    ``normals`` ``(N, 3)`` and ``attributes`` (name -> one value per point: ``amplitude`` in
+    DN, ``capture_index``, ``count``, ...) are written as per-vertex properties through Open3D's
+    tensor API, so that Open3D (``open3d.t.io.read_point_cloud``), CloudCompare, PCL and the
+    fusion reader read them back; rows whose point is not finite are dropped from all of them.
+    """
     import open3d as o3d
 
     p = Path(path)
@@ -371,15 +379,32 @@ def write_point_cloud(path: str | Path, xyz: np.ndarray, *, colors: np.ndarray |
         raise InputError(p, None, "point clouds are written as .ply or .pcd")
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     ok = np.isfinite(xyz).all(axis=1)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[ok]))
-    if colors is not None:
-        pcd.colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64).reshape(-1, 3)[ok])
+    extra = {name: np.asarray(v).reshape(len(xyz), -1)[ok]
+             for name, v in (attributes or {}).items()}
+    if normals is not None or extra:
+        pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz[ok]))
+        if colors is not None:
+            pcd.point["colors"] = o3d.core.Tensor(
+                np.asarray(colors, np.float64).reshape(-1, 3)[ok])
+        if normals is not None:
+            pcd.point["normals"] = o3d.core.Tensor(
+                np.asarray(normals, np.float64).reshape(-1, 3)[ok])
+        for name, values in extra.items():
+            kind = np.int32 if np.issubdtype(values.dtype, np.integer) else np.float32
+            pcd.point[name] = o3d.core.Tensor(np.ascontiguousarray(values, dtype=kind))
+        writer = o3d.t.io.write_point_cloud
+    else:
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[ok]))
+        if colors is not None:
+            pcd.colors = o3d.utility.Vector3dVector(
+                np.asarray(colors, np.float64).reshape(-1, 3)[ok])
+        writer = o3d.io.write_point_cloud
 
     def write(tmp: Path) -> None:
         if not ok.any():  # Open3D refuses to write an empty cloud; the formats allow one
             tmp.write_bytes(_EMPTY_CLOUD[p.suffix.lower()])
             return
-        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+        if not writer(str(tmp), pcd, write_ascii=False):
             msg = f"Open3D could not write {tmp}"
             raise OSError(msg)
 

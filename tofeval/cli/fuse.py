@@ -365,7 +365,9 @@ def fuse_command(
         },
         "figures_explained": FIGURES_EXPLAINED,
     }
-    write_point_cloud(out, fused, overwrite=overwrite)
+    write_point_cloud(out, fused, normals=_normals_toward_origin(fused),
+                      attributes={"capture_index": info.capture_index, "count": info.counts},
+                      overwrite=overwrite)
     write_json(report, summary, overwrite=overwrite)
     if picture is not None:
         from metrics.plots import figure_to_png_bytes
@@ -385,6 +387,20 @@ def fuse_command(
                f"{_mm(fused_nn)} fused; RMS to surface {_mm(one_rms)} one capture, "
                f"{_mm(fused_rms)} fused{'; ANGLES FLAGGED' if check.flagged else ''}; "
                f"report {report}", err=True)
+
+
+def _normals_toward_origin(points: np.ndarray) -> np.ndarray:
+    """PCA surface normals of the fused cloud (NaN where a patch is not planar), turned to face
+    the reference camera at the origin."""
+    from fusion.quality import median_nn_spacing_m
+    from fusion.stage_constrained import capture_normals
+
+    if len(points) < 16:
+        return np.full(points.shape, np.nan)
+    normals = capture_normals(points, neighbours=16, radius_m=8.0 * median_nn_spacing_m(points))
+    flip = np.einsum("ij,ij->i", normals, points) > 0
+    normals[flip] *= -1.0
+    return normals
 
 
 def _finite(x: float) -> float | None:

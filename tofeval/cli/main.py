@@ -249,7 +249,10 @@ def process(
             "n_invalid_no_wobble_data": n_gap,
             "calibration": None if calibration is None else str(calibration),
             "temperature_c": temperature_c}
-    writers = [lambda: write_point_cloud(out, xyz, overwrite=overwrite)]
+    # each point's amplitude (DN) at the first frequency, as the pipeline measured it
+    amplitude = np.asarray(res.amplitude_dn[0])[res.valid]
+    writers = [lambda: write_point_cloud(out, xyz, attributes={"amplitude": amplitude},
+                                         overwrite=overwrite)]
     if depth_png is not None:
         z_png, png_camera = depth_image(res, dev.intrinsics)
         json_camera = intrinsics_json(png_camera)
