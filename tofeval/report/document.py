@@ -12,6 +12,7 @@ both reports into a results folder.
 from __future__ import annotations
 
 import base64
+import functools
 import html
 import math
 import re
@@ -140,40 +141,57 @@ def html_table(df, columns: Sequence[Column] | None = None) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{rows}</tbody></table>"
 
 
-# ---- markdown subset -> HTML -----------------------------------------------------------------
+# ---- Markdown -> HTML (markdown-it-py, CommonMark) ---------------------------------------------
 
-_INLINE = [
-    (re.compile(r"`([^`]+)`"), r"<code>\1</code>"),
-    (re.compile(r"\*\*([^*]+)\*\*"), r"<strong>\1</strong>"),
-    (re.compile(r"(?<![*\w])\*([^*\s][^*]*)\*(?!\*)"), r"<em>\1</em>"),
-]
+
+@functools.cache
+def _markdown():
+    from markdown_it import MarkdownIt
+
+    # CommonMark with tables; raw HTML in a report's text is shown as text, not run
+    return MarkdownIt("commonmark", {"html": False}).enable("table")
 
 
 def _inline(text: str) -> str:
-    out = html.escape(text, quote=False)
-    for pat, rep in _INLINE:
-        out = pat.sub(rep, out)
-    return out
+    """One line of Markdown (a caption) as inline HTML."""
+    return _markdown().renderInline(text)
 
 
 def markdown_to_html(text: str) -> str:
-    """Paragraphs (blank-line separated) and ``- `` bullet lists; inline code/bold/italic."""
-    out = []
-    for block in re.split(r"\n\s*\n", text.strip()):
-        lines = [ln.rstrip() for ln in block.splitlines() if ln.strip()]
-        if not lines:
-            continue
-        if all(ln.lstrip().startswith("- ") or (not ln.startswith("- ") and ln.startswith("  "))
-               for ln in lines) and lines[0].lstrip().startswith("- "):
-            items: list[str] = []
-            for ln in lines:
-                if ln.lstrip().startswith("- "):
-                    items.append(ln.lstrip()[2:])
-                else:
-                    items[-1] += " " + ln.strip()
-            out.append("<ul>" + "".join(f"<li>{_inline(i)}</li>" for i in items) + "</ul>")
-        else:
-            out.append(f"<p>{_inline(' '.join(ln.strip() for ln in lines))}</p>")
+    """CommonMark (markdown-it-py): paragraphs, numbered and nested lists, links, emphasis,
+    code, tables. HTML in the text is escaped.
+
+    Examples
+    --------
+    >>> print(markdown_to_html("1. a *b*\\n   - c [d](e.md)"), end="")
+    <ol>
+    <li>a <em>b</em>
+    <ul>
+    <li>c <a href="e.md">d</a></li>
+    </ul>
+    </li>
+    </ol>
+    """
+    return _markdown().render(_paragraphs_end_lists(text.strip()))
+
+
+_LIST_ITEM = re.compile(r"^\s*(?:[-*+]|\d+[.)])\s")
+
+
+def _paragraphs_end_lists(text: str) -> str:
+    """A blank line before an unindented plain line that follows a list item: the reports write
+    a list, then a paragraph, line by line, and CommonMark would continue the last item."""
+    out: list[str] = []
+    in_list = False
+    for line in text.split("\n"):
+        if _LIST_ITEM.match(line):
+            in_list = True
+        elif not line.strip():
+            in_list = False
+        elif in_list and not line[:1].isspace():
+            out.append("")
+            in_list = False
+        out.append(line)
     return "\n".join(out)
 
 

@@ -454,7 +454,7 @@ def difference_text(summary: dict[str, Any], comparison: pd.DataFrame,
             params = ", ".join(f"{name} = {_value_text(model_value(config.model, name))}"
                                for name in ref.fitted[r.key])
             out.append(f"- {_row_text(r)}; tuned: {params}.")
-    out.append("Predicted from the physics (nothing was tuned to these):" if fitted else
+    out.append("\nPredicted from the physics (nothing was tuned to these):" if fitted else
                "Predicted from the physics:")
     for r in predicted:
         extra = r.basis[len("predicted"):].strip()
