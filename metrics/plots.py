@@ -56,7 +56,8 @@ _ERROR_LABELS = {"mean_error_m": "|mean error|", "mean_abs_error_m": "mean |erro
 
 
 def fig11_figure(systems: Mapping[str, pd.DataFrame], /, *, title: str | None = None,
-                 error_column: str = "mean_error_m") -> Figure:
+                 error_column: str = "mean_error_m", threshold_m: float | None = None,
+                 alias_distance_m: Mapping[str, float] | None = None) -> Figure:
     """Four panels against distance, one curve per system (the layout of the paper's Fig. 11).
 
     Panels: (a) the depth error ``|error_column|`` (default the mean error) with a ``+- std``
@@ -75,6 +76,14 @@ def fig11_figure(systems: Mapping[str, pd.DataFrame], /, *, title: str | None = 
     error_column : str, optional
         The error panel (a) plots: ``mean_error_m`` (default), or another column in m such as
         ``rmse_m`` or ``mean_abs_error_m`` (the metric a study reads its range from).
+    threshold_m : float, optional
+        The accuracy threshold: drawn as a line in (a), whose scale is then kept to the region
+        that matters (at most 10 x the threshold); errors above the scale are drawn as
+        triangles at its top edge.
+    alias_distance_m : dict of str to float, optional
+        Per system, the distance beyond which the field's farthest points pass the unambiguous
+        range (their errors are whole-range aliases, not noise): marked in (a) by a dashed line
+        and left out of its scale.
 
     Returns
     -------
@@ -126,11 +135,41 @@ def fig11_figure(systems: Mapping[str, pd.DataFrame], /, *, title: str | None = 
         ax.set_xlabel("distance (m)")
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
-    ax_err.set_ylim(bottom=0.0)
+    _scale_error_panel(ax_err, curves, error_column, threshold_m, alias_distance_m or {})
     ax_err.legend()
     if title:
         fig.suptitle(title)
     return fig
+
+
+def _scale_error_panel(ax, curves, error_column, threshold_m, alias_distance_m) -> None:
+    """Panel (a) at the scale of the errors that matter: the in-range ones (before each
+    system's alias distance), at most 10 x the threshold; what lies above is marked."""
+    top = 0.0
+    for name, c in curves.items():
+        d = c["distance_m"]
+        inside = d < alias_distance_m.get(name, np.inf)
+        err = 1e3 * (np.abs(c[error_column]) + np.nan_to_num(c["std_m"]))
+        if np.isfinite(err[inside]).any():
+            top = max(top, float(np.nanmax(err[inside])))
+    if threshold_m is not None:
+        t_mm = 1e3 * threshold_m
+        ax.axhline(t_mm, color="k", ls="--", lw=0.8, label=f"threshold {t_mm:g} mm")
+        top = min(max(top, 1.5 * t_mm), 10 * t_mm)
+    if not top > 0:
+        ax.set_ylim(bottom=0.0)
+        return
+    top *= 1.1
+    ax.set_ylim(0.0, top)
+    for (name, c), line in zip(curves.items(), ax.get_lines(), strict=False):
+        d, err = c["distance_m"], 1e3 * np.abs(c[error_column])
+        over = np.isfinite(err) & (err > top)
+        if over.any():
+            ax.plot(d[over], np.full(over.sum(), 0.97 * top), ls="none", marker="^",
+                    color=line.get_color(), label=f"{name}: above the scale")
+        if name in alias_distance_m and np.isfinite(alias_distance_m[name]):
+            ax.axvline(alias_distance_m[name], color=line.get_color(), ls=":", lw=1.0,
+                       label=f"{name}: aliasing beyond {alias_distance_m[name]:.2f} m")
 
 
 def error_map_figure(

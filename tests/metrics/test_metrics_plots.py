@@ -150,3 +150,28 @@ def test_png_bytes_bad_input():
         figure_to_png_bytes(object())
     with pytest.raises(ValueError, match="dpi=0"):
         figure_to_png_bytes(Figure(), dpi=0)
+
+
+def test_fig11_error_panel_is_scaled_to_the_threshold_and_marks_aliasing():
+    """A 1 m alias past the range would flatten the millimetres that matter: the panel keeps
+    the in-range errors (at most 10 x the threshold), draws the threshold, marks the alias
+    distance and puts what lies above the scale at its top edge."""
+    flood = system(1.0)
+    aliased = flood.copy()
+    far = aliased["distance_m"] > 3.5
+    aliased.loc[far, "mean_error_m"] = 1.0  # a whole wrap beyond the alias distance
+    fig = fig11_figure({"flood": aliased}, threshold_m=0.005, alias_distance_m={"flood": 3.5})
+    ax = fig.axes[0]
+    top = ax.get_ylim()[1]
+    in_range = aliased[~far]
+    expected = 1e3 * (np.abs(in_range["mean_error_m"]) + in_range["std_m"]).max()
+    assert top == pytest.approx(1.1 * min(max(expected, 7.5), 50.0))
+    labels = [line.get_label() for line in ax.get_lines()]
+    assert "threshold 5 mm" in labels
+    assert "flood: aliasing beyond 3.50 m" in labels
+    marks = next(line for line in ax.get_lines() if line.get_label() == "flood: above the scale")
+    assert len(marks.get_xdata()) == int(far.sum())
+    np.testing.assert_allclose(marks.get_ydata(), 0.97 * top)
+    # without the options the panel is as before: from 0 to the largest error
+    plain = fig11_figure({"flood": aliased}).axes[0]
+    assert plain.get_ylim()[1] > 1000.0

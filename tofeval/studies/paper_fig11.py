@@ -171,7 +171,7 @@ def run(config: ExperimentConfig, ctx: RunContext) -> StudyOutput:
     }
     tables = {"sweep": df, "summary": summary_table(summary, df),
               "comparison": comparison_table(summary, df, config)}
-    figures = make_figures(df, config)
+    figures = make_figures(df, config, summary)
     report = build_report(config, summary, cal_info, tables)
     return StudyOutput(results, tables, figures, report)
 
@@ -294,13 +294,16 @@ def comparison_table(summary: dict[str, Any], df: pd.DataFrame,
 # ---- figures ---------------------------------------------------------------------------------
 
 
-def make_figures(df: pd.DataFrame, config: ExperimentConfig) -> dict[str, Any]:
+def make_figures(df: pd.DataFrame, config: ExperimentConfig,
+                 summary: dict[str, Any] | None = None) -> dict[str, Any]:
     from metrics.plots import fig11_figure, xy_figure
 
     systems = {s: g.reset_index(drop=True) for s, g in df.groupby("system", sort=True)}
     figs = {"fig11": fig11_figure(systems, title=f"{config.experiment.name}: flood vs spots "
                                   f"({config.sweep.frames_per_distance} frames per distance)",
-                                  error_column=_metric_column(config))}
+                                  error_column=_metric_column(config),
+                                  threshold_m=config.analysis.accuracy_threshold_m,
+                                  alias_distance_m=(summary or {}).get("alias_distance_m"))}
     grid = np.array(sorted(set(df["distance_m"])))
 
     def on_grid(g: pd.DataFrame, col: str) -> np.ndarray:
@@ -327,6 +330,10 @@ def make_figures(df: pd.DataFrame, config: ExperimentConfig) -> dict[str, Any]:
 
 
 # ---- report ----------------------------------------------------------------------------------
+
+
+_ERROR_WORDS = {"rmse_m": "RMS error", "mean_error_m": "|mean error| (trueness)",
+                "mean_abs_error_m": "mean |error|"}
 
 
 def _fmt(x: Any, unit: str = "", digits: int = 3) -> str:
@@ -376,9 +383,11 @@ def build_report(config: ExperimentConfig, summary: dict[str, Any], cal: dict[st
                     Column("min_amplitude_dn", "min amplitude (DN)", "{:.0f}"),
                     Column("points_per_frame_median", "points per frame", "{:.0f}")])])]
     sections.append(ReportSection("Fig. 11", [FigureRef(
-        "fig11", "(a) |mean error| (trueness) of the frame-averaged points with a +-1 std "
-        "(single frame) band, (b) median amplitude of the valid points, (c) integration time "
-        "per raw sample, (d) optical energy per depth frame"), FigureRef(
+        "fig11", f"(a) {_ERROR_WORDS.get(col, col)} of the frame-averaged points (the "
+        "range's metric) with a +-1 std (single frame) band, at the scale of the accuracy "
+        "threshold (dashed); errors above it are triangles at the top, and a dotted line marks "
+        "where a system's farthest points alias, (b) median amplitude of the valid points, "
+        "(c) integration time per raw sample, (d) optical energy per depth frame"), FigureRef(
         "accuracy", "three accuracy figures over the points' frame-averaged errors; the "
         f"range is read from {col}"), FigureRef(
         "validity", "per observation (point x frame): fraction with |error| > "
