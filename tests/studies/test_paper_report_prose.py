@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pandas as pd
 import pytest
 from runner_helpers import FIXED_NOW, tiny_experiment_data
@@ -144,3 +145,22 @@ def test_the_paper_config_names_what_it_tuned():
     assert set(cfg.reference.fitted) == {"t_int_max_distance_m.flood",
                                          "t_int_max_distance_m.spots",
                                          "range_at_accuracy_m.flood"}
+
+
+@pytest.mark.parametrize(("rng", "censored", "alias", "limit"), [
+    (2.8, False, 5.5, "noise"),        # fails at 3.0 m, well inside the alias distance
+    (5.4, False, 5.5, "aliasing"),     # the next distance, 5.6 m, lies past it
+    (6.0, True, 5.5, "sweep_end"),     # still within accuracy at the last distance
+    (float("nan"), False, 0.1, "aliasing"),
+])
+def test_the_range_says_what_ends_it(rng, censored, alias, limit):
+    df = pd.DataFrame({"distance_m": np.arange(0.2, 6.01, 0.2)})
+    system = {"range_at_accuracy_m": rng, "range_censored": censored}
+    assert study.range_limit(df, system, alias) == limit
+
+
+def test_the_summary_line_names_the_limit(reduced_run):
+    summary, _, report = reduced_run
+    words = {"sweep_end": "at least", "aliasing": "ended by aliasing", "noise": "ended by noise"}
+    for system, limit in summary["range_limit"].items():
+        assert f"{system} " in report and words[limit] in report

@@ -68,6 +68,19 @@ def system_summary(df: pd.DataFrame, *, threshold_m: float, column: str) -> dict
     }
 
 
+def range_limit(df: pd.DataFrame, system: dict[str, Any], alias_distance_m: float) -> str:
+    """What ends a system's range: ``"sweep_end"`` (still within accuracy at the last
+    distance), ``"aliasing"`` (the first distance past the range lies beyond the distance where
+    the field's farthest points pass the unambiguous range: whole-range errors, not noise) or
+    ``"noise"``."""
+    rng = system["range_at_accuracy_m"]
+    if system["range_censored"]:
+        return "sweep_end"
+    d = np.sort(df["distance_m"].to_numpy(dtype=float))
+    after = d[d > rng] if np.isfinite(rng) else d
+    return "aliasing" if after.size and after[0] >= alias_distance_m else "noise"
+
+
 def summarize(df: pd.DataFrame, config: ExperimentConfig) -> dict[str, Any]:
     """The results.json ``summary``: per-system figures, ratios, measured concentration gain."""
     from metrics.range import power_ratio_at_equal_distance, range_at_accuracy, ratio
@@ -98,6 +111,8 @@ def summarize(df: pd.DataFrame, config: ExperimentConfig) -> dict[str, Any]:
     out["alias_distance_m"] = {
         s: d_amb / float(np.nanmax(g["max_half_path_m"] / g["distance_m"]))
         for s, g in df.groupby("system", sort=True)}
+    out["range_limit"] = {s: range_limit(g, per[s], out["alias_distance_m"][s])
+                          for s, g in df.groupby("system", sort=True)}
     if {"flood", "spots"} <= set(per):
         rf, rs = per["flood"]["range_at_accuracy_m"], per["spots"]["range_at_accuracy_m"]
         out["range_ratio"] = float(ratio(rs, rf))
@@ -347,9 +362,17 @@ def build_report(config: ExperimentConfig, summary: dict[str, Any], cal: dict[st
     sw, a = config.sweep, config.analysis
     col = _metric_column(config)
     ra, tm = summary["range_at_accuracy_m"], summary["t_int_max_distance_m"]
+    limits = summary.get("range_limit", {})
+    alias = summary.get("alias_distance_m", {})
+    why = {"sweep_end": lambda s: " (at least: still within accuracy at the last distance)",
+           "aliasing": lambda s: (f" (ended by aliasing, not noise: beyond {alias[s]:.2f} m the "
+                                  "field's farthest points pass the unambiguous range "
+                                  f"{summary['unambiguous_range_m']:.2f} m)"),
+           "noise": lambda s: " (ended by noise)"}
     lines = [f"- range at {a.accuracy_threshold_m * 100:g} cm ({col}): "
              + ", ".join(f"{s} {_fmt(ra[s], ' m')}"
-                         + (" (at least: still within accuracy at the last distance)"
+                         + (why[limits[s]](s) if s in limits else
+                            " (at least: still within accuracy at the last distance)"
                             if summary["range_censored"][s] else "") for s in sorted(ra)),
              f"- range ratio spots / flood: {_fmt(summary['range_ratio'])}"
              + (" (lower bound)" if summary.get("range_ratio_is_lower_bound") else ""),
