@@ -13,6 +13,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -59,6 +60,8 @@ def check_output(path: str | Path, *, overwrite: bool) -> Path:
     a folder, or a parent that is not a folder. A missing parent is fine (the writers create
     it)."""
     p = Path(path)
+    if str(path) == STDOUT:  # standard output: nothing to refuse
+        return p
     if p.is_dir():
         raise InputError(p, None, "is a folder, not a file")
     if (p.exists() or p.is_symlink()) and not overwrite:
@@ -252,9 +255,17 @@ def write_text(path: str | Path, text: str, *, overwrite: bool = False) -> Path:
     return atomic_write(path, lambda t: t.write_text(text, encoding="utf-8"), overwrite=overwrite)
 
 
+#: the output path that means standard output (``--json -``)
+STDOUT = "-"
+
+
 def write_json(path: str | Path, data: Any, *, overwrite: bool = False) -> Path:
     """``data`` as strict JSON (:func:`strict_json`: NaN and infinities as null, which jq and
-    ``JSON.parse`` accept), written atomically."""
+    ``JSON.parse`` accept), written atomically; ``-`` writes it to standard output."""
+    if str(path) == STDOUT:
+        sys.stdout.write(strict_json(data))
+        sys.stdout.flush()
+        return Path(STDOUT)
     return write_text(path, strict_json(data), overwrite=overwrite)
 
 

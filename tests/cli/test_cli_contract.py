@@ -57,3 +57,28 @@ def test_module_entry_point_is_the_same_program():
                        text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("tofeval ")
+
+
+def test_json_to_standard_output_and_the_former_names(tmp_path, monkeypatch, capsys):
+    """``--json -`` writes the JSON (strict) to standard output and nothing else there; the
+    former ``process --summary`` still writes the same document."""
+    import json
+
+    from cli_helpers import TINY_OPTICS
+
+    (tmp_path / "m.toml").write_text("[camera]\n" + TINY_OPTICS + '[light]\nkind = "flood"\n',
+                                     encoding="utf-8")
+    frame = tmp_path / "f.npz"
+    assert run(monkeypatch, capsys, "simulate", "--config", tmp_path / "m.toml", "--out",
+               frame)[0] == 0
+    code, out, err = run(monkeypatch, capsys, "process", frame, "--config", tmp_path / "m.toml",
+                         "--out", tmp_path / "a.ply", "--json", "-")
+    assert code == 0, err
+    doc = json.loads(out, parse_constant=lambda c: pytest.fail(f"bare {c} in JSON"))
+    assert doc["n_valid"] > 0 and "wrote" in err
+    code, _, err = run(monkeypatch, capsys, "process", frame, "--config", tmp_path / "m.toml",
+                       "--out", tmp_path / "b.ply", "--summary", tmp_path / "s.json")
+    assert code == 0, err
+    old = json.loads((tmp_path / "s.json").read_text())
+    assert {k: v for k, v in old.items() if k != "frame"} == \
+        {k: v for k, v in doc.items() if k != "frame"}

@@ -28,7 +28,7 @@ EffectsOpt = Annotated[str, typer.Option(
 ModelOpt = Annotated[Path | None, typer.Option(
     "--model", "-m", help="model TOML: \\[effects] enabled/params, \\[pipeline] options")]
 JsonOpt = Annotated[Path | None, typer.Option(
-    "--json", help="write the results as JSON")]
+    "--json", help="write the results as JSON ('-': standard output)")]
 ReportOpt = Annotated[Path | None, typer.Option(
     "--report", help="write a report (.html self-contained, or .md with PNGs beside it)")]
 MaxPointsOpt = Annotated[int, typer.Option(
@@ -80,6 +80,11 @@ def _check_numbers(max_points: int, seed: int = 0) -> None:
         raise InputError("--seed", None, f"must be >= 0 (got {seed})")
 
 
+def _json_to_stdout(json_out: Path | None) -> bool:
+    """``--json -``: the JSON owns standard output, so the human lines go to standard error."""
+    return json_out is not None and str(json_out) == "-"
+
+
 def _check_outputs(json_out: Path | None, report: Path | None, overwrite: bool) -> None:
     """Refuse bad output paths before any fit: an existing file without --overwrite, a wrong
     report suffix, a parent that is not a folder."""
@@ -90,7 +95,8 @@ def _check_outputs(json_out: Path | None, report: Path | None, overwrite: bool) 
     for path in (json_out, report):
         if path is not None:
             check_output(path, overwrite=overwrite)
-    if json_out is not None and report is not None and json_out.resolve() == report.resolve():
+    if json_out is not None and report is not None and str(json_out) != "-" \
+            and json_out.resolve() == report.resolve():
         raise InputError("--json", str(json_out), "is the --report file too")
 
 
@@ -111,7 +117,8 @@ def _write_json(path: Path | None, data, overwrite: bool) -> None:
     from tofeval.io import write_json
 
     write_json(path, data, overwrite=overwrite)
-    typer.echo(f"wrote {path}", err=True)
+    if str(path) != "-":
+        typer.echo(f"wrote {path}", err=True)
 
 
 def register(app: typer.Typer) -> None:
@@ -168,7 +175,7 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"{label}: {', '.join(c.model_effects) or 'geometry only'}: residual RMS "
                        f"{c.residual_rms_m * 1e3:.3f} mm, noise floor {c.noise_floor_m * 1e3:.3f} "
                        f"mm, chi2/dof {c.chi2_per_dof:.4f}, failing bins "
-                       f"{int(c.bins['failing'].sum())}")
+                       f"{int(c.bins['failing'].sum())}", err=_json_to_stdout(json_out))
         parts = None
         if report is not None:
             from tofeval.report.compare import compare_report, write_report
@@ -206,11 +213,12 @@ def register(app: typer.Typer) -> None:
                      pipeline=pipeline, max_points_per_frame=max_points or None, seed=seed)
         if d.noise_source != "repeats" and d.comparison is not None:
             typer.echo(f"note: {d.comparison.noise.note}", err=True)
-        typer.echo(f"verdict: {d.verdict}: {d.message}")
+        typer.echo(f"verdict: {d.verdict}: {d.message}", err=_json_to_stdout(json_out))
         for c in d.ranking[:5]:
             typer.echo(f"  {c.effect:24s} explained {c.explained_fraction:7.3f}  delta BIC "
                        f"{c.delta_bic:12.1f}  p {c.p_value:.3g}"
-                       f"{'' if c.identifiable else '  (not identifiable in this set)'}")
+                       f"{'' if c.identifiable else '  (not identifiable in this set)'}",
+                       err=_json_to_stdout(json_out))
         parts = None
         if report is not None:
             from tofeval.report.compare import diagnosis_report, write_report

@@ -18,7 +18,8 @@ ANGLES
       command-line options override them.
 
 Outputs: the fused cloud (PLY, reference frame = capture 0's camera frame) and a JSON report
-beside it (``<out>.json``, or ``--report``): fitted angles and corrections, the fitted axis,
+beside it (``<out>.json``, or ``--json``; ``--report`` is its former name):
+fitted angles and corrections, the fitted axis,
 convergence figures, point counts, density (nearest-neighbour spacing) and accuracy (RMS distance
 to the local surface of the other captures / of the fused cloud's other points, no ground truth
 needed) of one capture and of the fused cloud, each explained in ``"figures_explained"``, and the
@@ -203,7 +204,9 @@ def fuse_command(
         help="calibration file for raw frames (.npz)")] = None,
     temperature_c: Annotated[float | None, typer.Option(
         "--temperature", help="module temperature for raw frames, degC")] = None,
-    report: Annotated[Path | None, typer.Option(help="JSON report (default: <out>.json)")] = None,
+    report: Annotated[Path | None, typer.Option(
+        "--json", "--report",
+        help="JSON report (default: <out>.json; '-': standard output)")] = None,
     picture: Annotated[Path | None, typer.Option(
         help="PNG: first capture beside the fused cloud")] = None,
     allow_unconverged: Annotated[bool, typer.Option(

@@ -193,7 +193,8 @@ def process(
         "the --camera set's captures.csv, else none)")] = None,
     depth_png: Annotated[Path | None, typer.Option(
         help="flood mode: 16-bit z PNG (mm) + Open3D intrinsics JSON beside it")] = None,
-    summary: Annotated[Path | None, typer.Option(help="JSON summary to write")] = None,
+    summary: Annotated[Path | None, typer.Option(
+        "--json", "--summary", help="JSON summary to write ('-': standard output)")] = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
     """Raw frame -> phase, amplitude, spot selection, corrections, unwrapping -> 3D points."""
@@ -287,10 +288,12 @@ def _process_outputs(out: Path, depth_png: Path | None, summary: Path | None,
         named["--depth-png"] = depth_png
         named["--depth-png's intrinsics"] = depth_png.with_suffix(".json")
     if summary is not None:
-        named["--summary"] = summary
+        named["--json"] = summary
     seen: dict[Path, str] = {}
     for option, path in named.items():
         check_output(path, overwrite=overwrite)
+        if str(path) == "-":
+            continue
         key = path.resolve()
         if key in seen:
             raise InputError(option, str(path), f"is the {seen[key]} file too")
