@@ -1,9 +1,11 @@
-"""Files at the edge: raw frames (.npz), point clouds (PLY, PCD), 16-bit depth PNG + intrinsics
-JSON.
+"""Files at the edge, the package's one writer: atomic files and folders, strict JSON, raw frames
+(.npz), point clouds (PLY, PCD, with per-point properties), 16-bit depth PNG + intrinsics JSON.
 
-Every writer is atomic (a temporary file in the same folder, then ``os.replace``) and refuses to
-replace an existing file unless ``overwrite=True``. Readers turn every parsing failure into an
-``InputError`` naming the file and the field.
+Every file writer goes through :func:`atomic_write` (a temporary file in the same folder,
+flushed, then linked or renamed into place) and refuses to replace an existing file unless
+``overwrite=True``; a result folder is written beside its place and moved in whole
+(:func:`rename_into_place`, :func:`swap_folder`). JSON for other tools is strict (NaN as null).
+Readers turn every parsing failure into an ``InputError`` naming the file and the field.
 """
 
 from __future__ import annotations
