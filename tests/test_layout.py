@@ -201,3 +201,14 @@ def test_tests_mirror_the_packages():
     assert not extra, f"test folders that mirror no package: {sorted(extra)}"
     missing = rooms - folders
     assert not missing, f"packages without a test folder: {sorted(missing)}"
+
+
+def test_every_file_path_the_tree_mentions_exists():
+    """``tofeval/pipeline/separation.py``, ``tests/sets/...`` in docstrings, docs and configs
+    name files that exist (a module that moved leaves no stale path behind)."""
+    pattern = re.compile(r"(?<![\w/.])((?:tofeval|fusion|metrics|tests|experiments|docs|"
+                         r"benchmarks)/[\w/.-]+\.(?:py|md|toml))")
+    bad = [f"{p.relative_to(ROOT)}:{n}: {m}" for p in _text_files()
+           for n, line in enumerate(p.read_text().splitlines(), 1)
+           for m in pattern.findall(line) if not (ROOT / m).exists()]
+    assert not bad, "\n".join(bad)
