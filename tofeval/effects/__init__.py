@@ -91,7 +91,11 @@ def build_effects(
         except ValidationError as e:
             first = e.errors()[0]
             loc = ".".join(str(p) for p in first["loc"])
-            msg = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+            msg = first["msg"]
+            if first["type"] == "extra_forbidden":
+                fields = getattr(getattr(cls, "Params", None), "model_fields", {})
+                msg = "unknown key" + (f"; valid keys: {', '.join(sorted(fields))}"
+                                       if fields else "")
             raise InputError(source, f"params.{name}.{loc}", msg) from None
     return out
 

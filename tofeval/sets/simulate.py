@@ -148,7 +148,8 @@ def design_conditions(design: DesignConfig, /) -> list[dict[str, Any]]:
         for i, cap in enumerate(design.captures):
             unknown = sorted(set(cap) - set(CAPTURE_VARIABLES))
             if unknown:
-                raise InputError("design.captures", f"[{i}].{unknown[0]}", "unknown key")
+                raise InputError("design.captures", f"[{i}].{unknown[0]}",
+                                 f"unknown key; valid keys: {', '.join(sorted(CAPTURE_VARIABLES))}")
             row = {v: getattr(design, v)[0] if getattr(design, v) else None
                    for v in CAPTURE_VARIABLES}
             row.update(cap)
