@@ -392,7 +392,7 @@ def write_point_cloud(path: str | Path, xyz: np.ndarray, *, colors: np.ndarray |
         raise InputError(p, None, "point clouds are written as .ply or .pcd")
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     ok = np.isfinite(xyz).all(axis=1)
-    extra = {name: np.asarray(v).reshape(len(xyz), -1)[ok]
+    extra = {name: np.asarray(v).reshape(len(xyz), -1 if len(xyz) else 1)[ok]
              for name, v in (attributes or {}).items()}
     if normals is not None or extra:
         pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz[ok]))
