@@ -54,6 +54,23 @@ def _write_ply(path, pts):
     o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)))
 
 
+def pan_captures(tmp_path, setup, clouds, k, angles_deg=None):
+    """The first ``k`` pan captures as PLY files and their nominal stage (or ``angles_deg``)
+    as an angles JSON."""
+    folder = tmp_path / "caps"
+    folder.mkdir()
+    for i in range(k):
+        _write_ply(folder / f"cap{i:02d}.ply", clouds[i])
+    stage = setup.nominal_stage
+    angles = tmp_path / "angles.json"
+    angles.write_text(json.dumps({
+        "angles_deg": list(map(float, setup.nominal_deg[:k] if angles_deg is None
+                               else angles_deg)), "mode": "camera_on_stage",
+        "axis_direction": stage.axis_direction.tolist(),
+        "axis_point_m": stage.axis_point_m.tolist()}), encoding="utf-8")
+    return folder, angles
+
+
 def _plane_captures(tmp_path, n=3):
     rng = np.random.default_rng(0)
     folder = tmp_path / "caps"
@@ -110,16 +127,7 @@ def test_successful_fuse_writes_cloud_report_and_picture(tmp_path, pan):
 
     setup, clouds = pan
     k = 6
-    folder = tmp_path / "caps"
-    folder.mkdir()
-    for i in range(k):
-        _write_ply(folder / f"cap{i:02d}.ply", clouds[i])
-    stage = setup.nominal_stage
-    angles = tmp_path / "angles.json"
-    angles.write_text(json.dumps({
-        "angles_deg": setup.nominal_deg[:k].tolist(), "mode": "camera_on_stage",
-        "axis_direction": stage.axis_direction.tolist(),
-        "axis_point_m": stage.axis_point_m.tolist()}), encoding="utf-8")
+    folder, angles = pan_captures(tmp_path, setup, clouds, k)
     out, png = tmp_path / "fused.ply", tmp_path / "fused.png"
     res = fuse(folder, angles, "--out", out, "--picture", png)
     assert res.returncode == 0, res.output

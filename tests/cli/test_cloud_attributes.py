@@ -10,7 +10,7 @@ import json
 import numpy as np
 import open3d as o3d
 from cli_helpers import TINY_OPTICS, run
-from test_cli_fuse import _write_ply, fuse
+from test_cli_fuse import fuse, pan_captures
 
 from fusion import read_points
 from tofeval.config import load_config
@@ -49,16 +49,7 @@ def test_process_writes_each_points_amplitude(tmp_path, monkeypatch, capsys):
 def test_fuse_writes_capture_count_and_normals(tmp_path, pan):
     setup, clouds = pan
     k = 4
-    folder = tmp_path / "caps"
-    folder.mkdir()
-    for i in range(k):
-        _write_ply(folder / f"cap{i:02d}.ply", clouds[i])
-    stage = setup.nominal_stage
-    angles = tmp_path / "angles.json"
-    angles.write_text(json.dumps({
-        "angles_deg": setup.nominal_deg[:k].tolist(), "mode": "camera_on_stage",
-        "axis_direction": stage.axis_direction.tolist(),
-        "axis_point_m": stage.axis_point_m.tolist()}), encoding="utf-8")
+    folder, angles = pan_captures(tmp_path, setup, clouds, k)
     out = tmp_path / "fused.ply"
     res = fuse(folder, angles, "--out", out, "--voxel-mm", "20")
     assert res.returncode == 0, res.output

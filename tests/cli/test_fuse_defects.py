@@ -19,7 +19,7 @@ import json
 
 import numpy as np
 import pytest
-from test_cli_fuse import _one_line, _plane_captures, _write_ply, fuse
+from test_cli_fuse import _one_line, _plane_captures, fuse, pan_captures
 
 from fusion.io import CloudFileError, read_points, write_ply
 from fusion.quality import (
@@ -137,17 +137,7 @@ def test_radians_and_swapped_angles_are_flagged_with_their_cause():
 
 def _pan_folder(tmp_path, pan, k, angles_deg):
     setup, clouds = pan
-    folder = tmp_path / "caps"
-    folder.mkdir()
-    for i in range(k):
-        _write_ply(folder / f"cap{i:02d}.ply", clouds[i])
-    stage = setup.nominal_stage
-    angles = tmp_path / "angles.json"
-    angles.write_text(json.dumps({
-        "angles_deg": list(map(float, angles_deg)), "mode": "camera_on_stage",
-        "axis_direction": stage.axis_direction.tolist(),
-        "axis_point_m": stage.axis_point_m.tolist()}), encoding="utf-8")
-    return folder, angles
+    return pan_captures(tmp_path, setup, clouds, k, angles_deg)
 
 
 def test_cli_warns_on_swapped_angles(tmp_path, pan):
