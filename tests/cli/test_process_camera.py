@@ -48,7 +48,15 @@ def test_a_set_frame_with_the_sets_camera(monkeypatch, capsys, tmp_path):
     code, _, err = run(monkeypatch, capsys, "process", frame, "--camera", tmp_path / "s",
                        "--out", tmp_path / "t.ply", "--summary", tmp_path / "t.json")
     assert code == 0 and "module temperature 41.5 degC" in err, err
-    assert json.loads((tmp_path / "t.json").read_text())["temperature_c"] == 41.5
+    summary = json.loads((tmp_path / "t.json").read_text())
+    assert summary["temperature_c"] == 41.5
+    # the error against the set's known wall (0.9 m, captures.csv): unbiased within 4 standard
+    # errors of the mean, its RMS the range noise (the wall's points scatter by it)
+    vs = summary["error_vs_set_scene"]
+    assert vs["scene"] == "plane"
+    assert vs["n_points"] == summary["n_valid"]
+    assert abs(vs["mean_m"]) < 4 * vs["rms_m"] / np.sqrt(vs["n_points"]), vs
+    assert 0 < vs["rms_m"] < 0.05
     code, _, err = run(monkeypatch, capsys, "process", frame, "--camera", tmp_path / "s",
                        "--config", tmp_path / "set.toml", "--out", tmp_path / "x.ply")
     assert code == 2 and len(err.strip().splitlines()) == 1 and "--camera" in err

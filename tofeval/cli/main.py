@@ -143,12 +143,24 @@ def simulate(
          f"t_int {cond.integration_time_s * 1e6:.1f} us")
 
 
+def _set_capture(camera: Path, frame: Path):
+    """``(set, row position)`` of ``frame`` in the measurement set ``camera`` (the set's folder
+    or its camera.json), or None when captures.csv does not list the frame."""
+    from tofeval.sets.format import read_set
+
+    root = camera.parent if camera.name == "camera.json" and not camera.is_dir() else camera
+    mset = read_set(root)
+    target = frame.resolve()
+    for i, file in enumerate(mset.captures["file"]):
+        if (root / file).resolve() == target:
+            return mset, i
+    return None
+
+
 def _set_temperature(camera: Path, frame: Path) -> float | None:
     """The module temperature that the set's captures.csv gives for ``frame`` (its
     ``temperature_c`` column, when the set has one and lists the frame), else None."""
     import csv
-
-    from tofeval.sets.format import read_set
 
     root = camera.parent if camera.name == "camera.json" and not camera.is_dir() else camera
     try:
@@ -158,14 +170,45 @@ def _set_temperature(camera: Path, frame: Path) -> float | None:
         return None
     if "temperature_c" not in header:  # the column is optional: its default is no measurement
         return None
-    captures = read_set(root).captures
-    target = frame.resolve()
-    for file, capture_id, t in zip(captures["file"], captures["capture_id"],
-                                   captures["temperature_c"], strict=True):
-        if (root / file).resolve() == target:
-            _err(f"module temperature {t:g} degC: {root / 'captures.csv'}, capture {capture_id}")
-            return float(t)
-    return None
+    found = _set_capture(camera, frame)
+    if found is None:
+        return None
+    mset, i = found
+    row = mset.captures.iloc[i]
+    t = float(row["temperature_c"])
+    _err(f"module temperature {t:g} degC: {root / 'captures.csv'}, capture {row['capture_id']}")
+    return t
+
+
+def _set_scene_error(camera: Path, frame: Path, xyz) -> dict | None:
+    """The valid points against the scene the set's captures.csv gives for ``frame`` (a plane
+    from its distance and tilts, or its mesh): each point's range minus the range at which its
+    own ray (from the camera centre) meets the scene, in m. None when the set does not list the
+    frame."""
+    import numpy as np
+
+    from tofeval.sim.scene import Mesh, Plane
+
+    found = _set_capture(camera, frame)
+    if found is None:
+        return None
+    mset, i = found
+    row = mset.captures.iloc[i]
+    mesh = mset.scene_path(i)
+    scene = (Plane(float(row["distance_m"]), float(row["tilt_x_deg"]), float(row["tilt_y_deg"]))
+             if mesh is None else Mesh.from_file(mesh))
+    pts = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    rng = np.linalg.norm(pts, axis=1)
+    ok = rng > 0
+    hits = scene.cast(np.zeros(3), pts[ok] / rng[ok, None])
+    err = rng[ok][hits.hit] - hits.t[hits.hit]
+    out = {"capture_id": str(row["capture_id"]), "scene": str(row["scene"]),
+           "n_points": int(err.size)}
+    if err.size:
+        out |= {"mean_m": float(np.mean(err)), "median_m": float(np.median(err)),
+                "rms_m": float(np.sqrt(np.mean(err**2))),
+                "p95_abs_m": float(np.percentile(np.abs(err), 95))}
+    return out
 
 
 def _load_frame(path: Path, cfg, camera: Path | None = None):
@@ -250,6 +293,8 @@ def process(
             "n_invalid_no_wobble_data": n_gap,
             "calibration": None if calibration is None else str(calibration),
             "temperature_c": temperature_c}
+    if camera is not None:  # a set's frame: its error against the set's known scene
+        info["error_vs_set_scene"] = _set_scene_error(camera, frame, xyz)
     # each point's amplitude (DN) at the first frequency, as the pipeline measured it
     amplitude = np.asarray(res.amplitude_dn[0])[res.valid]
     writers = [lambda: write_point_cloud(out, xyz, attributes={"amplitude": amplitude},
