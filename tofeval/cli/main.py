@@ -474,13 +474,17 @@ def calibrate_wobble(
         line += "n/a" if ho is None else f"{ho * 1e3:.2f} mm"
         line += "; noise floor " + ("n/a (no repeats)" if nf is None else f"{nf * 1e3:.2f} mm")
         _err(line + f"; phase period covered {cov:.0%} (median pixel)")
-    if rep.held_out_split:
+    if rep.held_out_split and any(h is not None for h in held):
         _err(f"held-out: {rep.held_out_split} (compare models by it, not by the in-sample "
              "peak-to-peak)")
+    elif rep.held_out_split:
+        _err(f"held-out: {rep.held_out_split}: not computed for this sweep, so compare models "
+             "by the in-sample peak-to-peak only with care (it rewards overfitting)")
     if rep.thin_pixels:
         _err(f"thin tables: {rep.thin_pixels} pixels (part of the period without data: those "
              f"phases give invalid points), at {rep.where_thin()}")
-    _err(f"thin tables: {rep.thin_pixels} pixels, empty: {rep.empty_pixels}; wrote {out}")
+    _err(f"thin tables: {rep.thin_pixels} pixels; without a table: {rep.empty_pixels} pixels "
+         f"(no signal above the amplitude threshold in any frame); wrote {out}")
 
 
 @calibrate_app.command("temperature")
