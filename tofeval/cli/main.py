@@ -145,7 +145,8 @@ def simulate(
 
 def _set_capture(camera: Path, frame: Path):
     """``(set, row position)`` of ``frame`` in the measurement set ``camera`` (the set's folder
-    or its camera.json), or None when captures.csv does not list the frame."""
+    or its camera.json), or None when captures.csv does not list the frame. Read once per
+    command: the temperature and the scene error both come from this row."""
     from tofeval.sets.format import read_set
 
     root = camera.parent if camera.name == "camera.json" and not camera.is_dir() else camera
@@ -157,31 +158,30 @@ def _set_capture(camera: Path, frame: Path):
     return None
 
 
-def _set_temperature(camera: Path, frame: Path) -> float | None:
-    """The module temperature that the set's captures.csv gives for ``frame`` (its
-    ``temperature_c`` column, when the set has one and lists the frame), else None."""
+def _set_temperature(capture) -> float | None:
+    """The module temperature that the set's captures.csv gives for the frame's row (its
+    ``temperature_c`` column, when the set has one), else None."""
     import csv
 
-    root = camera.parent if camera.name == "camera.json" and not camera.is_dir() else camera
+    if capture is None:
+        return None
+    mset, i = capture
     try:
-        with (root / "captures.csv").open(encoding="utf-8-sig", newline="") as fh:
+        with (mset.path / "captures.csv").open(encoding="utf-8-sig", newline="") as fh:
             header = [name.strip() for name in next(csv.reader(fh), [])]
     except OSError:
         return None
     if "temperature_c" not in header:  # the column is optional: its default is no measurement
         return None
-    found = _set_capture(camera, frame)
-    if found is None:
-        return None
-    mset, i = found
     row = mset.captures.iloc[i]
     t = float(row["temperature_c"])
-    _err(f"module temperature {t:g} degC: {root / 'captures.csv'}, capture {row['capture_id']}")
+    _err(f"module temperature {t:g} degC: {mset.path / 'captures.csv'}, capture "
+         f"{row['capture_id']}")
     return t
 
 
-def _set_scene_error(camera: Path, frame: Path, xyz) -> dict | None:
-    """The valid points against the scene the set's captures.csv gives for ``frame`` (a plane
+def _set_scene_error(capture, xyz) -> dict | None:
+    """The valid points against the scene the set's captures.csv gives for the frame (a plane
     from its distance and tilts, or its mesh): each point's range minus the range at which its
     own ray (from the camera centre) meets the scene, in m. None when the set does not list the
     frame."""
@@ -189,10 +189,9 @@ def _set_scene_error(camera: Path, frame: Path, xyz) -> dict | None:
 
     from tofeval.sim.scene import Mesh, Plane
 
-    found = _set_capture(camera, frame)
-    if found is None:
+    if capture is None:
         return None
-    mset, i = found
+    mset, i = capture
     row = mset.captures.iloc[i]
     mesh = mset.scene_path(i)
     scene = (Plane(float(row["distance_m"]), float(row["tilt_x_deg"]), float(row["tilt_y_deg"]))
@@ -276,8 +275,9 @@ def process(
             if problem is not None:
                 raise InputError(frame, "conditions.temperature_c",
                                  f"{problem} (give --temperature)")
-    if temperature_c is None and camera is not None:
-        temperature_c = _set_temperature(camera, frame)
+    capture = _set_capture(camera, frame) if camera is not None else None
+    if temperature_c is None:
+        temperature_c = _set_temperature(capture)
     if cal is not None and cal.temperature is not None and temperature_c is None:
         raise InputError(calibration, "--temperature",
                          f"has a temperature model, and {frame} records no module temperature: "
@@ -294,7 +294,7 @@ def process(
             "calibration": None if calibration is None else str(calibration),
             "temperature_c": temperature_c}
     if camera is not None:  # a set's frame: its error against the set's known scene
-        info["error_vs_set_scene"] = _set_scene_error(camera, frame, xyz)
+        info["error_vs_set_scene"] = _set_scene_error(capture, xyz)
     # each point's amplitude (DN) at the first frequency, as the pipeline measured it
     amplitude = np.asarray(res.amplitude_dn[0])[res.valid]
     writers = [lambda: write_point_cloud(out, xyz, attributes={"amplitude": amplitude},
