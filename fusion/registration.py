@@ -220,11 +220,11 @@ def _checked_against_prior(result: RegistrationResult, clouds: list[NDArray[np.f
 
     if len(clouds) < 2 or not result.converged:
         return result
-    # 150 points of each capture and 8-point planes: the median over captures is steady to a
-    # few per cent, and the check costs under 0.3 s of CPU on 36 captures (500 points and
-    # 16-point planes took 1.5 s, 40 % of the stage back-end's own time)
+    # 250 points of each capture: on 12 simulated pan captures the figure at the true poses
+    # scatters by +-2 % between samplings, and poses 30 % off in angle read 8.3-9.0 times it
+    # (500 points: 1.1 s more CPU on the 36-capture benchmark; 8-point planes lose the contrast)
     def agreement(poses: NDArray[np.float64]) -> float:
-        figure = surface_rms_leave_one_out(clouds, poses, k=8, max_points=150)
+        figure = surface_rms_leave_one_out(clouds, poses, k=16, max_points=250)
         return float(np.nanmedian(figure.robust_sigma_m))
 
     after, before = agreement(result.poses), agreement(prior)
