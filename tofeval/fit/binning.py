@@ -44,10 +44,17 @@ def _variable_values(points: pd.DataFrame, variable: str):
     return vals, "quantile"
 
 
+def condition_variables(points: pd.DataFrame, /) -> tuple[str, ...]:
+    """The documented conditions, then every column the bench logged besides them."""
+    logged = tuple(c for c in points.attrs.get("logged_columns", ()) if c in points.columns)
+    return (*CONDITION_VARIABLES, *logged)
+
+
 def varying_variables(points: pd.DataFrame, /) -> list[str]:
-    """Condition variables the set varies, then amplitude, frequency (if several), row, col."""
+    """Condition variables the set varies (documented and logged columns of captures.csv), then
+    amplitude, frequency (if several), row, col."""
     out = []
-    for v in CONDITION_VARIABLES:
+    for v in condition_variables(points):
         vals, _ = _variable_values(points, v)
         if pd.Series(vals).nunique(dropna=True) > 1 if not isinstance(vals, pd.Series) \
                 else vals.nunique(dropna=True) > 1:
@@ -69,11 +76,26 @@ def bin_codes(points: pd.DataFrame, variable: str, /) -> tuple[NDArray[np.int64]
         remap = np.full(len(cats), -1, np.int64)
         remap[used] = np.arange(used.size)
         return remap[codes], [(str(cats[u]), float("nan"), float("nan")) for u in used]
-    if kind in ("category", "values"):
+    if kind == "category":
         codes, uniq = pd.factorize(vals, sort=True)
-        bins = [(str(u), float(u) if kind == "values" else float("nan"),
-                 float(u) if kind == "values" else float("nan")) for u in uniq]
-        return codes.astype(np.int64), bins
+        return codes.astype(np.int64), [(str(u), math.nan, math.nan) for u in uniq]
+    vals = np.asarray(vals, dtype=np.float64)
+    missing = ~np.isfinite(vals)
+    if not missing.any():
+        return _numeric_bins(vals, kind)
+    # a logged number left empty in some rows: those rows are a bin of their own
+    codes = np.zeros(vals.size, np.int64)
+    bins: list[tuple] = []
+    if not missing.all():
+        codes[~missing], bins = _numeric_bins(vals[~missing], kind)
+    codes[missing] = len(bins)
+    return codes, [*bins, ("(empty)", math.nan, math.nan)]
+
+
+def _numeric_bins(vals: NDArray[np.float64], kind: str) -> tuple[NDArray[np.int64], list[tuple]]:
+    if kind == "values":
+        codes, uniq = pd.factorize(vals, sort=True)
+        return codes.astype(np.int64), [(str(u), float(u), float(u)) for u in uniq]
     x = np.log10(np.maximum(vals, 1e-300)) if kind == "log" else vals
     if kind == "linear":
         lo, hi = float(np.nanmin(x)), float(np.nanmax(x))

@@ -273,14 +273,16 @@ def depends_on(points: pd.DataFrame, e_std: NDArray[np.float64], /, *,
     function's own noise expectation (its number of bins - 1), in [0, 1].
 
     Variables: the captures.csv columns the set varies (``distance_m`` ... ``material``,
-    ``scene``, ``frame``), ``amplitude``, ``row``, ``col``, ``frequency``.
+    ``scene``, ``frame`` and every column the bench logged besides them), ``amplitude``,
+    ``row``, ``col``, ``frequency``.
     """
-    from tofeval.fit.binning import CONDITION_VARIABLES
+    from tofeval.fit.binning import condition_variables
 
     e = np.asarray(e_std, dtype=np.float64)
     n = e.size
     excess = float(e @ e) - (n if dof is None else dof)
-    names = [v for v in (*CONDITION_VARIABLES, "frame") if v in points.columns or v == "distance_m"]
+    names = [v for v in (*condition_variables(points), "frame")
+             if v in points.columns or v == "distance_m"]
     names += ["amplitude", "row", "col", "frequency"]
     out = []
     for var in names:

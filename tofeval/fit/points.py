@@ -166,6 +166,27 @@ def frame_conditions(row: pd.Series, /) -> dict[str, float]:
     return out
 
 
+def logged_columns(captures: pd.DataFrame, /) -> list[str]:
+    """The columns of captures.csv that the format does not document, in the file's order."""
+    from tofeval.sets.format import CAPTURE_COLUMNS
+
+    return [c for c in captures.columns if c not in CAPTURE_COLUMNS]
+
+
+def logged_values(cells: pd.Series, /):
+    """A logged column's values: float64 (NaN where empty) when every non-empty cell is a number,
+    else a categorical of the stripped text (an empty cell is the category '')."""
+    text = cells.fillna("").astype(str).str.strip()
+    filled = text != ""
+    numbers = pd.to_numeric(text.where(filled), errors="coerce")
+    if filled.any() and bool(numbers[filled].notna().all()):
+        values = numbers.to_numpy(np.float64)
+        if np.all(np.isfinite(values[filled.to_numpy()])):
+            return values
+    cats = pd.Index(pd.unique(text))
+    return pd.Categorical.from_codes(cats.get_indexer(text), categories=cats)
+
+
 def _strided(result, step: int, r0: int, c0: int, shape: tuple[int, int]):
     """A full-frame FloodDepth read on the grid ``[r0::step, c0::step]`` of ``shape``."""
     h, w = shape
@@ -231,7 +252,11 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         ``emitter_x_m``, ``emitter_y_m``, ``emitter_z_m`` (as declared by camera.json), and the
         capture's conditions ``capture_distance_m`` (captures.csv ``distance_m``), ``tilt_x_deg``,
         ``tilt_y_deg``, ``temperature_c``, ``integration_time_us``, ``reflectivity``,
-        ``ambient_w_m2``, ``delay_ns``, ``scene``, ``material``.
+        ``ambient_w_m2``, ``delay_ns``, ``scene``, ``material``; then every column of
+        captures.csv that the format does not document (a bench's timestamp, laser current,
+        operator), named as in the file (``logged_<name>`` where that clashes with a column
+        above): float64 where every non-empty cell is a number, categorical otherwise; their
+        names in ``table.attrs["logged_columns"]``.
 
     Raises
     ------
@@ -426,6 +451,14 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         values = caps[name].fillna("").astype(str)
         cats = pd.Index(pd.unique(values))
         table[name] = pd.Categorical.from_codes(cats.get_indexer(values)[cap_idx], categories=cats)
+    # every other column the bench logged is a condition too (a timestamp, a laser current, an
+    # operator's label): numbers where every non-empty cell is one, categories otherwise
+    logged = []
+    for name in logged_columns(caps):
+        key = name if name not in table.columns else f"logged_{name}"
+        table[key] = logged_values(caps[name])[cap_idx]
+        logged.append(key)
+    table.attrs["logged_columns"] = tuple(logged)
     # the amplitude with its noise averaged down: over repeats (and, flood, neighbouring pixels)
     cells = cell_labels(table)
     cnt = np.bincount(cells)
