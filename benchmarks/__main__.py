@@ -23,6 +23,9 @@ from benchmarks.common import Result, machine
 #: run order: the cheap, central ones first
 MODULES = ("spot_pipeline", "flood_pipeline", "simulator", "scaling", "fusion", "diagnosis",
            "executors")
+#: run only when named in --only: ``large_set`` takes tens of minutes and ~10 GB of disk per
+#: 1000 frames (sizes up to TOFEVAL_BENCH_MAX_FRAMES, default 2000)
+OPTIONAL = ("large_set",)
 
 #: the figure each row of the table shows: (metric, format, target key)
 HEADLINE = {
@@ -42,6 +45,10 @@ HEADLINE = {
                ("time_ratio_stage_over_open3d", "time {:.2f}x open3d"),
                ("captures_slope", "slope {:.2f}")],
     "diagnosis": [("diagnose_s", "{:.1f} s"), ("n_frames", "{:.0f} frames")],
+    "large_set": [("flood_diagnose_s_per_frame", "flood diagnose {:.3f} s/frame"),
+                  ("flood_diagnose_rss_growth_mb_per_frame", "{:.2f} MB/frame"),
+                  ("spots_diagnose_s_per_frame", "spots diagnose {:.3f} s/frame"),
+                  ("spots_diagnose_rss_growth_mb_per_frame", "{:.2f} MB/frame")],
     "executors": [("small_local_j2_ratio", "small: local -j 2 {:.2f}x serial"),
                   ("small_dask_local_j2_ratio", "dask-local {:.2f}x"),
                   ("large_local_j2_ratio", "large: local -j 2 {:.2f}x"),
@@ -96,9 +103,9 @@ def main(argv: list[str] | None = None) -> int:
     names = [n.strip() for n in args.only.split(",") if n.strip()] or list(MODULES)
     if args.out is None:
         args.out = str(default_out(names, smoke=args.smoke))
-    unknown = sorted(set(names) - set(MODULES))
+    unknown = sorted(set(names) - set(MODULES) - set(OPTIONAL))
     if unknown:
-        ap.error(f"unknown benchmark(s) {unknown}; known: {', '.join(MODULES)}")
+        ap.error(f"unknown benchmark(s) {unknown}; known: {', '.join(MODULES + OPTIONAL)}")
     started = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
     results = run(names, smoke=args.smoke)
     print()

@@ -8,6 +8,12 @@ catalog candidate fitted and scored, bootstrap calibration). Check: the verdict 
 effect. There is no separate plain implementation of the diagnosis to compare with; its own
 tests (tests/diagnose) hold its statistics to account, this benchmark holds its time. The set is
 simulated first (its time is reported too) and written to a temporary folder.
+
+Second case, the ray-cast multipath candidate (issue 20): a flood set of three meshes it ships
+(floor and wall at 1.0 and 1.8 m, a corner at 1.2 m), 8 conditions x 2 repeats, with the
+one-bounce light hidden. Timed: the whole diagnosis, and the ray cast of one mesh's one-bounce
+ratio on the set's camera (``tofeval.effects.indirect.indirect_map``, sampling converged). Check:
+multipath ranked first with ``missing_effect``.
 """
 
 from __future__ import annotations
@@ -60,4 +66,44 @@ def run(*, smoke: bool = False) -> Result:
     res.checks.append(Check("verdict names the hidden wobble (1 = yes)",
                             float(dg.verdict == "missing_effect" and top == "wobble"), 1.0,
                             at_least=True))
+    _mesh_case(res, width, height, smoke=smoke)
     return res
+
+
+def _mesh_case(res: Result, width: int, height: int, *, smoke: bool) -> None:
+    import open3d as o3d
+
+    from tofeval.effects.indirect import indirect_map
+    from tofeval.fit.diagnose import diagnose
+    from tofeval.sets.simulate import DesignConfig, SetConfig, simulate_set
+    from tofeval.sim.scenes_multipath import corner, floor_and_wall
+
+    scenes = {"fw1.ply": floor_and_wall(wall_distance_m=1.0, camera_height_m=0.1),
+              "fw2.ply": floor_and_wall(wall_distance_m=1.8, camera_height_m=0.1),
+              "corner.ply": corner(distance_m=1.2)}
+    with tempfile.TemporaryDirectory(prefix="tofeval-bench-") as tmp:
+        base = Path(tmp)
+        for name, scene in scenes.items():
+            o3d.io.write_triangle_mesh(str(base / name), scene.mesh)
+        model = camera_config(width, height, kind="flood", effects=("noise", "multipath"))
+        design = DesignConfig(kind="random", n_conditions=8, repeats=2, seed=1,
+                              scene=tuple(scenes), reflectivity=(0.5, 0.8),
+                              integration_time_us=(500.0, 1000.0), temperature_c=(25.0,))
+        cfg = SetConfig(model=model, design=design, seed=0,
+                        declared_emitter_offset_m=tuple(model.light.emitter_offset_m))
+        t0 = time.perf_counter()
+        mset = simulate_set(cfg, base / "mesh_set", overwrite=True, base=base)
+        res.metrics["mesh_simulate_set_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        imap = indirect_map(mset.camera, scenes["fw1.ply"])
+        res.metrics["mesh_indirect_map_s"] = time.perf_counter() - t0
+        res.metrics["mesh_indirect_samples"] = float(imap.samples[0] * imap.samples[1])
+        t0 = time.perf_counter()
+        dg = diagnose(mset, effects=("noise", "parallax"))
+        res.metrics["mesh_diagnose_s"] = time.perf_counter() - t0
+    top = dg.top.effect if dg.top is not None else ""
+    res.notes.append(f"mesh set: verdict {dg.verdict!r}, top candidate {top!r}, "
+                     f"albedo {dg.ranking[0].parameters.get('albedo', float('nan')):.3f}")
+    res.checks.append(Check("mesh set: verdict names the hidden multipath (1 = yes)",
+                            float(dg.verdict == "missing_effect" and top == "multipath"), 1.0,
+                            at_least=True))

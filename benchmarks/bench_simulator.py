@@ -222,6 +222,61 @@ def new_pieces(width: int, height: int, repeats: int) -> dict[str, float]:
     return out
 
 
+class _StepScene:
+    """A fronto-parallel half plane at 1 m (left of x = 0) in front of a wall at 1.5 m: one
+    depth edge down the middle of the image (``mixed_returns``' case)."""
+
+    def cast(self, origins, directions):
+        from tofeval.sim.scene import Hits
+
+        d = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+        t = np.where(d[:, 0] < 0, 1.0, 1.5) / d[:, 2]
+        return Hits(t, np.tile([0.0, 0.0, -1.0], (len(t), 1)))
+
+
+#: the catalog effects of issue 22 item 5 (off by default) and the case each is timed in
+CATALOG_CASES = {"warmup": "new time since power-on every frame",
+                 "temperature_amplitude": "new module temperature every frame",
+                 "tap_mismatch": "repeated frames", "motion": "repeated frames",
+                 "mixed_returns": "repeated frames of a depth edge (flood)"}
+
+
+def catalog_effects(width: int, height: int, repeats: int) -> dict[str, float]:
+    """The cost of each catalog effect that is off by default (issue 22 item 5): the flood
+    model with the default effects plus that effect, as a ratio to the default model in the
+    same case (``CATALOG_CASES``; the effect listed after ``wobble`` and before ``noise`` and
+    ``saturation``)."""
+    from tofeval.sim.simulate import Simulator
+
+    order = ("ambient_light", "wobble", "temperature_drift", "parallax")
+    tail = ("noise", "saturation")
+    base_cfg = camera_config(width, height, kind="flood", effects=(*order, *tail))
+    cond = _conditions()
+    temps = itertools.cycle(np.linspace(10.0, 70.0, 61))
+    times = itertools.count(1)
+    step = _StepScene()
+    out = {}
+    for name in CATALOG_CASES:
+        cfg = camera_config(width, height, kind="flood", effects=(*order, name, *tail))
+        sims = {"default": Simulator(base_cfg), name: Simulator(cfg)}
+        if name == "warmup":
+            fns = {k: (lambda s=s: s.frame(cond.replace(time_since_power_on_s=10.0 * next(times)),
+                                           dtype=np.float32)) for k, s in sims.items()}
+        elif name == "temperature_amplitude":
+            fns = {k: (lambda s=s: s.frame(cond.replace(temperature_c=float(next(temps))),
+                                           dtype=np.float32)) for k, s in sims.items()}
+        elif name == "mixed_returns":
+            fns = {k: (lambda s=s: s.frame(cond, scene=step, dtype=np.float32))
+                   for k, s in sims.items()}
+        else:
+            fns = {k: (lambda s=s: s.frame(cond, dtype=np.float32)) for k, s in sims.items()}
+        t = interleaved(fns, base="default", repeats=repeats)
+        out[f"catalog_{name}_default_ms"] = t.ms("default")
+        out[f"catalog_{name}_ms"] = t.ms(name)
+        out[f"catalog_{name}_ratio"] = t.ratios[name]
+    return out
+
+
 def run(*, smoke: bool = False) -> Result:
     width, height = (64, 48) if smoke else (640, 480)
     repeats, ref_repeats = (2, 1) if smoke else (11, 2)
@@ -248,10 +303,13 @@ def run(*, smoke: bool = False) -> Result:
         res.metrics[f"{case}_ratio_1t"] = max(res.metrics[f"{k}_{case}_1t_ratio"]
                                               for k in ("flood", "spots"))
     res.metrics.update(new_pieces(width, height, max(3, repeats // 2)))
+    res.metrics.update(catalog_effects(width, height, max(3, repeats // 2)))
     res.notes.append("frames in float32 (frame(dtype=np.float32)); default effects: noise, "
                      "ambient_light, saturation (per tap, with the saturation code), wobble "
                      "(low_pass: a 0.7 ns square drive, to order 15, one table per frequency), "
                      "temperature_drift, parallax; 'sweep' changes the module temperature every "
                      "frame; flood_profile_cos_power_ratio and auto_exposure_measured_*: the "
-                     "optional pieces' cost (new_pieces)")
+                     "optional pieces' cost (new_pieces); catalog_<effect>_ratio: each "
+                     "catalog effect that is off by default against the default model, flood, "
+                     "in the case CATALOG_CASES names")
     return res

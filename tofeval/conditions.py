@@ -8,6 +8,12 @@ from typing import Any
 
 from tofeval.errors import InputError
 
+#: the captures.csv column (an extra one, kept by the reader) of ``time_since_power_on_s``
+POWER_ON_COLUMN = "time_since_power_on_s"
+#: extra captures.csv columns that catalog effects read as conditions (``warmup``, ``motion``):
+#: frames that differ in one of them are not repeats of one condition
+CATALOG_COLUMNS = (POWER_ON_COLUMN, "velocity_m_per_s")
+
 
 @dataclass(frozen=True)
 class Conditions:
@@ -32,8 +38,16 @@ class Conditions:
     delay_s: float = 0.0
     scene: str = "plane"
     material: str = ""
+    #: seconds since the module was powered on (the ``warmup`` effect); None: not known. Not a
+    #: documented captures.csv column: written and read as the extra column of that name only
+    #: when known (docs/measurement-format.md keeps extra columns)
+    time_since_power_on_s: float | None = None
 
     def __post_init__(self) -> None:
+        t_on = self.time_since_power_on_s
+        if t_on is not None and not (math.isfinite(t_on) and t_on >= 0):
+            raise InputError("conditions", "time_since_power_on_s",
+                             f"time_since_power_on_s={t_on!r} is out of range")
         checks = {
             "integration_time_s": self.integration_time_s > 0,
             "reflectivity": 0 <= self.reflectivity <= 1,
@@ -76,6 +90,8 @@ class Conditions:
             "delay_ns": d["delay_s"] * 1e9,
             "material": d["material"],
         }
+        if self.time_since_power_on_s is not None:
+            row[POWER_ON_COLUMN] = d["time_since_power_on_s"]
         return row
 
     @classmethod
@@ -101,6 +117,13 @@ class Conditions:
             return float(row.get(key, default[key]))
 
         dist = row.get("distance_m", float("nan"))
+        t_on = row.get(POWER_ON_COLUMN)
+        try:
+            t_on = float(t_on) if t_on is not None and str(t_on).strip() != "" else None
+        except ValueError:
+            t_on = None
+        if t_on is not None and not math.isfinite(t_on):
+            t_on = None
         return cls(
             distance_m=float(dist) if dist is not None else float("nan"),
             tilt_x_deg=number("tilt_x_deg"),
@@ -112,4 +135,5 @@ class Conditions:
             delay_s=number("delay_ns") * 1e-9,
             scene=str(row.get("scene", cls.scene)),
             material=str(row.get("material", "") or ""),
+            time_since_power_on_s=t_on,
         )

@@ -45,6 +45,12 @@ class NotConverged(InputError):
     not converge): the command line exits 3, not 2, so that a script can tell the two apart."""
 
 
+class RunInterrupted(NotConverged):
+    """The input was fine but the run could not finish for a reason outside it (the Dask
+    scheduler went away mid-sweep): exit 3 like :class:`NotConverged`, and the runner keeps the
+    finished tasks for ``--resume`` as after an interruption."""
+
+
 def _one_line(text: str) -> str:
     """``text`` with every non-printable character as its Python escape (``\\n``, ``\\x1b``)."""
     if text.isprintable():

@@ -164,8 +164,9 @@ def build_cases(d: Path) -> dict[str, tuple[list[str], str, str | None]]:
         _ply(folder / "c0.ply", good_cloud)
         _ply(folder / "c1.ply", bad_cloud)
         (d / f"{name}_angles.csv").write_text("angle_deg,file\n0,c0.ply\n1,c1.ply\n")
-        cases[f"cloud_{name}"] = (["fuse", folder.name, f"{name}_angles.csv", "-o", "f.ply"],
-                                  "c1.ply", "points")
+        # each case its own --out: two fuse onto one cloud at once are refused (the lock)
+        cases[f"cloud_{name}"] = (["fuse", folder.name, f"{name}_angles.csv", "-o",
+                                   f"{name}_fused.ply"], "c1.ply", "points")
     return cases
 
 

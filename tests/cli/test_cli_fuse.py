@@ -237,8 +237,9 @@ def test_bunny_pair_through_the_command_line(tmp_path, backend, angle_deg, extra
 
 def test_a_view_that_cannot_be_registered_is_named_and_left_out(tmp_path, pan):
     """Six pan captures and a seventh that saw something else (a wall 20 m away, which no other
-    capture sees): the six are fused, the seventh is named as failed in the warnings and the
-    report, and none of its points reaches the cloud."""
+    capture sees): with --allow-partial the six are fused, the seventh is named as failed in the
+    warnings and the report, and none of its points reaches the cloud (without the flag: the
+    report only, exit 3, tests/cli/test_fuse_outputs.py)."""
     setup, clouds = pan
     k = 6
     step = float(setup.nominal_deg[1] - setup.nominal_deg[0])
@@ -248,7 +249,7 @@ def test_a_view_that_cannot_be_registered_is_named_and_left_out(tmp_path, pan):
     _write_ply(folder / "cap06.ply",
                np.column_stack([rng.uniform(-5, 5, (500, 2)), np.full(500, 20.0)]))
     out = tmp_path / "fused.ply"
-    res = fuse(folder, angles, "--out", out)
+    res = fuse(folder, angles, "--out", out, "--allow-partial")
     assert res.returncode == 0, res.output
     failed = [ln for ln in res.stderr.splitlines() if "could not be registered" in ln]
     assert len(failed) == 1 and "cap06.ply" in failed[0], res.stderr

@@ -131,12 +131,13 @@ def test_signatures_are_finite_and_named(name):
     assert names and all(np.isfinite(v) for v in names.values())
 
 
-def test_fppn_groups_label_pixel_and_frequency():
+def test_fppn_groups_label_each_pixel_once_for_every_frequency():
     pts = _points()
     lab = Fppn().groups(pts)
-    key = pts["row"] * 100 + pts["col"] + 10000 * pts["frequency_index"]
-    # one label per distinct (row, col, frequency)
+    key = pts["row"] * 100 + pts["col"]
+    # one label per pixel: a delay is the same metres at every frequency
     assert len(np.unique(lab)) == key.nunique()
+    assert pts["frequency_index"].nunique() > 1
     assert pd.Series(lab).groupby(key.to_numpy()).nunique().max() == 1
     assert Fppn().identifiable(pts)
     one = pts.assign(repeat_group=0)

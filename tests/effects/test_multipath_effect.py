@@ -262,29 +262,36 @@ def test_indirect_light_takes_the_pixels_delay(corner_scene):
 
 
 def test_basis_columns_and_fit():
+    # the signature is the forward model of the set's own scene: the ray-cast one-bounce ratio
+    # rho of every point (indirect_re/_im), the albedo factor a free, bias c/(4 pi f) arg(1+a rho)
     import pandas as pd
 
     eff = Multipath()
     rng = np.random.default_rng(1)
     n = 400
-    pts = pd.DataFrame({"frequency_hz": np.repeat([100e6, 80e6], n // 2),
-                        "ray_x": np.tile(rng.uniform(-0.5, 0.5, n // 2), 2),
+    f = np.repeat([100e6, 80e6], n // 2)
+    pts = pd.DataFrame({"frequency_hz": f, "ray_x": np.tile(rng.uniform(-0.5, 0.5, n // 2), 2),
                         "ray_y": np.tile(rng.uniform(-0.4, 0.4, n // 2), 2)})
+    # planes only (no ray-cast light) and no global channel: nothing to test
+    assert eff.basis(pts) is None and not eff.identifiable(pts)
+    assert "scenes/" in eff.untestable_reason(pts)
+    rho = 0.4 * rng.uniform(0, 1, n) * np.exp(1j * rng.uniform(-1.5, 1.5, n))
+    pts["indirect_re"], pts["indirect_im"] = rho.real, rho.imag
     b = eff.basis(pts)
-    assert b.shape == (n, 5)
-    # a frequency difference that grows toward +x is explained exactly (the columns are the
-    # difference of each frequency from the lowest: what per-frequency offsets cannot absorb)
-    resid = np.where(pts.frequency_hz == 80e6, 0.002, -0.002) * pts.ray_x
-    coef, *_ = np.linalg.lstsq(b, resid, rcond=None)
-    p = eff.parameters_from_fit(coef)
-    assert p["dfreq_100000000hz_x_m"] == pytest.approx(-0.002, abs=1e-12)
-    assert np.allclose(b @ coef, resid, atol=1e-12)
+    assert b.shape == (n, 1) and eff.identifiable(pts)
+    np.testing.assert_allclose(b[:, 0], SPEED_OF_LIGHT / (4 * np.pi * f) * rho.imag)
+    a = 0.8
+    want = SPEED_OF_LIGHT / (4 * np.pi * f) * np.angle(1 + a * rho)
+    np.testing.assert_allclose(eff.predict(pts, [a]), want, rtol=1e-12)
+    h = 1e-6
+    num = (eff.predict(pts, [a + h]) - eff.predict(pts, [a - h])) / (2 * h)
+    np.testing.assert_allclose(eff.basis_at(pts, [a])[:, 0], num, rtol=1e-6, atol=1e-12)
+    assert eff.parameters_from_fit([a]) == {"albedo": a}
     # the spot-mode global channel adds the exact bias of a measured global phasor
-    rho = 0.05 * np.exp(1j * rng.uniform(0, 2 * np.pi, n))
-    pts["global_re"], pts["global_im"] = rho.real, rho.imag
-    b2 = eff.basis(pts)
-    assert b2.shape == (n, 6)
-    f = pts.frequency_hz.to_numpy()
-    assert np.allclose(b2[:, -1], -SPEED_OF_LIGHT / (4 * np.pi * f) * np.angle(1 - rho))
-    # one frequency, no global channel: no identifiable bias
-    assert eff.basis(pts[pts.frequency_hz == 100e6][["frequency_hz", "ray_x", "ray_y"]]) is None
+    glob = 0.05 * np.exp(1j * rng.uniform(0, 2 * np.pi, n))
+    spots = pts.drop(columns=["indirect_re", "indirect_im"])
+    spots["global_re"], spots["global_im"] = glob.real, glob.imag
+    b2 = eff.basis(spots)
+    assert b2.shape == (n, 1)
+    np.testing.assert_allclose(b2[:, 0], -SPEED_OF_LIGHT / (4 * np.pi * f) * np.angle(1 - glob))
+    np.testing.assert_allclose(eff.predict(spots, [2.0]), 2.0 * b2[:, 0])

@@ -146,8 +146,9 @@ def test_nan_free_fit_on_a_degenerate_model(tmp_path):
 
 def test_spot_points_carry_the_global_light_between_the_spots(tmp_path):
     """A uniform background phasor G added to every pixel of a noise-free spot set shows up in
-    ``global_re/global_im`` as exactly G over the spot's own phasor (the plane estimator is exact
-    on a uniform background; the spots' own tails are what the set without G reports)."""
+    ``global_re/global_im`` as exactly G over the spot's own amplitude at the point's MODEL phase
+    (the plane estimator is exact on a uniform background; the spots' own tails are what the set
+    without G reports; the measured phase, which carries the point's noise, is not used)."""
     from tofeval.sets.format import write_set
 
     clean = simulate_set(SetConfig(model=model("spots", []), design=design(n_conditions=3,
@@ -164,15 +165,20 @@ def test_spot_points_carry_the_global_light_between_the_spots(tmp_path):
     assert {"global_re", "global_im"} <= set(b.columns)
     both = a.merge(b, on=keys, suffixes=("_0", "_g"))
     assert len(both) > 0.9 * len(a)
-    z0 = 2 * both["amplitude_dn_0"] * np.exp(1j * both["phase_rad_0"])
-    zg = 2 * both["amplitude_dn_g"] * np.exp(1j * both["phase_rad_g"])
+    at_model = np.exp(1j * both["model_phase_rad_0"])
+    z0 = 2 * both["amplitude_dn_0"] * at_model
+    zg = 2 * both["amplitude_dn_g"] * at_model
     rho0 = both["global_re_0"] + 1j * both["global_im_0"]
     rho = both["global_re_g"] + 1j * both["global_im_g"]
     ok = np.isfinite(rho) & np.isfinite(rho0)
     assert ok.mean() > 0.9
-    # (G + tails) / Z_g, with the tails the clean set's rho0 * Z0
+    # (G + tails) / (|Z_g| e^{i phi_model}), with the tails the clean set's rho0 |Z0| e^{i phi}
     err = (rho - (g + rho0 * z0) / zg)[ok]
-    assert np.max(np.abs(err)) < 1e-6 * np.max(np.abs(g / zg[ok]))
+    # exact but for the point's model phase against the spot pixel's own (the sub-pixel ray's
+    # path, not the peak pixel's: ~1e-5 rad), which enters the two sets' tails differently
+    slip = np.max(np.abs(np.angle(np.exp(1j * (both["phase_rad_0"] - both["model_phase_rad_0"])))))
+    assert slip < 1e-4
+    assert np.max(np.abs(err)) < (1e-6 + 10 * slip) * np.max(np.abs(g / zg[ok]))
     assert np.median(np.abs(g / zg[ok])) > 0.01  # the added light is not negligible
 
 

@@ -261,8 +261,10 @@ def test_boundary_checks():
                 fn(np.zeros(bad_shape), intrinsics=k, frequencies_hz=FREQS)
             assert (err.value.source, err.value.field) == ("raw", "shape")
             assert str(bad_shape).replace(" ", "") in str(err.value).replace(" ", "")
+    with pytest.raises(InputError, match="frequencies"):  # any number, but all positive
+        process_flood(np.zeros((3, 4, 10, 20)), intrinsics=k, frequencies_hz=(1e8, -8e7, 6e7))
     with pytest.raises(InputError, match="frequencies"):
-        process_flood(np.zeros((3, 4, 10, 20)), intrinsics=k, frequencies_hz=(1e8, 8e7, 6e7))
+        process_spots(np.zeros((0, 4, 10, 20)), intrinsics=k, frequencies_hz=())
     with pytest.raises(InputError, match="emitter"):
         process_flood(good, intrinsics=k, frequencies_hz=FREQS, emitter_offset_m=(0, 0))
     wob = WobbleTable((100e6, 60e6), np.zeros((2, 8, 10, 20), np.float32))

@@ -11,6 +11,11 @@
 - Determinism: a run on an existing Dask cluster (a real ``distributed.LocalCluster`` with two
   worker processes on 127.0.0.1, started here; ``--executor dask://HOST:PORT``) and one on a
   pool of two give byte-identical results.json and tables.
+- Worker loss: one Dask worker process SIGKILLed mid-sweep (``dask-local -j 2``: a worker the
+  CLI's cluster spawned; ``dask://``: one of a cluster started here), once task files exist and
+  tasks remain: the run completes and its results.json and tables are the reference's bytes.
+- Scheduler loss: the ``dask://`` cluster closed mid-sweep: exit 3, one line naming the address
+  and the partial folder, the finished tasks kept; ``--resume`` (serial) gives the reference.
 """
 
 from __future__ import annotations
@@ -65,9 +70,10 @@ def _fresh_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def _start_and_interrupt(work: Path, out: str, args: list[str], *, min_tasks: int,
-                         sig: int, group: bool) -> tuple[int, Path]:
-    """Start ``tofeval run``, wait until ``min_tasks`` task files exist, send ``sig``."""
+def _start_until_tasks(work: Path, out: str, args: list[str], *,
+                       min_tasks: int) -> subprocess.Popen:
+    """Start ``tofeval run`` (its own process group) and return once ``min_tasks`` task files
+    exist in its partial folder (the caller ends the process)."""
     parent = work / out / NAME
     proc = subprocess.Popen(cli_command("run", "sweep.toml", "-o", out, "-q", *args), cwd=work,
                             env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -78,11 +84,30 @@ def _start_and_interrupt(work: Path, out: str, args: list[str], *, min_tasks: in
             parts = _partials(parent) if parent.is_dir() else []
             done = list((parts[0] / "tasks" / "sweep").glob("*.json")) if parts else []
             if len(done) >= min_tasks:
-                break
+                return proc
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.02)
-        else:
-            pytest.fail("no task was persisted in time")
+        pytest.fail("no task was persisted in time")
+    except BaseException:
+        _end(proc)
+        raise
+
+
+def _end(proc: subprocess.Popen) -> None:
+    """Kill ``proc`` if it still runs, and the workers of its process group it orphaned."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _start_and_interrupt(work: Path, out: str, args: list[str], *, min_tasks: int,
+                         sig: int, group: bool) -> tuple[int, Path]:
+    """Start ``tofeval run``, wait until ``min_tasks`` task files exist, send ``sig``."""
+    parent = work / out / NAME
+    proc = _start_until_tasks(work, out, args, min_tasks=min_tasks)
+    try:
         if group:
             os.killpg(proc.pid, sig)
         else:
@@ -90,12 +115,7 @@ def _start_and_interrupt(work: Path, out: str, args: list[str], *, min_tasks: in
         _, err = proc.communicate(timeout=120)
         rc = proc.returncode
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        # workers orphaned by kill -9: end them (they are ours, in the run's group)
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
+        _end(proc)  # and the workers orphaned by kill -9 (they are ours, in the run's group)
     assert "Traceback" not in err.decode(), err.decode()
     parts = _partials(parent)
     assert len(parts) == 1, sorted(os.listdir(parent))
@@ -104,7 +124,8 @@ def _start_and_interrupt(work: Path, out: str, args: list[str], *, min_tasks: in
 
 def _check_tree_after_interrupt(parent: Path, partial: Path) -> dict[str, tuple[int, bytes]]:
     """No results folder, no latest, every finally-named file whole; returns the task files."""
-    assert sorted(os.listdir(parent)) == [partial.name], os.listdir(parent)
+    # the run's lock file stays after a kill -9 (unlocked: the next run takes and removes it)
+    assert sorted(set(os.listdir(parent)) - {".lock"}) == [partial.name], os.listdir(parent)
     assert not (parent / "latest").exists()
     assert partial.name.startswith(".")  # hidden: never taken for a results folder
     tasks = {}
@@ -186,6 +207,99 @@ def test_existing_dask_cluster_gives_the_same_bytes(work, reference):
         assert len(cluster.scheduler_info["workers"]) == 2
     got = result_files((work / "dask" / NAME / "latest").resolve())
     assert got == reference
+
+
+def _spawned_workers(pid: int) -> list[int]:
+    """The worker processes of the LocalCluster that process ``pid`` runs (its nannies, in that
+    process, spawn them: ``multiprocessing.spawn``), by pid."""
+    import psutil
+
+    found = []
+    for child in psutil.Process(pid).children(recursive=True):
+        with contextlib.suppress(psutil.Error):
+            if "spawn_main" in " ".join(child.cmdline()):
+                found.append(child.pid)
+    return sorted(found)
+
+
+def _kill_a_worker_and_finish(proc: subprocess.Popen, parent: Path, worker_pid: int) -> str:
+    """SIGKILL ``worker_pid`` while tasks of the sweep remain; the run's stderr once it ends."""
+    try:
+        (partial,) = _partials(parent)
+        left = 2 * len(DISTANCES) - len(list((partial / "tasks" / "sweep").glob("*.json")))
+        os.kill(worker_pid, signal.SIGKILL)
+        assert left >= 4, left  # tasks were left for the lost worker's share (kill mid-sweep)
+        _, err = proc.communicate(timeout=240)
+    finally:
+        _end(proc)
+    return err.decode()
+
+
+def _check_complete(parent: Path, reference: dict[str, bytes]) -> None:
+    final = (parent / "latest").resolve()
+    assert len(list((final / "tasks" / "sweep").glob("*.json"))) == 2 * len(DISTANCES)
+    assert result_files(final) == reference
+    assert not [p for p in parent.rglob("*") if p.name.startswith(".")]  # no partial, no lock
+
+
+def test_worker_killed_mid_sweep_on_dask_local_gives_the_same_bytes(work, reference):
+    proc = _start_until_tasks(work, "wlocal", ["-x", "dask-local", "-j", "2"], min_tasks=2)
+    workers = _spawned_workers(proc.pid)
+    assert len(workers) == 2, workers
+    err = _kill_a_worker_and_finish(proc, work / "wlocal" / NAME, workers[0])
+    assert proc.returncode == 0, err  # its nanny started another; Dask ran the lost tasks again
+    assert "Traceback" not in err, err
+    _check_complete(work / "wlocal" / NAME, reference)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    """A scheduler and two nanny-kept worker processes on 127.0.0.1 for the two tests below
+    (one cluster: its workers import the libraries once); the second closes it."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=":0") as c:
+        yield c
+
+
+def test_worker_killed_mid_sweep_on_a_dask_scheduler_gives_the_same_bytes(work, reference,
+                                                                           cluster):
+    from distributed import Client
+
+    with Client(cluster) as client:
+        port = cluster.scheduler_address.rsplit(":", 1)[1]
+        workers = sorted(client.run(os.getpid).values())
+        proc = _start_until_tasks(work, "wremote", ["-x", f"dask://127.0.0.1:{port}"],
+                                  min_tasks=2)
+        err = _kill_a_worker_and_finish(proc, work / "wremote" / NAME, workers[0])
+        assert proc.returncode == 0, err
+        assert "Traceback" not in err, err
+        client.wait_for_workers(2, timeout=60)  # the nanny's replacement
+        assert workers[0] not in client.run(os.getpid).values()
+    _check_complete(work / "wremote" / NAME, reference)
+
+
+def test_scheduler_gone_mid_sweep_keeps_the_tasks_and_resume_finishes(work, reference, cluster):
+    """Exit 3 (the CLI's "ran but could not finish"; 2 is bad input), one line naming the
+    scheduler as given, the finished tasks in the partial folder; a serial --resume ends it."""
+    address = f"dask://127.0.0.1:{cluster.scheduler_address.rsplit(':', 1)[1]}"
+    proc = _start_until_tasks(work, "gone", ["-x", address], min_tasks=2)
+    try:
+        cluster.close()  # the scheduler and its workers go away mid-sweep
+        _, err = proc.communicate(timeout=120)
+    finally:
+        _end(proc)
+    err = err.decode()
+    assert proc.returncode == 3, err
+    assert err.strip().count("\n") == 0 and "Traceback" not in err, err
+    assert f"Dask scheduler at {address}" in err and "--resume" in err, err
+    parent = work / "gone" / NAME
+    (partial,) = _partials(parent)
+    assert partial.name in err
+    tasks = _check_tree_after_interrupt(parent, partial)
+    assert 2 <= len(tasks) < 2 * len(DISTANCES)
+    _resume_and_compare(work, "gone", ["-x", "serial"], tasks, reference, partial.name)
 
 
 def test_bad_executor_specs_are_one_line_errors(work):

@@ -8,6 +8,7 @@ Every refusal is one line naming the file and the field, and leaves nothing at t
 from __future__ import annotations
 
 import dataclasses
+import gc
 import tracemalloc
 from pathlib import Path
 
@@ -146,13 +147,18 @@ def test_one_capture_in_memory_at_a_time(tmp_path):
     manifest = export_recording(original_set(tmp_path, n=n, shape=shape), tmp_path / "rec",
                                 layout="images", intrinsics="inline")
     frame_bytes = len(FREQS) * 4 * shape[0] * shape[1] * 2
-    tracemalloc.start()
-    try:
-        import_recording(manifest, tmp_path / "set")
-        _, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert peak < 8 * frame_bytes, (peak, frame_bytes)  # all of them: 24 frames
+    peaks = []
+    # tracemalloc counts every thread of the test process (an earlier test's Dask comms may
+    # still allocate): the lower of two imports is the import's own peak
+    for k in range(2):
+        gc.collect()
+        tracemalloc.start()
+        try:
+            import_recording(manifest, tmp_path / f"set{k}")
+            peaks.append(tracemalloc.get_traced_memory()[1])
+        finally:
+            tracemalloc.stop()
+    assert min(peaks) < 8 * frame_bytes, (peaks, frame_bytes)  # all of them: 24 frames
 
 
 def test_read_intrinsics_of_opencv_ros_and_open3d_files(tmp_path):

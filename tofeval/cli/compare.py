@@ -20,6 +20,7 @@ parameters in ``[effects]`` (``enabled``, ``params``) and pipeline options in ``
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -49,6 +50,15 @@ MaxPointsOpt = Annotated[int | None, typer.Option(
 CalOutOpt = Annotated[Path | None, typer.Option(
     "--calibration-out", help="write the fitted effects that have an inverse as a calibration "
     "file (.npz) that process --calibration applies to new frames")]
+ExecutorOpt = Annotated[str, typer.Option(
+    "--executor", "-x", metavar="SPEC",  # the choices in the help: a long metavar squeezes it
+    help="serial|local|dask-local|dask://HOST:PORT: where the set's frames are read and turned "
+    "into points: this process (serial, the default), a "
+    "local process pool, a Dask LocalCluster started for the command, or a running Dask "
+    "scheduler whose workers open the set by its path; the result is the same")]
+WorkersOpt = Annotated[int | None, typer.Option(
+    "--workers", "-j", min=1, metavar="N", help="worker processes of 'local' or 'dask-local' "
+    "(default: the CPUs this process may use)")]
 NoOffsetOpt = Annotated[bool, typer.Option(
     "--no-offset", help="--calibration-out without the fit's constant offset per frequency (to "
     "merge with a calibration that holds the camera's offset: a calibrate wobble table)")]
@@ -155,6 +165,24 @@ def _flag_lines(flags) -> list[str]:
             out.append(f"warning: correction {f['name']}: {100 * f['fraction_outside']:.3g}% of "
                        f"the points {where}")
     return out
+
+
+@contextlib.contextmanager
+def _frame_executor(spec: str, workers: int | None):
+    """``--executor``: None for this process (``serial``, the default), else the executor of
+    ``tofeval run``'s spellings (``tofeval.runner.executors.executor_from_spec``), closed after
+    the command."""
+    s = spec.strip()
+    if s == "serial":
+        if workers not in (None, 1):
+            raise InputError("--workers", None, f"--executor serial reads the frames in this "
+                             f"process (got --workers {workers})")
+        yield None
+        return
+    from tofeval.runner.executors import executor_from_spec
+
+    with executor_from_spec(s, workers=workers) as executor:
+        yield executor
 
 
 def _importable_cwd() -> None:
@@ -267,6 +295,8 @@ def register(app: typer.Typer) -> None:
         calibration: Annotated[Path | None, typer.Option(
             "--calibration", help="apply this calibration (.npz) to the set's frames first: "
             "the residual is what it leaves")] = None,
+        executor_spec: ExecutorOpt = "serial",
+        workers: WorkersOpt = None,
         overwrite: OverwriteOpt = False,
         quiet: QuietOpt = False,
         verbose: VerboseOpt = 0,
@@ -308,10 +338,12 @@ def register(app: typer.Typer) -> None:
             else:
                 prev_names = _split(before)
             prev_eff = resolve_effects(prev_names, params, source="--before")
-        with command_display(quiet=quiet, verbose=verbose):
+        with _frame_executor(executor_spec, workers) as executor, \
+                command_display(quiet=quiet, verbose=verbose):
             points = points_table(set_path, pipeline=pipeline, calibration=cal,
                                   max_points_per_frame=_max_points(max_points, eff,
-                                                                   calibration_out))
+                                                                   calibration_out),
+                                  executor=executor)
             points, noise = screen(points, noise_floor(points))
             after = compare(set_path, effects=eff, points=points, noise=noise)
             prev = None
@@ -359,6 +391,8 @@ def register(app: typer.Typer) -> None:
         seed: Annotated[int, typer.Option(help="seed of the condition folds and bootstrap")] = 0,
         calibration_out: CalOutOpt = None,
         no_offset: NoOffsetOpt = False,
+        executor_spec: ExecutorOpt = "serial",
+        workers: WorkersOpt = None,
         overwrite: OverwriteOpt = False,
         quiet: QuietOpt = False,
         verbose: VerboseOpt = 0,
@@ -373,9 +407,10 @@ def register(app: typer.Typer) -> None:
         _check_calibration_out(calibration_out, overwrite)
         _importable_cwd()
         names, params, pipeline = _model(effects, model)
-        with command_display(quiet=quiet, verbose=verbose):
+        with _frame_executor(executor_spec, workers) as executor, \
+                command_display(quiet=quiet, verbose=verbose):
             d = diagnose(set_path, effects=names, candidates=_split(candidates), params=params,
-                         pipeline=pipeline, seed=seed,
+                         pipeline=pipeline, seed=seed, executor=executor,
                          max_points_per_frame=_max_points(max_points, (), None))
         if d.noise_source != "repeats" and d.comparison is not None:
             typer.echo(f"note: {d.comparison.noise.note}", err=True)
@@ -432,6 +467,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Write a measurement set from a camera model and a capture plan, with any effects on."""
         from tofeval.io import check_parent
+        from tofeval.locks import output_lock
         from tofeval.sets.simulate import load_set_config, simulate_set
 
         if (out.exists() or out.is_symlink()) and not overwrite:  # before any simulation
@@ -442,7 +478,8 @@ def register(app: typer.Typer) -> None:
         if here not in sys.path:
             sys.path.insert(0, here)
         cfg = load_set_config(config)
-        with command_display(quiet=quiet, verbose=verbose):
+        # one writer per set folder (.<name>.lock beside it): a second one is refused at once
+        with output_lock(out, "simulate-set"), command_display(quiet=quiet, verbose=verbose):
             mset = simulate_set(cfg, out, base=config.parent, overwrite=overwrite)
         typer.echo(f"wrote {out}: {len(mset)} frames, {mset.camera.illumination}, "
                    f"{mset.camera.width}x{mset.camera.height}, effects "

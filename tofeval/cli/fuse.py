@@ -41,7 +41,16 @@ Refusals (one line, exit 2): captures and angles of different counts, a capture 
 point, an unreadable or truncated file (a PLY whose body lacks vertices its header declares). A
 registration that does not converge prints a warning with its figures, writes its JSON report
 (``"converged": false``, the ``"hint"``) but no cloud, and exits 3, unless
-``--allow-unconverged`` (then the cloud is written too).
+``--allow-unconverged`` (then the cloud is written too). Views that cannot be registered (the
+report's ``"failed_views"``) likewise: the report (``"partial": true``, ``"cloud_written":
+false``) and exit 3, unless ``--allow-partial`` (then the other views' cloud is written).
+
+Extras: ``--truth MESH`` scores the fused cloud against a true mesh in the reference frame
+(report ``"truth"``: unsigned distance median, RMS, 95th percentile, the fraction within
+``--truth-tolerance-mm``, signed figures for a closed mesh); ``--mesh poisson|ball_pivoting``
+writes a surface mesh of the fused cloud (``--mesh-out``, default ``<out stem>.mesh.ply``).
+Captures to try all this on: ``tofeval simulate --stage-angle DEG --stage-axis X,Y,Z
+[--stage-centre X,Y,Z] --stage-mode MODE`` (the same sign convention) or ``--pose FILE``.
 """
 
 from __future__ import annotations
@@ -88,6 +97,13 @@ class Correspondences(enum.StrEnum):
 class Mode(enum.StrEnum):
     camera_on_stage = "camera_on_stage"
     object_on_turntable = "object_on_turntable"
+
+
+class MeshMethod(enum.StrEnum):
+    """``fuse --mesh``: Open3D's surface reconstructions (``fuse_outputs.MESH_METHODS``)."""
+
+    poisson = "poisson"
+    ball_pivoting = "ball_pivoting"
 
 
 def _vector(text: str | None, source: str) -> np.ndarray | None:
@@ -265,6 +281,21 @@ def fuse_command(
     angle_sigma_deg: Annotated[float | None, typer.Option(
         "--angle-sigma-deg", help="the encoder's angle error (sigma, deg): fitted corrections "
         "beyond 5 sigma are flagged (default: JSON, else 0.2)")] = None,
+    allow_partial: Annotated[bool, typer.Option(
+        "--allow-partial", help="write the cloud of the views that registered even if some "
+        "could not be (without it: the report only, naming them, and exit 3)")] = False,
+    truth: Annotated[Path | None, typer.Option(
+        "--truth", help="a true mesh (.ply/.obj/.stl, m, reference frame = capture 0's camera "
+        "frame): the fused cloud's distances to it go into the report's \"truth\"")] = None,
+    truth_tolerance_mm: Annotated[float, typer.Option(
+        "--truth-tolerance-mm", help="--truth: a point within this of the mesh counts as on "
+        "it (fraction_within_tolerance)")] = 5.0,
+    mesh: Annotated[MeshMethod | None, typer.Option(
+        "--mesh", help="also write a surface mesh of the fused cloud: poisson | "
+        "ball_pivoting (Open3D, from the cloud's normals)")] = None,
+    mesh_out: Annotated[Path | None, typer.Option(
+        "--mesh-out", help="--mesh's file (.ply; default: <out stem>.mesh.ply beside the "
+        "cloud)")] = None,
     quiet: QuietOpt = False,
     verbose: VerboseOpt = 0,
 ) -> None:
@@ -276,12 +307,18 @@ def fuse_command(
     sense (which way the stage turns) and its position come from the data (a global
     registration of neighbouring views); a given --axis is a prior within
     --axis-tolerance-deg, not a constraint. Views that break the stage model are freed
-    (registered on their own) or named as failed in the report's "views".
+    (registered on their own) or named as failed in the report's "views"; with failed views
+    no cloud is written (the report is, exit 3) unless --allow-partial. `tofeval simulate
+    --stage-angle` uses the same convention (right-handed about --stage-axis, --stage-mode
+    says who turns), so its frames at known angles are captures for this command.
     """
     if not (np.isfinite(axis_tolerance_deg) and axis_tolerance_deg > 0):
         raise InputError("--axis-tolerance-deg", None,
                          f"must be > 0 (got {axis_tolerance_deg})")
-    with command_display(quiet=quiet, verbose=verbose):
+    from tofeval.locks import output_lock
+
+    # one writer per fused cloud (.<name>.lock beside it): a second fuse is refused at once
+    with output_lock(out, "fuse"), command_display(quiet=quiet, verbose=verbose):
         _fuse(captures, angles, out, backend=Backend(backend).value,
               mode=None if mode is None else Mode(mode).value, axis=axis, axis_point=axis_point,
               axis_tolerance_deg=float(axis_tolerance_deg),
@@ -289,7 +326,9 @@ def fuse_command(
               voxel_mm=voxel_mm, outlier_nb=outlier_nb, config=config, calibration=calibration,
               temperature_c=temperature_c, report=report, picture=picture,
               allow_unconverged=allow_unconverged, overwrite=overwrite,
-              angle_sigma_deg=angle_sigma_deg)
+              angle_sigma_deg=angle_sigma_deg, allow_partial=allow_partial, truth=truth,
+              truth_tolerance_mm=truth_tolerance_mm,
+              mesh=None if mesh is None else MeshMethod(mesh).value, mesh_out=mesh_out)
 
 
 def _fuse(captures: Path, angles: Path, out: Path, *, backend: str, mode: str | None,
@@ -297,7 +336,9 @@ def _fuse(captures: Path, angles: Path, out: Path, *, backend: str, mode: str | 
           correspondences: str, voxel_mm: float, outlier_nb: int,
           config: Path | None, calibration: Path | None, temperature_c: float | None,
           report: Path | None, picture: Path | None, allow_unconverged: bool, overwrite: bool,
-          angle_sigma_deg: float | None) -> None:
+          angle_sigma_deg: float | None, allow_partial: bool = False, truth: Path | None = None,
+          truth_tolerance_mm: float = 5.0, mesh: str | None = None,
+          mesh_out: Path | None = None) -> None:
     import warnings
 
     from fusion.auto import register_auto
@@ -305,6 +346,7 @@ def _fuse(captures: Path, angles: Path, out: Path, *, backend: str, mode: str | 
     from fusion.quality import (
         check_angle_corrections,
         median_nn_spacing_m,
+        normals_facing,
         normals_facing_origin,
         surface_rms,
         surface_rms_leave_one_out,
@@ -312,15 +354,28 @@ def _fuse(captures: Path, angles: Path, out: Path, *, backend: str, mode: str | 
     from fusion.registration import FusionWarning
     from fusion.stage import RotationStage
     from metrics.cloud import nearest_neighbour_spacing
+    from tofeval.cli import fuse_outputs
     from tofeval.io import check_output, write_json, write_point_cloud
     from tofeval.studies.fusion_rotation import RegistrationConfig, make_backend
 
     if out.suffix.lower() != ".ply":
         raise InputError("--out", None, f"{str(out)!r} must end in .ply")
     report = report or out.with_suffix(".json")
-    for p in (out, report, picture):  # existing, a folder, a parent that is a file: refused now
-        if p is not None:
-            check_output(p, overwrite=overwrite)
+    surface = fuse_outputs.mesh_path(out, mesh_out) if mesh is not None else None
+    if mesh_out is not None and mesh is None:
+        raise InputError("--mesh-out", None, "needs --mesh poisson|ball_pivoting")
+    if surface is not None and surface.suffix.lower() != ".ply":
+        raise InputError("--mesh-out", None, f"{str(surface)!r} must end in .ply")
+    outputs = [p for p in (out, report, picture, surface) if p is not None]
+    for p in outputs:  # existing, a folder, a parent that is a file: refused now
+        check_output(p, overwrite=overwrite)
+    named = [p.resolve() for p in outputs if str(p) != "-"]
+    if len(set(named)) < len(named):
+        raise InputError("--out", None, "the cloud, --json, --picture and --mesh-out must be "
+                         "different files")
+    if not (np.isfinite(truth_tolerance_mm) and truth_tolerance_mm > 0):
+        raise InputError("--truth-tolerance-mm", None, f"must be > 0 (got {truth_tolerance_mm})")
+    truth_mesh = None if truth is None else fuse_outputs.read_truth_mesh(truth)
     if not (np.isfinite(voxel_mm) and voxel_mm >= 0):
         raise InputError("--voxel-mm", None, f"must be >= 0 (got {voxel_mm})")
     if outlier_nb < 0:
@@ -500,9 +555,36 @@ def _fuse(captures: Path, angles: Path, out: Path, *, backend: str, mode: str | 
         "failed_views": [v["file"] for v in failed],
         "figures_explained": FIGURES_EXPLAINED,
     }
-    write_point_cloud(out, fused, normals=normals_facing_origin(fused, neighbours=SURFACE_K),
+    if truth_mesh is not None:
+        summary["truth"] = fuse_outputs.truth_figures(fused, truth_mesh, truth,
+                                                      truth_tolerance_mm * 1e-3)
+        summary["figures_explained"] = {**FIGURES_EXPLAINED,
+                                        "truth": fuse_outputs.TRUTH_EXPLAINED}
+    summary["partial"] = bool(failed)
+    if failed and not allow_partial:  # the report names the failed views; no cloud
+        summary["cloud_written"] = False
+        summary["hint"] = ("pass --allow-partial to write the cloud of the views that "
+                           "registered; check the failed views' captures and angles")
+        write_json(report, summary, overwrite=overwrite)
+        names = ", ".join(v["file"] for v in failed)
+        raise NotConverged(captures, None, f"{len(failed)} of {len(files)} views could not be "
+                           f"registered ({names}); no cloud written, report {report} (pass "
+                           "--allow-partial to write the other views' cloud)")
+    summary["cloud_written"] = True
+    # each point's normal faces the camera of its capture (its pose's centre in the reference
+    # frame): on a turntable the far side of the object faces away from capture 0
+    normals = normals_facing(normals_facing_origin(fused, neighbours=SURFACE_K), fused,
+                             res.poses[info.capture_index, :3, 3])
+    surface_mesh = None
+    if mesh is not None:  # before anything is written: a mesh that cannot be made is refused
+        surface_mesh, summary["mesh"] = fuse_outputs.surface_mesh(fused, normals, mesh)
+        summary["mesh"] |= {"path": str(surface), "vertices": len(surface_mesh.vertices),
+                            "triangles": len(surface_mesh.triangles)}
+    write_point_cloud(out, fused, normals=normals,
                       attributes={"capture_index": info.capture_index, "count": info.counts},
                       overwrite=overwrite)
+    if surface_mesh is not None:
+        fuse_outputs.write_mesh(surface, surface_mesh, overwrite=overwrite)
     write_json(report, summary, overwrite=overwrite)
     if picture is not None:
         from metrics.plots import figure_to_png_bytes

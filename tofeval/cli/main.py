@@ -85,9 +85,15 @@ def dump_config_cmd(
 ) -> None:
     """Write the full camera-model config (every default spelled out) as TOML."""
     from tofeval.config import dump_config
+    from tofeval.effects import REGISTRY
     from tofeval.io import write_text
 
-    text = dump_config(_load(config))
+    # the catalog's names after the effects' parameter tables' comment (the core's config
+    # module does not import the catalog)
+    marker = "[effects.params.temperature_drift] k_t_m_per_c = 0.004\n"
+    text = dump_config(_load(config)).replace(
+        marker, marker + "# catalog effects (docs/physics.md section 9), enabled by name in "
+        "`enabled`: " + ", ".join(sorted(REGISTRY)) + "\n", 1)
     if out is None:
         typer.echo(text, nl=False)
     else:
@@ -117,14 +123,46 @@ def simulate(
     integration_time_us: Annotated[float | None, typer.Option(
         "--integration-time-us", help="exposure per raw sample, us (default: automatic)")] = None,
     seed: Annotated[int | None, typer.Option(help="noise seed (default: config seed)")] = None,
+    stage_angle_deg: Annotated[float | None, typer.Option(
+        "--stage-angle", help="rotation-stage angle, deg: right-handed about --stage-axis; "
+        "with camera_on_stage the camera turns by +angle, with object_on_turntable the scene "
+        "turns by +angle in front of the fixed camera (as `tofeval fuse` reads its angles)")]
+        = None,
+    stage_axis: Annotated[str | None, typer.Option(
+        "--stage-axis", help="the stage's axis direction 'x,y,z', a unit vector in the camera "
+        "frame at angle 0 (needed with --stage-angle)")] = None,
+    stage_centre: Annotated[str | None, typer.Option(
+        "--stage-centre", help="a point of the stage's axis 'x,y,z', m, camera frame at angle 0 "
+        "(default: 0,0,0 for camera_on_stage; for object_on_turntable the scene's centre: "
+        "0,0,DISTANCE for the plane, the middle of the mesh's bounding box)")] = None,
+    stage_mode: Annotated[StageMode, typer.Option(
+        "--stage-mode", help="who turns: camera_on_stage (pan) | object_on_turntable")]
+        = "camera_on_stage",
+    pose: Annotated[Path | None, typer.Option(
+        "--pose", help="instead of --stage-*: the capture's pose, a 4x4 rigid transform from "
+        "this capture's camera frame into the reference (angle 0) frame, as `tofeval fuse` "
+        "reports it (.txt: 4 rows of 4 numbers, .npy, .json: a list of 4 rows or "
+        "{\"pose\": ...})")] = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
-    """Simulate one raw frame (n_freq, 4, H, W) in DN of a plane or a mesh."""
+    """Simulate one raw frame (n_freq, 4, H, W) in DN of a plane or a mesh.
+
+    The scene (--scene, --distance, --tilt-*) is given in a reference camera frame; a capture
+    from a rotation stage sees it moved: --stage-angle DEG about --stage-axis through
+    --stage-centre, right-handed (the right thumb along the axis, the fingers curl the way a
+    positive angle turns: counter-clockwise seen from the axis's tip looking back):
+    with --stage-mode camera_on_stage the camera turns by +angle, with object_on_turntable the
+    scene turns by +angle in front of the fixed camera, exactly as `tofeval fuse` reads its
+    angles; or any --pose. Frames simulated at several angles are a stage capture that
+    `tofeval fuse` registers and merges (in the reference frame); the frame records its pose.
+    """
     from tofeval.config import check_temperature
     from tofeval.io import check_output, save_raw
     from tofeval.sim.simulate import Simulator, auto_exposure
 
     check_output(out, overwrite=overwrite)  # before any simulation
+    stage_pose = _stage_pose(stage_angle_deg, stage_axis, stage_centre,
+                             StageMode(stage_mode).value, pose)
     cfg = _load(config)
     if light is not None:
         cfg = cfg.with_light(Light(light).value)
@@ -152,15 +190,153 @@ def simulate(
                   "temperature_c": "--temperature", "integration_time_s": "--integration-time-us"}
         raise InputError(fields.get(e.field or "", "command line"), None, e.message) from None
     sim = Simulator(cfg, scene_base=Path.cwd())
+    posed, stage_meta = None, None
+    if stage_pose is not None:
+        posed, cond, stage_meta = _posed_scene(sim, cond, stage_pose)
     if integration_time_us is None:
-        _, cond = auto_exposure(sim, cond)
-    frame = sim.frame(cond, seed=cfg.seed if seed is None else seed)
+        _, cond = auto_exposure(sim, cond, scene=posed)
+    frame = sim.frame(cond, seed=cfg.seed if seed is None else seed, scene=posed)
     meta = {"illumination": cfg.light.kind, "conditions": cond.to_row(),
             "emitter_offset_m": list(map(float, frame.emitter_offset_m))}
+    if stage_meta is not None:
+        meta["stage"] = stage_meta
     save_raw(out, frame.raw, frequencies_hz=cfg.sensor.frequencies_hz, meta=meta,
              overwrite=overwrite)
-    _err(f"wrote {out}: {cfg.light.kind}, {cond.scene} at {distance_m} m, "
+    seen = "" if stage_meta is None else (
+        f", seen from the stage pose ({stage_meta['mode']} {stage_meta['angle_deg']:g} deg)"
+        if "angle_deg" in stage_meta else ", seen from the --pose")
+    _err(f"wrote {out}: {cfg.light.kind}, {cond.scene} at {distance_m} m{seen}, "
          f"t_int {cond.integration_time_s * 1e6:.1f} us")
+
+
+class StageMode(enum.StrEnum):
+    """``simulate --stage-mode``: who turns (``fusion.stage``'s modes, as ``fuse --mode``)."""
+
+    camera_on_stage = "camera_on_stage"
+    object_on_turntable = "object_on_turntable"
+
+
+def _triple(text: str, option: str):
+    import numpy as np
+
+    try:
+        v = np.array([float(x) for x in text.replace(",", " ").split()], dtype=np.float64)
+    except ValueError:
+        raise InputError(option, None, f"{text!r} is not three numbers 'x,y,z'") from None
+    if v.shape != (3,) or not np.isfinite(v).all():
+        raise InputError(option, None, f"{text!r} is not three finite numbers 'x,y,z'")
+    return v
+
+
+#: how far from 1 the length of --stage-axis may be (a direction typed to 4 digits passes)
+AXIS_UNIT_TOLERANCE = 1e-3
+
+
+def _stage_pose(angle_deg: float | None, axis: str | None, centre: str | None, mode: str,
+                pose: Path | None) -> dict | None:
+    """The checked stage options of ``simulate``: None (no stage), ``{"pose": T}`` or
+    ``{"angle_deg", "axis", "centre" (None: the scene's), "mode"}``."""
+    import numpy as np
+
+    stage_given = [name for name, v in (("--stage-angle", angle_deg), ("--stage-axis", axis),
+                                        ("--stage-centre", centre)) if v is not None]
+    if pose is not None:
+        if stage_given:
+            raise InputError("--pose", None, f"give the pose once: --pose or "
+                             f"{', '.join(stage_given)}, not both")
+        return {"pose": _read_pose(pose)}
+    if not stage_given:
+        return None
+    if angle_deg is None or axis is None:
+        missing = "--stage-angle" if angle_deg is None else "--stage-axis"
+        raise InputError(missing, None, f"is needed with {', '.join(stage_given)}: a stage "
+                         "pose is an angle about an axis")
+    if not math.isfinite(angle_deg):
+        raise InputError("--stage-angle", None, f"{angle_deg!r} is not a finite number")
+    a = _triple(axis, "--stage-axis")
+    length = float(np.linalg.norm(a))
+    if abs(length - 1.0) > AXIS_UNIT_TOLERANCE:
+        raise InputError("--stage-axis", None, f"{axis!r} is not a unit vector (length "
+                         f"{length:.6g}): give the axis direction with length 1")
+    return {"angle_deg": float(angle_deg), "axis": a / length, "mode": mode,
+            "centre": None if centre is None else _triple(centre, "--stage-centre")}
+
+
+def _read_pose(path: Path):
+    """A 4x4 rigid transform from .txt, .npy or .json; one line naming the file otherwise."""
+    import json
+
+    import numpy as np
+
+    from fusion._checks import as_pose
+
+    if not path.is_file():
+        raise InputError(path, "--pose", "file not found")
+    suffix = path.suffix.lower()
+    try:
+        if path.stat().st_size > 1 << 20:
+            raise InputError(path, "--pose", "is larger than 1 MiB: not a 4x4 pose")
+        if suffix == ".npy":
+            m = np.load(path, allow_pickle=False)
+        elif suffix == ".json":
+            data = json.loads(path.read_text(encoding="utf-8"))
+            m = np.asarray(data.get("pose") if isinstance(data, dict) else data, dtype=float)
+        elif suffix == ".txt":
+            m = np.loadtxt(path, dtype=float, ndmin=2)
+        else:
+            raise InputError(path, "--pose", "a pose is a .txt, .npy or .json file")
+    except InputError:
+        raise
+    except (OSError, ValueError, TypeError, RecursionError) as e:
+        raise InputError(path, "--pose", f"not readable ({type(e).__name__}: "
+                         f"{' '.join(str(e).split())[:200]})") from None
+    try:
+        return as_pose(m, "pose")
+    except ValueError as e:
+        raise InputError(path, "--pose", str(e)) from None
+
+
+def _posed_scene(sim, cond, stage: dict):
+    """The scene as the staged capture sees it, the conditions to simulate with, and the stage
+    record for the frame's metadata. A plane stays a plane (its distance and tilts in the
+    capture's frame); a mesh is moved into the capture's frame."""
+    import numpy as np
+
+    from fusion.stage import RotationStage
+    from tofeval.sim.scene import Plane
+    from tofeval.sim.scenes_fusion import scene_in_capture_frame
+
+    scene = sim.scene_for(cond)
+    if "pose" in stage:
+        t = stage["pose"]
+        record: dict = {"pose": t.tolist()}
+    else:
+        centre = stage["centre"]
+        if centre is None:  # a pan turns about the camera, a turntable about the scene
+            if stage["mode"] == "camera_on_stage":
+                centre = np.zeros(3)
+            elif isinstance(scene, Plane):
+                centre = np.array([0.0, 0.0, scene.distance_m])
+            else:
+                centre = np.asarray(scene.mesh.get_axis_aligned_bounding_box().get_center())
+        rs = RotationStage(stage["axis"], centre, stage["mode"])
+        t = rs.pose(stage["angle_deg"])
+        record = {"mode": stage["mode"], "angle_deg": stage["angle_deg"],
+                  "axis_direction": rs.axis_direction.tolist(),
+                  "axis_point_m": np.asarray(centre, dtype=float).tolist(), "pose": t.tolist()}
+    if not isinstance(scene, Plane):
+        return scene_in_capture_frame(scene, t), cond, record
+    # n . x = d in the reference frame, x = R y + t: (R^T n) . y = d - n . t
+    n = t[:3, :3].T @ scene.normal
+    d = scene.distance_m - float(scene.normal @ t[:3, 3])
+    if d < 0:
+        n, d = -n, -d
+    if not d > 1e-6:
+        raise InputError("--stage-angle" if "angle_deg" in stage else "--pose", None,
+                         "puts the camera in the plane: it would see nothing")
+    tilt_x = -math.degrees(math.asin(float(np.clip(n[1], -1.0, 1.0))))
+    tilt_y = math.degrees(math.atan2(float(n[0]), float(n[2])))
+    return None, cond.replace(distance_m=d, tilt_x_deg=tilt_x, tilt_y_deg=tilt_y), record
 
 
 def _set_capture(camera: Path, frame: Path):
@@ -339,9 +515,12 @@ def process(
                                                          *_valid_points(res))
     # each point's amplitude (DN) at the first frequency, as the pipeline measured it
     amplitude = np.asarray(res.amplitude_dn[0])[res.valid]
-    from fusion.quality import normals_facing_origin
+    from fusion.quality import grid_normals, normals_facing_origin
 
-    normals = normals_facing_origin(xyz)  # NaN where a patch is too small or not planar
+    if np.ndim(res.xyz) == 3:  # flood: an organised cloud, normals from its pixel grid
+        normals = grid_normals(res.xyz, res.valid)[res.valid]  # NaN at depth steps
+    else:  # spots: PCA of nearest neighbours, NaN where a patch is too small or not planar
+        normals = normals_facing_origin(xyz)
     info["n_normals"] = int(np.count_nonzero(np.isfinite(normals).all(axis=1)))
     writers = [lambda: write_point_cloud(out, xyz, normals=normals,
                                          attributes={"amplitude": amplitude},
@@ -763,8 +942,9 @@ _register_commands()
 
 
 def main() -> None:
-    """Console entry point: one-line errors; exit 0 success, 2 bad input, 3 ran but did not
-    converge, 130 interrupted (Ctrl-C)."""
+    """Console entry point: one-line errors; exit 0 success, 2 bad input (an output another
+    tofeval process is writing included), 3 ran but did not converge or could not finish (a
+    lost Dask scheduler: ``RunInterrupted``), 130 interrupted (Ctrl-C)."""
     try:
         rc = app(standalone_mode=False)
         # click >= 8.2 with standalone_mode=False returns the exit code of an Abort (Ctrl-C:

@@ -38,6 +38,9 @@ def run_command(
         "library versions) in OUT, reusing its finished tasks; none: start a new run")] = False,
     seed: Annotated[int | None, typer.Option(
         help="override \\[experiment] seed (recorded in the resolved config)")] = None,
+    wait: Annotated[bool, typer.Option(
+        "--wait", help="another run writing into OUT/<experiment>: wait for it to finish "
+        "instead of refusing")] = False,
     quiet: QuietOpt = False,
     verbose: VerboseOpt = 0,
 ) -> None:
@@ -45,12 +48,14 @@ def run_command(
 
     Interrupted (Ctrl-C, kill, kill -9), a run leaves a hidden folder
     OUT/<experiment>/.<stamp>.<pid>.partial with its finished tasks; run the same command with
-    --resume to finish it.
+    --resume to finish it. One run at a time writes into OUT/<experiment> (a lock file there,
+    released when the run ends, however it ends): another is refused, or waits with --wait.
     """
     from rich.console import Console
 
     from tofeval.errors import InputError
     from tofeval.io import check_parent
+    from tofeval.locks import folder_lock
     from tofeval.progress import current
     from tofeval.runner import run as runner
     from tofeval.runner.executors import executor_from_spec
@@ -74,7 +79,10 @@ def run_command(
     _term_as_interrupt()
     console = Console(stderr=True)
     # the stages' bars stay on screen afterwards: a record of where the run spent its time
-    with executor_from_spec(spec, workers=workers) as executor, \
+    # locked before any worker starts: a second run into the same folder is refused at once
+    with folder_lock(out / exp.experiment.name, "run", wait=wait,
+                     on_wait=lambda line: typer.echo(line, err=True)), \
+            executor_from_spec(spec, workers=workers) as executor, \
             command_display(quiet=quiet, verbose=verbose, transient=False):
         folder = runner.run_experiment(exp, out, executor=executor, resume=resume,
                                        progress=current())

@@ -22,18 +22,25 @@ from tofeval.effects.fppn import Fppn
 from tofeval.effects.integration_time_offset import IntegrationTimeOffset
 from tofeval.effects.intensity_bias import IntensityBias
 from tofeval.effects.lens_scatter import LensScatter
+from tofeval.effects.mixed_returns import MixedReturns
+from tofeval.effects.motion import Motion
 from tofeval.effects.multipath import Multipath
 from tofeval.effects.noise import Noise
 from tofeval.effects.parallax import Parallax
 from tofeval.effects.saturation import Saturation
+from tofeval.effects.tap_mismatch import TapMismatch
 from tofeval.effects.temperature import TemperatureDrift
+from tofeval.effects.temperature_amplitude import TemperatureAmplitude
+from tofeval.effects.warmup import Warmup
 from tofeval.effects.wobble import Wobble
+from tofeval.effects.wobble_temperature import WobbleTemperature
 from tofeval.errors import InputError
 
 REGISTRY: dict[str, type[Effect]] = {
     cls.name: cls for cls in (Noise, AmbientLight, Saturation, Wobble, TemperatureDrift, Parallax,
                               IntensityBias, IntegrationTimeOffset, Fppn, Multipath, LensScatter,
-                              FlyingPixels)
+                              FlyingPixels, Warmup, TapMismatch, TemperatureAmplitude, Motion,
+                              MixedReturns, WobbleTemperature)
 }
 
 

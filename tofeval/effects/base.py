@@ -232,6 +232,9 @@ class Effect:
 
     #: one line: the capture that separates this effect from look-alikes (reports)
     separating_hint: ClassVar[str] = ""
+    #: False: ``diagnose`` tests it only when named (``--candidates``), not among the catalog's
+    #: default candidates (an effect whose signature would enter every set's diagnosis)
+    default_candidate: ClassVar[bool] = True
     #: True when ``basis`` is only a linearisation about zero: the fit then refines the
     #: parameters by Gauss-Newton with ``basis_at`` and ``predict``
     nonlinear: ClassVar[bool] = False

@@ -9,9 +9,13 @@ Forward model: a delay map, fixed by ``pattern_seed`` (the same camera every run
 
 with ``n``, ``r``, ``k`` independent standard normal draws.
 
-Signature: one free offset per (pixel, frequency) (``groups``: fixed effects), so any fixed
-pattern - random, striped, smooth, a per-pixel phase offset that differs between frequencies - is
-fitted, and it only needs the same pixel to be seen under more than one condition.
+Signature: a per-pixel DELAY, the same metres at every frequency (a time delay is), estimated
+as a random effect with the structure real sensors have (``tofeval.effects.random_effects``): row
+drivers, column readout and the clock tree's twist as explicit terms, each pixel's own part
+shrunk toward that structure by its empirical-Bayes factor, so that the candidate is scored by
+its effective number of parameters (a few variance components when the pattern is near the
+noise) and predicts held-out conditions from pixels seen at the others. It needs only that
+pixels are seen under more than one condition.
 """
 
 from __future__ import annotations
@@ -66,25 +70,42 @@ class Fppn(Effect):
         n_f = int(f.max()) + 1 if f.size else 1
         width = int(col.max()) + 1 if col.size else 1
         self.label_width_, self.label_n_freq_ = width, n_f  # to decode labels (correction)
-        return (row * width + col) * n_f + f
+        # the structure's own exact tests (diagnosis): a free offset per row, per column
+        self.test_labels_ = (row, col)
+        return row * width + col  # one delay per pixel, the same metres at every frequency
+
+    def shrink_offsets(self, labels, offsets_m, info):
+        """Each pixel's fitted offset shrunk toward the row/column/twist structure
+        (``structured_shrinkage``): ``(offsets_m, effective number of parameters)``."""
+        from tofeval.effects.random_effects import structured_shrinkage
+
+        rows, cols = np.divmod(np.asarray(labels, dtype=np.int64), self.label_width_)
+        est = structured_shrinkage(rows, cols, offsets_m, info)
+        self.components_ = {"row_sigma_m": est.row_sigma_m, "col_sigma_m": est.col_sigma_m,
+                            "pixel_sigma_m": est.pixel_sigma_m, "twist_m": est.twist_m,
+                            "k_effective": est.k_effective}
+        return est.offset_m, est.k_effective
 
     def correction(self, coef, cov, offsets):
-        """The fitted offset of every (pixel, frequency) the fit saw, with its uncertainty."""
+        """The fitted delay of every pixel the fit saw (at each frequency), with its uncertainty."""
         if offsets is None or len(offsets.labels) == 0:
             return None
         labels = np.asarray(offsets.labels, dtype=np.int64)
-        n_f, width = self.label_n_freq_, self.label_width_
-        pix, f = np.divmod(labels, n_f)
-        rows, cols = np.divmod(pix, width)
-        return Inverse.pixel_map(rows, cols, f, offsets.offset_m, offsets.sigma_m)
+        n_f = self.label_n_freq_
+        rows, cols = np.divmod(labels, self.label_width_)
+        f = np.repeat(np.arange(n_f), labels.size)
+        return Inverse.pixel_map(np.tile(rows, n_f), np.tile(cols, n_f), f,
+                                 np.tile(offsets.offset_m, n_f), np.tile(offsets.sigma_m, n_f))
 
     def group_parameters(self, offsets_m):
         off = np.asarray(offsets_m, dtype=np.float64)
         off = off[np.isfinite(off)]
         if off.size == 0:
             return {"n_pixels": 0.0, "pattern_rms_m": float("nan")}
-        return {"n_pixels": float(off.size),
-                "pattern_rms_m": float(np.sqrt(np.mean((off - off.mean()) ** 2)))}
+        out = {"n_pixels": float(off.size),
+               "pattern_rms_m": float(np.sqrt(np.mean((off - off.mean()) ** 2)))}
+        out.update(getattr(self, "components_", {}))
+        return out
 
     def identifiable(self, points) -> bool:
         """Some pixel is seen in captures of at least two different conditions."""

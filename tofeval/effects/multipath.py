@@ -853,17 +853,15 @@ class MultipathParams(BaseModel):
     extra_path_m: float = Field(0.3, ge=0, description="two_path: its extra path length (m)")
 
 
-_BASIS_TERMS = ("x", "y", "xx", "xy", "yy")
-
-
 class Multipath(Effect):
     """One-bounce indirect light (``raycast``) or a second return (``two_path``)."""
 
     name = "multipath"
     Params = MultipathParams
     covariates = ("frequency_hz", "ray_x", "ray_y")
-    signature = ("scene-dependent, positive bias near concave geometry, DIFFERS between "
-                 "frequencies; in spot mode, modulated light between the spots")
+    signature = ("the one-bounce light of the set's own meshes (ray cast on its camera, albedo "
+                 "free): scene-dependent, DIFFERS between frequencies; in spot mode, the "
+                 "modulated light between the spots")
     reduced_by = ("spot-mode direct/global separation: the light between the spots measures "
                   "the indirect light of each new scene (tofeval.pipeline.separation)")
 
@@ -921,30 +919,62 @@ class Multipath(Effect):
         return ret
 
     # ---- signature ---------------------------------------------------------------------------
-    def basis(self, points):
+    # The physics of the set's own scene: the ray-cast one-bounce ratio rho of every point
+    # (point-table columns INDIRECT_COLUMNS, tofeval.effects.indirect), with the albedo factor a
+    # free: bias = c / (4 pi f) arg(1 + a rho), refined by the fit's damped Gauss-Newton from
+    # its linearisation at a = 0. Spot sets: the measured global/direct channel, linear.
+    nonlinear = True
+
+    def _columns(self, points, albedo: float):
+        from tofeval.effects.indirect import bias_slope
+
         f = np.asarray(points["frequency_hz"], dtype=np.float64)
-        freqs = np.unique(f)
-        self.frequencies_hz_ = freqs
         cols, names = [], []
-        if len(freqs) >= 2:
-            x = np.asarray(points["ray_x"], dtype=np.float64)
-            y = np.asarray(points["ray_y"], dtype=np.float64)
-            terms = {"x": x, "y": y, "xx": x * x, "xy": x * y, "yy": y * y}
-            for fk in freqs[1:]:
-                diff = (f == fk).astype(np.float64) - (f == freqs[0]).astype(np.float64)
-                for t in _BASIS_TERMS:
-                    cols.append(diff * terms[t])
-                    names.append(f"dfreq_{fk:.0f}hz_{t}_m")
-        if all(c in getattr(points, "columns", ()) for c in GLOBAL_COLUMNS):
-            rho = (np.asarray(points["global_re"], dtype=np.float64)
-                   + 1j * np.asarray(points["global_im"], dtype=np.float64))
-            col = -SPEED_OF_LIGHT / (4.0 * np.pi * f) * np.angle(1.0 - rho)
-            cols.append(np.where(np.isfinite(col), col, 0.0))
+        rho = _indirect(points)
+        if rho is not None:
+            cols.append(bias_slope(rho, f, albedo))
+            names.append("albedo")
+        glob = _global_column(points)
+        if glob is not None:
+            cols.append(glob)
             names.append("global_gain")
+        return cols, names
+
+    def basis(self, points):
+        cols, names = self._columns(points, 0.0)
         self.basis_names_ = tuple(names)
-        if not cols:
-            return None
-        return np.column_stack(cols)
+        return np.column_stack(cols) if cols else None
+
+    def basis_at(self, points, coef):
+        coef = np.atleast_1d(np.asarray(coef, dtype=np.float64))
+        a = float(coef[0]) if getattr(self, "basis_names_", ())[:1] == ("albedo",) else 0.0
+        cols, _ = self._columns(points, a)
+        return np.column_stack(cols) if cols else np.zeros((len(points), 0))
+
+    def predict(self, points, coef):
+        from tofeval.effects.indirect import bias_m
+
+        coef = np.atleast_1d(np.asarray(coef, dtype=np.float64))
+        names = getattr(self, "basis_names_", ())
+        out = np.zeros(len(points))
+        f = np.asarray(points["frequency_hz"], dtype=np.float64)
+        for name, c in zip(names, coef, strict=False):
+            if name == "albedo":
+                out += bias_m(_indirect(points), f, float(c))
+            else:
+                out += c * _global_column(points)
+        return out
+
+    def identifiable(self, points) -> bool:
+        """The set ships a mesh that lights itself (flood) or measures the light between its
+        spots (spots): a bare plane cannot test multipath."""
+        return _indirect(points) is not None or _global_column(points) is not None
+
+    def untestable_reason(self, points) -> str:
+        if getattr(points, "attrs", {}).get("illumination") == "spots":
+            return "no spot of this set has light between the spots to measure"
+        return ("the set's scenes are planes (one plane cannot light itself): ship the scene's "
+                "meshes in scenes/ to test multipath")
 
     def parameters_from_fit(self, coef):
         names = getattr(self, "basis_names_", None)
@@ -952,6 +982,32 @@ class Multipath(Effect):
         if names is None or len(names) != len(coef):
             return super().parameters_from_fit(coef)
         return dict(zip(names, map(float, coef), strict=True))
+
+
+#: the point-table columns of the ray-cast one-bounce ratio (``tofeval.effects.indirect``)
+INDIRECT_COLUMNS = ("indirect_re", "indirect_im")
+
+
+def _indirect(points) -> NDArray[np.complex128] | None:
+    """The ray-cast ratio of every point, or None where the set has none (planes, spots)."""
+    if not all(c in getattr(points, "columns", ()) for c in INDIRECT_COLUMNS):
+        return None
+    rho = (np.asarray(points["indirect_re"], dtype=np.float64)
+           + 1j * np.asarray(points["indirect_im"], dtype=np.float64))
+    rho = np.where(np.isfinite(rho), rho, 0.0)
+    return rho if np.any(rho != 0) else None
+
+
+def _global_column(points) -> NDArray[np.float64] | None:
+    """Spot sets: the bias the measured global light makes, per unit gain (or None)."""
+    if not all(c in getattr(points, "columns", ()) for c in GLOBAL_COLUMNS):
+        return None
+    f = np.asarray(points["frequency_hz"], dtype=np.float64)
+    rho = (np.asarray(points["global_re"], dtype=np.float64)
+           + 1j * np.asarray(points["global_im"], dtype=np.float64))
+    col = -SPEED_OF_LIGHT / (4.0 * np.pi * f) * np.angle(1.0 - rho)
+    col = np.where(np.isfinite(col), col, 0.0)
+    return col if np.any(col != 0) else None
 
 
 def _pixel_delay(returns: Returns, shape: tuple[int, int]) -> NDArray[np.float64]:
@@ -980,6 +1036,6 @@ def _register() -> None:
 
 _register()
 
-__all__ = ["GLOBAL_COLUMNS", "IndirectStats", "Multipath", "MultipathParams", "Sources",
-           "flood_sources", "indirect_reference", "indirect_returns", "sources_for",
+__all__ = ["GLOBAL_COLUMNS", "INDIRECT_COLUMNS", "IndirectStats", "Multipath", "MultipathParams",
+           "Sources", "flood_sources", "indirect_reference", "indirect_returns", "sources_for",
            "spot_sources", "two_path_bias_m"]

@@ -66,6 +66,15 @@ def varying_variables(points: pd.DataFrame, /) -> list[str]:
     return out
 
 
+def numeric_values(points: pd.DataFrame, variable: str, /) -> NDArray[np.float64] | None:
+    """The variable's values as numbers (amplitude as its log10), or None for categories."""
+    vals, kind = _variable_values(points, variable)
+    if kind == "category":
+        return None
+    x = np.asarray(vals, dtype=np.float64)
+    return np.log10(np.maximum(x, 1e-300)) if kind == "log" else x
+
+
 def bin_codes(points: pd.DataFrame, variable: str, /) -> tuple[NDArray[np.int64], list[tuple]]:
     """Bin of every row for a variable, and each bin's (label, low, high)."""
     vals, kind = _variable_values(points, variable)

@@ -104,6 +104,8 @@ class Comparison:
     parameters: dict[str, dict[str, float]]
     uncertainties: dict[str, dict[str, float]]
     _bins: pd.DataFrame | None = None
+    #: the model's effect objects, in ``model_effects`` order
+    effects: tuple = ()
 
     @property
     def bins(self) -> pd.DataFrame:
@@ -167,13 +169,13 @@ def compare_points(points: pd.DataFrame, noise: NoiseFloor, effects: Sequence[Ef
         fit = fit_model(points, noise.sigma_m, terms)
     params, sig = fit.parameters()
     return Comparison(set_name or points.attrs.get("set", ""), [e.name for e in effects], fit,
-                      noise, points, params, sig)
+                      noise, points, params, sig, effects=tuple(effects))
 
 
 def compare(source: Any, /, *, effects: Iterable[Any] | str | None = (), params: dict | None = None,
             pipeline: Any = None, max_points_per_frame: int | None = 4096,
             points: pd.DataFrame | None = None, noise: NoiseFloor | None = None,
-            calibration: Any = None) -> Comparison:
+            calibration: Any = None, executor: Any = None) -> Comparison:
     """Compare the model (ideal geometry + ``effects`` + nuisance) with a measurement set.
 
     Parameters
@@ -191,6 +193,8 @@ def compare(source: Any, /, *, effects: Iterable[Any] | str | None = (), params:
     calibration : Calibration, optional
         Applied to the set's frames first (:func:`points_table`): the model is then fitted to
         what the calibration leaves.
+    executor : tofeval.runner.executors.Executor, optional
+        Read the frames on its workers (:func:`points_table`); the same table as without it.
 
     Returns
     -------
@@ -199,7 +203,7 @@ def compare(source: Any, /, *, effects: Iterable[Any] | str | None = (), params:
     eff = resolve_effects(effects, params)
     if points is None:
         points = points_table(source, pipeline=pipeline, max_points_per_frame=max_points_per_frame,
-                              calibration=calibration)
+                              calibration=calibration, executor=executor)
     if noise is None:
         points, noise = screen(points, noise_floor(points))
     return compare_points(points, noise, eff)

@@ -158,8 +158,15 @@ def calibration_from_fit(comparison: Any, /, *, camera: CameraIdentity | None = 
         else:
             wobble, sigma, entry = _wobble(eff, inv, points, freqs, order, shape)
             entries.append(entry)
+    by_name = {e.name: e for e in getattr(comparison, "effects", ())}
     for name in comparison.model_effects:
-        if name not in fitted:
+        if name in fitted:
+            continue
+        eff = by_name.get(name)
+        if eff is not None and hasattr(eff, "untestable_reason") and not eff.identifiable(points):
+            # a bias this set cannot show (multipath on planes): said, with what reduces it
+            entries.append(_not_correctable(eff, str(eff.untestable_reason(points))))
+        else:
             entries.append({"effect": name, "correctable": False,
                             "reason": "adds no bias to correct (variance or masks only)",
                             "reduced_by": None})

@@ -52,11 +52,12 @@ from numpy.typing import NDArray
 from scipy import stats
 
 from tofeval.effects import REGISTRY, Effect, effect_class
-from tofeval.fit.binning import bin_codes
+from tofeval.fit.binning import bin_codes, numeric_values
 from tofeval.fit.compare import Comparison, compare_points, resolve_effects
 from tofeval.fit.least_squares import (
     Term,
     absorb,
+    column_norms,
     demod_phase_column,
     drop_absorbed,
     effect_terms,
@@ -92,6 +93,8 @@ class CandidateScore:
     delta_chi2: float = 0.0
     hint: str = ""
     covariates: tuple[str, ...] = ()
+    #: why the set cannot test this candidate (not identifiable), or ""
+    note: str = ""
 
     def to_json(self) -> dict[str, Any]:
         return {"effect": self.effect,
@@ -99,6 +102,7 @@ class CandidateScore:
                 "delta_bic": _finite(self.delta_bic),
                 "p_value": _finite(self.p_value, 1.0),
                 "identifiable": bool(self.identifiable),
+                **({"note": self.note} if self.note else {}),
                 "parameters": {k: float(v) for k, v in self.parameters.items()
                                if isinstance(v, int | float | np.floating) and math.isfinite(v)}}
 
@@ -131,6 +135,9 @@ class Diagnosis:
     noise_source: str = "repeats"
     n_conditions: int = 0
     n_folds: int = 0
+    #: columns of the standardised design held beside the point table ([y | model | every
+    #: dense candidate]): with the table's, what the diagnosis holds per point row
+    n_design_columns: int = 0
 
     def to_json(self) -> dict[str, Any]:
         """The ``diagnose --json`` document, exactly its documented keys."""
@@ -157,13 +164,15 @@ class Diagnosis:
 # ------------------------------------------------------------------------------------------------
 
 def catalog_candidates(model_effects: Sequence[str], extra: Iterable[Any] = (), /) -> list[Effect]:
-    """Every catalog effect not in the model, then the extra ones (names or Effect objects)."""
+    """Every catalog effect not in the model (but those that are candidates only when named:
+    ``Effect.default_candidate``), then the extra ones (names or Effect objects)."""
     # multipath and lens_scatter register themselves when imported
     for mod in ("tofeval.effects.multipath", "tofeval.effects.lens_scatter"):
         with contextlib.suppress(ImportError):
             __import__(mod)
     have = set(model_effects)
-    out: list[Effect] = [cls() for name, cls in REGISTRY.items() if name not in have]
+    out: list[Effect] = [cls() for name, cls in REGISTRY.items()
+                         if name not in have and getattr(cls, "default_candidate", True)]
     for e in extra:
         eff = e if isinstance(e, Effect) else effect_class(e, source="--candidates")()
         if eff.name not in have and eff.name not in {c.name for c in out}:
@@ -270,7 +279,13 @@ def depends_on(points: pd.DataFrame, e_std: NDArray[np.float64], /, *,
 
     ``score`` is the share of the excess residual sum of squares (standardised, beyond its
     noise expectation) that a step function of the variable explains, less the step
-    function's own noise expectation (its number of bins - 1), in [0, 1].
+    function's own noise expectation (its number of bins - 1), in [0, 1]. A variable with one
+    value per condition (a captures.csv column) can only group the conditions, and b groups of
+    n conditions take (b - 1) / (n - 1) of a between-condition excess by chance: its score is
+    the share beyond that chance, rescaled to [0, 1] (a logged column that is random per
+    condition scores near 0, not near 1). A numeric variable is also scored by a straight line
+    in it (one parameter; chance 1 / (n - 1)), and keeps the better of the two: a bias linear
+    in a value logged once per condition (a laser current) is found with few conditions.
 
     Variables: the captures.csv columns the set varies (``distance_m`` ... ``material``,
     ``scene``, ``frame`` and every column the bench logged besides them), ``amplitude``,
@@ -284,6 +299,9 @@ def depends_on(points: pd.DataFrame, e_std: NDArray[np.float64], /, *,
     names = [v for v in (*condition_variables(points), "frame")
              if v in points.columns or v == "distance_m"]
     names += ["amplitude", "row", "col", "frequency"]
+    cond = (pd.factorize(np.asarray(points["repeat_group"]))[0] if "repeat_group" in points
+            else None)
+    n_cond = 0 if cond is None else int(cond.max()) + 1
     out = []
     for var in names:
         if var == "frame" and "frame" not in points:
@@ -300,9 +318,37 @@ def depends_on(points: pd.DataFrame, e_std: NDArray[np.float64], /, *,
         ok = cnt > 0
         between = float(np.sum(s[ok] ** 2 / cnt[ok])) - (ok.sum() - 1)
         score = between / excess if excess > 0 else 0.0
-        out.append((var, float(np.clip(score, 0.0, 1.0))))
+        x = numeric_values(points, var)
+        trend = 0.0
+        if x is not None and excess > 0:  # a straight line in the variable: one parameter
+            fin = np.isfinite(x)
+            xc = x[fin] - np.mean(x[fin]) if fin.any() else x[fin]
+            sxx = float(xc @ xc)
+            if sxx > 0:
+                trend = (float(e[fin] @ xc) ** 2 / sxx - 1.0) / excess
+        if cond is not None and _per_condition(codes, cond, n_cond):
+            # a variable that is one value per condition can only split the conditions: a
+            # random split into b groups takes (b - 1) / (n_cond - 1) of an excess that lives
+            # between conditions by chance, a straight line 1 / (n_cond - 1); the score is
+            # what it takes beyond that
+            score = _beyond_chance(score, (int(ok.sum()) - 1) / max(n_cond - 1, 1))
+            trend = _beyond_chance(trend, 1.0 / max(n_cond - 1, 1))
+        out.append((var, float(np.clip(max(score, trend), 0.0, 1.0))))
     out.sort(key=lambda t: -t[1])
     return out
+
+
+def _beyond_chance(share: float, chance: float) -> float:
+    return (share - chance) / (1.0 - chance) if chance < 1.0 else 0.0
+
+
+def _per_condition(codes: NDArray[np.int64], cond: NDArray[np.int64], n_cond: int) -> bool:
+    """Whether a variable's bin is the same for every point of each condition."""
+    lo = np.full(n_cond, np.iinfo(np.int64).max)
+    hi = np.full(n_cond, np.iinfo(np.int64).min)
+    np.minimum.at(lo, cond, codes)
+    np.maximum.at(hi, cond, codes)
+    return bool(np.all(lo == hi))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -313,7 +359,7 @@ def diagnose(source: Any, /, *, effects: Iterable[Any] | str | None = (),
              candidates: Iterable[Any] | str | None = None, params: dict | None = None,
              pipeline: Any = None, max_points_per_frame: int | None = 4096,
              points: pd.DataFrame | None = None, noise: NoiseFloor | None = None,
-             **options: Any) -> Diagnosis:
+             executor: Any = None, **options: Any) -> Diagnosis:
     """Rank the catalog's effects that the model lacks by what they explain in a set.
 
     Parameters
@@ -325,7 +371,7 @@ def diagnose(source: Any, /, *, effects: Iterable[Any] | str | None = (),
         Extra candidates (e.g. ``package.module:Class``) besides the built-in catalog.
     params : dict, optional
         Parameters of the model's effects, by name.
-    pipeline, max_points_per_frame, points, noise
+    pipeline, max_points_per_frame, points, noise, executor
         As in :func:`tofeval.fit.compare.compare`.
     **options
         ``folds`` (5), ``n_boot`` (2000), ``seed`` (0), ``hold_fraction`` (0.25),
@@ -340,10 +386,13 @@ def diagnose(source: Any, /, *, effects: Iterable[Any] | str | None = (),
         candidates = [c.strip() for c in candidates.split(",") if c.strip()]
     cands = catalog_candidates([e.name for e in model], candidates or ())
     if points is None:
-        points = points_table(source, pipeline=pipeline, max_points_per_frame=max_points_per_frame)
+        points = points_table(source, pipeline=pipeline, max_points_per_frame=max_points_per_frame,
+                              executor=executor)
     if noise is None:
         points, noise = screen(points, noise_floor(points))
-    return diagnose_points(points, noise, model, cands, **options)
+    held = [points]  # handed over: the fold-sorted copy replaces it, not beside it
+    del points
+    return diagnose_points(held, noise, model, cands, **options)
 
 
 def diagnose_points(points: pd.DataFrame, noise: NoiseFloor, model: Sequence[Effect],
@@ -380,6 +429,8 @@ def diagnose_points(points: pd.DataFrame, noise: NoiseFloor, model: Sequence[Eff
 
 def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, hold_fraction,
                      chain_fraction, false_alarm) -> Diagnosis:
+    if isinstance(points, list):  # from diagnose(): the only reference, freed once sorted
+        points = points.pop()
     # rows sorted by held-out fold (whole conditions), so that folds are contiguous slices
     groups = points["repeat_group"].to_numpy(np.int64)
     n = len(points)
@@ -407,7 +458,9 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
     scores: dict[str, CandidateScore] = {}
     fe_terms: dict[str, Term] = {}
     cand_terms: dict[str, Term] = {}
+    refined_params: dict[str, dict[str, float]] = {}
     dense_names: list[str] = []
+    std_blocks: dict[str, NDArray[np.float64]] = {}
     for eff in candidates:
         sc = CandidateScore(eff.name, hint=getattr(eff, "separating_hint", ""),
                             covariates=tuple(getattr(eff, "covariates", ())))
@@ -415,6 +468,8 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
             sc.identifiable = bool(user_call(eff, "identifiable", points))
         except (KeyError, ValueError, TypeError):
             sc.identifiable = False
+        if not sc.identifiable and hasattr(eff, "untestable_reason"):
+            sc.note = str(user_call(eff, "untestable_reason", points))
         scores[eff.name] = sc
         if getattr(eff, "reads_demod_phase", False) and "model_phase_rad" in points:
             # at the phase the demodulator sees: the ideal one moved by the model's delays
@@ -426,11 +481,16 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
             sc.rankable = False
             continue
         term = terms[0]
+        if eff.nonlinear and term.labels is None and term.k:
+            term = _at_fitted_shape(points, noise, model, eff, term, refined_params)
         cand_terms[eff.name] = term
         if term.labels is not None:
             fe_terms[eff.name] = term
         else:
             dense_names.append(eff.name)
+            # standardised at once and the raw columns dropped (they live on in ``mat`` only)
+            std_blocks[eff.name] = term.columns * w[:, None]
+            cand_terms[eff.name] = dataclasses.replace(term, columns=np.empty((0, term.k)))
 
     # one standardised matrix [y | base | candidate blocks], the model's fixed effects absorbed
     widths = [1, sum(t.k for t in base_terms), *[cand_terms[nm].k for nm in dense_names]]
@@ -438,16 +498,18 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
     mat[:, 0] = r * w
     col = 1
     for t in base_terms:
-        mat[:, col:col + t.k] = t.columns * w[:, None]
+        np.multiply(t.columns, w[:, None], out=mat[:, col:col + t.k])
         col += t.k
     slices = {}
     for nm in dense_names:
         k = cand_terms[nm].k
-        mat[:, col:col + k] = cand_terms[nm].columns * w[:, None]
+        # ``mat``'s pages are touched as its blocks are copied in and freed: one copy at a time
+        mat[:, col:col + k] = std_blocks.pop(nm)
         slices[nm] = slice(col - 1, col - 1 + k)
         col += k
-    if base_labels:
-        mat = drop_absorbed(mat, absorb(mat, w, base_labels))
+    if base_labels:  # in place: one matrix of n rows, not three
+        norms = column_norms(mat)
+        mat = drop_absorbed(norms, absorb(mat, w, base_labels, copy=False), in_place=True)
     y, d = mat[:, 0], mat[:, 1:]
     n_base = widths[1]
     xb = d[:, :n_base]
@@ -478,8 +540,8 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
         cv_c = design.cv_ss([name]) if n_folds > 1 else chi2_c
         sc.explained_fraction = _explained(cv_base, cv_c, excess_cv)
         sl = design.slices[name]
-        sc.parameters = dict(user_call(cand_terms[name].effect, "parameters_from_fit",
-                                       beta[-(sl.stop - sl.start):]))
+        sc.parameters = refined_params[name] if name in refined_params else dict(user_call(
+            cand_terms[name].effect, "parameters_from_fit", beta[-(sl.stop - sl.start):]))
     for name, term in fe_terms.items():
         progress.advance(scoring)
         sc = scores[name]
@@ -489,6 +551,16 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
         sc.delta_chi2 = chi2_b - res["chi2"]
         sc.delta_bic = -sc.delta_chi2 + sc.k * log_n
         sc.p_value = _f_p(sc.delta_chi2, sc.k, within, df_within)
+        if "chi2_exact" in res:
+            # a random effect's shrunk fit picks its own smoothness from the data, so its chi^2
+            # does not give an exact test: test instead with exact F tests of free offsets per
+            # pixel and per structure label (rows, columns: a striped pattern concentrates
+            # there), Bonferroni over them
+            ps = [_f_p(chi2_b - res["chi2_exact"], res["k_exact"], within, df_within)]
+            for lab in getattr(term.effect, "test_labels_", ()):
+                c2, kk = _fe_chi2(y, xb, w, base_labels, lab)
+                ps.append(_f_p(chi2_b - c2, kk, within, df_within))
+            sc.p_value = min(1.0, len(ps) * min(ps))
         sc.explained_fraction = _explained(cv_base, res["cv"], excess_cv) if n_folds > 1 else \
             _explained(chi2_b, res["chi2"], excess_cv)
         sc.parameters = dict(user_call(term.effect, "group_parameters", res["offsets"]))
@@ -518,7 +590,9 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
     coupled = top_eff is not None and (
         (top_eff.delays_light and any(e.reads_demod_phase for e in model))
         or (top_eff.reads_demod_phase and any(e.delays_light for e in model)))
-    if top_eff is not None and (top_eff.nonlinear or coupled) and ranking[0].rankable \
+    if top_eff is not None and top_eff.name in refined_params and not coupled:
+        ranking[0].parameters = refined_params[top_eff.name]  # fitted during the screening
+    elif top_eff is not None and (top_eff.nonlinear or coupled) and ranking[0].rankable \
             and ranking[0].k > 0:
         refined = compare_points(points, noise, [*model, top_eff])
         ranking[0].parameters = dict(refined.parameters.get(top_eff.name, ranking[0].parameters))
@@ -527,13 +601,51 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
                within, df_within, cv_base, excess_cv)
     verdict, message, pair = _verdict(flagged, ranking, alpha, hold_fraction, chain_fraction,
                                       ctx, deps, p_global)
+    unsettled = [s.effect for s in ranking if s.parameters.get("converged") == 0.0]
+    if unsettled:  # a damped Gauss-Newton that stopped at its cap: said, never silent
+        message += (f"; the forward-model fit of {', '.join(unsettled)} did not converge: "
+                    "its parameters are not final")
     return Diagnosis(
         set_name=str(points.attrs.get("set", "")), model_effects=[e.name for e in model],
         n_frames=int(points.attrs.get("n_frames", points["capture_index"].nunique())),
         n_points=n, noise_floor_m=noise.rms_m, residual_rms_m=base.residual_rms_m,
         chi2_per_dof=base.chi2_per_dof, verdict=verdict, ranking=ranking, depends_on=deps,
         alpha=alpha, p_global=p_global, message=message, pair=pair, comparison=base,
-        noise_source=noise.source, n_conditions=n_cond, n_folds=n_folds)
+        noise_source=noise.source, n_conditions=n_cond, n_folds=n_folds,
+        n_design_columns=int(sum(widths)))
+
+
+def _at_fitted_shape(points, noise, model, eff: Effect, term: Term,
+                     refined_params: dict[str, dict[str, float]]) -> Term:
+    """A nonlinear candidate screened at its fitted parameters, not only at its linearisation.
+
+    The signature's columns (``basis``) are the bias linearised about zero parameters; an
+    effect far from that point (a corner's one-bounce light: ``arg(1 + a rho)`` with
+    ``|rho|`` ~ 0.5) fits only part of its own bias there. The effect is fitted to the data by
+    the damped Gauss-Newton of :func:`compare_points`, and its exact bias at the fitted
+    parameters joins its columns (one more column, counted in its k): the screening then sees
+    the effect as the forward model predicts it. A fit that did not converge keeps the
+    linearisation alone and says so in its parameters (``converged`` 0).
+    """
+    try:
+        refined = compare_points(points, noise, [*model, eff])
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+        return term
+    params = dict(refined.parameters.get(eff.name, {}))
+    converged = bool(getattr(refined.fit, "converged", True))
+    params["converged"] = 1.0 if converged else 0.0
+    params["iterations"] = float(getattr(refined.fit, "iterations", 0))
+    refined_params[eff.name] = params
+    if not converged:
+        return term
+    fitted = next(t for t in refined.fit.terms if t.effect is eff)
+    theta = refined.fit.coef[fitted.name]
+    shape = np.asarray(user_call(eff, "predict", points, theta), dtype=np.float64)
+    if not np.all(np.isfinite(shape)) or not np.any(shape):
+        return term
+    user_call(eff, "basis", points)  # the effect's own state back to its screening columns
+    return Term(term.name, np.column_stack([term.columns, shape]), None, eff,
+                (*term.column_names, "fitted_shape"))
 
 
 def _n_labels(labels: NDArray[np.int64]) -> int:
@@ -556,7 +668,9 @@ def _fe_candidate(y, xb, w, term: Term, base_labels, fold_of_row, n_folds, extra
     """Fit base + a fixed-effect candidate (plus its dense columns): chi2, k, held-out SS."""
     labels = [*base_labels, term.labels]
     mat = np.column_stack([y, xb, extra_dense])
-    after = drop_absorbed(mat, absorb(mat, w, labels))
+    norms = column_norms(mat)
+    after = drop_absorbed(norms, absorb(mat, w, labels, copy=False), in_place=True)
+    del mat
     ya, xa = after[:, 0], after[:, 1:]
     beta, _, rank = solve_gram(xa.T @ xa, xa.T @ ya, inverse=False)
     e = ya - xa @ beta
@@ -566,30 +680,68 @@ def _fe_candidate(y, xb, w, term: Term, base_labels, fold_of_row, n_folds, extra
     k = n_lab + (rank - rank_b)
     rest = y - np.column_stack([xb, extra_dense]) @ beta
     offsets = fe_components(rest, w, [term])[term.name]  # offsets in m
+    shrink = getattr(term.effect, "shrink_offsets", None)
+    if shrink is not None:
+        # a random effect (fppn): the offsets shrunk toward their structure, scored by the
+        # effective number of parameters of that smoother, not by one per label
+        own = np.asarray(term.labels, dtype=np.int64)
+        codes = np.full(own.shape, -1, np.int64)  # in order of appearance, as the offsets
+        codes[own >= 0], uniq = pd.factorize(own[own >= 0])
+        info = np.bincount(codes[codes >= 0], weights=w[codes >= 0] ** 2, minlength=uniq.size)
+        offsets, k_eff = user_call(term.effect, "shrink_offsets", uniq, offsets, info)
+        e = rest - w * np.where(codes >= 0, offsets[np.maximum(codes, 0)], 0.0)
+        exact = {"chi2_exact": chi2, "k_exact": int(k)}
+        chi2 = float(e @ e)
+        k = max(round(k_eff), 1) + (rank - rank_b)
     cv = 0.0
     if n_folds > 1:
         full = np.column_stack([xb, extra_dense])
         for f in range(n_folds):
             tr, te = fold_of_row != f, fold_of_row == f
             m_tr = np.column_stack([y[tr], full[tr]])
-            a_tr = drop_absorbed(m_tr, absorb(m_tr, w[tr], [lab[tr] for lab in labels]))
+            norms = column_norms(m_tr)
+            a_tr = drop_absorbed(norms, absorb(m_tr, w[tr], [lab[tr] for lab in labels],
+                                               copy=False), in_place=True)
             x_tr = a_tr[:, 1:]
             b_f, _, _ = solve_gram(x_tr.T @ x_tr, x_tr.T @ a_tr[:, 0], inverse=False)
             rest_tr = y[tr] - full[tr] @ b_f
-            fe = _fe_lookup(rest_tr, w[tr], term.labels[tr], term.labels[te])
+            fe = _fe_lookup(rest_tr, w[tr], term.labels[tr], term.labels[te],
+                            shrink=None if shrink is None else
+                            (lambda lab, off, inf: user_call(term.effect, "shrink_offsets",
+                                                             lab, off, inf)[0]))
             pred = full[te] @ b_f + w[te] * fe
             cv += float(np.sum((y[te] - pred) ** 2))
-    return {"chi2": chi2, "k": int(k), "cv": cv, "offsets": offsets}
+    out = {"chi2": chi2, "k": int(k), "cv": cv, "offsets": offsets}
+    if shrink is not None:
+        out.update(exact)
+    return out
 
 
-def _fe_lookup(rest_std, w, labels_train, labels_test) -> NDArray[np.float64]:
-    """Per-label weighted mean offset (m) of training rows, looked up for test rows (0: unseen)."""
+def _fe_chi2(y, xb, w, base_labels, labels) -> tuple[float, int]:
+    """chi^2 and the parameters it adds to the base (labels' offsets less what they absorb of
+    the base's dense columns) of base + one free offset per label: an exact F test's pieces."""
+    mat = np.column_stack([y, xb])
+    norms = column_norms(mat)
+    after = drop_absorbed(norms, absorb(mat, w, [*base_labels, labels], copy=False),
+                          in_place=True)
+    ya, xa = after[:, 0], after[:, 1:]
+    beta, _, rank = solve_gram(xa.T @ xa, xa.T @ ya, inverse=False)
+    e = ya - xa @ beta
+    rank_b = solve_gram(xb.T @ xb, xb.T @ y, inverse=False)[2]
+    return float(e @ e), _n_labels(labels) + rank - rank_b
+
+
+def _fe_lookup(rest_std, w, labels_train, labels_test, *, shrink=None) -> NDArray[np.float64]:
+    """Per-label weighted mean offset (m) of training rows, looked up for test rows (0: unseen);
+    ``shrink(labels, offsets, information)`` turns the means into a random effect's estimates."""
     ok = labels_train >= 0
     lab = labels_train[ok]
     uniq, inv = np.unique(lab, return_inverse=True)
     num = np.bincount(inv, weights=(w[ok] * rest_std[ok]), minlength=uniq.size)
     den = np.bincount(inv, weights=w[ok] ** 2, minlength=uniq.size)
     off = np.where(den > 0, num / np.maximum(den, 1e-300), 0.0)
+    if shrink is not None and uniq.size:
+        off = np.asarray(shrink(uniq, off, den), dtype=np.float64)
     pos = np.searchsorted(uniq, labels_test)
     pos = np.clip(pos, 0, max(uniq.size - 1, 0))
     found = (uniq.size > 0) & (labels_test >= 0)

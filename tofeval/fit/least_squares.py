@@ -5,6 +5,7 @@ effects, the normal equations, and the fit repeated at the phase the demodulator
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -88,7 +89,7 @@ def effect_terms(points: pd.DataFrame, effects: Sequence[Effect], /) -> list[Ter
 
 def absorb(matrix: NDArray[np.float64], weight: NDArray[np.float64],
            label_sets: Sequence[NDArray[np.int64]], /, *, tol: float = 1e-10,
-           max_iter: int = 200) -> NDArray[np.float64]:
+           max_iter: int = 200, copy: bool = True) -> NDArray[np.float64]:
     """Project out fixed effects: ``M - P M`` with P the weighted projection on the labels.
 
     In standardised space (rows divided by sigma) a fixed offset of label g is the column
@@ -102,8 +103,12 @@ def absorb(matrix: NDArray[np.float64], weight: NDArray[np.float64],
     weight : ndarray of shape (n,)
     label_sets : sequence of ndarray of int, shape (n,)
         Labels < 0 have no offset.
+    copy : bool
+        False: project a float64 ``matrix`` in place (no second matrix of its size; the
+        projection runs over blocks of columns, each column's arithmetic unchanged).
     """
-    m = np.array(matrix, dtype=np.float64, copy=True)
+    m = np.array(matrix, dtype=np.float64, copy=True) if copy else \
+        np.asarray(matrix, dtype=np.float64)
     one_d = m.ndim == 1
     if one_d:
         m = m[:, None]
@@ -113,13 +118,20 @@ def absorb(matrix: NDArray[np.float64], weight: NDArray[np.float64],
     for it in range(max_iter if len(ops) > 1 else 1):
         change = 0.0
         for proj in ops:
-            delta = proj(m)
-            m -= delta
-            change = max(change, float(np.max(np.abs(delta))) if delta.size else 0.0)
+            for c0 in range(0, m.shape[1], _ABSORB_BLOCK):  # temporaries of a few columns
+                block = m[:, c0:c0 + _ABSORB_BLOCK]
+                delta = proj(block)
+                block -= delta
+                change = max(change, float(np.max(np.abs(delta))) if delta.size else 0.0)
+                del delta
         scale = float(np.max(np.abs(m))) if m.size else 0.0
         if len(ops) == 1 or change <= tol * max(scale, 1e-300) or it == max_iter - 1:
             break
     return m[:, 0] if one_d else m
+
+
+#: columns projected together by :func:`absorb` (its temporaries: this many columns of n rows)
+_ABSORB_BLOCK = 8
 
 
 def _label_codes(labels: NDArray[np.int64]) -> NDArray[np.int64]:
@@ -161,16 +173,30 @@ def _projector(labels: NDArray[np.int64], weight: NDArray[np.float64]):
 
 
 def drop_absorbed(before: NDArray[np.float64], after: NDArray[np.float64], /, *,
-                  rtol: float = 1e-6) -> NDArray[np.float64]:
+                  rtol: float = 1e-6, in_place: bool = False) -> NDArray[np.float64]:
     """Zero the columns that the fixed effects absorbed (norm fell below ``rtol`` of its own):
-    they are collinear with the offsets (a global offset beside per-pixel offsets)."""
-    n0 = np.linalg.norm(before, axis=0)
-    n1 = np.linalg.norm(after, axis=0)
+    they are collinear with the offsets (a global offset beside per-pixel offsets).
+
+    ``before`` may be the columns' norms already (1-D, one per column of ``after``: what
+    :func:`column_norms` gave before an in-place :func:`absorb`); ``in_place`` zeroes them in
+    ``after`` itself instead of a copy."""
+    n0 = before if before.ndim == 1 and after.ndim == 2 else column_norms(before)
+    n1 = column_norms(after)
     gone = n1 <= rtol * np.maximum(n0, 1e-300)
     if gone.any():
-        after = after.copy()
+        if not in_place:
+            after = after.copy()
         after[:, gone] = 0.0
     return after
+
+
+def column_norms(matrix: NDArray[np.float64], /) -> NDArray[np.float64]:
+    """``np.linalg.norm(matrix, axis=0)`` over blocks of columns (no temporary of its size)."""
+    if matrix.ndim == 1:
+        return np.linalg.norm(matrix, axis=0)
+    return np.concatenate([np.linalg.norm(matrix[:, c0:c0 + _ABSORB_BLOCK], axis=0)
+                           for c0 in range(0, matrix.shape[1], _ABSORB_BLOCK)]
+                          or [np.zeros(0)])
 
 
 def solve_gram(gram: NDArray[np.float64], rhs: NDArray[np.float64], /, *,
@@ -247,6 +273,10 @@ class Fit:
     #: the fitted bias (m) of the terms that delay the light (the nuisance terms and every
     #: ``Effect.delays_light``), per row: what moves the phase the demodulator sees
     delay_m: NDArray[np.float64] | None = None
+    #: False when the damped Gauss-Newton of a nonlinear effect stopped at its iteration cap
+    #: before its step and chi^2 settled (reported, never silent); True for linear fits
+    converged: bool = True
+    iterations: int = 0
 
     @property
     def chi2_per_dof(self) -> float:
@@ -426,13 +456,21 @@ def delay_bias_m(fit: Fit) -> NDArray[np.float64]:
 
 def _fit_nonlinear(points: pd.DataFrame, r: NDArray[np.float64], w: NDArray[np.float64],
                    terms: list[Term], max_iter: int) -> Fit:
-    """The linear fit, then Gauss-Newton for the nonlinear effects (``Effect.nonlinear``)."""
+    """The linear fit, then damped Gauss-Newton for the nonlinear effects (``Effect.nonlinear``).
+
+    Each step re-linearises the nonlinear effects at the current parameters and solves the
+    linear problem; a step that raises the exact chi^2 (the effects' ``predict``, not their
+    linearisation) is halved until it does not (at most ``_MAX_HALVINGS`` times). The fit
+    records whether it converged (a relative step below 1e-9 of the parameters, or a chi^2
+    that no longer moves) and in how many iterations: never a silent stop at ``max_iter``.
+    """
     fit = _fit_linear(r, w, terms)
     nl = [i for i, t in enumerate(terms) if t.effect is not None and t.effect.nonlinear and t.k]
     if not nl:
         return fit
-    theta = {i: fit.coef[terms[i].name] for i in nl}
-    for _ in range(max_iter):
+
+    def exact(theta: dict[int, NDArray[np.float64]]):
+        """(linearised terms at theta, residual they fit)."""
         target = r.copy()
         new_terms = list(terms)
         for i in nl:
@@ -441,14 +479,55 @@ def _fit_nonlinear(points: pd.DataFrame, r: NDArray[np.float64], w: NDArray[np.f
             th = np.asarray(theta[i], dtype=np.float64)[:jac.shape[1]]
             target -= user_call(t.effect, "predict", points, th) - jac @ th
             new_terms[i] = Term(t.name, jac, t.labels, t.effect, t.column_names)
-        fit = _fit_linear(target, w, new_terms)
-        step = max(float(np.max(np.abs(fit.coef[terms[i].name] - theta[i][:new_terms[i].k])))
-                   for i in nl)
-        theta = {i: fit.coef[terms[i].name] for i in nl}
-        scale = max(float(np.max(np.abs(theta[i]))) for i in nl)
-        if step <= 1e-9 * max(scale, 1e-6):
+        return new_terms, target
+
+    lin_terms = [t for i, t in enumerate(terms) if i not in nl]
+
+    def exact_chi2(theta: dict[int, NDArray[np.float64]]) -> float:
+        """chi^2 of the exact nonlinear bias at theta, the linear terms refitted."""
+        target = r.copy()
+        for i in nl:
+            target -= user_call(terms[i].effect, "predict", points, theta[i])
+        return _fit_linear(target, w, lin_terms).chi2
+
+    theta = {i: np.asarray(fit.coef[terms[i].name], dtype=np.float64) for i in nl}
+    widths = {i: np.shape(user_call(terms[i].effect, "basis_at", points, theta[i]))[1]
+              for i in nl}  # k' of basis_at: the parameters Gauss-Newton refines
+    theta = {i: theta[i][:widths[i]] for i in nl}
+    chi2_now = exact_chi2(theta)
+    converged, iterations = False, 0
+    for it in range(1, max_iter + 1):
+        iterations = it
+        new_terms, target = exact(theta)
+        trial = _fit_linear(target, w, new_terms)
+        step = {i: trial.coef[terms[i].name] - theta[i][:new_terms[i].k] for i in nl}
+        size = max(float(np.max(np.abs(step[i]), initial=0.0)) for i in nl)
+        scale = max(float(np.max(np.abs(theta[i]), initial=0.0)) for i in nl)
+        if size <= 1e-9 * max(scale, 1e-6):
+            converged = True
             break
+        lam, chi2_new = 1.0, math.inf
+        for _ in range(_MAX_HALVINGS + 1):  # damping: halve a step that raises chi^2
+            cand = {i: theta[i][:new_terms[i].k] + lam * step[i] for i in nl}
+            chi2_new = exact_chi2(cand)
+            if chi2_new <= chi2_now:
+                break
+            lam *= 0.5
+        if not chi2_new <= chi2_now:  # no step along this direction lowers chi^2: a minimum
+            converged = size <= 1e-6 * max(scale, 1e-6)
+            break
+        theta, moved, chi2_now = cand, chi2_now - chi2_new, chi2_new
+        if moved <= 1e-12 * max(chi2_now, 1.0):
+            converged = True
+            break
+    new_terms, target = exact(theta)
+    fit = _fit_linear(target, w, new_terms)
+    fit.converged = converged
+    fit.iterations = iterations
     return fit
+
+
+_MAX_HALVINGS = 8
 
 
 def _fit_linear(r: NDArray[np.float64], w: NDArray[np.float64], terms: list[Term]) -> Fit:
@@ -460,10 +539,10 @@ def _fit_linear(r: NDArray[np.float64], w: NDArray[np.float64], terms: list[Term
     ys = r * w
     xs = x * w[:, None]
     label_sets = [t.labels for t in terms if t.labels is not None]
-    both = absorb(np.column_stack([ys, xs]), w, label_sets)
+    both = absorb(np.column_stack([ys, xs]), w, label_sets, copy=False)
     ya, xa = both[:, 0], both[:, 1:]
     if label_sets:
-        xa = drop_absorbed(xs, xa)
+        xa = drop_absorbed(xs, xa, in_place=True)
     beta, pinv, rank = solve_gram(xa.T @ xa, xa.T @ ya)
     e = ya - xa @ beta
     chi2 = float(e @ e)

@@ -112,6 +112,10 @@ def _consistent_offset_m(guess_m: float, phase: NDArray[np.float64], path: NDArr
     return float(near[np.argmin(np.abs(near - guess_m))])
 
 
+#: at most this many bytes of per-pixel ideal maps kept by geometry while a set is read
+SCENE_CACHE_BYTES = 256 << 20
+
+
 class _Scenes:
     """Scenes of a set and their per-pixel ideal distance maps, cached by geometry."""
 
@@ -122,6 +126,7 @@ class _Scenes:
         self.frequencies_hz = frequencies_hz
         self._meshes: dict[str, Any] = {}
         self._maps: dict[tuple, tuple[Any, NDArray, NDArray]] = {}
+        self._indirect: dict[str, Any] = {}
 
     def get(self, i: int, row: pd.Series):
         from tofeval.sim.scene import Mesh, Plane, ground_truth
@@ -141,13 +146,29 @@ class _Scenes:
                     self._meshes[spec] = Mesh.from_file(self.mset.scene_path(i))
                 scene = self._meshes[spec]
             radial = ground_truth(scene, self.intrinsics).radial_m
-            if len(self._maps) > 64:
+            # bounded in bytes, not in geometries: a map set is ~17 MB at 640 x 480 x 2
+            per_map = radial.nbytes * (3 + 2 * len(self.frequencies_hz))
+            if len(self._maps) >= max(2, SCENE_CACHE_BYTES // max(per_map, 1)):
                 self._maps.clear()
             hit = (scene, radial, neighbour_delta(radial), depth_step(radial),
                    neighbour_phasor(radial, self.intrinsics, self.emitter_offset_m,
                                     self.frequencies_hz))
             self._maps[key] = hit
         return hit
+
+    def indirect(self, i: int, row: pd.Series):
+        """The one-bounce ratio map of capture ``i``'s scene (``tofeval.effects.indirect``), or
+        None for a plane (one plane cannot light itself)."""
+        from tofeval.effects.indirect import indirect_map
+
+        spec = str(row["scene"])
+        if spec == "plane":
+            return None
+        if spec not in self._indirect:
+            scene = self.get(i, row)[0]
+            log.info("%s: ray-casting the one-bounce light of %s", self.mset.path, spec)
+            self._indirect[spec] = indirect_map(self.mset.camera, scene)
+        return self._indirect[spec]
 
 
 def frame_conditions(row: pd.Series, /) -> dict[str, float]:
@@ -203,9 +224,85 @@ def _strided(result, step: int, r0: int, c0: int, shape: tuple[int, int]):
                                [:h, :w])
 
 
+def _columns_table(parts: dict[str, list[NDArray]]) -> pd.DataFrame:
+    """The table of the per-frame column pieces: each column concatenated and its pieces freed
+    at once (and their heap pages handed back, :func:`release_freed_memory`), then given to
+    pandas without a consolidating copy (peak: the table plus one column, not three tables)."""
+    columns = {}
+    for name in list(parts):
+        columns[name] = np.concatenate(parts.pop(name))
+        release_freed_memory()
+    return pd.DataFrame(columns, copy=False)
+
+
+def release_freed_memory() -> None:
+    """Hand the C heap's free pages back to the system (glibc ``malloc_trim``; elsewhere
+    nothing). A frame's columns are small arrays on the heap, between longer-lived objects:
+    freed, their pages would stay resident beside the table built from them."""
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        _MALLOC_TRIM = False
+        try:
+            import ctypes
+            import ctypes.util
+
+            name = ctypes.util.find_library("c")
+            if name:
+                _MALLOC_TRIM = getattr(ctypes.CDLL(name), "malloc_trim", False)
+        except (OSError, AttributeError):
+            _MALLOC_TRIM = False
+    if _MALLOC_TRIM:
+        _MALLOC_TRIM(0)
+
+
+_MALLOC_TRIM: Any = None
+
+
+#: frames per worker task of ``points_table(executor=...)`` at most (a task's columns travel
+#: back whole: 64 frames of 4096 points x 2 frequencies are ~190 MB)
+FRAMES_PER_TASK = 64
+
+
+def _points_task(shared: dict[str, Any], params: dict[str, Any], seed: Any) -> tuple:
+    """A worker's task: open the set by its path and read frames ``params["frames"]`` through
+    the pipeline (the columns of :func:`points_table` for those frames only)."""
+    a, b = params["frames"]
+    return points_table(shared["path"], pipeline=shared["pipeline"],
+                        max_points_per_frame=shared["max_points_per_frame"],
+                        calibration=shared["calibration"], _frames=range(a, b), _parts=True)
+
+
+def _read_on_workers(executor, mset, config, max_points_per_frame, calibration, parts,
+                     per_capture, flag_rows, halo_weights, scenes):
+    """Frames read and turned into points on ``executor``'s workers (each opens the set by
+    path), the chunks appended to ``parts``, ``per_capture`` and ``flag_rows`` in capture
+    order: the same columns, in the same order, as one process reading every frame. Returns
+    the halo weights of the last frame with points."""
+    n = len(mset)
+    size = max(1, min(FRAMES_PER_TASK, -(-n // (4 * max(1, int(executor.workers))))))
+    bounds = [(a, min(a + size, n)) for a in range(0, n, size)]
+    shared = {"path": str(Path(mset.path).resolve()), "pipeline": config,
+              "max_points_per_frame": max_points_per_frame, "calibration": calibration}
+    seeds = [np.random.SeedSequence(0)] * len(bounds)  # no randomness: the frames are data
+    chunks = executor.map(_points_task, shared, [{"frames": ab} for ab in bounds], seeds)
+    indirect = getattr(scenes, "_indirect", None)
+    for c_parts, c_per, c_flags, c_halo, c_indirect in chunks:
+        for name, pieces in c_parts.items():
+            parts.setdefault(name, []).extend(pieces)
+        per_capture.extend(c_per)
+        flag_rows.extend(c_flags)
+        if any(c_per):
+            halo_weights = c_halo
+        if indirect is not None:
+            for spec, m in c_indirect.items():
+                indirect.setdefault(spec, m)
+    return halo_weights
+
+
 def points_table(source: Any, /, *, pipeline: Any = None,
                  max_points_per_frame: int | None = 4096,
-                 calibration: Any = None) -> pd.DataFrame:
+                 calibration: Any = None, executor: Any = None,
+                 _frames: Any = None, _parts: bool = False) -> pd.DataFrame:
     """One row per valid point (spot or pixel) and frequency of every frame of a set.
 
     Parameters
@@ -219,6 +316,11 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         the table then shows what the calibration leaves. ``table.attrs["calibration_flags"]``
         gives, per fitted delay correction, the fraction of points outside its fitted range.
         None (the default): no calibration; the model's effects stand in for it.
+    executor : tofeval.runner.executors.Executor, optional
+        Read the frames and turn them into points on its workers (each opens the set by its
+        path; ``tofeval.runner.executors.executor_from_spec``: ``dask-local``,
+        ``dask://HOST:PORT``, ``local``); the chunks are joined in capture order, so the
+        table is the same as without it, value for value. None: in this process.
     max_points_per_frame : int or None
         Flood sets keep a regular grid of at most this many pixels per frame, the same pixels in
         every frame; spot sets with more spots keep those on a fixed pseudo-random subset of
@@ -233,9 +335,10 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         (measured wrapped phase of this frequency), ``amplitude_dn`` (of this frequency),
         ``depth_step_m`` (largest ideal distance step to a neighbouring pixel: depth edges),
         spot sets only: ``global_re``, ``global_im`` (the light between the spots, per pixel,
-        times the pixels the spot phasor sums, over the spot's own phasor:
-        ``tofeval.pipeline.separation.Separation.global_ratio``; NaN where too few pixels lie
-        between spots; the ``multipath`` signature reads it),
+        times the pixels the spot phasor sums, over the spot's own amplitude at the phase the
+        model gives the point (``tofeval.pipeline.separation.Separation.global_ratio`` turned
+        from the measured phase to the model's, so that it carries none of the point's noise);
+        NaN where too few pixels lie between spots; the ``multipath`` signature reads it),
         ``neighbour_phasor_re``, ``neighbour_phasor_im`` (ideal phasor of the 8 neighbouring
         pixels over the point's own, this frequency: depth edges), ``halo<k>_re``,
         ``halo<k>_im`` for k = 0..3 (the frame's measured I + iQ image blurred by a Gaussian of
@@ -304,8 +407,11 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     def add(name: str, value: NDArray) -> None:
         parts.setdefault(name, []).append(value)
 
-    flags: dict[str, list[float]] = {}
-    for i in track(range(len(mset)), "reading the set's frames"):
+    flag_rows: list[tuple[str, float, int]] = []  # per frame, summed in capture order below
+    frames = () if executor is not None else range(len(mset)) if _frames is None else _frames
+    # flood sets that ship meshes: the one-bounce light of each mesh from the ray cast
+    with_indirect = not spots and bool((caps["scene"].astype(str) != "plane").any())
+    for i in track(frames, "reading the set's frames"):
         row = caps.iloc[i]
         raw = mset.frame(i)
         raw_full = raw  # the halo columns use the full-resolution frame
@@ -367,9 +473,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
 
             for entry in correction_summary(calibration.delays, cal_kw["conditions"], amp,
                                             rows_i, cols_i):
-                acc = flags.setdefault(entry["name"], [0.0, 0.0])
-                acc[0] += entry["fraction_outside"] * n
-                acc[1] += n
+                flag_rows.append((entry["name"], entry["fraction_outside"] * n, n))
         x = t[:, None] * rays
         delay_m = SPEED_OF_LIGHT * float(row["delay_ns"]) * 1e-9
         path = np.linalg.norm(x - emitter_offset_m, axis=1) + t + delay_m
@@ -378,7 +482,18 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         nb_z = nb_phasor[:, rows_i, cols_i]
         ring_at, halo_at = halo_at_points(raw_full, rows_i, cols_i, halo_sigmas)
         if spots:  # the between-spot (global) light over each spot's own phasor
-            rho = separate(raw_full, rows_i, cols_i, mode=config.spot_phasor).global_ratio
+            sep = separate(raw_full, rows_i, cols_i, mode=config.spot_phasor)
+            # relative to the point's MODEL phase, not its measured one: the measured phase
+            # carries the point's own noise, which is its residual's, and a column built on
+            # it "explains" that noise, on held-out conditions too (a spot control was
+            # diagnosed with multipath explaining 3x its excess)
+            model_phase = 2.0 * np.pi * freqs[:, None] * path[None, :] / SPEED_OF_LIGHT
+            with np.errstate(invalid="ignore"):
+                rho = sep.global_ratio * np.exp(1j * (np.angle(sep.measured) - model_phase))
+        elif with_indirect:
+            imap = scenes.indirect(i, row)
+            ind = (np.zeros((len(freqs), n), np.complex128) if imap is None
+                   else imap.ratio[:, rows_i, cols_i] * float(row["reflectivity"]))
         halo_weights = tuple(wk for _, wk, _ in halo_at)
         # unwrap each frequency next to the model shifted by the capture's median bias as the
         # pipeline measured it (its own multi-frequency unwrapping): large global offsets
@@ -417,6 +532,9 @@ def points_table(source: Any, /, *, pipeline: Any = None,
             add("depth_step_m", nb_step)
             add("neighbour_phasor_re", nb_z[j].real)
             add("neighbour_phasor_im", nb_z[j].imag)
+            if not spots and with_indirect:
+                add("indirect_re", ind[j].real)
+                add("indirect_im", ind[j].imag)
             if spots:
                 add("global_re", rho[j].real)
                 add("global_im", rho[j].imag)
@@ -431,11 +549,22 @@ def points_table(source: Any, /, *, pipeline: Any = None,
                 ratio = (hk[j] - own_w * iq[j]) / own
                 add(f"halo{k}_re", ratio.real)
                 add(f"halo{k}_im", ratio.imag)
+    if _parts:  # one chunk of frames (a worker's task): its columns, not yet a table
+        return parts, per_capture, flag_rows, halo_weights, dict(getattr(scenes, "_indirect", {}))
+    if executor is not None:  # the frames read on the workers, chunks in capture order
+        halo_weights = _read_on_workers(executor, mset, config, max_points_per_frame,
+                                        calibration, parts, per_capture, flag_rows,
+                                        halo_weights, scenes)
+    flags: dict[str, list[float]] = {}
+    for name, outside, count in flag_rows:
+        acc = flags.setdefault(name, [0.0, 0.0])
+        acc[0] += outside
+        acc[1] += count
     n_total = sum(per_capture)
     if n_total == 0:
         raise InputError(str(mset.path), "raw", "no valid point in any frame (no signal above "
                          "the pipeline's amplitude threshold, or nothing of the scene in view)")
-    table = pd.DataFrame({k: np.concatenate(v) for k, v in parts.items()})
+    table = _columns_table(parts)
     log.info("%s: %d points from %d frames", mset.path, len(table), len(mset))
     cap_idx = table["capture_index"].to_numpy()
     table.insert(1, "capture_id", pd.Categorical.from_codes(
@@ -459,6 +588,9 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         table[key] = logged_values(caps[name])[cap_idx]
         logged.append(key)
     table.attrs["logged_columns"] = tuple(logged)
+    table.attrs["indirect_sampling"] = {
+        spec: {"samples": list(m.samples), "change": m.change, "converged": m.converged}
+        for spec, m in scenes._indirect.items()}
     # the amplitude with its noise averaged down: over repeats (and, flood, neighbouring pixels)
     cells = cell_labels(table)
     cnt = np.bincount(cells)

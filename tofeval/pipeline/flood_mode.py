@@ -112,6 +112,16 @@ def process_flood(
     FloodDepth
     """
     raw = np.asarray(raw)
+    if raw.ndim == 4 and raw.shape[0] >= 3:  # Kinect-class: the one-frequency kernel per plane
+        from tofeval.pipeline.multi_frequency import process_flood_multi
+
+        check_frame_inputs(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration,
+                           temperature_c, conditions)
+        return process_flood_multi(raw, intrinsics=intrinsics, frequencies_hz=frequencies_hz,
+                                   emitter_offset_m=emitter_offset_m, calibration=calibration,
+                                   temperature_c=temperature_c, config=config,
+                                   full_scale_dn=full_scale_dn, threads=threads,
+                                   conditions=conditions)
     plan = _plan(raw, intrinsics, frequencies_hz, emitter_offset_m, calibration, temperature_c,
                  config, full_scale_dn, conditions)  # fmt: skip
     n_freq, _, h, w = raw.shape

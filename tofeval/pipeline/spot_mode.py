@@ -169,10 +169,13 @@ def check_frame_inputs(
         freqs = tuple(
             float(f) for f in np.atleast_1d(np.asarray(frequencies_hz, dtype=np.float64))
         )
-    if len(freqs) not in (1, 2) or not all(math.isfinite(f) and f > 0 for f in freqs):
+    if len(freqs) == 0 or not all(math.isfinite(f) and f > 0 for f in freqs):
         raise InputError(
-            "frequencies_hz", None, f"{list(freqs)} is not 1 or 2 positive frequencies"
+            "frequencies_hz", None, f"{list(freqs)} is not one or more positive frequencies"
         )
+    if len(freqs) >= 3 and calibration is not None:
+        raise InputError("calibration", None, f"a frame of {len(freqs)} frequencies: tofeval's "
+                         "calibration files describe one- or two-frequency cameras")
     raw = np.asarray(raw)
     h, w = intrinsics.shape
     if raw.ndim != 4 or raw.shape != (len(freqs), 4, h, w):
@@ -277,6 +280,13 @@ def _distances(
     if len(freqs) == 1:
         d = phase_to_distance_m(phase[0], freqs[0])
         return d, np.full(d.shape, np.nan)
+    if len(freqs) >= 3:
+        from tofeval.pipeline.multi_frequency import unwrap_multi_frequency
+
+        f = np.asarray(freqs, dtype=np.float64)
+        un = unwrap_multi_frequency(phase, freqs, weights=(amplitude * f[:, None]) ** 2,
+                                    combine=config.unwrap_combine)
+        return un.distance_m, un.residual_m
     weights = (None, None)
     if config.unwrap_combine == "weighted":
         weights = (amplitude[0] ** 2 * freqs[0] ** 2, amplitude[1] ** 2 * freqs[1] ** 2)
@@ -383,7 +393,9 @@ def process_spots(
     )  # fmt: skip
     args = (raw, amp_img, flat, cand, touch, intrinsics, freqs, e, calibration, temperature_c,
             config, full_scale_dn)  # fmt: skip
-    cloud = _fused_spot_cloud(*args, records=records, conditions=conditions)
+    # the fused kernels unwrap one or two frequencies; more: the numpy path
+    cloud = None if len(freqs) >= 3 else _fused_spot_cloud(*args, records=records,
+                                                           conditions=conditions)
     if cloud is None:
         cloud = _numpy_spot_cloud(*args, conditions=conditions)
     return cloud

@@ -22,6 +22,7 @@ results do not depend on the executor or on the number of workers.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import shutil
@@ -34,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from tofeval.errors import InputError
+from tofeval.errors import InputError, RunInterrupted
 
 EXECUTOR_SPECS = ("local", "serial", "dask-local", "dask://HOST:PORT")
 
@@ -227,6 +228,12 @@ class DaskExecutor(Executor):
     ``shared`` is scattered once per distinct value to every worker (``broadcast=True``) and
     tasks carry only their small params and seed. Tasks are submitted with ``pure=False`` and
     keys unique to this executor, so a re-run never picks up another client's results.
+
+    A worker lost mid-stage (killed, out of memory) is replaced (by its nanny, or the rest of
+    the cluster takes over) and Dask runs its tasks again: the same seeds, the same results.
+    A scheduler lost, or one that drops the tasks, raises :class:`~tofeval.errors.RunInterrupted`
+    naming its address (the runner keeps the finished tasks for ``--resume``). While the
+    executor is open, Dask's log lines below ERROR are not shown in this process.
     """
 
     def __init__(self, address: str | None = None, *, workers: int | None = None,
@@ -236,19 +243,28 @@ class DaskExecutor(Executor):
         except ImportError:  # pragma: no cover - dask[distributed] is a declared extra
             raise InputError("--executor", None, "the Dask executors need dask[distributed] "
                              "(pip install 'tofeval[dask]')") from None
+        import logging
+
+        from distributed.utils import silence_logging_cmgr
+
         self._cluster = None
+        self._address = address
+        self._quiet = contextlib.ExitStack()
         if address is None:
             n = int(workers) if workers is not None else _usable_cpus()
             if n < 1:
                 raise InputError("--workers", None, f"must be at least 1 (got {n})")
             self._cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                         host="127.0.0.1", dashboard_address=":0")
+                                         host="127.0.0.1", dashboard_address=":0",
+                                         silence_logs=logging.ERROR)
+            self._address = self._cluster.scheduler_address
             try:
                 self._client = Client(self._cluster, timeout=timeout_s)
             except BaseException:
                 self._cluster.close()
                 raise
         else:
+            self._address = address.strip()  # as the user wrote it, for the messages
             address = dask_address(address)
             try:
                 self._client = Client(address, timeout=timeout_s)
@@ -271,6 +287,9 @@ class DaskExecutor(Executor):
         self.workers = max(1, len(self._client.scheduler_info()["workers"]))
         self._tag = f"{os.getpid()}-{id(self):x}"
         self._calls = 0
+        # Dask's warnings in this process (a worker lost and restarted, a key rescheduled) are
+        # not the command's output: its errors still show, and tofeval's one line says the rest
+        self._quiet.enter_context(silence_logging_cmgr(logging.ERROR))
 
     def _check_versions(self) -> None:
         """Refuse a cluster whose workers run other versions than this process: Dask's own
@@ -318,26 +337,66 @@ class DaskExecutor(Executor):
             raise ValueError(msg)
         if not params:
             return []
-        shared_f = self._scatter(shared)
         self._calls += 1
-        futures = [self._client.submit(_call_shared, fn, shared_f, p, s, pure=False,
-                                       key=f"tofeval-{self._tag}-{self._calls}-{i}")
-                   for i, (p, s) in enumerate(zip(params, seeds, strict=True))]
+        try:
+            shared_f = self._scatter(shared)
+            futures = [self._client.submit(_call_shared, fn, shared_f, p, s, pure=False,
+                                           key=f"tofeval-{self._tag}-{self._calls}-{i}")
+                       for i, (p, s) in enumerate(zip(params, seeds, strict=True))]
+        except Exception as e:
+            lost = self._lost(e)
+            if lost is not None:
+                raise RunInterrupted("--executor", None, f"{lost} before the stage's "
+                                     "tasks were submitted") from None
+            raise
         index = {f.key: i for i, f in enumerate(futures)}
         out: list[Any] = [None] * len(params)
+        finished = 0
         try:
             for fut in as_completed(futures):
                 i = index[fut.key]
                 out[i] = fut.result()
+                fut.release()  # fetched: a worker lost later makes Dask recompute only the rest
+                finished += 1
                 if on_result is not None:
                     on_result(i, out[i])
-        except BaseException:
-            self._client.cancel(futures)
+        except BaseException as e:
+            lost = self._lost(e)
+            with contextlib.suppress(Exception):  # a lost scheduler cannot cancel anything
+                self._client.cancel(futures)
+            if lost is not None:
+                raise RunInterrupted("--executor", None, f"{lost} after {finished} of "
+                                     f"{len(futures)} tasks of the stage") from None
             raise
         finally:
             for f in futures:
-                f.release()
+                with contextlib.suppress(Exception):
+                    f.release()
         return out
+
+    def _lost(self, exc: BaseException) -> str | None:
+        """What went wrong, when ``exc`` says that the cluster, not a task, failed: the
+        scheduler's connection lost or the scheduler closing (every future cancelled,
+        ``reason`` says why), or a task whose workers kept dying (``KilledWorker``: Dask's
+        ``allowed-failures`` exhausted; a worker lost once is replaced, by its nanny or the
+        rest of the cluster, and its tasks run again). None otherwise."""
+        from concurrent.futures import CancelledError
+
+        from distributed import KilledWorker
+
+        if isinstance(exc, KilledWorker):
+            return (f"the Dask workers of the scheduler at {self._address} died while running "
+                    f"a task, again and again ({' '.join(str(exc).split())[:200]})")
+        status = getattr(getattr(self, "_client", None), "status", "running")
+        if isinstance(exc, CancelledError):  # only the cluster cancels them (this map never)
+            reason = getattr(exc, "reason", None)
+            if reason == "scheduler-connection-lost" or status != "running":
+                return f"lost the Dask scheduler at {self._address}"
+            return (f"the Dask scheduler at {self._address} dropped the run's tasks ("
+                    f"{reason or 'cancelled'}: closed or restarted?)")
+        if isinstance(exc, (OSError, TimeoutError)) and status != "running":
+            return f"lost the Dask scheduler at {self._address}"
+        return None
 
     def close(self) -> None:
         if getattr(self, "_client", None) is not None:
@@ -350,6 +409,7 @@ class DaskExecutor(Executor):
         if self._cluster is not None:
             self._cluster.close()
             self._cluster = None
+        self._quiet.close()
 
 
 def dask_address(spec: str) -> str:

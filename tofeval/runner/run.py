@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from tofeval.errors import InputError
+from tofeval.errors import InputError, RunInterrupted
 from tofeval.io import (
     TMP_SUFFIX,
     atomic_bytes,
@@ -172,6 +172,9 @@ class StudyOutput:
     tables: dict[str, Any]  # name -> pandas.DataFrame
     figures: dict[str, Any]  # name -> matplotlib Figure
     report: Any  # tofeval.report.document.Report
+    #: file name (under clouds/) -> ``tofeval.io.write_point_cloud`` keywords: ``xyz`` and any of
+    #: ``normals``, ``attributes``, ``colors``
+    clouds: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 def study_module(kind: str):
@@ -225,11 +228,17 @@ def resolve_latest(parent: str | Path) -> Path | None:
 
 def write_outputs(folder: Path, out: StudyOutput, *, dpi: int) -> None:
     """results.json, then the tables, figures and reports
-    (``tofeval.report.document.write_report``)."""
+    (``tofeval.report.document.write_report``), then the study's point clouds under
+    ``clouds/``."""
     from tofeval.report.document import write_report
 
     atomic_text(folder / "results.json", strict_json(out.results))
     write_report(folder, out.report, out.tables, out.figures, dpi=dpi)
+    if out.clouds:  # point clouds (PLY/PCD), each atomically (tofeval.io.write_point_cloud)
+        from tofeval.io import write_point_cloud
+
+        for name, cloud in out.clouds.items():
+            write_point_cloud(folder / "clouds" / name, **cloud)
 
 
 def _cpu_seconds() -> float:
@@ -341,13 +350,14 @@ def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = N
     are read back instead of computed, the rest run with their own seeds, so the results are
     byte-identical to an uninterrupted run; it gets the name of the interrupted run's start
     time. Without one, a new run starts. ``LAST_RUN`` tells what happened.
+
+    The whole run holds ``OUT/<experiment>/.lock`` (:func:`tofeval.locks.folder_lock`): while
+    one run (or ``--resume``) writes there, another is refused with
+    :class:`tofeval.locks.OutputBusy`. A run that stops with :class:`RunInterrupted` (its Dask
+    scheduler went away) keeps its partial folder like an interruption, for ``resume``.
     """
-    import time
+    from tofeval.locks import folder_lock
 
-    from tofeval.runner.experiment import dump_experiment
-
-    executor = executor or SerialExecutor()
-    progress = progress or NoProgress()
     parent = Path(out_dir) / config.experiment.name
     if parent.exists() and not parent.is_dir():
         raise InputError(parent, None, "exists and is not a folder")
@@ -355,6 +365,20 @@ def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = N
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise write_error(parent, e) from None
+    with folder_lock(parent, "run"):
+        return _run_locked(config, parent, executor=executor, progress=progress, now=now,
+                           keep_partial=keep_partial, resume=resume)
+
+
+def _run_locked(config, parent: Path, *, executor: Executor | None, progress: Progress | None,
+                now: _dt.datetime | None, keep_partial: bool, resume: bool) -> Path:
+    """:func:`run_experiment` once its results folder ``parent`` is locked."""
+    import time
+
+    from tofeval.runner.experiment import dump_experiment
+
+    executor = executor or SerialExecutor()
+    progress = progress or NoProgress()
     config_text = dump_experiment(config)
     versions_text = json.dumps(versions(config.experiment.seed), indent=2, sort_keys=True) + "\n"
     info = RunInfo()
@@ -397,6 +421,11 @@ def run_experiment(config, out_dir: str | Path, *, executor: Executor | None = N
     except (KeyboardInterrupt, SystemExit):
         interrupted = True
         raise
+    except RunInterrupted as e:  # the scheduler went away: the finished tasks stay for --resume
+        interrupted = True
+        raise RunInterrupted(e.source, e.field, f"{e.message}; the finished tasks are kept in "
+                             f"{partial}: run the same command with --resume to finish it") \
+            from None
     except BaseException as e:
         if not keep_partial and found is None:
             shutil.rmtree(partial, ignore_errors=True)

@@ -54,7 +54,7 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from tofeval.camera import Intrinsics
-from tofeval.conditions import Conditions
+from tofeval.conditions import CATALOG_COLUMNS, Conditions
 from tofeval.config import temperature_problem
 from tofeval.errors import InputError
 from tofeval.io import new_partial_folder, swap_folder, write_error
@@ -492,7 +492,7 @@ def _parse_frame_cell(cell: str, source: str, where: str) -> int:
     return value
 
 
-def _parse_captures(header: list[str], rows: list[list[str]], source: str) -> pd.DataFrame:
+def _parse_captures(header: list[str], rows: Iterable[list[str]], source: str) -> pd.DataFrame:
     """Validate the cells of ``captures.csv`` (strings) into the documented typed DataFrame.
 
     Checks everything that does not touch the file system: columns, types, ranges, duplicate
@@ -507,8 +507,6 @@ def _parse_captures(header: list[str], rows: list[list[str]], source: str) -> pd
     for name in _REQUIRED_COLUMNS:
         if name not in seen:
             raise InputError(source, name, "missing required column")
-    if not rows:
-        raise InputError(source, None, "has no rows: a measurement set needs at least one capture")
     index = {name: i for i, name in enumerate(names)}
     columns: dict[str, list[Any]] = {name: [] for name in CAPTURE_COLUMNS}
     extras = [name for name in names if name not in CAPTURE_COLUMNS]
@@ -569,6 +567,8 @@ def _parse_captures(header: list[str], rows: list[list[str]], source: str) -> pd
             columns[name].append(cell.get(name, ""))
         for name in extras:
             extra_cells[name].append(cell[name])
+    if not first_row_of:  # every row has an id (checked above)
+        raise InputError(source, None, "has no rows: a measurement set needs at least one capture")
     frame = pd.DataFrame(
         {name: pd.Series(columns[name], dtype=_dtype_of(name)) for name in CAPTURE_COLUMNS}
     )
@@ -596,15 +596,74 @@ def _read_required_text(file: Path, source: str) -> str:
     return text
 
 
-def _read_csv_cells(file: Path, source: str) -> tuple[list[str], list[list[str]]]:
-    text = _read_required_text(file, source)
+#: captures.csv is read as a stream, within these bounds (a lying or damaged file is refused
+#: in bounded memory and time, one line naming the file): at most this many captures (rows;
+#: holding them takes ~0.5 kB each) ...
+MAX_CAPTURES = 250_000
+#: ... lines of at most this many characters (a cell is at most the csv module's
+#: ``field_size_limit``, 131072 characters, even across lines: a longer cell on a line within
+#: this bound is refused by it) ...
+MAX_CSV_LINE_CHARS = 1 << 21
+#: ... and a file of at most this many bytes (checked before anything is read)
+MAX_CAPTURES_CSV_BYTES = MAX_CAPTURES * 4096
+
+
+def _bounded_lines(stream: io.TextIOBase, source: str) -> Iterator[str]:
+    """The lines of a text stream, each at most ``MAX_CSV_LINE_CHARS`` (else one InputError)."""
+    n = 0
+    while True:
+        line = stream.readline(MAX_CSV_LINE_CHARS + 1)
+        if not line:
+            return
+        n += 1
+        if len(line) > MAX_CSV_LINE_CHARS:
+            raise InputError(source, None, f"line {n} is longer than {MAX_CSV_LINE_CHARS} "
+                             "characters (a huge cell or a damaged file)")
+        yield line
+
+
+def _csv_records(stream: io.TextIOBase, source: str) -> Iterator[list[str]]:
+    """Non-empty CSV records of a stream: the header, then at most ``MAX_CAPTURES`` rows."""
+    count = 0
     try:
-        records = [r for r in csv.reader(io.StringIO(text, newline=""), strict=True) if r]
+        for record in csv.reader(_bounded_lines(stream, source), strict=True):
+            if not record:
+                continue
+            count += 1
+            if count > MAX_CAPTURES + 1:
+                raise InputError(source, None, f"has more than {MAX_CAPTURES} rows; a set "
+                                 f"holds at most {MAX_CAPTURES} captures")
+            yield record
     except csv.Error as exc:
         raise InputError(source, None, f"malformed CSV ({_one_line(exc)})") from None
-    if not records:
-        raise InputError(source, None, "is empty; needs a header row and one row per frame")
-    return records[0], records[1:]
+    except UnicodeDecodeError as exc:
+        raise InputError(source, None, f"cannot be read as UTF-8 ({_one_line(exc)})") from None
+
+
+def _read_captures_csv(file: Path, source: str) -> pd.DataFrame:
+    """``captures.csv`` streamed into :func:`_parse_captures` (bounded: ``MAX_CAPTURES``)."""
+    if not _is_file(file):
+        raise InputError(source, None, "missing required file")
+    try:
+        size = file.stat().st_size
+        if size > MAX_CAPTURES_CSV_BYTES:
+            raise InputError(source, None, f"is {size} bytes; a captures.csv of at most "
+                             f"{MAX_CAPTURES} captures is at most {MAX_CAPTURES_CSV_BYTES}")
+        with open(file, "rb") as raw, \
+                io.TextIOWrapper(raw, encoding="utf-8-sig", newline="") as stream:
+            # a first pass through the csv module alone (C, fast) bounds the rows and lines
+            # before any cell is validated: 10^7 rows are refused at row 250001 in a second
+            for _ in _csv_records(stream, source):
+                pass
+            stream.seek(0)
+            records = _csv_records(stream, source)
+            header = next(records, None)
+            if header is None:
+                raise InputError(source, None, "is empty; needs a header row and one row per "
+                                 "frame")
+            return _parse_captures(header, records, source)
+    except OSError as exc:
+        raise InputError(source, None, f"cannot be read ({_one_line(exc)})") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -841,14 +900,17 @@ class MeasurementSet:
     def repeat_groups(self) -> pd.Series:
         """Group id (0, 1, ... in order of first appearance) of every row.
 
-        Rows share a group when they share the scene and every condition column, and differ at
-        most in ``frame``: they are repeats of one condition (the noise floor comes from them).
+        Rows share a group when they share the scene and every condition column (and the extra
+        columns that catalog effects read, ``tofeval.conditions.CATALOG_COLUMNS``: the time
+        since power-on, a velocity), and differ at most in ``frame``: they are repeats of one
+        condition (the noise floor comes from them).
 
         Returns
         -------
         pandas.Series of int64, indexed like ``captures``, named ``"repeat_group"``.
         """
-        keys = ["scene", *self.condition_columns]
+        keys = ["scene", *self.condition_columns,
+                *(c for c in CATALOG_COLUMNS if c in self.captures.columns)]
         groups = self.captures.groupby(keys, sort=False, dropna=False).ngroup()
         return groups.astype(np.int64).rename("repeat_group")
 
@@ -884,8 +946,7 @@ def read_set(path: str | os.PathLike[str]) -> MeasurementSet:
         raise InputError(str(set_path), None, f"{what}; a measurement set is a folder")
     camera = _read_camera(set_path)
     source = _src(set_path, "captures.csv")
-    header, rows = _read_csv_cells(set_path / "captures.csv", source)
-    captures = _parse_captures(header, rows, source)
+    captures = _read_captures_csv(set_path / "captures.csv", source)
     _check_files_exist(set_path, captures, source)
     return MeasurementSet(set_path, camera, captures)
 

@@ -47,6 +47,7 @@ from tofeval.effects.noise import Noise
 from tofeval.effects.parallax import Parallax
 from tofeval.effects.saturation import Saturation
 from tofeval.effects.temperature import TemperatureDrift
+from tofeval.effects.warmup import Warmup
 from tofeval.effects.wobble import Wobble
 from tofeval.errors import InputError
 from tofeval.sim import light as light_mod
@@ -57,7 +58,7 @@ from tofeval.sim.waveform import peak_tap_swing
 
 #: effects whose hooks before the taps stage draw no random numbers (their signal can be reused)
 _DETERMINISTIC_SIGNAL = (Noise, AmbientLight, Saturation, Wobble, TemperatureDrift, Parallax,
-                         IntensityBias, IntegrationTimeOffset, Fppn)
+                         IntensityBias, IntegrationTimeOffset, Fppn, Warmup)
 _LOG = logging.getLogger("tofeval.sim")
 #: elements per chunk of the fused readout (float32: 128 KiB per buffer, stays in cache)
 _CHUNK = 32768
@@ -212,13 +213,15 @@ class Simulator:
     def _paths_key(self, conditions: Conditions, scene: Scene | None):
         """Key of the light paths, the same for conditions that differ only in a common delay.
 
-        The built-in effects read the module temperature and the internal delay only in their
-        ``delay`` hooks; with any other effect, or one that changes the phasors, None.
+        The built-in effects read the module temperature, the internal delay and the time since
+        power-on (``warmup``) only in their ``delay`` hooks; with any other effect, or one that
+        changes the phasors, None.
         """
         if not all(type(e) in _DETERMINISTIC_SIGNAL and not _overrides(e, "phasors")
                    for e in self.effects):
             return None
-        return self._signal_key(conditions.replace(temperature_c=0.0, delay_s=0.0), scene)
+        return self._signal_key(conditions.replace(temperature_c=0.0, delay_s=0.0,
+                                                   time_since_power_on_s=None), scene)
 
     def common_delay_m(self, ctx: Context) -> float:
         """Delay common to every light path, as path length (m): the conditions' internal delay

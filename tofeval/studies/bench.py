@@ -51,7 +51,10 @@ def simulator(config):
 
 
 def conditions_params(cond: Conditions) -> dict[str, Any]:
-    return dataclasses.asdict(cond)
+    out = dataclasses.asdict(cond)
+    if out.get("time_since_power_on_s") is None:  # not known: as before the field existed
+        out.pop("time_since_power_on_s", None)
+    return out
 
 
 def exposure_for(config, cond: Conditions):

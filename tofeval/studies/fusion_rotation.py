@@ -29,6 +29,9 @@ Figures (all from :mod:`metrics.cloud` except the point-to-mesh distance, which 
   within its image; pan: within the common region) with a fused point within
   ``coverage_radius_m``.
 
+The fused clouds (every case and back-end with all captures, and at the true poses) are written
+to the results folder as ``clouds/fused_<case>_<backend>.ply`` (:func:`fused_clouds`).
+
 ``run(config, ctx) -> StudyOutput`` is the runner's entry point (``kind = "fusion_rotation"``);
 ``load_fusion_experiment(path)`` reads ``experiments/fusion_rotation.toml``.
 """
@@ -671,8 +674,46 @@ def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
                "Registration starts from the nominal stage (misaligned axis, noisy encoder "
                "angles); 'true_poses' merges the same captures at their true poses."),
         sections=sections)
+    fused = fused_clouds(config, rows, clouds)
+    results["clouds"] = {name: {"points": len(c["xyz"]), "case": c["case"],
+                                "backend": c["backend"]} for name, c in fused.items()}
     return StudyOutput(results=results, tables={"fusion": table, "angle_errors": angles},
-                       figures=figures, report=report)
+                       figures=figures, report=report,
+                       clouds={name: {k: v for k, v in c.items() if k not in ("case", "backend")}
+                               for name, c in fused.items()})
+
+
+def fused_clouds(config: FusionExperimentConfig, rows: list[dict[str, Any]],
+                 clouds: dict[str, list[np.ndarray]]) -> dict[str, dict[str, Any]]:
+    """The fused cloud of every case and back-end with all its captures, merged at the poses
+    the back-end found (and ``true_poses``: at the true poses), as the results folder's
+    ``clouds/fused_<case>_<backend>.ply``: positions in the reference frame (capture 0's camera
+    frame), normals facing the camera of the point's capture, and per point the capture index
+    and the number of points averaged into it (as ``tofeval fuse`` writes them)."""
+    from fusion.merge import merge
+    from fusion.quality import normals_facing, normals_facing_origin
+
+    study = config.fusion
+    out: dict[str, dict[str, Any]] = {}
+    for name in (c for c in CASES if getattr(study, c).enabled):
+        setup = case_setup(study, config.model, name, config.experiment.seed)
+        full = getattr(study, name).n_captures
+        found = {"true_poses": setup.true_poses}
+        for r in rows:
+            if r["case"] == name and r["captures"] == full and r.get("poses") is not None:
+                found[r["backend"]] = np.asarray(r["poses"], dtype=np.float64)
+        for backend, poses in found.items():
+            if not np.isfinite(poses).all():
+                continue  # a registration that failed: no cloud to write
+            fused, info = merge(clouds[name], poses, voxel_m=study.merge.voxel_m,
+                                outlier_nb=study.merge.outlier_nb,
+                                outlier_std=study.merge.outlier_std)
+            out[f"fused_{name}_{backend}.ply"] = {
+                "case": name, "backend": backend, "xyz": fused,
+                "normals": normals_facing(normals_facing_origin(fused), fused,
+                                          poses[info.capture_index, :3, 3]),
+                "attributes": {"capture_index": info.capture_index, "count": info.counts}}
+    return out
 
 
 def _section(name: str, case, summary: dict[str, Any], sub: pd.DataFrame):
@@ -783,6 +824,7 @@ __all__ = [
     "FusionExperimentConfig",
     "FusionStudyConfig",
     "case_setup",
+    "fused_clouds",
     "fused_figures",
     "load_fusion_experiment",
     "locked_exposure",

@@ -1,0 +1,296 @@
+"""Diagnosis battery on sets of a second, independent camera (second_simulator.py), through the
+command line only (`tofeval diagnose SET --json -`, `compare`, `process`).
+
+Written from /work/shared/docs/physics.md, docs/measurement-format.md and the CLI's --help and
+JSON output; no toolkit source was read. JSON keys used (as observed from `diagnose --json -`):
+`verdict`, `ranking[i].effect`, `ranking[i].explained_fraction`, `noise_floor_m`,
+`residual_rms_m`, `depends_on[i].variable`, `model_effects`.
+
+For every hidden catalog effect (flood and, where the generator supports it, spots; the
+generator has no spot-mode multipath): the top-ranked candidate is the hidden effect and the
+verdict is `missing_effect`; with that effect added (`--effects NAME`) the residual
+(`residual_rms_m`) is within 1.3x the noise floor (`noise_floor_m`; flood for every effect,
+spots for fppn only, to bound the runtime). Two effects hidden together
+are found one after the other. Controls are `consistent`. The uncatalogued laser-current bias
+(and the material bias, which no catalog effect models) gives `unexplained` with its column first
+in `depends_on`. Three-frequency sets go through diagnose, compare and process.
+
+Tests that fail today are strict xfails, whose reason records what the toolkit returned.
+Set sizes: 5-7 distances x 1-3 temperatures/exposures/materials x 2 repeats, 160 x 120 px.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import pytest
+import second_simulator as ss
+
+REPO = Path(__file__).resolve().parents[2]
+TOFEVAL = [str(REPO / ".venv" / "bin" / "python"), "-m", "tofeval.cli"]
+WORKERS = 2
+F2 = (100e6, 80e6)
+F3 = (100e6, 80e6, 60e6)
+D5 = (0.6, 0.9, 1.2, 1.5, 1.8)
+D7 = (0.55, 0.75, 0.95, 1.15, 1.35, 1.55, 1.75)
+RESIDUAL_FACTOR = 1.3
+
+
+D3 = (0.7, 1.1, 1.6)
+
+
+def _design(name: str, mode: str) -> dict:
+    tint = 400.0 if mode == "flood" else 150.0  # spots: shorter exposure (no clipping at 0.6 m)
+    e = ((0.8, tint),)
+    d = {
+        "control": dict(hidden=()),
+        "fppn": dict(hidden=("fppn",)),
+        "temperature_drift": dict(hidden=("temperature_drift",), distances_m=D3,
+                                  temperatures_c=(15.0, 30.0, 45.0)),
+        "wobble": dict(hidden=("wobble",), distances_m=D7),
+        "intensity_bias": dict(hidden=("intensity_bias",), distances_m=D3,
+                               exposures=((0.8, tint), (0.25, tint))),
+        "integration_time_offset": dict(hidden=("integration_time_offset",), distances_m=D3,
+                                        exposures=((0.8, tint), (0.4, 2 * tint))),
+        "material": dict(hidden=("material",), distances_m=D3,
+                         materials=("matte_paper", "pvc_foam", "wax")),
+        "laser_current": dict(hidden=("laser_current",), distances_m=(0.6, 1.0, 1.4, 1.8),
+                              temperatures_c=(20.0, 35.0)),
+        "temperature_drift+wobble": dict(hidden=("temperature_drift", "wobble"),
+                                         distances_m=D7, temperatures_c=(15.0, 45.0)),
+        "multipath": dict(hidden=("multipath",), scene="corner", distances_m=(0.9, 1.2, 1.5, 1.8)),
+        "control3": dict(hidden=(), frequencies_hz=F3),
+        "temperature_drift3": dict(hidden=("temperature_drift",), frequencies_hz=F3,
+                                   distances_m=D3, temperatures_c=(15.0, 30.0, 45.0)),
+    }[name]
+    d.setdefault("exposures", e)
+    d.setdefault("frequencies_hz", F2)
+    return d
+
+
+SETS = [("control", "flood"), ("control", "spots"), ("fppn", "flood"), ("fppn", "spots"),
+        ("multipath", "flood"), ("temperature_drift", "flood"), ("temperature_drift", "spots"),
+        ("wobble", "flood"), ("wobble", "spots"), ("intensity_bias", "flood"),
+        ("intensity_bias", "spots"), ("integration_time_offset", "flood"),
+        ("material", "flood"), ("laser_current", "flood"), ("temperature_drift+wobble", "flood"),
+        ("control3", "flood"), ("temperature_drift3", "flood")]
+
+# (set, mode, --effects): the diagnose runs the battery needs, run up front two at a time
+# (spots: the effect-added step only for fppn, to keep the module's runtime down)
+SINGLE = ["fppn", "multipath", "temperature_drift", "wobble", "intensity_bias",
+          "integration_time_offset"]
+RUNS = [(n, m, "") for n, m in SETS] + [
+    (n, m, n) for n, m in SETS if n in SINGLE and (m == "flood" or n == "fppn")] + [
+    ("temperature_drift+wobble", "flood", "temperature_drift"),
+    ("temperature_drift+wobble", "flood", "temperature_drift,wobble")]
+
+
+def _cli(*args, timeout=300):
+    return subprocess.run([*TOFEVAL, *map(str, args)], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def _diagnose(path: Path, effects: str) -> dict:
+    args = ["diagnose", path, "--json", "-", "-q"] + (["--effects", effects] if effects else [])
+    proc = _cli(*args)
+    try:
+        js = json.loads(proc.stdout)
+    except json.JSONDecodeError:
+        js = None
+    return dict(rc=proc.returncode, json=js, stderr=proc.stderr.strip()[-600:],
+                label=f"{path.name} --effects '{effects}'")
+
+
+@pytest.fixture(scope="module")
+def battery(tmp_path_factory):
+    root = tmp_path_factory.mktemp("second_sim_sets")
+
+    def gen(key):
+        name, mode = key
+        path = root / f"{mode}_{name.replace('+', '_')}"
+        desc = ss.make_set(str(path), illumination=mode, seed=7, **_design(name, mode))
+        return key, (path, desc)
+
+    with ThreadPoolExecutor(WORKERS) as ex:
+        sets = dict(ex.map(gen, SETS))
+    with ThreadPoolExecutor(WORKERS) as ex:
+        res = dict(ex.map(lambda r: (r, _diagnose(sets[r[:2]][0], r[2])), RUNS))
+    return Battery(sets, res)
+
+
+class Battery:
+    """Sets and diagnose results by (set, mode, effects); a run not made up front is made now."""
+
+    def __init__(self, sets, res):
+        self.sets, self._res = sets, res
+
+    def __getitem__(self, key):
+        if key not in self._res:
+            self._res[key] = _diagnose(self.sets[key[:2]][0], key[2])
+        return self._res[key]
+
+
+def _summary(r: dict) -> str:
+    js = r["json"]
+    if js is None:
+        return f"{r['label']}: rc={r['rc']} stderr={r['stderr']}"
+    top = [(x["effect"], round(x["explained_fraction"], 3)) for x in js["ranking"][:3]]
+    return (f"{r['label']}: verdict={js['verdict']} top={top}"
+            f" residual/noise={js['residual_rms_m'] / js['noise_floor_m']:.3f}"
+            f" depends_on={[x['variable'] for x in js['depends_on'][:3]]}")
+
+
+#: Found by this battery, diagnosed by the toolkit's owner: the toolkit's spot model (its
+#: simulator and its point table) gives every pixel of a spot the path of the spot's centre and
+#: evaluates the model along the sub-pixel spot ray, while a pixel images its own surface point
+#: (as this generator does): off-axis the peak pixel's path differs by ~1-2 mm (t tan(theta)
+#: times the sub-pixel offset's angle), a residual no catalog effect has. Open in issue 20.
+SPOT_PIXEL_PATH = "spot pixel path"
+
+
+def _xf(reason):
+    return pytest.mark.xfail(strict=True, reason=reason)
+
+
+# ------------------------------------------------------------------ one hidden catalog effect
+
+FOUND = [
+    pytest.param("fppn", "flood"),
+    pytest.param("fppn", "spots", marks=_xf(
+        "observed: verdict unexplained; ranking fppn 0.426, parallax 0.162, multipath 0.134; "
+        "residual/noise 2.23. Known toolkit defect (SPOT_PIXEL_PATH)")),
+    pytest.param("multipath", "flood"),
+    pytest.param("temperature_drift", "flood"),
+    pytest.param("temperature_drift", "spots"),
+    pytest.param("wobble", "flood"),
+    pytest.param("wobble", "spots"),
+    pytest.param("intensity_bias", "flood"),
+    pytest.param("intensity_bias", "spots"),
+    pytest.param("integration_time_offset", "flood"),
+]
+
+
+@pytest.mark.parametrize(("effect", "mode"), FOUND)
+def test_hidden_effect_is_top_and_missing(battery, effect, mode):
+    r = battery[(effect, mode, "")]
+    print(_summary(r))
+    assert r["rc"] == 0 and r["json"] is not None, r["stderr"]
+    js = r["json"]
+    assert js["ranking"][0]["effect"] == effect, _summary(r)
+    assert js["verdict"] == "missing_effect", _summary(r)
+
+
+FIXED = [
+    pytest.param("fppn", "flood"),
+    pytest.param("fppn", "spots"),
+    pytest.param("multipath", "flood"),
+    pytest.param("temperature_drift", "flood"),
+    pytest.param("wobble", "flood"),
+    pytest.param("intensity_bias", "flood"),
+    pytest.param("integration_time_offset", "flood"),
+]
+
+
+@pytest.mark.parametrize(("effect", "mode"), FIXED)
+def test_residual_at_noise_floor_with_effect_added(battery, effect, mode):
+    r = battery[(effect, mode, effect)]
+    print(_summary(r))
+    assert r["rc"] == 0 and r["json"] is not None, r["stderr"]
+    js = r["json"]
+    assert effect in [str(x) for x in js["model_effects"]] or effect in json.dumps(
+        js["model_effects"]), js["model_effects"]
+    assert js["residual_rms_m"] <= RESIDUAL_FACTOR * js["noise_floor_m"], _summary(r)
+
+
+# ------------------------------------------------------------------ two effects together
+
+
+def test_two_effects_found_one_after_the_other(battery):
+    res = battery
+    r1 = res[("temperature_drift+wobble", "flood", "")]
+    print("step 1:", _summary(r1))
+    first = r1["json"]["ranking"][0]["effect"]
+    assert r1["json"]["verdict"] == "missing_effect", _summary(r1)
+    assert first in ("temperature_drift", "wobble"), _summary(r1)
+    other = "wobble" if first == "temperature_drift" else "temperature_drift"
+    r2 = res[("temperature_drift+wobble", "flood", first)]
+    print("step 2:", _summary(r2))
+    assert r2["json"]["verdict"] == "missing_effect", _summary(r2)
+    assert r2["json"]["ranking"][0]["effect"] == other, _summary(r2)
+    r3 = res[("temperature_drift+wobble", "flood", "temperature_drift,wobble")]
+    print("step 3:", _summary(r3))
+    js = r3["json"]
+    assert js["residual_rms_m"] <= RESIDUAL_FACTOR * js["noise_floor_m"], _summary(r3)
+    assert js["verdict"] == "consistent", _summary(r3)
+
+
+# ------------------------------------------------------------------ controls, uncatalogued
+
+
+@pytest.mark.parametrize("mode", ["flood", pytest.param("spots", marks=_xf(
+    "observed: verdict unexplained, top lens_scatter 0.053, residual/noise 1.036, no effect "
+    "hidden. Known toolkit defect (SPOT_PIXEL_PATH)"))])
+def test_control_is_consistent(battery, mode):
+    r = battery[("control", mode, "")]
+    print(_summary(r))
+    assert r["json"]["verdict"] == "consistent", _summary(r)
+
+
+@pytest.mark.parametrize(("name", "column"), [
+    ("laser_current", "laser_current_ma"),
+    ("material", "material")])
+def test_uncatalogued_bias_is_unexplained(battery, name, column):
+    r = battery[(name, "flood", "")]
+    print(_summary(r))
+    js = r["json"]
+    assert js["verdict"] == "unexplained", _summary(r)
+    assert js["depends_on"][0]["variable"] == column, _summary(r)
+
+
+def test_depends_on_ranks_the_responsible_variable_first(battery):
+    """Specificity of depends_on: where the hidden bias follows temperature_c, that column (not
+    a column that is random per condition and carries no effect) is ranked first."""
+    r = battery[("temperature_drift", "flood", "")]
+    print(_summary(r))
+    assert r["json"]["depends_on"][0]["variable"] == "temperature_c", _summary(r)
+
+
+# ------------------------------------------------------------------ three frequencies
+
+
+def test_three_frequency_diagnose(battery):
+    r = battery[("control3", "flood", "")]
+    print(_summary(r))
+    assert r["rc"] == 0 and r["json"] is not None, _summary(r)
+    assert r["json"]["verdict"] == "consistent", _summary(r)
+
+
+def test_three_frequency_diagnose_finds_temperature(battery):
+    r = battery[("temperature_drift3", "flood", "")]
+    print(_summary(r))
+    assert r["rc"] == 0 and r["json"] is not None, _summary(r)
+    assert r["json"]["ranking"][0]["effect"] == "temperature_drift", _summary(r)
+    assert r["json"]["verdict"] == "missing_effect", _summary(r)
+
+
+def test_three_frequency_compare(battery):
+    path = battery.sets[("control3", "flood")][0]
+    proc = _cli("compare", path, "--json", "-", "-q")
+    print(proc.stdout[-800:], proc.stderr[-800:])
+    assert proc.returncode == 0, proc.stderr[-800:]
+    json.loads(proc.stdout)
+
+
+def test_three_frequency_process(battery, tmp_path):
+    path = battery.sets[("control3", "flood")][0]
+    frame = sorted((path / "frames").glob("*.npz"))[0]
+    js = tmp_path / "p.json"
+    proc = _cli("process", frame, "--camera", path, "--out", tmp_path / "p.ply", "--json", js)
+    print(proc.stdout[-800:], proc.stderr[-800:])
+    assert proc.returncode == 0, proc.stderr[-800:]
+    ev = json.loads(js.read_text())["error_vs_set_scene"]
+    assert ev["n_points"] > 0.95 * 160 * 120
+    assert abs(ev["median_m"]) < 1e-3, ev
