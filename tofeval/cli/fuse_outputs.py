@@ -41,34 +41,12 @@ def read_truth_mesh(path: Path):
     """The triangle mesh of ``--truth`` (Open3D legacy ``TriangleMesh``), or one line naming
     the file: not found, unreadable, a header declaring more than the file holds, no triangle
     (an empty file or a point cloud), non-finite vertices."""
-    import open3d as o3d
+    from tofeval.sim.scene import read_triangle_mesh
 
-    if not path.is_file():
-        raise InputError(path, "--truth", "mesh file not found")
-    if path.suffix.lower() not in (".ply", ".obj", ".stl", ".off", ".gltf", ".glb"):
+    if path.is_file() and path.suffix.lower() not in (".ply", ".obj", ".stl", ".off", ".gltf",
+                                                        ".glb"):
         raise InputError(path, "--truth", "a mesh is read from .ply, .obj, .stl, .off or .gltf")
-    if path.suffix.lower() == ".ply":  # Open3D allocates what the header declares: bound it
-        from fusion.io import CloudFileError, check_ply_size
-
-        try:
-            check_ply_size(path)
-        except CloudFileError as e:
-            raise InputError(path, "--truth", e.reason) from None
-        except OSError as e:
-            raise InputError(path, "--truth", f"unreadable file ({e.strerror or e})") from None
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(str(path))  # (a point cloud: a warning, said below)
-    if len(mesh.triangles) == 0:
-        what = (f"{len(mesh.vertices)} vertices and no triangle (a point cloud, not a mesh)"
-                if len(mesh.vertices) else "no triangle could be read (empty or not a mesh)")
-        raise InputError(path, "--truth", what)
-    verts = np.asarray(mesh.vertices)
-    if not np.isfinite(verts).all():
-        raise InputError(path, "--truth", "has non-finite vertex coordinates")
-    tris = np.asarray(mesh.triangles)
-    if tris.min() < 0 or tris.max() >= len(verts):
-        raise InputError(path, "--truth", "has triangles that name missing vertices")
-    return mesh
+    return read_triangle_mesh(path, "--truth")
 
 
 def mesh_distances(points: np.ndarray, mesh) -> tuple[np.ndarray, np.ndarray]:

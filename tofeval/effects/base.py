@@ -282,6 +282,30 @@ class Effect:
         return None
 
 
+def phases_cover(points: Any, /, *, multiple: int, min_eighths: int) -> bool:
+    """Whether ``multiple`` times the ideal phase of every frequency covers at least
+    ``min_eighths`` of the 8 eighths of the circle, from at least 3 distances or internal
+    delays (a single plane's spread of radial distance over the image alone is confounded with
+    a fixed pixel pattern): what a signature periodic in the phase needs."""
+    key = "model_phase_rad" if "model_phase_rad" in points else "phase_rad"
+    if key not in points:
+        return False
+    phase = np.asarray(points[key], dtype=np.float64)
+    fi = frequency_index(points)
+    ok = np.isfinite(phase)
+    for j in np.unique(fi):
+        sel = ok & (fi == j)
+        bins = np.unique(np.floor(np.mod(multiple * phase[sel], 2 * np.pi) / (np.pi / 4)))
+        if bins.size < min_eighths:
+            return False
+    for name in ("capture_distance_m", "delay_ns"):
+        if name in points:
+            d = np.asarray(points[name], dtype=np.float64)
+            if np.unique(np.round(d[np.isfinite(d)], 6)).size >= 3:
+                return True
+    return False
+
+
 def _varies(points: Any, name: str) -> bool:
     """True when column ``name`` of the point table exists and takes more than one value."""
     if name not in points:

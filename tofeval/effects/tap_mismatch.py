@@ -44,7 +44,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.constants import c as SPEED_OF_LIGHT
 
-from tofeval.effects.base import DEMOD_PHASE_COLUMN, Effect, frequency_index, per_frequency
+from tofeval.effects.base import DEMOD_PHASE_COLUMN, Effect, per_frequency, phases_cover
 from tofeval.sim.forward import Taps
 
 
@@ -149,20 +149,6 @@ class TapMismatch(Effect):
     def identifiable(self, points) -> bool:
         """The phases the demodulator sees must cover at least 5 of 8 eighths of the circle at
         each frequency (a first harmonic), from at least 3 distances or internal delays."""
-        key = "model_phase_rad"
-        if key not in points:
+        if "model_phase_rad" not in points:
             return False
-        phase = np.asarray(points[key], dtype=np.float64)
-        fi = frequency_index(points)
-        ok = np.isfinite(phase)
-        for j in np.unique(fi):
-            sel = ok & (fi == j)
-            bins = np.unique(np.floor(np.mod(phase[sel], 2 * np.pi) / (np.pi / 4)))
-            if bins.size < 5:
-                return False
-        for name in ("capture_distance_m", "delay_ns"):
-            if name in points:
-                d = np.asarray(points[name], dtype=np.float64)
-                if np.unique(np.round(d[np.isfinite(d)], 6)).size >= 3:
-                    return True
-        return False
+        return phases_cover(points, multiple=1, min_eighths=5)

@@ -22,8 +22,8 @@ from tofeval.effects.base import (
     DEMOD_PHASE_COLUMN,
     Effect,
     Inverse,
-    frequency_index,
     per_frequency,
+    phases_cover,
 )
 from tofeval.sim.forward import Harmonic
 from tofeval.sim.waveform import low_pass_harmonics
@@ -123,22 +123,4 @@ class Wobble(Effect):
     def identifiable(self, points) -> bool:
         """The ideal phases of each frequency must cover at least 3 of 8 eighths of the wobble
         period (2 pi / 4), from at least 3 different distances or internal delays."""
-        key = "model_phase_rad" if "model_phase_rad" in points else "phase_rad"
-        if key not in points:
-            return False
-        phase = np.asarray(points[key], dtype=np.float64)
-        fi = frequency_index(points)
-        ok = np.isfinite(phase)
-        for j in np.unique(fi):
-            sel = ok & (fi == j)
-            bins = np.unique(np.floor(np.mod(4 * phase[sel], 2 * np.pi) / (np.pi / 4)))
-            if bins.size < 3:
-                return False
-        # several ranges, by distance or by internal delay (a single plane's radial distance
-        # spread over the image alone is confounded with a fixed pixel pattern)
-        for name in ("capture_distance_m", "delay_ns"):
-            if name in points:
-                d = np.asarray(points[name], dtype=np.float64)
-                if np.unique(np.round(d[np.isfinite(d)], 6)).size >= 3:
-                    return True
-        return False
+        return phases_cover(points, multiple=4, min_eighths=3)

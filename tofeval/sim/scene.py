@@ -80,6 +80,41 @@ class Plane(Scene):
         return Hits(t, normal)
 
 
+def read_triangle_mesh(path: str | Path, field: str):
+    """An Open3D ``TriangleMesh`` read from a file, or one line naming the file and ``field``:
+    missing, unreadable, a PLY header declaring more than the file holds (Open3D allocates what
+    it declares), no triangle (an empty file or a point cloud), non-finite vertices, triangles
+    naming missing vertices."""
+    import open3d as o3d
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(p, field, "mesh file not found")
+    if p.suffix.lower() == ".ply":
+        from fusion.io import CloudFileError, check_ply_size
+
+        try:
+            check_ply_size(p)
+        except CloudFileError as e:
+            raise InputError(p, field, e.reason) from None
+        except OSError as e:
+            raise InputError(p, field, f"unreadable file ({e.strerror or e})") from None
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = o3d.io.read_triangle_mesh(str(p))  # (a point cloud: a warning, said below)
+    if len(mesh.triangles) == 0:
+        what = (f"{len(mesh.vertices)} vertices and no triangle (a point cloud, not a mesh)"
+                if len(mesh.vertices) else "no triangle could be read (empty or not a mesh: "
+                "PLY/OBJ/STL expected)")
+        raise InputError(p, field, what)
+    verts = np.asarray(mesh.vertices)
+    if not np.isfinite(verts).all():
+        raise InputError(p, field, "has non-finite vertex coordinates")
+    tris = np.asarray(mesh.triangles)
+    if tris.min() < 0 or tris.max() >= len(verts):
+        raise InputError(p, field, "has triangles that name missing vertices")
+    return mesh
+
+
 class Mesh(Scene):
     """A triangle mesh cast with Open3D's ``RaycastingScene`` (float32 inside: ~1e-7 relative)."""
 
@@ -95,24 +130,7 @@ class Mesh(Scene):
 
     @classmethod
     def from_file(cls, path: str | Path) -> Mesh:
-        import open3d as o3d
-
-        p = Path(path)
-        if not p.is_file():
-            raise InputError(p, "scene", "mesh file does not exist")
-        if p.suffix.lower() == ".ply":  # Open3D allocates what the header declares: bound it
-            from fusion.io import CloudFileError, check_ply_size
-
-            try:
-                check_ply_size(p)
-            except CloudFileError as e:
-                raise InputError(p, "scene", e.reason) from None
-            except OSError as e:
-                raise InputError(p, "scene", f"unreadable file ({e.strerror or e})") from None
-        mesh = o3d.io.read_triangle_mesh(str(p))
-        if len(mesh.triangles) == 0:
-            raise InputError(p, "scene", "no triangles could be read (PLY/OBJ/STL expected)")
-        return cls(mesh)
+        return cls(read_triangle_mesh(path, "scene"))
 
     def cast(self, origins: ArrayLike, directions: ArrayLike) -> Hits:
         import open3d as o3d
