@@ -959,10 +959,10 @@ class Multipath(Effect):
         out = np.zeros(len(points))
         f = np.asarray(points["frequency_hz"], dtype=np.float64)
         for name, c in zip(names, coef, strict=False):
-            if name == "albedo":
-                out += bias_m(_indirect(points), f, float(c))
-            else:
-                out += c * _global_column(points)
+            col = _indirect(points) if name == "albedo" else _global_column(points)
+            if col is None:  # rows without that light (planes, no light between spots)
+                continue
+            out += bias_m(col, f, float(c)) if name == "albedo" else c * col
         return out
 
     def identifiable(self, points) -> bool:

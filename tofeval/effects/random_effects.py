@@ -107,7 +107,10 @@ def structured_shrinkage(rows: NDArray[np.int64], cols: NDArray[np.int64],
     # the mean of the pattern is the fit's constant offset (the nuisance term): row effects
     # carry it here; the shrinkage acts on deviations from it
     centre = float(np.sum(row_info * row_eff) / max(row_info.sum(), 1e-300))
+    col_centre = float(np.sum(col_info * col_eff) / max(col_info.sum(), 1e-300))
     row_dev = row_eff - centre
+    col_eff = col_eff - col_centre  # what the backfitting left there is the constant's too
+    centre += col_centre
     tau_r = _moments(row_dev, row_info)
     tau_c = _moments(col_eff, col_info)
     row_s, k_r = _shrink(row_dev, row_info, tau_r)

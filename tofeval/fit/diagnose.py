@@ -689,6 +689,7 @@ def _fe_candidate(y, xb, w, term: Term, base_labels, fold_of_row, n_folds, extra
         codes[own >= 0], uniq = pd.factorize(own[own >= 0])
         info = np.bincount(codes[codes >= 0], weights=w[codes >= 0] ** 2, minlength=uniq.size)
         offsets, k_eff = user_call(term.effect, "shrink_offsets", uniq, offsets, info)
+        full_components = dict(getattr(term.effect, "components_", {}))  # folds overwrite it
         e = rest - w * np.where(codes >= 0, offsets[np.maximum(codes, 0)], 0.0)
         exact = {"chi2_exact": chi2, "k_exact": int(k)}
         chi2 = float(e @ e)
@@ -714,6 +715,7 @@ def _fe_candidate(y, xb, w, term: Term, base_labels, fold_of_row, n_folds, extra
     out = {"chi2": chi2, "k": int(k), "cv": cv, "offsets": offsets}
     if shrink is not None:
         out.update(exact)
+        term.effect.components_ = full_components  # the full data's, not the last fold's
     return out
 
 

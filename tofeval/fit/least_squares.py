@@ -522,6 +522,15 @@ def _fit_nonlinear(points: pd.DataFrame, r: NDArray[np.float64], w: NDArray[np.f
             break
     new_terms, target = exact(theta)
     fit = _fit_linear(target, w, new_terms)
+    if not converged:
+        # the linear fit at theta takes one more (undamped) step; keep the accepted theta
+        # instead, the residual moved back along the Jacobian
+        for i in nl:
+            name = terms[i].name
+            back = fit.coef[name] - theta[i][:new_terms[i].k]
+            fit.residual_m = fit.residual_m + new_terms[i].columns @ back
+            fit.coef[name] = np.asarray(theta[i][:new_terms[i].k], dtype=np.float64)
+        fit.chi2 = float(np.sum((fit.residual_m * w) ** 2))
     fit.converged = converged
     fit.iterations = iterations
     return fit

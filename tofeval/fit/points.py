@@ -583,8 +583,12 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     # every other column the bench logged is a condition too (a timestamp, a laser current, an
     # operator's label): numbers where every non-empty cell is one, categories otherwise
     logged = []
+    taken = {*table.columns, "amplitude", "frequency", "frame", "row", "col", "distance_m"}
     for name in logged_columns(caps):
-        key = name if name not in table.columns else f"logged_{name}"
+        key = name  # a clash with a column or a variable of the diagnosis: renamed
+        while key in taken:
+            key = f"logged_{key}"
+        taken.add(key)
         table[key] = logged_values(caps[name])[cap_idx]
         logged.append(key)
     table.attrs["logged_columns"] = tuple(logged)

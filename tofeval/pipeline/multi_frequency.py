@@ -26,6 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from tofeval.errors import InputError
 from tofeval.pipeline.phasor import SPEED_OF_LIGHT_M_PER_S, TWO_PI
+from tofeval.pipeline.unwrap import _whole_hz
 
 #: at most this many wrap counts of the highest frequency are searched
 MAX_CANDIDATES = 1000
@@ -39,13 +40,6 @@ class MultiUnwrapped:
     distance_m: NDArray[np.float64]
     counts: NDArray[np.int64]
     residual_m: NDArray[np.float64]
-
-
-def _whole_hz(frequencies_hz) -> list[int]:
-    f = [float(x) for x in np.atleast_1d(np.asarray(frequencies_hz, dtype=np.float64))]
-    if not f or not all(math.isfinite(x) and x >= 0.5 for x in f):
-        raise InputError("frequencies_hz", None, f"{f} are not positive frequencies")
-    return [round(x) for x in f]
 
 
 def candidate_count(frequencies_hz: Sequence[float], /) -> int:
