@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from tofeval.errors import InputError
 from tofeval.pipeline.phasor import SPEED_OF_LIGHT_M_PER_S, TWO_PI
-from tofeval.pipeline.unwrap import _whole_hz
+from tofeval.pipeline.unwrap import whole_hz
 
 #: at most this many wrap counts of the highest frequency are searched
 MAX_CANDIDATES = 1000
@@ -44,7 +44,7 @@ class MultiUnwrapped:
 
 def candidate_count(frequencies_hz: Sequence[float], /) -> int:
     """Wrap counts of the highest frequency in the combined range (``f_max / gcd``)."""
-    ints = _whole_hz(frequencies_hz)
+    ints = whole_hz(frequencies_hz)
     n = max(ints) // math.gcd(*ints)
     if n > MAX_CANDIDATES:
         raise InputError("frequencies_hz", None,

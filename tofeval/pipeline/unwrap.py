@@ -37,7 +37,9 @@ from tofeval.pipeline.phasor import SPEED_OF_LIGHT_M_PER_S, TWO_PI, wrap_phase
 MAX_PAIRS = 400  # N1 * N2 above this: the ratio is not a usable unwrapping pair
 
 
-def _whole_hz(frequencies_hz: ArrayLike) -> list[int]:
+def whole_hz(frequencies_hz: ArrayLike) -> list[int]:
+    """The frequencies rounded to whole Hz (the unit of their gcd), or an InputError for none,
+    a non-finite one or one below 0.5 Hz."""
     f = np.atleast_1d(np.asarray(frequencies_hz, dtype=np.float64))
     if f.ndim != 1 or f.size == 0 or not np.all(np.isfinite(f)) or np.any(f < 0.5):
         raise InputError("frequencies_hz", None, f"{f.tolist()} are not positive frequencies")
@@ -54,7 +56,7 @@ def unambiguous_range_m(frequencies_hz: ArrayLike, /) -> float:
     >>> round(unambiguous_range_m(100e6), 4), round(unambiguous_range_m([100e6, 80e6]), 4)
     (1.499, 7.4948)
     """
-    ints = _whole_hz(frequencies_hz)
+    ints = whole_hz(frequencies_hz)
     if len(ints) == 1:
         return SPEED_OF_LIGHT_M_PER_S / (2.0 * float(np.atleast_1d(frequencies_hz)[0]))
     return SPEED_OF_LIGHT_M_PER_S / (2.0 * math.gcd(*ints))
@@ -74,7 +76,7 @@ def coprime_ratio(f1_hz: float, f2_hz: float, /) -> tuple[int, int]:
     >>> coprime_ratio(100e6, 80e6)
     (5, 4)
     """
-    i1, i2 = _whole_hz([f1_hz, f2_hz])
+    i1, i2 = whole_hz([f1_hz, f2_hz])
     g = math.gcd(i1, i2)
     n1, n2 = i1 // g, i2 // g
     if n1 * n2 > MAX_PAIRS:
