@@ -260,6 +260,23 @@ def test_temperature_amplitude_ratio_between_two_temperatures():
     np.testing.assert_allclose(d60, d10, atol=1e-9)  # the light, not its phase
 
 
+def test_the_band_filter_passes_less_as_the_wavelength_drifts():
+    # a 20 nm (FWHM) Gaussian filter centred on the emission at 25 degC, 0.07 nm/degC: at 85 degC
+    # the emission is 4.2 nm off, tau = exp(-4 ln 2 (4.2 / 20)^2) = 0.8849; no power change
+    cfg = model("flood", (), width=16, height=12)
+    p = {"temperature_amplitude": {"power_rel_per_c": 0.0, "filter_fwhm_nm": 20.0,
+                                   "wavelength_shift_nm_per_c": 0.07}}
+    cond = Conditions(distance_m=0.9, integration_time_s=400e-6)
+    _, a25 = _distance(cfg, ["temperature_amplitude"], cond.replace(temperature_c=25.0), p)
+    _, a85 = _distance(cfg, ["temperature_amplitude"], cond.replace(temperature_c=85.0), p)
+    np.testing.assert_allclose(a85 / a25, np.exp(-4 * np.log(2) * (4.2 / 20.0) ** 2), rtol=1e-9)
+    assert np.exp(-4 * np.log(2) * (4.2 / 20.0) ** 2) == pytest.approx(0.8849, abs=1e-4)
+    # a filter centred 3 nm below the emission: warming moves it further off, cooling closer
+    (eff,) = build_effects(["temperature_amplitude"], {"temperature_amplitude": {
+        "power_rel_per_c": 0.0, "filter_fwhm_nm": 20.0, "filter_offset_nm": 3.0}})
+    assert eff.power_ratio(65.0) < 1.0 < eff.power_ratio(-5.0)
+
+
 # ---- motion -------------------------------------------------------------------------------------
 
 def _motion_bias_m(phi, v, t_sub, n_freq):

@@ -9,9 +9,18 @@ electrons (direct and indirect: they all come from the emitter) scale by
 
 with T the frame's ``temperature_c`` (the ``returns`` hook; ambient light and dark current are
 unchanged). The amplitude ratio between two temperatures is
-``(1 + k (T2 - T_ref)) / (1 + k (T1 - T_ref))``. Not modelled: the wavelength's drift
-(about 0.07 nm/degC) through the band-pass filter, and temperature acting on the wobble's
-harmonics.
+``(1 + k (T2 - T_ref)) / (1 + k (T1 - T_ref))``.
+
+The VCSEL's wavelength drifts too (about 0.07 nm/degC), through the receiver's band-pass
+filter: with ``filter_fwhm_nm`` set, the filter is a Gaussian of that full width at half
+maximum, and the light it passes scales by
+
+    tau(T) / tau(T_ref),   tau = exp(-4 ln 2 (d(T) / FWHM)^2),
+    d(T) = filter_offset_nm + wavelength_shift_nm_per_c (T - T_ref)
+
+(``d``: the emission's distance from the filter's centre, nm). Unset (the default), the filter
+passes every wavelength alike. Temperature acting on the wobble's harmonics is the
+``wobble_temperature`` effect.
 
 A separate effect rather than a parameter of ``temperature_drift``: that one is a delay (the
 ``delay`` hook: a distance residual with a correction), which the simulator keeps apart so that
@@ -33,6 +42,15 @@ class TemperatureAmplitudeParams(BaseModel):
         -0.004, ge=-0.05, le=0.05, description="relative optical power change per degC "
         "(1/degC); 940 nm VCSEL arrays lose about 0.3-0.5 %/degC at a fixed drive")
     t_ref_c: float = Field(25.0, description="temperature of the nominal optical power")
+    wavelength_shift_nm_per_c: float = Field(
+        0.07, ge=-1.0, le=1.0, description="the emission wavelength's drift (nm/degC); 940 nm "
+        "VCSELs drift about 0.06-0.07 nm/degC")
+    filter_fwhm_nm: float | None = Field(
+        None, gt=0, description="full width at half maximum of the receiver's band-pass filter "
+        "as a Gaussian (nm); None: the filter passes every wavelength alike")
+    filter_offset_nm: float = Field(
+        0.0, ge=-100.0, le=100.0, description="the emission's distance from the filter's centre "
+        "at t_ref_c (nm)")
 
 
 class TemperatureAmplitude(Effect):
@@ -48,10 +66,15 @@ class TemperatureAmplitude(Effect):
     deterministic_signal = True
 
     def power_ratio(self, temperature_c) -> np.ndarray:
-        """``P(T) / P(t_ref_c)``."""
+        """``P(T) / P(t_ref_c)`` times the band filter's ``tau(T) / tau(t_ref_c)``."""
         p = self.params
         dt = np.asarray(temperature_c, dtype=np.float64) - p.t_ref_c
-        return np.maximum(0.0, 1.0 + p.power_rel_per_c * dt)
+        ratio = np.maximum(0.0, 1.0 + p.power_rel_per_c * dt)
+        if p.filter_fwhm_nm is not None:
+            d0 = p.filter_offset_nm
+            d = d0 + p.wavelength_shift_nm_per_c * dt
+            ratio = ratio * np.exp(-4.0 * np.log(2.0) * (d**2 - d0**2) / p.filter_fwhm_nm**2)
+        return ratio
 
     def returns(self, returns, ctx):
         factor = float(self.power_ratio(ctx.conditions.temperature_c))
