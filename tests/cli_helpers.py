@@ -45,3 +45,33 @@ def run(monkeypatch, capsys, *args, cwd=None) -> tuple[int, str, str]:
         code = e.code
     out = capsys.readouterr()
     return code, out.out, out.err
+
+
+def run_in_process(*args, cwd=None):
+    """``tofeval ARGS`` through the console entry point ``tofeval.cli.main.main``, in this
+    process (one-line errors and exit codes as in a shell; a child interpreter would add seconds
+    per call): ``returncode``, ``stdout``, ``stderr`` and ``output`` (both)."""
+    import contextlib
+    import io
+    import os
+    import types
+
+    from tofeval.cli.main import main
+
+    out, err = io.StringIO(), io.StringIO()
+    argv, here = sys.argv, os.getcwd()
+    code = 0
+    try:
+        sys.argv = ["tofeval", *map(str, args)]
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                main()
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        sys.argv = argv
+        os.chdir(here)
+    return types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue(),
+                                 output=out.getvalue() + err.getvalue())

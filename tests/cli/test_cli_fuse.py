@@ -3,43 +3,18 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import run_in_process
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def fuse(*args):
-    """``tofeval fuse ...`` through the console entry point ``tofeval.cli.main.main``, in this
-    process
-    (one-line errors and exit codes as in a shell; a child interpreter would add 4 s per call)."""
-    import contextlib
-    import io
-    import os
-    import types
-
-    from tofeval.cli.main import main
-
-    out, err = io.StringIO(), io.StringIO()
-    argv, cwd = sys.argv, os.getcwd()
-    code = 0
-    try:
-        sys.argv = ["tofeval", "fuse", *map(str, args)]
-        os.chdir(ROOT)
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            try:
-                main()
-            except SystemExit as e:
-                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-    finally:
-        sys.argv = argv
-        os.chdir(cwd)
-    proc = types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
-    proc.output = proc.stdout + proc.stderr
-    return proc
+    """``tofeval fuse ...`` in this process, from the repository's root."""
+    return run_in_process("fuse", *args, cwd=ROOT)
 
 
 def _one_line(proc):

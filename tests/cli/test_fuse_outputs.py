@@ -12,16 +12,13 @@ points on a 0.2 m object) bounds the relative angle to about 3.8 mm / (0.1 m sqr
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
-import os
-import sys
 import types
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_helpers import run_in_process
 
 ROOT = Path(__file__).resolve().parents[2]
 TRUE_ANGLE_DEG = 23.7
@@ -41,25 +38,8 @@ enabled = ["noise", "ambient_light", "saturation", "parallax"]
 
 
 def cli(*args):
-    """``tofeval ARGS`` through the console entry point, in this process: exit code, stderr."""
-    from tofeval.cli.main import main
-
-    out, err = io.StringIO(), io.StringIO()
-    argv, cwd = sys.argv, os.getcwd()
-    code = 0
-    try:
-        sys.argv = ["tofeval", *map(str, args)]
-        os.chdir(ROOT)
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-            try:
-                main()
-            except SystemExit as e:
-                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-    finally:
-        sys.argv = argv
-        os.chdir(cwd)
-    return types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue(),
-                                 output=out.getvalue() + err.getvalue())
+    """``tofeval ARGS`` in this process, from the repository's root."""
+    return run_in_process(*args, cwd=ROOT)
 
 
 def one_line(proc) -> str:

@@ -58,9 +58,8 @@ def mesh_distances(points: np.ndarray, mesh) -> tuple[np.ndarray, np.ndarray]:
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
     q = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3))
-    unsigned = scene.compute_distance(q).numpy().astype(np.float64)
     signed = scene.compute_signed_distance(q).numpy().astype(np.float64)
-    return unsigned, signed
+    return np.abs(signed), signed  # one query: the signed distance's size is the distance
 
 
 def truth_figures(points: np.ndarray, mesh, path: Path, tolerance_m: float) -> dict[str, Any]:

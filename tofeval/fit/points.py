@@ -269,7 +269,8 @@ def _points_task(shared: dict[str, Any], params: dict[str, Any], seed: Any) -> t
     a, b = params["frames"]
     return points_table(shared["path"], pipeline=shared["pipeline"],
                         max_points_per_frame=shared["max_points_per_frame"],
-                        calibration=shared["calibration"], _frames=range(a, b), _parts=True)
+                        calibration=shared["calibration"], _frames=range(a, b), _parts=True,
+                        _indirect=shared.get("indirect"))
 
 
 def _read_on_workers(executor, mset, config, max_points_per_frame, calibration, parts,
@@ -281,8 +282,13 @@ def _read_on_workers(executor, mset, config, max_points_per_frame, calibration, 
     n = len(mset)
     size = max(1, min(FRAMES_PER_TASK, -(-n // (4 * max(1, int(executor.workers))))))
     bounds = [(a, min(a + size, n)) for a in range(0, n, size)]
+    if mset.camera.illumination != "spots":  # each mesh's ray cast once, here, not per task
+        caps = mset.captures
+        for i in np.flatnonzero((caps["scene"].astype(str) != "plane").to_numpy()):
+            scenes.indirect(int(i), caps.iloc[int(i)])
     shared = {"path": str(Path(mset.path).resolve()), "pipeline": config,
-              "max_points_per_frame": max_points_per_frame, "calibration": calibration}
+              "max_points_per_frame": max_points_per_frame, "calibration": calibration,
+              "indirect": dict(scenes._indirect)}
     seeds = [np.random.SeedSequence(0)] * len(bounds)  # no randomness: the frames are data
     chunks = executor.map(_points_task, shared, [{"frames": ab} for ab in bounds], seeds)
     indirect = getattr(scenes, "_indirect", None)
@@ -302,7 +308,8 @@ def _read_on_workers(executor, mset, config, max_points_per_frame, calibration, 
 def points_table(source: Any, /, *, pipeline: Any = None,
                  max_points_per_frame: int | None = 4096,
                  calibration: Any = None, executor: Any = None,
-                 _frames: Any = None, _parts: bool = False) -> pd.DataFrame:
+                 _frames: Any = None, _parts: bool = False,
+                 _indirect: dict | None = None) -> pd.DataFrame:
     """One row per valid point (spot or pixel) and frequency of every frame of a set.
 
     Parameters
@@ -386,6 +393,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     groups = mset.repeat_groups().to_numpy()
     caps = mset.captures
     scenes = _Scenes(mset, intr, emitter_offset_m, freqs)
+    scenes._indirect.update(_indirect or {})  # a worker's task: the parent's ray casts
     spots = cam.illumination == "spots"
     if not spots:
         # flood: the pipeline on a strided sub-image (pixels are processed independently, and
