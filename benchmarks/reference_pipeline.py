@@ -178,7 +178,7 @@ def distances_all(raw, freqs, calibration, temperature_c):
 
 
 def process_spots(raw, *, intrinsics, frequencies_hz, emitter_offset_m, calibration,
-                  temperature_c, config, full_scale_dn) -> ReferenceSpots:
+                  temperature_c, config, full_scale_dn, psf_sigma_px=0.0) -> ReferenceSpots:
     """Spot mode, the obvious way: everything for every pixel, then the spots."""
     freqs = [float(f) for f in frequencies_hz]
     amp, dist, _ = distances_all(raw, freqs, calibration, temperature_c)
@@ -190,13 +190,47 @@ def process_spots(raw, *, intrinsics, frequencies_hz, emitter_offset_m, calibrat
         raise ValueError(msg)
     du, dv = _log_parabola(a, rows, cols)
     u, v = cols + du, rows + dv
-    rays = intrinsics.rays_at(u, v).reshape(-1, 3)
-    radial = bistatic(2.0 * dist[rows, cols], rays, emitter_offset_m)
     valid = np.all(amp[:, rows, cols] >= config.amplitude_threshold_dn, axis=0)
-    valid &= np.isfinite(radial) & (radial > 0)
+    rays0 = intrinsics.rays_at(u, v).reshape(-1, 3)
+    valid &= np.isfinite(bistatic(2.0 * dist[rows, cols], rays0, emitter_offset_m))
     if config.reject_saturated and full_scale_dn is not None:
         valid &= ~np.any(raw[:, :, rows, cols] >= full_scale_dn, axis=(0, 1))
+    ray_u, ray_v = _surface_rays(a, u, v, rows, cols, valid, psf_sigma_px)
+    rays = intrinsics.rays_at(ray_u, ray_v).reshape(-1, 3)
+    radial = bistatic(2.0 * dist[rows, cols], rays, emitter_offset_m)
+    valid &= np.isfinite(radial) & (radial > 0)
     return ReferenceSpots(rows, cols, u, v, radial[:, None] * rays, radial, valid)
+
+
+def _surface_rays(a, u, v, rows, cols, valid, psf_sigma_px):
+    """docs/physics.md section 5.1: the spots' image variance (median over the valid spots and
+    both axes of the log-parabola's -1 / curvature - 1/12), the footprint's share
+    w = 1 - psf^2 / s^2, and q = c + w (x_bar - c) with x_bar the truncated normal's mean over
+    the representative pixel."""
+    from scipy.stats import norm
+
+    h, w = a.shape
+    s2 = []
+    for r, c, ok in zip(rows, cols, valid, strict=True):
+        if not ok or not (1 <= r <= h - 2 and 1 <= c <= w - 2):
+            continue
+        for lo, mid, hi in ((a[r, c - 1], a[r, c], a[r, c + 1]),
+                            (a[r - 1, c], a[r, c], a[r + 1, c])):
+            if lo > 0 and mid > 0 and hi > 0:
+                curv = math.log(lo) - 2 * math.log(mid) + math.log(hi)
+                if curv < 0:
+                    s2.append(-1.0 / curv - 1.0 / 12.0)
+    if not s2 or not np.median(s2) > 0:
+        return u, v
+    s2 = float(np.median(s2))
+    s = math.sqrt(s2)
+    weight = max(0.0, 1.0 - psf_sigma_px**2 / s2)
+    out = []
+    for c0, cells in ((u, cols), (v, rows)):
+        lo, hi = (cells - 0.5 - c0) / s, (cells + 0.5 - c0) / s
+        mean = c0 + s * (norm.pdf(lo) - norm.pdf(hi)) / (norm.cdf(hi) - norm.cdf(lo))
+        out.append(c0 + weight * (np.clip(mean, cells - 0.5, cells + 0.5) - c0))
+    return out[0], out[1]
 
 
 def correct_all_global(phase: np.ndarray, freqs, calibration, temperature_c) -> np.ndarray:

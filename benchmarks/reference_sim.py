@@ -43,7 +43,8 @@ def flood_returns(*, light_cfg, truth, emitter_offset_m, reflectivity, etendue_m
     return Returns.direct(pixel, power * electrons_per_w, path)
 
 
-def spot_returns(spots, *, intrinsics, electrons_per_w, max_radius_px=12):
+def spot_returns(spots, *, intrinsics, electrons_per_w, max_radius_px=12,
+                 emitter_offset_m=(0.0, 0.0, 0.0)):
     """Every visible spot's power over the pixels of its image (exact erf), from scratch."""
     w, h = intrinsics.width, intrinsics.height
     sel = np.flatnonzero(spots.visible & np.isfinite(spots.u) & (spots.power_w > 0))
@@ -65,9 +66,57 @@ def spot_returns(spots, *, intrinsics, electrons_per_w, max_radius_px=12):
     inside = ((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :]
     pix = rows[:, :, None] * w + cols[:, None, :]
     keep = inside & (weight > 0)
-    n_idx = np.broadcast_to(np.arange(len(sel))[:, None, None], keep.shape)[keep]
     electrons = (p[:, None, None] * weight)[keep] * electrons_per_w
-    return Returns.direct(pix[keep], electrons, spots.path_m[sel][n_idx])
+    paths = _pixel_paths(spots, sel, u0, v0, s, rows, cols, intrinsics, emitter_offset_m)
+    return Returns.direct(pix[keep], electrons, paths[keep])
+
+
+def _pixel_paths(spots, sel, u0, v0, s, rows, cols, intrinsics, emitter_offset_m):
+    """Each window pixel's path (docs/physics.md section 5.1), spot by spot: where the light
+    lands on average in the pixel (the normal distribution's truncated mean), scaled by the
+    footprint's share toward the centre; the path there from the exact paths at the nine pixel
+    centres -2, 0, 2 about the spot (the tangent plane at the spot, the cached pixel rays),
+    interpolated with the quadratic Lagrange polynomials of each axis, as the simulator
+    documents."""
+    from scipy.stats import norm
+
+    w, h = intrinsics.width, intrinsics.height
+    e = np.asarray(emitter_offset_m, dtype=np.float64)
+    k = rows.shape[1]
+    out = np.empty((len(sel), k, k))
+    for n, j in enumerate(sel):
+        fw, x, nrm = spots.footprint_weight[j], spots.points[j], spots.normals[j]
+        q = []
+        for c0, cells in ((u0[n], cols[n]), (v0[n], rows[n])):
+            a = (cells - 0.5 - c0) / s[n]
+            b = (cells + 0.5 - c0) / s[n]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                mean = c0 + s[n] * (norm.pdf(a) - norm.pdf(b)) / (norm.cdf(b) - norm.cdf(a))
+            mean = np.where(np.isfinite(mean), np.clip(mean, cells - 0.5, cells + 0.5),
+                            np.clip(c0, cells - 0.5, cells + 0.5))
+            q.append(c0 + fw * (mean - c0))
+        cu = int(np.clip(round(u0[n]), min(2, w - 1), max(w - 3, 0)))
+        cv = int(np.clip(round(v0[n]), min(2, h - 1), max(h - 3, 0)))
+        node = np.empty((3, 3))
+        good = True
+        for ia, dr in enumerate((-2, 0, 2)):
+            for ib, dc in enumerate((-2, 0, 2)):
+                ray = intrinsics.pixel_rays[min(max(cv + dr, 0), h - 1),
+                                            min(max(cu + dc, 0), w - 1)]
+                t = float(nrm @ x) / float(nrm @ ray)
+                good &= bool(np.isfinite(t) and t > 0 and abs(float(nrm @ ray)) > 1e-6)
+                node[ia, ib] = np.linalg.norm(t * ray - e) + t
+        if not good:
+            out[n] = spots.path_m[j]
+            continue
+
+        def lagrange(t):
+            t = np.asarray(t) / 2.0
+            return np.stack([0.5 * t * (t - 1), 1 - t * t, 0.5 * t * (t + 1)], axis=-1)
+
+        lu, lv = lagrange(q[0] - cu), lagrange(q[1] - cv)  # (k, 3)
+        out[n] = lv @ node @ lu.T
+    return out
 
 
 def aggregate(returns, shape, frequencies_hz, orders) -> Phasors:
@@ -129,7 +178,8 @@ def signal(sim, conditions, *, rng=None):
                            directions=sim._spot_dirs)
         ctx.extras["spots"] = spots
         returns = spot_returns(spots, intrinsics=sim.intrinsics,
-                               electrons_per_w=ctx.electrons_per_w)
+                               electrons_per_w=ctx.electrons_per_w,
+                               emitter_offset_m=ctx.emitter_offset_m)
     for eff in sim.effects:
         returns = eff.returns(returns, ctx)
     common = SPEED_OF_LIGHT * conditions.delay_s  # delays common to every path, added to each

@@ -75,3 +75,49 @@ def run_in_process(*args, cwd=None):
         os.chdir(here)
     return types.SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue(),
                                  output=out.getvalue() + err.getvalue())
+
+
+def _cli_in_worker(args: tuple, cwd: str | None) -> tuple[int, str, str]:
+    r = run_in_process(*args, cwd=cwd)
+    return r.returncode, r.stdout, r.stderr
+
+
+class CliPool:
+    """``tofeval ARGS`` in a few long-lived worker processes: each imports the toolkit once
+    (about 2 s a child interpreter would pay per call) and runs the console entry point as
+    :func:`run_in_process` does, one command at a time. ``run`` returns what
+    ``subprocess.run(..., capture_output=True, text=True)`` would: ``returncode``, ``stdout``,
+    ``stderr``. Workers are started with ``spawn`` (a fork of the test process would copy its
+    threads' state)."""
+
+    def __init__(self, workers: int = 2) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def submit(self, *args, cwd=None):
+        """A future of the result of ``tofeval ARGS``."""
+        import types
+
+        fut = self._pool.submit(_cli_in_worker, tuple(map(str, args)),
+                                None if cwd is None else str(cwd))
+
+        class _Result:
+            def result(self, timeout=None):
+                code, out, err = fut.result(timeout)
+                return types.SimpleNamespace(returncode=code, stdout=out, stderr=err)
+
+        return _Result()
+
+    def run(self, *args, cwd=None, timeout=600):
+        return self.submit(*args, cwd=cwd).result(timeout)
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def __enter__(self) -> CliPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

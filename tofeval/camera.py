@@ -237,3 +237,49 @@ def bistatic_range(
     if ee == 0.0:
         return L / 2.0
     return bistatic_t(L, r @ e, ee)
+
+
+def spot_light_origin(centre_px: ArrayLike, pixel_px: ArrayLike, sigma_px: ArrayLike,
+                      footprint_weight: ArrayLike, half_width_px: float = 0.5
+                      ) -> NDArray[np.float64]:
+    """Image position of the surface point a pixel's share of a Gaussian spot comes from.
+
+    One image axis at a time (call it for ``u`` and for ``v``). A spot's image is a Gaussian of
+    sigma ``s`` centred at ``c``: its footprint on the surface (sigma ``s_f`` once imaged)
+    blurred by the lens (sigma ``s_l``), ``s^2 = s_f^2 + s_l^2``. Light that lands at image
+    position ``x`` left, on average, the surface point imaged at ``c + w (x - c)`` with
+    ``w = s_f^2 / s^2`` (``footprint_weight``; both are Gaussians, so this is the mean of the
+    source given where the light landed): with a sharp lens (w = 1) a pixel sees its own surface
+    point, with a point-like footprint (w = 0) every pixel sees the spot's centre. Over the
+    pixel ``[p - h, p + h]`` (h = 0.5; 1.5 for a 3 x 3 sum) the light lands on average at
+    ``c + s (phi(a) - phi(b)) / (Phi(b) - Phi(a))``, ``a, b = (p -+ h - c) / s``; for a path
+    that is linear across the spot that is exactly where the pixel's phase comes from.
+
+    Examples
+    --------
+    >>> float(spot_light_origin(10.3, 10, 1.0, 0.0))  # point-like footprint: the centre
+    10.3
+    >>> round(float(spot_light_origin(10.3, 10, 1.0, 1.0)), 4)  # sharp lens: in the pixel
+    10.0241
+    >>> round(float(spot_light_origin(10.0, 10, 1.0, 1.0)), 12)  # centred: the pixel's centre
+    10.0
+    """
+    from scipy.special import ndtr
+
+    c = np.asarray(centre_px, dtype=np.float64)
+    p = np.asarray(pixel_px, dtype=np.float64)
+    s = np.asarray(sigma_px, dtype=np.float64)
+    w = np.asarray(footprint_weight, dtype=np.float64)
+    safe = np.where(s > 0, s, 1.0)
+    a = (p - half_width_px - c) / safe
+    b = (p + half_width_px - c) / safe
+    # far in a tail the difference of Phi underflows: the light lands at the near edge
+    share = np.where(b <= 0, ndtr(-a) - ndtr(-b), ndtr(b) - ndtr(a))
+    pdf = np.exp(-0.5 * a * a) - np.exp(-0.5 * b * b)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        landed = c + safe * pdf / (np.sqrt(2.0 * np.pi) * share)
+    near_edge = np.clip(c, p - half_width_px, p + half_width_px)
+    landed = np.where(share > 1e-300, np.clip(landed, p - half_width_px, p + half_width_px),
+                      near_edge)
+    landed = np.where(s > 0, landed, c)
+    return c + w * (landed - c)

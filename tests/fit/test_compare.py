@@ -165,13 +165,29 @@ def test_spot_points_carry_the_global_light_between_the_spots(tmp_path):
     assert {"global_re", "global_im"} <= set(b.columns)
     both = a.merge(b, on=keys, suffixes=("_0", "_g"))
     assert len(both) > 0.9 * len(a)
-    at_model = np.exp(1j * both["model_phase_rad_0"])
-    z0 = 2 * both["amplitude_dn_0"] * at_model
-    zg = 2 * both["amplitude_dn_g"] * at_model
+    # each set's own model phase: the ray of a spot follows the spot width read off each image
+    # (docs/physics.md section 5.1), which the background changes a little
+    z0 = 2 * both["amplitude_dn_0"] * np.exp(1j * both["model_phase_rad_0"])
+    zg = 2 * both["amplitude_dn_g"] * np.exp(1j * both["model_phase_rad_g"])
     rho0 = both["global_re_0"] + 1j * both["global_im_0"]
     rho = both["global_re_g"] + 1j * both["global_im_g"]
     ok = np.isfinite(rho) & np.isfinite(rho0)
     assert ok.mean() > 0.9
+    # a spot centred half way between two pixels keeps one of them by a tie that G can break:
+    # its neighbours' between-spot pixels then differ, and so does their estimate (not G's
+    # doing). Those few are left out: within 2 pitches of a spot whose pixel differs.
+    ka = a[["capture_index", "row", "col"]].drop_duplicates()
+    kb = b[["capture_index", "row", "col"]].drop_duplicates()
+    flip = ka.merge(kb, how="outer", indicator=True).query("_merge != 'both'")
+    first = a[(a["capture_index"] == 0) & (a["frequency_index"] == 0)]
+    uv = first[["u", "v"]].to_numpy()
+    pitch = np.median(np.sort(np.hypot(*(uv[:, None, :] - uv[None, :, :]).transpose(2, 0, 1)),
+                              axis=1)[:, 1])
+    for cap, grp in flip.groupby("capture_index"):
+        near = np.hypot(both["row"].to_numpy()[:, None] - grp["row"].to_numpy()[None, :],
+                        both["col"].to_numpy()[:, None] - grp["col"].to_numpy()[None, :])
+        ok &= ~((both["capture_index"].to_numpy() == cap) & (near.min(axis=1) < 2 * pitch))
+    assert ok.mean() > 0.6
     # (G + tails) / (|Z_g| e^{i phi_model}), with the tails the clean set's rho0 |Z0| e^{i phi}
     err = (rho - (g + rho0 * z0) / zg)[ok]
     # exact but for the point's model phase against the spot pixel's own (the sub-pixel ray's

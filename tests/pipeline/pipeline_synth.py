@@ -69,3 +69,24 @@ def lattice_centres(shape, pitch_px, margin_px, rng, jitter_px=0.5):
     v, u = np.mgrid[margin_px : h - margin_px : pitch_px, margin_px : w - margin_px : pitch_px]
     uv = np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
     return uv + rng.uniform(-jitter_px, jitter_px, uv.shape)
+
+
+def seen_surface_points(truth, rows, cols, intrinsics, scene):
+    """The surface point each spot's representative pixel ``(rows, cols)`` sees, from the
+    simulator's truth (``SpotTruth`` entries of those spots): imaged at
+    ``q = c + w (x_bar - c)`` (docs/physics.md section 5.1), found by the scene's own ray
+    cast."""
+    from tofeval.camera import spot_light_origin
+
+    qu = spot_light_origin(truth.u, cols, truth.sigma_px, truth.footprint_weight)
+    qv = spot_light_origin(truth.v, rows, truth.sigma_px, truth.footprint_weight)
+    rays = intrinsics.rays_at(qu, qv)
+    return scene.cast(np.zeros(3), rays).t[:, None] * rays
+
+
+def truth_subset(truth, index):
+    """The ``SpotTruth`` of the spots ``index`` (every per-spot field indexed)."""
+    import dataclasses
+
+    return dataclasses.replace(truth, **{f.name: getattr(truth, f.name)[index]
+                                         for f in dataclasses.fields(truth)})

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from pipeline_synth import seen_surface_points, truth_subset
 from scipy.constants import c
 
 from metrics import fit_plane
@@ -73,7 +74,7 @@ def test_every_spot_found_exactly_once_and_ranged_exactly(distance_m, lattice):
         cfg = cfg.model_copy(update={"light": light})
     sim = Simulator(cfg)
     dev = Device.from_config(cfg)
-    frame, _cond = _frame(sim, Conditions(distance_m=distance_m))
+    frame, cond = _frame(sim, Conditions(distance_m=distance_m))
     res = process_frame(frame.raw, dev, config=cfg.pipeline)
     truth = frame.spots
     inside = truth.in_image(dev.intrinsics, margin_px=1.5)
@@ -92,19 +93,25 @@ def test_every_spot_found_exactly_once_and_ranged_exactly(distance_m, lattice):
     assert np.all(dist_px[matched] < 0.05), "a detection that is not a spot"
     counts = np.bincount(nearest[matched], minlength=inside.sum())
     assert np.all(counts == 1), f"{(counts == 0).sum()} spots missed, {(counts > 1).sum()} doubled"
-    # the phase gives the half light path exactly (wrapped at the highest frequency) ...
+    # the phase gives exactly the half light path of the surface point the peak pixel sees
+    # (docs/physics.md section 5.1: imaged at q = c + w (x_bar - c), not at the spot's centre c;
+    # wrapped at the highest frequency) ...
     assert res.valid[matched].all()
+    j = np.flatnonzero(inside)[nearest[matched]]
+    y = seen_surface_points(truth_subset(truth, j), res.row[matched], res.col[matched],
+                            dev.intrinsics, sim.scene_for(cond))
+    e = np.asarray(dev.emitter_offset_m)
+    half_path = 0.5 * (np.linalg.norm(y - e, axis=1) + np.linalg.norm(y, axis=1))
     f0 = dev.frequencies_hz[0]
     d_amb = c / (2 * f0)
-    half_path = truth.path_m[inside][nearest[matched]] / 2
     from_phase = c * res.phase_rad[0][matched] / (4 * np.pi * f0)
     wrapped = (from_phase - half_path + d_amb / 2) % d_amb - d_amb / 2
     np.testing.assert_allclose(wrapped, 0.0, atol=1e-6 if lattice == "sparse" else 5e-5)
-    # ... the two frequencies unwrap it without a gross error, and the 3D point lies where the
-    # spot is, up to the sub-pixel position's error (0.05 px here) times range / focal length
-    x_true = truth.points[inside][nearest[matched]]
-    lateral = np.linalg.norm(res.xyz[matched] - x_true, axis=1)
-    r = np.linalg.norm(x_true, axis=1)
+    # ... the two frequencies unwrap it without a gross error, and the 3D point lies at that
+    # surface point, up to the sub-pixel position's error (0.05 px here) times range / focal
+    # length
+    lateral = np.linalg.norm(res.xyz[matched] - y, axis=1)
+    r = np.linalg.norm(y, axis=1)
     assert np.all(lateral < 0.05 * r / cfg.camera.fx_px + 1e-6)
 
 

@@ -89,8 +89,14 @@ def test_flood_single_frequency_and_invalid_pixels():
     assert keep.valid[5, 5]
 
 
+#: every pixel of these blobs sees the spot's centre: a point-like footprint, all of the blob's
+#: width from the lens (docs/physics.md section 5.1), which the pipeline is told
+LENS_BLUR = {"psf_sigma_px": 1.0}
+
+
 def _spot_frame(k, emitter, *, pitch=12, sigma=1.0, peak=600.0, seed=40, integer=False):
-    """Blobs at sub-pixel centres; every pixel of a blob carries the phase of its centre's path."""
+    """Blobs at sub-pixel centres; every pixel of a blob carries the phase of its centre's path
+    (what a point-like footprint blurred by a lens of ``sigma`` gives: pass ``LENS_BLUR``)."""
     rng = np.random.default_rng(seed)
     uv = lattice_centres(k.shape, pitch, 6, rng)
     if integer:
@@ -116,7 +122,8 @@ def test_spots_recover_plane_points_exactly(emitter):
     raw, uv, pts, _ = _spot_frame(k, emitter)
     cfg = PipelineConfig(subpixel="gaussian")  # exact sub-pixel centre for a Gaussian blob
     cloud = process_spots(
-        raw, intrinsics=k, frequencies_hz=FREQS, emitter_offset_m=emitter, config=cfg
+        raw, intrinsics=k, frequencies_hz=FREQS, emitter_offset_m=emitter, config=cfg,
+        **LENS_BLUR,
     )
     j = _match(cloud, uv)
     assert len(cloud) == len(uv) and np.array_equal(np.sort(j), np.arange(len(uv)))
@@ -142,6 +149,7 @@ def test_spots_default_centroid_range_is_exact_along_its_ray(mode):
         frequencies_hz=FREQS,
         emitter_offset_m=EMITTER,
         config=PipelineConfig(spot_phasor=mode),
+        **LENS_BLUR,
     )
     j = _match(cloud, uv)
     assert len(cloud) == len(uv) and cloud.valid.all()

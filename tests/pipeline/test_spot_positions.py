@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pipeline_synth import seen_surface_points, truth_subset
 from scipy.spatial import cKDTree
 
 
@@ -53,6 +54,10 @@ def test_spot_positions_are_unbiased_over_the_field(tilt_y_deg):
     assert abs(scale) < 1.4e-5, scale  # measured -2e-6 (0.0002 %)
     assert abs(du.mean()) < 2e-3 and abs(dv.mean()) < 2e-3
     assert np.abs(np.r_[du, dv]).max() < 0.02  # measured 0.005 px
-    # the points: on the spot's exact 3-D position (range exact noise-free, ray through (u, v))
-    err = np.linalg.norm(res.xyz[found] - truth.points[inside][j[found]], axis=1)
-    assert np.sqrt(np.mean(err**2)) < 1e-4  # m; measured 0.02-0.03 mm (0.005 px at 2 m)
+    # the points: on the surface point the peak pixel sees (docs/physics.md section 5.1; range
+    # exact noise-free, the ray's error that of (u, v) and of the spot width read off the image)
+    k = np.flatnonzero(inside)[j[found]]
+    seen = seen_surface_points(truth_subset(truth, k), res.row[found], res.col[found], intr,
+                               scene)
+    err = np.linalg.norm(res.xyz[found] - seen, axis=1)
+    assert np.sqrt(np.mean(err**2)) < 1e-4, np.sqrt(np.mean(err**2))

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import pytest
 import second_simulator as ss
+from cli_helpers import CliPool
 
 REPO = Path(__file__).resolve().parents[2]
 TOFEVAL = [str(REPO / ".venv" / "bin" / "python"), "-m", "tofeval.cli"]
@@ -93,9 +94,20 @@ def _cli(*args, timeout=300):
                           timeout=timeout)
 
 
-def _diagnose(path: Path, effects: str) -> dict:
-    args = ["diagnose", path, "--json", "-", "-q"] + (["--effects", effects] if effects else [])
-    proc = _cli(*args)
+@pytest.fixture(scope="module")
+def cli_pool():
+    # the command line in long-lived workers: each imports the toolkit once, not once per run
+    with CliPool(WORKERS) as pool:
+        yield pool
+
+
+def _diagnose_args(path: Path, effects: str) -> list:
+    return ["diagnose", path, "--json", "-", "-q"] + (["--effects", effects] if effects else [])
+
+
+def _diagnose(path: Path, effects: str, proc=None) -> dict:
+    if proc is None:
+        proc = _cli(*_diagnose_args(path, effects))
     try:
         js = json.loads(proc.stdout)
     except json.JSONDecodeError:
@@ -105,7 +117,7 @@ def _diagnose(path: Path, effects: str) -> dict:
 
 
 @pytest.fixture(scope="module")
-def battery(tmp_path_factory):
+def battery(tmp_path_factory, cli_pool):
     root = tmp_path_factory.mktemp("second_sim_sets")
 
     def gen(key):
@@ -116,8 +128,10 @@ def battery(tmp_path_factory):
 
     with ThreadPoolExecutor(WORKERS) as ex:
         sets = dict(ex.map(gen, SETS))
-    with ThreadPoolExecutor(WORKERS) as ex:
-        res = dict(ex.map(lambda r: (r, _diagnose(sets[r[:2]][0], r[2])), RUNS))
+    futures = {r: cli_pool.submit(*_diagnose_args(sets[r[:2]][0], r[2]), cwd=REPO)
+               for r in RUNS}
+    res = {r: _diagnose(sets[r[:2]][0], r[2], f.result(timeout=600))
+           for r, f in futures.items()}
     return Battery(sets, res)
 
 
@@ -143,12 +157,13 @@ def _summary(r: dict) -> str:
             f" depends_on={[x['variable'] for x in js['depends_on'][:3]]}")
 
 
-#: Found by this battery, diagnosed by the toolkit's owner: the toolkit's spot model (its
-#: simulator and its point table) gives every pixel of a spot the path of the spot's centre and
-#: evaluates the model along the sub-pixel spot ray, while a pixel images its own surface point
-#: (as this generator does): off-axis the peak pixel's path differs by ~1-2 mm (t tan(theta)
-#: times the sub-pixel offset's angle), a residual no catalog effect has. Open in issue 20.
-SPOT_PIXEL_PATH = "spot pixel path"
+#: Found by this battery: the toolkit's spot model gave every pixel of a spot the path of the
+#: spot's centre, while a pixel images its own surface point (as this generator does). Fixed
+#: (docs/physics.md section 5.1): the spot control became consistent (residual/noise 0.998,
+#: was 1.036 and unexplained). What is left on FPPN in spot mode: fppn is ranked first and
+#: adding it reaches the floor (0.92), but its held-out explained fraction stays under the
+#: verdict's bar.
+SPOT_FPPN = "spot fppn held out"
 
 
 def _xf(reason):
@@ -160,8 +175,8 @@ def _xf(reason):
 FOUND = [
     pytest.param("fppn", "flood"),
     pytest.param("fppn", "spots", marks=_xf(
-        "observed: verdict unexplained; ranking fppn 0.426, parallax 0.162, multipath 0.134; "
-        "residual/noise 2.23. Known toolkit defect (SPOT_PIXEL_PATH)")),
+        "observed: verdict unexplained; ranking fppn 0.438, parallax 0.167, multipath 0.133; "
+        "residual/noise 2.21; with fppn added 0.92. Open toolkit defect (SPOT_FPPN)")),
     pytest.param("multipath", "flood"),
     pytest.param("temperature_drift", "flood"),
     pytest.param("temperature_drift", "spots"),
@@ -230,9 +245,7 @@ def test_two_effects_found_one_after_the_other(battery):
 # ------------------------------------------------------------------ controls, uncatalogued
 
 
-@pytest.mark.parametrize("mode", ["flood", pytest.param("spots", marks=_xf(
-    "observed: verdict unexplained, top lens_scatter 0.053, residual/noise 1.036, no effect "
-    "hidden. Known toolkit defect (SPOT_PIXEL_PATH)"))])
+@pytest.mark.parametrize("mode", ["flood", "spots"])
 def test_control_is_consistent(battery, mode):
     r = battery[("control", mode, "")]
     print(_summary(r))

@@ -450,7 +450,9 @@ def points_table(source: Any, /, *, pipeline: Any = None,
             rows_i = np.asarray(result.row)[sel].astype(np.int64)
             cols_i = np.asarray(result.col)[sel].astype(np.int64)
             u, v = np.asarray(result.u)[sel], np.asarray(result.v)[sel]
-            rays = intr.rays_at(u, v).reshape(-1, 3)
+            # the ray of the surface point the phasor saw (docs/physics.md section 5.1)
+            rays = intr.rays_at(np.asarray(result.ray_u)[sel],
+                                np.asarray(result.ray_v)[sel]).reshape(-1, 3)
             t = scene.cast(np.zeros(3), rays).t if len(sel) else np.zeros(0)
             phase = np.asarray(result.phase_rad)[:, sel]
             amp = np.asarray(result.amplitude_dn)[:, sel]

@@ -516,6 +516,26 @@ def _flood_range(
         first = last
 
 
+#: positions, in the arguments of :func:`flood_kernel`, of the arrays the kernel only reads
+#: (samples, wobble table and offsets, temperature offsets and coefficients, 4 pi f, unwrap
+#: offsets, ray . e)
+_INPUT_ARRAYS = (0, 2, 6, 8, 9, 11, 16, 23)
+
+
+def _read_only_inputs(args: tuple) -> tuple:
+    """``args`` with every input array as a read-only view: numba compiles (and caches) one
+    variant per type signature and whether an array is writeable is part of it, so the same
+    call from a writeable or a read-only table would compile the kernel twice (seconds each)."""
+    out = list(args)
+    for i in _INPUT_ARRAYS:
+        a = out[i]
+        if isinstance(a, np.ndarray) and a.flags.writeable:
+            a = a.view()
+            a.setflags(write=False)
+            out[i] = a
+    return tuple(out)
+
+
 def flood_kernel(*args, threads: int = 1) -> None:
     """Run the fused kernel on every pixel, writing the output arrays in place.
 
@@ -524,6 +544,7 @@ def flood_kernel(*args, threads: int = 1) -> None:
     (``block_px, chunk_px, chunk_counter``);
     :func:`tofeval.pipeline.flood_mode.process_flood` prepares them.
     """
+    args = _read_only_inputs(args)
     n = int(threads)
     n_px = args[0].shape[2]
     if n <= 1 or n_px <= CHUNK_PX:

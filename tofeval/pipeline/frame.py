@@ -61,6 +61,8 @@ def process_frame(raw: np.ndarray, device: Device, /, *, calibration=None,
 
     fn = process_spots if device.illumination == "spots" else process_flood
     extra = {} if conditions is None else {"conditions": conditions}
+    if device.illumination == "spots":
+        extra["psf_sigma_px"] = device.psf_sigma_px
     return fn(raw, intrinsics=device.intrinsics, frequencies_hz=device.frequencies_hz,
               emitter_offset_m=device.emitter_offset_m, calibration=calibration,
               temperature_c=temperature_c, config=config or PipelineConfig(),
@@ -69,8 +71,8 @@ def process_frame(raw: np.ndarray, device: Device, /, *, calibration=None,
 
 def point_rays(result, device: Device) -> np.ndarray:
     """Unit ray of each output point: ``(N, 3)`` for spots, ``(H, W, 3)`` for flood."""
-    if hasattr(result, "u"):
-        return device.intrinsics.rays_at(result.u, result.v)
+    if hasattr(result, "ray_u"):
+        return device.intrinsics.rays_at(result.ray_u, result.ray_v)
     return device.intrinsics.pixel_rays
 
 

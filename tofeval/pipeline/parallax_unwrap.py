@@ -115,8 +115,8 @@ def triangulate(rays: ArrayLike, directions: ArrayLike, emitter_offset_m: ArrayL
 def parallax_unwrap(phase_rad: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, frequency_hz: float,
                     intrinsics: Intrinsics, emitter_offset_m: ArrayLike, directions: ArrayLike,
                     position_sigma_px: float = 0.1, max_miss_px: float = 1.5,
-                    min_distance_m: float = 0.1, max_distance_m: float = 50.0
-                    ) -> ParallaxUnwrapped:
+                    min_distance_m: float = 0.1, max_distance_m: float = 50.0,
+                    ray_uv: tuple[ArrayLike, ArrayLike] | None = None) -> ParallaxUnwrapped:
     """Unwrap single-frequency spot phases with the range triangulated from their positions.
 
     Parameters
@@ -138,6 +138,10 @@ def parallax_unwrap(phase_rad: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, freq
         A lattice spot is a candidate when its emitter ray passes the detection this closely.
     min_distance_m, max_distance_m : float
         Working range: candidates triangulating outside it are dropped.
+    ray_uv : pair of array_like of shape (N,), optional
+        The pixel coordinates of the ray the range lies along: the surface point the phase saw
+        (``SpotCloud.ray_u, ray_v``, docs/physics.md section 5.1); ``u, v`` when not given. The
+        triangulation always uses the spot's centre ``u, v``.
 
     Returns
     -------
@@ -162,6 +166,14 @@ def parallax_unwrap(phase_rad: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, freq
     dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
     n = len(phase)
     rays = intrinsics.rays_at(uu, vv).reshape(-1, 3)
+    range_rays = rays
+    if ray_uv is not None:
+        ru = np.asarray(ray_uv[0], dtype=np.float64).ravel()
+        rv = np.asarray(ray_uv[1], dtype=np.float64).ravel()
+        if not (ru.shape == rv.shape == uu.shape):
+            raise InputError("parallax_unwrap", "ray_uv",
+                             f"shapes {ru.shape}, {rv.shape} differ from u {uu.shape}")
+        range_rays = intrinsics.rays_at(ru, rv).reshape(-1, 3)
     wrap_m = SPEED_OF_LIGHT / frequency_hz  # path per wrap
     f_px = 0.5 * (intrinsics.fx + intrinsics.fy)
     out = {k: np.full(n, np.nan) for k in ("radial", "coarse", "sigma", "margin")}
@@ -207,7 +219,7 @@ def parallax_unwrap(phase_rad: ArrayLike, u: ArrayLike, v: ArrayLike, /, *, freq
                 pu_, pv_ = intrinsics.project(e + s_j[:, None] * d_c)
                 reproj = np.hypot(pu_ - uu[gi], pv_ - vv[gi])
                 ll = -0.5 * (reproj / position_sigma_px) ** 2
-                t_p = bistatic_range(path, ray, e)
+                t_p = bistatic_range(path, range_rays[gi], e)
             ll = np.where(ok & np.isfinite(ll) & (t_p > 0), ll, -np.inf)
             better = ll > best_ll
             best_ll = np.where(better, ll, best_ll)

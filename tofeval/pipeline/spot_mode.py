@@ -27,6 +27,7 @@ threads spin for milliseconds on a busy machine).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -36,7 +37,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from tofeval.camera import Intrinsics, bistatic_t
+from tofeval.camera import Intrinsics, bistatic_t, spot_light_origin
 from tofeval.config import PipelineConfig
 from tofeval.errors import InputError
 from tofeval.pipeline.corrections import Calibration, GlobalWobbleTable, WobbleTable
@@ -91,7 +92,7 @@ class SpotCloud:
     radial_m : ndarray of shape (N,)
         Range ``t`` along the spot's unit ray (m): ``xyz = radial_m * ray``.
     u, v : ndarray of shape (N,)
-        Sub-pixel spot position (column, row), the ray's pixel coordinates.
+        Sub-pixel spot position (column, row).
     row, col : ndarray of int, shape (N,)
         Representative pixel.
     amplitude_dn : ndarray of shape (n_freq, N)
@@ -101,6 +102,10 @@ class SpotCloud:
     valid : ndarray of bool, shape (N,)
     unwrap_residual_m : ndarray of shape (N,)
         ``d1 - d2`` of the unwrapped pair; NaN with one frequency.
+    ray_u, ray_v : ndarray of shape (N,)
+        The ray's pixel coordinates: where on the image the surface point lies whose light the
+        phasor measured (:func:`tofeval.camera.spot_light_origin`, docs/physics.md section 5.1);
+        ``u, v`` when not given.
 
     Invalid entries keep their computed values (for diagnosis); use ``valid``.
     """
@@ -115,6 +120,14 @@ class SpotCloud:
     phase_rad: NDArray[np.float64]
     valid: NDArray[np.bool_]
     unwrap_residual_m: NDArray[np.float64]
+    ray_u: NDArray[np.float64] | None = None
+    ray_v: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        if self.ray_u is None:
+            object.__setattr__(self, "ray_u", self.u)
+        if self.ray_v is None:
+            object.__setattr__(self, "ray_v", self.v)
 
     def __len__(self) -> int:
         return len(self.row)
@@ -128,7 +141,8 @@ class SpotCloud:
     def to_frame(self):  # -> pandas.DataFrame
         """One row per spot: position, point, range, validity, and per-frequency amplitude/phase.
 
-        Columns ``u, v, row, col, x_m, y_m, z_m, radial_m, valid, unwrap_residual_m``, then
+        Columns ``u, v, ray_u, ray_v, row, col, x_m, y_m, z_m, radial_m, valid,
+        unwrap_residual_m``, then
         ``amplitude_dn_<k>`` and ``phase_rad_<k>`` for frequency index ``k``.
         """
         import pandas as pd
@@ -136,6 +150,8 @@ class SpotCloud:
         cols = {
             "u": self.u,
             "v": self.v,
+            "ray_u": self.ray_u,
+            "ray_v": self.ray_v,
             "row": self.row,
             "col": self.col,
             "x_m": self.xyz[:, 0],
@@ -335,6 +351,7 @@ def process_spots(
     full_scale_dn: float | None = None,
     threads: int = 1,
     conditions: Mapping[str, Any] | None = None,
+    psf_sigma_px: float = 0.0,
 ) -> SpotCloud:
     """Spot-mode pipeline (the paper's multi-point projector) on one raw frame.
 
@@ -364,6 +381,9 @@ def process_spots(
         The frame's conditions (captures.csv names: ``integration_time_us``, ...), read by the
         calibration's fitted delays that are functions of them; ``temperature_c`` wins over
         its ``temperature_c``.
+    psf_sigma_px : float, optional
+        Gaussian sigma (px) of the lens blur (0: a sharp lens). Each spot's range lies along the
+        ray to the surface point its phasor's light came from (:func:`surface_rays`).
 
     Returns
     -------
@@ -398,7 +418,88 @@ def process_spots(
                                                            conditions=conditions)
     if cloud is None:
         cloud = _numpy_spot_cloud(*args, conditions=conditions)
-    return cloud
+    return surface_rays(cloud, amp_img, intrinsics, e, psf_sigma_px=psf_sigma_px,
+                        half_width_px=0.5 if config.spot_phasor == "peak" else 1.5)
+
+
+def surface_rays(cloud: SpotCloud, amplitude: NDArray, intrinsics: Intrinsics,
+                 emitter_offset_m: NDArray[np.float64], *, psf_sigma_px: float,
+                 half_width_px: float = 0.5) -> SpotCloud:
+    """``cloud`` with each range moved onto the ray of the surface point its phasor saw.
+
+    The phasor of a spot's representative pixel (or of its 3 x 3 window: ``half_width_px``
+    1.5) measures the path of the surface point imaged at
+    :func:`tofeval.camera.spot_light_origin`, not of the spot's centre (docs/physics.md
+    section 5.1). The spots' image sigma ``s`` is the frame's median over its valid spots of the
+    log-parabola's ``-1 / curvature - 1/12`` (both axes); the footprint's share
+    ``w = 1 - psf^2 / s^2``. The measured path stays; only the ray (and so the range along it
+    and the point) changes. Without a spot whose width can be read, the rays stay those of
+    ``u, v``.
+    """
+    if len(cloud) == 0:
+        return cloud
+    ray_u, ray_v = surface_ray_coords(amplitude, cloud.u, cloud.v, cloud.row, cloud.col,
+                                      cloud.valid, psf_sigma_px=psf_sigma_px,
+                                      half_width_px=half_width_px)
+    if ray_u is cloud.u:
+        return cloud
+    e = np.asarray(emitter_offset_m, dtype=np.float64)
+    old = _rays(intrinsics, cloud.u, cloud.v)
+    rays = _rays(intrinsics, ray_u, ray_v)
+    t = cloud.radial_m
+    ee = float(e @ e)
+    if ee:
+        path = t + np.linalg.norm(t[:, None] * old - e, axis=1)
+        radial = bistatic_t(path, _dot3(rays, e), ee)
+    else:
+        radial = t
+    return dataclasses.replace(cloud, xyz=radial[:, None] * rays, radial_m=radial,
+                               ray_u=ray_u, ray_v=ray_v)
+
+
+def surface_ray_coords(amplitude: NDArray, u: NDArray, v: NDArray, rows: NDArray,
+                       cols: NDArray, use: NDArray[np.bool_], *, psf_sigma_px: float,
+                       half_width_px: float = 0.5) -> tuple[NDArray, NDArray]:
+    """``(ray_u, ray_v)``: where on the image the surface points lie whose light the spots'
+    phasors measured (:func:`surface_rays`); ``(u, v)`` themselves when no spot's width can be
+    read."""
+    s2 = spot_image_variance_px2(amplitude, rows, cols, use)
+    if not math.isfinite(s2) or s2 <= 0:
+        return u, v
+    sigma = math.sqrt(s2)
+    weight = max(0.0, 1.0 - float(psf_sigma_px) ** 2 / s2)
+    return (spot_light_origin(u, cols, sigma, weight, half_width_px),
+            spot_light_origin(v, rows, sigma, weight, half_width_px))
+
+
+def spot_image_variance_px2(amplitude: NDArray, rows: NDArray, cols: NDArray,
+                            use: NDArray[np.bool_]) -> float:
+    """The median image variance ``s^2`` (px^2) of the spots at ``rows, cols`` where ``use``.
+
+    From the 3-point log-parabola of the amplitude image on each axis: a pixel-integrated
+    Gaussian of sigma s has ``-1 / curvature = s^2 + 1/12`` (within 0.007 px^2 for s in
+    0.6-2 px). Spots at the image edge, with a non-positive neighbour or a flat top (clipped)
+    are left out; NaN when none is left.
+    """
+    h, w = amplitude.shape
+    rows = np.asarray(rows, dtype=np.intp)
+    cols = np.asarray(cols, dtype=np.intp)
+    keep = np.asarray(use, dtype=bool) & (rows >= 1) & (rows <= h - 2) & (cols >= 1) \
+        & (cols <= w - 2)
+    r, c = rows[keep], cols[keep]
+    if len(r) == 0:
+        return float("nan")
+    a = np.asarray(amplitude, dtype=np.float64)
+    centre = a[r, c]
+    out = []
+    for lo, hi in ((a[r, c - 1], a[r, c + 1]), (a[r - 1, c], a[r + 1, c])):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            curv = np.log(lo) - 2.0 * np.log(centre) + np.log(hi)
+            s2 = -1.0 / curv - 1.0 / 12.0
+        ok = (lo > 0) & (hi > 0) & (centre > 0) & np.isfinite(curv) & (curv < 0)
+        out.append(s2[ok])
+    both = np.concatenate(out)
+    return float(np.median(both)) if len(both) else float("nan")
 
 
 def _subpixel_options(config: PipelineConfig) -> dict:

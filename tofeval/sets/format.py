@@ -78,7 +78,7 @@ FORMAT = "tofeval.measurements/1"
 
 CAMERA_KEYS = (
     "width", "height", "fx", "fy", "cx", "cy", "distortion", "frequencies_hz", "illumination",
-    "emitter_offset_m", "full_scale_dn", "tap_phases_deg",
+    "emitter_offset_m", "full_scale_dn", "tap_phases_deg", "psf_sigma_px",
 )
 """Documented keys of ``camera.json`` besides ``format``, in the document's order."""
 
@@ -266,6 +266,10 @@ def _normalise_camera(values: Mapping[str, Any], source: str) -> dict[str, Any]:
     taps = _as_float_tuple(values["tap_phases_deg"], source, "tap_phases_deg", lengths=(4,))
     tap_order(taps, source)  # refuses what is not an order of the four quadrature phases
     out["tap_phases_deg"] = taps
+    psf = _as_float(values["psf_sigma_px"], source, "psf_sigma_px")
+    if psf < 0:
+        raise InputError(source, "psf_sigma_px", f"is {psf:g}; must be >= 0 (pixels)")
+    out["psf_sigma_px"] = psf
     return out
 
 
@@ -319,6 +323,11 @@ class CameraInfo:
     tap_phases_deg : tuple of 4 float
         The phase offset of each stored sample along a frame's axis 1 (default 0, 90, 180,
         270); :meth:`MeasurementSet.frame` returns frames in that canonical order.
+    psf_sigma_px : float
+        Gaussian sigma (pixels) of the lens blur, 0 (the default) for a sharp lens. It says where
+        a spot pixel's light comes from: through a sharp lens a pixel images its own surface
+        point, through a blurred one partly the spot's centre
+        (:func:`tofeval.camera.spot_light_origin`). Optional; written only when not 0.
     extra : dict
         Keys of ``camera.json`` that format 1 does not define, kept so that a rewrite preserves
         them. Must be JSON-serialisable; it is stored as a deep copy.
@@ -350,6 +359,7 @@ class CameraInfo:
     emitter_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     full_scale_dn: float | None = None
     tap_phases_deg: tuple[float, float, float, float] = CANONICAL_TAP_PHASES_DEG
+    psf_sigma_px: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
@@ -386,6 +396,8 @@ class CameraInfo:
             value = getattr(self, key)
             if key == "tap_phases_deg" and value == CANONICAL_TAP_PHASES_DEG:
                 continue  # optional: written only when the camera declares another order
+            if key == "psf_sigma_px" and value == 0.0:
+                continue  # optional: written only for a blurred lens
             out[key] = list(value) if isinstance(value, tuple) else value
         out.update(json.loads(json.dumps(self.extra)))
         return out
@@ -410,6 +422,7 @@ class CameraInfo:
             "emitter_offset_m": (0.0, 0.0, 0.0),
             "full_scale_dn": None,
             "tap_phases_deg": CANONICAL_TAP_PHASES_DEG,
+            "psf_sigma_px": 0.0,
         }
         values.update({k: data[k] for k in CAMERA_KEYS if k in data})
         normal = _normalise_camera(values, source)

@@ -196,7 +196,7 @@ def camera_info(model: TofConfig, /, *, declared_emitter_offset_m=None):
                       cx=cam.cx_px, cy=cam.cy_px, distortion=tuple(cam.distortion),
                       frequencies_hz=tuple(model.sensor.frequencies_hz),
                       illumination=model.light.kind, emitter_offset_m=tuple(map(float, e)),
-                      full_scale_dn=dev.full_scale_dn,
+                      full_scale_dn=dev.full_scale_dn, psf_sigma_px=dev.psf_sigma_px,
                       extra={"generator": "tofeval simulate-set"})
 
 

@@ -14,7 +14,9 @@ Electrons per sample = power * t_int * QE * lambda / (h c).
   :func:`spot_powers_w`). The whole returned power of a spot,
   ``rho P_j cos(theta_out) A_ap cos(theta) / (pi r_c^2)``, is spread over its image:
   a Gaussian of sigma ``sqrt((div * r_e / r_c * f_px)^2 + psf^2)`` pixels (obliquity of the target
-  neglected), integrated exactly over each pixel's square (erf).
+  neglected), integrated exactly over each pixel's square (erf). A pixel's path is that of the
+  surface point its share of the light comes from (its own point through a sharp lens, the
+  spot's centre when the lens blur dominates: :func:`spot_pixel_paths`), not the centre's.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from scipy.constants import c as SPEED_OF_LIGHT
 from scipy.constants import h as PLANCK
 from scipy.special import erf
 
-from tofeval.camera import Intrinsics
+from tofeval.camera import Intrinsics, spot_light_origin
 from tofeval.sim.forward import Returns
 
 
@@ -158,8 +160,11 @@ def spot_directions(spots_cfg) -> NDArray[np.float64]:
 @dataclass(frozen=True)
 class SpotTruth:
     """Where each spot of the lattice lands: ``points`` (N, 3) hit in the camera frame, its image
-    ``u, v`` (N,), ``path_m`` (N,) emitter -> spot -> camera, ``sigma_px`` (N,) image size,
-    ``visible`` (N,) hit something and seen by the camera, ``power_w`` (N,) at the aperture."""
+    ``u, v`` (N,), ``path_m`` (N,) emitter -> spot centre -> camera, ``sigma_px`` (N,) image size,
+    ``visible`` (N,) hit something and seen by the camera, ``power_w`` (N,) at the aperture,
+    ``normals`` (N, 3) of the surface at the hit, ``footprint_weight`` (N,) the share
+    ``s_f^2 / s^2`` of the image's variance that is the footprint on the surface (the rest is
+    the lens blur; :func:`tofeval.camera.spot_light_origin`)."""
 
     points: NDArray[np.float64]
     u: NDArray[np.float64]
@@ -168,6 +173,8 @@ class SpotTruth:
     sigma_px: NDArray[np.float64]
     visible: NDArray[np.bool_]
     power_w: NDArray[np.float64]
+    normals: NDArray[np.float64]
+    footprint_weight: NDArray[np.float64]
 
     def in_image(self, intrinsics: Intrinsics, margin_px: float = 0.0) -> NDArray[np.bool_]:
         w, h = intrinsics.width, intrinsics.height
@@ -286,33 +293,108 @@ def spot_truth(*, light_cfg, camera_cfg, intrinsics: Intrinsics, scene, emitter_
     power = np.where(visible, power, 0.0)
     sigma_geo = np.radians(sc.divergence_deg) * t_e / r_c * intrinsics.fx
     sigma = np.sqrt(sigma_geo**2 + camera_cfg.psf_sigma_px**2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        footprint = np.where(sigma > 0, sigma_geo**2 / sigma**2, 0.0)
     path = t_e + r_c
-    return SpotTruth(x, u, v, path, np.where(visible, sigma, np.nan), visible, power)
+    return SpotTruth(x, u, v, path, np.where(visible, sigma, np.nan), visible, power,
+                     np.asarray(hits.normal, dtype=np.float64), footprint)
 
 
 def spot_returns(spots: SpotTruth, *, intrinsics: Intrinsics, electrons_per_w: float,
-                 max_radius_px: int = 12) -> Returns:
+                 max_radius_px: int = 12, emitter_offset_m=(0.0, 0.0, 0.0)) -> Returns:
     """Render every visible spot's returned power over the pixels of its image (exact erf).
 
-    Paths come spot by spot (each spot's paths share its path length). The pixel weights depend
-    only on where the spots land and how large they are; they are kept for the last geometries
-    (``pixel`` of the returns is that kept array, read-only).
+    Each pixel's path is that of the surface point its share of the light comes from
+    (:func:`spot_pixel_paths`). The pixel weights depend only on where the spots land and how
+    large they are; they are kept for the last geometries (``pixel`` of the returns is that kept
+    array, read-only).
     """
     sel = np.flatnonzero(spots.visible & np.isfinite(spots.u) & (spots.power_w > 0))
-    sel, counts, pixel, weight = _spot_render(spots.u[sel], spots.v[sel], spots.sigma_px[sel], sel,
-                                              intrinsics.width, intrinsics.height, max_radius_px)
-    if len(sel) == 0:
+    win = _spot_render(spots.u[sel], spots.v[sel], spots.sigma_px[sel], sel,
+                       intrinsics.width, intrinsics.height, max_radius_px)
+    if len(win.sel) == 0:
         return Returns.direct(np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
-    electrons = np.repeat(spots.power_w[sel], counts) * weight
+    electrons = np.repeat(spots.power_w[win.sel], win.counts) * win.weight
     electrons *= electrons_per_w
-    return Returns.direct(pixel, electrons, np.repeat(spots.path_m[sel], counts))
+    paths = spot_pixel_paths(spots, win, intrinsics, emitter_offset_m)
+    return Returns.direct(win.pixel, electrons, paths)
 
 
-_SPOT_CACHE: dict[tuple, tuple] = {}
+def spot_pixel_paths(spots: SpotTruth, win: _Windows, intrinsics: Intrinsics,
+                     emitter_offset_m) -> NDArray[np.float64]:
+    """The path (m) of the light each pixel of a spot's window collects.
+
+    A pixel's share of a spot left the surface around the point imaged at
+    :func:`tofeval.camera.spot_light_origin` (its own surface point for a sharp lens, the spot's
+    centre for a point-like footprint): ``q = c + w (x_bar - c)`` on each axis. The path
+    ``|y - e| + |y|`` of the point ``y`` seen at ``q`` on the surface's tangent plane at the
+    spot's centre is computed exactly at a 3 x 3 stencil of pixel centres 2 px apart about the
+    spot and interpolated biquadratically in ``q`` (the error grows as the cube of the offset:
+    a few um within 4 px of the centre). A path that varies linearly over the light a pixel
+    collects gives its phase exactly; the path's curvature across the light of one pixel is
+    left out, and so is the spread of paths within a pixel (it lowers the amplitude, not the
+    phase).
+    """
+    sel = win.sel
+    n = len(sel)
+    x = spots.points[sel]
+    nrm = spots.normals[sel]
+    fw = spots.footprint_weight[sel]
+    u0, v0 = spots.u[sel], spots.v[sel]
+    w, h = intrinsics.width, intrinsics.height
+    # stencil: pixel centres (exact cached rays) about the nearest pixel, kept in the image
+    nu = np.clip(np.rint(u0), min(2, w - 1), max(w - 3, 0)).astype(np.int64)
+    nv = np.clip(np.rint(v0), min(2, h - 1), max(h - 3, 0)).astype(np.int64)
+    off = np.array([-2, 0, 2])
+    gu = np.clip(nu[:, None] + off, 0, w - 1)
+    gv = np.clip(nv[:, None] + off, 0, h - 1)
+    rays = intrinsics.pixel_rays[gv[:, :, None], gu[:, None, :]]  # (n, 3 rows, 3 cols, 3)
+    e = np.asarray(emitter_offset_m, dtype=np.float64)
+    nx = (nrm * x).sum(axis=1)
+    nr = (rays * nrm[:, None, None, :]).sum(axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = nx[:, None, None] / nr
+    ok = (np.isfinite(t) & (t > 0) & (np.abs(nr) > 1e-6)).all(axis=(1, 2))
+    t = np.where(ok[:, None, None], t, 0.0)
+    y = t[..., None] * rays
+    node_path = np.linalg.norm(y - e, axis=-1) + t  # (n, 3, 3)
+    # each window column's (row's) image position q, relative to the stencil's centre
+    tu = (u0 - nu)[:, None] + fw[:, None] * win.landed_u  # (n, k)
+    tv = (v0 - nv)[:, None] + fw[:, None] * win.landed_v
+    lu, lv = _lagrange3(tu / 2.0), _lagrange3(tv / 2.0)  # (n, k, 3)
+    window = np.matmul(lv, np.matmul(node_path, lu.transpose(0, 2, 1))).reshape(n, -1)
+    window = np.where(ok[:, None], window, spots.path_m[sel][:, None])
+    flat = window.reshape(-1)
+    return flat if win.kept is None else flat[win.kept]
 
 
-def _spot_render(u0, v0, s, sel, w: int, h: int, max_radius_px: int):
-    """``(sel, paths per spot, pixel, weight)`` of the spots in ``sel`` near the image (cached)."""
+def _lagrange3(t: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Weights ``(..., 3)`` of the nodes -1, 0, 1 of a quadratic interpolation at ``t``."""
+    return np.stack([0.5 * t * (t - 1.0), 1.0 - t * t, 0.5 * t * (t + 1.0)], axis=-1)
+
+
+@dataclass(frozen=True)
+class _Windows:
+    """The pixels of the spots' images: ``sel`` (the spots drawn), ``counts`` (pixels per spot),
+    ``pixel`` and ``weight`` (flat, spot by spot), ``landed_u`` / ``landed_v`` ``(n, k)``: on
+    each window column (row), where the light lands on average within the pixel, relative to
+    the spot's centre (``x_bar - c`` of :func:`tofeval.camera.spot_light_origin`, w = 1);
+    ``kept``: the entries of the full ``n x k x k`` windows that lie in the image (None: all)."""
+
+    sel: NDArray[np.intp]
+    counts: NDArray[np.intp]
+    pixel: NDArray[np.int64]
+    weight: NDArray[np.float64]
+    landed_u: NDArray[np.float64]
+    landed_v: NDArray[np.float64]
+    kept: NDArray[np.intp] | None
+
+
+_SPOT_CACHE: dict[tuple, _Windows] = {}
+
+
+def _spot_render(u0, v0, s, sel, w: int, h: int, max_radius_px: int) -> _Windows:
+    """The windows of the spots in ``sel`` near the image (cached)."""
     key = (u0.tobytes(), v0.tobytes(), s.tobytes(), sel.tobytes(), w, h, int(max_radius_px))
     hit = _SPOT_CACHE.get(key)
     if hit is not None:
@@ -320,8 +402,8 @@ def _spot_render(u0, v0, s, sel, w: int, h: int, max_radius_px: int):
     near = (u0 > -4 * s - 1) & (u0 < w + 4 * s) & (v0 > -4 * s - 1) & (v0 < h + 4 * s)
     sel, u0, v0, s = sel[near], u0[near], v0[near], s[near]
     if len(sel) == 0:
-        empty = (sel, np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0))
-        return empty
+        z = np.zeros((0, 0))
+        return _Windows(sel, np.zeros(0, np.intp), np.zeros(0, np.int64), np.zeros(0), z, z, None)
     radius = int(min(max_radius_px, np.ceil(4.0 * s.max()) + 1))
     off = np.arange(-radius, radius + 1)
     k = len(off)
@@ -332,21 +414,26 @@ def _spot_render(u0, v0, s, sel, w: int, h: int, max_radius_px: int):
     sq2 = np.sqrt(2.0) * s[:, None]
     wu = 0.5 * (erf((cols + 0.5 - u0[:, None]) / sq2) - erf((cols - 0.5 - u0[:, None]) / sq2))
     wv = 0.5 * (erf((rows + 0.5 - v0[:, None]) / sq2) - erf((rows - 0.5 - v0[:, None]) / sq2))
+    landed_u = spot_light_origin(u0[:, None], cols, s[:, None], 1.0) - u0[:, None]
+    landed_v = spot_light_origin(v0[:, None], rows, s[:, None], 1.0) - v0[:, None]
     # a weight wv * wu is > 0 exactly when both are (nonzero erf differences are >= 1e-17)
     keep_r = (rows >= 0) & (rows < h) & (wv > 0)
     keep_c = (cols >= 0) & (cols < w) & (wu > 0)
     weight = (wv[:, :, None] * wu[:, None, :]).reshape(-1)
     pixel = (rows[:, :, None] * w + cols[:, None, :]).reshape(-1)
+    kept = None
     if keep_r.all() and keep_c.all():
         counts = np.full(len(sel), k * k, dtype=np.intp)
     else:
         keep = (keep_r[:, :, None] & keep_c[:, None, :]).reshape(len(sel), -1)
         counts = keep.sum(axis=1)
-        idx = np.flatnonzero(keep)
-        weight, pixel = weight[idx], pixel[idx]
-    for a in (sel, counts, pixel, weight):
-        a.setflags(write=False)
+        kept = np.flatnonzero(keep)
+        weight, pixel = weight[kept], pixel[kept]
+    for a in (sel, counts, pixel, weight, landed_u, landed_v, kept):
+        if a is not None:
+            a.setflags(write=False)
     if len(_SPOT_CACHE) >= 2:
         _SPOT_CACHE.clear()
-    _SPOT_CACHE[key] = (sel, counts, pixel, weight)
-    return sel, counts, pixel, weight
+    win = _Windows(sel, counts, pixel, weight, landed_u, landed_v, kept)
+    _SPOT_CACHE[key] = win
+    return win

@@ -159,7 +159,8 @@ class Simulator:
             directions=self._spot_dirs)
         ctx.extras["spots"] = spots
         r = light_mod.spot_returns(spots, intrinsics=self.intrinsics,
-                                   electrons_per_w=ctx.electrons_per_w)
+                                   electrons_per_w=ctx.electrons_per_w,
+                                   emitter_offset_m=ctx.emitter_offset_m)
         return r, spots
 
     #: what a correlation waveform whose taps would go below zero light does: ``"warn"`` (log a

@@ -243,6 +243,7 @@ def _spot_errors(raw_list, device, scene, config: TofConfig, sep_opts: Separatio
     ``detect_raw`` (default: the mean of the frames: a static scene)."""
     from tofeval.pipeline.phasor import amplitude_image
     from tofeval.pipeline.separation import ranges_from_phasors, separate
+    from tofeval.pipeline.spot_mode import surface_ray_coords
     from tofeval.pipeline.spots import select_spots
 
     pc = config.pipeline
@@ -252,7 +253,12 @@ def _spot_errors(raw_list, device, scene, config: TofConfig, sep_opts: Separatio
     sp = select_spots(amp, sigma_px=pc.gaussian_sigma_px, threshold_dn=pc.amplitude_threshold_dn,
                       window_px=pc.max_filter_window_px, border_px=pc.border_px,
                       subpixel=pc.subpixel, centroid_radius_px=pc.centroid_radius_px)
-    truth = _truth_along(scene, device.intrinsics, sp.u, sp.v)
+    # the rays of the surface points the spot pixels see (docs/physics.md section 5.1)
+    ray_u, ray_v = surface_ray_coords(amp, sp.u, sp.v, sp.rows, sp.cols,
+                                      np.ones(len(sp), dtype=bool),
+                                      psf_sigma_px=device.psf_sigma_px,
+                                      half_width_px=0.5 if pc.spot_phasor == "peak" else 1.5)
+    truth = _truth_along(scene, device.intrinsics, ray_u, ray_v)
     before, after, amp_ok = [], [], []
     sat = device.full_scale_dn
     for raw in raw_list:
@@ -262,8 +268,8 @@ def _spot_errors(raw_list, device, scene, config: TofConfig, sep_opts: Separatio
                      valid=None if sat is None else ~np.any(raw >= sat, axis=(0, 1)))
         kw = dict(intrinsics=device.intrinsics, frequencies_hz=freqs,
                   emitter_offset_m=device.emitter_offset_m, combine=pc.unwrap_combine)
-        before.append(ranges_from_phasors(s.measured, sp.u, sp.v, **kw) - truth)
-        after.append(ranges_from_phasors(s.direct, sp.u, sp.v, **kw) - truth)
+        before.append(ranges_from_phasors(s.measured, ray_u, ray_v, **kw) - truth)
+        after.append(ranges_from_phasors(s.direct, ray_u, ray_v, **kw) - truth)
         ok = np.all(0.5 * np.abs(s.measured) >= pc.amplitude_threshold_dn, axis=0)
         if sat is not None:
             ok &= ~np.any(raw[:, :, sp.rows, sp.cols] >= sat, axis=(0, 1))
@@ -480,8 +486,9 @@ def parallax_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedSe
                              intrinsics=dev1.intrinsics, emitter_offset_m=dev1.emitter_offset_m,
                              directions=dirs, position_sigma_px=px.position_sigma_px,
                              max_miss_px=px.max_miss_px, min_distance_m=px.min_distance_m,
-                             max_distance_m=px.max_distance_m)
-        truth1 = _truth_along(scene, dev1.intrinsics, res1.u, res1.v)
+                             max_distance_m=px.max_distance_m,
+                             ray_uv=(res1.ray_u, res1.ray_v))
+        truth1 = _truth_along(scene, dev1.intrinsics, res1.ray_u, res1.ray_v)
         err1 = np.where(res1.valid, pu.radial_m - truth1, np.nan)
         e2.append(err2[np.isfinite(err2)])
         e1.append(err1[np.isfinite(err1)])
