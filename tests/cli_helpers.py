@@ -77,9 +77,12 @@ def run_in_process(*args, cwd=None):
                                  output=out.getvalue() + err.getvalue())
 
 
-def _cli_in_worker(args: tuple, cwd: str | None) -> tuple[int, str, str]:
-    r = run_in_process(*args, cwd=cwd)
-    return r.returncode, r.stdout, r.stderr
+def _cli_in_worker(commands: tuple, cwd: str | None) -> list[tuple[int, str, str]]:
+    out = []
+    for args in commands:
+        r = run_in_process(*args, cwd=cwd)
+        out.append((r.returncode, r.stdout, r.stderr))
+    return out
 
 
 class CliPool:
@@ -98,17 +101,22 @@ class CliPool:
 
     def submit(self, *args, cwd=None):
         """A future of the result of ``tofeval ARGS``."""
+        return _One(self.submit_in_turn([args], cwd=cwd))
+
+    def submit_in_turn(self, commands, cwd=None):
+        """A future of the results (a list) of several commands run one after the other in the
+        same worker: what one command keeps in memory (the toolkit's caches) the next sees."""
         import types
 
-        fut = self._pool.submit(_cli_in_worker, tuple(map(str, args)),
+        fut = self._pool.submit(_cli_in_worker, tuple(tuple(map(str, a)) for a in commands),
                                 None if cwd is None else str(cwd))
 
-        class _Result:
+        class _Results:
             def result(self, timeout=None):
-                code, out, err = fut.result(timeout)
-                return types.SimpleNamespace(returncode=code, stdout=out, stderr=err)
+                return [types.SimpleNamespace(returncode=c, stdout=o, stderr=e)
+                        for c, o, e in fut.result(timeout)]
 
-        return _Result()
+        return _Results()
 
     def run(self, *args, cwd=None, timeout=600):
         return self.submit(*args, cwd=cwd).result(timeout)
@@ -121,3 +129,11 @@ class CliPool:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class _One:
+    def __init__(self, many) -> None:
+        self._many = many
+
+    def result(self, timeout=None):
+        return self._many.result(timeout)[0]

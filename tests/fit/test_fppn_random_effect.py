@@ -46,6 +46,22 @@ def test_variance_components_are_recovered_and_each_part_shrunk():
     assert est.k_effective == pytest.approx(2 + 60 + 80 + factor * 4800, rel=0.1)
 
 
+def test_unseen_pixels_are_predicted_by_the_structure_to_their_own_sigma():
+    """A spot set's held-out distance lands its spots on other pixels: the estimate fitted on
+    half of the pixels predicts the other half by its rows and columns, missing only their own
+    part (sigma 0.3) and the rows' and columns' estimation error."""
+    rows, cols, truth, measured, info = _pattern(np.random.default_rng(7))
+    seen = np.random.default_rng(8).random(rows.size) < 0.5
+    est = structured_shrinkage(rows[seen], cols[seen], measured[seen], info[seen])
+    err = est.predict(rows[~seen], cols[~seen]) - truth[~seen]
+    err = err - err.mean()  # the constant is the fit's nuisance term
+    # each row mean averages ~40 pixels (sigma sqrt(0.3^2 + 0.4^2) / sqrt(40) = 0.08), each
+    # column ~30 (0.09): sqrt(0.3^2 + 0.08^2 + 0.09^2) = 0.32; 2400 pixels: +-2 %
+    assert np.sqrt(np.mean(err**2)) == pytest.approx(0.32, rel=0.06)
+    # without the structure (0 for an unseen pixel) the error is the whole pattern's
+    assert np.std(truth[~seen]) > 3 * np.sqrt(np.mean(err**2))
+
+
 def test_a_pattern_of_pure_noise_costs_a_few_parameters():
     rows, cols, _, _, info = _pattern(np.random.default_rng(5), tau_r=0, tau_c=0, tau_u=0)
     measured = 0.4 * np.random.default_rng(6).standard_normal(rows.size)

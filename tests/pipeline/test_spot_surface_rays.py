@@ -51,8 +51,9 @@ def test_spot_ranges_lie_on_the_surface(psf_px):
     err_c = (res.radial_m - truth_c)[ok]
     assert np.max(np.abs(err_c)) > 1e-3  # what the centre's ray gets wrong: millimetres
     # left: the sub-pixel position's own bias (a 3-point log-parabola on a pixel-integrated
-    # Gaussian) times (1 - w), and the sigma estimate's 0.007 px^2
-    assert np.max(np.abs(err)) < 0.25e-3, np.max(np.abs(err))
+    # Gaussian) times (1 - w), the sigma estimate's 0.007 px^2 and the simulator's own
+    # interpolation of the path: measured <= 3 um against 3-6 mm along the centre's ray
+    assert np.max(np.abs(err)) < 20e-6, np.max(np.abs(err))
     assert np.sqrt(np.mean(err**2)) < 0.1 * np.sqrt(np.mean(err_c**2))
 
 

@@ -15,7 +15,6 @@ are found one after the other. Controls are `consistent`. The uncatalogued laser
 (and the material bias, which no catalog effect models) gives `unexplained` with its column first
 in `depends_on`. Three-frequency sets go through diagnose, compare and process.
 
-Tests that fail today are strict xfails, whose reason records what the toolkit returned.
 Set sizes: 5-7 distances x 1-3 temperatures/exposures/materials x 2 repeats, 160 x 120 px.
 """
 
@@ -128,10 +127,18 @@ def battery(tmp_path_factory, cli_pool):
 
     with ThreadPoolExecutor(WORKERS) as ex:
         sets = dict(ex.map(gen, SETS))
-    futures = {r: cli_pool.submit(*_diagnose_args(sets[r[:2]][0], r[2]), cwd=REPO)
-               for r in RUNS}
-    res = {r: _diagnose(sets[r[:2]][0], r[2], f.result(timeout=600))
-           for r, f in futures.items()}
+    # the runs of one set in the same worker, in turn: a mesh set's one-bounce ray cast is
+    # then made once for both its runs
+    by_set: dict = {}
+    for r in RUNS:
+        by_set.setdefault(r[:2], []).append(r)
+    futures = {key: cli_pool.submit_in_turn(
+        [_diagnose_args(sets[key][0], r[2]) for r in runs], cwd=REPO)
+        for key, runs in sorted(by_set.items(), key=lambda kv: -len(kv[1]))}
+    res = {}
+    for key, fut in futures.items():
+        for r, proc in zip(by_set[key], fut.result(timeout=900), strict=True):
+            res[r] = _diagnose(sets[key][0], r[2], proc)
     return Battery(sets, res)
 
 
@@ -157,26 +164,20 @@ def _summary(r: dict) -> str:
             f" depends_on={[x['variable'] for x in js['depends_on'][:3]]}")
 
 
-#: Found by this battery: the toolkit's spot model gave every pixel of a spot the path of the
-#: spot's centre, while a pixel images its own surface point (as this generator does). Fixed
-#: (docs/physics.md section 5.1): the spot control became consistent (residual/noise 0.998,
-#: was 1.036 and unexplained). What is left on FPPN in spot mode: fppn is ranked first and
-#: adding it reaches the floor (0.92), but its held-out explained fraction stays under the
-#: verdict's bar.
-SPOT_FPPN = "spot fppn held out"
-
-
-def _xf(reason):
-    return pytest.mark.xfail(strict=True, reason=reason)
+# Found by this battery, both fixed since: (1) the toolkit's spot model gave every pixel of a
+# spot the path of the spot's centre, while a pixel images its own surface point (as this
+# generator does; docs/physics.md section 5.1): the spot control was unexplained at
+# residual/noise 1.036, now consistent at 0.998; (2) in spot mode fppn's held-out score gave
+# the pixels a held-out distance's spots land on (unseen by the fit) nothing, not the pattern's
+# row and column structure: fppn explained 0.438 (unexplained), now 0.797 of an attainable 0.955
+# (missing_effect).
 
 
 # ------------------------------------------------------------------ one hidden catalog effect
 
 FOUND = [
     pytest.param("fppn", "flood"),
-    pytest.param("fppn", "spots", marks=_xf(
-        "observed: verdict unexplained; ranking fppn 0.438, parallax 0.167, multipath 0.133; "
-        "residual/noise 2.21; with fppn added 0.92. Open toolkit defect (SPOT_FPPN)")),
+    pytest.param("fppn", "spots"),
     pytest.param("multipath", "flood"),
     pytest.param("temperature_drift", "flood"),
     pytest.param("temperature_drift", "spots"),

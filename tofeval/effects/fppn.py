@@ -84,7 +84,15 @@ class Fppn(Effect):
         self.components_ = {"row_sigma_m": est.row_sigma_m, "col_sigma_m": est.col_sigma_m,
                             "pixel_sigma_m": est.pixel_sigma_m, "twist_m": est.twist_m,
                             "k_effective": est.k_effective}
+        self.pattern_ = est
         return est.offset_m, est.k_effective
+
+    def predict_offsets(self, labels):
+        """The last :meth:`shrink_offsets` estimate's structure at pixels it did not see (a spot
+        that lands on other pixels at a held-out distance): row, column and twist, no pixel
+        part."""
+        rows, cols = np.divmod(np.asarray(labels, dtype=np.int64), self.label_width_)
+        return self.pattern_.predict(rows, cols)
 
     def correction(self, coef, cov, offsets):
         """The fitted delay of every pixel the fit saw (at each frequency), with its uncertainty."""

@@ -114,9 +114,42 @@ def _ratio(model, scene, samples: tuple[int, int]) -> NDArray[np.complex128]:
     return out.reshape(len(freqs), h, w)
 
 
+#: the last few maps, by camera and mesh geometry: a compare then a diagnose of the same set in
+#: one process (a notebook, a worker) ray-cast it once (a corner scene: ~18 s)
+_MEMO: dict[str, IndirectMap] = {}
+_MEMO_SIZE = 4
+
+
+def _memo_key(camera, scene) -> str | None:
+    import hashlib
+    import json
+
+    mesh = getattr(scene, "mesh", None)
+    if mesh is None:
+        return None
+    h = hashlib.sha256(json.dumps(camera.to_json_dict(), sort_keys=True).encode())
+    for a in (mesh.vertices, mesh.triangles):
+        h.update(np.ascontiguousarray(np.asarray(a)).tobytes())
+    return h.hexdigest()
+
+
 def indirect_map(camera, scene, /) -> IndirectMap:
     """The indirect/direct ratio of a mesh scene seen by a set's camera, its sampling converged
-    (see the module docstring)."""
+    (see the module docstring). The last few are kept, by the camera and the mesh's vertices and
+    triangles."""
+    key = _memo_key(camera, scene)
+    if key is not None and key in _MEMO:
+        return _MEMO[key]
+    found = _converged_map(camera, scene)
+    if key is not None:
+        if len(_MEMO) >= _MEMO_SIZE:
+            _MEMO.pop(next(iter(_MEMO)))
+        found.ratio.setflags(write=False)
+        _MEMO[key] = found
+    return found
+
+
+def _converged_map(camera, scene) -> IndirectMap:
     model = camera_model(camera)
     samples = BASE_SAMPLES
     ratio = _ratio(model, scene, samples)

@@ -32,7 +32,8 @@ _TOL = 1e-12
 
 @dataclass(frozen=True)
 class PatternEstimate:
-    """The shrunk pattern of every label and its variance components (m, m^2)."""
+    """The shrunk pattern of every label and its variance components (m, m^2); ``structure``:
+    ``(centre, row effects, column effects, twist, rows, cols)`` for :meth:`predict`."""
 
     offset_m: NDArray[np.float64]
     k_effective: float
@@ -40,6 +41,21 @@ class PatternEstimate:
     col_sigma_m: float
     pixel_sigma_m: float
     twist_m: float
+    structure: tuple = ()
+
+    def predict(self, rows: NDArray[np.int64], cols: NDArray[np.int64]) -> NDArray[np.float64]:
+        """The pattern's structure (constant, shrunk row and column effects, twist) at pixels
+        the estimate did not see: the best prediction of a pixel whose own part is unknown (its
+        expectation is 0). A row or column the estimate never saw contributes 0."""
+        centre, row_s, col_s, twist, n_r, n_c = self.structure
+        rows = np.asarray(rows, dtype=np.int64)
+        cols = np.asarray(cols, dtype=np.int64)
+        r_ok = (rows >= 0) & (rows < n_r)
+        c_ok = (cols >= 0) & (cols < n_c)
+        x = 2.0 * cols / max(n_c - 1, 1) - 1.0
+        y = 2.0 * rows / max(n_r - 1, 1) - 1.0
+        return (centre + np.where(r_ok, row_s[np.clip(rows, 0, n_r - 1)], 0.0)
+                + np.where(c_ok, col_s[np.clip(cols, 0, n_c - 1)], 0.0) + twist * x * y)
 
 
 def _means(groups: NDArray[np.int64], y: NDArray[np.float64], w: NDArray[np.float64], n: int):
@@ -121,4 +137,5 @@ def structured_shrinkage(rows: NDArray[np.int64], cols: NDArray[np.int64],
     offsets = centre + row_s[rows] + col_s[cols] + twist * xy + pix_s
     offsets = np.where(w > 0, offsets, 0.0)
     return PatternEstimate(offsets, 2.0 + k_r + k_c + k_u, float(np.sqrt(tau_r)),
-                           float(np.sqrt(tau_c)), float(np.sqrt(tau_u)), twist)
+                           float(np.sqrt(tau_c)), float(np.sqrt(tau_u)), twist,
+                           (centre, row_s, col_s, twist, n_r, n_c))

@@ -95,6 +95,10 @@ class CandidateScore:
     covariates: tuple[str, ...] = ()
     #: why the set cannot test this candidate (not identifiable), or ""
     note: str = ""
+    #: the share of the held-out excess that the candidate could explain at best: below 1 for a
+    #: random effect (fppn) whose held-out conditions see pixels the fit never saw (their own
+    #: part, of the fitted variance, no model predicts); the verdict's "nearly all" is of this
+    attainable_fraction: float = 1.0
 
     def to_json(self) -> dict[str, Any]:
         return {"effect": self.effect,
@@ -103,6 +107,8 @@ class CandidateScore:
                 "p_value": _finite(self.p_value, 1.0),
                 "identifiable": bool(self.identifiable),
                 **({"note": self.note} if self.note else {}),
+                **({"attainable_fraction": _finite(self.attainable_fraction, 1.0)}
+                   if self.attainable_fraction < 1.0 else {}),
                 "parameters": {k: float(v) for k, v in self.parameters.items()
                                if isinstance(v, int | float | np.floating) and math.isfinite(v)}}
 
@@ -563,6 +569,9 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
             sc.p_value = min(1.0, len(ps) * min(ps))
         sc.explained_fraction = _explained(cv_base, res["cv"], excess_cv) if n_folds > 1 else \
             _explained(chi2_b, res["chi2"], excess_cv)
+        if n_folds > 1 and excess_cv > 0 and res["unpredictable"] > 0:
+            sc.attainable_fraction = float(np.clip(1.0 - res["unpredictable"] / excess_cv,
+                                                   0.05, 1.0))
         sc.parameters = dict(user_call(term.effect, "group_parameters", res["offsets"]))
 
     # the global test and the calibrated level
@@ -695,6 +704,8 @@ def _fe_candidate(y, xb, w, term: Term, base_labels, fold_of_row, n_folds, extra
         chi2 = float(e @ e)
         k = max(round(k_eff), 1) + (rank - rank_b)
     cv = 0.0
+    unpredictable = 0.0
+    predicts_unseen = shrink is not None and hasattr(term.effect, "predict_offsets")
     if n_folds > 1:
         full = np.column_stack([xb, extra_dense])
         for f in range(n_folds):
@@ -709,10 +720,21 @@ def _fe_candidate(y, xb, w, term: Term, base_labels, fold_of_row, n_folds, extra
             fe = _fe_lookup(rest_tr, w[tr], term.labels[tr], term.labels[te],
                             shrink=None if shrink is None else
                             (lambda lab, off, inf: user_call(term.effect, "shrink_offsets",
-                                                             lab, off, inf)[0]))
+                                                             lab, off, inf)[0]),
+                            unseen=None if shrink is None or not hasattr(
+                                term.effect, "predict_offsets") else
+                            (lambda lab: user_call(term.effect, "predict_offsets", lab)))
             pred = full[te] @ b_f + w[te] * fe
             cv += float(np.sum((y[te] - pred) ** 2))
-    out = {"chi2": chi2, "k": int(k), "cv": cv, "offsets": offsets}
+            if predicts_unseen:
+                # held-out rows of pixels the fold never saw: their own part (variance
+                # tau_u^2 of this fold's estimate) cannot be predicted by any model
+                lab_te, lab_tr = term.labels[te], term.labels[tr]
+                new = (lab_te >= 0) & ~np.isin(lab_te, lab_tr[lab_tr >= 0])
+                tau_u = float(getattr(term.effect, "components_", {}).get("pixel_sigma_m", 0.0))
+                unpredictable += float(np.sum(w[te][new] ** 2)) * tau_u**2
+    out = {"chi2": chi2, "k": int(k), "cv": cv, "offsets": offsets,
+           "unpredictable": unpredictable}
     if shrink is not None:
         out.update(exact)
         term.effect.components_ = full_components  # the full data's, not the last fold's
@@ -733,9 +755,12 @@ def _fe_chi2(y, xb, w, base_labels, labels) -> tuple[float, int]:
     return float(e @ e), _n_labels(labels) + rank - rank_b
 
 
-def _fe_lookup(rest_std, w, labels_train, labels_test, *, shrink=None) -> NDArray[np.float64]:
+def _fe_lookup(rest_std, w, labels_train, labels_test, *, shrink=None,
+               unseen=None) -> NDArray[np.float64]:
     """Per-label weighted mean offset (m) of training rows, looked up for test rows (0: unseen);
-    ``shrink(labels, offsets, information)`` turns the means into a random effect's estimates."""
+    ``shrink(labels, offsets, information)`` turns the means into a random effect's estimates,
+    and ``unseen(labels)`` (called after it) predicts the labels the training rows lack from
+    the random effect's structure."""
     ok = labels_train >= 0
     lab = labels_train[ok]
     uniq, inv = np.unique(lab, return_inverse=True)
@@ -748,7 +773,11 @@ def _fe_lookup(rest_std, w, labels_train, labels_test, *, shrink=None) -> NDArra
     pos = np.clip(pos, 0, max(uniq.size - 1, 0))
     found = (uniq.size > 0) & (labels_test >= 0)
     found = found & (uniq[pos] == labels_test) if uniq.size else np.zeros(labels_test.shape, bool)
-    return np.where(found, off[pos] if uniq.size else 0.0, 0.0)
+    out = np.where(found, off[pos] if uniq.size else 0.0, 0.0)
+    new = ~found & (labels_test >= 0)
+    if unseen is not None and uniq.size and new.any():
+        out[new] = np.asarray(unseen(labels_test[new]), dtype=np.float64)
+    return out
 
 
 def _calibrate(design: _Design, tested: list[CandidateScore], dense_blocks, rank_b: int,
@@ -896,11 +925,13 @@ def _verdict(flagged, ranking, alpha, hold_fraction, chain_fraction, ctx: _Ctx, 
         return ("unexplained", f"significant residual that no candidate explains{best}; it "
                 f"depends most on: {top_vars}", None)
     top = sig[0]
-    # a real effect explains (nearly) all of the excess, alone or with one more effect of the
-    # catalog; a chance correlation with an effect the catalog lacks leaves most of it
-    if top.explained_fraction < chain_fraction:
+    # a real effect explains (nearly) all of the excess it can (attainable_fraction), alone or
+    # with one more effect of the catalog; a chance correlation with an effect the catalog lacks
+    # leaves most of it
+    bar = chain_fraction * top.attainable_fraction
+    if top.explained_fraction < bar:
         chain, partner = _best_partner(ctx, top, sig[1:])
-        if chain < chain_fraction:
+        if chain < bar:
             with_p = f", {chain:.0%} together with {partner}" if partner else ""
             return ("unexplained", f"significant residual that the catalog does not explain: "
                     f"the best candidate, {top.effect}, explains {top.explained_fraction:.0%} on "
@@ -909,7 +940,8 @@ def _verdict(flagged, ranking, alpha, hold_fraction, chain_fraction, ctx: _Ctx, 
     runner = next((s for s in sig[1:] if s.explained_fraction >= hold_fraction), None)
     if runner is None:
         return ("missing_effect", f"{top.effect} explains {top.explained_fraction:.0%} of the "
-                f"excess residual on held-out conditions (p = {top.p_value:.2g}, delta BIC = "
+                f"excess residual on held-out conditions{_attainable(top)} (p = "
+                f"{top.p_value:.2g}, delta BIC = "
                 f"{top.delta_bic:.4g}); no other candidate holds{_confirm(top)}", None)
     p_ab, p_ba = _pair_test(ctx, top, runner)
     pair = (top.effect, runner.effect, p_ab, p_ba)
@@ -921,8 +953,16 @@ def _verdict(flagged, ranking, alpha, hold_fraction, chain_fraction, ctx: _Ctx, 
     why = (f"it explains what {runner.effect} cannot (p = {p_ab:.2g})" if p_ab < _PAIR_ALPHA
            else f"{runner.effect} explains no more with {runner.k} parameters against {top.k}")
     return ("missing_effect", f"{top.effect} explains {top.explained_fraction:.0%} of the excess "
-            f"residual on held-out conditions (p = {top.p_value:.2g}, delta BIC = "
+            f"residual on held-out conditions{_attainable(top)} (p = {top.p_value:.2g}, "
+            f"delta BIC = "
             f"{top.delta_bic:.4g}) and beats {runner.effect}: {why}{_confirm(top)}", pair)
+
+
+def _attainable(top: CandidateScore) -> str:
+    if top.attainable_fraction >= 1.0:
+        return ""
+    return (f", of the {top.attainable_fraction:.0%} it could (the held-out conditions see "
+            f"pixels its fit never saw, whose own part no model predicts)")
 
 
 def _confirm(top: CandidateScore) -> str:
