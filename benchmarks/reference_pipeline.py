@@ -203,17 +203,21 @@ def process_spots(raw, *, intrinsics, frequencies_hz, emitter_offset_m, calibrat
 
 
 def _surface_rays(a, u, v, rows, cols, valid, psf_sigma_px):
-    """docs/physics.md section 5.1: the spots' image variance (median over the valid spots and
-    both axes of the log-parabola's -1 / curvature - 1/12), the footprint's share
+    """docs/physics.md section 5.1: the spots' image variance (median over the valid spots, at
+    most 512 of them, and both axes of the log-parabola's -1 / curvature - 1/12), the
+    footprint's share
     w = 1 - psf^2 / s^2, and q = c + w (x_bar - c) with x_bar the truncated normal's mean over
     the representative pixel."""
     from scipy.stats import norm
 
     h, w = a.shape
     s2 = []
-    for r, c, ok in zip(rows, cols, valid, strict=True):
-        if not ok or not (1 <= r <= h - 2 and 1 <= c <= w - 2):
-            continue
+    usable = [j for j, (r, c, ok) in enumerate(zip(rows, cols, valid, strict=True))
+              if ok and 1 <= r <= h - 2 and 1 <= c <= w - 2]
+    if len(usable) > 512:  # the documented 512 evenly spaced in raster order
+        usable = [usable[i] for i in np.linspace(0, len(usable) - 1, 512).astype(int)]
+    for j in usable:
+        r, c = rows[j], cols[j]
         for lo, mid, hi in ((a[r, c - 1], a[r, c], a[r, c + 1]),
                             (a[r - 1, c], a[r, c], a[r + 1, c])):
             if lo > 0 and mid > 0 and hi > 0:

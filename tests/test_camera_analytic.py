@@ -53,3 +53,20 @@ def test_distortion_follows_the_opencv_equations_with_tangential_terms():
     rays = cam.rays_at(u_exp, v_exp)
     expected = pts / np.linalg.norm(pts, axis=1, keepdims=True)
     np.testing.assert_allclose(rays, expected, atol=1e-9, rtol=0)
+
+
+def test_interpolated_rays_agree_with_the_exact_undistortion():
+    """``rays_interpolated`` (biquadratic on the cached pixel-centre rays) against ``rays_at``
+    (iterative undistortion) over the whole image of a strongly distorted lens: below 1e-7 rad
+    (measured 1.6e-8 at k1 = -0.16, 7.6e-8 at k1 = -0.3), where a bilinear interpolation would
+    be off by ~1e-6."""
+    import numpy as np
+
+    from tofeval.camera import Intrinsics
+
+    for dist in [(-0.16, 0.05, 0.001, 0.0, 0.0), (-0.3, 0.1, 0.002, -0.001, -0.01)]:
+        cam = Intrinsics(320, 240, 228.7, 228.7, 159.5, 119.5, dist)
+        rng = np.random.default_rng(0)
+        u, v = rng.random(5000) * 319, rng.random(5000) * 239
+        err = np.linalg.norm(cam.rays_interpolated(u, v) - cam.rays_at(u, v), axis=1)
+        assert err.max() < 1e-7, (dist, err.max())

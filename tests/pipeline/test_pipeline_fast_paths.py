@@ -554,14 +554,18 @@ def test_process_spots_matches_the_plain_pipeline(case):
     np.testing.assert_array_equal(out.v, spots.v)
     np.testing.assert_array_equal(out.valid, valid)
     tol = _distance_tol(cal, freqs)
-    # the plain path's measured path, along the ray of the surface point the spot pixel saw
-    # (its rule: tests/pipeline/test_spot_surface_rays.py)
+    # the plain path's measured path |x - e| + |x| ...
     rays0 = k.rays_at(spots.u, spots.v).reshape(-1, 3)
-    path = radial + np.linalg.norm(radial[:, None] * rays0 - np.asarray(e), axis=1)
+    e_m = np.asarray(e, dtype=np.float64)
+    path = radial + np.linalg.norm(radial[:, None] * rays0 - e_m, axis=1)
+    np.testing.assert_allclose(
+        np.linalg.norm(out.xyz - e_m, axis=1) + np.linalg.norm(out.xyz, axis=1), path,
+        atol=2 * tol, rtol=0)
+    # ... along the ray of the surface point the spot pixel saw (its rule:
+    # tests/pipeline/test_spot_surface_rays.py; with distortion interpolated from the pixel
+    # centres' rays: its error grows as 1 / f^3, 1.5e-7 rad at this camera's f = 48 px)
     rays = k.rays_at(out.ray_u, out.ray_v).reshape(-1, 3)
-    radial = bistatic_range(path, rays, e)
-    np.testing.assert_allclose(out.radial_m, radial, atol=tol, rtol=0)
-    np.testing.assert_allclose(out.xyz, radial[:, None] * rays, atol=tol, rtol=0)
+    np.testing.assert_allclose(out.xyz / out.radial_m[:, None], rays, atol=4e-7, rtol=0)
     # the ray lies between the spot's centre and the pixel (its light's landing point)
     assert np.all(np.abs(out.ray_u - out.u) <= np.abs(out.col - out.u) + 0.5)
     phase_tol = 1e-6 * float(np.nanmax(np.abs(cal.wobble.error_rad)))

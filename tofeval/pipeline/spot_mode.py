@@ -444,15 +444,17 @@ def surface_rays(cloud: SpotCloud, amplitude: NDArray, intrinsics: Intrinsics,
     if ray_u is cloud.u:
         return cloud
     e = np.asarray(emitter_offset_m, dtype=np.float64)
-    old = _rays(intrinsics, cloud.u, cloud.v)
-    rays = _rays(intrinsics, ray_u, ray_v)
-    t = cloud.radial_m
+    # with distortion, rays from the cached pixel-centre rays (< 1e-7 rad; the iterative
+    # undistortion of every spot would cost ~3 us each)
+    rays = (intrinsics.rays_interpolated(ray_u, ray_v) if _has_distortion(intrinsics)
+            else _rays(intrinsics, ray_u, ray_v))
     ee = float(e @ e)
     if ee:
-        path = t + np.linalg.norm(t[:, None] * old - e, axis=1)
+        xyz = cloud.xyz  # its path |x - e| + |x| is the measured one
+        path = np.linalg.norm(xyz - e, axis=1) + cloud.radial_m
         radial = bistatic_t(path, _dot3(rays, e), ee)
     else:
-        radial = t
+        radial = cloud.radial_m
     return dataclasses.replace(cloud, xyz=radial[:, None] * rays, radial_m=radial,
                                ray_u=ray_u, ray_v=ray_v)
 
@@ -468,8 +470,14 @@ def surface_ray_coords(amplitude: NDArray, u: NDArray, v: NDArray, rows: NDArray
         return u, v
     sigma = math.sqrt(s2)
     weight = max(0.0, 1.0 - float(psf_sigma_px) ** 2 / s2)
-    return (spot_light_origin(u, cols, sigma, weight, half_width_px),
-            spot_light_origin(v, rows, sigma, weight, half_width_px))
+    n = len(u)
+    both = spot_light_origin(np.concatenate([u, v]), np.concatenate([cols, rows]), sigma,
+                             weight, half_width_px)  # one call for both axes
+    return both[:n], both[n:]
+
+
+#: spots read for a frame's spot width (:func:`spot_image_variance_px2`)
+MAX_WIDTH_SPOTS = 512
 
 
 def spot_image_variance_px2(amplitude: NDArray, rows: NDArray, cols: NDArray,
@@ -479,14 +487,19 @@ def spot_image_variance_px2(amplitude: NDArray, rows: NDArray, cols: NDArray,
     From the 3-point log-parabola of the amplitude image on each axis: a pixel-integrated
     Gaussian of sigma s has ``-1 / curvature = s^2 + 1/12`` (within 0.007 px^2 for s in
     0.6-2 px). Spots at the image edge, with a non-positive neighbour or a flat top (clipped)
-    are left out; NaN when none is left.
+    are left out; NaN when none is left. Of more than ``MAX_WIDTH_SPOTS`` spots, that many
+    evenly spaced in raster order are read (the median of 2 x 512 widths is within ~2 % of
+    all of them: more would cost time, not accuracy).
     """
     h, w = amplitude.shape
     rows = np.asarray(rows, dtype=np.intp)
     cols = np.asarray(cols, dtype=np.intp)
     keep = np.asarray(use, dtype=bool) & (rows >= 1) & (rows <= h - 2) & (cols >= 1) \
         & (cols <= w - 2)
-    r, c = rows[keep], cols[keep]
+    idx = np.flatnonzero(keep)
+    if len(idx) > MAX_WIDTH_SPOTS:
+        idx = idx[np.linspace(0, len(idx) - 1, MAX_WIDTH_SPOTS).astype(np.intp)]
+    r, c = rows[idx], cols[idx]
     if len(r) == 0:
         return float("nan")
     a = np.asarray(amplitude, dtype=np.float64)
