@@ -137,3 +137,28 @@ class _One:
 
     def result(self, timeout=None):
         return self._many.result(timeout)[0]
+
+
+_SHARED: list[CliPool] = []
+
+
+def shared_pool() -> CliPool:
+    """The session's :class:`CliPool` (two workers, started on first use, closed at exit)."""
+    if not _SHARED:
+        import atexit
+        import os
+
+        _SHARED.append(CliPool(max(1, min(2, os.cpu_count() or 1))))
+        atexit.register(_SHARED[0].close)
+    return _SHARED[0]
+
+
+def run_pooled(*args, cwd=None, timeout=600):
+    """``tofeval ARGS`` on the :func:`shared_pool`: what ``subprocess.run([python, "-m",
+    "tofeval.cli", *ARGS], capture_output=True, text=True)`` returns (``args`` included),
+    without a child interpreter's seconds of imports per call. For tests of a command's
+    results; a test of the process itself (signals, kill -9, locks between processes, a
+    terminal) runs a real one."""
+    proc = shared_pool().run(*args, cwd=cwd, timeout=timeout)
+    proc.args = [sys.executable, "-m", "tofeval.cli", *map(str, args)]
+    return proc

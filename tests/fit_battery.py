@@ -159,3 +159,18 @@ def amplitude_for(name: str, n_sigma: float, kind: str = "flood", design_seed: i
     scene_of = name if name in SCENE_DESIGN else ""
     return n_sigma * noise_sigma_m(kind, design_seed, scene_of) / unit_rms_m(name, kind,
                                                                              design_seed)
+
+
+def in_worker_processes(fn, jobs: list[tuple], workers: int = 2) -> list:
+    """``[fn(*job) for job in jobs]``, in order, on ``workers`` spawned processes: a battery's
+    sets are independent, and the test process alone keeps one core of two busy. ``fn`` must be
+    a module-level function of a test module (the workers import it by name)."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    n = max(1, min(workers, os.cpu_count() or 1, len(jobs)))
+    if n == 1:
+        return [fn(*job) for job in jobs]
+    with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn")) as ex:
+        return list(ex.map(fn, *zip(*jobs, strict=True)))

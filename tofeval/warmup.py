@@ -10,6 +10,7 @@ measurement set may hold, with and without calibration.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -50,6 +51,7 @@ def warm_up() -> dict[str, float]:
     """Run every kernel path once; returns seconds per step (compile time when the cache is
     cold)."""
     from tofeval.conditions import Conditions
+    from tofeval.config import PipelineConfig
     from tofeval.device import Device
     from tofeval.pipeline.frame import process_frame
     from tofeval.sim.simulate import Simulator
@@ -66,9 +68,16 @@ def warm_up() -> dict[str, float]:
         seconds[f"simulate {kind}"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         raw = np.clip(np.rint(frames[0]), 0, 4000)
+        saturating = dataclasses.replace(device, full_scale_dn=4095.0)
         for dtype in RAW_DTYPES:
             for cal in _calibrations(device):
                 process_frame(raw.astype(dtype), device, calibration=cal, temperature_c=25.0)
+            # the saturation test (a full scale of the raw's own type) and, for spots, the
+            # 3 x 3 phasor sum (the numpy path's one-pass gather)
+            process_frame(raw.astype(dtype), saturating)
+            if kind == "spots":
+                process_frame(raw.astype(dtype), saturating,
+                              config=PipelineConfig(spot_phasor="sum3x3"))
         seconds[f"process {kind}"] = time.perf_counter() - t0
     return seconds
 

@@ -8,13 +8,11 @@ supported when sweep data lies within one paper step (2 pi / 24) of it.
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_helpers import TINY_OPTICS
+from cli_helpers import TINY_OPTICS, run_pooled
 
 from tofeval import pipeline as P
 from tofeval.camera import Intrinsics
@@ -46,8 +44,7 @@ _FULL = sorted({round(k / 24 / f * 1e9, 6) for f in (100e6, 80e6) for k in range
 
 
 def _cli(*args, cwd):
-    r = subprocess.run([sys.executable, "-m", "tofeval.cli", *map(str, args)], cwd=cwd,
-                       capture_output=True, text=True, timeout=600)
+    r = run_pooled(*args, cwd=cwd, timeout=600)
     return r.returncode, r.stderr
 
 

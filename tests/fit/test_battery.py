@@ -15,7 +15,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from fit_battery import BATTERY, WEAK, amplitude_for, make_set, model, noise_sigma_m, scaled
+from fit_battery import (
+    BATTERY,
+    WEAK,
+    amplitude_for,
+    in_worker_processes,
+    make_set,
+    model,
+    noise_sigma_m,
+    scaled,
+)
 
 from tofeval.fit.compare import compare
 from tofeval.fit.diagnose import diagnose
@@ -43,14 +52,15 @@ def _run(tmp: Path, name: str, n_sigma: float, seed: int, kind: str = "flood") -
 @pytest.fixture(scope="module")
 def battery(tmp_path_factory) -> pd.DataFrame:
     tmp = tmp_path_factory.mktemp("battery")
-    rows = [_run(tmp, name, k, s) for name in BATTERY for k, n in SEEDS.items() for s in range(n)]
+    jobs = [(tmp, name, k, s, "flood") for name in BATTERY for k, n in SEEDS.items()
+            for s in range(n)]
     # lens scatter in scenes with depth contrast (boxes before a wall), at 3 sigma
-    rows += [_run(tmp, name, 3, s) for name in WEAK for s in range(2)]
+    jobs += [(tmp, name, 3, s, "flood") for name in WEAK for s in range(2)]
     # spot mode (a 9 x 12 lattice): the global and amplitude effects
-    rows += [_run(tmp, name, 10, s, "spots") for name in ("temperature_drift", "intensity_bias",
-                                                          "integration_time_offset", "wobble")
+    jobs += [(tmp, name, 10, s, "spots") for name in ("temperature_drift", "intensity_bias",
+                                                      "integration_time_offset", "wobble")
              for s in range(2)]
-    return pd.DataFrame(rows)
+    return pd.DataFrame(in_worker_processes(_run, jobs))
 
 
 def test_the_hidden_effect_is_ranked_first_at_10_and_30_sigma(battery):
@@ -83,13 +93,14 @@ def test_adding_the_effect_brings_the_residual_to_the_noise_floor(battery):
 @pytest.fixture(scope="module")
 def control(tmp_path_factory) -> pd.DataFrame:
     tmp = tmp_path_factory.mktemp("control")
-    rows = []
-    for s in range(40):
-        mset = make_set(tmp / f"c{s}", {}, seed=1000 + s, design_seed=s)
-        d = diagnose(mset, effects="noise", seed=s)
-        rows.append({"seed": s, "verdict": d.verdict, "alpha": d.alpha, "p_global": d.p_global,
-                     "chi2_per_dof": d.chi2_per_dof})
-    return pd.DataFrame(rows)
+    return pd.DataFrame(in_worker_processes(_control, [(tmp, s) for s in range(40)]))
+
+
+def _control(tmp: Path, s: int) -> dict:
+    mset = make_set(tmp / f"c{s}", {}, seed=1000 + s, design_seed=s)
+    d = diagnose(mset, effects="noise", seed=s)
+    return {"seed": s, "verdict": d.verdict, "alpha": d.alpha, "p_global": d.p_global,
+            "chi2_per_dof": d.chi2_per_dof}
 
 
 def test_control_with_nothing_hidden_is_consistent_in_95_percent(control):

@@ -20,8 +20,6 @@ import json
 import math
 import os
 import shutil
-import subprocess
-import sys
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from pathlib import Path
@@ -30,6 +28,7 @@ import bench_recorder as br
 import cv2
 import numpy as np
 import pytest
+from cli_helpers import run_pooled
 
 REPO = Path(__file__).resolve().parents[2]
 STORAGE_ORDER = (0, 180, 90, 270)
@@ -41,8 +40,9 @@ WORKERS = max(1, min(2, os.cpu_count() or 1))
 
 
 def _cli(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "tofeval.cli", *map(str, args)], cwd=REPO,
-                          capture_output=True, text=True, timeout=timeout)
+    """``tofeval ARGS`` as a shell runs it (exit code, stdout, stderr), in the session's
+    long-lived CLI workers (tests/cli_helpers.run_pooled)."""
+    return run_pooled(*args, cwd=REPO, timeout=timeout)
 
 
 def _ok(proc):

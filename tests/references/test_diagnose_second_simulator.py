@@ -1,5 +1,6 @@
 """Diagnosis battery on sets of a second, independent camera (second_simulator.py), through the
-command line only (`tofeval diagnose SET --json -`, `compare`, `process`).
+command line only (`tofeval diagnose SET --json -`, `compare`, `process`: the console entry
+point, run in long-lived worker processes, tests/cli_helpers.CliPool).
 
 Written from /work/shared/docs/physics.md, docs/measurement-format.md and the CLI's --help and
 JSON output; no toolkit source was read. JSON keys used (as observed from `diagnose --json -`):
@@ -21,16 +22,14 @@ Set sizes: 5-7 distances x 1-3 temperatures/exposures/materials x 2 repeats, 160
 from __future__ import annotations
 
 import json
-import subprocess
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
 import second_simulator as ss
-from cli_helpers import CliPool
+from cli_helpers import run_pooled, shared_pool
 
 REPO = Path(__file__).resolve().parents[2]
-TOFEVAL = [str(REPO / ".venv" / "bin" / "python"), "-m", "tofeval.cli"]
 WORKERS = 2
 F2 = (100e6, 80e6)
 F3 = (100e6, 80e6, 60e6)
@@ -89,15 +88,13 @@ RUNS = [(n, m, "") for n, m in SETS] + [
 
 
 def _cli(*args, timeout=300):
-    return subprocess.run([*TOFEVAL, *map(str, args)], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout)
+    return run_pooled(*args, cwd=REPO, timeout=timeout)
 
 
 @pytest.fixture(scope="module")
 def cli_pool():
     # the command line in long-lived workers: each imports the toolkit once, not once per run
-    with CliPool(WORKERS) as pool:
-        yield pool
+    return shared_pool()
 
 
 def _diagnose_args(path: Path, effects: str) -> list:

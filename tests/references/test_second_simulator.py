@@ -33,22 +33,20 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import second_simulator as ss
+from cli_helpers import run_pooled
 
 REPO = Path(__file__).resolve().parents[2]
-TOFEVAL = [str(REPO / ".venv" / "bin" / "python"), "-m", "tofeval.cli"]
 CAM = ss.Camera2()
 
 
 def _cli(*args, timeout=300):
-    return subprocess.run([*TOFEVAL, *map(str, args)], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout)
+    return run_pooled(*args, cwd=REPO, timeout=timeout)
 
 
 def _rows(root: Path) -> list[dict]:

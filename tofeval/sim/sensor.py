@@ -138,8 +138,10 @@ class PathSignal:
         :meth:`with_common_delay`)."""
         layout = self._shared.get("by_pixel")
         if layout is None:
-            layout = _kernels().paths_by_pixel(self.run_start, self.pixel, self.electrons,
-                                               self.n_pixels)
+            # read-only views: one compiled variant whatever the arrays' flags (the spot
+            # windows' cached pixels are read-only, a flood's are not)
+            layout = _kernels().paths_by_pixel(*(_read_only(a) for a in (
+                self.run_start, self.pixel, self.electrons)), self.n_pixels)
             self._shared["by_pixel"] = layout
         return layout
 
@@ -581,3 +583,11 @@ def sample_variance_e2(offset_total_e, sensor_cfg) -> NDArray[np.float64]:
     if sensor_cfg.output == "single_tap":
         return np.asarray(offset_total_e) / 2.0 + r2
     return np.asarray(offset_total_e) + 2.0 * r2
+
+
+def _read_only(a: NDArray) -> NDArray:
+    a = np.ascontiguousarray(a)
+    if a.flags.writeable:
+        a = a.view()
+        a.setflags(write=False)
+    return a
