@@ -297,8 +297,10 @@ def spot_light_origin(centre_px: ArrayLike, pixel_px: ArrayLike, sigma_px: Array
     safe = np.where(s > 0, s, 1.0)
     a = (p - half_width_px - c) / safe
     b = (p + half_width_px - c) / safe
-    # far in a tail the difference of Phi underflows: the light lands at the near edge
-    share = np.where(b <= 0, ndtr(-a) - ndtr(-b), ndtr(b) - ndtr(a))
+    # below the centre the same share from the upper tail (a difference of Phi near 1 would
+    # lose its digits); far in a tail it underflows: the light lands at the near edge
+    below = b <= 0
+    share = ndtr(np.where(below, -a, b)) - ndtr(np.where(below, -b, a))
     pdf = np.exp(-0.5 * a * a) - np.exp(-0.5 * b * b)
     with np.errstate(divide="ignore", invalid="ignore"):
         landed = c + safe * pdf / (np.sqrt(2.0 * np.pi) * share)

@@ -502,10 +502,12 @@ def spot_image_variance_px2(amplitude: NDArray, rows: NDArray, cols: NDArray,
     r, c = rows[idx], cols[idx]
     if len(r) == 0:
         return float("nan")
-    a = np.asarray(amplitude, dtype=np.float64)
-    centre = a[r, c]
+    a = np.asarray(amplitude)
+    # the five samples of each spot, then float64 (not the whole image)
+    centre = a[r, c].astype(np.float64)
     out = []
     for lo, hi in ((a[r, c - 1], a[r, c + 1]), (a[r - 1, c], a[r + 1, c])):
+        lo, hi = lo.astype(np.float64), hi.astype(np.float64)
         with np.errstate(divide="ignore", invalid="ignore"):
             curv = np.log(lo) - 2.0 * np.log(centre) + np.log(hi)
             s2 = -1.0 / curv - 1.0 / 12.0
