@@ -117,9 +117,7 @@ class Intrinsics:
         w, h = self.width, self.height
         cu = np.clip(np.rint(u), 1, max(w - 2, 1)).astype(np.intp)
         cv = np.clip(np.rint(v), 1, max(h - 2, 1)).astype(np.intp)
-        tu, tv = u - cu, v - cv
-        lu = np.stack([0.5 * tu * (tu - 1.0), 1.0 - tu * tu, 0.5 * tu * (tu + 1.0)], axis=1)
-        lv = np.stack([0.5 * tv * (tv - 1.0), 1.0 - tv * tv, 0.5 * tv * (tv + 1.0)], axis=1)
+        lu, lv = lagrange3(u - cu), lagrange3(v - cv)
         grid = self.pixel_rays
         out = np.zeros((len(u), 3))
         for a in range(3):
@@ -288,8 +286,6 @@ def spot_light_origin(centre_px: ArrayLike, pixel_px: ArrayLike, sigma_px: Array
     >>> round(float(spot_light_origin(10.0, 10, 1.0, 1.0)), 12)  # centred: the pixel's centre
     10.0
     """
-    from scipy.special import ndtr
-
     c = np.asarray(centre_px, dtype=np.float64)
     p = np.asarray(pixel_px, dtype=np.float64)
     s = np.asarray(sigma_px, dtype=np.float64)
@@ -297,15 +293,48 @@ def spot_light_origin(centre_px: ArrayLike, pixel_px: ArrayLike, sigma_px: Array
     safe = np.where(s > 0, s, 1.0)
     a = (p - half_width_px - c) / safe
     b = (p + half_width_px - c) / safe
-    # below the centre the same share from the upper tail (a difference of Phi near 1 would
-    # lose its digits); far in a tail it underflows: the light lands at the near edge
-    below = b <= 0
-    share = ndtr(np.where(below, -a, b)) - ndtr(np.where(below, -b, a))
-    pdf = np.exp(-0.5 * a * a) - np.exp(-0.5 * b * b)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        landed = c + safe * pdf / (np.sqrt(2.0 * np.pi) * share)
-    near_edge = np.clip(c, p - half_width_px, p + half_width_px)
-    landed = np.where(share > 1e-300, np.clip(landed, p - half_width_px, p + half_width_px),
-                      near_edge)
-    landed = np.where(s > 0, landed, c)
+    landed = c + safe * truncated_normal_mean(a, b)
+    landed = np.where(s > 0, landed, np.clip(c, p - half_width_px, p + half_width_px))
     return c + w * (landed - c)
+
+
+def truncated_normal_mean(a: ArrayLike, b: ArrayLike) -> NDArray[np.float64]:
+    """Mean of a standard normal variable restricted to ``[a, b]`` (``a < b``), in every tail.
+
+    ``(phi(a) - phi(b)) / (Phi(b) - Phi(a))``. An interval above 0 (or, mirrored, below) is
+    taken with the scaled complementary error function ``erfcx``: there the differences of
+    ``Phi`` near 1 and of densities near 0 would lose their digits or underflow (a pixel 40
+    sigma from a spot's centre still gets ``a + 1/a`` to first order, not the pixel's edge).
+
+    Examples
+    --------
+    >>> round(float(truncated_normal_mean(-1.0, 1.0)), 12)
+    0.0
+    >>> round(float(truncated_normal_mean(40.0, 41.0)), 6)  # ~ a + 1 / a
+    40.024969
+    """
+    from scipy.special import erfcx, ndtr
+
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    # mirror intervals that lie mostly below 0: then lo >= -hi, and lo > 0 is the upper tail
+    sign = np.where(a + b < 0, -1.0, 1.0)
+    lo = np.where(sign < 0, -b, a)
+    hi = np.where(sign < 0, -a, b)
+    tail = lo > 0
+    # straddling 0: the plain ratio (no cancellation)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        plain = (np.exp(-0.5 * lo * lo) - np.exp(-0.5 * hi * hi)) / (
+            np.sqrt(2.0 * np.pi) * (ndtr(hi) - ndtr(lo)))
+        # upper tail: phi(x) = e^(-x^2/2) / sqrt(2 pi), 1 - Phi(x) = erfcx(x / sqrt 2)
+        # e^(-x^2/2) / 2, both divided by e^(-lo^2/2)
+        r = np.exp(-0.5 * (hi - lo) * (hi + lo))
+        upper = (1.0 - r) / (np.sqrt(2.0 * np.pi) * 0.5 * (
+            erfcx(lo / np.sqrt(2.0)) - erfcx(hi / np.sqrt(2.0)) * r))
+    return sign * np.where(tail, upper, plain)
+
+
+def lagrange3(t: ArrayLike) -> NDArray[np.float64]:
+    """Weights ``(..., 3)`` of the nodes -1, 0, 1 of the quadratic interpolation at ``t``."""
+    t = np.asarray(t, dtype=np.float64)
+    return np.stack([0.5 * t * (t - 1.0), 1.0 - t * t, 0.5 * t * (t + 1.0)], axis=-1)

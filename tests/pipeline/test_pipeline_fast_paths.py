@@ -28,7 +28,7 @@ from pipeline_synth import (
 )
 from scipy.constants import c
 
-from tofeval.camera import Intrinsics, bistatic_range
+from tofeval.camera import Intrinsics, bistatic_range, spot_light_origin
 from tofeval.pipeline import (
     Calibration,
     PipelineConfig,
@@ -46,6 +46,7 @@ from tofeval.pipeline import (
 from tofeval.pipeline import flood_kernel as flood_kernel_module
 from tofeval.pipeline.corrections import GlobalWobbleTable
 from tofeval.pipeline.phasor import wrap_atan2
+from tofeval.pipeline.spot_mode import spot_image_variance_px2
 from tofeval.pipeline.unwrap import _search_set, _wrap_counts
 
 TWO_PI = 2 * np.pi
@@ -566,8 +567,12 @@ def test_process_spots_matches_the_plain_pipeline(case):
     # centres' rays: its error grows as 1 / f^3, 1.5e-7 rad at this camera's f = 48 px)
     rays = k.rays_at(out.ray_u, out.ray_v).reshape(-1, 3)
     np.testing.assert_allclose(out.xyz / out.radial_m[:, None], rays, atol=4e-7, rtol=0)
-    # the ray lies between the spot's centre and the pixel (its light's landing point)
-    assert np.all(np.abs(out.ray_u - out.u) <= np.abs(out.col - out.u) + 0.5)
+    # the ray's image position: the spot rule on this frame's own width (the plain path's spots)
+    amp = amplitude_image(raw[int(np.argmax(freqs))])  # the spot-finding image
+    s2 = spot_image_variance_px2(amp, out.row, out.col, out.valid)
+    want = spot_light_origin(out.u, out.col, np.sqrt(s2), 1.0)  # no lens blur given: w = 1
+    both = np.isfinite(want) & out.valid
+    np.testing.assert_allclose(out.ray_u[both], want[both], atol=1e-9)
     phase_tol = 1e-6 * float(np.nanmax(np.abs(cal.wobble.error_rad)))
     assert np.array_equal(np.isnan(out.phase_rad), np.isnan(phase))
     both = np.isfinite(phase)

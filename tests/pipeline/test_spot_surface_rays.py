@@ -51,9 +51,11 @@ def test_spot_ranges_lie_on_the_surface(psf_px):
     err_c = (res.radial_m - truth_c)[ok]
     assert np.max(np.abs(err_c)) > 1e-3  # what the centre's ray gets wrong: millimetres
     # left: the sub-pixel position's own bias (a 3-point log-parabola on a pixel-integrated
-    # Gaussian) times (1 - w), the sigma estimate's 0.007 px^2 and the simulator's own
-    # interpolation of the path: measured <= 3 um against 3-6 mm along the centre's ray
-    assert np.max(np.abs(err)) < 20e-6, np.max(np.abs(err))
+    # Gaussian, <= 1e-3 px) times (1 - w), the sigma estimate's 0.007 px^2 (times d w / d s^2
+    # ~ 0.2 / px^2 and the ~0.3 px to the pixel) and the simulator's own interpolation of the
+    # path (a few um): ~5e-4 px of position at ~9 mm/px of path here, 5 um; measured <= 3 um,
+    # against 3-6 mm along the centre's ray
+    assert np.max(np.abs(err)) < 8e-6, np.max(np.abs(err))
     assert np.sqrt(np.mean(err**2)) < 0.1 * np.sqrt(np.mean(err_c**2))
 
 

@@ -38,10 +38,14 @@ def test_light_origin_is_the_mean_landing_point_scaled_by_the_footprint_share(c,
         assert got == pytest.approx(c + w * (landed - c), abs=1e-6)
 
 
-def test_light_origin_far_in_the_tail_is_the_near_edge():
-    # 40 sigma away the Gaussian's share underflows: the light lands at the pixel's near edge
-    assert float(spot_light_origin(0.0, 40, 1.0, 1.0)) == pytest.approx(39.5, abs=1e-3)
-    assert float(spot_light_origin(0.0, -40, 1.0, 1.0)) == pytest.approx(-39.5, abs=1e-3)
+@pytest.mark.parametrize("p", [3, 8, 12, 40, -3, -8, -40])
+def test_light_origin_far_in_the_tails_is_the_truncated_mean(p):
+    # where the differences of Phi near 1 and of the density near 0 cancel or underflow: the
+    # truncated normal's mean from scipy's own truncnorm
+    from scipy.stats import truncnorm
+
+    expected = truncnorm.mean(p - 0.5, p + 0.5)
+    assert float(spot_light_origin(0.0, p, 1.0, 1.0)) == pytest.approx(expected, abs=1e-9)
 
 
 def _setup(psf_px: float, tilt=(25.0, -20.0)):

@@ -91,8 +91,12 @@ class Fppn(Effect):
         """The last :meth:`shrink_offsets` estimate's structure at pixels it did not see (a spot
         that lands on other pixels at a held-out distance): row, column and twist, no pixel
         part."""
-        rows, cols = np.divmod(np.asarray(labels, dtype=np.int64), self.label_width_)
-        return self.pattern_.predict(rows, cols)
+        labels = np.asarray(labels, dtype=np.int64)
+        pattern = getattr(self, "pattern_", None)
+        if pattern is None:  # no estimate yet: nothing is known of any pixel
+            return np.zeros(labels.shape)
+        rows, cols = np.divmod(labels, self.label_width_)
+        return pattern.predict(rows, cols)
 
     def correction(self, coef, cov, offsets):
         """The fitted delay of every pixel the fit saw (at each frequency), with its uncertainty."""

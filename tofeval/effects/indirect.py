@@ -30,6 +30,7 @@ grid and at twice its density; the finer one is kept and the relative change bet
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -118,34 +119,46 @@ def _ratio(model, scene, samples: tuple[int, int]) -> NDArray[np.complex128]:
 #: one process (a notebook, a worker) ray-cast it once (a corner scene: ~18 s)
 _MEMO: dict[str, IndirectMap] = {}
 _MEMO_SIZE = 4
+_MEMO_LOCK = threading.Lock()
 
 
 def _memo_key(camera, scene) -> str | None:
+    """What the ray cast reads: the camera's geometry and frequencies (:func:`camera_model`)
+    and the mesh's vertices and triangles, each with its shape and type."""
     import hashlib
     import json
 
     mesh = getattr(scene, "mesh", None)
     if mesh is None:
         return None
-    h = hashlib.sha256(json.dumps(camera.to_json_dict(), sort_keys=True).encode())
+    geometry = {k: camera.to_json_dict()[k] for k in (
+        "width", "height", "fx", "fy", "cx", "cy", "distortion", "frequencies_hz",
+        "emitter_offset_m")}
+    h = hashlib.sha256(json.dumps(geometry, sort_keys=True).encode())
     for a in (mesh.vertices, mesh.triangles):
-        h.update(np.ascontiguousarray(np.asarray(a)).tobytes())
+        arr = np.ascontiguousarray(np.asarray(a))
+        h.update(f"|{arr.dtype.str}{arr.shape}|".encode())
+        h.update(arr.tobytes())
     return h.hexdigest()
 
 
 def indirect_map(camera, scene, /) -> IndirectMap:
     """The indirect/direct ratio of a mesh scene seen by a set's camera, its sampling converged
-    (see the module docstring). The last few are kept, by the camera and the mesh's vertices and
-    triangles."""
+    (see the module docstring). The last few are kept, by the camera's geometry and the mesh's
+    vertices and triangles (thread-safe; two threads asking for one new map may both cast it)."""
     key = _memo_key(camera, scene)
-    if key is not None and key in _MEMO:
-        return _MEMO[key]
+    if key is not None:
+        with _MEMO_LOCK:
+            hit = _MEMO.get(key)
+        if hit is not None:
+            return hit
     found = _converged_map(camera, scene)
     if key is not None:
-        if len(_MEMO) >= _MEMO_SIZE:
-            _MEMO.pop(next(iter(_MEMO)))
         found.ratio.setflags(write=False)
-        _MEMO[key] = found
+        with _MEMO_LOCK:
+            while len(_MEMO) >= _MEMO_SIZE:
+                _MEMO.pop(next(iter(_MEMO)))
+            _MEMO[key] = found
     return found
 
 

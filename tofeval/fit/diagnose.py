@@ -74,6 +74,8 @@ __all__ = ["CandidateScore", "Diagnosis", "catalog_candidates", "depends_on", "d
            "diagnose_points"]
 
 VERDICTS = ("consistent", "missing_effect", "ambiguous", "unexplained")
+#: the lowest attainable share of the held-out excess a random effect is granted
+ATTAINABLE_FLOOR = 0.5
 _PAIR_ALPHA = 0.01  # level of the pairwise "does the top add to the runner-up" tests
 _COMPLEXITY_RATIO = 3.0  # a look-alike with > 3x the parameters loses on parsimony
 
@@ -570,8 +572,10 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
         sc.explained_fraction = _explained(cv_base, res["cv"], excess_cv) if n_folds > 1 else \
             _explained(chi2_b, res["chi2"], excess_cv)
         if n_folds > 1 and excess_cv > 0 and res["unpredictable"] > 0:
+            # floored at a half: the pixel variance is the candidate's own fit, and a chance
+            # correlation that it soaks up must not lower the verdict's bar without end
             sc.attainable_fraction = float(np.clip(1.0 - res["unpredictable"] / excess_cv,
-                                                   0.05, 1.0))
+                                                   ATTAINABLE_FLOOR, 1.0))
         sc.parameters = dict(user_call(term.effect, "group_parameters", res["offsets"]))
 
     # the global test and the calibrated level
@@ -698,7 +702,9 @@ def _fe_candidate(y, xb, w, term: Term, base_labels, fold_of_row, n_folds, extra
         codes[own >= 0], uniq = pd.factorize(own[own >= 0])
         info = np.bincount(codes[codes >= 0], weights=w[codes >= 0] ** 2, minlength=uniq.size)
         offsets, k_eff = user_call(term.effect, "shrink_offsets", uniq, offsets, info)
-        full_components = dict(getattr(term.effect, "components_", {}))  # folds overwrite it
+        # the folds overwrite what the full data's estimate left on the effect: kept here
+        full_components = dict(getattr(term.effect, "components_", {}))
+        full_pattern = getattr(term.effect, "pattern_", None)
         e = rest - w * np.where(codes >= 0, offsets[np.maximum(codes, 0)], 0.0)
         exact = {"chi2_exact": chi2, "k_exact": int(k)}
         chi2 = float(e @ e)
@@ -726,18 +732,22 @@ def _fe_candidate(y, xb, w, term: Term, base_labels, fold_of_row, n_folds, extra
                             (lambda lab: user_call(term.effect, "predict_offsets", lab)))
             pred = full[te] @ b_f + w[te] * fe
             cv += float(np.sum((y[te] - pred) ** 2))
-            if predicts_unseen:
+            lab_tr = term.labels[tr]
+            if predicts_unseen and (lab_tr >= 0).any():
                 # held-out rows of pixels the fold never saw: their own part (variance
-                # tau_u^2 of this fold's estimate) cannot be predicted by any model
-                lab_te, lab_tr = term.labels[te], term.labels[tr]
+                # tau_u^2 of this fold's estimate, made by the lookup above) cannot be
+                # predicted by any model
+                lab_te = term.labels[te]
                 new = (lab_te >= 0) & ~np.isin(lab_te, lab_tr[lab_tr >= 0])
-                tau_u = float(getattr(term.effect, "components_", {}).get("pixel_sigma_m", 0.0))
+                tau_u = float(term.effect.components_.get("pixel_sigma_m", 0.0))
                 unpredictable += float(np.sum(w[te][new] ** 2)) * tau_u**2
     out = {"chi2": chi2, "k": int(k), "cv": cv, "offsets": offsets,
            "unpredictable": unpredictable}
     if shrink is not None:
         out.update(exact)
         term.effect.components_ = full_components  # the full data's, not the last fold's
+        if full_pattern is not None:
+            term.effect.pattern_ = full_pattern
     return out
 
 

@@ -29,7 +29,7 @@ from scipy.constants import c as SPEED_OF_LIGHT
 from scipy.constants import h as PLANCK
 from scipy.special import erf
 
-from tofeval.camera import Intrinsics, spot_light_origin
+from tofeval.camera import Intrinsics, lagrange3, spot_light_origin
 from tofeval.sim.forward import Returns
 
 
@@ -361,16 +361,11 @@ def spot_pixel_paths(spots: SpotTruth, win: _Windows, intrinsics: Intrinsics,
     # each window column's (row's) image position q, relative to the stencil's centre
     tu = (u0 - nu)[:, None] + fw[:, None] * win.landed_u  # (n, k)
     tv = (v0 - nv)[:, None] + fw[:, None] * win.landed_v
-    lu, lv = _lagrange3(tu / 2.0), _lagrange3(tv / 2.0)  # (n, k, 3)
+    lu, lv = lagrange3(tu / 2.0), lagrange3(tv / 2.0)  # (n, k, 3)
     window = np.matmul(lv, np.matmul(node_path, lu.transpose(0, 2, 1))).reshape(n, -1)
     window = np.where(ok[:, None], window, spots.path_m[sel][:, None])
     flat = window.reshape(-1)
     return flat if win.kept is None else flat[win.kept]
-
-
-def _lagrange3(t: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Weights ``(..., 3)`` of the nodes -1, 0, 1 of a quadratic interpolation at ``t``."""
-    return np.stack([0.5 * t * (t - 1.0), 1.0 - t * t, 0.5 * t * (t + 1.0)], axis=-1)
 
 
 @dataclass(frozen=True)
