@@ -433,9 +433,9 @@ def surface_rays(cloud: SpotCloud, amplitude: NDArray, intrinsics: Intrinsics,
     section 5.1). The spots' image sigma ``s`` is the frame's median over its valid spots of the
     log-parabola's ``-1 / curvature - 1/12`` (both axes); the footprint's share
     ``w = 1 - psf^2 / s^2``. One width per frame: a footprint that grows across the field or
-    stretches on a tilted surface (a few percent in the tests) is taken at its median. The measured path stays; only the ray (and so the range along it
-    and the point) changes. Without a spot whose width can be read, the rays stay those of
-    ``u, v``.
+    stretches on a tilted surface (a few percent in the tests) is taken at its median. The
+    measured path stays; only the ray (and so the range along it and the point) changes.
+    Without a spot whose width can be read, the rays stay those of ``u, v``.
     """
     if len(cloud) == 0:
         return cloud
