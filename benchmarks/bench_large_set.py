@@ -1,6 +1,8 @@
 """Large sets: ``tofeval compare`` and ``tofeval diagnose`` on 200 / 1000 / 2000 frames of
-640 x 480 (flood and spots), each in a child process: peak RSS and wall time per size, the time
-slope (s/frame, a linear fit over the sizes) and the RSS growth per frame and per point row.
+640 x 480 (flood and spots), each in a child process with its defaults (``--max-rows`` bounds the
+point rows of a set): peak RSS and wall time per size, the time slope (s/frame, a linear fit over
+the sizes), the RSS per point row, and whether the peak RSS stops growing with the frames once
+the row budget binds.
 
 ``python -m benchmarks.bench_large_set [--max-frames 1000] [--modes flood,spots]``, or
 ``python -m benchmarks --only large_set`` (sizes up to ``TOFEVAL_BENCH_MAX_FRAMES``, default
@@ -66,6 +68,9 @@ integration_time_us = [500.0, 1000.0]
 #: columns plus the diagnosis's standardised design (~80 columns), with room for the
 #: transients of one candidate and the allocator's slack
 ROW_BYTES_LIMIT = 3000.0
+#: the largest size's peak RSS over the peak RSS of the smallest size at which the row budget
+#: binds (their rows differ by the grid's rounding only: a few percent)
+BOUNDED_RSS_RATIO = 1.15
 
 _READ_CHILD = """
 import sys, time
@@ -208,24 +213,38 @@ def run(*, smoke: bool = False, max_frames: int | None = None,
             res.metrics[f"{mode}_{n}_read_s"] = rows["read_s"][-1]
             res.metrics[f"{mode}_{n}_open_rss_mb"] = base_mb
         ns = list(sets)
-        points_per_frame = rows["n_points"][-1] / ns[-1]
-        res.metrics[f"{mode}_point_rows_per_frame"] = points_per_frame
+        res.metrics[f"{mode}_point_rows_per_frame"] = rows["n_points"][-1] / ns[-1]
         res.metrics[f"{mode}_read_s_per_frame"] = _fit(ns, rows["read_s"])[0]
-        for cmd in ("compare", "diagnose"):
+        for k, cmd in enumerate(("compare", "diagnose")):
+            n_points = rows["n_points"][k::2]  # appended per size for compare, then diagnose
             slope, intercept = _fit(ns, rows[f"{cmd}_s"])
-            grow, _ = _fit(ns, rows[f"{cmd}_rss_mb"])
             res.metrics[f"{mode}_{cmd}_s_per_frame"] = slope
             res.metrics[f"{mode}_{cmd}_s_fixed"] = intercept
-            res.metrics[f"{mode}_{cmd}_rss_growth_mb_per_frame"] = grow
-            per_row = grow * 1e6 / max(points_per_frame, 1.0)
-            res.metrics[f"{mode}_{cmd}_rss_bytes_per_point_row"] = per_row
+            # bytes per point row above the fixed RSS (imports, one frame in flight), per size
+            per_row = [(mb - base) * 1e6 / max(p, 1.0) for mb, base, p in
+                       zip(rows[f"{cmd}_rss_mb"], rows["open_rss_mb"], n_points, strict=True)]
+            for n, b, p in zip(ns, per_row, n_points, strict=True):
+                res.metrics[f"{mode}_{n}_{cmd}_rss_bytes_per_point_row"] = b
+                res.metrics[f"{mode}_{n}_{cmd}_point_rows"] = p
+            res.metrics[f"{mode}_{cmd}_rss_bytes_per_point_row"] = max(per_row)
             # linear in frames: the largest size's time per frame within 1.5x of the
             # smallest's (a fixed start-up cost only lowers it)
             per_frame = [t / n for t, n in zip(rows[f"{cmd}_s"], ns, strict=True)]
             res.metrics[f"{mode}_{cmd}_per_frame_last_over_first"] = per_frame[-1] / per_frame[0]
+            # bounded: once the budget binds (fewer rows per frame than the smallest size had),
+            # the peak RSS stays where it was
+            rows_per_frame = [p / n for p, n in zip(n_points, ns, strict=True)]
+            bound = [i for i, r in enumerate(rows_per_frame) if r < 0.9 * rows_per_frame[0]]
+            if bound and bound[0] < len(ns) - 1:
+                ratio = rows[f"{cmd}_rss_mb"][-1] / rows[f"{cmd}_rss_mb"][bound[0]]
+                res.metrics[f"{mode}_{cmd}_rss_largest_over_first_bounded"] = ratio
+                if not smoke:
+                    res.checks.append(Check(
+                        f"{mode} {cmd}: peak RSS bounded ({ns[-1]} frames over {ns[bound[0]]})",
+                        ratio, BOUNDED_RSS_RATIO))
             if not smoke:
-                res.checks.append(Check(f"{mode} {cmd}: RSS growth per point row", per_row,
-                                        ROW_BYTES_LIMIT, "bytes"))
+                res.checks.append(Check(f"{mode} {cmd}: RSS per point row (largest of the sizes)",
+                                        max(per_row), ROW_BYTES_LIMIT, "bytes"))
                 if len(ns) > 1:
                     res.checks.append(Check(
                         f"{mode} {cmd}: time linear (s/frame, largest over smallest size)",

@@ -362,6 +362,8 @@ def test_process_flood_writes_all_outputs(tmp_path, monkeypatch, capsys, frames)
     (["diagnose", "SET", "--effects", "noise", "--max-points", "-5", "--json", "x.json"],
      "--max-points: must be >= 0"),
     (["compare", "SET", "--effects", "noise", "--max-points", "-1"], "--max-points: must be >= 0"),
+    (["compare", "SET", "--effects", "noise", "--max-rows", "-1"], "--max-rows: must be >= 0"),
+    (["diagnose", "SET", "--max-rows", "-7", "--json", "x.json"], "--max-rows: must be >= 0"),
     (["diagnose", "SET", "--seed", "-3"], "--seed: must be >= 0"),
     (["calibrate", "wobble", "--harmonics", "-1", "--out", "w.npz"], "--harmonics: must be >= 1"),
     (["calibrate", "wobble", "--harmonics", "0", "--out", "w.npz"], "--harmonics: must be >= 1"),

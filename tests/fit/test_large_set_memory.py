@@ -2,7 +2,9 @@
 the peak RSS of a child diagnosing 40 frames, less that of one diagnosing the first 10, stays
 below the 30 extra frames' point rows times the bytes a row needs (the point table's columns,
 twice: the fold-sorted copy replaces it while both exist for a moment; plus the standardised
-design's float64 columns), with the allocator's slack.
+design's float64 columns), with the allocator's slack. With a row budget (``max_rows``, issue 25:
+``--max-rows``) the 40 frames keep the 10 frames' rows between them, and the peak RSS stays
+where the 10 frames' was: bounded by the budget, not by the set's length.
 
 The set is 320 x 240 with ``max_points_per_frame=256`` (~470 rows a frame), so that anything
 kept per frame or per pixel stands out: one raw frame (float64) is 4.9 MB, five times the
@@ -44,11 +46,14 @@ temperature_c = [10.0, 30.0, 50.0]
 CHILD = """
 import json, resource, sys
 from tofeval.fit.diagnose import diagnose
-d = diagnose(sys.argv[1], effects=["noise"], max_points_per_frame=int(sys.argv[2]))
+rows = int(sys.argv[3]) or None
+d = diagnose(sys.argv[1], effects=["noise"], max_points_per_frame=int(sys.argv[2]),
+             max_rows=rows)
 t = d.comparison.points
 print(json.dumps({"rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                   "n_points": d.n_points, "n_frames": d.n_frames,
                   "table_bytes_per_row": float(t.memory_usage(index=False).sum()) / len(t),
+                  "kept_per_frame": t.attrs["max_points_per_frame"],
                   "design_columns": d.n_design_columns}))
 """
 
@@ -59,8 +64,8 @@ ALLOCATOR_SLACK = 1.5
 MAX_POINTS = 256
 
 
-def _diagnose_in_child(path) -> dict:
-    out = subprocess.run([sys.executable, "-c", CHILD, str(path), str(MAX_POINTS)],
+def _diagnose_in_child(path, max_rows: int = 0) -> dict:
+    out = subprocess.run([sys.executable, "-c", CHILD, str(path), str(MAX_POINTS), str(max_rows)],
                          capture_output=True,
                          text=True, check=True, timeout=120)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -83,10 +88,15 @@ def sets(tmp_path_factory):
     return small, big
 
 
-def test_diagnose_memory_grows_by_its_point_rows_only(sets):
+@pytest.fixture(scope="module")
+def runs(sets):
+    """Children diagnosing the first 10 frames and all 40, with no row budget."""
     small, big = sets
-    a = _diagnose_in_child(small)
-    b = _diagnose_in_child(big)
+    return _diagnose_in_child(small), _diagnose_in_child(big)
+
+
+def test_diagnose_memory_grows_by_its_point_rows_only(runs):
+    a, b = runs
     assert (a["n_frames"], b["n_frames"]) == (10, 40)
     extra_rows = b["n_points"] - a["n_points"]
     assert extra_rows > 30 * 400  # ~235 pixels x 2 frequencies a frame
@@ -98,3 +108,20 @@ def test_diagnose_memory_grows_by_its_point_rows_only(sets):
     # 30 raw frames (2 x 4 x 320 x 240 float64) would be 147 MB, the bound is ~27 MB
     frame_bytes = 2 * 4 * 320 * 240 * 8
     assert bound < 30 * frame_bytes / 4
+
+
+def test_a_row_budget_bounds_memory_whatever_the_frames(sets, runs):
+    """40 frames within the 10 frames' rows: fewer points per frame, the peak RSS of 10 frames.
+
+    The tolerance: half of what the 30 extra frames' rows cost without the budget (measured in
+    the same test); a budget that is ignored, or applied to one frame's rows only, keeps them.
+    """
+    _, big = sets
+    a, b = runs
+    c = _diagnose_in_child(big, max_rows=a["n_points"])
+    assert c["n_frames"] == 40
+    assert c["n_points"] <= a["n_points"]
+    assert c["n_points"] > 0.5 * a["n_points"]  # the grid's coarsest step loses at most half
+    assert c["kept_per_frame"] == a["n_points"] // (40 * 2) < MAX_POINTS
+    unbudgeted_growth = b["rss_kb"] - a["rss_kb"]
+    assert c["rss_kb"] - a["rss_kb"] < 0.5 * unbudgeted_growth, (a, b, c)

@@ -91,3 +91,46 @@ def test_serial_with_workers_is_refused(monkeypatch, capsys, sets):
     code, _, err = run(monkeypatch, capsys, "diagnose", sets["flood"], "-e", "noise",
                        "--workers", "2")
     assert code == 2 and "--workers" in err and "\n" not in err.strip()
+
+
+@pytest.mark.parametrize("kind", ["flood", "spots"])
+def test_a_row_budget_keeps_the_same_points_in_every_frame(sets, kind):
+    """``max_rows``: the whole set within the budget, the same pixels (spots) in every frame, and
+    the workers' chunks keep the parent's share (not the budget over their own few frames)."""
+    import numpy as np
+    import pandas as pd
+
+    from tofeval.fit.points import points_table
+    from tofeval.runner.executors import executor_from_spec
+    from tofeval.sets.format import read_set
+
+    n = len(read_set(sets[kind]))
+    budget = n * 2 * 100  # 100 points per frame at 2 frequencies
+    full = points_table(sets[kind])
+    table = points_table(sets[kind], max_rows=budget)
+    assert table.attrs["max_points_per_frame"] == 100
+    # flood: a regular grid of at most the share; spots: a pseudo-random one-in-m subset of the
+    # sensor's pixels (m = ceil(spots / share)), whose count is binomial: 3 sigma over
+    slack = 0 if kind == "flood" else 3 * 2 * np.sqrt(budget / 2)
+    assert 0.25 * budget < len(table) <= budget + slack < len(full)
+    pixels = table.groupby("capture_index", observed=True).apply(
+        lambda g: frozenset(zip(g["row"], g["col"], strict=True)), include_groups=False)
+    if kind == "flood":  # one grid: the same pixels wherever the surface is in view
+        assert pixels.nunique() == 1
+    else:  # a spot lands where the distance puts it; every kept spot sits on the fixed subset
+        kept = set().union(*pixels)
+        assert len(kept) < 0.5 * len(set(zip(full["row"], full["col"], strict=True)))
+    with executor_from_spec("local", workers=2) as ex:
+        pooled = points_table(sets[kind], max_rows=budget, executor=ex)
+    pd.testing.assert_frame_equal(pooled, table, check_exact=True)
+    assert np.array_equal(pooled["capture_index"], table["capture_index"])
+
+
+def test_compare_says_when_the_budget_thins_the_frames(monkeypatch, capsys, tmp_path, sets):
+    code, _, err = run(monkeypatch, capsys, "compare", sets["flood"], "-e", "noise",
+                       "--max-rows", "2800", "--json", tmp_path / "c.json")
+    assert code == 0, err
+    assert "at most 100 points per frame (--max-rows 2800)" in err
+    code, _, err = run(monkeypatch, capsys, "compare", sets["flood"], "-e", "noise",
+                       "--json", tmp_path / "d.json")
+    assert code == 0 and "--max-rows" not in err

@@ -47,6 +47,12 @@ MaxPointsOpt = Annotated[int | None, typer.Option(
     "--max-points", help="flood sets: at most this many pixels per frame (a fixed grid); 0: all "
     f"(default {DEFAULT_MAX_POINTS}, and every pixel when --calibration-out writes a per-pixel "
     "map: a sampled grid would leave the other pixels uncorrected)")]
+MaxRowsOpt = Annotated[int | None, typer.Option(
+    "--max-rows", help="at most about this many point rows (points x frequencies) for the whole "
+    "set: a set of many frames keeps fewer points per frame, the same ones in every frame, so "
+    "that memory stays bounded (default 2000000, tofeval.fit.points.DEFAULT_MAX_ROWS: about 1.2 "
+    "GB for compare and 3.6 GB for diagnose; 0: no bound, the default too when "
+    "--calibration-out writes a per-pixel map)")]
 CalOutOpt = Annotated[Path | None, typer.Option(
     "--calibration-out", help="write the fitted effects that have an inverse as a calibration "
     "file (.npz) that process --calibration applies to new frames")]
@@ -237,10 +243,30 @@ def _max_points(max_points: int | None, effects, calibration_out: Path | None) -
     return max_points or None
 
 
-def _check_numbers(max_points: int | None, seed: int = 0) -> None:
+def _max_rows(max_rows: int | None, effects, calibration_out: Path | None) -> int | None:
+    """``--max-rows`` resolved as ``--max-points`` is (:func:`_max_points`)."""
+    from tofeval.fit.points import DEFAULT_MAX_ROWS
+
+    if max_rows is None:
+        return None if calibration_out is not None and _per_pixel(effects) else DEFAULT_MAX_ROWS
+    return max_rows or None
+
+
+def _budget_note(points, max_points: int | None) -> str | None:
+    """The line that says so when ``--max-rows`` kept fewer points per frame than asked."""
+    kept = points.attrs.get("max_points_per_frame")
+    if kept is None or (max_points is not None and kept >= max_points):
+        return None
+    return (f"note: {points.attrs.get('n_frames')} frames: at most {kept} points per frame "
+            f"(--max-rows {points.attrs.get('max_rows')}), {len(points)} point rows in all")
+
+
+def _check_numbers(max_points: int | None, seed: int = 0, max_rows: int | None = None) -> None:
     """Refuse a numeric option out of its range before any work."""
     if max_points is not None and max_points < 0:
         raise InputError("--max-points", None, f"must be >= 0 (got {max_points}; 0: every pixel)")
+    if max_rows is not None and max_rows < 0:
+        raise InputError("--max-rows", None, f"must be >= 0 (got {max_rows}; 0: no bound)")
     if seed < 0:
         raise InputError("--seed", None, f"must be >= 0 (got {seed})")
 
@@ -290,6 +316,7 @@ def register(app: typer.Typer) -> None:
         json_out: JsonOpt = None,
         report: ReportOpt = None,
         max_points: MaxPointsOpt = None,
+        max_rows: MaxRowsOpt = None,
         calibration_out: CalOutOpt = None,
         no_offset: NoOffsetOpt = False,
         calibration: Annotated[Path | None, typer.Option(
@@ -309,7 +336,7 @@ def register(app: typer.Typer) -> None:
         from tofeval.fit.noise_floor import noise_floor, screen
         from tofeval.fit.points import points_table
 
-        _check_numbers(max_points)
+        _check_numbers(max_points, max_rows=max_rows)
         _check_outputs(json_out, report, overwrite)  # before any fit
         _check_calibration_out(calibration_out, overwrite)
         cal = None
@@ -340,9 +367,10 @@ def register(app: typer.Typer) -> None:
             prev_eff = resolve_effects(prev_names, params, source="--before")
         with _frame_executor(executor_spec, workers) as executor, \
                 command_display(quiet=quiet, verbose=verbose):
+            asked = _max_points(max_points, eff, calibration_out)
             points = points_table(set_path, pipeline=pipeline, calibration=cal,
-                                  max_points_per_frame=_max_points(max_points, eff,
-                                                                   calibration_out),
+                                  max_points_per_frame=asked,
+                                  max_rows=_max_rows(max_rows, eff, calibration_out),
                                   executor=executor)
             points, noise = screen(points, noise_floor(points))
             after = compare(set_path, effects=eff, points=points, noise=noise)
@@ -351,6 +379,8 @@ def register(app: typer.Typer) -> None:
                 prev = compare(set_path, effects=prev_eff, points=points, noise=noise)
         if noise.source != "repeats":
             typer.echo(f"note: {noise.note}", err=True)
+        if (line := _budget_note(points, asked)) is not None:
+            typer.echo(line, err=True)
         for label, c in ([("before", prev)] if prev is not None else []) + [("model", after)]:
             typer.echo(f"{label}: {', '.join(c.model_effects) or 'geometry only'}: residual RMS "
                        f"{c.residual_rms_m * 1e3:.3f} mm, noise floor {c.noise_floor_m * 1e3:.3f} "
@@ -388,6 +418,7 @@ def register(app: typer.Typer) -> None:
         json_out: JsonOpt = None,
         report: ReportOpt = None,
         max_points: MaxPointsOpt = None,
+        max_rows: MaxRowsOpt = None,
         seed: Annotated[int, typer.Option(help="seed of the condition folds and bootstrap")] = 0,
         calibration_out: CalOutOpt = None,
         no_offset: NoOffsetOpt = False,
@@ -402,7 +433,7 @@ def register(app: typer.Typer) -> None:
         unexplained."""
         from tofeval.fit.diagnose import diagnose
 
-        _check_numbers(max_points, seed)
+        _check_numbers(max_points, seed, max_rows)
         _check_outputs(json_out, report, overwrite)  # before any fit
         _check_calibration_out(calibration_out, overwrite)
         _importable_cwd()
@@ -411,9 +442,13 @@ def register(app: typer.Typer) -> None:
                 command_display(quiet=quiet, verbose=verbose):
             d = diagnose(set_path, effects=names, candidates=_split(candidates), params=params,
                          pipeline=pipeline, seed=seed, executor=executor,
-                         max_points_per_frame=_max_points(max_points, (), None))
+                         max_points_per_frame=_max_points(max_points, (), None),
+                         max_rows=_max_rows(max_rows, (), None))
         if d.noise_source != "repeats" and d.comparison is not None:
             typer.echo(f"note: {d.comparison.noise.note}", err=True)
+        if d.comparison is not None and (
+                line := _budget_note(d.comparison.points, _max_points(max_points, (), None))):
+            typer.echo(line, err=True)
         typer.echo(f"verdict: {d.verdict}: {d.message}", err=_json_to_stdout(json_out))
         for c in d.ranking[:5]:
             typer.echo(f"  {c.effect:24s} explained {c.explained_fraction:7.3f}  delta BIC "
@@ -441,10 +476,13 @@ def register(app: typer.Typer) -> None:
                        f": {', '.join(e.name for e in model_eff) or 'geometry only'}",
                        err=_json_to_stdout(json_out))
             every = _max_points(max_points, model_eff, calibration_out)
-            if d.comparison is not None and every == _max_points(max_points, (), None):
+            rows = _max_rows(max_rows, model_eff, calibration_out)
+            if d.comparison is not None and every == _max_points(max_points, (), None) \
+                    and rows == _max_rows(max_rows, (), None):
                 pts, noise = d.comparison.points, d.comparison.noise
             else:  # no comparison kept, or a per-pixel map to write: on every pixel
-                pts = points_table(set_path, pipeline=pipeline, max_points_per_frame=every)
+                pts = points_table(set_path, pipeline=pipeline, max_points_per_frame=every,
+                                   max_rows=rows)
                 pts, noise = screen(pts, noise_floor(pts))
             fitted = compare_points(pts, noise, model_eff)
             doc["calibration_out"] = _write_calibration_out(

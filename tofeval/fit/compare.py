@@ -50,7 +50,7 @@ from tofeval.errors import InputError
 from tofeval.fit.binning import residual_bins
 from tofeval.fit.least_squares import Fit, effect_terms, fit_model, nuisance_term
 from tofeval.fit.noise_floor import NoiseFloor, noise_floor, screen
-from tofeval.fit.points import points_table
+from tofeval.fit.points import DEFAULT_MAX_ROWS, points_table
 from tofeval.fit.threads import blas_threads
 from tofeval.io import plain_json
 
@@ -175,7 +175,8 @@ def compare_points(points: pd.DataFrame, noise: NoiseFloor, effects: Sequence[Ef
 def compare(source: Any, /, *, effects: Iterable[Any] | str | None = (), params: dict | None = None,
             pipeline: Any = None, max_points_per_frame: int | None = 4096,
             points: pd.DataFrame | None = None, noise: NoiseFloor | None = None,
-            calibration: Any = None, executor: Any = None) -> Comparison:
+            calibration: Any = None, executor: Any = None,
+            max_rows: int | None = DEFAULT_MAX_ROWS) -> Comparison:
     """Compare the model (ideal geometry + ``effects`` + nuisance) with a measurement set.
 
     Parameters
@@ -186,7 +187,7 @@ def compare(source: Any, /, *, effects: Iterable[Any] | str | None = (), params:
     params : dict, optional
         Parameters per effect name (for effects whose signature depends on them).
     pipeline : PipelineConfig, optional
-    max_points_per_frame : int or None
+    max_points_per_frame, max_rows : int or None
         See :func:`points_table`.
     points, noise : optional
         A point table and noise floor already computed for this set (reused by ``--before``).
@@ -203,7 +204,7 @@ def compare(source: Any, /, *, effects: Iterable[Any] | str | None = (), params:
     eff = resolve_effects(effects, params)
     if points is None:
         points = points_table(source, pipeline=pipeline, max_points_per_frame=max_points_per_frame,
-                              calibration=calibration, executor=executor)
+                              calibration=calibration, executor=executor, max_rows=max_rows)
     if noise is None:
         points, noise = screen(points, noise_floor(points))
     return compare_points(points, noise, eff)

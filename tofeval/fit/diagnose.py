@@ -66,7 +66,7 @@ from tofeval.fit.least_squares import (
     user_call,
 )
 from tofeval.fit.noise_floor import NoiseFloor, noise_floor, screen
-from tofeval.fit.points import points_table
+from tofeval.fit.points import DEFAULT_MAX_ROWS, points_table
 from tofeval.fit.threads import blas_threads
 from tofeval.progress import current
 
@@ -367,7 +367,8 @@ def diagnose(source: Any, /, *, effects: Iterable[Any] | str | None = (),
              candidates: Iterable[Any] | str | None = None, params: dict | None = None,
              pipeline: Any = None, max_points_per_frame: int | None = 4096,
              points: pd.DataFrame | None = None, noise: NoiseFloor | None = None,
-             executor: Any = None, **options: Any) -> Diagnosis:
+             executor: Any = None, max_rows: int | None = DEFAULT_MAX_ROWS,
+             **options: Any) -> Diagnosis:
     """Rank the catalog's effects that the model lacks by what they explain in a set.
 
     Parameters
@@ -379,7 +380,7 @@ def diagnose(source: Any, /, *, effects: Iterable[Any] | str | None = (),
         Extra candidates (e.g. ``package.module:Class``) besides the built-in catalog.
     params : dict, optional
         Parameters of the model's effects, by name.
-    pipeline, max_points_per_frame, points, noise, executor
+    pipeline, max_points_per_frame, points, noise, executor, max_rows
         As in :func:`tofeval.fit.compare.compare`.
     **options
         ``folds`` (5), ``n_boot`` (2000), ``seed`` (0), ``hold_fraction`` (0.25),
@@ -395,7 +396,7 @@ def diagnose(source: Any, /, *, effects: Iterable[Any] | str | None = (),
     cands = catalog_candidates([e.name for e in model], candidates or ())
     if points is None:
         points = points_table(source, pipeline=pipeline, max_points_per_frame=max_points_per_frame,
-                              executor=executor)
+                              executor=executor, max_rows=max_rows)
     if noise is None:
         points, noise = screen(points, noise_floor(points))
     held = [points]  # handed over: the fold-sorted copy replaces it, not beside it

@@ -36,6 +36,33 @@ def open_set(source: Any, /):
     return read_set(Path(source))
 
 
+#: point rows (spots or pixels x frequencies) a table of a whole set holds at most by default.
+#: What a row costs (benchmarks/README.md, large sets): about 0.55 kB in compare and 1.6 kB in
+#: diagnose, so the default bounds a diagnosis near 3.6 GB (with the ~0.4 GB of imports and one
+#: frame in flight) however many frames the set has; 2 million rows pin a model's few hundred
+#: parameters far below the noise of any one frame
+DEFAULT_MAX_ROWS = 2_000_000
+
+
+def points_per_frame_limit(n_frames: int, n_frequencies: int, max_points_per_frame: int | None,
+                           max_rows: int | None, /) -> int | None:
+    """Points kept per frame so that ``n_frames`` frames of ``n_frequencies`` rows per point stay
+    within ``max_rows`` rows: ``max_points_per_frame`` or fewer (``None``: no limit). Every frame
+    keeps the same share, so that every condition of the set stays in the table.
+
+    >>> points_per_frame_limit(2000, 2, 4096, 2_000_000)
+    500
+    >>> points_per_frame_limit(200, 2, 4096, 2_000_000)
+    4096
+    >>> points_per_frame_limit(200, 2, None, None) is None
+    True
+    """
+    if max_rows is None:
+        return max_points_per_frame
+    share = max(1, int(max_rows) // max(1, n_frames * max(1, n_frequencies)))
+    return share if max_points_per_frame is None else min(int(max_points_per_frame), share)
+
+
 def _flood_grid(shape: tuple[int, int], max_points: int | None) -> tuple[int, int, int]:
     """(step, first row, first column) of the regular pixel grid kept per flood frame: every
     pixel, or at most ``max_points`` (the same pixels in every frame, so per-pixel effects
@@ -307,6 +334,7 @@ def _read_on_workers(executor, mset, config, max_points_per_frame, calibration, 
 
 def points_table(source: Any, /, *, pipeline: Any = None,
                  max_points_per_frame: int | None = 4096,
+                 max_rows: int | None = DEFAULT_MAX_ROWS,
                  calibration: Any = None, executor: Any = None,
                  _frames: Any = None, _parts: bool = False,
                  _indirect: dict | None = None) -> pd.DataFrame:
@@ -332,6 +360,11 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         Flood sets keep a regular grid of at most this many pixels per frame, the same pixels in
         every frame; spot sets with more spots keep those on a fixed pseudo-random subset of
         pixels (None: every pixel or spot).
+    max_rows : int or None
+        At most about this many rows for the whole set (:func:`points_per_frame_limit`): a set
+        of many frames keeps fewer points per frame, the same pixels or spots in every frame, so
+        that memory stays bounded however long the set is (``table.attrs["max_points_per_frame"]``
+        says how many were kept). None: no bound.
 
     Returns
     -------
@@ -382,6 +415,9 @@ def points_table(source: Any, /, *, pipeline: Any = None,
 
     mset = open_set(source)
     cam = mset.camera
+    if not _parts:  # a worker's chunk gets the whole set's limit from its parent
+        max_points_per_frame = points_per_frame_limit(len(mset), len(cam.frequencies_hz),
+                                                      max_points_per_frame, max_rows)
     device = Device.from_camera_info(cam)
     intr = device.intrinsics
     freqs = np.asarray(cam.frequencies_hz, dtype=np.float64)
@@ -614,6 +650,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     table.attrs["halo_own_weights"] = halo_weights
     table.attrs["set"] = str(mset.path)
     table.attrs["n_frames"] = len(mset)
+    table.attrs["max_points_per_frame"] = max_points_per_frame
+    table.attrs["max_rows"] = max_rows
     table.attrs["illumination"] = cam.illumination
     table.attrs["shape"] = intr.shape
     table.attrs["frequencies_hz"] = tuple(float(f) for f in freqs)
