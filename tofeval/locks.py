@@ -12,8 +12,9 @@ from pids. The file holds its holder's pid, host and command, which the refusal 
 
 A holder removes the file when it is done, while still holding the lock; whoever locked the
 removed file meanwhile sees that the path no longer names it and tries again, so two processes
-never believe they hold one lock. Within one process the lock is re-entrant (the command line
-takes it before it starts workers, the library again around the writing).
+never believe they hold one lock. Within one thread the lock is re-entrant (the command line
+takes it before it starts workers, the library again around the writing); another thread of the
+same process is refused, or waits, as another process would be.
 
 On a file system without ``flock`` (``ENOLCK``, ``EOPNOTSUPP``) the command runs unlocked. A
 process that forks without exec shares the lock with its children (the executors spawn).
@@ -29,6 +30,7 @@ import json
 import os
 import socket
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -38,7 +40,9 @@ from tofeval.errors import InputError
 #: the lock file inside a results folder (``OUT/<experiment>/.lock``)
 LOCK_NAME = ".lock"
 _NO_FLOCK = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL}
-_HELD: dict[str, list] = {}  # lock file (real path) -> [fd or None, depth]
+_HELD: dict[str, list] = {}  # lock file (real path) -> [fd or None, depth, owner thread id]
+#: guards _HELD; notified when a lock is released (threads of this process that wait for it)
+_HELD_CHANGED = threading.Condition()
 
 
 class OutputBusy(InputError):
@@ -182,34 +186,72 @@ def _acquire(lock_path: Path, shown: Path, command: str, *, wait: bool,
         return fd
 
 
+def _in_process(key: str, shown: Path, command: str, *, wait: bool,
+                on_wait: Callable[[str], None] | None) -> bool:
+    """Settle the lock among this process's threads: True when this thread holds it already
+    (re-entrant: its depth counted), False when no thread does and this one may take it.
+    Another thread's lock refuses (``OutputBusy``) or, with ``wait``, waits for its release."""
+    me = threading.get_ident()
+    told = False
+    with _HELD_CHANGED:
+        while True:
+            entry = _HELD.get(key)
+            if entry is None:
+                _HELD[key] = [None, 0, me]  # reserved: other threads wait for this one
+                return False
+            if entry[2] == me:
+                entry[1] += 1
+                return True
+            holder = {"pid": os.getpid(), "host": socket.gethostname(), "command": command}
+            line = f"another thread of this process ({_holder_text(holder)}) is writing here"
+            if not wait:
+                raise OutputBusy(shown, None, f"{line}; wait for it or use another --out", holder)
+            if not told and on_wait is not None:
+                on_wait(f"{shown}: waiting: {line}")
+                told = True
+            _HELD_CHANGED.wait()
+
+
+def _release(key: str) -> None:
+    with _HELD_CHANGED:
+        del _HELD[key]
+        _HELD_CHANGED.notify_all()
+
+
 @contextlib.contextmanager
 def _hold(lock_path: Path, shown: Path, command: str, *, wait: bool,
           on_wait: Callable[[str], None] | None) -> Iterator[None]:
     key = os.path.realpath(lock_path.parent) + os.sep + lock_path.name
-    entry = _HELD.get(key)
-    if entry is not None:  # this process holds it already: re-entrant
-        entry[1] += 1
+    if _in_process(key, shown, command, wait=wait, on_wait=on_wait):  # this thread's: re-entrant
         try:
             yield
         finally:
-            entry[1] -= 1
+            with _HELD_CHANGED:
+                _HELD[key][1] -= 1
         return
-    made = _made_dirs(lock_path.parent)
     try:
-        fd = _acquire(lock_path, shown, command, wait=wait, on_wait=on_wait)
+        made = _made_dirs(lock_path.parent)
+        try:
+            fd = _acquire(lock_path, shown, command, wait=wait, on_wait=on_wait)
+        except BaseException:
+            _remove_dirs(made)
+            raise
     except BaseException:
-        _remove_dirs(made)
+        _release(key)
         raise
-    entry = _HELD[key] = [fd, 1]
+    with _HELD_CHANGED:
+        _HELD[key][:2] = [fd, 1]
     try:
         yield
     finally:
-        del _HELD[key]
-        if fd is not None:
-            with contextlib.suppress(OSError):
-                os.unlink(lock_path)  # while still locked: see the module docstring
-            os.close(fd)
-        _remove_dirs(made)
+        try:
+            if fd is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(lock_path)  # while still locked: see the module docstring
+                os.close(fd)
+            _remove_dirs(made)
+        finally:
+            _release(key)
 
 
 def _remove_dirs(made: list[Path]) -> None:

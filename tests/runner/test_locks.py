@@ -189,3 +189,43 @@ def test_a_fuse_onto_a_cloud_being_written_is_refused(work):
         assert (work / ".fused.ply.lock").is_file()
     assert not (work / ".fused.ply.lock").exists()  # removed on release
     assert not (work / "fused.ply").exists()
+
+
+def test_threads_of_one_process_do_not_share_the_lock(tmp_path):
+    """Re-entrant within a thread only: a second thread is refused, or with ``wait`` gets the
+    lock once the first releases it (never both inside at once)."""
+    import threading
+
+    from tofeval.locks import OutputBusy, folder_lock
+
+    out = tmp_path / "res"
+    inside: list[str] = []
+    released = threading.Event()
+    errors: list[BaseException] = []
+    waited: list[str] = []
+
+    def second(wait: bool) -> None:
+        try:
+            with folder_lock(out, "run", wait=wait, on_wait=waited.append):
+                inside.append("second")
+                assert released.is_set(), "the second thread got in while the first held it"
+        except BaseException as e:  # noqa: BLE001 - handed to the main thread
+            errors.append(e)
+
+    with folder_lock(out, "run"), folder_lock(out, "run"):  # re-entrant in this thread
+        inside.append("first")
+        t = threading.Thread(target=second, args=(False,))
+        t.start()
+        t.join(10)
+        assert len(errors) == 1 and isinstance(errors[0], OutputBusy), errors
+        assert "another thread of this process" in str(errors[0])
+        errors.clear()
+        t = threading.Thread(target=second, args=(True,))
+        t.start()
+        time.sleep(0.3)
+        assert inside == ["first"] and t.is_alive() and waited
+        released.set()
+    t.join(10)
+    assert not errors, errors
+    assert inside == ["first", "second"]
+    assert not (out / ".lock").exists()
