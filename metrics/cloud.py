@@ -35,6 +35,7 @@ __all__ = [
     "density_per_m2",
     "nearest_neighbour_spacing",
     "rms",
+    "rotation_angle_crb_deg",
     "rotation_angle_deg",
     "rotation_error_deg",
     "translation_error_mm",
@@ -370,3 +371,90 @@ def translation_error_mm(t_est_m: ArrayLike, t_true_m: ArrayLike, /) -> float | 
         _vectors(t_est_m, "t_est_m"), _vectors(t_true_m, "t_true_m"), "t_est_m", "t_true_m"
     )
     return scalar_or_array(1000.0 * np.linalg.norm(a - b, axis=-1))
+
+
+def rotation_angle_crb_deg(
+    rays: ArrayLike,
+    ranges_m: ArrayLike,
+    normals: ArrayLike,
+    axis_direction: ArrayLike,
+    axis_point_m: ArrayLike,
+    sigma_m: ArrayLike,
+    /,
+) -> float:
+    """Cramer-Rao bound of a rotation angle about a known axis, from ranges to a known surface.
+
+    A sensor at the origin measures the range ``t_k`` along each unit ray ``r_k`` to a surface
+    with unit normal ``n_k`` at the hit point ``z_k = t_k r_k``, with independent Gaussian noise
+    of ``sigma_k`` along the ray. Turning the surface by ``d theta`` about the axis (direction
+    ``a``, through ``p``) moves the hit point's surface by ``a x (z_k - p) d theta``, so its range
+    changes by ``dt_k / d theta = n_k . (a x (z_k - p)) / (n_k . r_k)``. The Fisher information of
+    the angle is ``sum (dt_k / d theta)^2 / sigma_k^2``, and no unbiased estimator from these
+    ranges places the angle better than ``1 / sqrt(information)``: the bound of a registration
+    that knew the surface exactly (a real one, which estimates the surface from the same noisy
+    points, does worse).
+
+    Parameters
+    ----------
+    rays : array_like of shape (N, 3)
+        Unit viewing directions from the sensor at the origin.
+    ranges_m : array_like of shape (N,)
+        Distance to the surface along each ray (m); non-finite rows (no surface) are left out.
+    normals : array_like of shape (N, 3)
+        Surface normals at the hit points (either sign).
+    axis_direction : array_like of shape (3,)
+        Rotation axis direction (any non-zero length).
+    axis_point_m : array_like of shape (3,)
+        A point on the axis (m).
+    sigma_m : float or array_like of shape (N,)
+        Range noise standard deviation along each ray (m, > 0).
+
+    Returns
+    -------
+    float
+        The bound in degrees; ``inf`` when the ranges say nothing about the angle (a surface of
+        revolution about the axis), NaN without a valid ray.
+
+    Examples
+    --------
+    A plane facing the sensor, turned about a line on it: each ray's range changes by its
+    lateral offset from the line over the ray's cosine, ``dt / d theta = x / cos h`` at
+    ``x = d tan h``.
+
+    >>> d, h = 1.0, np.radians([-10.0, 10.0])
+    >>> rays = np.column_stack([np.sin(h), 0 * h, np.cos(h)])
+    >>> t = d / np.cos(h)
+    >>> crb = rotation_angle_crb_deg(rays, t, [[0, 0, -1]] * 2, [0, 1, 0], [0, 0, d], 0.001)
+    >>> expected = np.degrees(0.001 / np.sqrt(2 * (d * np.tan(h[1]) / np.cos(h[1])) ** 2))
+    >>> bool(np.isclose(crb, expected, rtol=1e-12))
+    True
+    """
+    r = as_float_array(rays, "rays")
+    if r.ndim != 2 or r.shape[1] != 3:
+        msg = f"rays has shape {r.shape}, expected (N, 3)"
+        raise ValueError(msg)
+    t = as_float_array(ranges_m, "ranges_m")
+    n = as_float_array(normals, "normals")
+    if t.shape != (r.shape[0],) or n.shape != r.shape:
+        msg = (f"ranges_m {t.shape} and normals {n.shape} must match rays {r.shape}: (N,) and "
+               "(N, 3)")
+        raise ValueError(msg)
+    a = _vectors(axis_direction, "axis_direction").reshape(3)
+    p = _vectors(axis_point_m, "axis_point_m").reshape(3)
+    norm = float(np.linalg.norm(a))
+    if not (np.isfinite(a).all() and norm > 0 and np.isfinite(p).all()):
+        msg = "axis_direction must be a finite non-zero vector and axis_point_m finite"
+        raise ValueError(msg)
+    sigma = np.broadcast_to(as_float_array(sigma_m, "sigma_m"), t.shape)
+    if not (np.all(sigma[np.isfinite(sigma)] > 0)):
+        msg = "sigma_m must be > 0"
+        raise ValueError(msg)
+    z = r * t[:, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dt = np.einsum("ij,ij->i", n, np.cross(a / norm, z - p)) / np.einsum("ij,ij->i", n, r)
+        terms = (dt / sigma) ** 2
+    ok = np.isfinite(terms)
+    if not ok.any():
+        return float("nan")
+    info = float(np.sum(terms[ok]))
+    return float(np.degrees(1.0 / np.sqrt(info))) if info > 0 else float("inf")

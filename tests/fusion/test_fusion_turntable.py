@@ -96,8 +96,12 @@ def test_study_turntable_converges_and_reports_its_information_limit(experiment)
     The angles wander inside their own uncertainty (moves of 0.1-0.2 mm for 30 iterations at a
     1.3 mm residual sigma): the back-end must call that a limit cycle, not run out of
     iterations. The formal standard error of one angle from these captures alone is 0.26 deg
-    (median; the tests' pan: 0.003 deg, matching its real errors), so the captures cannot place
-    an angle to 0.02 deg: measured worst 0.38 deg, against the encoder's 0.66 deg.
+    (median; the tests' pan: 0.003 deg, matching its real errors). What no registration can
+    beat: the Cramer-Rao bound of each angle against the exact mesh, median 0.129 deg (largest
+    0.27), and with the encoder's 0.2 deg as a prior an RMS error of 0.111 deg; so no estimator
+    places these angles to 0.02 deg. Measured: RMS 0.223 deg (2.0 x that bound), worst 0.51
+    deg, against the encoder's 0.66 deg. Bounds: the bound above 0.05 deg (the captures' own
+    information, not the back-end's), the RMS within 3 x it (the back-end's efficiency).
     """
     from tofeval.runner.run import task_seed
     from tofeval.studies import fusion_rotation as fr
@@ -120,3 +124,8 @@ def test_study_turntable_converges_and_reports_its_information_limit(experiment)
     assert np.abs(err).max() < 0.75 * prior, (err, prior)
     formal = np.median([v for v in res.details["uncertainty"]["angle_sigma_deg"][1:]])
     assert 0.1 < formal < 0.5, formal
+    crb, _ = fr._Truth(setup, model.camera.intrinsics(), study).angle_bounds(clouds)
+    assert np.median(crb[1:]) > 0.05, crb
+    enc = study.turntable.errors.angle_noise_deg
+    bound = np.sqrt(np.mean(1.0 / (1.0 / crb[1:] ** 2 + 1.0 / enc**2)))
+    assert np.sqrt(np.mean(err[1:] ** 2)) < 3.0 * bound, (err, bound)

@@ -209,7 +209,7 @@ def test_threads_of_one_process_do_not_share_the_lock(tmp_path):
             with folder_lock(out, "run", wait=wait, on_wait=waited.append):
                 inside.append("second")
                 assert released.is_set(), "the second thread got in while the first held it"
-        except BaseException as e:  # noqa: BLE001 - handed to the main thread
+        except BaseException as e:  # handed to the main thread
             errors.append(e)
 
     with folder_lock(out, "run"), folder_lock(out, "run"):  # re-entrant in this thread

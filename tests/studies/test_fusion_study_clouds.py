@@ -79,3 +79,32 @@ def test_the_fused_clouds_are_in_the_results_folder(small_run):
         if "stage_constrained" in name:
             want = results["cases"]["turntable"]["stage_constrained"]["fused_rms_m"]
             assert rms == pytest.approx(want, rel=1e-3, abs=1e-6)
+
+
+def test_the_report_gives_the_angles_information_bound(small_run):
+    """The Cramer-Rao bound of every capture's angle (metrics.rotation_angle_crb_deg, tested
+    against ray casts and Monte Carlo in tests/metrics) is in the angle table, and the case's
+    summary and report sentence are computed from exactly those figures."""
+    import pandas as pd
+
+    cfg, folder = small_run
+    results = json.loads((folder / "results.json").read_text(encoding="utf-8"))
+    case = results["cases"]["turntable"]
+    angles = pd.read_csv(folder / "angle_errors.csv")
+    crb = angles[angles["backend"] == "stage_constrained"].sort_values("capture")["crb_deg"]
+    assert np.isnan(crb.iloc[0]) and np.isfinite(crb.iloc[1:]).all()  # capture 0: the reference
+    vals = crb.iloc[1:].to_numpy()
+    assert case["angle_crb_median_deg"] == pytest.approx(np.median(vals), rel=1e-9)
+    assert case["angle_crb_max_deg"] == pytest.approx(vals.max(), rel=1e-9)
+    enc = cfg.fusion.turntable.errors.angle_noise_deg
+    bound = np.sqrt(np.mean(1.0 / (1.0 / vals**2 + 1.0 / enc**2)))
+    assert case["angle_bound_rms_deg"] == pytest.approx(bound, rel=1e-9)
+    # ~280 spots of ~2.4 mm on a 25 cm object: tenths of a degree, below the encoder's sigma
+    assert 0.02 < case["angle_crb_median_deg"] < 0.5
+    assert 1e-3 < case["range_sigma_m"] < 5e-3
+    reg = case["stage_constrained"]
+    assert reg["angle_rms_over_bound"] == pytest.approx(reg["angle_error_rms_deg"] / bound,
+                                                        rel=1e-9)
+    report = (folder / "report.md").read_text(encoding="utf-8")
+    assert f"median {case['angle_crb_median_deg']:.4f} deg" in report
+    assert f"({reg['angle_rms_over_bound']:.2f} x the bound)" in report

@@ -396,6 +396,44 @@ class _Truth:
             ok &= self._in_image(points, pose, self.margin)
         return ok
 
+    def angle_bounds(self, clouds: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Per capture the Cramer-Rao bound of its stage angle (deg) against the true mesh, and
+        the range noise it is taken at (m: the robust sigma of the capture's ranges about the
+        mesh's along the same rays, 5-sigma outliers left out: mixed spots at edges).
+
+        The bound of a registration that knew the surface exactly
+        (:func:`metrics.cloud.rotation_angle_crb_deg`); the stage axis is the true one, which
+        every pose turns about, so it reads the same in each capture's frame.
+        """
+        import open3d as o3d
+
+        from metrics.cloud import rotation_angle_crb_deg
+
+        stage = self.setup.true_stage
+        bounds, sigmas = [], []
+        for pts, pose in zip(clouds, self.setup.true_poses, strict=False):
+            rng = np.linalg.norm(pts, axis=1)
+            rays = pts / rng[:, None]
+            rays_ref = rays @ pose[:3, :3].T
+            hit = self.rc.cast_rays(o3d.core.Tensor(np.hstack([
+                np.broadcast_to(pose[:3, 3], rays.shape), rays_ref]).astype(np.float32)))
+            t = hit["t_hit"].numpy().astype(np.float64)
+            t[~np.isfinite(t)] = np.nan
+            normals = hit["primitive_normals"].numpy().astype(np.float64) @ pose[:3, :3]
+            err = rng - t
+            ok = np.isfinite(err)
+            if ok.sum() < 3:
+                bounds.append(math.nan)
+                sigmas.append(math.nan)
+                continue
+            centre = np.median(err[ok])
+            sigma = 1.4826 * float(np.median(np.abs(err[ok] - centre)))
+            t[~(np.abs(err - centre) <= 5.0 * sigma)] = np.nan
+            bounds.append(rotation_angle_crb_deg(rays, t, normals, stage.axis_direction,
+                                                 stage.axis_point_m, sigma))
+            sigmas.append(sigma)
+        return np.asarray(bounds), np.asarray(sigmas)
+
     def distance(self, points: np.ndarray) -> np.ndarray:
         import open3d as o3d
 
@@ -511,6 +549,9 @@ def _register_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedS
         single = [truth.distance(c @ t[:3, :3].T + t[:3, 3])
                   for c, t in zip(clouds, setup.true_poses[:k], strict=True)]
         row["single_rms_m"] = float(np.median([np.sqrt(np.mean(d**2)) for d in single]))
+        crb, sigma = truth.angle_bounds(clouds)
+        row["angle_crb_deg"] = [float(b) for b in crb]  # capture 0's: the reference's own
+        row["range_sigma_m"] = float(np.nanmedian(sigma))
         return row
     reg = make_backend(backend, shared.study.registration, setup.nominal_stage.mode,
                        anchors_per_point=getattr(shared.study, name).anchors_per_point)
@@ -540,6 +581,29 @@ def _register_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedS
     }
     row |= fused_figures(truth, clouds, res.poses, shared.study)
     return row
+
+
+def _bound_summary(crb_deg: list[float], encoder_sigma_deg: float,
+                   range_sigma_m: float) -> dict[str, float | None]:
+    """What no registration of a case can beat (the results' ``angle_crb_*`` keys).
+
+    ``angle_crb_median_deg`` / ``_max_deg``: the Cramer-Rao bounds of the captures' angles
+    against the true mesh (:meth:`_Truth.angle_bounds`, capture 0 left out: the reference).
+    ``angle_bound_rms_deg``: the RMS over the captures of ``1 / sqrt(1 / crb^2 + 1 / enc^2)``,
+    the bound of an estimator that also knows the encoder's error sigma ``enc`` (the case's
+    ``angle_noise_deg``): with the stage prior, a registration's RMS angle error is compared
+    with this. Each figure assumes the surface known; a registration estimates it from the
+    same points, so it does worse by an amount the bound does not give.
+    """
+    vals = np.asarray([v for v in crb_deg if math.isfinite(v)], dtype=np.float64)
+    if vals.size == 0:
+        return {"angle_crb_median_deg": None, "angle_crb_max_deg": None,
+                "angle_bound_rms_deg": None, "range_sigma_m": range_sigma_m}
+    post = 1.0 / np.sqrt(1.0 / vals**2 + 1.0 / encoder_sigma_deg**2)
+    return {"angle_crb_median_deg": float(np.median(vals)),
+            "angle_crb_max_deg": float(vals.max()),
+            "angle_bound_rms_deg": float(np.sqrt(np.mean(post**2))),
+            "range_sigma_m": range_sigma_m}
 
 
 def _formal_angle_sigma(result) -> float:
@@ -611,11 +675,14 @@ def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
     from tofeval.runner.run import StudyOutput
 
     study = config.fusion
-    table = pd.DataFrame([{k: v for k, v in r.items() if k not in ("angle_errors_deg", "poses")}
+    table = pd.DataFrame([{k: v for k, v in r.items()
+                           if k not in ("angle_errors_deg", "poses", "angle_crb_deg")}
                           for r in rows])
+    crb = {r["case"]: r["angle_crb_deg"] for r in rows if "angle_crb_deg" in r}
     poses = {r["case"]: np.asarray(r["poses"]) for r in rows
              if r["backend"] == "stage_constrained" and r.get("poses") is not None}
-    angle_rows = [{"case": r["case"], "backend": r["backend"], "capture": i, "error_deg": e}
+    angle_rows = [{"case": r["case"], "backend": r["backend"], "capture": i, "error_deg": e,
+                   "crb_deg": crb[r["case"]][i] if i else math.nan}
                   for r in rows if "angle_errors_deg" in r
                   and r["captures"] == getattr(study, r["case"]).n_captures
                   for i, e in enumerate(r["angle_errors_deg"])]
@@ -647,6 +714,8 @@ def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
                 - case_setup(study, config.model, name, config.experiment.seed).true_rel_deg
             ).max()),
         }
+        summary |= _bound_summary(crb[name][1:], case.errors.angle_noise_deg,
+                                  float(ref["range_sigma_m"]))
         for b, r in by_backend.items():
             if b == "true_poses":
                 continue
@@ -655,6 +724,10 @@ def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
                                     "angle_sigma_formal_deg",
                                     "axis_error_deg", "axis_distance_mm", "fused_rms_m",
                                     "density_gain", "coverage", "cpu_time_s", "time_s")}
+            bound = summary["angle_bound_rms_deg"]
+            summary[b]["angle_rms_over_bound"] = (
+                float(r["angle_error_rms_deg"]) / bound if bound and math.isfinite(bound)
+                and math.isfinite(r["angle_error_rms_deg"]) else None)
         results["cases"][name] = summary
         sections.append(_section(name, case, summary, sub))
     cols = [Column("case"), Column("backend"), Column("captures", fmt="{:.0f}"),
@@ -724,6 +797,15 @@ def _section(name: str, case, summary: dict[str, Any], sub: pd.DataFrame):
              f"{summary['single_capture_rms_m'] * 1e3:.2f} mm; fused at the true poses: "
              f"{summary['true_pose_fused_rms_m'] * 1e3:.2f} mm; the encoder's (prior) largest "
              f"angle error: {summary['prior_angle_error_max_deg']:.3f} deg."]
+    if summary.get("angle_crb_median_deg") is not None:
+        lines.append(
+            f"- What the captures can tell (Cramer-Rao bound of one angle against the true mesh, "
+            f"at the captures' range noise of {summary['range_sigma_m'] * 1e3:.2f} mm along the "
+            f"rays): median {summary['angle_crb_median_deg']:.4f} deg, largest "
+            f"{summary['angle_crb_max_deg']:.4f} deg; with the encoder's "
+            f"{case.errors.angle_noise_deg:g} deg as a prior, an RMS angle error of "
+            f"{summary['angle_bound_rms_deg']:.4f} deg at best. A registration estimates the "
+            "surface from the same points and does worse.")
     for b in ("stage_constrained", "open3d_multiway"):
         s = summary.get(b)
         if s is None:
@@ -735,6 +817,9 @@ def _section(name: str, case, summary: dict[str, Any], sub: pd.DataFrame):
                f"{s['angle_sigma_formal_deg']:.4f} deg)"
                if s.get("angle_sigma_formal_deg") is not None
                and math.isfinite(s["angle_sigma_formal_deg"]) else "")
+            + (f", RMS angle error {s['angle_error_rms_deg']:.4f} deg "
+               f"({s['angle_rms_over_bound']:.2f} x the bound)"
+               if s.get("angle_rms_over_bound") is not None else "")
             + f", fused RMS {s['fused_rms_m'] * 1e3:.2f} mm, "
             + (f"density gain {s['density_gain']:.1f}, " if s.get("density_gain") is not None
                and name == "pan" else "")
