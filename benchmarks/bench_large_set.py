@@ -134,7 +134,13 @@ def make_sets(mode: str, sizes: tuple[int, ...], *, width: int, height: int,
 
 
 class _Child(subprocess.Popen):
-    """A Popen that reaps its child with ``os.wait4`` and keeps the child's own peak RSS."""
+    """A Popen that reaps its child with ``os.wait4`` and keeps the child's own peak RSS.
+
+    Linux carries a process's peak RSS across ``fork`` + ``exec``, so a child reports at least
+    the RSS this (small) process had when it started the child: fine here, where the children
+    are gigabytes and this process tens of megabytes; a large parent would mask them (the
+    tests read ``VmHWM`` inside the child for that reason).
+    """
 
     peak_rss_mb = float("nan")
 

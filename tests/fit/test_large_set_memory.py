@@ -44,13 +44,16 @@ temperature_c = [10.0, 30.0, 50.0]
 """
 
 CHILD = """
-import json, resource, sys
+import json, sys
 from tofeval.fit.diagnose import diagnose
 rows = int(sys.argv[3]) or None
 d = diagnose(sys.argv[1], effects=["noise"], max_points_per_frame=int(sys.argv[2]),
              max_rows=rows)
 t = d.comparison.points
-print(json.dumps({"rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+# this process's own peak: VmHWM (ru_maxrss keeps the RSS of the process that forked it, so
+# from a large pytest process every child would report the parent's size)
+hwm = [ln for ln in open("/proc/self/status") if ln.startswith("VmHWM:")][0].split()[1]
+print(json.dumps({"rss_kb": int(hwm),
                   "n_points": d.n_points, "n_frames": d.n_frames,
                   "table_bytes_per_row": float(t.memory_usage(index=False).sum()) / len(t),
                   "kept_per_frame": t.attrs["max_points_per_frame"],

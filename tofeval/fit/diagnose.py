@@ -500,6 +500,7 @@ def _diagnose_points(points, noise, model, candidates, *, folds, n_boot, seed, h
             # standardised at once and the raw columns dropped (they live on in ``mat`` only)
             std_blocks[eff.name] = term.columns * w[:, None]
             cand_terms[eff.name] = dataclasses.replace(term, columns=np.empty((0, term.k)))
+    terms = term = None  # the last candidate's raw columns (up to a third of ``mat``'s size)
 
     # one standardised matrix [y | base | candidate blocks], the model's fixed effects absorbed
     widths = [1, sum(t.k for t in base_terms), *[cand_terms[nm].k for nm in dense_names]]
