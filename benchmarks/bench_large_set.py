@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import Check, Result, machine
+from tofeval.fit.points import DEFAULT_MAX_ROWS
 
 NAME = "large_set"
 SIZES = (200, 1000, 2000)
@@ -68,8 +69,8 @@ integration_time_us = [500.0, 1000.0]
 #: columns plus the diagnosis's standardised design (~80 columns), with room for the
 #: transients of one candidate and the allocator's slack
 ROW_BYTES_LIMIT = 3000.0
-#: the largest size's peak RSS over the peak RSS of the smallest size at which the row budget
-#: binds (their rows differ by the grid's rounding only: a few percent)
+#: the largest size's peak RSS per point row over that of the smallest size at which the row
+#: budget binds: memory follows the rows, not the frames
 BOUNDED_RSS_RATIO = 1.15
 
 _READ_CHILD = """
@@ -238,16 +239,23 @@ def run(*, smoke: bool = False, max_frames: int | None = None,
             per_frame = [t / n for t, n in zip(rows[f"{cmd}_s"], ns, strict=True)]
             res.metrics[f"{mode}_{cmd}_per_frame_last_over_first"] = per_frame[-1] / per_frame[0]
             # bounded: once the budget binds (fewer rows per frame than the smallest size had),
-            # the peak RSS stays where it was
+            # the rows stay within it and the memory per row does not grow with the frames
+            # (spots fill the budget to between a half and all of it: a 1-in-m subset)
             rows_per_frame = [p / n for p, n in zip(n_points, ns, strict=True)]
             bound = [i for i, r in enumerate(rows_per_frame) if r < 0.9 * rows_per_frame[0]]
             if bound and bound[0] < len(ns) - 1:
-                ratio = rows[f"{cmd}_rss_mb"][-1] / rows[f"{cmd}_rss_mb"][bound[0]]
-                res.metrics[f"{mode}_{cmd}_rss_largest_over_first_bounded"] = ratio
+                first = bound[0]
+                ratio = per_row[-1] / per_row[first]
+                res.metrics[f"{mode}_{cmd}_rss_per_row_largest_over_first_bounded"] = ratio
+                res.metrics[f"{mode}_{cmd}_rss_largest_over_first_bounded"] = \
+                    rows[f"{cmd}_rss_mb"][-1] / rows[f"{cmd}_rss_mb"][first]
                 if not smoke:
                     res.checks.append(Check(
-                        f"{mode} {cmd}: peak RSS bounded ({ns[-1]} frames over {ns[bound[0]]})",
-                        ratio, BOUNDED_RSS_RATIO))
+                        f"{mode} {cmd}: RSS per point row once bounded ({ns[-1]} frames over "
+                        f"{ns[first]})", ratio, BOUNDED_RSS_RATIO))
+                    res.checks.append(Check(
+                        f"{mode} {cmd}: point rows at {ns[-1]} frames within the budget",
+                        max(n_points) / DEFAULT_MAX_ROWS, 1.0 + 3.0 / np.sqrt(DEFAULT_MAX_ROWS)))
             if not smoke:
                 res.checks.append(Check(f"{mode} {cmd}: RSS per point row (largest of the sizes)",
                                         max(per_row), ROW_BYTES_LIMIT, "bytes"))

@@ -50,9 +50,9 @@ MaxPointsOpt = Annotated[int | None, typer.Option(
 MaxRowsOpt = Annotated[int | None, typer.Option(
     "--max-rows", help="at most about this many point rows (points x frequencies) for the whole "
     "set: a set of many frames keeps fewer points per frame, the same ones in every frame, so "
-    "that memory stays bounded (default 2000000, tofeval.fit.points.DEFAULT_MAX_ROWS: about 1.2 "
-    "GB for compare and 3.6 GB for diagnose; 0: no bound, the default too when "
-    "--calibration-out writes a per-pixel map)")]
+    "that memory stays bounded (default 2000000, tofeval.fit.points.DEFAULT_MAX_ROWS: at most "
+    "1.4 GB for compare and 4.9 GB for diagnose, measured on 640 x 480 sets of 2000 frames; 0: "
+    "no bound, the default too when --calibration-out writes a per-pixel map)")]
 CalOutOpt = Annotated[Path | None, typer.Option(
     "--calibration-out", help="write the fitted effects that have an inverse as a calibration "
     "file (.npz) that process --calibration applies to new frames")]

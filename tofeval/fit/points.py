@@ -37,10 +37,10 @@ def open_set(source: Any, /):
 
 
 #: point rows (spots or pixels x frequencies) a table of a whole set holds at most by default.
-#: What a row costs (benchmarks/README.md, large sets): about 0.55 kB in compare and 1.6 kB in
-#: diagnose, so the default bounds a diagnosis near 3.6 GB (with the ~0.4 GB of imports and one
-#: frame in flight) however many frames the set has; 2 million rows pin a model's few hundred
-#: parameters far below the noise of any one frame
+#: What a row costs (benchmarks/README.md, large sets): 0.66-0.84 kB in compare and 2.5-2.6 kB in
+#: diagnose, so at the default a diagnosis peaked at 4.9 GB and a comparison at 1.4 GB on sets of
+#: 2000 VGA frames, as on 1000; 2 million rows pin a model's few hundred parameters far below
+#: the noise of any one frame
 DEFAULT_MAX_ROWS = 2_000_000
 
 

@@ -19,6 +19,12 @@ Figures (all from :mod:`metrics.cloud` except the point-to-mesh distance, which 
 
 - angle errors: fitted minus true stage angle of each capture relative to capture 0 (deg); the
   Open3D back-end's angles come from :func:`fusion.stage.fit_stage_to_poses` of its poses;
+- what no registration can beat: per capture the Cramer-Rao bound of its angle against the true
+  mesh at the capture's own range noise (:func:`metrics.cloud.rotation_angle_crb_deg`; the angle
+  table's ``crb_deg``), their median and largest, and with the encoder's error as a prior the
+  best RMS angle error (``angle_bound_rms_deg``); each back-end's RMS error over it
+  (``angle_rms_over_bound``). A case whose bound is above a target cannot meet it, whatever
+  the registration;
 - accuracy: RMS point-to-mesh distance of the fused cloud, beside the same figure of one capture
   at its true pose (the capture's depth noise, median over captures) and of the fused cloud at the
   true poses (what a perfect registration gives);
