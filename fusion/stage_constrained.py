@@ -25,6 +25,15 @@ Algorithm (outer iterations re-find correspondences, as ICP does):
    fitted to the fused model would be worse: in a pan the nearest points of other captures are
    the same spot seen at neighbouring angles, a collinear "trail" without a plane, and fitting
    across captures lets the registration collapse onto such trails.
+   With ``normals="fused"`` they are re-fitted instead from the fused model (every capture at
+   the current poses, ``fused_normal_radius_m``, at least 6 points) while the poses still move
+   by more than half the residuals' robust sigma, and then held: on a small curved object seen
+   by sparse spots (a turntable) a capture's own patch is lopsided on a ball or a cone, its
+   normal tilts by up to ~10 deg, and that tilt times the spots' tangential offsets biased the
+   angles (noise-free study object: RMS 0.078 deg with the captures' own normals, 0.0039 with
+   fused ones, 0.0026 with the mesh's exact normals; tests/fusion/test_fusion_fused_normals.py).
+   Only the points whose own patch is planar keep a normal (edges stay out); a point with too
+   few fused points around it keeps its own.
 2. Transform all captures with the current parameters (the fused model). Every point with a
    normal (or a fixed random subset, ``max_residuals``) is a source; its anchors are the
    ``anchors_per_point`` points of *other* captures, among its 3-D nearest within the
@@ -75,6 +84,9 @@ __all__ = ["StageConstrained", "capture_normals"]
 #: the sparse form pays for large Jacobians; the limit is where both took the same time in
 #: the fusion benchmark's pans (figures in benchmarks/README.md)
 _DENSE_JACOBIAN_MAX = 1_000_000
+#: nearest points of the fused model, and the fewest within its radius, of a fused normal
+_FUSED_NEIGHBOURS = 16
+_FUSED_MIN_POINTS = 6
 #: pairs (and sources) per chunk of the per-pair arithmetic: its (chunk, 3) temporaries stay
 #: in the L2 cache (whole-array temporaries, 9-18 MB each at 36-72 captures, made the time per
 #: point grow with the points)
@@ -88,6 +100,7 @@ def capture_normals(
     neighbours: int = 8,
     radius_m: float,
     planarity: float = 0.3,
+    min_points: int = 3,
 ) -> NDArray[np.float64]:
     """PCA normals of one capture; NaN where the neighbourhood is too small or not planar.
 
@@ -101,6 +114,8 @@ def capture_normals(
         Largest distance of a patch point; at least 3 points must lie within it.
     planarity : float
         Largest ratio of the smallest to the middle eigenvalue of the patch covariance.
+    min_points : int
+        Fewest patch points (at least 3) for a normal.
 
     Returns
     -------
@@ -124,7 +139,8 @@ def capture_normals(
     vals, vecs = np.linalg.eigh(cov)
     with np.errstate(divide="ignore", invalid="ignore"):
         good = (
-            (count >= 3) & (vals[:, 0] <= planarity * vals[:, 1]) & (vals[:, 1] > 0.01 * vals[:, 2])
+            (count >= max(3, min_points)) & (vals[:, 0] <= planarity * vals[:, 1])
+            & (vals[:, 1] > 0.01 * vals[:, 2])
         )
     out[good] = vecs[good, :, 0]
     return out
@@ -476,6 +492,12 @@ class StageConstrained(Registration):
         Normal of each residual: the mean of source and anchor normals, or the anchor's.
     seed : int
         Seed of the residual subsample.
+    normals : {"capture", "fused"}
+        Where each point's normal comes from (module docstring, step 1): its own capture (the
+        default; a pan's fused model holds trails, not planes), or the fused model while the
+        poses move (small curved objects seen by sparse spots, low noise).
+    fused_normal_radius_m : float, optional
+        Patch radius of a fused normal; default 0.67 x the capture's median spot spacing.
     angle_sigma_deg : float, optional
         Standard deviation of the prior angles (the encoder's error, deg). When given, every
         angle correction ``delta_i`` also pays ``(delta_i / angle_sigma_deg)^2`` in units of the
@@ -521,6 +543,8 @@ class StageConstrained(Registration):
         objective: Literal["symmetric", "point_to_plane"] = "symmetric",
         seed: int = 0,
         angle_sigma_deg: float | None = None,
+        normals: Literal["capture", "fused"] = "capture",
+        fused_normal_radius_m: float | None = None,
     ) -> None:
         if neighbours < 3:
             msg = f"neighbours must be >= 3 to fit a plane, got {neighbours!r}"
@@ -537,7 +561,13 @@ class StageConstrained(Registration):
                     f"got {max_correspondence_m!r}"
                 )
                 raise ValueError(msg)
-        for name, value in (("tolerance_m", tolerance_m), ("normal_radius_m", normal_radius_m)):
+        if normals not in ("capture", "fused"):
+            msg = f"normals must be 'capture' or 'fused', got {normals!r}"
+            raise ValueError(msg)
+        self.normals = normals
+        self.fused_normal_radius_m = fused_normal_radius_m
+        for name, value in (("tolerance_m", tolerance_m), ("normal_radius_m", normal_radius_m),
+                            ("fused_normal_radius_m", fused_normal_radius_m)):
             if value is not None and not (np.isfinite(value) and value > 0):
                 msg = f"{name} must be None or finite and > 0, got {value!r}"
                 raise ValueError(msg)
@@ -651,10 +681,33 @@ class StageConstrained(Registration):
         x_all, n_all = transform_all(x)
         with np.errstate(invalid="ignore", divide="ignore"):
             rays_local = pts / np.linalg.norm(pts, axis=1)[:, None]
+        own_normal = has_normal.copy()
+        own_local = normals_local.copy()
+        fused_radius = (0.67 * spacing if self.fused_normal_radius_m is None
+                        else float(self.fused_normal_radius_m))
         while outer < self.max_outer_iterations:
             outer += 1
             max_corr = levels[level]
             rot, centres = model.rigid(x)
+            moving = not history or history[-1]["moved_m"] > 0.5 * history[-1]["sigma_after_m"]
+            if self.normals == "fused" and moving:  # held once the poses settle (no cycling)
+                fused = capture_normals(x_all, neighbours=_FUSED_NEIGHBOURS, radius_m=fused_radius,
+                                        planarity=self.planarity, min_points=_FUSED_MIN_POINTS)
+                for i in range(n):  # back into each capture's frame
+                    sl = slice(bounds[i], bounds[i + 1])
+                    normals_local[sl] = fused[sl] @ rot[i]
+                # too few fused points around it (two dense scans): the capture's own normal
+                sparse_patch = ~np.isfinite(normals_local).all(axis=1)
+                normals_local[sparse_patch] = own_local[sparse_patch]
+                normals_local[~own_normal] = np.nan
+                has_normal = np.isfinite(normals_local).all(axis=1)
+                anchors = np.flatnonzero(has_normal)
+                src_all = anchors
+                if self.max_residuals is not None and src_all.size > self.max_residuals:
+                    src_all = np.sort(rng.choice(src_all, size=int(self.max_residuals),
+                                                 replace=False))
+                n_sources = max(src_all.size, 1)
+                x_all, n_all = transform_all(x)
             rays = np.empty_like(pts)
             for i in range(n):
                 sl = slice(bounds[i], bounds[i + 1])
@@ -761,6 +814,7 @@ class StageConstrained(Registration):
                 "levels_m": levels,
                 "spacing_m": spacing,
                 "points_with_normal": int(has_normal.sum()),
+                "normals": self.normals,
                 "uncertainty": uncertainty,
             },
         )

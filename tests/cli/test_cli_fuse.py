@@ -163,6 +163,7 @@ def _stanford_bun0_to_bun4():
     ("stage", 45.0, []),                       # no axis: direction, sense and point from the data
     ("stage", 45.0, ["--axis", "0,1,0"]),      # the wrong sense given
     ("stage", 55.0, []),                       # the label 10 deg further off (20.6 deg in all)
+    ("stage", 45.0, ["--normals", "fused"]),   # normals from both scans at the current poses
     ("open3d", 45.0, []),
     ("open3d", 55.0, ["--axis", "0,1,0"]),
 ])
@@ -202,7 +203,8 @@ def test_bunny_pair_through_the_command_line(tmp_path, backend, angle_deg, extra
     assert report["fitted_angles_deg"][1] - report["fitted_angles_deg"][0] == \
         pytest.approx(34.3, abs=0.5)
     assert report["axis_estimate"]["source"] == "data"
-    if extra:  # the wrong prior is named as such
+    assert report["normals"] == ("fused" if "--normals" in extra else "capture")
+    if "--axis" in extra:  # the wrong prior is named as such
         assert report["axis_estimate"]["prior_within_tolerance"] is False
         assert "the given axis was not kept" in res.stderr
     if backend == "stage":

@@ -94,6 +94,13 @@ class Correspondences(enum.StrEnum):
     nearest = "nearest"
 
 
+class Normals(enum.StrEnum):
+    """``fuse --normals``: where the stage back-end's normals come from."""
+
+    capture = "capture"
+    fused = "fused"
+
+
 class Mode(enum.StrEnum):
     camera_on_stage = "camera_on_stage"
     object_on_turntable = "object_on_turntable"
@@ -259,6 +266,10 @@ def fuse_command(
     correspondences: Annotated[Correspondences, typer.Option(
         help="auto (ray for ToF captures in camera frames, else nearest) | ray | nearest")]
         = "auto",
+    normals: Annotated[Normals, typer.Option(
+        help="stage back-end: normals from each capture's own points (capture) or re-fitted "
+        "from all captures at the current poses (fused: small curved objects seen by sparse "
+        "spots at low noise)")] = "capture",
     voxel_mm: Annotated[float, typer.Option(
         "--voxel-mm", help="voxel edge for averaging duplicates, mm (0: off)")] = 1.0,
     outlier_nb: Annotated[int, typer.Option(help="neighbours of the outlier filter (0: off)")] = 20,
@@ -323,7 +334,8 @@ def fuse_command(
               mode=None if mode is None else Mode(mode).value, axis=axis, axis_point=axis_point,
               axis_tolerance_deg=float(axis_tolerance_deg),
               correspondences=Correspondences(correspondences).value,
-              voxel_mm=voxel_mm, outlier_nb=outlier_nb, config=config, calibration=calibration,
+              normals=Normals(normals).value, voxel_mm=voxel_mm, outlier_nb=outlier_nb,
+              config=config, calibration=calibration,
               temperature_c=temperature_c, report=report, picture=picture,
               allow_unconverged=allow_unconverged, overwrite=overwrite,
               angle_sigma_deg=angle_sigma_deg, allow_partial=allow_partial, truth=truth,
@@ -338,7 +350,7 @@ def _fuse(captures: Path, angles: Path, out: Path, *, backend: str, mode: str | 
           report: Path | None, picture: Path | None, allow_unconverged: bool, overwrite: bool,
           angle_sigma_deg: float | None, allow_partial: bool = False, truth: Path | None = None,
           truth_tolerance_mm: float = 5.0, mesh: str | None = None,
-          mesh_out: Path | None = None) -> None:
+          mesh_out: Path | None = None, normals: str = "capture") -> None:
     import warnings
 
     from fusion.auto import register_auto
@@ -356,7 +368,7 @@ def _fuse(captures: Path, angles: Path, out: Path, *, backend: str, mode: str | 
     from metrics.cloud import nearest_neighbour_spacing
     from tofeval.cli import fuse_outputs
     from tofeval.io import check_output, write_json, write_point_cloud
-    from tofeval.studies.fusion_rotation import RegistrationConfig, make_backend
+    from tofeval.studies.fusion_rotation import RegistrationConfig, StageOptions, make_backend
 
     if out.suffix.lower() != ".ply":
         raise InputError("--out", None, f"{str(out)!r} must end in .ply")
@@ -425,8 +437,9 @@ def _fuse(captures: Path, angles: Path, out: Path, *, backend: str, mode: str | 
             auto = register_auto(
                 clouds, nominal, mode=mode, prior=axis_prior, tolerance_deg=axis_tolerance_deg,
                 selection=correspondences, angle_sigma_deg=sigma,
-                backend=lambda sel: make_backend(BACKENDS[backend], RegistrationConfig(), mode,
-                                                 selection=sel))
+                backend=lambda sel: make_backend(
+                    BACKENDS[backend], RegistrationConfig(stage=StageOptions(normals=normals)),
+                    mode, selection=sel))
         except ValueError as e:
             raise InputError(captures, None, f"registration refused the input: {e}") from None
     res = auto.result
@@ -549,6 +562,7 @@ def _fuse(captures: Path, angles: Path, out: Path, *, backend: str, mode: str | 
             "hint": check.hint,
         },
         "correspondences": auto.selection,
+        "normals": normals,
         "axis_estimate": axis_report,
         "views": views,
         "freed_views": [v["file"] for v in freed],

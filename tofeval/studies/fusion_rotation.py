@@ -130,6 +130,10 @@ class StageOptions(Section):
     angle_prior_sigma_deg: Positive | None = Field(
         None, description="encoder error assumed by the back-end (deg): a prior on the angles; "
         "None: no prior")
+    normals: Literal["capture", "fused"] = Field(
+        "capture", description="normals from each capture's own spots, or re-fitted from the "
+        "fused model while the poses move (removes the bias of lopsided sparse patches on small "
+        "curved objects; pays where the range noise is low)")
 
 
 class Open3DOptions(Section):
@@ -493,7 +497,7 @@ def make_backend(name: str, reg: RegistrationConfig, mode: str, /, *,
                                 anchors_per_point=anchors_per_point or reg.stage.anchors_per_point,
                                 max_outer_iterations=reg.stage.max_outer_iterations,
                                 angle_sigma_deg=reg.stage.angle_prior_sigma_deg,
-                                selection=selection)
+                                selection=selection, normals=reg.stage.normals)
     return Open3DMultiway(neighbours=reg.open3d.neighbours, kernel=reg.open3d.kernel,
                           loop_closure=mode == "object_on_turntable")
 
