@@ -243,6 +243,9 @@ def run(*, smoke: bool = False, max_frames: int | None = None,
             # (spots fill the budget to between a half and all of it: a 1-in-m subset)
             rows_per_frame = [p / n for p, n in zip(n_points, ns, strict=True)]
             bound = [i for i, r in enumerate(rows_per_frame) if r < 0.9 * rows_per_frame[0]]
+            if not (bound and bound[0] < len(ns) - 1):
+                res.notes.append(f"{mode} {cmd}: the row budget did not bind before the largest "
+                                 "size: its checks were not made")
             if bound and bound[0] < len(ns) - 1:
                 first = bound[0]
                 ratio = per_row[-1] / per_row[first]

@@ -33,7 +33,8 @@ Algorithm (outer iterations re-find correspondences, as ICP does):
    angles (noise-free study object: RMS 0.078 deg with the captures' own normals, 0.0039 with
    fused ones, 0.0026 with the mesh's exact normals; tests/fusion/test_fusion_fused_normals.py).
    Only the points whose own patch is planar keep a normal (edges stay out); a point with too
-   few fused points around it keeps its own.
+   few fused points around it, or a fused patch that is not planar, keeps its own, and every
+   fused normal takes the sign of the point's own.
 2. Transform all captures with the current parameters (the fused model). Every point with a
    normal (or a fixed random subset, ``max_residuals``) is a source; its anchors are the
    ``anchors_per_point`` points of *other* captures, among its 3-D nearest within the
@@ -689,23 +690,28 @@ class StageConstrained(Registration):
             outer += 1
             max_corr = levels[level]
             rot, centres = model.rigid(x)
+            # re-fitted while the last step moved the poses by more than half the residuals'
+            # robust sigma, held while it does not (a fit that settled does not cycle)
             moving = not history or history[-1]["moved_m"] > 0.5 * history[-1]["sigma_after_m"]
-            if self.normals == "fused" and moving:  # held once the poses settle (no cycling)
+            if self.normals == "fused" and moving:
                 fused = capture_normals(x_all, neighbours=_FUSED_NEIGHBOURS, radius_m=fused_radius,
                                         planarity=self.planarity, min_points=_FUSED_MIN_POINTS)
+                refit = np.empty_like(normals_local)  # a new array: the last problem keeps its own
                 for i in range(n):  # back into each capture's frame
                     sl = slice(bounds[i], bounds[i + 1])
-                    normals_local[sl] = fused[sl] @ rot[i]
-                # too few fused points around it (two dense scans): the capture's own normal
-                sparse_patch = ~np.isfinite(normals_local).all(axis=1)
-                normals_local[sparse_patch] = own_local[sparse_patch]
-                normals_local[~own_normal] = np.nan
+                    refit[sl] = fused[sl] @ rot[i]
+                # too few fused points around it (two dense scans) or no plane: its own normal
+                no_patch = ~np.isfinite(refit).all(axis=1)
+                refit[no_patch] = own_local[no_patch]
+                # the sign of its own normal, so that no refit flips a pair's alignment
+                flip = np.einsum("ij,ij->i", refit, own_local) < 0
+                refit[flip] *= -1.0
+                refit[~own_normal] = np.nan
+                normals_local = refit
                 has_normal = np.isfinite(normals_local).all(axis=1)
                 anchors = np.flatnonzero(has_normal)
-                src_all = anchors
-                if self.max_residuals is not None and src_all.size > self.max_residuals:
-                    src_all = np.sort(rng.choice(src_all, size=int(self.max_residuals),
-                                                 replace=False))
+                # the same sources as before (a fixed subset), less those without a normal now
+                src_all = anchors if self.max_residuals is None else src_all[has_normal[src_all]]
                 n_sources = max(src_all.size, 1)
                 x_all, n_all = transform_all(x)
             rays = np.empty_like(pts)

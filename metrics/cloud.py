@@ -392,7 +392,9 @@ def rotation_angle_crb_deg(
     the angle is ``sum (dt_k / d theta)^2 / sigma_k^2``, and no unbiased estimator from these
     ranges places the angle better than ``1 / sqrt(information)``: the bound of a registration
     that knew the surface exactly (a real one, which estimates the surface from the same noisy
-    points, does worse).
+    points, does worse). Rays that graze the surface (``n . r`` near 0) carry the largest terms,
+    and a real registration can use them least: leave out the hits that a sampled surface does
+    not resolve (the study drops those more than 5 sigma from the mesh).
 
     Parameters
     ----------

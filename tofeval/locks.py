@@ -40,7 +40,7 @@ from tofeval.errors import InputError
 #: the lock file inside a results folder (``OUT/<experiment>/.lock``)
 LOCK_NAME = ".lock"
 _NO_FLOCK = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL}
-_HELD: dict[str, list] = {}  # lock file (real path) -> [fd or None, depth, owner thread id]
+_HELD: dict[str, list] = {}  # lock file -> [fd or None, depth, owner thread id, its command]
 #: guards _HELD; notified when a lock is released (threads of this process that wait for it)
 _HELD_CHANGED = threading.Condition()
 
@@ -197,12 +197,12 @@ def _in_process(key: str, shown: Path, command: str, *, wait: bool,
         while True:
             entry = _HELD.get(key)
             if entry is None:
-                _HELD[key] = [None, 0, me]  # reserved: other threads wait for this one
+                _HELD[key] = [None, 0, me, command]  # reserved: other threads wait for it
                 return False
             if entry[2] == me:
                 entry[1] += 1
                 return True
-            holder = {"pid": os.getpid(), "host": socket.gethostname(), "command": command}
+            holder = {"pid": os.getpid(), "host": socket.gethostname(), "command": entry[3]}
             line = f"another thread of this process ({_holder_text(holder)}) is writing here"
             if not wait:
                 raise OutputBusy(shown, None, f"{line}; wait for it or use another --out", holder)

@@ -241,3 +241,10 @@ def test_a_view_that_cannot_be_registered_is_named_and_left_out(tmp_path, pan):
     fused = o3d.t.io.read_point_cloud(str(out))
     assert int(fused.point["capture_index"].numpy().max()) == k - 1
     assert np.asarray(fused.point.positions.numpy())[:, 2].max() < 15.0
+
+
+def test_fused_normals_are_the_stage_back_ends(tmp_path):
+    res = fuse(tmp_path / "none", tmp_path / "none.csv", "--backend", "open3d", "--normals",
+               "fused", "--out", tmp_path / "f.ply")
+    assert res.returncode == 2 and "--normals" in res.stderr
+    assert "\n" not in res.stderr.strip() and not list(tmp_path.iterdir())

@@ -103,8 +103,22 @@ def test_the_report_gives_the_angles_information_bound(small_run):
     assert 0.02 < case["angle_crb_median_deg"] < 0.5
     assert 1e-3 < case["range_sigma_m"] < 5e-3
     reg = case["stage_constrained"]
-    assert reg["angle_rms_over_bound"] == pytest.approx(reg["angle_error_rms_deg"] / bound,
-                                                        rel=1e-9)
+    errs = angles[angles["backend"] == "stage_constrained"].sort_values("capture")["error_deg"]
+    free = float(np.sqrt(np.mean(errs.iloc[1:].to_numpy() ** 2)))  # capture 0: the reference
+    assert reg["angle_error_rms_free_deg"] == pytest.approx(free, rel=1e-9)
+    assert reg["angle_rms_over_bound"] == pytest.approx(free / bound, rel=1e-9)
     report = (folder / "report.md").read_text(encoding="utf-8")
     assert f"median {case['angle_crb_median_deg']:.4f} deg" in report
     assert f"({reg['angle_rms_over_bound']:.2f} x the bound)" in report
+
+
+def test_the_bound_summary_of_uninformative_captures_and_a_perfect_encoder():
+    from tofeval.studies.fusion_rotation import _bound_summary
+
+    # a capture that tells nothing of its angle counts with the encoder's sigma
+    s = _bound_summary([0.1, float("inf"), float("nan")], 0.2, 0.002)
+    assert s["angle_crb_uninformative"] == 1 and s["angle_crb_max_deg"] is None
+    post = [1 / np.sqrt(1 / 0.1**2 + 1 / 0.2**2), 0.2]
+    assert s["angle_bound_rms_deg"] == pytest.approx(np.sqrt(np.mean(np.square(post))))
+    # a perfect encoder: nothing to estimate
+    assert _bound_summary([0.1, 0.3], 0.0, 0.002)["angle_bound_rms_deg"] == 0.0

@@ -44,7 +44,8 @@ DEFAULT_MAX_POINTS = 4096
 ReportOpt = Annotated[Path | None, typer.Option(
     "--report", help="write a report (.html self-contained, or .md with PNGs beside it)")]
 MaxPointsOpt = Annotated[int | None, typer.Option(
-    "--max-points", help="flood sets: at most this many pixels per frame (a fixed grid); 0: all "
+    "--max-points", help="flood sets: at most this many pixels per frame (a fixed grid); 0: all, "
+    "within --max-rows "
     f"(default {DEFAULT_MAX_POINTS}, and every pixel when --calibration-out writes a per-pixel "
     "map: a sampled grid would leave the other pixels uncorrected)")]
 MaxRowsOpt = Annotated[int | None, typer.Option(
@@ -252,10 +253,10 @@ def _max_rows(max_rows: int | None, effects, calibration_out: Path | None) -> in
     return max_rows or None
 
 
-def _budget_note(points, max_points: int | None) -> str | None:
-    """The line that says so when ``--max-rows`` kept fewer points per frame than asked."""
+def _budget_note(points) -> str | None:
+    """The line that says so when ``--max-rows`` dropped points that ``--max-points`` kept."""
     kept = points.attrs.get("max_points_per_frame")
-    if kept is None or (max_points is not None and kept >= max_points):
+    if not points.attrs.get("thinned_by_max_rows"):
         return None
     return (f"note: {points.attrs.get('n_frames')} frames: at most {kept} points per frame "
             f"(--max-rows {points.attrs.get('max_rows')}), {len(points)} point rows in all")
@@ -379,7 +380,7 @@ def register(app: typer.Typer) -> None:
                 prev = compare(set_path, effects=prev_eff, points=points, noise=noise)
         if noise.source != "repeats":
             typer.echo(f"note: {noise.note}", err=True)
-        if (line := _budget_note(points, asked)) is not None:
+        if (line := _budget_note(points)) is not None:
             typer.echo(line, err=True)
         for label, c in ([("before", prev)] if prev is not None else []) + [("model", after)]:
             typer.echo(f"{label}: {', '.join(c.model_effects) or 'geometry only'}: residual RMS "
@@ -446,8 +447,7 @@ def register(app: typer.Typer) -> None:
                          max_rows=_max_rows(max_rows, (), None))
         if d.noise_source != "repeats" and d.comparison is not None:
             typer.echo(f"note: {d.comparison.noise.note}", err=True)
-        if d.comparison is not None and (
-                line := _budget_note(d.comparison.points, _max_points(max_points, (), None))):
+        if d.comparison is not None and (line := _budget_note(d.comparison.points)):
             typer.echo(line, err=True)
         typer.echo(f"verdict: {d.verdict}: {d.message}", err=_json_to_stdout(json_out))
         for c in d.ranking[:5]:

@@ -323,6 +323,9 @@ def fuse_command(
     --stage-angle` uses the same convention (right-handed about --stage-axis, --stage-mode
     says who turns), so its frames at known angles are captures for this command.
     """
+    if Normals(normals) is Normals.fused and Backend(backend).value != "stage":
+        raise InputError("--normals", None, "fused normals are the stage back-end's (--backend "
+                         "stage); open3d fits its own")
     if not (np.isfinite(axis_tolerance_deg) and axis_tolerance_deg > 0):
         raise InputError("--axis-tolerance-deg", None,
                          f"must be > 0 (got {axis_tolerance_deg})")

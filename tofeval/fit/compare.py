@@ -50,7 +50,7 @@ from tofeval.errors import InputError
 from tofeval.fit.binning import residual_bins
 from tofeval.fit.least_squares import Fit, effect_terms, fit_model, nuisance_term
 from tofeval.fit.noise_floor import NoiseFloor, noise_floor, screen
-from tofeval.fit.points import DEFAULT_MAX_ROWS, points_table
+from tofeval.fit.points import points_table
 from tofeval.fit.threads import blas_threads
 from tofeval.io import plain_json
 
@@ -176,7 +176,7 @@ def compare(source: Any, /, *, effects: Iterable[Any] | str | None = (), params:
             pipeline: Any = None, max_points_per_frame: int | None = 4096,
             points: pd.DataFrame | None = None, noise: NoiseFloor | None = None,
             calibration: Any = None, executor: Any = None,
-            max_rows: int | None = DEFAULT_MAX_ROWS) -> Comparison:
+            max_rows: int | None = None) -> Comparison:
     """Compare the model (ideal geometry + ``effects`` + nuisance) with a measurement set.
 
     Parameters

@@ -66,7 +66,7 @@ from tofeval.fit.least_squares import (
     user_call,
 )
 from tofeval.fit.noise_floor import NoiseFloor, noise_floor, screen
-from tofeval.fit.points import DEFAULT_MAX_ROWS, points_table
+from tofeval.fit.points import points_table
 from tofeval.fit.threads import blas_threads
 from tofeval.progress import current
 
@@ -367,7 +367,7 @@ def diagnose(source: Any, /, *, effects: Iterable[Any] | str | None = (),
              candidates: Iterable[Any] | str | None = None, params: dict | None = None,
              pipeline: Any = None, max_points_per_frame: int | None = 4096,
              points: pd.DataFrame | None = None, noise: NoiseFloor | None = None,
-             executor: Any = None, max_rows: int | None = DEFAULT_MAX_ROWS,
+             executor: Any = None, max_rows: int | None = None,
              **options: Any) -> Diagnosis:
     """Rank the catalog's effects that the model lacks by what they explain in a set.
 

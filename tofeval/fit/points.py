@@ -285,6 +285,9 @@ def release_freed_memory() -> None:
 _MALLOC_TRIM: Any = None
 
 
+#: a frame record (with the calibration flags) that says a spot frame was subset
+_SUBSET = "__spots_subset__"
+
 #: frames per worker task of ``points_table(executor=...)`` at most (a task's columns travel
 #: back whole: 64 frames of 4096 points x 2 frequencies are ~190 MB)
 FRAMES_PER_TASK = 64
@@ -334,7 +337,7 @@ def _read_on_workers(executor, mset, config, max_points_per_frame, calibration, 
 
 def points_table(source: Any, /, *, pipeline: Any = None,
                  max_points_per_frame: int | None = 4096,
-                 max_rows: int | None = DEFAULT_MAX_ROWS,
+                 max_rows: int | None = None,
                  calibration: Any = None, executor: Any = None,
                  _frames: Any = None, _parts: bool = False,
                  _indirect: dict | None = None) -> pd.DataFrame:
@@ -364,7 +367,8 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         At most about this many rows for the whole set (:func:`points_per_frame_limit`): a set
         of many frames keeps fewer points per frame, the same pixels or spots in every frame, so
         that memory stays bounded however long the set is (``table.attrs["max_points_per_frame"]``
-        says how many were kept). None: no bound.
+        says how many were kept, ``table.attrs["thinned_by_max_rows"]`` whether the bound dropped
+        any). None (the default here; the command line's is ``DEFAULT_MAX_ROWS``): no bound.
 
     Returns
     -------
@@ -415,9 +419,11 @@ def points_table(source: Any, /, *, pipeline: Any = None,
 
     mset = open_set(source)
     cam = mset.camera
+    asked_per_frame = max_points_per_frame
     if not _parts:  # a worker's chunk gets the whole set's limit from its parent
         max_points_per_frame = points_per_frame_limit(len(mset), len(cam.frequencies_hz),
                                                       max_points_per_frame, max_rows)
+    budget_binds = max_points_per_frame != asked_per_frame
     device = Device.from_camera_info(cam)
     intr = device.intrinsics
     freqs = np.asarray(cam.frequencies_hz, dtype=np.float64)
@@ -477,6 +483,7 @@ def points_table(source: Any, /, *, pipeline: Any = None,
         if spots:
             sel = np.flatnonzero(result.valid)
             if max_points_per_frame is not None and len(sel) > max_points_per_frame:
+                flag_rows.append((_SUBSET, 1.0, 1))  # (travels back from a worker's chunk)
                 # a fixed pseudo-random subset of the sensor's pixels: the same spot keeps
                 # its place in every frame, so per-pixel effects stay identifiable
                 m = -(-len(sel) // max_points_per_frame)
@@ -602,7 +609,11 @@ def points_table(source: Any, /, *, pipeline: Any = None,
                                         calibration, parts, per_capture, flag_rows,
                                         halo_weights, scenes)
     flags: dict[str, list[float]] = {}
+    spots_subset = False
     for name, outside, count in flag_rows:
+        if name == _SUBSET:
+            spots_subset = True
+            continue
         acc = flags.setdefault(name, [0.0, 0.0])
         acc[0] += outside
         acc[1] += count
@@ -652,6 +663,15 @@ def points_table(source: Any, /, *, pipeline: Any = None,
     table.attrs["n_frames"] = len(mset)
     table.attrs["max_points_per_frame"] = max_points_per_frame
     table.attrs["max_rows"] = max_rows
+    # did the budget drop any point that --max-points alone would have kept?
+    if not budget_binds:
+        thinned = False
+    elif not spots:
+        thinned = _flood_grid(intr.shape, max_points_per_frame) != _flood_grid(intr.shape,
+                                                                               asked_per_frame)
+    else:  # a frame's spots were subset (the budget's share is below what was asked)
+        thinned = spots_subset
+    table.attrs["thinned_by_max_rows"] = bool(thinned)
     table.attrs["illumination"] = cam.illumination
     table.attrs["shape"] = intr.shape
     table.attrs["frequencies_hz"] = tuple(float(f) for f in freqs)

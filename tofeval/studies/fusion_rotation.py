@@ -438,10 +438,13 @@ class _Truth:
                 continue
             centre = np.median(err[ok])
             sigma = 1.4826 * float(np.median(np.abs(err[ok] - centre)))
+            sigmas.append(sigma)
+            if not sigma > 0:  # noise-free ranges: the angle is fixed exactly
+                bounds.append(0.0)
+                continue
             t[~(np.abs(err - centre) <= 5.0 * sigma)] = np.nan
             bounds.append(rotation_angle_crb_deg(rays, t, normals, stage.axis_direction,
                                                  stage.axis_point_m, sigma))
-            sigmas.append(sigma)
         return np.asarray(bounds), np.asarray(sigmas)
 
     def distance(self, points: np.ndarray) -> np.ndarray:
@@ -580,6 +583,8 @@ def _register_task(shared: Shared, params: dict[str, Any], seed: np.random.SeedS
         "fitness": float(res.fitness),
         "angle_error_max_deg": float(np.abs(err).max()),
         "angle_error_rms_deg": float(np.sqrt(np.mean(err**2))),
+        # over the angles a registration estimates (capture 0 is the reference: error 0)
+        "angle_error_rms_free_deg": float(np.sqrt(np.mean(err[1:] ** 2))) if k > 1 else math.nan,
         "prior_error_max_deg": float(np.abs(setup.nominal_deg[:k] - setup.true_rel_deg[:k]).max()),
         "rotation_error_max_deg": float(np.nanmax(np.atleast_1d(rot))),
         "translation_error_max_mm": float(np.nanmax(np.atleast_1d(trans))),
@@ -604,15 +609,28 @@ def _bound_summary(crb_deg: list[float], encoder_sigma_deg: float,
     ``angle_noise_deg``): with the stage prior, a registration's RMS angle error is compared
     with this. Each figure assumes the surface known; a registration estimates it from the
     same points, so it does worse by an amount the bound does not give.
+
+    A capture whose ranges tell nothing of its angle (an infinite bound) counts with the
+    encoder's sigma; a median or largest bound that is infinite is reported as None (JSON has
+    no infinity), ``angle_crb_uninformative`` counts them. A perfect encoder (sigma 0) makes
+    the prior-aware bound 0.
     """
-    vals = np.asarray([v for v in crb_deg if math.isfinite(v)], dtype=np.float64)
+    vals = np.asarray([v for v in crb_deg if not math.isnan(v)], dtype=np.float64)
     if vals.size == 0:
         return {"angle_crb_median_deg": None, "angle_crb_max_deg": None,
-                "angle_bound_rms_deg": None, "range_sigma_m": range_sigma_m}
-    post = 1.0 / np.sqrt(1.0 / vals**2 + 1.0 / encoder_sigma_deg**2)
-    return {"angle_crb_median_deg": float(np.median(vals)),
-            "angle_crb_max_deg": float(vals.max()),
+                "angle_bound_rms_deg": None, "angle_crb_uninformative": 0,
+                "range_sigma_m": range_sigma_m}
+    with np.errstate(divide="ignore"):
+        info = 1.0 / vals**2 + (1.0 / encoder_sigma_deg**2 if encoder_sigma_deg > 0 else np.inf)
+        post = 1.0 / np.sqrt(info)
+
+    def finite(v: float) -> float | None:
+        return float(v) if math.isfinite(v) else None
+
+    return {"angle_crb_median_deg": finite(np.median(vals)),
+            "angle_crb_max_deg": finite(vals.max()),
             "angle_bound_rms_deg": float(np.sqrt(np.mean(post**2))),
+            "angle_crb_uninformative": int(np.isinf(vals).sum()),
             "range_sigma_m": range_sigma_m}
 
 
@@ -735,9 +753,10 @@ def _output(config: FusionExperimentConfig, rows: list[dict[str, Any]],
                                     "axis_error_deg", "axis_distance_mm", "fused_rms_m",
                                     "density_gain", "coverage", "cpu_time_s", "time_s")}
             bound = summary["angle_bound_rms_deg"]
+            free = float(r["angle_error_rms_free_deg"])
+            summary[b]["angle_error_rms_free_deg"] = free if math.isfinite(free) else None
             summary[b]["angle_rms_over_bound"] = (
-                float(r["angle_error_rms_deg"]) / bound if bound and math.isfinite(bound)
-                and math.isfinite(r["angle_error_rms_deg"]) else None)
+                free / bound if bound and math.isfinite(bound) and math.isfinite(free) else None)
         results["cases"][name] = summary
         sections.append(_section(name, case, summary, sub))
     cols = [Column("case"), Column("backend"), Column("captures", fmt="{:.0f}"),
@@ -807,7 +826,7 @@ def _section(name: str, case, summary: dict[str, Any], sub: pd.DataFrame):
              f"{summary['single_capture_rms_m'] * 1e3:.2f} mm; fused at the true poses: "
              f"{summary['true_pose_fused_rms_m'] * 1e3:.2f} mm; the encoder's (prior) largest "
              f"angle error: {summary['prior_angle_error_max_deg']:.3f} deg."]
-    if summary.get("angle_crb_median_deg") is not None:
+    if summary.get("angle_crb_median_deg") is not None and summary["angle_crb_max_deg"]:
         lines.append(
             f"- What the captures can tell (Cramer-Rao bound of one angle against the true mesh, "
             f"at the captures' range noise of {summary['range_sigma_m'] * 1e3:.2f} mm along the "
@@ -827,8 +846,8 @@ def _section(name: str, case, summary: dict[str, Any], sub: pd.DataFrame):
                f"{s['angle_sigma_formal_deg']:.4f} deg)"
                if s.get("angle_sigma_formal_deg") is not None
                and math.isfinite(s["angle_sigma_formal_deg"]) else "")
-            + (f", RMS angle error {s['angle_error_rms_deg']:.4f} deg "
-               f"({s['angle_rms_over_bound']:.2f} x the bound)"
+            + (f", RMS angle error {s['angle_error_rms_free_deg']:.4f} deg over captures 1-"
+               f"{case.n_captures - 1} ({s['angle_rms_over_bound']:.2f} x the bound)"
                if s.get("angle_rms_over_bound") is not None else "")
             + f", fused RMS {s['fused_rms_m'] * 1e3:.2f} mm, "
             + (f"density gain {s['density_gain']:.1f}, " if s.get("density_gain") is not None
