@@ -99,7 +99,7 @@ def test_study_turntable_converges_and_reports_its_information_limit(experiment)
     (median; the tests' pan: 0.003 deg, matching its real errors). What no registration can
     beat: the Cramer-Rao bound of each angle against the exact mesh, median 0.129 deg (largest
     0.27), and with the encoder's 0.2 deg as a prior an RMS error of 0.111 deg; so no estimator
-    places these angles to 0.02 deg. Measured: RMS 0.223 deg (2.0 x that bound), worst 0.51
+    places these angles to 0.02 deg. Measured: RMS 0.226 deg (2.0 x that bound), worst 0.51
     deg, against the encoder's 0.66 deg. Bounds: the bound above 0.05 deg (the captures' own
     information, not the back-end's), the RMS within 3 x it (the back-end's efficiency).
     """
