@@ -113,6 +113,15 @@ def test_a_row_budget_keeps_the_same_points_in_every_frame(sets, kind):
     # sensor's pixels (m = ceil(spots / share)), whose count is binomial: 3 sigma over
     slack = 0 if kind == "flood" else 3 * 2 * np.sqrt(budget / 2)
     assert 0.25 * budget < len(table) <= budget + slack < len(full)
+    # and no frame over its share (2 frequencies): the spot subset is capped in a fixed order
+    assert table.groupby("capture_index", observed=True).size().max() <= 100 * 2
+    assert table.attrs["thinned_by_max_rows"] is True
+    # a budget below --max-points that every frame fits in drops nothing, and says so
+    roomy = points_table(sets[kind], max_rows=n * 2 * 4000)
+    assert roomy.attrs["max_points_per_frame"] == 4000
+    # (flood: 4000 and 4096 pixels give the same 3 px grid of 160 x 120; spots: fewer than 4000)
+    assert roomy.attrs["thinned_by_max_rows"] is False
+    assert len(roomy) == len(full)
     pixels = table.groupby("capture_index", observed=True).apply(
         lambda g: frozenset(zip(g["row"], g["col"], strict=True)), include_groups=False)
     if kind == "flood":  # one grid: the same pixels wherever the surface is in view

@@ -255,9 +255,9 @@ def _max_rows(max_rows: int | None, effects, calibration_out: Path | None) -> in
 
 def _budget_note(points) -> str | None:
     """The line that says so when ``--max-rows`` dropped points that ``--max-points`` kept."""
-    kept = points.attrs.get("max_points_per_frame")
     if not points.attrs.get("thinned_by_max_rows"):
         return None
+    kept = points.attrs.get("max_points_per_frame")
     return (f"note: {points.attrs.get('n_frames')} frames: at most {kept} points per frame "
             f"(--max-rows {points.attrs.get('max_rows')}), {len(points)} point rows in all")
 

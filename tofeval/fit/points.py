@@ -489,7 +489,10 @@ def points_table(source: Any, /, *, pipeline: Any = None,
                 m = -(-len(sel) // max_points_per_frame)
                 key = (np.asarray(result.row)[sel].astype(np.int64) * 7919
                        + np.asarray(result.col)[sel].astype(np.int64) * 104729)
-                sel = sel[key % m == 0]
+                keep = key % m == 0
+                sel, key = sel[keep], key[keep]
+                if len(sel) > max_points_per_frame:  # a hard bound: the first in a fixed order
+                    sel = np.sort(sel[np.argsort(key // m, kind="stable")[:max_points_per_frame]])
             rows_i = np.asarray(result.row)[sel].astype(np.int64)
             cols_i = np.asarray(result.col)[sel].astype(np.int64)
             u, v = np.asarray(result.u)[sel], np.asarray(result.v)[sel]
